@@ -1,0 +1,182 @@
+"""A correlation dataset: Gamma plus the detector geometry it was measured on.
+
+Axis order: a 2D Gamma is ``gamma[xa, xb]`` (1D detectors); a 4D Gamma is
+``gamma[ya, xa, yb, xb]`` (two image sensors, row-major images). Pitches and offsets are in
+detector length units (the unit of the optics model's lengths), given per detector either as a
+scalar (same for y and x) or as a ``(y, x)`` pair.
+
+Files: ``.npz`` with arrays ``gamma``, ``pitch_a``, ``pitch_b`` and optional ``offset_a``,
+``offset_b`` (read with ``allow_pickle=False``); HDF5 (``.h5``/``.hdf5``) with a dataset
+``gamma`` and the same names as datasets or as attributes of the root group.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cpi_cl.errors import DatasetError
+from cpi_cl.geometry import DetectorAxis
+
+MAX_NAN_SCAN_CHUNK = 1 << 24
+
+
+def _pair(name: str, value: object, default: float | None = None) -> tuple[float, float]:
+    if value is None:
+        if default is None:
+            raise DatasetError(f"missing {name}")
+        return (default, default)
+    arr = np.asarray(value, dtype=np.float64).ravel()
+    if arr.size == 1:
+        pair = (float(arr[0]), float(arr[0]))
+    elif arr.size == 2:
+        pair = (float(arr[0]), float(arr[1]))
+    else:
+        raise DatasetError(f"{name} must be a scalar or a (y, x) pair, got {arr.size} values")
+    if not all(math.isfinite(v) for v in pair):
+        raise DatasetError(f"{name} must be finite, got {pair}")
+    return pair
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Gamma with its detectors. ``pitch_*``/``offset_*`` are ``(y, x)`` pairs (y unused in 2D)."""
+
+    gamma: np.ndarray
+    pitch_a: tuple[float, float]
+    pitch_b: tuple[float, float]
+    offset_a: tuple[float, float] = (0.0, 0.0)
+    offset_b: tuple[float, float] = (0.0, 0.0)
+
+    @classmethod
+    def create(
+        cls,
+        gamma: np.ndarray,
+        pitch_a: object,
+        pitch_b: object,
+        offset_a: object = None,
+        offset_b: object = None,
+        *,
+        check_finite: bool = True,
+    ) -> Dataset:
+        """Validate and build a dataset; Gamma is kept as float32 (copied only if needed)."""
+        g = np.asarray(gamma)
+        if g.ndim not in (2, 4):
+            raise DatasetError(
+                f"gamma must be 2D [xa, xb] or 4D [ya, xa, yb, xb], got shape {g.shape}"
+            )
+        if 0 in g.shape:
+            raise DatasetError(f"gamma has an empty axis: shape {g.shape}")
+        if not (np.issubdtype(g.dtype, np.floating) or np.issubdtype(g.dtype, np.integer)):
+            raise DatasetError(f"gamma must be real numbers, got dtype {g.dtype}")
+        g = np.ascontiguousarray(g, dtype=np.float32)
+        if check_finite:
+            _check_finite(g)
+        pa, pb = _pair("pitch_a", pitch_a), _pair("pitch_b", pitch_b)
+        for name, p in (("pitch_a", pa), ("pitch_b", pb)):
+            if min(p) <= 0:
+                raise DatasetError(f"{name} must be positive, got {p}")
+        return cls(g, pa, pb, _pair("offset_a", offset_a, 0.0), _pair("offset_b", offset_b, 0.0))
+
+    @property
+    def four_d(self) -> bool:
+        return self.gamma.ndim == 4
+
+    def axis_a(self, axis: str) -> DetectorAxis:
+        """D_A along ``axis`` ('x' or 'y')."""
+        return self._axis(axis, self.pitch_a, self.offset_a, 1 if self.four_d else 0, 0)
+
+    def axis_b(self, axis: str) -> DetectorAxis:
+        """D_B along ``axis`` ('x' or 'y')."""
+        return self._axis(axis, self.pitch_b, self.offset_b, 3 if self.four_d else 1, 2)
+
+    def _axis(self, axis: str, pitch, offset, x_dim: int, y_dim: int) -> DetectorAxis:
+        if axis == "x":
+            return DetectorAxis(self.gamma.shape[x_dim], pitch[1], offset[1])
+        if axis == "y" and self.four_d:
+            return DetectorAxis(self.gamma.shape[y_dim], pitch[0], offset[0])
+        raise DatasetError(f"a {self.gamma.ndim}D dataset has no {axis!r} axis")
+
+
+def _check_finite(g: np.ndarray) -> None:
+    flat = g.reshape(-1)
+    for start in range(0, flat.size, MAX_NAN_SCAN_CHUNK):
+        chunk = flat[start : start + MAX_NAN_SCAN_CHUNK]
+        if not np.isfinite(chunk).all():
+            bad = int(np.count_nonzero(~np.isfinite(chunk)))
+            raise DatasetError(f"gamma contains {bad}+ NaN or Inf values (first near {start})")
+
+
+DATASET_KEYS = ("gamma", "pitch_a", "pitch_b", "offset_a", "offset_b")
+
+
+def load_dataset(path: str | os.PathLike) -> Dataset:
+    """Read a dataset from ``.npz`` or HDF5 (see module docstring)."""
+    p = Path(path)
+    if not p.is_file():
+        raise DatasetError(f"dataset file not found: {p}")
+    suffix = p.suffix.lower()
+    try:
+        if suffix == ".npz":
+            return _load_npz(p)
+        if suffix in (".h5", ".hdf5", ".cpi"):
+            return _load_h5(p)
+    except DatasetError:
+        raise
+    except (OSError, ValueError, KeyError, EOFError) as exc:
+        raise DatasetError(f"cannot read dataset {p}: {exc}") from exc
+    raise DatasetError(f"unknown dataset format {suffix!r} (expected .npz, .h5 or .hdf5)")
+
+
+def _load_npz(p: Path) -> Dataset:
+    with np.load(p, allow_pickle=False) as z:
+        missing = [k for k in ("gamma", "pitch_a", "pitch_b") if k not in z.files]
+        if missing:
+            raise DatasetError(f"{p}: missing arrays {missing} (has {z.files})")
+        items = {k: z[k] for k in DATASET_KEYS if k in z.files}
+    return Dataset.create(**items)
+
+
+def _load_h5(p: Path) -> Dataset:
+    import h5py
+
+    with h5py.File(p, "r") as f:
+        if "gamma" not in f:
+            raise DatasetError(f"{p}: no 'gamma' dataset in the HDF5 file")
+
+        def get(name: str):
+            if name in f:
+                return f[name][()]
+            if name in f.attrs:
+                return f.attrs[name]
+            if "gamma" in f and name in f["gamma"].attrs:
+                return f["gamma"].attrs[name]
+            return None
+
+        items = {k: get(k) for k in DATASET_KEYS[1:]}
+        if items["pitch_a"] is None or items["pitch_b"] is None:
+            raise DatasetError(f"{p}: pitch_a and pitch_b are required (dataset or attribute)")
+        gamma = f["gamma"][()]
+    return Dataset.create(gamma, **items)
+
+
+def save_dataset_npz(path: str | os.PathLike, ds: Dataset) -> Path:
+    """Write a dataset as ``.npz`` atomically (temporary name, then rename)."""
+    from cpi_cl.atomic import atomic_path
+
+    p = Path(path)
+    with atomic_path(p) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(
+                fh,
+                gamma=ds.gamma,
+                pitch_a=np.asarray(ds.pitch_a),
+                pitch_b=np.asarray(ds.pitch_b),
+                offset_a=np.asarray(ds.offset_a),
+                offset_b=np.asarray(ds.offset_b),
+            )
+    return p

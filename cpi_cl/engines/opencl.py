@@ -1,0 +1,331 @@
+"""The OpenCL engine: float32 sparse contractions on any OpenCL 1.2 device.
+
+Per plane and axis the host builds the sparse weights of ``cpi_cl.sampling`` in float64 (cheap:
+about one entry per detector pixel pair) and uploads them once as float32 CSR. The device then
+runs ``kernels/refocus.cl``: stage 1 contracts the y pixel pairs of gamma for every plane of a
+batch in one pass over gamma, stage 2 contracts the x pairs. The aperture cut is applied to gamma
+once, while it is uploaded; the correction of an unmasked dataset is separable and computed on
+the host from the row sums, the aperture-mask correction runs on the device without storing the
+mask (see ``MASK_FROM_RANKS`` in the kernel).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cpi_cl.dataset import Dataset
+from cpi_cl.errors import ResourceLimitError
+from cpi_cl.opencl_runtime import Runtime, default_runtime
+from cpi_cl.optics import RefocusPlan
+from cpi_cl.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask
+from cpi_cl.sampling import AxisWeights, axis_weights
+
+KERNELS = "refocus.cl"
+INT32_MAX = 2**31 - 1
+
+
+@dataclass
+class Profile:
+    """Seconds spent per phase of the last refocus (device times from OpenCL events)."""
+
+    host_weights: float = 0.0
+    upload: float = 0.0
+    kernels: dict[str, float] = field(default_factory=dict)
+    total: float = 0.0
+
+    def add(self, name: str, event) -> None:
+        self.kernels.setdefault(name, 0.0)
+        self._pending = getattr(self, "_pending", [])
+        self._pending.append((name, event))
+
+    def settle(self) -> None:
+        for name, ev in getattr(self, "_pending", []):
+            self.kernels[name] += (ev.profile.end - ev.profile.start) * 1e-9
+        self._pending = []
+
+
+def choose_vector_count(n_xb: int) -> int:
+    """float16 vectors per stage-1 work-item: the fewest padded columns, then the widest."""
+    best = min((-(-n_xb // (16 * nv)) * 16 * nv, -nv) for nv in (4, 3, 2, 1))
+    return -best[1]
+
+
+@dataclass(frozen=True)
+class _Csr:
+    row_ptr: np.ndarray  # int32, all planes concatenated
+    index: np.ndarray  # int32 gamma offset (stage 1) or H column (stage 2)
+    weight: np.ndarray  # float32
+    row0: list[int]  # first row of each plane
+
+
+def _concat(ops: list[AxisWeights], index_of: Callable[[AxisWeights], np.ndarray]) -> _Csr:
+    row_ptr = [np.zeros(1, dtype=np.int64)]
+    row0, offset, rows = [], 0, 0
+    for op in ops:
+        row0.append(rows)
+        row_ptr.append(op.row_ptr[1:] + offset)
+        offset += op.nnz
+        rows += op.n_rows
+    if offset > INT32_MAX:
+        raise ResourceLimitError(f"{offset} sparse weights exceed the 32-bit index range")
+    idx = [index_of(op) for op in ops]
+    return _Csr(
+        np.concatenate(row_ptr).astype(np.int32),
+        np.concatenate(idx).astype(np.int32) if idx else np.zeros(0, np.int32),
+        np.concatenate([op.weight for op in ops]).astype(np.float32),
+        row0,
+    )
+
+
+class OpenCLEngine:
+    """Refocus on an OpenCL device. ``h_budget_bytes`` bounds the stage-1 intermediate."""
+
+    name = "opencl"
+
+    def __init__(
+        self,
+        runtime: Runtime | None = None,
+        *,
+        h_budget_bytes: int = 256 << 20,
+        local_rows: int | None = None,
+    ) -> None:
+        self.rt = runtime or default_runtime()
+        self.h_budget_bytes = int(h_budget_bytes)
+        self.local_rows = local_rows or (8 if self.rt.is_cpu else 32)
+        self.profile = Profile()
+
+    def device_description(self) -> str:
+        return self.rt.describe()
+
+    # ----------------------------------------------------------------------------------------
+    def refocus(
+        self,
+        ds: Dataset,
+        plan: RefocusPlan,
+        layouts: list[PlaneLayout],
+        progress: Callable[[int], None] | None = None,
+    ) -> list[np.ndarray]:
+        """Refocus every layout; returns float32 images. ``progress(k)`` after plane k."""
+        t0 = time.perf_counter()
+        self.profile = Profile()
+        if ds.four_d:
+            images = self._refocus_4d(ds, plan, layouts, progress)
+        else:
+            images = self._refocus_2d(ds, plan, layouts, progress)
+        self.profile.total = time.perf_counter() - t0
+        return images
+
+    # ----------------------------------------------------------------------------------------
+    def _buffer(self, host: np.ndarray | None = None, nbytes: int = 0):
+        import pyopencl as cl
+
+        mf = cl.mem_flags
+        if host is not None:
+            return cl.Buffer(self.rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
+        return cl.Buffer(self.rt.context, mf.READ_WRITE, size=max(int(nbytes), 4))
+
+    def _check_alloc(self, nbytes: int, what: str) -> None:
+        limit = int(self.rt.device.max_mem_alloc_size)
+        if nbytes > limit:
+            raise ResourceLimitError(
+                f"{what} needs {nbytes / 2**20:.0f} MiB in one buffer; the device allows "
+                f"{limit / 2**20:.0f} MiB ({self.rt.describe()})"
+            )
+
+    def _weights(self, ds: Dataset, layouts: list[PlaneLayout], axis: str, method: str):
+        da, db = ds.axis_a(axis), ds.axis_b(axis)
+        return [axis_weights(lay.gx if axis == "x" else lay.gy, da, db, method) for lay in layouts]
+
+    def _gather_all(self, layouts, csr_x: _Csr, bufs_x, h_buf, h_rows, h_stride, out_buf,
+                    out_offsets, planes) -> None:
+        """Stage 2 for ``planes`` (indices), reading H rows starting at ``h_rows[p]``."""
+        knl = self.rt.kernel(KERNELS, "gather_rows")
+        for p in planes:
+            lay = layouts[p]
+            n_x = lay.gx.n_x
+            n_y = 1 if lay.gy is None else lay.gy.n_x
+            lx = 64 if not self.rt.is_cpu else 8
+            gsize = (-(-n_x // lx) * lx, n_y)
+            ev = knl(
+                self.rt.queue, gsize, (lx, 1),
+                np.int32(n_x), np.int32(n_y), np.int32(csr_x.row0[p]),
+                *bufs_x, h_buf, np.int32(h_rows[p]), np.int32(h_stride),
+                out_buf, np.int32(out_offsets[p]),
+            )
+            self.profile.add("gather_rows", ev)
+
+    def _read_images(self, out_buf, layouts, out_offsets, total) -> list[np.ndarray]:
+        import pyopencl as cl
+
+        host = np.empty(total, dtype=np.float32)
+        cl.enqueue_copy(self.rt.queue, host, out_buf)
+        return [
+            host[o : o + int(np.prod(lay.shape))].reshape(lay.shape).copy()
+            for lay, o in zip(layouts, out_offsets, strict=True)
+        ]
+
+    def _csr_buffers(self, csr: _Csr):
+        return (self._buffer(csr.row_ptr), self._buffer(csr.index), self._buffer(csr.weight))
+
+    @staticmethod
+    def _offsets(layouts) -> tuple[list[int], int]:
+        sizes = [int(np.prod(lay.shape)) for lay in layouts]
+        offs = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        if offs[-1] > INT32_MAX:
+            raise ResourceLimitError("stack output exceeds 2^31 pixels; refocus fewer planes")
+        return [int(o) for o in offs[:-1]], int(offs[-1])
+
+    # ----------------------------------------------------------------------------------------
+    def _refocus_2d(self, ds, plan, layouts, progress):
+        t = time.perf_counter()
+        wx = self._weights(ds, layouts, "x", plan.interpolation)
+        nxb = ds.gamma.shape[1]
+        csr_x = _concat(wx, lambda op: op.ia * nxb + op.ib)
+        self.profile.host_weights = time.perf_counter() - t
+        g = ds.gamma
+        mask = None
+        if plan.aperture is not None:
+            mask = aperture_mask(ds, plan.aperture)
+            g = np.where(mask, g, np.float32(0))
+        t = time.perf_counter()
+        g_buf = self._buffer(np.ascontiguousarray(g, dtype=np.float32))
+        bufs_x = self._csr_buffers(csr_x)
+        out_offsets, total = self._offsets(layouts)
+        out_buf = self._buffer(nbytes=4 * total)
+        self.profile.upload = time.perf_counter() - t
+        self._gather_all(layouts, csr_x, bufs_x, g_buf, [0] * len(layouts), 0, out_buf,
+                         out_offsets, range(len(layouts)))
+        images = self._read_images(out_buf, layouts, out_offsets, total)
+        self.profile.settle()
+        if plan.correction:
+            for k, op in enumerate(wx):
+                div = op.row_sums() if mask is None else op.apply(mask.astype(np.float64))
+                images[k] = (images[k] / np.maximum(div, 1.0)).astype(np.float32)
+        if progress is not None:
+            for k in range(len(layouts)):
+                progress(k + 1)
+        return images
+
+    # ----------------------------------------------------------------------------------------
+    def _upload_gamma_4d(self, ds: Dataset, plan: RefocusPlan, pad: int):
+        """Gamma in a device buffer (native layout, ``pad`` zero floats appended), aperture cut
+        applied slab by slab so that no full-size masked copy exists on the host."""
+        import pyopencl as cl
+
+        g = ds.gamma
+        nbytes = g.nbytes + 4 * pad
+        self._check_alloc(nbytes, "gamma")
+        buf = self._buffer(nbytes=nbytes)
+        q = self.rt.queue
+        if plan.aperture is None:
+            cl.enqueue_copy(q, buf, g.reshape(-1), is_blocking=True)
+        else:
+            r2 = plan.aperture.radius**2
+            ux = aperture_coordinate_sq(ds, plan.aperture, "x")  # [xa, xb]
+            vy = aperture_coordinate_sq(ds, plan.aperture, "y")  # [ya, yb]
+            slab_bytes = g[0].nbytes
+            for ya in range(g.shape[0]):
+                keep = vy[ya][None, :, None] <= (r2 - ux)[:, None, :]
+                slab = np.where(keep, g[ya], np.float32(0))
+                cl.enqueue_copy(q, buf, slab, dst_offset=ya * slab_bytes, is_blocking=True)
+        if pad:
+            cl.enqueue_fill_buffer(q, buf, np.float32(0), g.nbytes, 4 * pad)
+        return buf
+
+    def _mask_ranks(self, ds: Dataset, plan: RefocusPlan, pad: int):
+        """Ranks of the y aperture coordinates and per-(xa, xb) thresholds (exact disk test)."""
+        r2 = plan.aperture.radius**2
+        vy = aperture_coordinate_sq(ds, plan.aperture, "y")
+        ux = aperture_coordinate_sq(ds, plan.aperture, "x")
+        levels = np.unique(vy)
+        rank = np.searchsorted(levels, vy).astype(np.int32)  # [ya, yb]
+        thr = np.searchsorted(levels, r2 - ux, side="right").astype(np.int32).reshape(-1)
+        return rank, np.concatenate([thr, np.zeros(pad, np.int32)])
+
+    def _refocus_4d(self, ds, plan, layouts, progress):
+        g = ds.gamma
+        nya, nxa, nyb, nxb = g.shape
+        stride_ya = nxa * nyb * nxb
+        if g.size > INT32_MAX:
+            raise ResourceLimitError(f"gamma has {g.size} elements; at most 2^31 are supported")
+        t = time.perf_counter()
+        wy = self._weights(ds, layouts, "y", plan.interpolation)
+        wx = self._weights(ds, layouts, "x", plan.interpolation)
+        csr_y = _concat(wy, lambda op: op.ia * stride_ya + op.ib * nxb)
+        csr_x = _concat(wx, lambda op: op.ia * nxb + op.ib)
+        self.profile.host_weights = time.perf_counter() - t
+
+        nv = choose_vector_count(nxb)
+        opts = (f"-DNV={nv}",)
+        pad = 16 * nv
+        t = time.perf_counter()
+        g_buf = self._upload_gamma_4d(ds, plan, pad)
+        bufs_y = self._csr_buffers(csr_y)
+        bufs_x = self._csr_buffers(csr_x)
+        out_offsets, total = self._offsets(layouts)
+        out_buf = self._buffer(nbytes=4 * total)
+        self.profile.upload = time.perf_counter() - t
+
+        n_cols = nxa * nxb
+        batches = self._batches([lay.gy.n_x for lay in layouts], n_cols)
+        max_rows = max(sum(layouts[p].gy.n_x for p in b) for b in batches)
+        self._check_alloc(4 * max_rows * n_cols, "the stage-1 intermediate")
+        h_buf = self._buffer(nbytes=4 * max_rows * n_cols)
+        dummy = self._buffer(nbytes=4 * pad)
+
+        def run(stage1_options, y_bufs, data_buf, thr_buf, out, report):
+            knl = self.rt.kernel(KERNELS, "contract_pairs", stage1_options)
+            done = 0
+            for batch in batches:
+                rows = [layouts[p].gy.n_x for p in batch]
+                n_rows = sum(rows)
+                lr = self.local_rows
+                gsize = (-(-n_rows // lr) * lr, nxa, -(-nxb // (16 * nv)))
+                ev = knl(
+                    self.rt.queue, gsize, (lr, 1, 1),
+                    np.int32(n_rows), np.int32(csr_y.row0[batch[0]]), np.int32(nxa),
+                    np.int32(nxb), np.int32(nyb * nxb), *y_bufs, data_buf, thr_buf, h_buf,
+                )
+                self.profile.add("contract_pairs", ev)
+                h_rows = dict(zip(batch, np.cumsum([0, *rows[:-1]]).tolist(), strict=True))
+                self._gather_all(layouts, csr_x, bufs_x, h_buf, h_rows, n_cols, out,
+                                 out_offsets, batch)
+                self.rt.queue.finish()
+                done += len(batch)
+                if report and progress is not None:
+                    for k in range(done - len(batch), done):
+                        progress(k + 1)
+
+        run(opts, bufs_y, g_buf, dummy, out_buf, report=True)
+        images = self._read_images(out_buf, layouts, out_offsets, total)
+        if plan.correction:
+            if plan.aperture is None:
+                divisors = [np.outer(oy.row_sums(), ox.row_sums()) for oy, ox in zip(wy, wx, strict=True)]
+            else:
+                rank, thr = self._mask_ranks(ds, plan, pad)
+                rank_of_entry = np.concatenate([rank[op.ia, op.ib] for op in wy]).astype(np.int32)
+                rank_bufs = (bufs_y[0], self._buffer(rank_of_entry), bufs_y[2])
+                run(opts + ("-DMASK_FROM_RANKS",), rank_bufs, dummy, self._buffer(thr), out_buf,
+                    report=False)
+                divisors = self._read_images(out_buf, layouts, out_offsets, total)
+            for k, div in enumerate(divisors):
+                images[k] = (images[k] / np.maximum(div, 1.0)).astype(np.float32)
+        self.profile.settle()
+        return images
+
+    def _batches(self, rows_per_plane: list[int], n_cols: int) -> list[list[int]]:
+        """Group consecutive planes so that each batch's H fits ``h_budget_bytes``."""
+        limit = max(1, self.h_budget_bytes // (4 * n_cols))
+        batches, current, used = [], [], 0
+        for p, r in enumerate(rows_per_plane):
+            if current and used + r > limit:
+                batches.append(current)
+                current, used = [], 0
+            current.append(p)
+            used += r
+        batches.append(current)
+        return batches

@@ -1,0 +1,301 @@
+"""Optics models: the coefficients alpha(z), beta(z), p1, p2 of eq. (3) for real CPI setups.
+
+Lengths are in whatever unit the caller uses for ``f`` and ``z`` (mm in the paper); the
+coefficients are dimensionless. ``alpha``/``beta`` multiply detector coordinates
+(``x = alpha * x_a + beta * x_b`` is the object coordinate, eq. 3); ``p1``/``p2`` give the
+coordinate on the limiting aperture, ``p1 * x_a + p2 * x_b``, and do not depend on z.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cpi_cl.errors import GeometryError
+from cpi_cl.geometry import AxisCoefficients
+
+TRANSFORMS = ("aperture", "rotation", "shear-a", "shear-b")
+
+
+def _finite(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise GeometryError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class ArbitraryPlanes:
+    """CPI between arbitrary planes (App. A.2): one lens of focal length ``f`` images the planes
+    at ``za`` and ``zb`` onto D_A and D_B.
+
+    ``c(z) = (z - zb) / (za - zb)``, ``M_i = f / (z_i - f)``,
+    ``alpha = c / M_A``, ``beta = (1 - c) / M_B``, ``(p1, p2) = (alpha(0), beta(0))`` (lens plane).
+    """
+
+    f: float
+    za: float
+    zb: float
+    name = "arbitrary-planes"
+
+    def __post_init__(self) -> None:
+        for n in ("f", "za", "zb"):
+            _finite(n, getattr(self, n))
+        if self.za == self.zb:
+            raise GeometryError("arbitrary-planes model needs za != zb")
+        if self.za == self.f or self.zb == self.f:
+            raise GeometryError("za and zb must differ from f (infinite magnification)")
+        if self.f == 0:
+            raise GeometryError("focal length f must be non-zero")
+
+    def magnifications(self) -> tuple[float, float]:
+        return self.f / (self.za - self.f), self.f / (self.zb - self.f)
+
+    def coefficients(self, z: float) -> tuple[float, float]:
+        z = _finite("z", z)
+        ma, mb = self.magnifications()
+        cz = (z - self.zb) / (self.za - self.zb)
+        return cz / ma, (1.0 - cz) / mb
+
+    def aperture_coefficients(self) -> tuple[float, float]:
+        return self.coefficients(0.0)
+
+
+@dataclass(frozen=True)
+class CorrelationLightFieldMicroscope:
+    """Correlation light-field microscopy (App. A.1): objective of focal length ``f``, microscope
+    magnification ``ma`` onto D_A, magnification ``mb`` of the objective onto D_B.
+
+    ``alpha = -(z / f) / M_A``, ``beta = (1 - z / f) / M_B``, ``(p1, p2) = (0, 1 / M_B)``.
+    """
+
+    f: float
+    ma: float
+    mb: float
+    name = "clm"
+
+    def __post_init__(self) -> None:
+        for n in ("f", "ma", "mb"):
+            if _finite(n, getattr(self, n)) == 0:
+                raise GeometryError(f"clm model needs a non-zero {n}")
+
+    def coefficients(self, z: float) -> tuple[float, float]:
+        z = _finite("z", z)
+        return -(z / self.f) / self.ma, (1.0 - z / self.f) / self.mb
+
+    def aperture_coefficients(self) -> tuple[float, float]:
+        return 0.0, 1.0 / self.mb
+
+
+@dataclass(frozen=True)
+class Orientation:
+    """Per-axis sign of each detector's coordinates relative to the object frame.
+
+    Real setups mirror one arm: with ``flip_b = ("y",)`` the y coefficients that multiply D_B
+    coordinates change sign (``beta_y = -beta_x``, ``p2_y = -p2_x``), as in the authors' code.
+    """
+
+    flip_a: tuple[str, ...] = ()
+    flip_b: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        for f in (*self.flip_a, *self.flip_b):
+            if f not in ("x", "y"):
+                raise GeometryError(f"flip axes must be 'x' or 'y', got {f!r}")
+
+    def signs(self, axis: str) -> tuple[float, float]:
+        return (-1.0 if axis in self.flip_a else 1.0, -1.0 if axis in self.flip_b else 1.0)
+
+
+def second_row(
+    transform: str | tuple[float, float], alpha: float, beta: float, p1: float, p2: float
+) -> tuple[float, float]:
+    """The arbitrary second row ``(c, d)`` of B for a named transform (Fig. 2, Sec. 3.2.2).
+
+    * ``aperture``: ``(p1, p2)`` - t is the coordinate on the limiting aperture (Fig. 3);
+    * ``rotation``: ``(-beta, alpha) / |(alpha, beta)|`` - t is arc length along the line;
+    * ``shear-a``: ``(0, 1)`` - shear along D_A, ``t = x_b``;
+    * ``shear-b``: ``(1, 0)`` - shear along D_B, ``t = x_a``;
+    * a ``(c, d)`` pair is used as it is.
+    """
+    if isinstance(transform, tuple):
+        return _finite("c", transform[0]), _finite("d", transform[1])
+    if transform == "aperture":
+        return p1, p2
+    if transform == "rotation":
+        n = math.hypot(alpha, beta)
+        if n == 0:
+            raise GeometryError("rotation transform needs (alpha, beta) != (0, 0)")
+        return -beta / n, alpha / n
+    if transform == "shear-a":
+        return 0.0, 1.0
+    if transform == "shear-b":
+        return 1.0, 0.0
+    raise GeometryError(f"unknown transform {transform!r}; choose one of {', '.join(TRANSFORMS)}")
+
+
+@dataclass(frozen=True)
+class Aperture:
+    """Limiting aperture of radius ``radius`` (eqs. 15-16): pixels with
+    ``|p1 r_a + p2 r_b| > radius`` are cut. Per-axis ``p`` after orientation signs."""
+
+    radius: float
+    p1_x: float
+    p2_x: float
+    p1_y: float | None = None
+    p2_y: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.radius) and self.radius > 0):
+            raise GeometryError(f"aperture radius must be finite and positive, got {self.radius}")
+        for n in ("p1_x", "p2_x", "p1_y", "p2_y"):
+            v = getattr(self, n)
+            if v is not None:
+                _finite(n, v)
+
+
+@dataclass(frozen=True)
+class PlaneSpec:
+    """One plane to refocus: its z (or None for explicit coefficients) and B per axis."""
+
+    z: float | None
+    x: AxisCoefficients
+    y: AxisCoefficients | None = None
+
+
+@dataclass(frozen=True)
+class RefocusPlan:
+    """Everything that defines a stack: planes, aperture cut, interpolation, correction."""
+
+    planes: tuple[PlaneSpec, ...]
+    aperture: Aperture | None = None
+    interpolation: str = "linear"
+    correction: bool = True
+    meta: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        if not self.planes:
+            raise GeometryError("no planes to refocus: the z (or alpha/beta) list is empty")
+        if self.interpolation not in ("linear", "nearest"):
+            raise GeometryError(
+                f"interpolation must be 'linear' or 'nearest', got {self.interpolation!r}"
+            )
+
+
+MAX_PLANES = 10_000
+
+
+def plan_from_model(
+    model: ArbitraryPlanes | CorrelationLightFieldMicroscope,
+    z: Sequence[float],
+    *,
+    transform: str | tuple[float, float] = "aperture",
+    aperture_radius: float | None = None,
+    p: tuple[float, float] | None = None,
+    orientation: Orientation = Orientation(),
+    four_d: bool = True,
+    interpolation: str = "linear",
+    correction: bool = True,
+) -> RefocusPlan:
+    """Plan a z-stack for an optics model. ``p`` overrides the model's aperture coefficients."""
+    zs = _check_z(z)
+    p1, p2 = p if p is not None else model.aperture_coefficients()
+    planes = tuple(
+        _plane(zi, *model.coefficients(zi), p1, p2, transform, orientation, four_d) for zi in zs
+    )
+    return RefocusPlan(
+        planes=planes,
+        aperture=_aperture(aperture_radius, p1, p2, orientation, four_d),
+        interpolation=interpolation,
+        correction=correction,
+        meta={"model": model.name, **{k: getattr(model, k) for k in ("f", "za", "zb", "ma", "mb")
+                                      if hasattr(model, k)}},
+    )
+
+
+def plan_from_coefficients(
+    alpha: Sequence[float],
+    beta: Sequence[float],
+    *,
+    z: Sequence[float] | None = None,
+    transform: str | tuple[float, float] = "shear-a",
+    aperture_radius: float | None = None,
+    p: tuple[float, float] | None = None,
+    orientation: Orientation = Orientation(),
+    four_d: bool = True,
+    interpolation: str = "linear",
+    correction: bool = True,
+) -> RefocusPlan:
+    """Plan a stack from explicit per-plane ``alpha``/``beta`` (the 'explicit' model)."""
+    if len(alpha) != len(beta):
+        raise GeometryError(f"got {len(alpha)} alpha values but {len(beta)} beta values")
+    if len(alpha) == 0:
+        raise GeometryError("no planes to refocus: empty alpha/beta lists")
+    if len(alpha) > MAX_PLANES:
+        raise GeometryError(f"{len(alpha)} planes requested; the limit is {MAX_PLANES}")
+    if z is not None and len(z) != len(alpha):
+        raise GeometryError("z list must have one entry per alpha/beta pair")
+    if (transform == "aperture" or aperture_radius is not None) and p is None:
+        raise GeometryError("explicit coefficients need p1, p2 for the aperture transform or cut")
+    p1, p2 = p if p is not None else (0.0, 0.0)
+    zs = list(z) if z is not None else [None] * len(alpha)
+    planes = tuple(
+        _plane(zi, _finite("alpha", a), _finite("beta", b), p1, p2, transform, orientation, four_d)
+        for zi, a, b in zip(zs, alpha, beta, strict=True)
+    )
+    return RefocusPlan(
+        planes=planes,
+        aperture=_aperture(aperture_radius, p1, p2, orientation, four_d),
+        interpolation=interpolation,
+        correction=correction,
+        meta={"model": "explicit"},
+    )
+
+
+def _check_z(z: Sequence[float]) -> list[float]:
+    zs = [float(v) for v in np.atleast_1d(np.asarray(z, dtype=np.float64))]
+    if not zs:
+        raise GeometryError("no planes to refocus: the z list is empty")
+    if len(zs) > MAX_PLANES:
+        raise GeometryError(f"{len(zs)} planes requested; the limit is {MAX_PLANES}")
+    for v in zs:
+        _finite("z", v)
+    return zs
+
+
+def _plane(
+    z: float | None,
+    alpha: float,
+    beta: float,
+    p1: float,
+    p2: float,
+    transform: str | tuple[float, float],
+    orientation: Orientation,
+    four_d: bool,
+) -> PlaneSpec:
+    def axis(name: str) -> AxisCoefficients:
+        sa, sb = orientation.signs(name)
+        a, b = sa * alpha, sb * beta
+        c, d = second_row(transform, a, b, sa * p1, sb * p2)
+        return AxisCoefficients(a, b, c, d)
+
+    return PlaneSpec(z=z, x=axis("x"), y=axis("y") if four_d else None)
+
+
+def _aperture(
+    radius: float | None, p1: float, p2: float, orientation: Orientation, four_d: bool
+) -> Aperture | None:
+    if radius is None:
+        return None
+    sax, sbx = orientation.signs("x")
+    say, sby = orientation.signs("y")
+    return Aperture(
+        radius=float(radius),
+        p1_x=sax * p1,
+        p2_x=sbx * p2,
+        p1_y=say * p1 if four_d else None,
+        p2_y=sby * p2 if four_d else None,
+    )

@@ -1,0 +1,93 @@
+"""Per-plane grids and the aperture mask: the engine-independent part of a refocus."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cpi_cl.dataset import Dataset
+from cpi_cl.errors import GeometryError, ResourceLimitError
+from cpi_cl.geometry import AxisGrid, axis_grid
+from cpi_cl.optics import Aperture, PlaneSpec, RefocusPlan
+
+#: Refuse planes whose image has more pixels than this.
+MAX_IMAGE_PIXELS = 1 << 26
+
+
+@dataclass(frozen=True)
+class PlaneLayout:
+    """The grids of one plane: ``gx`` always, ``gy`` for a 4D dataset."""
+
+    spec: PlaneSpec
+    gx: AxisGrid
+    gy: AxisGrid | None
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Image shape: ``(n_y, n_x)`` in 4D, ``(n_x,)`` in 2D."""
+        return (self.gx.n_x,) if self.gy is None else (self.gy.n_x, self.gx.n_x)
+
+
+def _t_radius(aperture: Aperture | None, axis: str, co) -> float | None:
+    """Radius to use as the t range of ``axis``: only when its second row is the aperture's
+    (``c = p1, d = p2``, eq. 16); any other transform keeps the rectangular range of eq. (14)."""
+    if aperture is None:
+        return None
+    p = (aperture.p1_x, aperture.p2_x) if axis == "x" else (aperture.p1_y, aperture.p2_y)
+    return aperture.radius if (co.c, co.d) == p else None
+
+
+def plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> PlaneLayout:
+    """Grids of one plane for ``ds`` (steps 2-6 of Sec. 4)."""
+    if ds.four_d != (spec.y is not None):
+        raise GeometryError(
+            "plane coefficients do not match the dataset: "
+            f"{'4D' if ds.four_d else '2D'} gamma but {'y' if spec.y else 'no y'} coefficients"
+        )
+    gx = axis_grid(
+        spec.x,
+        ds.axis_a("x"),
+        ds.axis_b("x"),
+        _t_radius(aperture, "x", spec.x),
+    )
+    gy = None
+    if spec.y is not None:
+        gy = axis_grid(
+            spec.y,
+            ds.axis_a("y"),
+            ds.axis_b("y"),
+            _t_radius(aperture, "y", spec.y),
+        )
+    layout = PlaneLayout(spec, gx, gy)
+    if int(np.prod(layout.shape)) > MAX_IMAGE_PIXELS:
+        raise ResourceLimitError(
+            f"plane z={spec.z} would have {layout.shape} pixels (limit {MAX_IMAGE_PIXELS})"
+        )
+    return layout
+
+
+def plan_layouts(ds: Dataset, plan: RefocusPlan) -> list[PlaneLayout]:
+    return [plane_layout(ds, s, plan.aperture) for s in plan.planes]
+
+
+def aperture_coordinate_sq(ds: Dataset, aperture: Aperture, axis: str) -> np.ndarray:
+    """Squared aperture coordinate ``(p1 * u_a + p2 * u_b)^2`` on pixel centres, ``[na, nb]``."""
+    p1, p2 = (aperture.p1_x, aperture.p2_x) if axis == "x" else (aperture.p1_y, aperture.p2_y)
+    u = p1 * ds.axis_a(axis).centres()[:, None] + p2 * ds.axis_b(axis).centres()[None, :]
+    return u * u
+
+
+def aperture_mask(ds: Dataset, aperture: Aperture) -> np.ndarray:
+    """Boolean mask of the pixels inside the aperture, Gamma's shape (eq. 15; a disk in 4D).
+
+    A pixel pair is kept when ``v^2 <= radius^2 - u^2`` with ``u``, ``v`` the x and y aperture
+    coordinates of its pixel centres (this exact float64 form is the definition everywhere).
+    """
+    r2 = aperture.radius**2
+    ux = aperture_coordinate_sq(ds, aperture, "x")
+    if not ds.four_d:
+        return ux <= r2
+    vy = aperture_coordinate_sq(ds, aperture, "y")
+    # gamma[ya, xa, yb, xb]: vy[ya, yb], ux[xa, xb]
+    return vy[:, None, :, None] <= (r2 - ux)[None, :, None, :]

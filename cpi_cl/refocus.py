@@ -1,0 +1,83 @@
+"""Refocus a dataset into a stack: the one entry point shared by the CLI, service and batch."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable
+
+import numpy as np
+
+from cpi_cl import __version__
+from cpi_cl.dataset import Dataset
+from cpi_cl.errors import CPIError
+from cpi_cl.optics import RefocusPlan
+from cpi_cl.planes import plan_layouts
+from cpi_cl.stack import Plane, Stack
+
+ENGINES = ("opencl", "reference")
+
+
+def make_engine(name: str = "opencl", **kwargs):
+    """An engine by name: ``opencl`` (default) or ``reference`` (NumPy float64)."""
+    if name == "opencl":
+        from cpi_cl.engines.opencl import OpenCLEngine
+
+        return OpenCLEngine(**kwargs)
+    if name == "reference":
+        from cpi_cl.engines.reference import ReferenceEngine
+
+        return ReferenceEngine()
+    raise CPIError(f"unknown engine {name!r}; choose one of {', '.join(ENGINES)}")
+
+
+def gamma_sha256(gamma: np.ndarray) -> str:
+    """SHA-256 of Gamma's float32 bytes (C order), for provenance."""
+    h = hashlib.sha256()
+    flat = np.ascontiguousarray(gamma, dtype=np.float32).reshape(-1)
+    step = 1 << 24
+    for i in range(0, flat.size, step):
+        h.update(flat[i : i + step].tobytes())
+    return h.hexdigest()
+
+
+def refocus_stack(
+    ds: Dataset,
+    plan: RefocusPlan,
+    engine="opencl",
+    progress: Callable[[int, int], None] | None = None,
+) -> Stack:
+    """Refocus every plane of ``plan``. ``engine`` is a name or an engine object.
+
+    ``progress(done, total)`` is called after each plane; an exception raised from it stops the
+    run (used for cancellation).
+    """
+    eng = make_engine(engine) if isinstance(engine, str) else engine
+    layouts = plan_layouts(ds, plan)
+    total = len(layouts)
+    images = eng.refocus(ds, plan, layouts, None if progress is None else lambda k: progress(k, total))
+    planes = []
+    for lay, img in zip(layouts, images, strict=True):
+        coeffs = {"x": vars(lay.spec.x).copy()}
+        if lay.spec.y is not None:
+            coeffs["y"] = vars(lay.spec.y).copy()
+        planes.append(
+            Plane(
+                z=lay.spec.z,
+                alpha=lay.spec.x.alpha,
+                beta=lay.spec.x.beta,
+                image=np.asarray(img, dtype=np.float32),
+                x=lay.gx.x,
+                y=None if lay.gy is None else lay.gy.x,
+                coefficients=coeffs,
+            )
+        )
+    meta = {
+        "software": f"cpi-cl {__version__}",
+        "engine": eng.name,
+        "device": eng.device_description(),
+        "correction": plan.correction,
+        "interpolation": plan.interpolation,
+        "aperture_radius": None if plan.aperture is None else plan.aperture.radius,
+        **{f"optics_{k}": v for k, v in plan.meta.items()},
+    }
+    return Stack(planes, meta)

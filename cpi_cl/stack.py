@@ -1,0 +1,147 @@
+"""Refocused planes and stacks: per-plane grids, a common voxel grid, and the stack ``.npz``.
+
+A :class:`Plane` keeps its own grid (FOV and dx change with z): ``image[y, x]`` (or ``image[x]``
+for a 2D gamma) with pixel-centre coordinates ``x`` and ``y`` in object-space length units.
+:meth:`Stack.to_common_grid` resamples every plane onto one regular cube ``volume[z, y, x]``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cpi_cl.atomic import atomic_path
+from cpi_cl.errors import CPIError
+
+
+@dataclass(frozen=True)
+class Plane:
+    """One refocused plane. ``y`` is None for a 2D gamma; ``alpha``/``beta`` are the x-axis
+    coefficients (the y ones are in ``coefficients``)."""
+
+    z: float | None
+    alpha: float
+    beta: float
+    image: np.ndarray
+    x: np.ndarray
+    y: np.ndarray | None
+    coefficients: dict = field(default_factory=dict)
+
+    @property
+    def dx(self) -> float:
+        return float(self.x[1] - self.x[0]) if self.x.size > 1 else float("nan")
+
+    @property
+    def dy(self) -> float | None:
+        if self.y is None:
+            return None
+        return float(self.y[1] - self.y[0]) if self.y.size > 1 else float("nan")
+
+
+@dataclass
+class Stack:
+    """A list of planes in the order requested, plus provenance metadata."""
+
+    planes: list[Plane]
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.planes)
+
+    @property
+    def four_d(self) -> bool:
+        return bool(self.planes) and self.planes[0].y is not None
+
+    def z_values(self) -> np.ndarray:
+        return np.array([np.nan if p.z is None else p.z for p in self.planes])
+
+    def common_grid(self, step: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """A regular grid covering the union of the planes' FOVs, step = finest plane step."""
+        def axis(get):
+            lo = min(float(get(p)[0]) for p in self.planes)
+            hi = max(float(get(p)[-1]) for p in self.planes)
+            d = step or min(abs(float(get(p)[1] - get(p)[0])) for p in self.planes if get(p).size > 1)
+            n = int(np.floor((hi - lo) / d + 1e-9)) + 1
+            centre = (lo + hi) / 2
+            return centre + (np.arange(n) - (n - 1) / 2) * d
+
+        gx = axis(lambda p: np.sort(p.x))
+        gy = axis(lambda p: np.sort(p.y)) if self.four_d else None
+        return gx, gy
+
+    def to_common_grid(self, step: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Resample all planes (bi)linearly onto one grid; zero outside each plane's FOV.
+
+        Returns ``(volume, x, y)`` with ``volume[z, y, x]`` (or ``[z, x]`` for 2D), float32.
+        """
+        from scipy.interpolate import RegularGridInterpolator
+
+        gx, gy = self.common_grid(step)
+        out = []
+        for p in self.planes:
+            if p.y is None:
+                xs, img = _ascending(p.x, p.image, axis=0)
+                out.append(np.interp(gx, xs, img, left=0.0, right=0.0))
+                continue
+            xs, img = _ascending(p.x, p.image, axis=1)
+            ys, img = _ascending(p.y, img, axis=0)
+            rgi = RegularGridInterpolator((ys, xs), img.astype(np.float64), bounds_error=False,
+                                          fill_value=0.0)
+            yy, xx = np.meshgrid(gy, gx, indexing="ij")
+            out.append(rgi(np.stack([yy.ravel(), xx.ravel()], axis=1)).reshape(yy.shape))
+        return np.asarray(out, dtype=np.float32), gx, gy
+
+
+def _ascending(coord: np.ndarray, image: np.ndarray, axis: int):
+    if coord.size > 1 and coord[1] < coord[0]:
+        return coord[::-1], np.flip(image, axis=axis)
+    return coord, image
+
+
+def save_stack_npz(path: str | os.PathLike, stack: Stack, *, overwrite: bool = True) -> Path:
+    """The stack ``.npz``: ``z``, ``alpha``, ``beta`` per plane; ``image_{p:04d}``, ``x_{p:04d}``
+    (and ``y_{p:04d}`` in 4D); metadata as 0-d string arrays ``meta_<key>``. Written atomically."""
+    arrays: dict[str, np.ndarray] = {
+        "z": stack.z_values(),
+        "alpha": np.array([p.alpha for p in stack.planes]),
+        "beta": np.array([p.beta for p in stack.planes]),
+    }
+    for k, p in enumerate(stack.planes):
+        arrays[f"image_{k:04d}"] = np.asarray(p.image, dtype=np.float32)
+        arrays[f"x_{k:04d}"] = p.x
+        if p.y is not None:
+            arrays[f"y_{k:04d}"] = p.y
+    for key, value in stack.meta.items():
+        arrays[f"meta_{key}"] = np.array(str(value))
+    final = Path(path)
+    with atomic_path(final, overwrite=overwrite) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+    return final
+
+
+def load_stack_npz(path: str | os.PathLike) -> Stack:
+    """Read a stack written by :func:`save_stack_npz`."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            n = int(f["z"].size)
+            planes = []
+            for k in range(n):
+                z = float(f["z"][k])
+                planes.append(
+                    Plane(
+                        z=None if np.isnan(z) else z,
+                        alpha=float(f["alpha"][k]),
+                        beta=float(f["beta"][k]),
+                        image=f[f"image_{k:04d}"],
+                        x=f[f"x_{k:04d}"],
+                        y=f[f"y_{k:04d}"] if f"y_{k:04d}" in f.files else None,
+                    )
+                )
+            meta = {k[5:]: str(f[k]) for k in f.files if k.startswith("meta_")}
+    except (OSError, KeyError, ValueError, EOFError) as exc:
+        raise CPIError(f"{path} is not a readable cpi-cl stack: {exc}") from exc
+    return Stack(planes, meta)

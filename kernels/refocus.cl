@@ -1,0 +1,110 @@
+/*
+ * cpi-cl refocusing kernels (OpenCL C 1.2, float32 only, no images, no fp64).
+ *
+ * A 4D refocus is two sparse contractions (cpi-notes Sec. 4), with gamma in its native layout
+ * gamma[ya, xa, yb, xb] (row-major):
+ *
+ *   stage 1  contract_pairs:  H[r, xa * n_xb + xb] = sum_k w_k gamma[base_k + xa * stride_xa + xb]
+ *            r runs over the output rows y of every plane in a batch; k over the non-zeros of the
+ *            y-axis operator of row r; base_k = ya_k * stride_ya + yb_k * n_xb addresses the
+ *            (ya, yb) slab. Each slab row xa is contiguous in xb, so the work-item loads BLOCK
+ *            consecutive xb with vload16.
+ *   stage 2  gather_rows:     image[y, x] = sum_k w_k H[h_row(y), col_k]
+ *            k over the non-zeros of the x-axis operator of output column x, col_k = xa*n_xb+xb.
+ *            A 2D gamma[xa, xb] is refocused by stage 2 alone with H = gamma (one row).
+ *
+ * Work sizes (chosen on the host, see cpi_cl/engines/opencl.py):
+ *   contract_pairs: global (rows padded to LOCAL_ROWS, n_xa, ceil(n_xb / BLOCK)),
+ *                   gamma and threshold carry BLOCK padding floats at their end so the last
+ *                   partial block of a row may load whole vectors,
+ *                   local (LOCAL_ROWS, 1, 1). Work-groups are walked with dimension 0 fastest, so
+ *                   consecutive groups share one (xa, xb-block) column block of every slab and it
+ *                   stays in cache while all rows consume it. The k loop length differs per row,
+ *                   so SIMD comes from the explicit float16 vectors, not from across work-items.
+ *   gather_rows:    global (n_x padded, n_y), any local size; one output pixel per work-item.
+ *
+ * Compile-time options: NV (float16 vectors per work-item, BLOCK = 16 * NV), and
+ * MASK_FROM_RANKS, which makes stage 1 contract the aperture mask instead of gamma: the value at
+ * (slab k, column c) is 1 when rank_k < threshold[c] (ranks and thresholds built on the host in
+ * float64 so that the disk test is exact), and gamma is not read.
+ */
+
+#ifndef NV
+#define NV 2
+#endif
+#define BLOCK (16 * NV)
+
+__kernel void contract_pairs(const int n_rows, const int row0, const int n_xa, const int n_xb,
+                             const int stride_xa, __global const int *row_ptr,
+                             __global const int *base, __global const float *weight,
+                             __global const float *gamma, __global const int *threshold,
+                             __global float *out)
+{
+    const int r = get_global_id(0);
+    const int xa = get_global_id(1);
+    const int xb0 = get_global_id(2) * BLOCK;
+    if (r >= n_rows)
+        return;
+    const int k0 = row_ptr[row0 + r];
+    const int k1 = row_ptr[row0 + r + 1];
+    const int n_cols = n_xa * n_xb;
+    const int c0 = xa * n_xb + xb0;
+    __global float *o = out + (size_t)r * (size_t)n_cols + c0;
+#ifndef MASK_FROM_RANKS
+    __global const float *g0 = gamma + (size_t)xa * (size_t)stride_xa + xb0;
+#endif
+
+    float16 acc[NV];
+#ifdef MASK_FROM_RANKS
+    int16 thr[NV];
+#endif
+    for (int v = 0; v < NV; ++v) {
+        acc[v] = (float16)(0.0f);
+#ifdef MASK_FROM_RANKS
+        thr[v] = vload16(v, threshold + c0);
+#endif
+    }
+    for (int k = k0; k < k1; ++k) {
+        const float16 w = (float16)(weight[k]);
+#ifdef MASK_FROM_RANKS
+        const int16 rank = (int16)(base[k]);
+        for (int v = 0; v < NV; ++v)
+            acc[v] += w * (-convert_float16(rank < thr[v]));
+#else
+        __global const float *g = g0 + base[k];
+        for (int v = 0; v < NV; ++v)
+            acc[v] = fma(w, vload16(v, g), acc[v]);
+#endif
+    }
+    if (xb0 + BLOCK <= n_xb) {
+        for (int v = 0; v < NV; ++v)
+            vstore16(acc[v], v, o);
+    } else {
+        /* last, partial block of a slab row: the lanes past n_xb read the next row (or the
+         * zero padding at the end of the buffer) and are simply not stored */
+        float lanes[BLOCK];
+        for (int v = 0; v < NV; ++v)
+            vstore16(acc[v], v, lanes);
+        for (int j = 0; xb0 + j < n_xb; ++j)
+            o[j] = lanes[j];
+    }
+}
+
+__kernel void gather_rows(const int n_x, const int n_y, const int row0,
+                          __global const int *row_ptr, __global const int *col,
+                          __global const float *weight, __global const float *h,
+                          const int h_row0, const int h_stride, __global float *out,
+                          const int out0)
+{
+    const int x = get_global_id(0);
+    const int y = get_global_id(1);
+    if (x >= n_x || y >= n_y)
+        return;
+    __global const float *hr = h + (size_t)(h_row0 + y) * (size_t)h_stride;
+    const int k0 = row_ptr[row0 + x];
+    const int k1 = row_ptr[row0 + x + 1];
+    float acc = 0.0f;
+    for (int k = k0; k < k1; ++k)
+        acc = fma(weight[k], hr[col[k]], acc);
+    out[out0 + y * n_x + x] = acc;
+}
