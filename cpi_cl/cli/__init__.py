@@ -1,0 +1,1 @@
+"""The ``cpi-cl`` command line. Each command lives in its own module with ``register()``."""

@@ -1,0 +1,61 @@
+"""``cpi-cl demo``: the main job on the embedded default (simulate, refocus, write, report)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from cpi_cl.cli.progress import plane_progress
+from cpi_cl.dataset import save_dataset_npz
+from cpi_cl.demo import demo_dataset, demo_plan
+from cpi_cl.outputs import write_stack
+from cpi_cl.refocus import ENGINES, refocus_stack
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="simulate a CPI scene, refocus a stack, write it out")
+    p.add_argument("--out", default="cpi-cl-demo", help="output folder (default: cpi-cl-demo)")
+    p.add_argument("--size", type=int, default=48, help="pixels per detector side (default 48)")
+    p.add_argument("--engine", choices=ENGINES, default="opencl")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    ds = demo_dataset(args.size)
+    t_sim = time.perf_counter() - t0
+    dataset_path = save_dataset_npz(out / "dataset.npz", ds)
+    plan = demo_plan()
+    update, close = plane_progress(len(plan.planes), enabled=not args.json)
+    t0 = time.perf_counter()
+    try:
+        stack = refocus_stack(ds, plan, args.engine, progress=update)
+    finally:
+        close()
+    t_ref = time.perf_counter() - t0
+    written = [write_stack(out / "stack.npz", stack, overwrite=True)]
+    summary = {
+        "dataset": str(dataset_path),
+        "gamma_shape": list(ds.gamma.shape),
+        "planes": len(stack),
+        "z": [p.z for p in stack.planes],
+        "engine": stack.meta["engine"],
+        "device": stack.meta["device"],
+        "simulate_seconds": round(t_sim, 3),
+        "refocus_seconds": round(t_ref, 3),
+        "outputs": [str(p) for p in written],
+    }
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(f"simulated gamma {tuple(ds.gamma.shape)} in {t_sim:.2f} s -> {dataset_path}")
+    print(f"refocused {len(stack)} planes (z = {plan.planes[0].z:g} ... {plan.planes[-1].z:g} mm) "
+          f"in {t_ref:.2f} s on {summary['device']}")
+    for p in written:
+        print(f"wrote {p.resolve()}")
+    return 0

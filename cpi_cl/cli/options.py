@@ -1,0 +1,159 @@
+"""Command-line options shared by commands: optics model, planes, transform, aperture.
+
+Numbers may be negative; use the ``=`` form for them (``--alpha=-0.3,0.2``).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from cpi_cl.errors import CPIError
+from cpi_cl.optics import (
+    TRANSFORMS,
+    ArbitraryPlanes,
+    CorrelationLightFieldMicroscope,
+    Orientation,
+    RefocusPlan,
+    plan_from_coefficients,
+    plan_from_model,
+)
+
+MODELS = ("arbitrary-planes", "clm", "explicit")
+
+
+def float_list(text: str) -> list[float]:
+    """``"1,2.5,-3"`` -> ``[1.0, 2.5, -3.0]``."""
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from exc
+    if not values:
+        raise argparse.ArgumentTypeError("empty list")
+    return values
+
+
+def pair(text: str) -> tuple[float, float]:
+    """``"0.2"`` -> ``(0.2, 0.2)``; ``"0.2,0.3"`` -> ``(y, x) = (0.2, 0.3)``."""
+    v = float_list(text)
+    if len(v) == 1:
+        return (v[0], v[0])
+    if len(v) == 2:
+        return (v[0], v[1])
+    raise argparse.ArgumentTypeError(f"expected one number or a 'y,x' pair, got {text!r}")
+
+
+def shape(text: str) -> tuple[int, ...]:
+    """``"50"`` -> ``(50,)``; ``"64,48"`` -> ``(ny, nx) = (64, 48)``."""
+    try:
+        v = tuple(int(s) for s in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected 'n' or 'ny,nx', got {text!r}") from exc
+    if len(v) not in (1, 2) or min(v) < 1:
+        raise argparse.ArgumentTypeError(f"expected 'n' or 'ny,nx' positive, got {text!r}")
+    return v
+
+
+def flip_axes(text: str) -> tuple[str, ...]:
+    axes = tuple(c for c in text.lower() if c in "xy")
+    if not axes or len(axes) != len(text.strip()):
+        raise argparse.ArgumentTypeError(f"expected x, y or xy, got {text!r}")
+    return axes
+
+
+def add_model_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("optics model")
+    g.add_argument("--optics", choices=MODELS, default=None,
+                   help="model giving alpha(z), beta(z), p1, p2 (default: arbitrary-planes if "
+                        "--f is given, explicit if --alpha is given)")
+    g.add_argument("--f", type=float, help="focal length (lengths in the detector pitch unit)")
+    g.add_argument("--za", type=float, help="arbitrary-planes: plane imaged on D_A")
+    g.add_argument("--zb", type=float, help="arbitrary-planes: plane imaged on D_B")
+    g.add_argument("--ma", type=float, help="clm: microscope magnification onto D_A")
+    g.add_argument("--mb", type=float, help="clm: magnification of the objective onto D_B")
+    g.add_argument("--p1", type=float, help="aperture coefficient p1 (overrides the model)")
+    g.add_argument("--p2", type=float, help="aperture coefficient p2 (overrides the model)")
+    g.add_argument("--flip-a", type=flip_axes, default=(), metavar="AXES",
+                   help="axes (x, y, xy) along which D_A is mirrored")
+    g.add_argument("--flip-b", type=flip_axes, default=(), metavar="AXES",
+                   help="axes along which D_B is mirrored (real setups: --flip-b y)")
+
+
+def add_plane_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("planes")
+    g.add_argument("--z", type=float_list, help="planes to refocus, e.g. --z 190,195,200")
+    g.add_argument("--z-range", type=float, nargs=3, metavar=("START", "STOP", "STEP"),
+                   help="planes START, START+STEP, ... up to STOP inclusive")
+    g.add_argument("--alpha", type=float_list, help="explicit per-plane alpha list")
+    g.add_argument("--beta", type=float_list, help="explicit per-plane beta list")
+    g.add_argument("--transform", choices=TRANSFORMS, default=None,
+                   help="second row (c, d) of B (default: aperture when the model gives p1, p2, "
+                        "otherwise shear-a)")
+    g.add_argument("--c", type=float, help="explicit second row of B: c (with --d)")
+    g.add_argument("--d", type=float, help="explicit second row of B: d (with --c)")
+    g.add_argument("--aperture", type=float, metavar="RADIUS",
+                   help="cut gamma to the aperture |p1 r_a + p2 r_b| <= RADIUS")
+
+
+def z_values(args: argparse.Namespace) -> list[float] | None:
+    if args.z is not None and args.z_range is not None:
+        raise CPIError("give either --z or --z-range, not both")
+    if args.z_range is not None:
+        start, stop, step = args.z_range
+        if step == 0 or (stop - start) / step < 0:
+            raise CPIError(f"--z-range {start} {stop} {step} gives no planes")
+        n = int(np.floor((stop - start) / step + 1e-9)) + 1
+        if n > 10_000:
+            raise CPIError(f"--z-range gives {n} planes (limit 10000)")
+        return [start + i * step for i in range(n)]
+    return args.z
+
+
+def model_from_args(args: argparse.Namespace):
+    name = args.optics or ("explicit" if args.alpha is not None else
+                           "clm" if args.ma is not None else "arbitrary-planes")
+    if name == "arbitrary-planes":
+        missing = [f"--{k}" for k in ("f", "za", "zb") if getattr(args, k) is None]
+        if missing:
+            raise CPIError(f"--optics arbitrary-planes needs {' '.join(missing)}")
+        return ArbitraryPlanes(args.f, args.za, args.zb)
+    if name == "clm":
+        missing = [f"--{k}" for k in ("f", "ma", "mb") if getattr(args, k) is None]
+        if missing:
+            raise CPIError(f"--optics clm needs {' '.join(missing)}")
+        return CorrelationLightFieldMicroscope(args.f, args.ma, args.mb)
+    return None
+
+
+def plan_from_args(args: argparse.Namespace, *, four_d: bool) -> RefocusPlan:
+    """The refocus plan described by the model, plane, transform and aperture flags."""
+    if (args.c is None) != (args.d is None):
+        raise CPIError("--c and --d go together")
+    p = None
+    if args.p1 is not None or args.p2 is not None:
+        if args.p1 is None or args.p2 is None:
+            raise CPIError("--p1 and --p2 go together")
+        p = (args.p1, args.p2)
+    orientation = Orientation(tuple(args.flip_a), tuple(args.flip_b))
+    common = dict(
+        aperture_radius=args.aperture,
+        p=p,
+        orientation=orientation,
+        four_d=four_d,
+        interpolation=getattr(args, "interpolation", "linear"),
+        correction=not getattr(args, "no_correction", False),
+    )
+    model = model_from_args(args)
+    if model is None:
+        if args.alpha is None or args.beta is None:
+            raise CPIError("explicit coefficients need both --alpha and --beta")
+        transform = (args.c, args.d) if args.c is not None else (args.transform or
+                    ("aperture" if p is not None else "shear-a"))
+        return plan_from_coefficients(args.alpha, args.beta, z=z_values(args),
+                                      transform=transform, **common)
+    z = z_values(args)
+    if z is None:
+        raise CPIError("give the planes with --z Z1,Z2,... or --z-range START STOP STEP")
+    transform = (args.c, args.d) if args.c is not None else (args.transform or "aperture")
+    return plan_from_model(model, z, transform=transform, **common)

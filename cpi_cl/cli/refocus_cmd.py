@@ -1,0 +1,58 @@
+"""``cpi-cl refocus DATASET -o OUT``: refocus a dataset into a stack file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from cpi_cl.cli.options import add_model_options, add_plane_options, plan_from_args
+from cpi_cl.cli.progress import plane_progress
+from cpi_cl.dataset import load_dataset
+from cpi_cl.outputs import output_format, write_stack
+from cpi_cl.refocus import ENGINES, make_engine, refocus_stack
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("refocus", help="refocus a correlation dataset into a z-stack")
+    p.add_argument("dataset", help="dataset file (.npz or .h5: gamma, pitch_a, pitch_b, ...)")
+    p.add_argument("-o", "--output", required=True, help="stack file; the extension picks the format")
+    add_model_options(p)
+    add_plane_options(p)
+    p.add_argument("--no-correction", action="store_true",
+                   help="skip step 9 (division by the refocused characteristic function)")
+    p.add_argument("--interpolation", choices=("linear", "nearest"), default="linear")
+    p.add_argument("--engine", choices=ENGINES, default="opencl")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    output_format(args.output)  # fail on a bad extension before any work
+    ds = load_dataset(args.dataset)
+    plan = plan_from_args(args, four_d=ds.four_d)
+    engine = make_engine(args.engine)
+    update, close = plane_progress(len(plan.planes), enabled=not (args.quiet or args.json))
+    t0 = time.perf_counter()
+    try:
+        stack = refocus_stack(ds, plan, engine, progress=update)
+    finally:
+        close()
+    elapsed = time.perf_counter() - t0
+    path = write_stack(args.output, stack, overwrite=args.overwrite)
+    summary = {
+        "output": str(path),
+        "planes": len(stack),
+        "engine": stack.meta["engine"],
+        "device": stack.meta["device"],
+        "seconds": round(elapsed, 4),
+        "shapes": [list(p.image.shape) for p in stack.planes],
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"refocused {len(stack)} planes in {elapsed:.2f} s on {summary['device']}")
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,79 @@
+"""``cpi-cl simulate -o DATASET``: a simulated CPI dataset (eq. 3 with pixel integration)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from cpi_cl.cli.options import add_model_options, float_list, model_from_args, pair, shape
+from cpi_cl.dataset import save_dataset_npz
+from cpi_cl.errors import CPIError
+from cpi_cl.optics import Aperture, Orientation
+from cpi_cl.simulate import PROFILES, Layer, simulate
+
+
+def layer_spec(text: str) -> tuple[float, str, list[float]]:
+    """``Z:KIND[:P1,P2,...]``, e.g. ``195:slits`` or ``200:slits:0.2,1.0,3``."""
+    parts = text.split(":")
+    if len(parts) < 2 or parts[1] not in PROFILES:
+        raise argparse.ArgumentTypeError(
+            f"layer must be Z:KIND[:PARAMS] with KIND in {sorted(PROFILES)}, got {text!r}")
+    try:
+        z = float(parts[0])
+        params = float_list(parts[2]) if len(parts) > 2 and parts[2] else []
+    except (ValueError, argparse.ArgumentTypeError) as exc:
+        raise argparse.ArgumentTypeError(f"bad layer {text!r}: {exc}") from exc
+    return z, parts[1], params
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="simulate a CPI correlation dataset")
+    p.add_argument("-o", "--output", required=True, help="dataset file (.npz)")
+    add_model_options(p)
+    p.add_argument("--layer", type=layer_spec, action="append", required=True,
+                   help="an object Z:KIND[:PARAMS] (repeat for a 3D scene); KIND: "
+                        + ", ".join(sorted(PROFILES)))
+    p.add_argument("--shape-a", type=shape, required=True, help="D_A pixels: N (2D gamma) or NY,NX")
+    p.add_argument("--shape-b", type=shape, required=True, help="D_B pixels: N or NY,NX")
+    p.add_argument("--pitch-a", type=pair, required=True)
+    p.add_argument("--pitch-b", type=pair, required=True)
+    p.add_argument("--aperture", type=float, metavar="RADIUS", help="limiting aperture radius")
+    p.add_argument("--supersample", type=int, default=2, help="sub-samples per pixel axis")
+    p.add_argument("--noise", type=float, default=0.0, help="gaussian noise, relative to max")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    out = Path(args.output)
+    if out.suffix.lower() != ".npz":
+        raise CPIError("simulate writes .npz datasets")
+    if out.exists() and not args.overwrite:
+        raise FileExistsError(f"{out} exists (use --overwrite to replace it)")
+    model = model_from_args(args)
+    if model is None:
+        raise CPIError("simulate needs an optics model (--optics arbitrary-planes or clm)")
+    orientation = Orientation(tuple(args.flip_a), tuple(args.flip_b))
+    layers = [Layer(PROFILES[kind](*params), *model.coefficients(z), z=z)
+              for z, kind, params in args.layer]
+    aperture = None
+    if args.aperture is not None:
+        p1, p2 = (args.p1, args.p2) if args.p1 is not None else model.aperture_coefficients()
+        sax, sbx = orientation.signs("x")
+        say, sby = orientation.signs("y")
+        four_d = len(args.shape_a) == 2
+        aperture = Aperture(args.aperture, sax * p1, sbx * p2,
+                            say * p1 if four_d else None, sby * p2 if four_d else None)
+    ds = simulate(layers, args.shape_a, args.shape_b, args.pitch_a, args.pitch_b,
+                  aperture=aperture, orientation=orientation, supersample=args.supersample,
+                  noise=args.noise, seed=args.seed)
+    path = save_dataset_npz(out, ds)
+    if args.json:
+        print(json.dumps({"output": str(path), "gamma_shape": list(ds.gamma.shape)}))
+    else:
+        print(f"wrote {path} (gamma {tuple(ds.gamma.shape)})")
+    return 0

@@ -1,0 +1,31 @@
+"""Shared fixtures: a fresh random generator per test (seed printed) and the OpenCL runtime."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture
+def rng(request) -> np.random.Generator:
+    """Fresh random inputs every run; the seed is printed so that a failure can be replayed
+    with CPI_TEST_SEED=<seed>."""
+    import os
+
+    seed = int(os.environ.get("CPI_TEST_SEED", np.random.SeedSequence().entropy % 2**63))
+    print(f"[{request.node.name}] random seed {seed}")
+    return np.random.default_rng(seed)
+
+
+@pytest.fixture(scope="session")
+def runtime():
+    """The OpenCL runtime (PoCL here and in CI). Missing OpenCL is a failure, not a skip."""
+    from cpi_cl.opencl_runtime import default_runtime
+
+    return default_runtime()
+
+
+def rel_err(a: np.ndarray, ref: np.ndarray) -> float:
+    """``||a - ref|| / ||ref||`` in float64."""
+    ref = np.asarray(ref, dtype=np.float64)
+    return float(np.linalg.norm(np.asarray(a, dtype=np.float64) - ref) / np.linalg.norm(ref))
