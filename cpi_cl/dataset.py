@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,7 +128,7 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
             return _load_h5(p)
     except DatasetError:
         raise
-    except (OSError, ValueError, KeyError, EOFError) as exc:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise DatasetError(f"cannot read dataset {p}: {exc}") from exc
     raise DatasetError(f"unknown dataset format {suffix!r} (expected .npz, .h5 or .hdf5)")
 

@@ -39,7 +39,15 @@ def _t_radius(aperture: Aperture | None, axis: str, co) -> float | None:
 
 
 def plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> PlaneLayout:
-    """Grids of one plane for ``ds`` (steps 2-6 of Sec. 4)."""
+    """Grids of one plane for ``ds`` (steps 2-6 of Sec. 4); errors name the plane."""
+    try:
+        return _plane_layout(ds, spec, aperture)
+    except (GeometryError, ResourceLimitError) as exc:
+        where = f"z={spec.z:g}" if spec.z is not None else f"alpha={spec.x.alpha:g}, beta={spec.x.beta:g}"
+        raise type(exc)(f"plane {where}: {exc}") from exc
+
+
+def _plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> PlaneLayout:
     if ds.four_d != (spec.y is not None):
         raise GeometryError(
             "plane coefficients do not match the dataset: "
@@ -62,7 +70,7 @@ def plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> Pla
     layout = PlaneLayout(spec, gx, gy)
     if int(np.prod(layout.shape)) > MAX_IMAGE_PIXELS:
         raise ResourceLimitError(
-            f"plane z={spec.z} would have {layout.shape} pixels (limit {MAX_IMAGE_PIXELS})"
+            f"image of {layout.shape} pixels exceeds the limit of {MAX_IMAGE_PIXELS}"
         )
     return layout
 

@@ -65,7 +65,7 @@ def refocus_stack(
                 z=lay.spec.z,
                 alpha=lay.spec.x.alpha,
                 beta=lay.spec.x.beta,
-                image=np.asarray(img, dtype=np.float32),
+                image=np.asarray(img),  # float32 from opencl, float64 from reference
                 x=lay.gx.x,
                 y=None if lay.gy is None else lay.gy.x,
                 coefficients=coeffs,

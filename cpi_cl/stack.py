@@ -8,6 +8,7 @@ for a 2D gamma) with pixel-centre coordinates ``x`` and ``y`` in object-space le
 from __future__ import annotations
 
 import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -142,6 +143,6 @@ def load_stack_npz(path: str | os.PathLike) -> Stack:
                     )
                 )
             meta = {k[5:]: str(f[k]) for k in f.files if k.startswith("meta_")}
-    except (OSError, KeyError, ValueError, EOFError) as exc:
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise CPIError(f"{path} is not a readable cpi-cl stack: {exc}") from exc
     return Stack(planes, meta)
