@@ -7,7 +7,9 @@ scalar (same for y and x) or as a ``(y, x)`` pair.
 
 Files: ``.npz`` with arrays ``gamma``, ``pitch_a``, ``pitch_b`` and optional ``offset_a``,
 ``offset_b`` (read with ``allow_pickle=False``); HDF5 (``.h5``/``.hdf5``) with a dataset
-``gamma`` and the same names as datasets or as attributes of the root group.
+``gamma`` and the same names as datasets or as attributes of the root group. Files written by
+``cpi-cl correlate`` (versioned layout, ``docs/dataset-format.md``) are read the same way; a
+layout version newer than this code knows is refused.
 """
 
 from __future__ import annotations
@@ -146,6 +148,10 @@ def _load_h5(p: Path) -> Dataset:
     import h5py
 
     with h5py.File(p, "r") as f:
+        if "cpi_cl_format_version" in f.attrs:  # the versioned layout of `cpi-cl correlate`
+            from cpi_cl.correlation.h5file import check_version
+
+            check_version(f.attrs["cpi_cl_format_version"], p)
         if "gamma" not in f:
             raise DatasetError(f"{p}: no 'gamma' dataset in the HDF5 file")
 

@@ -28,12 +28,21 @@ def demo_dataset(n: int = 48, pitch: float = 0.2, supersample: int = 1) -> Datas
         Layer(discs, *MODEL.coefficients(SCENE_Z[1]), z=SCENE_Z[1]),
     ]
     aperture = demo_plan(np.array(SCENE_Z)).aperture
-    return simulate(layers, (n, n), (n, n), pitch, pitch, aperture=aperture,
-                    orientation=ORIENTATION, supersample=supersample)
+    return simulate(
+        layers,
+        (n, n),
+        (n, n),
+        pitch,
+        pitch,
+        aperture=aperture,
+        orientation=ORIENTATION,
+        supersample=supersample,
+    )
 
 
 def demo_plan(z: np.ndarray | None = None) -> RefocusPlan:
     """The demo's stack: z = 189 ... 203 mm in 1 mm steps, aperture transform and cut."""
     zs = np.arange(189.0, 203.5, 1.0) if z is None else z
-    return plan_from_model(MODEL, zs, transform="aperture", aperture_radius=APERTURE_RADIUS,
-                           orientation=ORIENTATION)
+    return plan_from_model(
+        MODEL, zs, transform="aperture", aperture_radius=APERTURE_RADIUS, orientation=ORIENTATION
+    )

@@ -8,7 +8,8 @@ Conventions
 * ``B = [[alpha, beta], [c, d]]`` maps detector coordinates to refocused ones:
   ``(x, t) = B @ (x_a, x_b)`` (eq. 8); ``A = inv(B)`` maps back (eq. 7).
 * Detector pixel ``n`` (0-based) of an axis with ``N`` pixels of pitch ``delta`` has its centre at
-  ``(n - (N - 1) / 2) * delta + offset``; the photosensitive strip spans ``offset +- N * delta / 2``.
+  ``(n - (N - 1) / 2) * delta + offset``; the photosensitive strip spans
+  ``offset +- N * delta / 2``.
 * Output grids are regular and centred: ``x_j = x_c + (j - (M - 1) / 2) * dx`` with
   ``M = round(FOV / dx)``, and likewise ``t_i`` with ``N_t = round(T / dt)``. ``x_c`` is the centre
   of the field of view, ``alpha * offset_a + beta * offset_b`` (the optical axis when the detectors

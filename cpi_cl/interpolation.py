@@ -9,7 +9,9 @@ from cpi_cl.geometry import EDGE_TOLERANCE, DetectorAxis
 METHODS = ("linear", "nearest")
 
 
-def stencil(coord: np.ndarray, det: DetectorAxis, method: str) -> list[tuple[np.ndarray, np.ndarray]]:
+def stencil(
+    coord: np.ndarray, det: DetectorAxis, method: str
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Interpolate detector axis ``det`` at coordinates ``coord``: a list of (index, weight).
 
     ``linear``: the two pixel centres around ``coord`` with weights ``1 - w`` and ``w``;

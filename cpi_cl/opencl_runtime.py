@@ -21,7 +21,7 @@ _PROGRAMS: dict[tuple, object] = {}
 
 
 def kernel_dir() -> Path:
-    """Folder of the ``.cl`` sources: inside the installed package, or ``kernels/`` of a checkout."""
+    """Folder of the ``.cl`` sources: in the installed package, or ``kernels/`` of a checkout."""
     here = Path(__file__).resolve().parent
     for candidate in (here / "kernels", here.parent / "kernels"):
         if (candidate / "refocus.cl").is_file():

@@ -110,6 +110,9 @@ class Orientation:
         return (-1.0 if axis in self.flip_a else 1.0, -1.0 if axis in self.flip_b else 1.0)
 
 
+NO_FLIP = Orientation()
+
+
 def second_row(
     transform: str | tuple[float, float], alpha: float, beta: float, p1: float, p2: float
 ) -> tuple[float, float]:
@@ -195,7 +198,7 @@ def plan_from_model(
     transform: str | tuple[float, float] = "aperture",
     aperture_radius: float | None = None,
     p: tuple[float, float] | None = None,
-    orientation: Orientation = Orientation(),
+    orientation: Orientation = NO_FLIP,
     four_d: bool = True,
     interpolation: str = "linear",
     correction: bool = True,
@@ -211,8 +214,10 @@ def plan_from_model(
         aperture=_aperture(aperture_radius, p1, p2, orientation, four_d),
         interpolation=interpolation,
         correction=correction,
-        meta={"model": model.name, **{k: getattr(model, k) for k in ("f", "za", "zb", "ma", "mb")
-                                      if hasattr(model, k)}},
+        meta={
+            "model": model.name,
+            **{k: getattr(model, k) for k in ("f", "za", "zb", "ma", "mb") if hasattr(model, k)},
+        },
     )
 
 
@@ -224,7 +229,7 @@ def plan_from_coefficients(
     transform: str | tuple[float, float] = "shear-a",
     aperture_radius: float | None = None,
     p: tuple[float, float] | None = None,
-    orientation: Orientation = Orientation(),
+    orientation: Orientation = NO_FLIP,
     four_d: bool = True,
     interpolation: str = "linear",
     correction: bool = True,

@@ -43,7 +43,11 @@ def plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> Pla
     try:
         return _plane_layout(ds, spec, aperture)
     except (GeometryError, ResourceLimitError) as exc:
-        where = f"z={spec.z:g}" if spec.z is not None else f"alpha={spec.x.alpha:g}, beta={spec.x.beta:g}"
+        where = (
+            f"z={spec.z:g}"
+            if spec.z is not None
+            else f"alpha={spec.x.alpha:g}, beta={spec.x.beta:g}"
+        )
         raise type(exc)(f"plane {where}: {exc}") from exc
 
 

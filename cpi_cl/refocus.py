@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -54,7 +55,13 @@ def refocus_stack(
     eng = make_engine(engine) if isinstance(engine, str) else engine
     layouts = plan_layouts(ds, plan)
     total = len(layouts)
-    images = eng.refocus(ds, plan, layouts, None if progress is None else lambda k: progress(k, total))
+    # provenance hash in a side thread (hashlib releases the GIL): overlaps the device work
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        sha = pool.submit(gamma_sha256, ds.gamma)
+        images = eng.refocus(
+            ds, plan, layouts, None if progress is None else lambda k: progress(k, total)
+        )
+        dataset_sha256 = sha.result()
     planes = []
     for lay, img in zip(layouts, images, strict=True):
         coeffs = {"x": vars(lay.spec.x).copy()}
@@ -73,6 +80,7 @@ def refocus_stack(
         )
     meta = {
         "software": f"cpi-cl {__version__}",
+        "dataset_sha256": dataset_sha256,
         "engine": eng.name,
         "device": eng.device_description(),
         "correction": plan.correction,

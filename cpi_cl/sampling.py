@@ -55,7 +55,9 @@ class AxisWeights:
         return np.bincount(self.rows(), weights=prod, minlength=self.n_rows)
 
 
-def t_index_ranges(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis) -> tuple[np.ndarray, np.ndarray]:
+def t_index_ranges(
+    grid: AxisGrid, da: DetectorAxis, db: DetectorAxis
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-row ``[first, last]`` t indices whose samples may fall on the detectors.
 
     The range is widened by one sample on each side; the exact in/out test is the stencil's.
@@ -92,7 +94,11 @@ def axis_weights(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis, method: str
             f"axis operator would have {n_samples * n_stencil} entries (limit {MAX_AXIS_NNZ})"
         )
     rows = np.repeat(np.arange(grid.n_x), counts)
-    ti = np.arange(n_samples) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(first, counts)
+    ti = (
+        np.arange(n_samples)
+        - np.repeat(np.cumsum(counts) - counts, counts)
+        + np.repeat(first, counts)
+    )
     x, t = grid.x[rows], grid.t[ti]
     xa = grid.a[0, 0] * x + grid.a[0, 1] * t
     xb = grid.a[1, 0] * x + grid.a[1, 1] * t

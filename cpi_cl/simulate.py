@@ -23,13 +23,15 @@ import numpy as np
 from cpi_cl.dataset import Dataset
 from cpi_cl.errors import CPIError
 from cpi_cl.geometry import DetectorAxis
-from cpi_cl.optics import Aperture, Orientation
+from cpi_cl.optics import NO_FLIP, Aperture, Orientation
 
 Profile = Callable[..., np.ndarray]
 
 
 # --- object profiles ------------------------------------------------------------------------
-def gaussian_slits(width: float = 0.2, spacing: float = 1.0, count: int = 3, axis: str = "x") -> Profile:
+def gaussian_slits(
+    width: float = 0.2, spacing: float = 1.0, count: int = 3, axis: str = "x"
+) -> Profile:
     """``count`` gaussian slits (FWHM ``width``) centred ``spacing`` apart (Fig. 1: 0.2, 1 mm)."""
     sigma = width / (2 * np.sqrt(2 * np.log(2)))
     centres = (np.arange(count) - (count - 1) / 2) * spacing
@@ -107,7 +109,7 @@ def simulate(
     pitch_b: tuple[float, float] | float,
     *,
     aperture: Aperture | None = None,
-    orientation: Orientation = Orientation(),
+    orientation: Orientation = NO_FLIP,
     offset_a: tuple[float, float] = (0.0, 0.0),
     offset_b: tuple[float, float] = (0.0, 0.0),
     supersample: int = 2,
@@ -131,11 +133,22 @@ def simulate(
     four_d = len(shape_a) == 2
     sub = _subsample_offsets(supersample)
     if four_d:
-        gamma = _simulate_4d(layers, shape_a, shape_b, pa, pb, offset_a, offset_b, aperture,
-                             orientation, sub)
+        gamma = _simulate_4d(
+            layers, shape_a, shape_b, pa, pb, offset_a, offset_b, aperture, orientation, sub
+        )
     else:
-        gamma = _simulate_2d(layers, shape_a[0], shape_b[0], pa[1], pb[1], offset_a[1],
-                             offset_b[1], aperture, orientation, sub)
+        gamma = _simulate_2d(
+            layers,
+            shape_a[0],
+            shape_b[0],
+            pa[1],
+            pb[1],
+            offset_a[1],
+            offset_b[1],
+            aperture,
+            orientation,
+            sub,
+        )
     if noise > 0:
         rng = np.random.default_rng(seed)
         gamma += rng.normal(0.0, noise * float(np.abs(gamma).max() or 1.0), gamma.shape)

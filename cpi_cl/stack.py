@@ -61,10 +61,13 @@ class Stack:
 
     def common_grid(self, step: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """A regular grid covering the union of the planes' FOVs, step = finest plane step."""
+
         def axis(get):
             lo = min(float(get(p)[0]) for p in self.planes)
             hi = max(float(get(p)[-1]) for p in self.planes)
-            d = step or min(abs(float(get(p)[1] - get(p)[0])) for p in self.planes if get(p).size > 1)
+            d = step or min(
+                abs(float(get(p)[1] - get(p)[0])) for p in self.planes if get(p).size > 1
+            )
             n = int(np.floor((hi - lo) / d + 1e-9)) + 1
             centre = (lo + hi) / 2
             return centre + (np.arange(n) - (n - 1) / 2) * d
@@ -73,7 +76,9 @@ class Stack:
         gy = axis(lambda p: np.sort(p.y)) if self.four_d else None
         return gx, gy
 
-    def to_common_grid(self, step: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def to_common_grid(
+        self, step: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Resample all planes (bi)linearly onto one grid; zero outside each plane's FOV.
 
         Returns ``(volume, x, y)`` with ``volume[z, y, x]`` (or ``[z, x]`` for 2D), float32.
@@ -89,8 +94,9 @@ class Stack:
                 continue
             xs, img = _ascending(p.x, p.image, axis=1)
             ys, img = _ascending(p.y, img, axis=0)
-            rgi = RegularGridInterpolator((ys, xs), img.astype(np.float64), bounds_error=False,
-                                          fill_value=0.0)
+            rgi = RegularGridInterpolator(
+                (ys, xs), img.astype(np.float64), bounds_error=False, fill_value=0.0
+            )
             yy, xx = np.meshgrid(gy, gx, indexing="ij")
             out.append(rgi(np.stack([yy.ravel(), xx.ravel()], axis=1)).reshape(yy.shape))
         return np.asarray(out, dtype=np.float32), gx, gy

@@ -34,6 +34,27 @@
 #endif
 #define BLOCK (16 * NV)
 
+/* EACH_V(X) expands X(0) ... X(NV - 1): one named float16 accumulator per vector, so that
+ * they live in registers (no private arrays). */
+#if NV == 1
+#define EACH_V(X) X(0)
+#elif NV == 2
+#define EACH_V(X) X(0) X(1)
+#elif NV == 3
+#define EACH_V(X) X(0) X(1) X(2)
+#elif NV == 4
+#define EACH_V(X) X(0) X(1) X(2) X(3)
+#else
+#error "NV must be 1, 2, 3 or 4"
+#endif
+
+#define DECLARE(v) float16 acc##v = (float16)(0.0f);
+#define DECLARE_THR(v) const int16 thr##v = vload16(v, threshold + c0);
+#define ADD_GAMMA(v) acc##v = fma(w, vload16(v, g), acc##v);
+#define ADD_MASK(v) acc##v += w * (-convert_float16(rank < thr##v));
+#define STORE(v) vstore16(acc##v, v, o);
+#define STORE_PRIVATE(v) vstore16(acc##v, v, lanes);
+
 __kernel void contract_pairs(const int n_rows, const int row0, const int n_xa, const int n_xb,
                              const int stride_xa, __global const int *row_ptr,
                              __global const int *base, __global const float *weight,
@@ -50,41 +71,30 @@ __kernel void contract_pairs(const int n_rows, const int row0, const int n_xa, c
     const int n_cols = n_xa * n_xb;
     const int c0 = xa * n_xb + xb0;
     __global float *o = out + (size_t)r * (size_t)n_cols + c0;
-#ifndef MASK_FROM_RANKS
-    __global const float *g0 = gamma + (size_t)xa * (size_t)stride_xa + xb0;
-#endif
 
-    float16 acc[NV];
+    EACH_V(DECLARE)
 #ifdef MASK_FROM_RANKS
-    int16 thr[NV];
-#endif
-    for (int v = 0; v < NV; ++v) {
-        acc[v] = (float16)(0.0f);
-#ifdef MASK_FROM_RANKS
-        thr[v] = vload16(v, threshold + c0);
-#endif
-    }
+    EACH_V(DECLARE_THR)
     for (int k = k0; k < k1; ++k) {
         const float16 w = (float16)(weight[k]);
-#ifdef MASK_FROM_RANKS
         const int16 rank = (int16)(base[k]);
-        for (int v = 0; v < NV; ++v)
-            acc[v] += w * (-convert_float16(rank < thr[v]));
-#else
-        __global const float *g = g0 + base[k];
-        for (int v = 0; v < NV; ++v)
-            acc[v] = fma(w, vload16(v, g), acc[v]);
-#endif
+        EACH_V(ADD_MASK)
     }
+#else
+    __global const float *g0 = gamma + (size_t)xa * (size_t)stride_xa + xb0;
+    for (int k = k0; k < k1; ++k) {
+        const float16 w = (float16)(weight[k]);
+        __global const float *g = g0 + base[k];
+        EACH_V(ADD_GAMMA)
+    }
+#endif
     if (xb0 + BLOCK <= n_xb) {
-        for (int v = 0; v < NV; ++v)
-            vstore16(acc[v], v, o);
+        EACH_V(STORE)
     } else {
         /* last, partial block of a slab row: the lanes past n_xb read the next row (or the
          * zero padding at the end of the buffer) and are simply not stored */
         float lanes[BLOCK];
-        for (int v = 0; v < NV; ++v)
-            vstore16(acc[v], v, lanes);
+        EACH_V(STORE_PRIVATE)
         for (int j = 0; xb0 + j < n_xb; ++j)
             o[j] = lanes[j];
     }

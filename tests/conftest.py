@@ -23,4 +23,3 @@ def runtime():
     from cpi_cl.opencl_runtime import default_runtime
 
     return default_runtime()
-

@@ -21,8 +21,12 @@ FIG1_FLAGS = ["--optics", "arbitrary-planes", "--f", "100", "--za", "210", "--zb
 
 
 def cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, "-m", "cpi_cl.cli.main", *args], capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cpi_cl.cli.main", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     if check and proc.returncode != 0:
         raise AssertionError(f"cpi-cl {' '.join(args)} -> {proc.returncode}\n{proc.stderr}")
     return proc
@@ -31,15 +35,43 @@ def cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def fig1_file(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("data") / "fig1.npz"
-    cli("simulate", "-o", str(path), *FIG1_FLAGS, "--layer", "195:slits:0.2,1.0,5",
-        "--shape-a", "50", "--shape-b", "50", "--pitch-a", "0.2", "--pitch-b", "0.2",
-        "--aperture", "50")
+    cli(
+        "simulate",
+        "-o",
+        str(path),
+        *FIG1_FLAGS,
+        "--layer",
+        "195:slits:0.2,1.0,5",
+        "--shape-a",
+        "50",
+        "--shape-b",
+        "50",
+        "--pitch-a",
+        "0.2",
+        "--pitch-b",
+        "0.2",
+        "--aperture",
+        "50",
+    )
     return path
 
 
 def test_optics_json_has_the_fixed_keys():
-    out = cli("optics", *FIG1_FLAGS, "--z", "195", "--shape-a", "50", "--shape-b", "50",
-              "--pitch-a", "0.2", "--pitch-b", "0.2", "--json").stdout
+    out = cli(
+        "optics",
+        *FIG1_FLAGS,
+        "--z",
+        "195",
+        "--shape-a",
+        "50",
+        "--shape-b",
+        "50",
+        "--pitch-a",
+        "0.2",
+        "--pitch-b",
+        "0.2",
+        "--json",
+    ).stdout
     rows = json.loads(out)
     assert len(rows) == 1
     row = rows[0]
@@ -54,30 +86,69 @@ def test_optics_json_has_the_fixed_keys():
 
 
 def test_optics_table_and_negative_numbers_with_equals():
-    out = cli("optics", "--alpha=-0.3,0.2", "--beta=0.5,-0.7", "--shape-a", "20,30",
-              "--shape-b", "25,15", "--pitch-a", "0.1", "--pitch-b", "0.2,0.3", "--json").stdout
+    out = cli(
+        "optics",
+        "--alpha=-0.3,0.2",
+        "--beta=0.5,-0.7",
+        "--shape-a",
+        "20,30",
+        "--shape-b",
+        "25,15",
+        "--pitch-a",
+        "0.1",
+        "--pitch-b",
+        "0.2,0.3",
+        "--json",
+    ).stdout
     rows = json.loads(out)
     assert [r["alpha"] for r in rows] == [-0.3, 0.2]
     assert [r["beta"] for r in rows] == [0.5, -0.7]
     assert "y" in rows[0]
-    table = cli("optics", "--alpha=-0.3", "--beta=0.5", "--shape-a", "20", "--shape-b", "25",
-                "--pitch-a", "0.1", "--pitch-b", "0.2").stdout
+    table = cli(
+        "optics",
+        "--alpha=-0.3",
+        "--beta=0.5",
+        "--shape-a",
+        "20",
+        "--shape-b",
+        "25",
+        "--pitch-a",
+        "0.1",
+        "--pitch-b",
+        "0.2",
+    ).stdout
     assert "alpha" in table.splitlines()[0] and "-0.3" in table
 
 
 def test_refocus_cli_equals_library(fig1_file, tmp_path):
     out = tmp_path / "stack.npz"
-    res = cli("refocus", str(fig1_file), "-o", str(out), *FIG1_FLAGS, "--z", "193,195,197",
-              "--aperture", "50", "--json")
+    res = cli(
+        "refocus",
+        str(fig1_file),
+        "-o",
+        str(out),
+        *FIG1_FLAGS,
+        "--z",
+        "193,195,197",
+        "--aperture",
+        "50",
+        "--json",
+    )
     summary = json.loads(res.stdout)
     assert summary["planes"] == 3 and Path(summary["output"]) == out
     stack = load_stack_npz(out)
     ds = load_dataset(fig1_file)
-    ref = refocus_stack(ds, plan_from_model(ArbitraryPlanes(100, 210, 190), [193, 195, 197],
-                                            aperture_radius=50.0, four_d=False), "reference")
+    ref = refocus_stack(
+        ds,
+        plan_from_model(
+            ArbitraryPlanes(100, 210, 190), [193, 195, 197], aperture_radius=50.0, four_d=False
+        ),
+        "reference",
+    )
     with np.load(out) as f:
         assert sorted(k for k in f.files if not k.startswith("meta_")) == sorted(
-            ["z", "alpha", "beta"] + [f"{k}_{i:04d}" for k in ("image", "x") for i in range(3)])
+            ["z", "alpha", "beta"] + [f"{k}_{i:04d}" for k in ("image", "x") for i in range(3)]
+        )
         np.testing.assert_allclose(f["z"], [193, 195, 197])
     for p, r in zip(stack.planes, ref.planes, strict=True):
         assert rel_err(p.image, r.image) < 1e-5
@@ -85,18 +156,47 @@ def test_refocus_cli_equals_library(fig1_file, tmp_path):
 
 
 def test_refocus_cli_4d_range_explicit_and_transforms(tmp_path, rng):
-    ds = Dataset.create(rng.normal(size=(6, 7, 5, 8)).astype(np.float32), (0.2, 0.3), 0.25,
-                        offset_a=(0.1, 0.0))
+    ds = Dataset.create(
+        rng.normal(size=(6, 7, 5, 8)).astype(np.float32), (0.2, 0.3), 0.25, offset_a=(0.1, 0.0)
+    )
     data = save_dataset_npz(tmp_path / "g4.npz", ds)
     out = tmp_path / "s.npz"
-    cli("refocus", str(data), "-o", str(out), *FIG1_FLAGS, "--z-range", "192", "198", "3",
-        "--transform", "rotation", "--no-correction", "--quiet")
+    cli(
+        "refocus",
+        str(data),
+        "-o",
+        str(out),
+        *FIG1_FLAGS,
+        "--z-range",
+        "192",
+        "198",
+        "3",
+        "--transform",
+        "rotation",
+        "--no-correction",
+        "--quiet",
+    )
     st = load_stack_npz(out)
     assert [p.z for p in st.planes] == [192.0, 195.0, 198.0]
     assert st.planes[0].image.ndim == 2 and st.planes[0].y is not None
     out2 = tmp_path / "s2.npz"
-    cli("refocus", str(data), "-o", str(out2), "--alpha=-0.3,0.4", "--beta=0.6,-0.2", "--c", "1",
-        "--d", "3", "--engine", "reference", "--quiet", "--flip-b", "y")
+    cli(
+        "refocus",
+        str(data),
+        "-o",
+        str(out2),
+        "--alpha=-0.3,0.4",
+        "--beta=0.6,-0.2",
+        "--c",
+        "1",
+        "--d",
+        "3",
+        "--engine",
+        "reference",
+        "--quiet",
+        "--flip-b",
+        "y",
+    )
     st2 = load_stack_npz(out2)
     assert [p.alpha for p in st2.planes] == [-0.3, 0.4]
 
@@ -127,8 +227,7 @@ def test_bad_gamma_is_refused_with_a_message(tmp_path, rng, case):
     path = tmp_path / "bad.npz"
     np.savez(path, gamma=g, pitch_a=0.2, pitch_b=0.2)
     out = tmp_path / "s.npz"
-    res = cli("refocus", str(path), "-o", str(out), "--alpha", "0.4", "--beta", "0.6",
-              check=False)
+    res = cli("refocus", str(path), "-o", str(out), "--alpha", "0.4", "--beta", "0.6", check=False)
     assert res.returncode == 2, res.stderr
     assert "gamma" in res.stderr
     assert not out.exists()
@@ -158,28 +257,51 @@ def test_bad_geometry_is_refused(fig1_file, tmp_path, flags, message):
 
 def test_bad_pitch_and_missing_keys(tmp_path, rng):
     g = rng.normal(size=(10, 12)).astype(np.float32)
-    for name, kwargs, message in (("neg", {"pitch_a": -0.2, "pitch_b": 0.2}, "positive"),
-                                  ("missing", {"pitch_a": 0.2}, "pitch_b")):
+    for name, kwargs, message in (
+        ("neg", {"pitch_a": -0.2, "pitch_b": 0.2}, "positive"),
+        ("missing", {"pitch_a": 0.2}, "pitch_b"),
+    ):
         path = tmp_path / f"{name}.npz"
         np.savez(path, gamma=g, **kwargs)
-        res = cli("refocus", str(path), "-o", str(tmp_path / "s.npz"), "--alpha", "0.4",
-                  "--beta", "0.6", check=False)
+        res = cli(
+            "refocus",
+            str(path),
+            "-o",
+            str(tmp_path / "s.npz"),
+            "--alpha",
+            "0.4",
+            "--beta",
+            "0.6",
+            check=False,
+        )
         assert res.returncode == 2 and message in res.stderr, res.stderr
 
 
 def test_truncated_and_hostile_files(tmp_path, rng):
-    good = save_dataset_npz(tmp_path / "good.npz",
-                            Dataset.create(rng.normal(size=(30, 30)).astype(np.float32), 0.2, 0.2))
+    good = save_dataset_npz(
+        tmp_path / "good.npz",
+        Dataset.create(rng.normal(size=(30, 30)).astype(np.float32), 0.2, 0.2),
+    )
     data = good.read_bytes()
     (tmp_path / "trunc.npz").write_bytes(data[: len(data) // 2])
     (tmp_path / "junk.npz").write_bytes(b"not a zip at all" * 10)
-    np.savez(tmp_path / "obj.npz", gamma=np.array([{"a": 1}], dtype=object), pitch_a=0.2,
-             pitch_b=0.2)
+    np.savez(
+        tmp_path / "obj.npz", gamma=np.array([{"a": 1}], dtype=object), pitch_a=0.2, pitch_b=0.2
+    )
     for name in ("trunc.npz", "junk.npz", "obj.npz", "missing.npz", "good.txt"):
         if name == "good.txt":
             (tmp_path / name).write_text("x")
-        res = cli("refocus", str(tmp_path / name), "-o", str(tmp_path / "s.npz"), "--alpha",
-                  "0.4", "--beta", "0.6", check=False)
+        res = cli(
+            "refocus",
+            str(tmp_path / name),
+            "-o",
+            str(tmp_path / "s.npz"),
+            "--alpha",
+            "0.4",
+            "--beta",
+            "0.6",
+            check=False,
+        )
         assert res.returncode == 2, (name, res.stderr)
         assert "Traceback" not in res.stderr, (name, res.stderr)
 
@@ -187,11 +309,21 @@ def test_truncated_and_hostile_files(tmp_path, rng):
 def test_existing_output_needs_overwrite_and_bad_extension(fig1_file, tmp_path):
     out = tmp_path / "s.npz"
     out.write_bytes(b"keep me")
-    res = cli("refocus", str(fig1_file), "-o", str(out), "--alpha", "0.4", "--beta", "0.6",
-              check=False)
+    res = cli(
+        "refocus", str(fig1_file), "-o", str(out), "--alpha", "0.4", "--beta", "0.6", check=False
+    )
     assert res.returncode == 4 and out.read_bytes() == b"keep me"
-    res = cli("refocus", str(fig1_file), "-o", str(tmp_path / "s.unknownext"), "--alpha", "0.4",
-              "--beta", "0.6", check=False)
+    res = cli(
+        "refocus",
+        str(fig1_file),
+        "-o",
+        str(tmp_path / "s.unknownext"),
+        "--alpha",
+        "0.4",
+        "--beta",
+        "0.6",
+        check=False,
+    )
     assert res.returncode == 2 and "format" in res.stderr
 
 

@@ -36,13 +36,23 @@ def random_dataset(rng, four_d: bool) -> Dataset:
 
 
 def _aperture_radius(ds: Dataset, p1: float, p2: float, rng) -> float:
-    u = [abs(p1 * ds.axis_a(ax).centres()[:, None] + p2 * ds.axis_b(ax).centres()[None, :]).max()
-         for ax in (("x", "y") if ds.four_d else ("x",))]
+    u = [
+        abs(p1 * ds.axis_a(ax).centres()[:, None] + p2 * ds.axis_b(ax).centres()[None, :]).max()
+        for ax in (("x", "y") if ds.four_d else ("x",))
+    ]
     return float(rng.uniform(0.4, 0.9) * min(u))
 
 
-def random_plan(rng, ds: Dataset, *, n_planes=3, kind="generic", with_aperture=None,
-                interpolation=None, correction=None):
+def random_plan(
+    rng,
+    ds: Dataset,
+    *,
+    n_planes=3,
+    kind="generic",
+    with_aperture=None,
+    interpolation=None,
+    correction=None,
+):
     """A random plan for ``ds``; ``kind``: generic, focus-a (beta=0), focus-b (alpha=0),
     defocused (|beta| >> |alpha| or the reverse)."""
     while True:
@@ -61,8 +71,11 @@ def random_plan(rng, ds: Dataset, *, n_planes=3, kind="generic", with_aperture=N
         ap = rng.random() < 0.5 if with_aperture is None else with_aperture
         try:
             plan = plan_from_coefficients(
-                alpha, beta, transform=transform if isinstance(transform, tuple) else str(transform),
-                p=p, aperture_radius=_aperture_radius(ds, *p, rng) if ap else None,
+                alpha,
+                beta,
+                transform=transform if isinstance(transform, tuple) else str(transform),
+                p=p,
+                aperture_radius=_aperture_radius(ds, *p, rng) if ap else None,
                 orientation=Orientation(flip_b=("y",) if rng.random() < 0.5 else ()),
                 four_d=ds.four_d,
                 interpolation=interpolation or str(rng.choice(["linear", "nearest"])),
@@ -76,8 +89,10 @@ def random_plan(rng, ds: Dataset, *, n_planes=3, kind="generic", with_aperture=N
 
 def _describe(plan) -> str:
     s = plan.planes[0]
-    return (f"x={s.x} y={s.y} aperture={plan.aperture} interp={plan.interpolation} "
-            f"correction={plan.correction}")
+    return (
+        f"x={s.x} y={s.y} aperture={plan.aperture} interp={plan.interpolation} "
+        f"correction={plan.correction}"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -104,8 +119,9 @@ def test_opencl_matches_reference(rng, engine, four_d, kind):
 @pytest.mark.parametrize("correction", [False, True], ids=["raw", "corrected"])
 def test_opencl_matches_reference_each_option(rng, engine, four_d, aperture, correction):
     ds = random_dataset(rng, four_d)
-    plan = random_plan(rng, ds, with_aperture=aperture, correction=correction,
-                       interpolation="linear")
+    plan = random_plan(
+        rng, ds, with_aperture=aperture, correction=correction, interpolation="linear"
+    )
     ref = refocus_stack(ds, plan, "reference")
     out = refocus_stack(ds, plan, engine)
     for r, o in zip(ref.planes, out.planes, strict=True):
@@ -114,19 +130,34 @@ def test_opencl_matches_reference_each_option(rng, engine, four_d, aperture, cor
 
 def _direct_refocus_scipy(ds: Dataset, layout, gamma: np.ndarray) -> np.ndarray:
     """Eq. (17) with scipy's RegularGridInterpolator (linear, zero outside the pixel centres)."""
-    axes = ([ds.axis_a("y").centres(), ds.axis_a("x").centres(), ds.axis_b("y").centres(),
-             ds.axis_b("x").centres()] if ds.four_d else
-            [ds.axis_a("x").centres(), ds.axis_b("x").centres()])
-    interp = RegularGridInterpolator(axes, gamma.astype(np.float64), bounds_error=False,
-                                     fill_value=0.0)
+    axes = (
+        [
+            ds.axis_a("y").centres(),
+            ds.axis_a("x").centres(),
+            ds.axis_b("y").centres(),
+            ds.axis_b("x").centres(),
+        ]
+        if ds.four_d
+        else [ds.axis_a("x").centres(), ds.axis_b("x").centres()]
+    )
+    interp = RegularGridInterpolator(
+        axes, gamma.astype(np.float64), bounds_error=False, fill_value=0.0
+    )
     gx, gy = layout.gx, layout.gy
     if gy is None:
         x, t = np.meshgrid(gx.x, gx.t, indexing="ij")
         pts = np.stack([gx.a[0, 0] * x + gx.a[0, 1] * t, gx.a[1, 0] * x + gx.a[1, 1] * t], -1)
         return interp(pts).sum(axis=1)
     y, x, ty, tx = np.meshgrid(gy.x, gx.x, gy.t, gx.t, indexing="ij")
-    pts = np.stack([gy.a[0, 0] * y + gy.a[0, 1] * ty, gx.a[0, 0] * x + gx.a[0, 1] * tx,
-                    gy.a[1, 0] * y + gy.a[1, 1] * ty, gx.a[1, 0] * x + gx.a[1, 1] * tx], -1)
+    pts = np.stack(
+        [
+            gy.a[0, 0] * y + gy.a[0, 1] * ty,
+            gx.a[0, 0] * x + gx.a[0, 1] * tx,
+            gy.a[1, 0] * y + gy.a[1, 1] * ty,
+            gx.a[1, 0] * x + gx.a[1, 1] * tx,
+        ],
+        -1,
+    )
     return interp(pts).sum(axis=(2, 3))
 
 
@@ -149,9 +180,10 @@ def test_aperture_mask_is_a_disk_in_4d(rng):
     plan = random_plan(rng, ds, with_aperture=True)
     ap = plan.aperture
     m = aperture_mask(ds, ap)
-    ya, xa, yb, xb = np.meshgrid(*(d.centres() for d in (ds.axis_a("y"), ds.axis_a("x"),
-                                                          ds.axis_b("y"), ds.axis_b("x"))),
-                                 indexing="ij")
+    ya, xa, yb, xb = np.meshgrid(
+        *(d.centres() for d in (ds.axis_a("y"), ds.axis_a("x"), ds.axis_b("y"), ds.axis_b("x"))),
+        indexing="ij",
+    )
     u = ap.p1_x * xa + ap.p2_x * xb
     v = ap.p1_y * ya + ap.p2_y * yb
     r = np.hypot(u, v)

@@ -75,10 +75,12 @@ def test_clm_coefficients():
 
 
 def _random_axes(rng):
-    da = DetectorAxis(int(rng.integers(5, 40)), float(rng.uniform(0.05, 0.5)),
-                      float(rng.normal(0, 0.3)))
-    db = DetectorAxis(int(rng.integers(5, 40)), float(rng.uniform(0.05, 0.5)),
-                      float(rng.normal(0, 0.3)))
+    da = DetectorAxis(
+        int(rng.integers(5, 40)), float(rng.uniform(0.05, 0.5)), float(rng.normal(0, 0.3))
+    )
+    db = DetectorAxis(
+        int(rng.integers(5, 40)), float(rng.uniform(0.05, 0.5)), float(rng.normal(0, 0.3))
+    )
     return da, db
 
 
@@ -117,16 +119,18 @@ def test_integration_extremes_brute_force(rng):
         x += b[0, 0] * da.offset + b[0, 1] * db.offset
         lo, hi = integration_extremes(a, x, da, db)
         t = np.linspace(-50, 50, 200001)
-        for xi, l, h in zip(x, lo, hi, strict=True):
+        for xi, t_first, t_last in zip(x, lo, hi, strict=True):
             xa = a[0, 0] * xi + a[0, 1] * t
             xb = a[1, 0] * xi + a[1, 1] * t
-            inside = (np.abs(xa - da.offset) <= da.length / 2) & (np.abs(xb - db.offset) <= db.length / 2)
+            inside = (np.abs(xa - da.offset) <= da.length / 2) & (
+                np.abs(xb - db.offset) <= db.length / 2
+            )
             if inside.any():
                 step = t[1] - t[0]
-                assert t[inside].min() == pytest.approx(l, abs=2 * step)
-                assert t[inside].max() == pytest.approx(h, abs=2 * step)
+                assert t[inside].min() == pytest.approx(t_first, abs=2 * step)
+                assert t[inside].max() == pytest.approx(t_last, abs=2 * step)
             else:
-                assert l > h
+                assert t_first > t_last
 
 
 def test_focused_on_detector_a_has_a12_zero():

@@ -22,11 +22,25 @@ def fig1_dataset(four_d: bool = False):
     slits = gaussian_slits(width=0.2, spacing=1.0, count=5)
     if four_d:
         ap = Aperture(50.0, P1, P2, P1, P2)
-        return simulate([Layer(slits, *FIG1.coefficients(195.0))], (24, 24), (24, 24), 0.4, 0.4,
-                        aperture=ap, supersample=2)
+        return simulate(
+            [Layer(slits, *FIG1.coefficients(195.0))],
+            (24, 24),
+            (24, 24),
+            0.4,
+            0.4,
+            aperture=ap,
+            supersample=2,
+        )
     ap = Aperture(50.0, P1, P2)
-    return simulate([Layer(slits, *FIG1.coefficients(195.0))], (50,), (50,), 0.2, 0.2,
-                    aperture=ap, supersample=4)
+    return simulate(
+        [Layer(slits, *FIG1.coefficients(195.0))],
+        (50,),
+        (50,),
+        0.2,
+        0.2,
+        aperture=ap,
+        supersample=4,
+    )
 
 
 def slit_visibility(image: np.ndarray, x: np.ndarray) -> float:
@@ -45,8 +59,10 @@ def test_fig1_slits_resolved_only_at_their_plane():
     for zi in (185.0, 190.0, 200.0, 205.0):
         assert abs(vis[zi]) < 0.35, vis
     # the two conventional images (in focus on D_A, z = 210, or D_B, z = 190) do not resolve them
-    for image, pitch, coef in ((ds.gamma.sum(axis=1), 0.2, FIG1.coefficients(210.0)[0]),
-                               (ds.gamma.sum(axis=0), 0.2, FIG1.coefficients(190.0)[1])):
+    for image, pitch, coef in (
+        (ds.gamma.sum(axis=1), 0.2, FIG1.coefficients(210.0)[0]),
+        (ds.gamma.sum(axis=0), 0.2, FIG1.coefficients(190.0)[1]),
+    ):
         x = (np.arange(50) - 24.5) * pitch * coef
         order = np.argsort(x)
         assert abs(slit_visibility(image[order], x[order])) < 0.35
@@ -74,7 +90,9 @@ def test_point_density_rule_keeps_the_total(four_d):
     ds = fig1_dataset(four_d)
     plan = plan_from_model(FIG1, [192.0, 195.0, 198.0], four_d=four_d, correction=False)
     for p in refocus_stack(ds, plan).planes:
-        assert p.image.sum() == pytest.approx(float(ds.gamma.sum()), rel=0.03 if not four_d else 0.1)
+        assert p.image.sum() == pytest.approx(
+            float(ds.gamma.sum()), rel=0.03 if not four_d else 0.1
+        )
 
 
 def test_two_object_scene_each_contrast_peaks_at_its_own_z():
@@ -99,11 +117,17 @@ def test_pseudo_ghost_identity(rng, four_d):
     shape = (9, 11, 7, 8) if four_d else (23, 17)
     from cpi_cl.dataset import Dataset
 
-    ds = Dataset.create(rng.normal(size=shape).astype(np.float32) + 1, (0.3, 0.2), (0.25, 0.15),
-                        offset_a=(0.1, -0.2), offset_b=(0.3, 0.05))
+    ds = Dataset.create(
+        rng.normal(size=shape).astype(np.float32) + 1,
+        (0.3, 0.2),
+        (0.25, 0.15),
+        offset_a=(0.1, -0.2),
+        offset_b=(0.3, 0.05),
+    )
     alpha = float(rng.uniform(0.2, 2.0))
-    plan = plan_from_coefficients([alpha], [0.0], transform="shear-a", four_d=four_d,
-                                  correction=False)
+    plan = plan_from_coefficients(
+        [alpha], [0.0], transform="shear-a", four_d=four_d, correction=False
+    )
     image = refocus_stack(ds, plan).planes[0].image
     expected = ds.gamma.astype(np.float64).sum(axis=(2, 3) if four_d else 1)
     assert image.shape == expected.shape

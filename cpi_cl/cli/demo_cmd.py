@@ -12,6 +12,7 @@ from cpi_cl.dataset import save_dataset_npz
 from cpi_cl.demo import demo_dataset, demo_plan
 from cpi_cl.outputs import write_stack
 from cpi_cl.refocus import ENGINES, refocus_stack
+from cpi_cl.volumes.previews import write_previews
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         close()
     t_ref = time.perf_counter() - t0
-    written = [write_stack(out / "stack.npz", stack, overwrite=True)]
+    written = [write_stack(out / n, stack, overwrite=True) for n in ("stack.npz", "stack.exr")]
+    written += write_previews(stack, out / "previews", overwrite=True)
     summary = {
         "dataset": str(dataset_path),
         "gamma_shape": list(ds.gamma.shape),
@@ -54,8 +56,11 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
         return 0
     print(f"simulated gamma {tuple(ds.gamma.shape)} in {t_sim:.2f} s -> {dataset_path}")
-    print(f"refocused {len(stack)} planes (z = {plan.planes[0].z:g} ... {plan.planes[-1].z:g} mm) "
-          f"in {t_ref:.2f} s on {summary['device']}")
-    for p in written:
+    print(
+        f"refocused {len(stack)} planes (z = {plan.planes[0].z:g} ... {plan.planes[-1].z:g} mm) "
+        f"in {t_ref:.2f} s on {summary['device']}"
+    )
+    for p in written[:2]:
         print(f"wrote {p.resolve()}")
+    print(f"wrote {len(written) - 2} previews to {(out / 'previews').resolve()}")
     return 0

@@ -49,8 +49,17 @@ def _detectors(args: argparse.Namespace) -> Dataset:
 def _axis_info(grid, p1, p2) -> dict:
     co = grid.coefficients
     return {
-        "alpha": co.alpha, "beta": co.beta, "p1": p1, "p2": p2, "c": co.c, "d": co.d,
-        "fov": grid.fov, "dx": grid.dx, "dt": grid.dt, "n_x": grid.n_x, "n_t": grid.n_t,
+        "alpha": co.alpha,
+        "beta": co.beta,
+        "p1": p1,
+        "p2": p2,
+        "c": co.c,
+        "d": co.d,
+        "fov": grid.fov,
+        "dx": grid.dx,
+        "dt": grid.dt,
+        "n_x": grid.n_x,
+        "n_t": grid.n_t,
         "t_span": grid.t_span,
     }
 
@@ -75,14 +84,17 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows))
         return 0
-    head = f"{'z':>10} {'alpha':>10} {'beta':>10} {'p1':>9} {'p2':>9} {'FOV':>10} {'dx':>10} {'dt':>10} {'M':>6} {'N_t':>6}"
-    print(head)
+    names = (("z", 10), ("alpha", 10), ("beta", 10), ("p1", 9), ("p2", 9), ("FOV", 10),
+             ("dx", 10), ("dt", 10), ("M", 6), ("N_t", 6))
+    print(" ".join(f"{n:>{w}}" for n, w in names))
     for r in rows:
         z = "-" if r["z"] is None else f"{r['z']:.4g}"
         p1 = "-" if r["p1"] is None else f"{r['p1']:.4g}"
         p2 = "-" if r["p2"] is None else f"{r['p2']:.4g}"
-        print(f"{z:>10} {r['alpha']:>10.5g} {r['beta']:>10.5g} {p1:>9} {p2:>9} {r['fov']:>10.5g} "
-              f"{r['dx']:>10.5g} {r['dt']:>10.5g} {r['n_x']:>6} {r['n_t']:>6}")
+        print(
+            f"{z:>10} {r['alpha']:>10.5g} {r['beta']:>10.5g} {p1:>9} {p2:>9} {r['fov']:>10.5g} "
+            f"{r['dx']:>10.5g} {r['dt']:>10.5g} {r['n_x']:>6} {r['n_t']:>6}"
+        )
     return 0
 
 

@@ -64,9 +64,13 @@ def flip_axes(text: str) -> tuple[str, ...]:
 
 def add_model_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("optics model")
-    g.add_argument("--optics", choices=MODELS, default=None,
-                   help="model giving alpha(z), beta(z), p1, p2 (default: arbitrary-planes if "
-                        "--f is given, explicit if --alpha is given)")
+    g.add_argument(
+        "--optics",
+        choices=MODELS,
+        default=None,
+        help="model giving alpha(z), beta(z), p1, p2 (default: arbitrary-planes if "
+        "--f is given, explicit if --alpha is given)",
+    )
     g.add_argument("--f", type=float, help="focal length (lengths in the detector pitch unit)")
     g.add_argument("--za", type=float, help="arbitrary-planes: plane imaged on D_A")
     g.add_argument("--zb", type=float, help="arbitrary-planes: plane imaged on D_B")
@@ -74,26 +78,49 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mb", type=float, help="clm: magnification of the objective onto D_B")
     g.add_argument("--p1", type=float, help="aperture coefficient p1 (overrides the model)")
     g.add_argument("--p2", type=float, help="aperture coefficient p2 (overrides the model)")
-    g.add_argument("--flip-a", type=flip_axes, default=(), metavar="AXES",
-                   help="axes (x, y, xy) along which D_A is mirrored")
-    g.add_argument("--flip-b", type=flip_axes, default=(), metavar="AXES",
-                   help="axes along which D_B is mirrored (real setups: --flip-b y)")
+    g.add_argument(
+        "--flip-a",
+        type=flip_axes,
+        default=(),
+        metavar="AXES",
+        help="axes (x, y, xy) along which D_A is mirrored",
+    )
+    g.add_argument(
+        "--flip-b",
+        type=flip_axes,
+        default=(),
+        metavar="AXES",
+        help="axes along which D_B is mirrored (real setups: --flip-b y)",
+    )
 
 
 def add_plane_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("planes")
     g.add_argument("--z", type=float_list, help="planes to refocus, e.g. --z 190,195,200")
-    g.add_argument("--z-range", type=float, nargs=3, metavar=("START", "STOP", "STEP"),
-                   help="planes START, START+STEP, ... up to STOP inclusive")
+    g.add_argument(
+        "--z-range",
+        type=float,
+        nargs=3,
+        metavar=("START", "STOP", "STEP"),
+        help="planes START, START+STEP, ... up to STOP inclusive",
+    )
     g.add_argument("--alpha", type=float_list, help="explicit per-plane alpha list")
     g.add_argument("--beta", type=float_list, help="explicit per-plane beta list")
-    g.add_argument("--transform", choices=TRANSFORMS, default=None,
-                   help="second row (c, d) of B (default: aperture when the model gives p1, p2, "
-                        "otherwise shear-a)")
+    g.add_argument(
+        "--transform",
+        choices=TRANSFORMS,
+        default=None,
+        help="second row (c, d) of B (default: aperture when the model gives p1, p2, "
+        "otherwise shear-a)",
+    )
     g.add_argument("--c", type=float, help="explicit second row of B: c (with --d)")
     g.add_argument("--d", type=float, help="explicit second row of B: d (with --c)")
-    g.add_argument("--aperture", type=float, metavar="RADIUS",
-                   help="cut gamma to the aperture |p1 r_a + p2 r_b| <= RADIUS")
+    g.add_argument(
+        "--aperture",
+        type=float,
+        metavar="RADIUS",
+        help="cut gamma to the aperture |p1 r_a + p2 r_b| <= RADIUS",
+    )
 
 
 def z_values(args: argparse.Namespace) -> list[float] | None:
@@ -111,8 +138,13 @@ def z_values(args: argparse.Namespace) -> list[float] | None:
 
 
 def model_from_args(args: argparse.Namespace):
-    name = args.optics or ("explicit" if args.alpha is not None else
-                           "clm" if args.ma is not None else "arbitrary-planes")
+    name = args.optics or (
+        "explicit"
+        if args.alpha is not None
+        else "clm"
+        if args.ma is not None
+        else "arbitrary-planes"
+    )
     if name == "arbitrary-planes":
         missing = [f"--{k}" for k in ("f", "za", "zb") if getattr(args, k) is None]
         if missing:
@@ -148,10 +180,14 @@ def plan_from_args(args: argparse.Namespace, *, four_d: bool) -> RefocusPlan:
     if model is None:
         if args.alpha is None or args.beta is None:
             raise CPIError("explicit coefficients need both --alpha and --beta")
-        transform = (args.c, args.d) if args.c is not None else (args.transform or
-                    ("aperture" if p is not None else "shear-a"))
-        return plan_from_coefficients(args.alpha, args.beta, z=z_values(args),
-                                      transform=transform, **common)
+        transform = (
+            (args.c, args.d)
+            if args.c is not None
+            else (args.transform or ("aperture" if p is not None else "shear-a"))
+        )
+        return plan_from_coefficients(
+            args.alpha, args.beta, z=z_values(args), transform=transform, **common
+        )
     z = z_values(args)
     if z is None:
         raise CPIError("give the planes with --z Z1,Z2,... or --z-range START STOP STEP")

@@ -16,11 +16,16 @@ from cpi_cl.refocus import ENGINES, make_engine, refocus_stack
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("refocus", help="refocus a correlation dataset into a z-stack")
     p.add_argument("dataset", help="dataset file (.npz or .h5: gamma, pitch_a, pitch_b, ...)")
-    p.add_argument("-o", "--output", required=True, help="stack file; the extension picks the format")
+    p.add_argument(
+        "-o", "--output", required=True, help="stack file; the extension picks the format"
+    )
     add_model_options(p)
     add_plane_options(p)
-    p.add_argument("--no-correction", action="store_true",
-                   help="skip step 9 (division by the refocused characteristic function)")
+    p.add_argument(
+        "--no-correction",
+        action="store_true",
+        help="skip step 9 (division by the refocused characteristic function)",
+    )
     p.add_argument("--interpolation", choices=("linear", "nearest"), default="linear")
     p.add_argument("--engine", choices=ENGINES, default="opencl")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")

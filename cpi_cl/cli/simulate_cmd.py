@@ -17,7 +17,8 @@ def layer_spec(text: str) -> tuple[float, str, list[float]]:
     parts = text.split(":")
     if len(parts) < 2 or parts[1] not in PROFILES:
         raise argparse.ArgumentTypeError(
-            f"layer must be Z:KIND[:PARAMS] with KIND in {sorted(PROFILES)}, got {text!r}")
+            f"layer must be Z:KIND[:PARAMS] with KIND in {sorted(PROFILES)}, got {text!r}"
+        )
     try:
         z = float(parts[0])
         params = float_list(parts[2]) if len(parts) > 2 and parts[2] else []
@@ -30,9 +31,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate a CPI correlation dataset")
     p.add_argument("-o", "--output", required=True, help="dataset file (.npz)")
     add_model_options(p)
-    p.add_argument("--layer", type=layer_spec, action="append", required=True,
-                   help="an object Z:KIND[:PARAMS] (repeat for a 3D scene); KIND: "
-                        + ", ".join(sorted(PROFILES)))
+    p.add_argument(
+        "--layer",
+        type=layer_spec,
+        action="append",
+        required=True,
+        help="an object Z:KIND[:PARAMS] (repeat for a 3D scene); KIND: "
+        + ", ".join(sorted(PROFILES)),
+    )
     p.add_argument("--shape-a", type=shape, required=True, help="D_A pixels: N (2D gamma) or NY,NX")
     p.add_argument("--shape-b", type=shape, required=True, help="D_B pixels: N or NY,NX")
     p.add_argument("--pitch-a", type=pair, required=True)
@@ -58,19 +64,35 @@ def run(args: argparse.Namespace) -> int:
     if model is None:
         raise CPIError("simulate needs an optics model (--optics arbitrary-planes or clm)")
     orientation = Orientation(tuple(args.flip_a), tuple(args.flip_b))
-    layers = [Layer(PROFILES[kind](*params), *model.coefficients(z), z=z)
-              for z, kind, params in args.layer]
+    layers = [
+        Layer(PROFILES[kind](*params), *model.coefficients(z), z=z)
+        for z, kind, params in args.layer
+    ]
     aperture = None
     if args.aperture is not None:
         p1, p2 = (args.p1, args.p2) if args.p1 is not None else model.aperture_coefficients()
         sax, sbx = orientation.signs("x")
         say, sby = orientation.signs("y")
         four_d = len(args.shape_a) == 2
-        aperture = Aperture(args.aperture, sax * p1, sbx * p2,
-                            say * p1 if four_d else None, sby * p2 if four_d else None)
-    ds = simulate(layers, args.shape_a, args.shape_b, args.pitch_a, args.pitch_b,
-                  aperture=aperture, orientation=orientation, supersample=args.supersample,
-                  noise=args.noise, seed=args.seed)
+        aperture = Aperture(
+            args.aperture,
+            sax * p1,
+            sbx * p2,
+            say * p1 if four_d else None,
+            sby * p2 if four_d else None,
+        )
+    ds = simulate(
+        layers,
+        args.shape_a,
+        args.shape_b,
+        args.pitch_a,
+        args.pitch_b,
+        aperture=aperture,
+        orientation=orientation,
+        supersample=args.supersample,
+        noise=args.noise,
+        seed=args.seed,
+    )
     path = save_dataset_npz(out, ds)
     if args.json:
         print(json.dumps({"output": str(path), "gamma_shape": list(ds.gamma.shape)}))

@@ -140,8 +140,9 @@ class OpenCLEngine:
         da, db = ds.axis_a(axis), ds.axis_b(axis)
         return [axis_weights(lay.gx if axis == "x" else lay.gy, da, db, method) for lay in layouts]
 
-    def _gather_all(self, layouts, csr_x: _Csr, bufs_x, h_buf, h_rows, h_stride, out_buf,
-                    out_offsets, planes) -> None:
+    def _gather_all(
+        self, layouts, csr_x: _Csr, bufs_x, h_buf, h_rows, h_stride, out_buf, out_offsets, planes
+    ) -> None:
         """Stage 2 for ``planes`` (indices), reading H rows starting at ``h_rows[p]``."""
         knl = self.rt.kernel(KERNELS, "gather_rows")
         for p in planes:
@@ -151,10 +152,18 @@ class OpenCLEngine:
             lx = 64 if not self.rt.is_cpu else 8
             gsize = (-(-n_x // lx) * lx, n_y)
             ev = knl(
-                self.rt.queue, gsize, (lx, 1),
-                np.int32(n_x), np.int32(n_y), np.int32(csr_x.row0[p]),
-                *bufs_x, h_buf, np.int32(h_rows[p]), np.int32(h_stride),
-                out_buf, np.int32(out_offsets[p]),
+                self.rt.queue,
+                gsize,
+                (lx, 1),
+                np.int32(n_x),
+                np.int32(n_y),
+                np.int32(csr_x.row0[p]),
+                *bufs_x,
+                h_buf,
+                np.int32(h_rows[p]),
+                np.int32(h_stride),
+                out_buf,
+                np.int32(out_offsets[p]),
             )
             self.profile.add("gather_rows", ev)
 
@@ -197,8 +206,17 @@ class OpenCLEngine:
         out_offsets, total = self._offsets(layouts)
         out_buf = self._buffer(nbytes=4 * total)
         self.profile.upload = time.perf_counter() - t
-        self._gather_all(layouts, csr_x, bufs_x, g_buf, [0] * len(layouts), 0, out_buf,
-                         out_offsets, range(len(layouts)))
+        self._gather_all(
+            layouts,
+            csr_x,
+            bufs_x,
+            g_buf,
+            [0] * len(layouts),
+            0,
+            out_buf,
+            out_offsets,
+            range(len(layouts)),
+        )
         images = self._read_images(out_buf, layouts, out_offsets, total)
         self.profile.settle()
         if plan.correction:
@@ -220,20 +238,31 @@ class OpenCLEngine:
         nbytes = g.nbytes + 4 * pad
         self._check_alloc(nbytes, "gamma")
         buf = self._buffer(nbytes=nbytes)
-        q = self.rt.queue
-        if plan.aperture is None:
-            cl.enqueue_copy(q, buf, g.reshape(-1), is_blocking=True)
-        else:
-            r2 = plan.aperture.radius**2
-            ux = aperture_coordinate_sq(ds, plan.aperture, "x")  # [xa, xb]
-            vy = aperture_coordinate_sq(ds, plan.aperture, "y")  # [ya, yb]
-            slab_bytes = g[0].nbytes
-            for ya in range(g.shape[0]):
-                keep = vy[ya][None, :, None] <= (r2 - ux)[:, None, :]
-                slab = np.where(keep, g[ya], np.float32(0))
-                cl.enqueue_copy(q, buf, slab, dst_offset=ya * slab_bytes, is_blocking=True)
-        if pad:
-            cl.enqueue_fill_buffer(q, buf, np.float32(0), g.nbytes, 4 * pad)
+        # Filled through a write-invalidate map: zero-copy on CPU devices (no second host copy
+        # of gamma), one staging copy on discrete GPUs.
+        mapped, _ = cl.enqueue_map_buffer(
+            self.rt.queue,
+            buf,
+            cl.map_flags.WRITE_INVALIDATE_REGION,
+            0,
+            (g.size + pad,),
+            np.float32,
+            is_blocking=True,
+        )
+        try:
+            dest = mapped[: g.size].reshape(g.shape)
+            if plan.aperture is None:
+                dest[...] = g
+            else:
+                r2 = plan.aperture.radius**2
+                ux = aperture_coordinate_sq(ds, plan.aperture, "x")  # [xa, xb]
+                vy = aperture_coordinate_sq(ds, plan.aperture, "y")  # [ya, yb]
+                for ya in range(g.shape[0]):
+                    keep = vy[ya][None, :, None] <= (r2 - ux)[:, None, :]
+                    np.multiply(g[ya], keep, out=dest[ya])
+            mapped[g.size :] = 0.0
+        finally:
+            mapped.base.release()
         return buf
 
     def _mask_ranks(self, ds: Dataset, plan: RefocusPlan, pad: int):
@@ -286,14 +315,24 @@ class OpenCLEngine:
                 lr = self.local_rows
                 gsize = (-(-n_rows // lr) * lr, nxa, -(-nxb // (16 * nv)))
                 ev = knl(
-                    self.rt.queue, gsize, (lr, 1, 1),
-                    np.int32(n_rows), np.int32(csr_y.row0[batch[0]]), np.int32(nxa),
-                    np.int32(nxb), np.int32(nyb * nxb), *y_bufs, data_buf, thr_buf, h_buf,
+                    self.rt.queue,
+                    gsize,
+                    (lr, 1, 1),
+                    np.int32(n_rows),
+                    np.int32(csr_y.row0[batch[0]]),
+                    np.int32(nxa),
+                    np.int32(nxb),
+                    np.int32(nyb * nxb),
+                    *y_bufs,
+                    data_buf,
+                    thr_buf,
+                    h_buf,
                 )
                 self.profile.add("contract_pairs", ev)
                 h_rows = dict(zip(batch, np.cumsum([0, *rows[:-1]]).tolist(), strict=True))
-                self._gather_all(layouts, csr_x, bufs_x, h_buf, h_rows, n_cols, out,
-                                 out_offsets, batch)
+                self._gather_all(
+                    layouts, csr_x, bufs_x, h_buf, h_rows, n_cols, out, out_offsets, batch
+                )
                 self.rt.queue.finish()
                 done += len(batch)
                 if report and progress is not None:
@@ -304,13 +343,21 @@ class OpenCLEngine:
         images = self._read_images(out_buf, layouts, out_offsets, total)
         if plan.correction:
             if plan.aperture is None:
-                divisors = [np.outer(oy.row_sums(), ox.row_sums()) for oy, ox in zip(wy, wx, strict=True)]
+                divisors = [
+                    np.outer(oy.row_sums(), ox.row_sums()) for oy, ox in zip(wy, wx, strict=True)
+                ]
             else:
                 rank, thr = self._mask_ranks(ds, plan, pad)
                 rank_of_entry = np.concatenate([rank[op.ia, op.ib] for op in wy]).astype(np.int32)
                 rank_bufs = (bufs_y[0], self._buffer(rank_of_entry), bufs_y[2])
-                run(opts + ("-DMASK_FROM_RANKS",), rank_bufs, dummy, self._buffer(thr), out_buf,
-                    report=False)
+                run(
+                    opts + ("-DMASK_FROM_RANKS",),
+                    rank_bufs,
+                    dummy,
+                    self._buffer(thr),
+                    out_buf,
+                    report=False,
+                )
                 divisors = self._read_images(out_buf, layouts, out_offsets, total)
             for k, div in enumerate(divisors):
                 images[k] = (images[k] / np.maximum(div, 1.0)).astype(np.float32)
