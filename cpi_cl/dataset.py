@@ -14,10 +14,12 @@ layout version newer than this code knows is refused.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import zipfile
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +91,11 @@ class Dataset:
     def four_d(self) -> bool:
         return self.gamma.ndim == 4
 
+    @cached_property
+    def sha256(self) -> str:
+        """SHA-256 of Gamma's float32 bytes (C order), for provenance; computed once."""
+        return gamma_sha256(self.gamma)
+
     def axis_a(self, axis: str) -> DetectorAxis:
         """D_A along ``axis`` ('x' or 'y')."""
         return self._axis(axis, self.pitch_a, self.offset_a, 1 if self.four_d else 0, 0)
@@ -103,6 +110,16 @@ class Dataset:
         if axis == "y" and self.four_d:
             return DetectorAxis(self.gamma.shape[y_dim], pitch[0], offset[0])
         raise DatasetError(f"a {self.gamma.ndim}D dataset has no {axis!r} axis")
+
+
+def gamma_sha256(gamma: np.ndarray) -> str:
+    """SHA-256 of an array's float32 bytes in C order, hashed in 64 MiB pieces."""
+    h = hashlib.sha256()
+    flat = np.ascontiguousarray(gamma, dtype=np.float32).reshape(-1)
+    step = 1 << 24
+    for i in range(0, flat.size, step):
+        h.update(flat[i : i + step].tobytes())
+    return h.hexdigest()
 
 
 def _check_finite(g: np.ndarray) -> None:

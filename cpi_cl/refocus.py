@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
@@ -31,16 +30,6 @@ def make_engine(name: str = "opencl", **kwargs):
     raise CPIError(f"unknown engine {name!r}; choose one of {', '.join(ENGINES)}")
 
 
-def gamma_sha256(gamma: np.ndarray) -> str:
-    """SHA-256 of Gamma's float32 bytes (C order), for provenance."""
-    h = hashlib.sha256()
-    flat = np.ascontiguousarray(gamma, dtype=np.float32).reshape(-1)
-    step = 1 << 24
-    for i in range(0, flat.size, step):
-        h.update(flat[i : i + step].tobytes())
-    return h.hexdigest()
-
-
 def refocus_stack(
     ds: Dataset,
     plan: RefocusPlan,
@@ -55,13 +44,17 @@ def refocus_stack(
     eng = make_engine(engine) if isinstance(engine, str) else engine
     layouts = plan_layouts(ds, plan)
     total = len(layouts)
-    # provenance hash in a side thread (hashlib releases the GIL): overlaps the device work
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        sha = pool.submit(gamma_sha256, ds.gamma)
+    # provenance hash (once per Dataset) in a side thread: hashlib releases the GIL, so it
+    # overlaps the device work; a cancelled run does not wait for it
+    pool = ThreadPoolExecutor(max_workers=1)
+    try:
+        sha = pool.submit(lambda: ds.sha256)
         images = eng.refocus(
             ds, plan, layouts, None if progress is None else lambda k: progress(k, total)
         )
         dataset_sha256 = sha.result()
+    finally:
+        pool.shutdown(wait=False)
     planes = []
     for lay, img in zip(layouts, images, strict=True):
         coeffs = {"x": vars(lay.spec.x).copy()}

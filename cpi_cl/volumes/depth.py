@@ -1,0 +1,112 @@
+"""Depth from focus: per pixel, the z of maximal local contrast, and the all-in-focus image.
+
+Focus measure: the local variance of the intensity in a ``window`` x ``window`` pixel box of the
+common-grid cube (an x window for a 2D gamma). A pixel is "measured" only where the whole box is
+inside the plane's field of view (the cube is 0 outside it, and that edge is not contrast).
+The depth of a pixel is the z of the plane with the largest focus measure, refined by the vertex
+of the parabola through that plane and its two neighbours; pixels whose best focus measure is
+below ``threshold`` x the 99th percentile of all best measures (no texture) get NaN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import uniform_filter
+
+from cpi_cl.errors import CPIError
+from cpi_cl.volumes.grid import Volume
+
+
+@dataclass
+class DepthMap:
+    """``depth[y, x]`` (z in the volume's unit, NaN where not measured), ``index`` (plane of
+    best focus, -1 where not measured), ``all_in_focus[y, x]`` (intensity at that plane) and
+    ``focus[y, x]`` (the best focus measure). ``[x]`` arrays for a 2D gamma."""
+
+    depth: np.ndarray
+    index: np.ndarray
+    all_in_focus: np.ndarray
+    focus: np.ndarray
+
+
+def fov_masks(vol: Volume, extents: list[tuple[float, float, float, float]] | None) -> np.ndarray:
+    """Boolean ``[z, (y,) x]``: inside each plane's field of view. ``extents`` per plane:
+    ``(x_min, x_max, y_min, y_max)``; None = every voxel is inside."""
+    if extents is None:
+        return np.ones(vol.data.shape, dtype=bool)
+    x = vol.coords("x")
+    tol = 1e-9 * max(abs(vol.spacing[-1]), 1e-300)
+    masks = []
+    for x_lo, x_hi, y_lo, y_hi in extents:
+        mx = (x >= x_lo - tol) & (x <= x_hi + tol)
+        if vol.axes == "zx":
+            masks.append(mx)
+            continue
+        y = vol.coords("y")
+        my = (y >= y_lo - tol) & (y <= y_hi + tol)
+        masks.append(my[:, None] & mx[None, :])
+    return np.asarray(masks)
+
+
+def focus_measure(vol: Volume, window: int = 5, inside: np.ndarray | None = None) -> np.ndarray:
+    """Local variance ``[z, (y,) x]`` in float64; 0 where the box leaves the field of view."""
+    if window < 3 or window % 2 == 0:
+        raise CPIError(f"the focus window must be an odd number of pixels >= 3, got {window}")
+    data = vol.data.astype(np.float64)
+    size = (1,) + (window,) * (data.ndim - 1)
+    mean = uniform_filter(data, size=size, mode="nearest")
+    var = np.maximum(uniform_filter(data * data, size=size, mode="nearest") - mean * mean, 0.0)
+    if inside is not None:
+        full = uniform_filter(inside.astype(np.float64), size=size, mode="constant") > 1 - 1e-9
+        var = np.where(full, var, 0.0)
+    return var
+
+
+def _parabola_vertex(z: np.ndarray, f: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """z of the vertex of the parabola through planes k-1, k, k+1 (``z[k]`` at the ends)."""
+    n = z.size
+    out = z[k].astype(np.float64)
+    inner = (k > 0) & (k < n - 1)
+    if not np.any(inner):
+        return out
+    kk = k[inner]
+    cols = np.nonzero(inner)
+    z0, z1, z2 = z[kk - 1], z[kk], z[kk + 1]
+    f0 = f[(kk - 1, *cols)]
+    f1 = f[(kk, *cols)]
+    f2 = f[(kk + 1, *cols)]
+    den = (z0 - z1) * (z0 - z2) * (z1 - z2)
+    a = (z2 * (f1 - f0) + z1 * (f0 - f2) + z0 * (f2 - f1)) / den
+    b = (z2 * z2 * (f0 - f1) + z1 * z1 * (f2 - f0) + z0 * z0 * (f1 - f2)) / den
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(a < 0, -b / (2 * a), z1)
+    out[inner] = np.clip(v, z0, z2)
+    return out
+
+
+def depth_map(vol: Volume, window: int = 5, threshold: float = 0.02,
+              extents: list[tuple[float, float, float, float]] | None = None) -> DepthMap:
+    """Depth from focus of ``vol`` (see the module docstring)."""
+    if vol.data.shape[0] < 2:
+        raise CPIError("a depth map needs at least 2 planes")
+    inside = fov_masks(vol, extents)
+    f = focus_measure(vol, window, inside)
+    k = np.argmax(f, axis=0)
+    best = np.take_along_axis(f, k[None], axis=0)[0]
+    ref = float(np.percentile(best, 99)) if best.size else 0.0
+    ok = best > threshold * ref if ref > 0 else np.zeros(best.shape, dtype=bool)
+    depth = np.where(ok, _parabola_vertex(vol.z, f, k), np.nan)
+    aif = np.take_along_axis(vol.data, k[None], axis=0)[0]
+    return DepthMap(depth.astype(np.float32), np.where(ok, k, -1), aif.astype(np.float32),
+                    best.astype(np.float32))
+
+
+def plane_extents(stack) -> list[tuple[float, float, float, float]]:
+    """``(x_min, x_max, y_min, y_max)`` of each plane's pixel centres (y: 0, 0 in 2D)."""
+    out = []
+    for p in stack.planes:
+        y = (0.0, 0.0) if p.y is None else (float(np.min(p.y)), float(np.max(p.y)))
+        out.append((float(np.min(p.x)), float(np.max(p.x)), *y))
+    return out

@@ -1,0 +1,180 @@
+"""Describe any file the project writes: stacks, volumes and correlation datasets.
+
+:func:`describe` returns a JSON-able dict (``format``, ``kind`` = ``stack`` | ``volume`` |
+``dataset``, planes, z range and step, pitches, value range, provenance); :func:`summary_lines`
+turns it into text for people.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from cpi_cl.errors import CPIError
+from cpi_cl.stack import Stack
+from cpi_cl.volumes.grid import Volume
+from cpi_cl.volumes.meta import jsonable, stack_unit
+from cpi_cl.volumes.read import CUBE_FORMATS, file_format, read_stack, read_volume
+
+PROVENANCE = ("software", "dataset_sha256", "engine", "device", "correction", "interpolation")
+
+
+def _size(p: Path) -> int:
+    if p.is_dir():
+        return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+    return p.stat().st_size
+
+
+def _z_summary(z: np.ndarray) -> dict:
+    known = z[np.isfinite(z)]
+    out: dict = {"z_min": None, "z_max": None, "z_step": None}
+    if known.size:
+        out.update(z_min=float(known.min()), z_max=float(known.max()))
+    if known.size == z.size and z.size > 1:
+        steps = np.diff(np.sort(z))
+        if np.ptp(steps) <= 1e-6 * abs(steps.mean()):
+            out["z_step"] = float(steps.mean())
+    return out
+
+
+def _values(arrays) -> dict:
+    lo = min(float(np.min(a)) for a in arrays)
+    hi = max(float(np.max(a)) for a in arrays)
+    finite = all(bool(np.all(np.isfinite(a))) for a in arrays)
+    return {"value_min": lo, "value_max": hi, "finite": finite}
+
+
+def describe_stack(st: Stack) -> dict:
+    dx = [abs(p.dx) for p in st.planes]
+    dy = [abs(p.dy) for p in st.planes if p.dy is not None]
+    d = {"kind": "stack", "dims": "yx" if st.four_d else "x", "planes": len(st.planes),
+         **_z_summary(st.z_values()), "unit": stack_unit(st.meta),
+         "dx_min": min(dx), "dx_max": max(dx), "dy_min": min(dy) if dy else None,
+         "dy_max": max(dy) if dy else None,
+         "shapes": [list(p.image.shape) for p in st.planes],
+         **_values([p.image for p in st.planes])}
+    d["meta"] = jsonable(st.meta)
+    return d
+
+
+def describe_volume(vol: Volume) -> dict:
+    return {"kind": "volume", "axes": vol.axes, "planes": int(vol.data.shape[0]),
+            "shape": list(vol.data.shape), **_z_summary(vol.z), "unit": vol.unit,
+            "origin": list(vol.origin), "spacing": list(vol.spacing),
+            **_values([vol.data]), "meta": jsonable(vol.meta)}
+
+
+def describe_dataset(path: Path) -> dict:
+    from cpi_cl.dataset import gamma_sha256, load_dataset
+
+    ds = load_dataset(path)
+    g = ds.gamma
+    return {"kind": "dataset", "gamma_shape": list(g.shape), "four_d": ds.four_d,
+            "pitch_a": list(ds.pitch_a), "pitch_b": list(ds.pitch_b),
+            "offset_a": list(ds.offset_a), "offset_b": list(ds.offset_b),
+            "gamma_sha256": gamma_sha256(g), **_values([g])}
+
+
+def _is_dataset(path: Path, fmt: str) -> bool:
+    if fmt == "npz":
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                return "gamma" in f.files
+        except (OSError, ValueError, EOFError) as exc:
+            raise CPIError(f"{path} is not a readable .npz file: {exc}") from exc
+    if fmt == "hdf5":
+        import h5py
+
+        try:
+            with h5py.File(path, "r") as f:
+                return "gamma" in f and "cpi_format" not in f.attrs
+        except OSError as exc:
+            raise CPIError(f"{path} is not a readable HDF5 file: {exc}") from exc
+    return False
+
+
+def describe(path: str | os.PathLike) -> dict:
+    """A description of ``path`` (see the module docstring); CPIError for unreadable files."""
+    p = Path(path)
+    fmt = file_format(p)
+    if not p.exists():
+        raise FileNotFoundError(f"no such file: {p}")
+    head = {"path": str(p), "format": fmt, "bytes": _size(p)}
+    if _is_dataset(p, fmt):
+        return {**head, **describe_dataset(p)}
+    if fmt in CUBE_FORMATS:
+        out = {**head, **describe_volume(read_volume(p))}
+        if fmt == "ome-zarr":
+            out["levels"] = _zarr_levels(p)
+        return out
+    out = {**head, **describe_stack(read_stack(p))}
+    if fmt == "exr":
+        from cpi_cl.volumes.exr import read_exr_headers
+
+        headers = read_exr_headers(p)
+        out["compression"] = str(headers[0]["compression"]).split(".")[-1].replace(
+            "_COMPRESSION", "").lower()
+        out["parts"] = [h.get("name", "") for h in headers]
+    if fmt == "hdf5":
+        out["has_volume"] = _h5_has_volume(p)
+    return out
+
+
+def _zarr_levels(p: Path) -> list[list[int]]:
+    import zarr
+
+    root = zarr.open_group(str(p), mode="r", zarr_format=2)
+    ms = root.attrs["multiscales"][0]
+    return [list(root[d["path"]].shape) for d in ms["datasets"]]
+
+
+def _h5_has_volume(p: Path) -> bool:
+    import h5py
+
+    with h5py.File(p, "r") as f:
+        return "volume" in f
+
+
+def _range(lo, hi, unit: str) -> str:
+    if lo is None:
+        return "unknown"
+    return f"{lo:.6g} {unit}" if lo == hi else f"{lo:.6g} ... {hi:.6g} {unit}"
+
+
+def summary_lines(d: dict) -> list[str]:
+    """Human-readable lines of a :func:`describe` dict."""
+    lines = [f"{d['path']}: {d['format']} {d['kind']}, {d['bytes'] / 1e6:.3g} MB"]
+    if d["kind"] == "dataset":
+        lines += [f"  gamma {tuple(d['gamma_shape'])} ({'4D' if d['four_d'] else '2D'})",
+                  f"  pitch_a {d['pitch_a']}, pitch_b {d['pitch_b']}",
+                  f"  values {d['value_min']:.6g} ... {d['value_max']:.6g}",
+                  f"  gamma sha256 {d['gamma_sha256']}"]
+        return lines
+    unit = d["unit"]
+    step = f", step {d['z_step']:.6g} {unit}" if d.get("z_step") else ""
+    lines.append(f"  planes {d['planes']}, z = {_range(d['z_min'], d['z_max'], unit)}{step}")
+    if d["kind"] == "volume":
+        sp = ", ".join(f"d{a} = {s:.6g}" for a, s in zip(d["axes"], d["spacing"], strict=True))
+        org = ", ".join(f"{a}0 = {o:.6g}" for a, o in zip(d["axes"], d["origin"], strict=True))
+        lines += [f"  cube {d['axes'].upper()} {tuple(d['shape'])}; {sp} {unit}",
+                  f"  centre of voxel [0, 0, 0]: {org} {unit}"]
+        if "levels" in d:
+            lines.append(f"  pyramid levels {[tuple(s) for s in d['levels']]}")
+    else:
+        shapes = {tuple(s) for s in d["shapes"]}
+        size = (f"{min(shapes)} ... {max(shapes)}" if len(shapes) > 1 else f"{shapes.pop()}")
+        lines.append(f"  image shapes {size} ({'[y, x]' if d['dims'] == 'yx' else '[x]'})")
+        lines.append(f"  dx = {_range(d['dx_min'], d['dx_max'], unit)}")
+        if d["dy_min"] is not None:
+            lines.append(f"  dy = {_range(d['dy_min'], d['dy_max'], unit)}")
+        if "compression" in d:
+            lines.append(f"  EXR parts {d['parts'][0]} ... {d['parts'][-1]}, {d['compression']}")
+    lines.append(f"  values {d['value_min']:.6g} ... {d['value_max']:.6g}"
+                 + ("" if d["finite"] else " (contains NaN/Inf)"))
+    meta = d.get("meta", {})
+    for key in PROVENANCE:
+        if key in meta and meta[key] not in (None, ""):
+            lines.append(f"  {key}: {meta[key]}")
+    return lines
