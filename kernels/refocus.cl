@@ -4,19 +4,18 @@
  * A 4D refocus is two sparse contractions (cpi-notes Sec. 4), with gamma in its native layout
  * gamma[ya, xa, yb, xb] (row-major):
  *
- *   stage 1  contract_pairs:  H[r, xa * n_xb + xb] = sum_k w_k gamma[base_k + xa * stride_xa + xb]
+ *   stage 1  contract_pairs:  H[r, xa * P + xb] = sum_k w_k gamma[base_k + xa * stride_xa + xb]
  *            r runs over the output rows y of every plane in a batch; k over the non-zeros of the
- *            y-axis operator of row r; base_k = ya_k * stride_ya + yb_k * n_xb addresses the
- *            (ya, yb) slab. Each slab row xa is contiguous in xb, so the work-item loads BLOCK
- *            consecutive xb with vload16.
+ *            y-axis operator of row r; base_k = ya_k * stride_ya + yb_k * P addresses the
+ *            (ya, yb) slab. On the device gamma's xb rows are padded with zeros to a pitch P that
+ *            is a multiple of BLOCK (95 -> 96 at the CLM size), so every load is a whole,
+ *            64-byte aligned float16 and no work-item needs a tail.
  *   stage 2  gather_rows:     image[y, x] = sum_k w_k H[h_row(y), col_k]
- *            k over the non-zeros of the x-axis operator of output column x, col_k = xa*n_xb+xb.
+ *            k over the non-zeros of the x-axis operator of output column x, col_k = xa * P + xb.
  *            A 2D gamma[xa, xb] is refocused by stage 2 alone with H = gamma (one row).
  *
  * Work sizes (chosen on the host, see cpi_cl/engines/opencl.py):
- *   contract_pairs: global (rows padded to LOCAL_ROWS, n_xa, ceil(n_xb / BLOCK)),
- *                   gamma and threshold carry BLOCK padding floats at their end so the last
- *                   partial block of a row may load whole vectors,
+ *   contract_pairs: global (rows padded to LOCAL_ROWS, n_xa, P / BLOCK),
  *                   local (LOCAL_ROWS, 1, 1). Work-groups are walked with dimension 0 fastest, so
  *                   consecutive groups share one (xa, xb-block) column block of every slab and it
  *                   stays in cache while all rows consume it. The k loop length differs per row,
@@ -53,24 +52,23 @@
 #define ADD_GAMMA(v) acc##v = fma(w, vload16(v, g), acc##v);
 #define ADD_MASK(v) acc##v += w * (-convert_float16(rank < thr##v));
 #define STORE(v) vstore16(acc##v, v, o);
-#define STORE_PRIVATE(v) vstore16(acc##v, v, lanes);
 
-__kernel void contract_pairs(const int n_rows, const int row0, const int n_xa, const int n_xb,
-                             const int stride_xa, __global const int *row_ptr,
+__kernel void contract_pairs(const int n_rows, const int row0, const int xb_pitch,
+                             const int stride_xa, __global const int *row_order,
+                             __global const int *row_ptr,
                              __global const int *base, __global const float *weight,
                              __global const float *gamma, __global const int *threshold,
                              __global float *out)
 {
-    const int r = get_global_id(0);
+    if (get_global_id(0) >= n_rows)
+        return;
+    const int r = row_order[get_global_id(0)];
     const int xa = get_global_id(1);
     const int xb0 = get_global_id(2) * BLOCK;
-    if (r >= n_rows)
-        return;
     const int k0 = row_ptr[row0 + r];
     const int k1 = row_ptr[row0 + r + 1];
-    const int n_cols = n_xa * n_xb;
-    const int c0 = xa * n_xb + xb0;
-    __global float *o = out + (size_t)r * (size_t)n_cols + c0;
+    const int c0 = xa * xb_pitch + xb0;
+    __global float *o = out + (size_t)r * (size_t)(get_global_size(1) * xb_pitch) + c0;
 
     EACH_V(DECLARE)
 #ifdef MASK_FROM_RANKS
@@ -88,16 +86,7 @@ __kernel void contract_pairs(const int n_rows, const int row0, const int n_xa, c
         EACH_V(ADD_GAMMA)
     }
 #endif
-    if (xb0 + BLOCK <= n_xb) {
-        EACH_V(STORE)
-    } else {
-        /* last, partial block of a slab row: the lanes past n_xb read the next row (or the
-         * zero padding at the end of the buffer) and are simply not stored */
-        float lanes[BLOCK];
-        EACH_V(STORE_PRIVATE)
-        for (int j = 0; xb0 + j < n_xb; ++j)
-            o[j] = lanes[j];
-    }
+    EACH_V(STORE)
 }
 
 __kernel void gather_rows(const int n_x, const int n_y, const int row0,

@@ -54,6 +54,27 @@ def choose_vector_count(n_xb: int) -> int:
     return -best[1]
 
 
+def execution_order(ops: list[AxisWeights]) -> np.ndarray:
+    """Order in which stage 1 visits the rows of a batch (int32 row indices).
+
+    Rows of different planes whose lines cross the same (ya, yb) pixel pairs read the same gamma
+    slabs; visiting them one after the other keeps those slabs in cache. Rows are sorted by the
+    weighted centroid of their pairs, D_A index first (measured about 2x faster at the CLM size
+    than plane-major order, see BENCHMARKS.md).
+    """
+    ia = np.concatenate([op.ia for op in ops])
+    ib = np.concatenate([op.ib for op in ops])
+    w = np.concatenate([op.weight for op in ops])
+    rows = np.concatenate([op.rows() + off for op, off in
+                           zip(ops, np.cumsum([0] + [op.n_rows for op in ops[:-1]]), strict=True)])
+    n = sum(op.n_rows for op in ops)
+    total = np.bincount(rows, weights=w, minlength=n)
+    total[total == 0] = 1.0
+    centre_a = np.bincount(rows, weights=w * ia, minlength=n) / total
+    centre_b = np.bincount(rows, weights=w * ib, minlength=n) / total
+    return np.lexsort((centre_b, np.round(centre_a))).astype(np.int32)
+
+
 @dataclass(frozen=True)
 class _Csr:
     row_ptr: np.ndarray  # int32, all planes concatenated
@@ -92,10 +113,12 @@ class OpenCLEngine:
         *,
         h_budget_bytes: int = 256 << 20,
         local_rows: int | None = None,
+        vectors: int | None = None,
     ) -> None:
         self.rt = runtime or default_runtime()
         self.h_budget_bytes = int(h_budget_bytes)
         self.local_rows = local_rows or (8 if self.rt.is_cpu else 32)
+        self.vectors = vectors
         self.profile = Profile()
 
     def device_description(self) -> str:
@@ -229,82 +252,79 @@ class OpenCLEngine:
         return images
 
     # ----------------------------------------------------------------------------------------
-    def _upload_gamma_4d(self, ds: Dataset, plan: RefocusPlan, pad: int):
-        """Gamma in a device buffer (native layout, ``pad`` zero floats appended), aperture cut
-        applied slab by slab so that no full-size masked copy exists on the host."""
+    def _upload_gamma_4d(self, ds: Dataset, plan: RefocusPlan, pitch: int):
+        """Gamma in a device buffer as ``[ya, xa, yb, pitch]``: xb rows zero-padded to ``pitch``,
+        the aperture cut applied slab by slab (no full-size masked copy on the host)."""
         import pyopencl as cl
 
         g = ds.gamma
-        nbytes = g.nbytes + 4 * pad
+        nya, nxa, nyb, nxb = g.shape
+        nbytes = 4 * nya * nxa * nyb * pitch
         self._check_alloc(nbytes, "gamma")
         buf = self._buffer(nbytes=nbytes)
         # Filled through a write-invalidate map: zero-copy on CPU devices (no second host copy
         # of gamma), one staging copy on discrete GPUs.
         mapped, _ = cl.enqueue_map_buffer(
-            self.rt.queue,
-            buf,
-            cl.map_flags.WRITE_INVALIDATE_REGION,
-            0,
-            (g.size + pad,),
-            np.float32,
-            is_blocking=True,
+            self.rt.queue, buf, cl.map_flags.WRITE_INVALIDATE_REGION, 0,
+            (nya, nxa, nyb, pitch), np.float32, is_blocking=True,
         )
         try:
-            dest = mapped[: g.size].reshape(g.shape)
+            mapped[..., nxb:] = 0.0
             if plan.aperture is None:
-                dest[...] = g
+                mapped[..., :nxb] = g
             else:
                 r2 = plan.aperture.radius**2
                 ux = aperture_coordinate_sq(ds, plan.aperture, "x")  # [xa, xb]
                 vy = aperture_coordinate_sq(ds, plan.aperture, "y")  # [ya, yb]
-                for ya in range(g.shape[0]):
+                for ya in range(nya):
                     keep = vy[ya][None, :, None] <= (r2 - ux)[:, None, :]
-                    np.multiply(g[ya], keep, out=dest[ya])
-            mapped[g.size :] = 0.0
+                    np.multiply(g[ya], keep, out=mapped[ya, ..., :nxb])
         finally:
             mapped.base.release()
         return buf
 
-    def _mask_ranks(self, ds: Dataset, plan: RefocusPlan, pad: int):
-        """Ranks of the y aperture coordinates and per-(xa, xb) thresholds (exact disk test)."""
+    def _mask_ranks(self, ds: Dataset, plan: RefocusPlan, pitch: int):
+        """Ranks of the y aperture coordinates and per-(xa, xb) thresholds (exact disk test);
+        thresholds are ``[xa, pitch]`` with 0 (nothing inside) in the padding."""
         r2 = plan.aperture.radius**2
         vy = aperture_coordinate_sq(ds, plan.aperture, "y")
         ux = aperture_coordinate_sq(ds, plan.aperture, "x")
         levels = np.unique(vy)
         rank = np.searchsorted(levels, vy).astype(np.int32)  # [ya, yb]
-        thr = np.searchsorted(levels, r2 - ux, side="right").astype(np.int32).reshape(-1)
-        return rank, np.concatenate([thr, np.zeros(pad, np.int32)])
+        thr = np.zeros((ux.shape[0], pitch), np.int32)
+        thr[:, : ux.shape[1]] = np.searchsorted(levels, r2 - ux, side="right")
+        return rank, thr.reshape(-1)
 
     def _refocus_4d(self, ds, plan, layouts, progress):
         g = ds.gamma
         nya, nxa, nyb, nxb = g.shape
-        stride_ya = nxa * nyb * nxb
-        if g.size > INT32_MAX:
+        nv = self.vectors or choose_vector_count(nxb)
+        pitch = -(-nxb // (16 * nv)) * 16 * nv
+        stride_ya = nxa * nyb * pitch
+        if nya * stride_ya > INT32_MAX:
             raise ResourceLimitError(f"gamma has {g.size} elements; at most 2^31 are supported")
         t = time.perf_counter()
         wy = self._weights(ds, layouts, "y", plan.interpolation)
         wx = self._weights(ds, layouts, "x", plan.interpolation)
-        csr_y = _concat(wy, lambda op: op.ia * stride_ya + op.ib * nxb)
-        csr_x = _concat(wx, lambda op: op.ia * nxb + op.ib)
+        csr_y = _concat(wy, lambda op: op.ia * stride_ya + op.ib * pitch)
+        csr_x = _concat(wx, lambda op: op.ia * pitch + op.ib)
         self.profile.host_weights = time.perf_counter() - t
 
-        nv = choose_vector_count(nxb)
         opts = (f"-DNV={nv}",)
-        pad = 16 * nv
         t = time.perf_counter()
-        g_buf = self._upload_gamma_4d(ds, plan, pad)
+        g_buf = self._upload_gamma_4d(ds, plan, pitch)
         bufs_y = self._csr_buffers(csr_y)
         bufs_x = self._csr_buffers(csr_x)
         out_offsets, total = self._offsets(layouts)
         out_buf = self._buffer(nbytes=4 * total)
         self.profile.upload = time.perf_counter() - t
 
-        n_cols = nxa * nxb
+        n_cols = nxa * pitch
         batches = self._batches([lay.gy.n_x for lay in layouts], n_cols)
         max_rows = max(sum(layouts[p].gy.n_x for p in b) for b in batches)
         self._check_alloc(4 * max_rows * n_cols, "the stage-1 intermediate")
         h_buf = self._buffer(nbytes=4 * max_rows * n_cols)
-        dummy = self._buffer(nbytes=4 * pad)
+        dummy = self._buffer(nbytes=4)
 
         def run(stage1_options, y_bufs, data_buf, thr_buf, out, report):
             knl = self.rt.kernel(KERNELS, "contract_pairs", stage1_options)
@@ -313,26 +333,17 @@ class OpenCLEngine:
                 rows = [layouts[p].gy.n_x for p in batch]
                 n_rows = sum(rows)
                 lr = self.local_rows
-                gsize = (-(-n_rows // lr) * lr, nxa, -(-nxb // (16 * nv)))
+                gsize = (-(-n_rows // lr) * lr, nxa, pitch // (16 * nv))
+                order = self._buffer(execution_order([wy[p] for p in batch]))
                 ev = knl(
-                    self.rt.queue,
-                    gsize,
-                    (lr, 1, 1),
-                    np.int32(n_rows),
-                    np.int32(csr_y.row0[batch[0]]),
-                    np.int32(nxa),
-                    np.int32(nxb),
-                    np.int32(nyb * nxb),
-                    *y_bufs,
-                    data_buf,
-                    thr_buf,
-                    h_buf,
+                    self.rt.queue, gsize, (lr, 1, 1),
+                    np.int32(n_rows), np.int32(csr_y.row0[batch[0]]), np.int32(pitch),
+                    np.int32(nyb * pitch), order, *y_bufs, data_buf, thr_buf, h_buf,
                 )
                 self.profile.add("contract_pairs", ev)
                 h_rows = dict(zip(batch, np.cumsum([0, *rows[:-1]]).tolist(), strict=True))
-                self._gather_all(
-                    layouts, csr_x, bufs_x, h_buf, h_rows, n_cols, out, out_offsets, batch
-                )
+                self._gather_all(layouts, csr_x, bufs_x, h_buf, h_rows, n_cols, out,
+                                 out_offsets, batch)
                 self.rt.queue.finish()
                 done += len(batch)
                 if report and progress is not None:
@@ -343,21 +354,14 @@ class OpenCLEngine:
         images = self._read_images(out_buf, layouts, out_offsets, total)
         if plan.correction:
             if plan.aperture is None:
-                divisors = [
-                    np.outer(oy.row_sums(), ox.row_sums()) for oy, ox in zip(wy, wx, strict=True)
-                ]
+                divisors = [np.outer(oy.row_sums(), ox.row_sums())
+                            for oy, ox in zip(wy, wx, strict=True)]
             else:
-                rank, thr = self._mask_ranks(ds, plan, pad)
+                rank, thr = self._mask_ranks(ds, plan, pitch)
                 rank_of_entry = np.concatenate([rank[op.ia, op.ib] for op in wy]).astype(np.int32)
                 rank_bufs = (bufs_y[0], self._buffer(rank_of_entry), bufs_y[2])
-                run(
-                    opts + ("-DMASK_FROM_RANKS",),
-                    rank_bufs,
-                    dummy,
-                    self._buffer(thr),
-                    out_buf,
-                    report=False,
-                )
+                run(opts + ("-DMASK_FROM_RANKS",), rank_bufs, dummy, self._buffer(thr), out_buf,
+                    report=False)
                 divisors = self._read_images(out_buf, layouts, out_offsets, total)
             for k, div in enumerate(divisors):
                 images[k] = (images[k] / np.maximum(div, 1.0)).astype(np.float32)
