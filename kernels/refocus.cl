@@ -9,7 +9,8 @@
  *            y-axis operator of row r; base_k = ya_k * stride_ya + yb_k * P addresses the
  *            (ya, yb) slab. On the device gamma's xb rows are padded with zeros to a pitch P that
  *            is a multiple of BLOCK (95 -> 96 at the CLM size), so every load is a whole,
- *            64-byte aligned float16 and no work-item needs a tail.
+ *            64-byte aligned float16 and no work-item needs a tail (buffers are aligned to
+ *            CL_DEVICE_MEM_BASE_ADDR_ALIGN; below 512 bits the host defines UNALIGNED_BUFFERS).
  *   stage 2  gather_rows:     image[y, x] = sum_k w_k H[h_row(y), col_k]
  *            k over the non-zeros of the x-axis operator of output column x, col_k = xa * P + xb.
  *            A 2D gamma[xa, xb] is refocused by stage 2 alone with H = gamma (one row).
@@ -47,11 +48,23 @@
 #error "NV must be 1, 2, 3 or 4"
 #endif
 
+/* Plain vector loads/stores through aligned float16 pointers and plain multiply-adds, not
+ * vload16/vstore16/fma: PoCL 3.0 (the PyPI binary distribution) does not inline those builtins,
+ * and a call per vector made the inner loop ~10x slower. Every pointer below is 64-byte aligned
+ * because the xb pitch, all strides and the block starts are multiples of 16 floats. */
+#ifdef UNALIGNED_BUFFERS /* a device whose buffers are not 64-byte aligned: use vloadn */
+#define LOAD_G(v) vload16(v, (__global const float *)g)
+#define LOAD_THR(v) vload16(v, threshold + c0)
+#define STORE(v) vstore16(acc##v, v, (__global float *)o);
+#else
+#define LOAD_G(v) g[v]
+#define LOAD_THR(v) ((__global const int16 *)(threshold + c0))[v]
+#define STORE(v) o[v] = acc##v;
+#endif
 #define DECLARE(v) float16 acc##v = (float16)(0.0f);
-#define DECLARE_THR(v) const int16 thr##v = vload16(v, threshold + c0);
-#define ADD_GAMMA(v) acc##v = fma(w, vload16(v, g), acc##v);
-#define ADD_MASK(v) acc##v += w * (-convert_float16(rank < thr##v));
-#define STORE(v) vstore16(acc##v, v, o);
+#define DECLARE_THR(v) const int16 thr##v = LOAD_THR(v);
+#define ADD_GAMMA(v) acc##v += w * LOAD_G(v);
+#define ADD_MASK(v) acc##v += (rank < thr##v) ? w : (float16)(0.0f);
 
 __kernel void contract_pairs(const int n_rows, const int row0, const int xb_pitch,
                              const int stride_xa, __global const int *row_order,
@@ -68,7 +81,8 @@ __kernel void contract_pairs(const int n_rows, const int row0, const int xb_pitc
     const int k0 = row_ptr[row0 + r];
     const int k1 = row_ptr[row0 + r + 1];
     const int c0 = xa * xb_pitch + xb0;
-    __global float *o = out + (size_t)r * (size_t)(get_global_size(1) * xb_pitch) + c0;
+    __global float16 *o =
+        (__global float16 *)(out + (size_t)r * (size_t)(get_global_size(1) * xb_pitch) + c0);
 
     EACH_V(DECLARE)
 #ifdef MASK_FROM_RANKS
@@ -82,7 +96,7 @@ __kernel void contract_pairs(const int n_rows, const int row0, const int xb_pitc
     __global const float *g0 = gamma + (size_t)xa * (size_t)stride_xa + xb0;
     for (int k = k0; k < k1; ++k) {
         const float16 w = (float16)(weight[k]);
-        __global const float *g = g0 + base[k];
+        __global const float16 *g = (__global const float16 *)(g0 + base[k]);
         EACH_V(ADD_GAMMA)
     }
 #endif
@@ -104,6 +118,6 @@ __kernel void gather_rows(const int n_x, const int n_y, const int row0,
     const int k1 = row_ptr[row0 + x + 1];
     float acc = 0.0f;
     for (int k = k0; k < k1; ++k)
-        acc = fma(weight[k], hr[col[k]], acc);
+        acc += weight[k] * hr[col[k]];
     out[out0 + y * n_x + x] = acc;
 }

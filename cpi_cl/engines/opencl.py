@@ -311,6 +311,8 @@ class OpenCLEngine:
         self.profile.host_weights = time.perf_counter() - t
 
         opts = (f"-DNV={nv}",)
+        if int(self.rt.device.mem_base_addr_align) < 512:  # bits; float16 pointers need 64 B
+            opts += ("-DUNALIGNED_BUFFERS",)
         t = time.perf_counter()
         g_buf = self._upload_gamma_4d(ds, plan, pitch)
         bufs_y = self._csr_buffers(csr_y)
