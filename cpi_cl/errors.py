@@ -19,3 +19,8 @@ class ResourceLimitError(CPIError):
 
 class DeviceError(RuntimeError):
     """No usable OpenCL platform/device, or a device-side failure."""
+
+
+class FramesError(CPIError):
+    """Frame stacks that cannot be correlated: unreadable, truncated or lying files, unsupported
+    dtypes, empty stacks, NaN frames, mismatched frame counts, regions outside the sensor."""

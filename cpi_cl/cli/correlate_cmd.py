@@ -1,0 +1,182 @@
+"""``cpi-cl correlate FRAMES_A [FRAMES_B] -o OUT``: frames -> correlation dataset (eq. 1).
+
+Two stacks (one per detector), or one stack and two ROIs (``--roi-a``, ``--roi-b``). Stacks are
+``[frame, y, x]`` (or ``[frame, x]`` for 1D detectors). Output ``.h5`` (versioned dataset file
+with every diagnostic) or ``.npz`` (``gamma``, ``pitch_a``, ``pitch_b``, ... as ``cpi-cl refocus``
+reads); the output is written under a temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from cpi_cl.cli.options import pair
+from cpi_cl.errors import CPIError
+
+
+def _bin(text: str) -> tuple[int, int]:
+    """``"2"`` -> ``(2, 2)``; ``"2,4"`` -> ``(by, bx) = (2, 4)``."""
+    try:
+        v = [int(s) for s in text.split(",")]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected N or NY,NX, got {text!r}") from exc
+    if len(v) == 1:
+        v = v * 2
+    if len(v) != 2 or min(v) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive N or NY,NX, got {text!r}")
+    return (v[0], v[1])
+
+
+def _shape(text: str) -> tuple[int, ...]:
+    parts = text.split(",")
+    try:
+        v = tuple(-1 if s.strip() in ("auto", "*", "-1") else int(s) for s in parts)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected N,H,W or N,W (N may be 'auto'), got "
+                                         f"{text!r}") from exc
+    return v
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from cpi_cl.correlation.frames import RAW_DTYPES
+    from cpi_cl.correlation.opencl_path import PATHS
+
+    p = sub.add_parser(
+        "correlate",
+        help="compute the correlation function Gamma from frame stacks",
+        description="Correlate the frames of D_A and D_B into Gamma (or g2 - 1). FRAMES may be "
+        ".npy, .npz[::KEY], .h5[::/DATASET], multi-page .tif or raw binary (--raw-dtype, "
+        "--raw-shape).",
+    )
+    p.add_argument("frames_a", metavar="FRAMES_A", help="D_A frames (or both, with two ROIs)")
+    p.add_argument("frames_b", metavar="FRAMES_B", nargs="?", help="D_B frames")
+    p.add_argument("-o", "--output", required=True, help="dataset file: .h5 or .npz")
+    g = p.add_argument_group("quantity")
+    g.add_argument("--kappa", type=int, choices=(0, 1), default=1,
+                   help="Gamma = <IA IB> - kappa <IA><IB> (1: chaotic light, default)")
+    g.add_argument("--g2", action="store_true",
+                   help="store the normalised g2 - 1 = <IA IB>/(<IA><IB>) - 1 instead")
+    g = p.add_argument_group("detectors")
+    g.add_argument("--roi-a", metavar="X,Y,W,H", help="D_A region in sensor pixels (1D: X,W)")
+    g.add_argument("--roi-b", metavar="X,Y,W,H", help="D_B region in sensor pixels (1D: X,W)")
+    g.add_argument("--bin-a", type=_bin, default=(1, 1), metavar="N|NY,NX", help="D_A binning")
+    g.add_argument("--bin-b", type=_bin, default=(1, 1), metavar="N|NY,NX", help="D_B binning")
+    g.add_argument("--bin-mode", choices=("sum", "mean"), default="sum",
+                   help="block sum (default) or block mean")
+    g.add_argument("--crop", action="store_true",
+                   help="drop trailing rows/columns that do not fill a bin (default: error)")
+    g.add_argument("--pitch-a", type=pair, default=(1.0, 1.0), metavar="P|PY,PX",
+                   help="D_A sensor pixel pitch before binning (default 1: pixel units)")
+    g.add_argument("--pitch-b", type=pair, default=(1.0, 1.0), metavar="P|PY,PX",
+                   help="D_B sensor pixel pitch before binning")
+    g.add_argument("--offset-a", type=pair, default=(0.0, 0.0), metavar="O|OY,OX",
+                   help="D_A centre offset (refocusing geometry)")
+    g.add_argument("--offset-b", type=pair, default=(0.0, 0.0), metavar="O|OY,OX",
+                   help="D_B centre offset")
+    g = p.add_argument_group("input formats")
+    g.add_argument("--raw-dtype", choices=tuple(RAW_DTYPES),
+                   help="raw binary input: element type (bit1 = bit-packed 1-bit, MSB first)")
+    g.add_argument("--raw-shape", type=_shape, metavar="N,H,W",
+                   help="raw binary input: frames, rows, columns in pixels (N may be 'auto')")
+    g.add_argument("--raw-offset", type=int, default=0, metavar="BYTES",
+                   help="raw binary input: header bytes to skip")
+    g.add_argument("--bit-packed", type=int, metavar="WIDTH",
+                   help="npy/npz/h5 frames are uint8 bit-packed rows of WIDTH pixels")
+    g.add_argument("--max-frames", type=int, help="use only the first N frames")
+    g = p.add_argument_group("computation")
+    g.add_argument("--path", choices=PATHS, default="auto",
+                   help="compute path: auto (rule/calibration per device), numpy, opencl, "
+                        "measure (calibrate on any device)")
+    g.add_argument("--memory-budget", metavar="SIZE",
+                   help="peak memory of the process, e.g. 2G (default: 75%% of available)")
+    g.add_argument("--chunk-frames", type=int, help="frames per chunk (default: from the budget)")
+    g.add_argument("--no-hash", action="store_true", help="skip the sha256 of the inputs")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from cpi_cl.correlation.correlator import correlate_sources
+    from cpi_cl.correlation.frames import Binning, RawSpec, Roi, open_frames, resolve_layout
+    from cpi_cl.correlation.h5file import output_kind, write_result
+    from cpi_cl.correlation.memory import parse_size
+
+    out = Path(args.output)
+    output_kind(out)  # a bad extension fails before any work
+    if out.exists() and not args.overwrite:
+        raise FileExistsError(f"{out} exists (use --overwrite to replace it)")
+    if not out.parent.is_dir() and str(out.parent):
+        raise CPIError(f"output folder does not exist: {out.parent}")
+    if args.frames_b is None and (args.roi_a is None or args.roi_b is None):
+        raise CPIError("with one frame stack give both --roi-a and --roi-b (two regions of one "
+                       "sensor), or give FRAMES_B")
+    raw = None
+    if args.raw_dtype is not None or args.raw_shape is not None:
+        if args.raw_dtype is None or args.raw_shape is None:
+            raise CPIError("raw input needs both --raw-dtype and --raw-shape")
+        raw = RawSpec(args.raw_dtype, args.raw_shape, args.raw_offset)
+    budget = parse_size(args.memory_budget) if args.memory_budget else None
+
+    sources = []
+    try:
+        sa = open_frames(args.frames_a, raw=raw, packed_width=args.bit_packed)
+        sources.append(sa)
+        sb = None
+        if args.frames_b is not None:
+            sb = open_frames(args.frames_b, raw=raw, packed_width=args.bit_packed)
+            sources.append(sb)
+        roi_a = Roi.parse(args.roi_a) if args.roi_a else None
+        roi_b = Roi.parse(args.roi_b) if args.roi_b else None
+        la = resolve_layout("a", sa, roi_a, Binning(*args.bin_a, args.bin_mode, args.crop),
+                            args.pitch_a)
+        lb = resolve_layout("b", sb or sa, roi_b, Binning(*args.bin_b, args.bin_mode, args.crop),
+                            args.pitch_b)
+        total = min(sa.n_frames, args.max_frames or sa.n_frames)
+        bar = None
+        if not (args.quiet or args.json):
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, desc="correlate", unit="frame", file=sys.stderr,
+                       leave=False, dynamic_ncols=True)
+
+        def progress(done: int, _total: int) -> None:
+            if bar is not None:
+                bar.update(done - bar.n)
+
+        try:
+            res = correlate_sources(
+                sa, sb, la, lb, kappa=args.kappa, quantity="g2-1" if args.g2 else "gamma",
+                path=args.path, memory_budget=budget, chunk_frames=args.chunk_frames,
+                max_frames=args.max_frames, offset_a=args.offset_a, offset_b=args.offset_b,
+                hash_inputs=not args.no_hash, progress=progress,
+            )
+        finally:
+            if bar is not None:
+                bar.close()
+    finally:
+        for s in sources:
+            s.close()
+    path = write_result(out, res, overwrite=args.overwrite)
+    summary = {"output": str(path), **res.summary()}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        st = res.stats
+        print(f"correlated {res.n_frames} frames: D_A {tuple(res.layout_a['shape'])} x D_B "
+              f"{tuple(res.layout_b['shape'])} -> {res.quantity} {tuple(res.gamma.shape)} "
+              f"in {st['seconds']:.2f} s ({st['frames_per_s']} frames/s, {st['gflops']} GFLOP/s)")
+        print(f"compute path: {res.compute_path} -- {res.path_reason}")
+        print(f"peak memory {st['peak_rss'] / 2**20:.0f} MiB of a "
+              f"{st['memory_budget'] / 2**20:.0f} MiB budget; chunks of {st['chunk_frames']} "
+              "frames")
+        if res.g2_undefined:
+            print(f"warning: {res.g2_undefined} pixel pairs with zero mean product set to 0 in "
+                  "g2 - 1", file=sys.stderr)
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,511 @@
+"""Streaming correlation of two detectors' frames (eq. 1 of the paper).
+
+``Gamma(r_a, r_b) = <I_A(r_a) I_B(r_b)> - kappa <I_A(r_a)><I_B(r_b)>`` (kappa 0 or 1), or the
+normalised ``g2 - 1 = <I_A I_B> / (<I_A><I_B>) - 1``, averaged over frames. Output axis order:
+``gamma[xa, xb]`` for 1D detectors (frames ``[frame, x]``), ``gamma[ya, xa, yb, xb]`` for image
+sensors (frames ``[frame, y, x]``), pixels of the binned ROIs.
+
+:class:`Correlator` consumes frames chunk by chunk (any number of :meth:`Correlator.update`
+calls, e.g. as frames arrive) with memory bounded by a budget and independent of the frame count;
+:meth:`Correlator.result` can be taken at any time. :func:`correlate_sources` drives it over
+files, :func:`correlate_arrays` over in-memory stacks.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+
+import numpy as np
+
+from cpi_cl import __version__
+from cpi_cl.correlation.frames import (
+    ArraySource,
+    Binning,
+    DetectorLayout,
+    FrameSource,
+    Roi,
+    packed_row_bytes,
+    resolve_layout,
+    storage_dtype,
+)
+from cpi_cl.correlation.host_path import HostAccumulator
+from cpi_cl.correlation.memory import current_rss, default_budget, peak_rss
+from cpi_cl.correlation.moments import MomentState, finalize_inplace
+from cpi_cl.correlation.opencl_path import (
+    DEFAULT_BAND_BYTES,
+    OpenCLAccumulator,
+    choose_path,
+)
+from cpi_cl.errors import CPIError, FramesError, ResourceLimitError
+
+QUANTITIES = ("gamma", "g2-1")
+DEFAULT_MAX_CHUNK = 1024
+MARGIN_BYTES = 64 << 20
+FINALIZE_ROWS = 256
+
+
+@dataclass
+class CorrelationResult:
+    """Gamma (or g2 - 1) with everything needed to use and audit it.
+
+    ``gamma`` float32 in the module's axis order; ``mean_*`` and ``pseudo_ghost_*`` float64
+    binned images of each detector (``pseudo_ghost_a[r_a] = sum_rb Gamma(r_a, r_b)`` of Gamma
+    with ``kappa``, also when g2 - 1 is stored); ``frame_sums_*`` float64 per-frame sums of the
+    binned ROI (drift); pitches ``(y, x)`` of the binned pixels in detector length units.
+    """
+
+    gamma: np.ndarray
+    quantity: str
+    kappa: int
+    n_frames: int
+    mean_a: np.ndarray
+    mean_b: np.ndarray
+    pseudo_ghost_a: np.ndarray
+    pseudo_ghost_b: np.ndarray
+    frame_sums_a: np.ndarray
+    frame_sums_b: np.ndarray
+    layout_a: dict
+    layout_b: dict
+    pitch_a: tuple[float, float]
+    pitch_b: tuple[float, float]
+    offset_a: tuple[float, float] = (0.0, 0.0)
+    offset_b: tuple[float, float] = (0.0, 0.0)
+    compute_path: str = ""
+    path_reason: str = ""
+    device: str = ""
+    calibration: dict = field(default_factory=dict)
+    inputs: list[dict] = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+    g2_undefined: int = 0
+    created: str = ""
+    software: str = f"cpi-cl {__version__}"
+
+    def to_dataset(self):
+        """The :class:`cpi_cl.dataset.Dataset` that refocusing reads."""
+        from cpi_cl.dataset import Dataset
+
+        return Dataset.create(self.gamma, self.pitch_a, self.pitch_b, self.offset_a,
+                              self.offset_b)
+
+    def summary(self) -> dict:
+        """A JSON-friendly summary (no arrays)."""
+        return {
+            "quantity": self.quantity,
+            "kappa": self.kappa,
+            "frames": self.n_frames,
+            "gamma_shape": list(self.gamma.shape),
+            "shape_a": self.layout_a["shape"],
+            "shape_b": self.layout_b["shape"],
+            "pitch_a": list(self.pitch_a),
+            "pitch_b": list(self.pitch_b),
+            "compute_path": self.compute_path,
+            "path_reason": self.path_reason,
+            "device": self.device,
+            "calibration": self.calibration,
+            "g2_undefined": self.g2_undefined,
+            "inputs": self.inputs,
+            **self.stats,
+        }
+
+
+def _frame_format_ok(layout: DetectorLayout, dtype: np.dtype, frames: np.ndarray, who: str):
+    if frames.ndim != layout.ndim + 1:
+        raise FramesError(f"{who}: expected frames [frame, {'y, ' if layout.ndim == 2 else ''}x]"
+                          f", got shape {frames.shape}")
+    h, w = layout.sensor
+    want = ((w,) if layout.ndim == 1 else (h, w))
+    if layout.packed:
+        want = (*want[:-1], packed_row_bytes(w))
+    if tuple(frames.shape[1:]) != want:
+        raise FramesError(f"{who}: frames of shape {tuple(frames.shape[1:])}, the layout expects "
+                          f"{want}")
+    if storage_dtype(frames.dtype, who) != dtype:
+        raise FramesError(f"{who}: dtype {frames.dtype} differs from the declared {dtype}")
+
+
+class Correlator:
+    """Incremental correlation of D_A and D_B frames (see the module docstring).
+
+    ``path``: ``auto`` / ``numpy`` / ``opencl`` / ``measure`` (see
+    :func:`cpi_cl.correlation.opencl_path.choose_path`); ``memory_budget``: bytes the whole
+    process may use at its peak (default: 75 % of the memory available); ``chunk_frames``: frames
+    per product (default: as many as the budget allows, at most 1024).
+    """
+
+    def __init__(self, layout_a: DetectorLayout, layout_b: DetectorLayout, dtype_a, dtype_b, *,
+                 kappa: int = 1, quantity: str = "gamma", path: str = "auto",
+                 memory_budget: int | None = None, chunk_frames: int | None = None,
+                 device: str | None = None, runtime=None, band_bytes: int = DEFAULT_BAND_BYTES,
+                 extra_frame_bytes: int = 0) -> None:
+        if kappa not in (0, 1):
+            raise CPIError(f"kappa must be 0 or 1, got {kappa}")
+        if quantity not in QUANTITIES:
+            raise CPIError(f"quantity must be one of {QUANTITIES}, got {quantity!r}")
+        if layout_a.ndim != layout_b.ndim:
+            raise FramesError(
+                f"D_A frames are {layout_a.ndim}D and D_B frames {layout_b.ndim}D: both detectors "
+                "must be 1D ([frame, x]) or both image sensors ([frame, y, x])"
+            )
+        if chunk_frames is not None and chunk_frames < 1:
+            raise CPIError(f"chunk frames must be >= 1, got {chunk_frames}")
+        self.la, self.lb = layout_a, layout_b
+        self.dtype_a, self.dtype_b = np.dtype(dtype_a), np.dtype(dtype_b)
+        self.kappa, self.quantity = int(kappa), quantity
+        pa, pb = layout_a.n_pix, layout_b.n_pix
+
+        def factory():
+            if runtime is not None:
+                return runtime
+            from cpi_cl.opencl_runtime import create_runtime, default_runtime
+
+            return create_runtime(device) if device is not None else default_runtime()
+
+        self.path, self.path_reason, self.calibration, self.runtime = choose_path(
+            path, pa, pb, factory)
+        self.device = (self.runtime.describe() if self.path == "opencl"
+                       else "host CPU (NumPy/SciPy BLAS)")
+        self.memory_budget = int(memory_budget) if memory_budget else default_budget()
+        self.chunk_frames = self._plan(chunk_frames, band_bytes, extra_frame_bytes)
+        if self.path == "opencl":
+            self.acc = OpenCLAccumulator(self.runtime, layout_a, layout_b, self.dtype_a,
+                                         self.dtype_b, self.chunk_frames, band_bytes)
+        else:
+            self.acc = HostAccumulator(layout_a, layout_b, self.chunk_frames)
+        self.state = MomentState(pa, pb)
+        self._sums_a: list[np.ndarray] = []
+        self._sums_b: list[np.ndarray] = []
+        self.seconds = 0.0
+        self._closed = False
+
+    # --------------------------------------------------------------------------------------------
+    def _plan(self, chunk_frames: int | None, band_bytes: int, extra_frame_bytes: int) -> int:
+        """Frames per chunk within the memory budget (see :meth:`memory_plan`)."""
+        plan = self.memory_plan(band_bytes, extra_frame_bytes)
+        room = self.memory_budget - plan["baseline"] - plan["fixed"] - MARGIN_BYTES
+        fits = room // plan["per_frame"] if room > 0 else 0
+        if fits < 1:
+            raise ResourceLimitError(
+                f"the correlation needs {plan['fixed'] / 2**20:.0f} MiB for Gamma "
+                f"{self.la.shape} x {self.lb.shape} plus {plan['per_frame'] / 2**20:.2f} MiB per "
+                f"frame of a chunk, and the process already uses {plan['baseline'] / 2**20:.0f} "
+                f"MiB: more than the memory budget of {self.memory_budget / 2**20:.0f} MiB "
+                "(raise --memory-budget, bin more, or use smaller ROIs)"
+            )
+        if self.path == "opencl" and not self.runtime.is_cpu:  # separate device memory
+            acc_dev, fixed_dev, frame_dev = OpenCLAccumulator.device_bytes(
+                self.la, self.lb, self.dtype_a.itemsize, self.dtype_b.itemsize)
+            dev_room = int(0.9 * int(self.runtime.device.global_mem_size)) - acc_dev - fixed_dev
+            if dev_room < frame_dev:
+                raise ResourceLimitError(
+                    f"Gamma needs {acc_dev / 2**20:.0f} MiB on {self.runtime.describe()}, which "
+                    f"has {int(self.runtime.device.global_mem_size) / 2**20:.0f} MiB")
+            fits = min(fits, dev_room // frame_dev)
+        if chunk_frames is not None:
+            if chunk_frames > fits:
+                raise ResourceLimitError(
+                    f"a chunk of {chunk_frames} frames does not fit the memory budget of "
+                    f"{self.memory_budget / 2**20:.0f} MiB (at most {fits} frames)"
+                )
+            return int(chunk_frames)
+        return int(min(fits, DEFAULT_MAX_CHUNK))
+
+    def memory_plan(self, band_bytes: int = DEFAULT_BAND_BYTES, extra_frame_bytes: int = 0
+                    ) -> dict:
+        """Bytes: ``baseline`` (resident now), ``fixed`` (accumulator, final pass) and
+        ``per_frame`` (chunk buffers per frame of a chunk, host + device-on-host)."""
+        la, lb = self.la, self.lb
+        pa, pb = la.n_pix, lb.n_pix
+        final_tmp = 3 * 8 * FINALIZE_ROWS * pb
+        per_frame = extra_frame_bytes
+        for lay, dt in ((la, self.dtype_a), (lb, self.dtype_b)):
+            crop = lay.roi.h * (packed_row_bytes(lay.roi.w + 7) if lay.packed else lay.roi.w)
+            per_frame += 2 * crop * dt.itemsize  # a contiguous or reshaped copy of the ROI
+            if lay.packed:
+                per_frame += lay.roi.h * lay.roi.w  # unpacked 0/1 bytes for the host sums
+        if self.path == "opencl":
+            acc_dev, fixed_dev, frame_dev = OpenCLAccumulator.device_bytes(
+                la, lb, self.dtype_a.itemsize, self.dtype_b.itemsize)
+            if self.runtime.is_cpu:  # device memory is host memory (PoCL)
+                # during the run: the device accumulator; at the end its bands move one by one
+                # into the host array, so at most one band is held twice
+                fixed = acc_dev + min(band_bytes, acc_dev) + fixed_dev + final_tmp
+                per_frame += frame_dev
+            else:
+                fixed = 4 * pa * pb + final_tmp
+        else:
+            fixed = 4 * pa * pb + final_tmp
+            per_frame += 4 * (pa + pb)
+        return {"baseline": current_rss(), "fixed": int(fixed), "per_frame": int(per_frame)}
+
+    # --------------------------------------------------------------------------------------------
+    @property
+    def n_frames(self) -> int:
+        return self.state.n
+
+    def update(self, frames_a, frames_b=None) -> None:
+        """Add frames (storage layout, full sensor: ``[n, (h,) w]``); ``frames_b=None``: both
+        detectors are ROIs of ``frames_a``."""
+        if self._closed:
+            raise CPIError("this correlator has been finished; start a new one")
+        a = np.asarray(frames_a)
+        b = a if frames_b is None else np.asarray(frames_b)
+        _frame_format_ok(self.la, self.dtype_a, a, "D_A")
+        _frame_format_ok(self.lb, self.dtype_b, b, "D_B")
+        if a.shape[0] != b.shape[0]:
+            raise FramesError(f"D_A has {a.shape[0]} frames and D_B {b.shape[0]}: the detectors "
+                              "must have the same number of frames")
+        if a.shape[0] == 0:
+            raise FramesError("no frames given")
+        for k0 in range(0, a.shape[0], self.chunk_frames):
+            k1 = min(k0 + self.chunk_frames, a.shape[0])
+            ca = a[k0:k1]
+            cb = ca if frames_b is None else b[k0:k1]
+            self.add_chunk(ca, cb)
+
+    def add_chunk(self, chunk_a: np.ndarray, chunk_b: np.ndarray) -> None:
+        """Add at most ``chunk_frames`` frames (native storage dtype, not re-validated)."""
+        t0 = time.perf_counter()
+        n = chunk_a.shape[0]
+        if n > self.chunk_frames:
+            raise CPIError(f"chunk of {n} frames exceeds chunk_frames={self.chunk_frames}")
+        pa_vals, pb_vals = self.la.pixels(chunk_a), self.lb.pixels(chunk_b)
+        sum_a, fs_a = self.la.sums(pa_vals)
+        sum_b, fs_b = self.lb.sums(pb_vals)
+        for who, fs in (("D_A", fs_a), ("D_B", fs_b)):
+            bad = ~np.isfinite(fs)
+            if bad.any():
+                k = self.state.n + int(np.argmax(bad))
+                raise FramesError(f"{who}: frame {k} contains NaN or Inf values "
+                                  f"({int(bad.sum())} bad frames in frames {self.state.n}.."
+                                  f"{self.state.n + n - 1})")
+        terms = self.state.chunk_terms(sum_a, sum_b, n)
+        self.acc.add(chunk_a, chunk_b, terms)
+        self.state.commit(terms)
+        self._sums_a.append(fs_a)
+        self._sums_b.append(fs_b)
+        self.seconds += time.perf_counter() - t0
+
+    # --------------------------------------------------------------------------------------------
+    def result(self, *, copy: bool = True) -> CorrelationResult:
+        """Gamma of the frames so far. ``copy=False`` finishes the correlator and converts its
+        accumulator in place (no second Gamma-sized buffer)."""
+        if self.state.n == 0:
+            raise FramesError("no frames have been correlated (empty stack)")
+        t0 = time.perf_counter()
+        m = self.acc.comoment(copy=copy)
+        if not copy:
+            self._closed = True
+        fin = finalize_inplace(m, self.state, self.kappa, self.quantity, FINALIZE_ROWS)
+        la, lb = self.la, self.lb
+        gamma = m.reshape((*la.shape, *lb.shape))
+        seconds = self.seconds + (time.perf_counter() - t0)
+        n = self.state.n
+        gflop = 2.0 * la.n_pix * lb.n_pix * n * 1e-9
+        product_s = self.acc.product_seconds
+        stats = {
+            "seconds": round(seconds, 4),
+            "product_seconds": round(product_s, 4),
+            "gflop": round(gflop, 3),
+            "gflops": round(gflop / seconds, 3) if seconds > 0 else None,
+            "product_gflops": round(gflop / product_s, 3) if product_s > 0 else None,
+            "frames_per_s": round(n / seconds, 2) if seconds > 0 else None,
+            "chunk_frames": self.chunk_frames,
+            "memory_budget": self.memory_budget,
+            "peak_rss": peak_rss(),
+        }
+        if self.path == "opencl":
+            stats["opencl_kernel"] = self.acc.product.variant
+        return CorrelationResult(
+            gamma=gamma,
+            quantity=self.quantity,
+            kappa=self.kappa,
+            n_frames=n,
+            mean_a=self.state.mean_a.reshape(la.shape).copy(),
+            mean_b=self.state.mean_b.reshape(lb.shape).copy(),
+            pseudo_ghost_a=fin.ghost_a.reshape(la.shape),
+            pseudo_ghost_b=fin.ghost_b.reshape(lb.shape),
+            frame_sums_a=np.concatenate(self._sums_a),
+            frame_sums_b=np.concatenate(self._sums_b),
+            layout_a=la.describe(),
+            layout_b=lb.describe(),
+            pitch_a=la.pitch,
+            pitch_b=lb.pitch,
+            compute_path=self.path,
+            path_reason=self.path_reason,
+            device=self.device,
+            calibration=self.calibration,
+            stats=stats,
+            g2_undefined=fin.undefined,
+            created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        )
+
+    def close(self) -> None:
+        """Free the accumulator (device buffers included)."""
+        self.acc.release()
+        self._closed = True
+
+
+# ------------------------------------------------------------------------------------------------
+class _FileHasher:
+    """sha256 of files, computed in a background thread while the frames are correlated."""
+
+    def __init__(self, files) -> None:
+        self.files = list(dict.fromkeys(files))
+        self.digests: dict = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._error: BaseException | None = None
+
+    def _run(self) -> None:
+        try:
+            for path in self.files:
+                h = hashlib.sha256()
+                with open(path, "rb") as fh:
+                    while not self._stop.is_set():
+                        block = fh.read(4 << 20)
+                        if not block:
+                            break
+                        h.update(block)
+                self.digests[path] = h.hexdigest()
+        except OSError as exc:  # pragma: no cover - file vanished while hashing
+            self._error = exc
+
+    def start(self) -> _FileHasher:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def result(self) -> dict:
+        self._thread.join()
+        if self._error is not None:  # pragma: no cover
+            raise FramesError(f"cannot hash the input: {self._error}")
+        return self.digests
+
+
+def correlate_sources(
+    source_a: FrameSource,
+    source_b: FrameSource | None,
+    layout_a: DetectorLayout,
+    layout_b: DetectorLayout,
+    *,
+    kappa: int = 1,
+    quantity: str = "gamma",
+    path: str = "auto",
+    memory_budget: int | None = None,
+    chunk_frames: int | None = None,
+    max_frames: int | None = None,
+    device: str | None = None,
+    runtime=None,
+    offset_a=(0.0, 0.0),
+    offset_b=(0.0, 0.0),
+    hash_inputs: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> CorrelationResult:
+    """Correlate two stacks (or, ``source_b=None``, two ROIs of one stack), reading each chunk
+    of frames once. ``progress(done, total)`` after every chunk."""
+    same = source_b is None or source_b is source_a
+    sb = source_a if same else source_b
+    n = source_a.n_frames
+    if not same and sb.n_frames != n:
+        raise FramesError(f"D_A has {n} frames ({source_a.name}) and D_B {sb.n_frames} "
+                          f"({sb.name}): the detectors must have the same number of frames")
+    if max_frames is not None:
+        if max_frames < 1:
+            raise CPIError(f"max frames must be >= 1, got {max_frames}")
+        n = min(n, max_frames)
+    raw_bytes = source_a.frame_bytes + (0 if same else sb.frame_bytes)
+    corr = Correlator(layout_a, layout_b, source_a.dtype, sb.dtype, kappa=kappa,
+                      quantity=quantity, path=path, memory_budget=memory_budget,
+                      chunk_frames=chunk_frames, device=device, runtime=runtime,
+                      extra_frame_bytes=2 * raw_bytes)
+    files = [s.file for s in (source_a, sb) if s.file is not None]
+    hasher = _FileHasher(files).start() if hash_inputs else None
+    ok = False
+    try:
+        for k0 in range(0, n, corr.chunk_frames):
+            k1 = min(k0 + corr.chunk_frames, n)
+            ca = source_a.read(k0, k1)
+            cb = ca if same else sb.read(k0, k1)
+            corr.add_chunk(ca, cb)
+            del ca, cb
+            source_a.release(k0, k1)
+            if not same:
+                sb.release(k0, k1)
+            if progress is not None:
+                progress(k1, n)
+        res = corr.result(copy=False)
+        ok = True
+    finally:
+        if not ok:
+            corr.close()
+            if hasher is not None:
+                hasher.stop()
+    digests = hasher.result() if hasher is not None else {}
+    res.offset_a = (float(offset_a[0]), float(offset_a[1]))
+    res.offset_b = (float(offset_b[0]), float(offset_b[1]))
+    res.inputs = _inputs(source_a, sb, same, digests, n)
+    return res
+
+
+def _inputs(sa: FrameSource, sb: FrameSource, same: bool, digests: dict, n: int) -> list[dict]:
+    out = []
+    for det, src in (("a+b", sa),) if same else (("a", sa), ("b", sb)):
+        out.append({
+            "detector": det,
+            "source": src.name,
+            "file": None if src.file is None else str(src.file),
+            "sha256": digests.get(src.file) if src.file is not None else None,
+            "frames_used": n,
+            "frames_in_file": src.n_frames,
+            "dtype": str(src.file_dtype) if src.packed_width is None else "bit-packed 1-bit",
+            "frame_shape": list(src.frame_shape),
+        })
+    return out
+
+
+def correlate_arrays(
+    frames_a,
+    frames_b=None,
+    *,
+    roi_a: Roi | None = None,
+    roi_b: Roi | None = None,
+    bin_a: Binning | None = None,
+    bin_b: Binning | None = None,
+    pitch_a=(1.0, 1.0),
+    pitch_b=(1.0, 1.0),
+    packed_width_a: int | None = None,
+    packed_width_b: int | None = None,
+    **options,
+) -> CorrelationResult:
+    """Correlate in-memory stacks (``frames_b=None``: two ROIs of ``frames_a``); ``options`` as
+    for :func:`correlate_sources`. Input hashes are of the arrays' bytes."""
+    sa = ArraySource(frames_a, name="frames_a", packed_width=packed_width_a)
+    sb = sa if frames_b is None else ArraySource(frames_b, name="frames_b",
+                                                 packed_width=packed_width_b)
+    if frames_b is None and (roi_a is None or roi_b is None):
+        raise FramesError("one stack for both detectors needs both ROIs (roi_a and roi_b)")
+    la = resolve_layout("a", sa, roi_a, bin_a or Binning(), _pair(pitch_a))
+    lb = resolve_layout("b", sb, roi_b, bin_b or Binning(), _pair(pitch_b))
+    hash_inputs = options.pop("hash_inputs", True)
+    res = correlate_sources(sa, None if sb is sa else sb, la, lb, hash_inputs=False, **options)
+    if hash_inputs:
+        for entry, src in zip(res.inputs, (sa,) if sb is sa else (sa, sb), strict=True):
+            entry["sha256"] = hashlib.sha256(np.ascontiguousarray(src._a).data).hexdigest()
+    return res
+
+
+def _pair(v) -> tuple[float, float]:
+    a = np.asarray(v, dtype=np.float64).ravel()
+    if a.size == 1:
+        return (float(a[0]), float(a[0]))
+    if a.size == 2:
+        return (float(a[0]), float(a[1]))
+    raise CPIError(f"expected a scalar or a (y, x) pair, got {v!r}")

@@ -1,0 +1,334 @@
+"""The OpenCL path: raw frames uploaded as stored, converted, binned and centred on the device
+(``prepare_frames``), the product accumulated in float32 by ``accumulate_products`` (tiled, local
+memory: GPUs and other accelerators) or ``accumulate_products_vec`` (float16 vectors, no
+barriers: CPU devices), all in ``kernels/correlate.cl``.
+
+The co-moment lives on the device as bands of rows of ``M`` (each at most ``band_bytes`` and
+within the device's ``max_mem_alloc_size``), padded to 64 x 64 tiles. Reading it back copies band
+by band straight into the host array (rectangular reads) and can release each band as it goes,
+so host + device never hold much more than one ``M`` (PoCL's device memory is host memory).
+
+Path choice (:func:`choose_path`): on a CPU OpenCL device (PoCL) the OpenCL product competes
+for the same cores as the host BLAS, which is ~25x faster there (notes Sec. 3; measured again in
+``benchmarks/RESULTS-correlate.md``), so ``auto`` takes the host path without measuring. On any
+other device ``auto`` runs a short calibration (both products on the problem's own pixel counts,
+capped at 1024 x 1024 pixels and 256 frames, best of two) and takes the faster; the timings are
+reported in the diagnostics.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from cpi_cl.correlation.frames import DetectorLayout
+from cpi_cl.correlation.moments import N_EXTRA, ChunkTerms
+from cpi_cl.errors import CPIError, DeviceError, ResourceLimitError
+from cpi_cl.opencl_runtime import Runtime
+
+KERNELS = "correlate.cl"
+TILE = 64  # rows and columns of M per work-group
+K_STEP = 16  # frames per local-memory step
+PREP_LOCAL = 64
+DEFAULT_BAND_BYTES = 128 << 20
+
+_RAW_TYPES = {
+    np.dtype(np.uint8): ("uchar", "uint"),
+    np.dtype(np.uint16): ("ushort", "uint"),
+    np.dtype(np.float32): ("float", "float"),
+}
+
+_CALIBRATION: dict[tuple, dict] = {}
+
+
+def _round_up(n: int, m: int) -> int:
+    return -(-int(n) // m) * m
+
+
+def build_options(dtype: np.dtype, packed: bool) -> tuple[str, ...]:
+    """Compile options of ``prepare_frames`` for frames stored as ``dtype``."""
+    raw_t, acc_t = _RAW_TYPES[np.dtype(dtype)]
+    opts = (f"-DRAW_T={raw_t}", f"-DACC_T={acc_t}")
+    return opts + ("-DPACKED1",) if packed else opts
+
+
+class _Detector:
+    """Device buffers of one detector's chunk."""
+
+    def __init__(self, rt: Runtime, layout: DetectorLayout, dtype: np.dtype, max_frames: int,
+                 k_max: int) -> None:
+        import pyopencl as cl
+
+        self.layout = layout
+        self.dtype = np.dtype(dtype)
+        self.ld = _round_up(layout.n_pix, TILE)
+        r = layout.roi
+        self.row_elems = (((r.x % 8) + r.w + 7) // 8) if layout.packed else r.w
+        self.frame_elems = self.row_elems * r.h
+        mf = cl.mem_flags
+        ctx = rt.context
+        self.raw = cl.Buffer(ctx, mf.READ_ONLY, size=max(4, max_frames * self.frame_elems
+                                                           * self.dtype.itemsize))
+        self.x = cl.Buffer(ctx, mf.READ_WRITE, size=4 * k_max * self.ld)
+        self.shift = cl.Buffer(ctx, mf.READ_ONLY, size=4 * layout.n_pix)
+        self.extra = cl.Buffer(ctx, mf.READ_ONLY, size=4 * N_EXTRA * layout.n_pix)
+        self.kernel = rt.kernel(KERNELS, "prepare_frames", build_options(dtype, layout.packed))
+
+    @staticmethod
+    def nbytes(layout: DetectorLayout, itemsize: int, max_frames: int, k_max: int) -> int:
+        r = layout.roi
+        row = (((r.x % 8) + r.w + 7) // 8) if layout.packed else r.w
+        return (max_frames * row * r.h * itemsize + 4 * k_max * _round_up(layout.n_pix, TILE)
+                + 4 * (1 + N_EXTRA) * layout.n_pix)
+
+    def upload(self, q, chunk: np.ndarray, shift: np.ndarray, extra: np.ndarray, n: int,
+               k_pad: int):
+        import pyopencl as cl
+
+        view, bit0 = self.layout.crop(chunk)
+        raw = np.ascontiguousarray(view)
+        cl.enqueue_copy(q, self.raw, raw, is_blocking=True)
+        cl.enqueue_copy(q, self.shift, np.ascontiguousarray(shift, np.float32), is_blocking=True)
+        cl.enqueue_copy(q, self.extra, np.ascontiguousarray(extra, np.float32), is_blocking=True)
+        lay = self.layout
+        bw = lay.shape[-1]
+        return self.kernel(
+            q, (self.ld, k_pad), (PREP_LOCAL, 1),
+            self.raw, np.int32(n), np.int32(self.frame_elems), np.int32(self.row_elems),
+            np.int32(bit0), np.int32(bw), np.int32(lay.by), np.int32(lay.bx),
+            np.float32(lay.scale), self.shift, self.extra, np.int32(N_EXTRA),
+            np.int32(lay.n_pix), np.int32(self.ld), self.x,
+        )
+
+
+class OpenCLAccumulator:
+    """Co-moment accumulator on an OpenCL device."""
+
+    name = "opencl"
+
+    def __init__(self, rt: Runtime, layout_a: DetectorLayout, layout_b: DetectorLayout,
+                 dtype_a: np.dtype, dtype_b: np.dtype, max_frames: int,
+                 band_bytes: int = DEFAULT_BAND_BYTES) -> None:
+        import pyopencl as cl
+
+        self.rt = rt
+        self.k_max = _round_up(max_frames + N_EXTRA, K_STEP)
+        self.a = _Detector(rt, layout_a, dtype_a, max_frames, self.k_max)
+        self.b = _Detector(rt, layout_b, dtype_b, max_frames, self.k_max)
+        self.p_a, self.p_b = layout_a.n_pix, layout_b.n_pix
+        self.band_rows = band_rows(self.a.ld, self.b.ld, band_bytes, rt)
+        self.bands: list[tuple[int, int, object]] = []
+        q = rt.queue
+        for r0 in range(0, self.a.ld, self.band_rows):
+            rows = min(self.band_rows, self.a.ld - r0)
+            buf = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE, size=4 * rows * self.b.ld)
+            cl.enqueue_fill_buffer(q, buf, np.float32(0), 0, 4 * rows * self.b.ld)
+            self.bands.append((r0, rows, buf))
+        q.finish()
+        self.product = ProductKernel(rt)
+        self._events: list = []
+        self.product_seconds = 0.0
+
+    @staticmethod
+    def device_bytes(layout_a: DetectorLayout, layout_b: DetectorLayout, itemsize_a: int,
+                     itemsize_b: int) -> tuple[int, int, int]:
+        """Device bytes: ``(accumulator, fixed chunk buffers, chunk buffers per frame)``."""
+        acc = 4 * _round_up(layout_a.n_pix, TILE) * _round_up(layout_b.n_pix, TILE)
+        fixed = per_frame = 0
+        for lay, size in ((layout_a, itemsize_a), (layout_b, itemsize_b)):
+            one = _Detector.nbytes(lay, size, 1, 1)
+            two = _Detector.nbytes(lay, size, 2, 2)
+            per_frame += two - one
+            fixed += one - (two - one) + 4 * (N_EXTRA + K_STEP) * _round_up(lay.n_pix, TILE)
+        return acc, fixed, per_frame
+
+    def add(self, chunk_a: np.ndarray, chunk_b: np.ndarray, t: ChunkTerms) -> None:
+        """Upload one chunk of storage frames and accumulate its product."""
+        import pyopencl as cl
+
+        q = self.rt.queue
+        k_pad = _round_up(t.n + N_EXTRA, K_STEP)
+        try:
+            self.a.upload(q, chunk_a, t.shift_a, t.extra_a, t.n, k_pad)
+            self.b.upload(q, chunk_b, t.shift_b, t.extra_b, t.n, k_pad)
+            for r0, rows, buf in self.bands:
+                self._events.append(self.product(k_pad, self.a.x, self.a.ld, r0, rows, self.b.x,
+                                                 self.b.ld, buf))
+        except cl.Error as exc:
+            raise DeviceError(f"correlation kernels failed on {self.rt.describe()}: {exc}") from exc
+        self._settle(keep=len(self.bands) * 2)
+
+    def _settle(self, keep: int = 0) -> None:
+        """Add the profiled time of finished product kernels (leaves the newest ``keep``)."""
+        done, self._events = self._events[: len(self._events) - keep], self._events[
+            len(self._events) - keep :]
+        for ev in done:
+            ev.wait()
+            self.product_seconds += (ev.profile.end - ev.profile.start) * 1e-9
+
+    def comoment(self, *, copy: bool) -> np.ndarray:
+        """Read ``M`` [P_A, P_B] back; ``copy=False`` frees each device band once it is read."""
+        import pyopencl as cl
+
+        q = self.rt.queue
+        self._settle()
+        out = np.empty((self.p_a, self.p_b), dtype=np.float32)
+        bands = self.bands
+        for idx, (r0, rows, buf) in enumerate(bands):
+            n_rows = min(rows, self.p_a - r0)
+            if n_rows > 0:
+                cl.enqueue_copy(
+                    q, out[r0 : r0 + n_rows], buf,
+                    buffer_origin=(0, 0), host_origin=(0, 0), region=(4 * self.p_b, n_rows),
+                    buffer_pitches=(4 * self.b.ld,), host_pitches=(4 * self.p_b,),
+                    is_blocking=True,
+                )
+            if not copy:
+                buf.release()
+                bands[idx] = (r0, rows, None)
+        if not copy:
+            self.release()
+        return out
+
+    def release(self) -> None:
+        for _, _, buf in self.bands:
+            if buf is not None:
+                buf.release()
+        self.bands = []
+        for det in (self.a, self.b):
+            for name in ("raw", "x", "shift", "extra"):
+                buf = getattr(det, name, None)
+                if buf is not None:
+                    buf.release()
+                    setattr(det, name, None)
+
+
+class ProductKernel:
+    """``M[band] += XA[:, a_col0 : a_col0 + rows]^T XB``: the tiled local-memory kernel on GPUs
+    and other accelerators, the vector kernel on CPU devices (see ``kernels/correlate.cl``)."""
+
+    def __init__(self, rt: Runtime, variant: str | None = None) -> None:
+        self.rt = rt
+        self.variant = variant or ("vec" if rt.is_cpu else "tiled")
+        name = {"tiled": "accumulate_products", "vec": "accumulate_products_vec"}[self.variant]
+        self.kernel = rt.kernel(KERNELS, name)
+
+    def __call__(self, k_pad: int, xa, lda: int, a_col0: int, rows: int, xb, ldb: int, m):
+        """Enqueue on ``rows`` (multiple of 64) rows; ``lda``, ``ldb`` multiples of 64."""
+        args = (np.int32(k_pad), np.int32(lda), np.int32(a_col0), xa, np.int32(ldb), xb,
+                np.int32(ldb), m)
+        if self.variant == "tiled":
+            return self.kernel(self.rt.queue, (ldb // 4, rows // 4), (16, 16), *args)
+        g0 = ldb // 16
+        local0 = next(v for v in (16, 8, 4) if g0 % v == 0)
+        return self.kernel(self.rt.queue, (g0, rows // VEC_ROWS), (local0, 1), *args)
+
+
+VEC_ROWS = 8
+
+
+def band_rows(lda: int, ldb: int, band_bytes: int, rt: Runtime) -> int:
+    """Rows of ``M`` per device buffer: a multiple of 64 within ``band_bytes`` and the device's
+    single-allocation limit."""
+    limit = min(int(band_bytes), int(rt.device.max_mem_alloc_size))
+    rows = (limit // (4 * ldb)) // TILE * TILE
+    if rows < TILE:
+        raise ResourceLimitError(
+            f"one 64-row band of the correlation ({4 * TILE * ldb / 2**20:.0f} MiB) exceeds the "
+            f"device's allocation limit ({limit / 2**20:.0f} MiB)"
+        )
+    return min(rows, lda)
+
+
+# ------------------------------------------------------------------------------------------------
+# choosing the path
+# ------------------------------------------------------------------------------------------------
+PATHS = ("auto", "numpy", "opencl", "measure")
+
+
+def _gemm_opencl_seconds(rt: Runtime, pa: int, pb: int, k: int, repeats: int = 2) -> float:
+    import pyopencl as cl
+
+    lda, ldb, k = _round_up(pa, TILE), _round_up(pb, TILE), _round_up(k, K_STEP)
+    rng = np.random.default_rng(0)
+    mf = cl.mem_flags
+    xa = cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                   hostbuf=rng.standard_normal((k, lda), dtype=np.float32))
+    xb = cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                   hostbuf=rng.standard_normal((k, ldb), dtype=np.float32))
+    m = cl.Buffer(rt.context, mf.READ_WRITE, size=4 * lda * ldb)
+    product = ProductKernel(rt)
+    times = []
+    for _ in range(repeats + 1):  # the first run also pays for the build: not counted
+        rt.queue.finish()
+        t0 = time.perf_counter()
+        product(k, xa, lda, 0, lda, xb, ldb, m)
+        rt.queue.finish()
+        times.append(time.perf_counter() - t0)
+    best = min(times[1:])
+    for b in (xa, xb, m):
+        b.release()
+    return best
+
+
+def _gemm_numpy_seconds(pa: int, pb: int, k: int, repeats: int = 2) -> float:
+    from scipy.linalg import blas
+
+    rng = np.random.default_rng(0)
+    xa = rng.standard_normal((k, pa), dtype=np.float32)
+    xb = rng.standard_normal((k, pb), dtype=np.float32)
+    m = np.zeros((pa, pb), dtype=np.float32)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        blas.sgemm(1.0, xb.T, xa.T, beta=1.0, c=m.T, trans_b=1, overwrite_c=1)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def calibrate(rt: Runtime, p_a: int, p_b: int, frames: int = 256) -> dict:
+    """Time both products on ``min(P, 1024)`` pixels and ``frames`` frames (cached per device
+    and size); returns GFLOP/s of each."""
+    pa, pb = min(p_a, 1024), min(p_b, 1024)
+    key = (rt.device.int_ptr, pa, pb, frames)
+    if key not in _CALIBRATION:
+        flop = 2.0 * pa * pb * frames
+        t_np = _gemm_numpy_seconds(pa, pb, frames)
+        t_cl = _gemm_opencl_seconds(rt, pa, pb, frames)
+        _CALIBRATION[key] = {
+            "pixels": [pa, pb],
+            "frames": frames,
+            "numpy_gflops": round(flop / t_np * 1e-9, 3),
+            "opencl_gflops": round(flop / t_cl * 1e-9, 3),
+        }
+    return dict(_CALIBRATION[key])
+
+
+def choose_path(requested: str, p_a: int, p_b: int, runtime_factory) -> tuple[str, str, dict,
+                                                                               Runtime | None]:
+    """``(path, reason, calibration, runtime)``; path is ``"numpy-blas"`` or ``"opencl"``.
+
+    ``requested``: ``numpy`` / ``opencl`` force a path; ``auto`` applies the rule of the module
+    docstring; ``measure`` calibrates on any device."""
+    if requested not in PATHS:
+        raise CPIError(f"unknown compute path {requested!r} (use {', '.join(PATHS)})")
+    if requested == "numpy":
+        return "numpy-blas", "requested (--path numpy)", {}, None
+    try:
+        rt = runtime_factory()
+    except DeviceError as exc:
+        if requested == "opencl":
+            raise
+        return "numpy-blas", f"no usable OpenCL device ({exc})", {}, None
+    if requested == "opencl":
+        return "opencl", "requested (--path opencl)", {}, rt
+    if requested == "auto" and rt.is_cpu:
+        return ("numpy-blas",
+                f"OpenCL device is a CPU ({rt.describe()}): the host BLAS runs on the same cores "
+                "and is much faster there (rule; --path measure to time both)", {}, rt)
+    cal = calibrate(rt, p_a, p_b)
+    faster = "opencl" if cal["opencl_gflops"] > cal["numpy_gflops"] else "numpy-blas"
+    reason = (f"measured on {rt.describe()}: OpenCL {cal['opencl_gflops']:.1f} GFLOP/s vs NumPy "
+              f"BLAS {cal['numpy_gflops']:.1f} GFLOP/s")
+    return faster, reason, cal, rt

@@ -1,0 +1,151 @@
+/*
+ * cpi-cl correlation kernels (OpenCL C 1.2, float32 arithmetic only, no fp64).
+ *
+ * Gamma is accumulated as the centred co-moment M[i, j] += sum_k XA[k, i] * XB[k, j] over
+ * chunks of frames (cpi_cl/correlation/moments.py has the algebra), in two steps per chunk:
+ *
+ *   prepare_frames        raw frames -> X[k, p] = scale * blocksum(frame k)[p] - shift[p]
+ *                         The raw chunk is uploaded as stored (RAW_T: uchar, ushort, float, or
+ *                         bit-packed bytes with PACKED1) and converted here. Rows k >= n hold the
+ *                         extra rank-1 rows (extra[k - n, p]), rows past n + n_extra and columns
+ *                         past n_pix are zero, so padded sizes add nothing to M.
+ *                         global (ld, k_pad), ld and k_pad padded to the local size (64, 1).
+ *                         Block sums of integer frames are exact (uint accumulator); they are
+ *                         converted to float once.
+ *
+ *   accumulate_products   M[i, j] += sum_k XA[k, a_col0 + i] * XB[k, j] for one band of rows
+ *                         of M (i < band rows). Tiled: each 16 x 16 work-group computes a
+ *                         64 x 64 tile of M, each work-item a 4 x 4 block (rows ty + 16 r,
+ *                         columns tx + 16 c, so loads and stores are consecutive along tx),
+ *                         k in steps of 16 through local memory.
+ *                         global (ldm / 4, band_rows / 4) with ldm, band_rows multiples of 64 and
+ *                         k_pad a multiple of 16: no partial work-groups, and the barriers are in
+ *                         a loop whose trip count is the same for every work-item.
+ *
+ *   accumulate_products_vec   the same update for CPU devices (PoCL): no local memory and no
+ *                         barriers (PoCL runs work-groups with barriers as separate loops and
+ *                         spills the per-item accumulators: the tiled kernel runs at ~1 GFLOP/s
+ *                         there, this one at 10-20 GFLOP/s on the 2-core machine). Each
+ *                         work-item accumulates VEC_ROWS rows x 16 consecutive columns as float16
+ *                         vectors over all k.
+ *                         global (ldm / 16, band_rows / VEC_ROWS), any local size dividing it.
+ *
+ * Compile-time options: RAW_T (element type of the raw frames), ACC_T (its block-sum type: uint
+ * for integers, float for float frames), PACKED1 (1-bit frames, 8 pixels per byte, MSB first,
+ * rows padded to whole bytes; bit0 is the bit offset of the ROI's first pixel).
+ */
+
+#ifndef RAW_T
+#define RAW_T ushort
+#endif
+#ifndef ACC_T
+#define ACC_T uint
+#endif
+
+__kernel void prepare_frames(__global const RAW_T *raw, const int n, const int frame_stride,
+                             const int row_stride, const int bit0, const int bw, const int by,
+                             const int bx, const float scale, __global const float *shift,
+                             __global const float *extra, const int n_extra, const int n_pix,
+                             const int ld, __global float *out)
+{
+    const int p = get_global_id(0);
+    const int k = get_global_id(1);
+    float v = 0.0f;
+    if (p < n_pix) {
+        if (k < n) {
+            const int yb = p / bw;
+            const int xb = p - yb * bw;
+            __global const RAW_T *f = raw + (size_t)k * (size_t)frame_stride;
+            ACC_T s = 0;
+            for (int dy = 0; dy < by; ++dy) {
+                __global const RAW_T *row = f + (size_t)(yb * by + dy) * (size_t)row_stride;
+                for (int dx = 0; dx < bx; ++dx) {
+#ifdef PACKED1
+                    const int bit = bit0 + xb * bx + dx;
+                    s += (ACC_T)((row[bit >> 3] >> (7 - (bit & 7))) & 1);
+#else
+                    s += (ACC_T)row[xb * bx + dx];
+#endif
+                }
+            }
+            v = (float)s * scale - shift[p];
+        } else if (k < n + n_extra) {
+            v = extra[(size_t)(k - n) * (size_t)n_pix + p];
+        }
+    }
+    out[(size_t)k * (size_t)ld + p] = v;
+}
+
+#define TS 64  /* tile of M per work-group (rows and columns) */
+#define TK 16  /* frames per step through local memory */
+#define RT 4   /* rows and columns of M per work-item */
+
+__kernel __attribute__((reqd_work_group_size(16, 16, 1)))
+void accumulate_products(const int k_pad, const int lda, const int a_col0,
+                         __global const float *xa, const int ldb, __global const float *xb,
+                         const int ldm, __global float *m)
+{
+    const int tx = get_local_id(0);
+    const int ty = get_local_id(1);
+    const int j0 = get_group_id(0) * TS;
+    const int i0 = get_group_id(1) * TS;
+    const int lid = ty * 16 + tx;
+    __local float as[TK][TS];
+    __local float bs[TK][TS];
+    float acc[RT][RT];
+    for (int r = 0; r < RT; ++r)
+        for (int c = 0; c < RT; ++c)
+            acc[r][c] = 0.0f;
+
+    for (int k0 = 0; k0 < k_pad; k0 += TK) {
+        for (int l = 0; l < (TK * TS) / 256; ++l) {
+            const int e = lid + 256 * l;
+            const int kk = e / TS;
+            const int c = e - kk * TS;
+            const size_t row = (size_t)(k0 + kk);
+            as[kk][c] = xa[row * (size_t)lda + (size_t)(a_col0 + i0 + c)];
+            bs[kk][c] = xb[row * (size_t)ldb + (size_t)(j0 + c)];
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+        for (int kk = 0; kk < TK; ++kk) {
+            float a[RT], b[RT];
+            for (int r = 0; r < RT; ++r) {
+                a[r] = as[kk][ty + 16 * r];
+                b[r] = bs[kk][tx + 16 * r];
+            }
+            for (int r = 0; r < RT; ++r)
+                for (int c = 0; c < RT; ++c)
+                    acc[r][c] = fma(a[r], b[c], acc[r][c]);
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    for (int r = 0; r < RT; ++r) {
+        __global float *mr = m + (size_t)(i0 + ty + 16 * r) * (size_t)ldm + j0 + tx;
+        for (int c = 0; c < RT; ++c)
+            mr[16 * c] += acc[r][c];
+    }
+}
+
+#define VEC_ROWS 8  /* rows of M per work-item of accumulate_products_vec */
+
+__kernel void accumulate_products_vec(const int k_pad, const int lda, const int a_col0,
+                                      __global const float *xa, const int ldb,
+                                      __global const float *xb, const int ldm,
+                                      __global float *m)
+{
+    const int j0 = get_global_id(0) * 16;
+    const int i0 = get_global_id(1) * VEC_ROWS;
+    float16 acc[VEC_ROWS];
+    for (int r = 0; r < VEC_ROWS; ++r)
+        acc[r] = (float16)(0.0f);
+    for (int k = 0; k < k_pad; ++k) {
+        const float16 b = vload16(0, xb + (size_t)k * (size_t)ldb + j0);
+        __global const float *a = xa + (size_t)k * (size_t)lda + a_col0 + i0;
+        for (int r = 0; r < VEC_ROWS; ++r)
+            acc[r] = fma((float16)(a[r]), b, acc[r]);
+    }
+    for (int r = 0; r < VEC_ROWS; ++r) {
+        __global float *o = m + (size_t)(i0 + r) * (size_t)ldm + j0;
+        vstore16(vload16(0, o) + acc[r], 0, o);
+    }
+}
