@@ -11,6 +11,8 @@ extremes of eqs. (10)-(12), taken on the outermost pixel centres, give each row'
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -120,3 +122,37 @@ def axis_weights(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis, method: str
     row_ptr = np.zeros(grid.n_x + 1, dtype=np.int64)
     np.cumsum(np.bincount(urow, minlength=grid.n_x), out=row_ptr[1:])
     return AxisWeights(row_ptr, ia, ib, weight, n_samples)
+
+
+#: Total non-zeros kept by :func:`cached_axis_weights` (about 24 bytes each).
+CACHE_NNZ = 8_000_000
+_CACHE: OrderedDict[tuple, AxisWeights] = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+
+
+def _grid_key(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis, method: str) -> tuple:
+    return (grid.coefficients, da, db, method, grid.n_x, float(grid.x[0]), grid.dx, grid.n_t,
+            float(grid.t[0]), grid.dt)
+
+
+def cached_axis_weights(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis,
+                        method: str) -> AxisWeights:
+    """:func:`axis_weights`, remembered for recent geometries (least recently used first out).
+
+    The x and y axes of symmetric setups, and every repeat refocus of the same geometry (live
+    imaging: new gamma, same optics), reuse the operator instead of rebuilding it.
+    """
+    key = _grid_key(grid, da, db, method)
+    with _CACHE_LOCK:
+        hit = _CACHE.get(key)
+        if hit is not None:
+            _CACHE.move_to_end(key)
+            return hit
+    op = axis_weights(grid, da, db, method)
+    with _CACHE_LOCK:
+        _CACHE[key] = op
+        total = sum(v.nnz for v in _CACHE.values())
+        while total > CACHE_NNZ and len(_CACHE) > 1:
+            _, old = _CACHE.popitem(last=False)
+            total -= old.nnz
+    return op

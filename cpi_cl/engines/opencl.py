@@ -22,7 +22,7 @@ from cpi_cl.errors import ResourceLimitError
 from cpi_cl.opencl_runtime import Runtime, default_runtime
 from cpi_cl.optics import RefocusPlan
 from cpi_cl.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask
-from cpi_cl.sampling import AxisWeights, axis_weights
+from cpi_cl.sampling import AxisWeights, cached_axis_weights
 
 KERNELS = "refocus.cl"
 INT32_MAX = 2**31 - 1
@@ -120,6 +120,7 @@ class OpenCLEngine:
         self.local_rows = local_rows or (8 if self.rt.is_cpu else 32)
         self.vectors = vectors
         self.profile = Profile()
+        self._pool: dict[str, object] = {}
 
     def device_description(self) -> str:
         return self.rt.describe()
@@ -143,6 +144,21 @@ class OpenCLEngine:
         return images
 
     # ----------------------------------------------------------------------------------------
+    def _scratch(self, role: str, nbytes: int):
+        """A device buffer for ``role`` kept between calls and grown on demand: a repeat refocus
+        skips the allocation and the first-touch page faults (0.9 GB of gamma at the CLM size).
+        :meth:`release` frees them."""
+        buf = self._pool.get(role)
+        if buf is None or buf.size < nbytes:
+            self._pool.pop(role, None)
+            buf = self._buffer(nbytes=nbytes)
+            self._pool[role] = buf
+        return buf
+
+    def release(self) -> None:
+        """Free the device buffers kept between calls."""
+        self._pool.clear()
+
     def _buffer(self, host: np.ndarray | None = None, nbytes: int = 0):
         import pyopencl as cl
 
@@ -161,7 +177,8 @@ class OpenCLEngine:
 
     def _weights(self, ds: Dataset, layouts: list[PlaneLayout], axis: str, method: str):
         da, db = ds.axis_a(axis), ds.axis_b(axis)
-        return [axis_weights(lay.gx if axis == "x" else lay.gy, da, db, method) for lay in layouts]
+        return [cached_axis_weights(lay.gx if axis == "x" else lay.gy, da, db, method)
+                for lay in layouts]
 
     def _gather_all(
         self, layouts, csr_x: _Csr, bufs_x, h_buf, h_rows, h_stride, out_buf, out_offsets, planes
@@ -261,7 +278,7 @@ class OpenCLEngine:
         nya, nxa, nyb, nxb = g.shape
         nbytes = 4 * nya * nxa * nyb * pitch
         self._check_alloc(nbytes, "gamma")
-        buf = self._buffer(nbytes=nbytes)
+        buf = self._scratch("gamma", nbytes)
         # Filled through a write-invalidate map: zero-copy on CPU devices (no second host copy
         # of gamma), one staging copy on discrete GPUs.
         mapped, _ = cl.enqueue_map_buffer(
@@ -318,14 +335,14 @@ class OpenCLEngine:
         bufs_y = self._csr_buffers(csr_y)
         bufs_x = self._csr_buffers(csr_x)
         out_offsets, total = self._offsets(layouts)
-        out_buf = self._buffer(nbytes=4 * total)
+        out_buf = self._scratch("out", 4 * total)
         self.profile.upload = time.perf_counter() - t
 
         n_cols = nxa * pitch
         batches = self._batches([lay.gy.n_x for lay in layouts], n_cols)
         max_rows = max(sum(layouts[p].gy.n_x for p in b) for b in batches)
         self._check_alloc(4 * max_rows * n_cols, "the stage-1 intermediate")
-        h_buf = self._buffer(nbytes=4 * max_rows * n_cols)
+        h_buf = self._scratch("h", 4 * max_rows * n_cols)
         dummy = self._buffer(nbytes=4)
 
         def run(stage1_options, y_bufs, data_buf, thr_buf, out, report):
