@@ -21,6 +21,7 @@
  *                   consecutive groups share one (xa, xb-block) column block of every slab and it
  *                   stays in cache while all rows consume it. The k loop length differs per row,
  *                   so SIMD comes from the explicit float16 vectors, not from across work-items.
+ *   contract_pairs_lanes: the same contraction for GPUs, one column per work-item (below).
  *   gather_rows:    global (n_x padded, n_y), any local size; one output pixel per work-item.
  *
  * Compile-time options: NV (float16 vectors per work-item, BLOCK = 16 * NV), and
@@ -101,6 +102,37 @@ __kernel void contract_pairs(const int n_rows, const int row0, const int xb_pitc
     }
 #endif
     EACH_V(STORE)
+}
+
+/* Stage 1 for GPUs: one output column per work-item, a work-group spans LANES consecutive
+ * columns of one row, so the gamma loads of a work-group are coalesced and the loop over the
+ * row's non-zeros is uniform across it. Global (n_cols padded to LANES, n_rows), local
+ * (LANES, 1). Same inputs and output as contract_pairs. */
+__kernel void contract_pairs_lanes(const int n_rows, const int row0, const int xb_pitch,
+                                   const int stride_xa, const int n_cols,
+                                   __global const int *row_order, __global const int *row_ptr,
+                                   __global const int *base, __global const float *weight,
+                                   __global const float *gamma, __global const int *threshold,
+                                   __global float *out)
+{
+    const int c = get_global_id(0);
+    if (c >= n_cols || get_global_id(1) >= n_rows)
+        return;
+    const int r = row_order[get_global_id(1)];
+    const int k0 = row_ptr[row0 + r];
+    const int k1 = row_ptr[row0 + r + 1];
+    const int xa = c / xb_pitch;
+    float acc = 0.0f;
+#ifdef MASK_FROM_RANKS
+    const int thr = threshold[c];
+    for (int k = k0; k < k1; ++k)
+        acc += (base[k] < thr) ? weight[k] : 0.0f;
+#else
+    __global const float *g0 = gamma + (size_t)xa * (size_t)stride_xa + (c - xa * xb_pitch);
+    for (int k = k0; k < k1; ++k)
+        acc += weight[k] * g0[base[k]];
+#endif
+    out[(size_t)r * (size_t)n_cols + c] = acc;
 }
 
 __kernel void gather_rows(const int n_x, const int n_y, const int row0,

@@ -95,9 +95,11 @@ def _describe(plan) -> str:
     )
 
 
-@pytest.fixture(scope="module")
-def engine(runtime):
-    return OpenCLEngine(runtime)
+@pytest.fixture(scope="module", params=["blocks", "lanes"])
+def engine(runtime, request):
+    """Both stage-1 kernels: float16 blocks (chosen on CPUs) and one column per work-item
+    (chosen on GPUs); each must match the reference on this device."""
+    return OpenCLEngine(runtime, stage1=request.param)
 
 
 @pytest.mark.parametrize("four_d", [False, True], ids=["2d", "4d"])

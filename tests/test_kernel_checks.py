@@ -28,9 +28,11 @@ KERNEL_ERRORS = re.compile(
 )
 
 
-def _workload(case: int, env: dict[str, str], wrapper: list[str]) -> subprocess.CompletedProcess:
+def _workload(
+    case: int, env: dict[str, str], wrapper: list[str], *extra: str
+) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [*wrapper, sys.executable, "-m", "tests.workloads.refocus_small", "7", str(case)],
+        [*wrapper, sys.executable, "-m", "tests.workloads.refocus_small", "7", str(case), *extra],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -40,9 +42,13 @@ def _workload(case: int, env: dict[str, str], wrapper: list[str]) -> subprocess.
 
 
 @pytest.mark.skipif(OCLGRIND is None, reason="oclgrind not installed (make test installs it)")
+@pytest.mark.parametrize("stage1", ["blocks", "lanes"])
 @pytest.mark.parametrize("case", range(len(CASES)), ids=[f"{s}-r{r}" for s, r in CASES])
-def test_kernels_clean_under_oclgrind(case):
-    proc = _workload(case, {}, [OCLGRIND, "--data-races", "--uninitialized", "--check-api"])
+def test_kernels_clean_under_oclgrind(case, stage1):
+    # One OpenCL refocus per process: a second refocus in the same oclgrind context reports
+    # uninitialised reads that PoCL results contradict (see BENCHMARKS.md / issue notes).
+    proc = _workload(case, {}, [OCLGRIND, "--data-races", "--uninitialized", "--check-api"],
+                     stage1)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "device=Oclgrind" in proc.stdout  # the kernels really ran on oclgrind's device
     report = BENIGN.sub("", proc.stderr)

@@ -65,8 +65,12 @@ def execution_order(ops: list[AxisWeights]) -> np.ndarray:
     ia = np.concatenate([op.ia for op in ops])
     ib = np.concatenate([op.ib for op in ops])
     w = np.concatenate([op.weight for op in ops])
-    rows = np.concatenate([op.rows() + off for op, off in
-                           zip(ops, np.cumsum([0] + [op.n_rows for op in ops[:-1]]), strict=True)])
+    rows = np.concatenate(
+        [
+            op.rows() + off
+            for op, off in zip(ops, np.cumsum([0] + [op.n_rows for op in ops[:-1]]), strict=True)
+        ]
+    )
     n = sum(op.n_rows for op in ops)
     total = np.bincount(rows, weights=w, minlength=n)
     total[total == 0] = 1.0
@@ -114,11 +118,16 @@ class OpenCLEngine:
         h_budget_bytes: int = 256 << 20,
         local_rows: int | None = None,
         vectors: int | None = None,
+        stage1: str | None = None,
     ) -> None:
         self.rt = runtime or default_runtime()
         self.h_budget_bytes = int(h_budget_bytes)
         self.local_rows = local_rows or (8 if self.rt.is_cpu else 32)
         self.vectors = vectors
+        # CPU devices: explicit float16 blocks per work-item; GPUs: one column per work-item
+        self.stage1 = stage1 or ("blocks" if self.rt.is_cpu else "lanes")
+        if self.stage1 not in ("blocks", "lanes"):
+            raise ValueError(f"stage1 must be 'blocks' or 'lanes', got {self.stage1!r}")
         self.profile = Profile()
         self._pool: dict[str, object] = {}
 
@@ -177,8 +186,10 @@ class OpenCLEngine:
 
     def _weights(self, ds: Dataset, layouts: list[PlaneLayout], axis: str, method: str):
         da, db = ds.axis_a(axis), ds.axis_b(axis)
-        return [cached_axis_weights(lay.gx if axis == "x" else lay.gy, da, db, method)
-                for lay in layouts]
+        return [
+            cached_axis_weights(lay.gx if axis == "x" else lay.gy, da, db, method)
+            for lay in layouts
+        ]
 
     def _gather_all(
         self, layouts, csr_x: _Csr, bufs_x, h_buf, h_rows, h_stride, out_buf, out_offsets, planes
@@ -282,8 +293,13 @@ class OpenCLEngine:
         # Filled through a write-invalidate map: zero-copy on CPU devices (no second host copy
         # of gamma), one staging copy on discrete GPUs.
         mapped, _ = cl.enqueue_map_buffer(
-            self.rt.queue, buf, cl.map_flags.WRITE_INVALIDATE_REGION, 0,
-            (nya, nxa, nyb, pitch), np.float32, is_blocking=True,
+            self.rt.queue,
+            buf,
+            cl.map_flags.WRITE_INVALIDATE_REGION,
+            0,
+            (nya, nxa, nyb, pitch),
+            np.float32,
+            is_blocking=True,
         )
         try:
             mapped[..., nxb:] = 0.0
@@ -315,7 +331,7 @@ class OpenCLEngine:
     def _refocus_4d(self, ds, plan, layouts, progress):
         g = ds.gamma
         nya, nxa, nyb, nxb = g.shape
-        nv = self.vectors or choose_vector_count(nxb)
+        nv = self.vectors or (choose_vector_count(nxb) if self.stage1 == "blocks" else 1)
         pitch = -(-nxb // (16 * nv)) * 16 * nv
         stride_ya = nxa * nyb * pitch
         if nya * stride_ya > INT32_MAX:
@@ -345,24 +361,55 @@ class OpenCLEngine:
         h_buf = self._scratch("h", 4 * max_rows * n_cols)
         dummy = self._buffer(nbytes=4)
 
+        orders = [self._buffer(execution_order([wy[p] for p in b])) for b in batches]
+
         def run(stage1_options, y_bufs, data_buf, thr_buf, out, report):
-            knl = self.rt.kernel(KERNELS, "contract_pairs", stage1_options)
+            lanes = self.stage1 == "lanes"
+            name = "contract_pairs_lanes" if lanes else "contract_pairs"
+            knl = self.rt.kernel(KERNELS, name, stage1_options)
             done = 0
-            for batch in batches:
+            for batch, order in zip(batches, orders, strict=True):
                 rows = [layouts[p].gy.n_x for p in batch]
                 n_rows = sum(rows)
-                lr = self.local_rows
-                gsize = (-(-n_rows // lr) * lr, nxa, pitch // (16 * nv))
-                order = self._buffer(execution_order([wy[p] for p in batch]))
-                ev = knl(
-                    self.rt.queue, gsize, (lr, 1, 1),
-                    np.int32(n_rows), np.int32(csr_y.row0[batch[0]]), np.int32(pitch),
-                    np.int32(nyb * pitch), order, *y_bufs, data_buf, thr_buf, h_buf,
+                common = (
+                    np.int32(n_rows),
+                    np.int32(csr_y.row0[batch[0]]),
+                    np.int32(pitch),
+                    np.int32(nyb * pitch),
                 )
-                self.profile.add("contract_pairs", ev)
+                if lanes:
+                    ln = 64
+                    ev = knl(
+                        self.rt.queue,
+                        (-(-n_cols // ln) * ln, n_rows),
+                        (ln, 1),
+                        *common,
+                        np.int32(n_cols),
+                        order,
+                        *y_bufs,
+                        data_buf,
+                        thr_buf,
+                        h_buf,
+                    )
+                else:
+                    lr = self.local_rows
+                    gsize = (-(-n_rows // lr) * lr, nxa, pitch // (16 * nv))
+                    ev = knl(
+                        self.rt.queue,
+                        gsize,
+                        (lr, 1, 1),
+                        *common,
+                        order,
+                        *y_bufs,
+                        data_buf,
+                        thr_buf,
+                        h_buf,
+                    )
+                self.profile.add(name, ev)
                 h_rows = dict(zip(batch, np.cumsum([0, *rows[:-1]]).tolist(), strict=True))
-                self._gather_all(layouts, csr_x, bufs_x, h_buf, h_rows, n_cols, out,
-                                 out_offsets, batch)
+                self._gather_all(
+                    layouts, csr_x, bufs_x, h_buf, h_rows, n_cols, out, out_offsets, batch
+                )
                 self.rt.queue.finish()
                 done += len(batch)
                 if report and progress is not None:
@@ -373,14 +420,21 @@ class OpenCLEngine:
         images = self._read_images(out_buf, layouts, out_offsets, total)
         if plan.correction:
             if plan.aperture is None:
-                divisors = [np.outer(oy.row_sums(), ox.row_sums())
-                            for oy, ox in zip(wy, wx, strict=True)]
+                divisors = [
+                    np.outer(oy.row_sums(), ox.row_sums()) for oy, ox in zip(wy, wx, strict=True)
+                ]
             else:
                 rank, thr = self._mask_ranks(ds, plan, pitch)
                 rank_of_entry = np.concatenate([rank[op.ia, op.ib] for op in wy]).astype(np.int32)
                 rank_bufs = (bufs_y[0], self._buffer(rank_of_entry), bufs_y[2])
-                run(opts + ("-DMASK_FROM_RANKS",), rank_bufs, dummy, self._buffer(thr), out_buf,
-                    report=False)
+                run(
+                    opts + ("-DMASK_FROM_RANKS",),
+                    rank_bufs,
+                    dummy,
+                    self._buffer(thr),
+                    out_buf,
+                    report=False,
+                )
                 divisors = self._read_images(out_buf, layouts, out_offsets, total)
             for k, div in enumerate(divisors):
                 images[k] = (images[k] / np.maximum(div, 1.0)).astype(np.float32)

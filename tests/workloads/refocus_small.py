@@ -9,6 +9,7 @@ import sys
 import numpy as np
 
 from cpi_cl.dataset import Dataset
+from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.optics import plan_from_coefficients
 from cpi_cl.refocus import refocus_stack
 
@@ -22,9 +23,10 @@ CASES = [
 
 
 def main() -> int:
-    """``refocus_small SEED [CASE]``: all cases, or only case number CASE."""
+    """``refocus_small SEED [CASE [STAGE1]]``: all cases and both stage-1 kernels, or one."""
     rng = np.random.default_rng(int(sys.argv[1]) if len(sys.argv) > 1 else 0)
     cases = CASES if len(sys.argv) < 3 else [CASES[int(sys.argv[2])]]
+    variants = ("blocks", "lanes") if len(sys.argv) < 4 else (sys.argv[3],)
     worst = 0.0
     for shape, radius in cases:
         g = rng.normal(size=shape).astype(np.float32)
@@ -39,11 +41,15 @@ def main() -> int:
             correction=True,
         )
         ref = refocus_stack(ds, plan, "reference")
-        out = refocus_stack(ds, plan, "opencl")
-        for r, o in zip(ref.planes, out.planes, strict=True):
-            err = np.linalg.norm(o.image - r.image) / np.linalg.norm(r.image)
-            worst = max(worst, err)
-            print(f"shape={shape} radius={radius} rel_err={err:.2e} device={out.meta['device']}")
+        for stage1 in variants:
+            out = refocus_stack(ds, plan, OpenCLEngine(stage1=stage1))
+            for r, o in zip(ref.planes, out.planes, strict=True):
+                err = np.linalg.norm(o.image - r.image) / np.linalg.norm(r.image)
+                worst = max(worst, err)
+                print(
+                    f"shape={shape} radius={radius} stage1={stage1} rel_err={err:.2e} "
+                    f"device={out.meta['device']}"
+                )
     return 0 if worst <= 1e-5 else 1
 
 

@@ -1,0 +1,389 @@
+"""Refocusing benchmark suite: one table of figures and ratios measured side by side in one run.
+
+    .venv/bin/python benchmarks/run.py            # the full suite (several minutes)
+    .venv/bin/python benchmarks/run.py --quick    # small sizes, a smoke run
+    PYOPENCL_CTX=0:0 .venv/bin/python benchmarks/run.py   # pick the OpenCL device
+
+Every measurement runs in its own subprocess so that its peak RSS is its own. Cases:
+
+* ``64^4``: Gamma 64^4 float32, 100 planes of the paper's arbitrary-planes setup (f = 100,
+  z_a = 210, z_b = 190, z = 185..205, 0.2 mm pixels), aperture transform, correction on;
+* ``clm``: Gamma (155, 155, 95, 95) float32 (0.87 GB), 50 planes of the correlation light-field
+  microscope (f = 30 mm, M_A = 4.2, M_B = 0.32, 13 um / 26 um pixels after binning),
+  z = 28..30 mm, aperture transform, correction on.
+
+Engines: ``opencl`` (ours), ``sparse`` (the separable formulation with scipy.sparse, one thread,
+Gamma transposed to [ya, yb, xa, xb] first — the best single-process NumPy/SciPy formulation we
+have), ``map_coordinates`` (direct 4D sampling with scipy.ndimage, the textbook method). The
+baselines are timed on a few planes and scaled to the case's plane count (marked ``*``).
+
+Floors, measured in the same run: bytes the engine must move (Gamma read once per stage-1 batch,
+the stage-1 intermediate written and read once) over the measured copy bandwidth, and its
+multiply-adds over the measured SGEMM rate; the floor is the larger of the two.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+CASES = {
+    "64^4": dict(
+        shape=(64, 64, 64, 64),
+        pitch=(0.2, 0.2),
+        model="arbitrary",
+        planes=100,
+        z=(185.0, 205.0),
+        baseline_planes=3,
+    ),
+    "clm": dict(
+        shape=(155, 155, 95, 95),
+        pitch=(0.013, 0.026),
+        model="clm",
+        planes=50,
+        z=(28.0, 30.0),
+        baseline_planes=2,
+    ),
+    "quick": dict(
+        shape=(24, 24, 20, 20),
+        pitch=(0.2, 0.2),
+        model="arbitrary",
+        planes=10,
+        z=(185.0, 205.0),
+        baseline_planes=2,
+    ),
+}
+
+
+def make_case(name: str):
+    from cpi_cl.dataset import Dataset
+    from cpi_cl.optics import ArbitraryPlanes, CorrelationLightFieldMicroscope, plan_from_model
+
+    c = CASES[name]
+    rng = np.random.default_rng(1)
+    gamma = rng.random(c["shape"], dtype=np.float32)
+    ds = Dataset.create(gamma, c["pitch"][0], c["pitch"][1])
+    model = (
+        ArbitraryPlanes(100.0, 210.0, 190.0)
+        if c["model"] == "arbitrary"
+        else CorrelationLightFieldMicroscope(30.0, 4.2, 0.32)
+    )
+    z = np.linspace(*c["z"], c["planes"])
+    return ds, plan_from_model(model, z, transform="aperture"), c
+
+
+def peak_rss_gb() -> float:
+    """This process's peak resident memory (VmHWM; ru_maxrss would carry the parent's peak
+    across fork/exec)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+# ----------------------------------------------------------------------------------------------
+def worker_opencl(case: str, repeats: int) -> dict:
+    from cpi_cl.engines.opencl import OpenCLEngine
+    from cpi_cl.planes import plan_layouts
+    from cpi_cl.refocus import refocus_stack
+
+    ds, plan, c = make_case(case)
+    engine = OpenCLEngine()
+    t0 = time.perf_counter()
+    refocus_stack(ds, plan, engine)  # warm-up: kernel build (or PoCL cache hit), first touch
+    first = time.perf_counter() - t0
+    times, profiles = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        refocus_stack(ds, plan, engine)
+        times.append(time.perf_counter() - t0)
+        profiles.append(engine.profile)
+    best = int(np.argmin(times))
+    prof = profiles[best]
+    layouts = plan_layouts(ds, plan)
+    work = engine_work(ds, plan, layouts, engine)
+    return {
+        "time": times[best],
+        "first_call": first,
+        "planes": len(layouts),
+        "device": engine.rt.device.name.strip(),
+        "kernels": prof.kernels,
+        "host_weights": prof.host_weights,
+        "upload": prof.upload,
+        **work,
+        "rss_gb": peak_rss_gb(),
+    }
+
+
+def engine_work(ds, plan, layouts, engine) -> dict:
+    """Multiply-adds and bytes the OpenCL engine's two stages cannot avoid."""
+    from cpi_cl.sampling import axis_weights
+
+    nya, nxa, nyb, nxb = ds.gamma.shape
+    mad = 0.0
+    rows = 0
+    for lay in layouts:
+        wy = axis_weights(lay.gy, ds.axis_a("y"), ds.axis_b("y"), plan.interpolation)
+        wx = axis_weights(lay.gx, ds.axis_a("x"), ds.axis_b("x"), plan.interpolation)
+        mad += wy.nnz * nxa * nxb + wx.nnz * lay.gy.n_x
+        rows += lay.gy.n_x
+    passes = 2 if (plan.correction and plan.aperture is not None) else 1
+    n_batches = len(engine._batches([lay.gy.n_x for lay in layouts], nxa * nxb))
+    bytes_moved = passes * (ds.gamma.nbytes * n_batches + 2 * 4 * rows * nxa * nxb)
+    return {"mad": mad * passes, "bytes": float(bytes_moved)}
+
+
+def worker_sparse(case: str, repeats: int) -> dict:
+    import scipy.sparse as sp
+
+    from cpi_cl.planes import plan_layouts
+    from cpi_cl.sampling import axis_weights
+
+    ds, plan, c = make_case(case)
+    layouts = plan_layouts(ds, plan)[: c["baseline_planes"]]
+    nya, nxa, nyb, nxb = ds.gamma.shape
+    t0 = time.perf_counter()
+    g = np.ascontiguousarray(ds.gamma.transpose(0, 2, 1, 3)).reshape(nya * nyb, nxa * nxb)
+    t_transpose = time.perf_counter() - t0
+
+    def one(lay):
+        wy = axis_weights(lay.gy, ds.axis_a("y"), ds.axis_b("y"), "linear")
+        wx = axis_weights(lay.gx, ds.axis_a("x"), ds.axis_b("x"), "linear")
+        my = sp.csr_matrix(
+            (wy.weight.astype(np.float32), wy.ia * nyb + wy.ib, wy.row_ptr),
+            shape=(wy.n_rows, nya * nyb),
+        )
+        mx = sp.csr_matrix(
+            (wx.weight.astype(np.float32), wx.ia * nxb + wx.ib, wx.row_ptr),
+            shape=(wx.n_rows, nxa * nxb),
+        )
+        image = np.asarray((my @ g) @ mx.T)
+        return image / np.maximum(np.outer(wy.row_sums(), wx.row_sums()), 1.0)
+
+    one(layouts[0])
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        for lay in layouts:
+            one(lay)
+    per_plane = (time.perf_counter() - t0) / (repeats * len(layouts))
+    return {
+        "time": per_plane * c["planes"],
+        "per_plane": per_plane,
+        "transpose": t_transpose,
+        "measured_planes": len(layouts),
+        "rss_gb": peak_rss_gb(),
+    }
+
+
+def worker_map_coordinates(case: str, repeats: int) -> dict:
+    from scipy.ndimage import map_coordinates
+
+    from cpi_cl.planes import plan_layouts
+
+    ds, plan, c = make_case(case)
+    layouts = plan_layouts(ds, plan)[: max(1, c["baseline_planes"] - 1)]
+    det = [ds.axis_a("y"), ds.axis_a("x"), ds.axis_b("y"), ds.axis_b("x")]
+
+    def one(lay):
+        gx, gy = lay.gx, lay.gy
+        image = np.zeros((gy.n_x, gx.n_x))
+        x, tx = np.meshgrid(gx.x, gx.t, indexing="ij")
+        xa = gx.a[0, 0] * x + gx.a[0, 1] * tx
+        xb = gx.a[1, 0] * x + gx.a[1, 1] * tx
+        for j, y in enumerate(gy.x):
+            ya = gy.a[0, 0] * y + gy.a[0, 1] * gy.t
+            yb = gy.a[1, 0] * y + gy.a[1, 1] * gy.t
+            coords = [
+                np.broadcast_to(v, (gy.n_t, gx.n_x, gx.n_t))
+                for v in (ya[:, None, None], xa[None], yb[:, None, None], xb[None])
+            ]
+            idx = [(cv - d.first_centre) / d.pitch for cv, d in zip(coords, det, strict=True)]
+            image[j] = map_coordinates(ds.gamma, idx, order=1, mode="constant", cval=0.0).sum(
+                axis=(0, 2)
+            )
+        return image
+
+    t0 = time.perf_counter()
+    for lay in layouts:
+        one(lay)
+    per_plane = (time.perf_counter() - t0) / len(layouts)
+    return {
+        "time": per_plane * c["planes"],
+        "per_plane": per_plane,
+        "measured_planes": len(layouts),
+        "rss_gb": peak_rss_gb(),
+    }
+
+
+def worker_floors(_case: str, repeats: int) -> dict:
+    """Copy bandwidth (bytes read + written per second) and float32 GEMM rate of this host."""
+    a = np.ones(1 << 27, dtype=np.float32)  # 512 MiB
+    b = np.empty_like(a)
+    np.copyto(b, a)
+    t = min(_timed(lambda: np.copyto(b, a)) for _ in range(repeats))
+    copy_bw = 2 * a.nbytes / t
+    n = 2048
+    m1 = np.random.default_rng(0).random((n, n), dtype=np.float32)
+    m2 = np.random.default_rng(1).random((n, n), dtype=np.float32)
+    m1 @ m2
+    t = min(_timed(lambda: m1 @ m2) for _ in range(repeats))
+    return {"copy_bw": copy_bw, "gemm_flops": 2 * n**3 / t}
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+WORKERS = {
+    "opencl": worker_opencl,
+    "sparse": worker_sparse,
+    "map_coordinates": worker_map_coordinates,
+    "floors": worker_floors,
+}
+
+
+# ----------------------------------------------------------------------------------------------
+def run_worker(kind: str, case: str, repeats: int) -> dict:
+    proc = subprocess.run(
+        [sys.executable, __file__, "--worker", kind, case, str(repeats)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"benchmark worker {kind} {case} failed:\n{proc.stderr}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")
+    p.add_argument("--cases", default=None, help="comma-separated subset of: 64^4,clm")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--json", type=Path, help="also write all figures to this file")
+    p.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.worker:
+        kind, case, repeats = args.worker
+        print(json.dumps(WORKERS[kind](case, int(repeats))))
+        return 0
+
+    cases = ["quick"] if args.quick else (args.cases.split(",") if args.cases else ["64^4", "clm"])
+    floors = run_worker("floors", "quick", args.repeats)
+    results = {
+        "floors": floors,
+        "cases": {},
+        "host": platform.node(),
+        "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+    }
+    print(
+        f"# host floors: copy {floors['copy_bw'] / 1e9:.1f} GB/s (read+write), "
+        f"SGEMM {floors['gemm_flops'] / 1e9:.0f} GFLOP/s (NumPy, 2048^3)"
+    )
+    rows = []
+    for case in cases:
+        ocl = run_worker("opencl", case, args.repeats)
+        sparse = run_worker("sparse", case, 1)
+        mapc = run_worker("map_coordinates", case, 1)
+        results["cases"][case] = {"opencl": ocl, "sparse": sparse, "map_coordinates": mapc}
+        t_bytes = ocl["bytes"] / floors["copy_bw"]
+        t_flops = 2 * ocl["mad"] / floors["gemm_flops"]
+        floor = max(t_bytes, t_flops)
+        bound = "bytes" if t_bytes >= t_flops else "GEMM"
+        n = ocl["planes"]
+        rows.append(
+            (
+                case,
+                "opencl",
+                ocl["time"],
+                n / ocl["time"],
+                2 * ocl["mad"] / ocl["time"] / 1e9,
+                ocl["bytes"] / ocl["time"] / 1e9,
+                f"{ocl['time'] / floor:.1f}x {bound}",
+                f"{sparse['time'] / ocl['time']:.1f}",
+                f"{mapc['time'] / ocl['time']:.0f}",
+                ocl["rss_gb"],
+                ocl["device"],
+            )
+        )
+        for name, r in (("sparse*", sparse), ("map_coordinates*", mapc)):
+            rows.append(
+                (
+                    case,
+                    name,
+                    r["time"],
+                    n / r["time"],
+                    float("nan"),
+                    float("nan"),
+                    "-",
+                    "-",
+                    "-",
+                    r["rss_gb"],
+                    "host, 1 thread",
+                )
+            )
+        kern = ", ".join(f"{k} {v:.3f} s" for k, v in ocl["kernels"].items())
+        print(
+            f"# {case}: opencl first call {ocl['first_call']:.2f} s (build + first touch); "
+            f"profile of the best run: host weights {ocl['host_weights']:.3f} s, "
+            f"upload {ocl['upload']:.3f} s, {kern}; floor {floor:.3f} s "
+            f"(bytes {t_bytes:.3f} s, GEMM {t_flops:.3f} s); sparse transpose "
+            f"{sparse['transpose']:.2f} s (not in its time)"
+        )
+    head = (
+        "case",
+        "engine",
+        "time s",
+        "planes/s",
+        "GFLOP/s",
+        "GB/s",
+        "vs floor",
+        "x sparse",
+        "x map_coord",
+        "peak GB",
+        "device",
+    )
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for r in rows:
+        cells = [
+            r[0],
+            r[1],
+            f"{r[2]:.3f}",
+            f"{r[3]:.1f}",
+            "-" if np.isnan(r[4]) else f"{r[4]:.1f}",
+            "-" if np.isnan(r[5]) else f"{r[5]:.1f}",
+            r[6],
+            r[7],
+            r[8],
+            f"{r[9]:.2f}",
+            r[10],
+        ]
+        print("| " + " | ".join(cells) + " |")
+    print(
+        "(* baselines timed on a few planes and scaled to the case's plane count; "
+        "'x sparse' and 'x map_coord' are how many times faster than that baseline)"
+    )
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONWARNINGS", "ignore")
+    sys.exit(main())
