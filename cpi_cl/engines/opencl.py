@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cpi_cl.dataset import Dataset
-from cpi_cl.errors import ResourceLimitError
+from cpi_cl.errors import DeviceError, ResourceLimitError
 from cpi_cl.opencl_runtime import Runtime, default_runtime
 from cpi_cl.optics import RefocusPlan
 from cpi_cl.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask
@@ -143,12 +143,19 @@ class OpenCLEngine:
         progress: Callable[[int], None] | None = None,
     ) -> list[np.ndarray]:
         """Refocus every layout; returns float32 images. ``progress(k)`` after plane k."""
+        import pyopencl as cl
+
         t0 = time.perf_counter()
         self.profile = Profile()
-        if ds.four_d:
-            images = self._refocus_4d(ds, plan, layouts, progress)
-        else:
-            images = self._refocus_2d(ds, plan, layouts, progress)
+        try:
+            if ds.four_d:
+                images = self._refocus_4d(ds, plan, layouts, progress)
+            else:
+                images = self._refocus_2d(ds, plan, layouts, progress)
+        except cl.MemoryError as exc:
+            raise ResourceLimitError(f"the OpenCL device ran out of memory: {exc}") from exc
+        except cl.Error as exc:
+            raise DeviceError(f"OpenCL failure on {self.rt.describe()}: {exc}") from exc
         self.profile.total = time.perf_counter() - t0
         return images
 
