@@ -135,6 +135,14 @@ __kernel void contract_pairs_lanes(const int n_rows, const int row0, const int x
     out[(size_t)r * (size_t)n_cols + c] = acc;
 }
 
+/* Stage 2: each work-item computes output column x for GATHER_ROWS consecutive rows y, so every
+ * (weight, column) pair loaded from the x operator feeds GATHER_ROWS independent sums. Rows past
+ * n_y re-read the last row (no branch in the loop) and are not stored.
+ * Global (n_x padded, ceil(n_y / GATHER_ROWS)). */
+#ifndef GATHER_ROWS
+#define GATHER_ROWS 8
+#endif
+
 __kernel void gather_rows(const int n_x, const int n_y, const int row0,
                           __global const int *row_ptr, __global const int *col,
                           __global const float *weight, __global const float *h,
@@ -142,14 +150,23 @@ __kernel void gather_rows(const int n_x, const int n_y, const int row0,
                           const int out0)
 {
     const int x = get_global_id(0);
-    const int y = get_global_id(1);
-    if (x >= n_x || y >= n_y)
+    const int y0 = get_global_id(1) * GATHER_ROWS;
+    if (x >= n_x || y0 >= n_y)
         return;
-    __global const float *hr = h + (size_t)(h_row0 + y) * (size_t)h_stride;
+    __global const float *hr[GATHER_ROWS];
+    float acc[GATHER_ROWS];
+    for (int j = 0; j < GATHER_ROWS; ++j) {
+        hr[j] = h + (size_t)(h_row0 + min(y0 + j, n_y - 1)) * (size_t)h_stride;
+        acc[j] = 0.0f;
+    }
     const int k0 = row_ptr[row0 + x];
     const int k1 = row_ptr[row0 + x + 1];
-    float acc = 0.0f;
-    for (int k = k0; k < k1; ++k)
-        acc += weight[k] * hr[col[k]];
-    out[out0 + y * n_x + x] = acc;
+    for (int k = k0; k < k1; ++k) {
+        const float w = weight[k];
+        const int c = col[k];
+        for (int j = 0; j < GATHER_ROWS; ++j)
+            acc[j] += w * hr[j][c];
+    }
+    for (int j = 0; j < GATHER_ROWS && y0 + j < n_y; ++j)
+        out[out0 + (y0 + j) * n_x + x] = acc[j];
 }

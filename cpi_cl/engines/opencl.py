@@ -25,6 +25,7 @@ from cpi_cl.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask
 from cpi_cl.sampling import AxisWeights, cached_axis_weights
 
 KERNELS = "refocus.cl"
+GATHER_ROWS = 8  # rows per stage-2 work-item, the kernel's default
 INT32_MAX = 2**31 - 1
 
 
@@ -208,7 +209,7 @@ class OpenCLEngine:
             n_x = lay.gx.n_x
             n_y = 1 if lay.gy is None else lay.gy.n_x
             lx = 64 if not self.rt.is_cpu else 8
-            gsize = (-(-n_x // lx) * lx, n_y)
+            gsize = (-(-n_x // lx) * lx, -(-n_y // GATHER_ROWS))
             ev = knl(
                 self.rt.queue,
                 gsize,
