@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/cpi-cl demo
+	$(VENV)/bin/cpi-cl demo --service
 
 system-deps:
 	@bash .ci/system-deps.sh

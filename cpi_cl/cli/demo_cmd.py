@@ -21,10 +21,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", type=int, default=48, help="pixels per detector side (default 48)")
     p.add_argument("--engine", choices=ENGINES, default="opencl")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--service", action="store_true",
+                   help="run the job through an embedded cpi-cl service (upload, submit, EXR)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "service", False):
+        from server.embedded import run_demo_via_service
+
+        summary = run_demo_via_service(args.out, args.size, progress=not args.json)
+        print(json.dumps(summary) if args.json else f"wrote {summary['output']} via the "
+              f"service in {summary['seconds']:.2f} s (job {summary['job']})")
+        return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

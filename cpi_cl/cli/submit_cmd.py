@@ -1,0 +1,90 @@
+"""``cpi-cl submit DATASET --z ... -o stack.exr --server URL``: refocus through the service.
+
+The dataset is uploaded (resumably), the job submitted with the same optics and plane flags
+as ``cpi-cl refocus``, its progress shown, and the result downloaded in the format that the
+output's extension names.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+from cpi_cl.cli.options import add_model_options, add_plane_options, model_from_args, z_values
+from cpi_cl.errors import CPIError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("submit", help="refocus a dataset on a cpi-cl service and download it")
+    p.add_argument("dataset", help="dataset file to upload, or a dataset id with --dataset-id")
+    p.add_argument("-o", "--output", required=True,
+                   help="result file: .exr, .ome.tif, .ome.zarr.zip or .npz")
+    p.add_argument("--server", default=os.environ.get("CPI_CL_SERVER", "http://127.0.0.1:8765"),
+                   help="service URL (default $CPI_CL_SERVER or http://127.0.0.1:8765)")
+    p.add_argument("--token", default=None, help="bearer token (default $CPI_CL_TOKEN)")
+    p.add_argument("--dataset-id", action="store_true",
+                   help="DATASET is the id of a dataset already on the server")
+    add_model_options(p)
+    add_plane_options(p)
+    p.add_argument("--no-correction", action="store_true")
+    p.add_argument("--interpolation", choices=("linear", "nearest"), default="linear")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def inputs_from_args(args: argparse.Namespace) -> dict:
+    """The service's ``inputs`` for the refocus flags (the same meanings)."""
+    model = model_from_args(args)
+    if model is None:
+        if args.alpha is None or args.beta is None:
+            raise CPIError("explicit coefficients need both --alpha and --beta")
+        optics = {"model": "explicit", "alpha": args.alpha, "beta": args.beta}
+    else:
+        optics = {"model": model.name, **{k: getattr(model, k) for k in ("f", "za", "zb", "ma",
+                                                                          "mb")
+                                          if hasattr(model, k)}}
+    inputs: dict = {"optics": optics, "correction": not args.no_correction,
+                    "interpolation": args.interpolation}
+    z = z_values(args)
+    if z is not None:
+        inputs["z"] = z
+    if args.c is not None or args.d is not None:
+        if args.c is None or args.d is None:
+            raise CPIError("--c and --d go together")
+        inputs["transform"] = [args.c, args.d]
+    elif args.transform:
+        inputs["transform"] = args.transform
+    if args.aperture is not None:
+        inputs["aperture"] = args.aperture
+    if args.p1 is not None or args.p2 is not None:
+        if args.p1 is None or args.p2 is None:
+            raise CPIError("--p1 and --p2 go together")
+        inputs["p"] = [args.p1, args.p2]
+    if args.flip_a:
+        inputs["flip_a"] = "".join(args.flip_a)
+    if args.flip_b:
+        inputs["flip_b"] = "".join(args.flip_b)
+    return inputs
+
+
+def run(args: argparse.Namespace) -> int:
+    from cpi_cl.client import Client, format_for
+
+    format_for(args.output)  # fail on a bad extension before any upload
+    if os.path.exists(args.output) and not args.overwrite:
+        raise FileExistsError(f"{args.output} exists (use --overwrite to replace it)")
+    inputs = inputs_from_args(args)
+    client = Client(args.server, args.token)
+    dataset = args.dataset if args.dataset_id else client.upload(args.dataset)
+    job = client.submit(dataset, **inputs)
+    status = client.wait(job, progress=not (args.quiet or args.json))
+    path = client.download(job, args.output, overwrite=args.overwrite)
+    summary = {"dataset": dataset, "job": job, "status": status["status"], "output": str(path)}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"job {job} {status['status']}; wrote {path}")
+    return 0

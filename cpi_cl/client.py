@@ -1,0 +1,254 @@
+"""Python client of the cpi-cl service: resumable upload (tus), submit, wait, download.
+
+>>> c = Client("http://127.0.0.1:8765", token)            # doctest: +SKIP
+>>> ds = c.upload("gamma.npz")                            # doctest: +SKIP
+>>> job = c.submit(ds, optics={"model": "arbitrary-planes", "f": 100, "za": 210, "zb": 190},
+...                z=[190, 195, 200], aperture=50)        # doctest: +SKIP
+>>> c.wait(job)                                           # doctest: +SKIP
+>>> c.download(job, "stack.exr")                          # doctest: +SKIP
+
+Uploads go through ``tuspy`` with a sha256 ``Upload-Checksum`` per chunk and the whole file's
+sha256 in the metadata; the upload URL is remembered per file (fingerprint) in a small JSON
+file, so calling :meth:`Client.upload` again after an interruption resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import requests
+
+from cpi_cl.atomic import atomic_path
+from cpi_cl.errors import CPIError
+
+#: download format for an output file name (longest suffix first)
+SUFFIX_FORMATS = ((".ome.zarr.zip", "ome-zarr"), (".ome.tiff", "ome-tiff"),
+                  (".ome.tif", "ome-tiff"), (".exr", "exr"), (".npz", "npz"))
+
+
+class ServiceError(CPIError):
+    """The service answered with a problem (RFC 9457); ``status`` and ``problem`` tell which."""
+
+    def __init__(self, status: int, problem: dict | None, text: str = "") -> None:
+        self.status = status
+        self.problem = problem or {}
+        detail = self.problem.get("detail") or text or "no detail"
+        super().__init__(f"service answered {status}: {detail}")
+
+
+def _raise_for(resp: requests.Response) -> None:
+    if resp.status_code < 400:
+        return
+    try:
+        body = resp.json()
+    except ValueError:
+        body = None
+    raise ServiceError(resp.status_code, body if isinstance(body, dict) else None,
+                       resp.text[:500])
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def format_for(path: str | os.PathLike) -> str:
+    """The ``?f=`` format of an output file name (``stack.exr`` -> ``exr``)."""
+    name = Path(path).name.lower()
+    for suffix, fmt in SUFFIX_FORMATS:
+        if name.endswith(suffix):
+            return fmt
+    raise CPIError(f"cannot tell the format of {Path(path).name!r}; use .exr, .ome.tif, "
+                   ".ome.zarr.zip or .npz")
+
+
+class Client:
+    """A session with one server. ``token`` defaults to ``$CPI_CL_TOKEN`` (None: no auth)."""
+
+    def __init__(self, url: str, token: str | None = None, *, timeout: float = 60.0,
+                 url_store: str | os.PathLike | None = None) -> None:
+        self.url = url.rstrip("/")
+        self.token = token if token is not None else os.environ.get("CPI_CL_TOKEN")
+        self.timeout = timeout
+        self.http = requests.Session()
+        if self.token:
+            self.http.headers["Authorization"] = f"Bearer {self.token}"
+        self.url_store = Path(url_store) if url_store else (
+            Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "cpi-cl"
+            / "tus-urls.json")
+
+    # -- plumbing ----------------------------------------------------------------------------
+    def request(self, method: str, path: str, **kw) -> requests.Response:
+        kw.setdefault("timeout", self.timeout)
+        resp = self.http.request(method, self.url + path, **kw)
+        _raise_for(resp)
+        return resp
+
+    def get(self, path: str, **kw) -> dict:
+        return self.request("GET", path, **kw).json()
+
+    # -- uploads -----------------------------------------------------------------------------
+    def upload(self, path: str | os.PathLike, *, chunk_size: int = 8 << 20,
+               metadata: dict[str, str] | None = None, resume: bool = True,
+               stop_at: int | None = None) -> str:
+        """Upload a dataset file through tus; returns the dataset id. ``stop_at`` stops after
+        that many bytes (the upload stays resumable; returns the upload id then)."""
+        from tusclient import client as tus_client
+        from tusclient.exceptions import TusCommunicationError
+        from tusclient.storage import filestorage
+
+        p = Path(path)
+        digest = file_sha256(p)
+        meta = {"filename": p.name, "sha256": digest, **(metadata or {})}
+        tc = tus_client.TusClient(f"{self.url}/uploads", headers=dict(self.http.headers))
+        storage = None
+        if resume:
+            self.url_store.parent.mkdir(parents=True, exist_ok=True)
+            storage = filestorage.FileStorage(str(self.url_store))
+        key = _Fingerprint(digest)
+
+        def uploader():
+            return _sha256_uploader()(
+                file_path=str(p), client=tc, chunk_size=chunk_size, metadata=meta,
+                store_url=resume, url_storage=storage, fingerprinter=key, upload_checksum=True)
+
+        try:
+            try:
+                up = uploader()
+            except TusCommunicationError as exc:
+                # a remembered URL the server no longer has (expired, rejected): start afresh
+                if storage is None or exc.status_code not in (404, 410):
+                    raise
+                storage.remove_item(key.get_fingerprint(None))
+                up = uploader()
+            up.upload(stop_at=stop_at)
+            if storage is not None and up.offset >= up.get_file_size():
+                storage.remove_item(key.get_fingerprint(None))
+        except TusCommunicationError as exc:
+            raise _tus_error(exc) from exc
+        finally:
+            if storage is not None:
+                storage.close()
+        return up.url.rstrip("/").rsplit("/", 1)[-1]
+
+    def register_shared(self, path: str, **metadata) -> str:
+        """Register a file under the server's shared root; returns the dataset id."""
+        return self.request("POST", "/datasets", json={"path": path, **metadata}).json()["id"]
+
+    def dataset(self, dataset_id: str) -> dict:
+        return self.get(f"/datasets/{dataset_id}")
+
+    # -- jobs --------------------------------------------------------------------------------
+    def submit(self, dataset: str, *, optics: dict, z: list[float] | None = None,
+               process: str = "refocus", idempotency_key: str | None = None, **inputs) -> str:
+        """Submit a job; returns its id. ``inputs`` as in the process description
+        (``z_range``, ``transform``, ``aperture``, ``correction``, ``flip_b``...)."""
+        body = {"inputs": {"dataset": dataset, "optics": optics, **inputs}}
+        if z is not None:
+            body["inputs"]["z"] = list(map(float, z))
+        headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
+        resp = self.request("POST", f"/processes/{process}/execution", json=body,
+                            headers=headers)
+        return resp.json()["jobID"]
+
+    def status(self, job_id: str) -> dict:
+        return self.get(f"/jobs/{job_id}")
+
+    def wait(self, job_id: str, *, progress: bool | Callable[[dict], None] = True,
+             poll: float = 0.25, timeout: float | None = None) -> dict:
+        """Poll until the job finishes; shows a progress bar (stderr) unless ``progress`` is
+        False or a callback. Raises :class:`ServiceError`-like CPIError if it did not succeed."""
+        bar = None
+        if progress is True:
+            from tqdm import tqdm
+
+            bar = tqdm(total=100, desc=f"job {job_id[:8]}", unit="%", leave=False)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        try:
+            while True:
+                st = self.status(job_id)
+                if bar is not None:
+                    bar.update(st["progress"] - bar.n)
+                    bar.set_postfix_str(st["status"])
+                elif callable(progress):
+                    progress(st)
+                if st["status"] in ("successful", "failed", "dismissed"):
+                    break
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(f"job {job_id} still {st['status']} after {timeout} s")
+                time.sleep(poll)
+        finally:
+            if bar is not None:
+                bar.close()
+        if st["status"] != "successful":
+            raise CPIError(f"job {job_id} {st['status']} ({st.get('reason', '')}): "
+                           f"{st.get('message', '')}")
+        return st
+
+    def results(self, job_id: str) -> dict:
+        return self.get(f"/jobs/{job_id}/results")
+
+    def download(self, job_id: str, path: str | os.PathLike, *, fmt: str | None = None,
+                 overwrite: bool = False) -> Path:
+        """Download a result (format from ``path``'s suffix unless ``fmt``) atomically, and
+        check it against the server's ``Repr-Digest``."""
+        fmt = fmt or format_for(path)
+        out = Path(path)
+        with self.http.get(f"{self.url}/jobs/{job_id}/results", params={"f": fmt},
+                           stream=True, timeout=self.timeout) as resp:
+            _raise_for(resp)
+            want = resp.headers.get("repr-digest", "")
+            h = hashlib.sha256()
+            with atomic_path(out, overwrite=overwrite) as tmp, open(tmp, "wb") as fh:
+                for block in resp.iter_content(1 << 20):
+                    fh.write(block)
+                    h.update(block)
+                got = "sha-256=:" + base64.b64encode(h.digest()).decode() + ":"
+                if want and want != got:
+                    raise CPIError(f"download of {out.name} is corrupt ({got} != {want})")
+        return out
+
+    def cancel(self, job_id: str) -> dict:
+        return self.request("DELETE", f"/jobs/{job_id}").json()
+
+
+class _Fingerprint:
+    """tuspy fingerprint of a file: its sha256 (tuspy's own uses only the first 64 KiB)."""
+
+    def __init__(self, digest: str) -> None:
+        self.digest = digest
+
+    def get_fingerprint(self, fs) -> str:
+        return f"sha256:{self.digest}"
+
+
+def _tus_error(exc) -> ServiceError:
+    body = None
+    content = getattr(exc, "response_content", None)
+    if content:
+        import json
+
+        try:
+            body = json.loads(content)
+        except ValueError:
+            body = None
+    return ServiceError(getattr(exc, "status_code", None) or 0, body, str(exc))
+
+
+def _sha256_uploader():
+    from tusclient.uploader import Uploader
+
+    class _Sha256Uploader(Uploader):
+        """tuspy's uploader with sha256 (not sha1) chunk checksums."""
+
+        CHECKSUM_ALGORITHM_PAIR = ("sha256", hashlib.sha256)
+
+    return _Sha256Uploader

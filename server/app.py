@@ -1,0 +1,185 @@
+"""The FastAPI application: routers, problem+json errors, request ids, lifespan (store, workers,
+reapers)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+import uuid
+from pathlib import Path
+
+import anyio
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from cpi_cl import __version__
+from server import jobs, logs, ops, routes_datasets, tus
+from server.config import Settings
+from server.executor import LocalPoolExecutor
+from server.metrics import Metrics
+from server.problems import MEDIA_TYPE, PROBLEM_SCHEMA, Problem
+from server.store import Store
+
+log = logs.get("http")
+STATIC = Path(__file__).resolve().parent / "static"
+MAX_JSON_BYTES = 4 << 20
+
+
+def _problem_handlers(app: FastAPI) -> None:
+    def extra(request: Request) -> dict[str, str]:
+        h = {"X-Request-ID": getattr(request.state, "request_id", "")}
+        if request.url.path.startswith("/uploads"):
+            h["Tus-Resumable"] = tus.TUS_VERSION
+        return h
+
+    @app.exception_handler(Problem)
+    async def on_problem(request: Request, exc: Problem):
+        return exc.response(request.url.path, extra(request))
+
+    @app.exception_handler(RequestValidationError)
+    async def on_invalid(request: Request, exc: RequestValidationError):
+        errors = exc.errors()
+        if any(e.get("type") == "json_invalid" for e in errors):
+            p = Problem(400, "malformed-json", "the request body is not valid JSON")
+        else:
+            where = "; ".join(f"{'.'.join(str(x) for x in e.get('loc', ()))}: {e.get('msg')}"
+                              for e in errors[:10])
+            p = Problem(422, "invalid-parameter", f"invalid request: {where}",
+                        errors=[{"loc": [str(x) for x in e.get("loc", ())], "msg": e.get("msg"),
+                                 "type": e.get("type")} for e in errors[:50]])
+        return p.response(request.url.path, extra(request))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def on_http(request: Request, exc: StarletteHTTPException):
+        kind = {404: "not-found", 405: "method-not-allowed"}.get(exc.status_code, "http-error")
+        p = Problem(exc.status_code, kind, str(exc.detail), headers=dict(exc.headers or {}))
+        return p.response(request.url.path, extra(request))
+
+    @app.exception_handler(Exception)
+    async def on_error(request: Request, exc: Exception):
+        log.exception("unhandled error", extra={"request_id": request.state.request_id})
+        p = Problem(500, "internal-error", "internal error; see the server log for the "
+                    f"request id {getattr(request.state, 'request_id', '')}")
+        return p.response(request.url.path, extra(request))
+
+
+def create_app(settings: Settings) -> FastAPI:
+    """The service for ``settings``; the store opens and the workers start in the lifespan."""
+    settings.prepare()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        logs.setup()
+        await anyio.to_thread.run_sync(tus.recover, app)
+        if settings.workers != 0:
+            app.state.executor = LocalPoolExecutor(settings)
+            app.state.executor.start()
+        reaper = asyncio.create_task(_reap(app))
+        log.info("serving", extra={"data_dir": str(settings.data_dir), "auth": not settings.no_auth,
+                                   "workers": getattr(app.state.executor, "count", 0)})
+        try:
+            yield
+        finally:
+            reaper.cancel()
+            if app.state.executor is not None:
+                await anyio.to_thread.run_sync(app.state.executor.stop)
+
+    app = FastAPI(
+        title="cpi-cl service",
+        version=__version__,
+        summary="Refocus correlation plenoptic imaging data into 3D volumes (OGC API - Processes)",
+        lifespan=lifespan,
+        docs_url="/docs",
+        redoc_url=None,
+    )
+    app.state.settings = settings
+    app.state.store = Store(settings.db_path)
+    app.state.metrics = Metrics(app.state.store)
+    app.state.hashers = {}
+    app.state.upload_locks = {}
+    app.state.executor = None
+    _problem_handlers(app)
+
+    @app.middleware("http")
+    async def request_id(request: Request, call_next):
+        rid = request.headers.get("x-request-id") or uuid.uuid4().hex[:16]
+        request.state.request_id = rid[:64]
+        t0 = time.perf_counter()
+        size = request.headers.get("content-length", "")
+        if request.method != "PATCH" and size.isdigit() and int(size) > MAX_JSON_BYTES:
+            # only tus PATCH bodies may be large; everything else is small JSON
+            response = Problem(413, "body-too-large", f"request bodies are limited to "
+                               f"{MAX_JSON_BYTES} bytes (uploads go through /uploads)").response(
+                request.url.path, {"X-Request-ID": request.state.request_id})
+        else:
+            response = await call_next(request)
+        response.headers["X-Request-ID"] = request.state.request_id
+        app.state.metrics.requests.labels(request.method, str(response.status_code)).inc()
+        quiet = request.url.path in ("/livez", "/readyz", "/metrics")
+        log.log(logging.DEBUG if quiet else logging.INFO, "request", extra={
+            "request_id": request.state.request_id, "method": request.method,
+            "path": request.url.path, "status": response.status_code,
+            "user": getattr(request.state, "user", None),
+            "ms": round(1000 * (time.perf_counter() - t0), 2)})
+        return response
+
+    for r in (ops.router, tus.router, routes_datasets.router, jobs.router):
+        app.include_router(r)
+
+    @app.get("/", include_in_schema=False)
+    def index(request: Request):
+        """The web page; the OGC landing page for clients that ask for JSON."""
+        if "application/json" in request.headers.get("accept", ""):
+            return jobs.landing(request)
+        return FileResponse(STATIC / "index.html", media_type="text/html")
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    _document_problems(app)
+    return app
+
+
+async def _reap(app: FastAPI) -> None:
+    """Requeue expired leases every second; expire stale uploads every minute."""
+    store = app.state.store
+    last_uploads = 0.0
+    while True:
+        await asyncio.sleep(1.0)
+        try:
+            for job_id, status in await anyio.to_thread.run_sync(store.requeue_expired_if_any):
+                log.warning("lease expired", extra={"job_id": job_id, "now": status})
+            if time.time() - last_uploads > 60:
+                last_uploads = time.time()
+                for up in await anyio.to_thread.run_sync(store.expired_uploads, time.time()):
+                    tus.expire(app, up)
+                    log.info("upload expired", extra={"upload": up["id"]})
+        except Exception:
+            log.exception("reaper failed")
+
+
+def _document_problems(app: FastAPI) -> None:
+    """Declare problem+json 4xx answers on every operation of the OpenAPI document."""
+    original = app.openapi
+
+    def openapi():
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = original()
+        schema.setdefault("components", {}).setdefault("schemas", {})["Problem"] = PROBLEM_SCHEMA
+        ref = {"content": {MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}}
+        for path in schema.get("paths", {}).values():
+            for op in path.values():
+                responses = op.setdefault("responses", {})
+                responses.pop("422", None)
+                responses["4XX"] = {"description": "problem details (RFC 9457)", **ref}
+        schema["components"]["securitySchemes"] = {"bearer": {"type": "http",
+                                                              "scheme": "bearer"}}
+        schema["security"] = [{"bearer": []}]
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi

@@ -1,0 +1,329 @@
+"""OGC API - Processes: ``/processes``, execution, ``/jobs``, status, results, dismissal."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi.responses import FileResponse, JSONResponse
+
+from server import logs
+from server.artifacts import FORMATS, available_formats, digest_header
+from server.auth import Caller, Principal
+from server.problems import Problem, not_found
+from server.processes import (
+    PROCESSES,
+    InputError,
+    ReconstructRequest,
+    RefocusRequest,
+    check_plan,
+    describe,
+    reconstruct_available,
+)
+from server.store import JOB_STATUSES, QuotaExceeded, new_id
+
+router = APIRouter()
+log = logs.get("jobs")
+Status = Literal["accepted", "running", "successful", "failed", "dismissed"]
+FormatName = Literal["exr", "ome-tiff", "ome-zarr", "npz"]
+
+
+def base_url(request: Request) -> str:
+    return str(request.base_url).rstrip("/")
+
+
+def iso(t: float | None) -> str | None:
+    if t is None:
+        return None
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d}Z"
+
+
+def status_info(job: dict, base: str) -> dict:
+    """The OGC statusInfo of a job (plus ``reason`` for failures and cancellations)."""
+    href = f"{base}/jobs/{job['id']}"
+    links = [{"href": href, "rel": "self", "type": "application/json", "title": "status"}]
+    if job["status"] == "successful":
+        links.append({"href": f"{href}/results", "type": "application/json", "title": "results",
+                      "rel": "http://www.opengis.net/def/rel/ogc/1.0/results"})
+    info = {
+        "jobID": job["id"],
+        "processID": job["process"],
+        "type": "process",
+        "status": job["status"],
+        "message": job["message"] or job["status"],
+        "created": iso(job["created"]),
+        "started": iso(job["started"]),
+        "finished": iso(job["finished"]),
+        "updated": iso(job["updated"]),
+        "progress": int(job["progress"]),
+        "attempt": int(job["attempt"]),
+        "links": links,
+    }
+    if job["reason"]:
+        info["reason"] = job["reason"]
+    if job["planes_total"]:
+        info["planes"] = {"done": int(job["planes_done"]), "total": int(job["planes_total"])}
+    return info
+
+
+# --- landing and conformance -------------------------------------------------------------------
+CONFORMANCE = [
+    "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/core",
+    "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/ogc-process-description",
+    "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/json",
+    "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/job-list",
+    "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/dismiss",
+    "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/oas30",
+]
+
+
+@router.get("/api", tags=["processes"], summary="Landing page (JSON)")
+def landing(request: Request) -> dict:
+    base = base_url(request)
+    return {"title": "cpi-cl service", "links": [
+        {"href": f"{base}/api", "rel": "self", "type": "application/json"},
+        {"href": f"{base}/openapi.json", "rel": "service-desc",
+         "type": "application/vnd.oai.openapi+json;version=3.0"},
+        {"href": f"{base}/docs", "rel": "service-doc", "type": "text/html"},
+        {"href": f"{base}/conformance", "type": "application/json",
+         "rel": "http://www.opengis.net/def/rel/ogc/1.0/conformance"},
+        {"href": f"{base}/processes", "type": "application/json",
+         "rel": "http://www.opengis.net/def/rel/ogc/1.0/processes"},
+        {"href": f"{base}/jobs", "type": "application/json",
+         "rel": "http://www.opengis.net/def/rel/ogc/1.0/job-list"},
+    ]}
+
+
+@router.get("/conformance", tags=["processes"], summary="Conformance classes")
+def conformance() -> dict:
+    return {"conformsTo": CONFORMANCE}
+
+
+# --- processes ---------------------------------------------------------------------------------
+@router.get("/processes", tags=["processes"], summary="List the processes")
+def list_processes(request: Request) -> dict:
+    base = base_url(request)
+    return {"processes": [describe(p, base, summary=True) for p in PROCESSES],
+            "links": [{"href": f"{base}/processes", "rel": "self", "type": "application/json"}]}
+
+
+@router.get("/processes/{process_id}", tags=["processes"], summary="Describe a process")
+def get_process(process_id: str, request: Request) -> dict:
+    if process_id not in PROCESSES:
+        raise not_found("process", process_id)
+    return describe(process_id, base_url(request))
+
+
+def _submit(request: Request, who: Principal, pid: str, inputs: dict,
+            idempotency_key: str | None) -> Response:
+    store, s = request.app.state.store, request.app.state.settings
+    if idempotency_key is not None and not (0 < len(idempotency_key) <= 255):
+        raise Problem(400, "invalid-header", "Idempotency-Key must be 1-255 characters")
+    ds = store.dataset(inputs["dataset"])
+    if not who.owns(ds):
+        raise not_found("dataset", inputs["dataset"])
+    want = PROCESSES[pid]["kind"]
+    if ds["info"]["kind"] != want:
+        raise Problem(400, "wrong-dataset-kind",
+                      f"process {pid} needs a {want} dataset; {ds['id']} holds "
+                      f"{ds['info']['kind']}")
+    if pid == "reconstruct" and not reconstruct_available():
+        raise Problem(501, "process-unavailable",
+                      "reconstruct needs the frame-correlation module (cpi_cl.correlation), which "
+                      "this server does not have yet")
+    try:
+        plan = check_plan(inputs, ds["info"])
+    except InputError as exc:
+        raise Problem(400, exc.kind, str(exc)) from exc
+    request_hash = hashlib.sha256(json.dumps([pid, inputs], sort_keys=True).encode()).hexdigest()
+    job = {"id": new_id(), "user": who.user, "process": pid, "dataset": ds["id"],
+           "inputs": json.dumps(inputs), "max_attempts": s.max_attempts,
+           "idem_key": idempotency_key, "request_hash": request_hash,
+           "planes_total": len(plan.planes)}
+    try:
+        row, created = store.create_job(job, s.max_active_jobs)
+    except QuotaExceeded as exc:
+        raise Problem(429, "too-many-jobs",
+                      f"{exc.active} of your jobs are accepted or running (limit "
+                      f"{s.max_active_jobs}); wait for some to finish",
+                      headers={"Retry-After": "5"}) from exc
+    if not created and row["request_hash"] != request_hash:
+        raise Problem(422, "idempotency-key-reused",
+                      "this Idempotency-Key was used for a different request")
+    base = base_url(request)
+    if created:
+        log.info("job accepted", extra={"job_id": row["id"], "user": who.user, "process_id": pid,
+                                        "planes": len(plan.planes)})
+    return JSONResponse(status_info(row, base), status_code=201 if created else 200,
+                        headers={"Location": f"{base}/jobs/{row['id']}"})
+
+
+_EXEC_RESPONSES = {201: {"description": "job accepted; Location names it"},
+                   200: {"description": "the job of an earlier request with this Idempotency-Key"}}
+
+
+@router.post("/processes/refocus/execution", tags=["processes"], status_code=201,
+             summary="Submit a refocus job (asynchronous)", responses=_EXEC_RESPONSES)
+def execute_refocus(body: RefocusRequest, request: Request,
+                    who: Caller,
+                    idempotency_key: Annotated[str | None, Header()] = None) -> Response:
+    return _submit(request, who, "refocus", body.inputs.model_dump(), idempotency_key)
+
+
+@router.post("/processes/reconstruct/execution", tags=["processes"], status_code=201,
+             summary="Submit a reconstruct job (asynchronous)", responses=_EXEC_RESPONSES)
+def execute_reconstruct(body: ReconstructRequest, request: Request,
+                        who: Caller,
+                        idempotency_key: Annotated[str | None, Header()] = None) -> Response:
+    return _submit(request, who, "reconstruct", body.inputs.model_dump(), idempotency_key)
+
+
+@router.post("/processes/{process_id}/execution", tags=["processes"], include_in_schema=False)
+def execute_unknown(process_id: str) -> Response:
+    raise not_found("process", process_id)
+
+
+# --- jobs --------------------------------------------------------------------------------------
+@router.get("/jobs", tags=["jobs"], summary="List your jobs")
+def list_jobs(request: Request, who: Caller,
+              status: Annotated[list[Status] | None, Query()] = None,
+              processID: Annotated[list[str] | None, Query()] = None,  # noqa: N803 (OGC name)
+              limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> dict:
+    rows = request.app.state.store.jobs(None if who.admin else who.user, status, processID, limit)
+    base = base_url(request)
+    return {"jobs": [status_info(r, base) for r in rows],
+            "links": [{"href": f"{base}/jobs", "rel": "self", "type": "application/json"}]}
+
+
+def _job(request: Request, who: Principal, job_id: str) -> dict:
+    job = request.app.state.store.job(job_id)
+    if not who.owns(job):
+        raise not_found("job", job_id)
+    return job
+
+
+@router.get("/jobs/{job_id}", tags=["jobs"], summary="Status of a job")
+def get_job(job_id: str, request: Request, who: Caller) -> dict:
+    return status_info(_job(request, who, job_id), base_url(request))
+
+
+@router.get("/jobs/{job_id}/events", tags=["jobs"], summary="The job's history")
+def job_events(job_id: str, request: Request, who: Caller) -> dict:
+    _job(request, who, job_id)
+    events = request.app.state.store.events(job_id)
+    return {"events": [{**e, "ts": iso(e["ts"])} for e in events]}
+
+
+@router.delete("/jobs/{job_id}", tags=["jobs"],
+               summary="Cancel a job (between planes) or remove a finished one")
+def dismiss_job(job_id: str, request: Request, who: Caller) -> dict:
+    _job(request, who, job_id)
+    folder = request.app.state.settings.data_dir / "jobs" / job_id
+
+    def cleanup(_job_row: dict) -> None:
+        shutil.rmtree(folder, ignore_errors=True)
+
+    job = request.app.state.store.dismiss(job_id, cleanup)
+    log.info("job dismissed", extra={"job_id": job_id, "user": who.user})
+    return status_info(job, base_url(request))
+
+
+def _results_of(request: Request, who: Principal, job_id: str) -> tuple[dict, dict]:
+    job = _job(request, who, job_id)
+    if job["status"] == "dismissed":
+        raise Problem(410, "job-dismissed", f"job {job_id} was dismissed; its results are gone")
+    if job["status"] == "failed":
+        raise Problem(404, "result-not-ready", f"job {job_id} failed ({job['reason']}): "
+                      f"{job['message']}", ogc=True, reason=job["reason"])
+    if job["status"] != "successful":
+        raise Problem(404, "result-not-ready",
+                      f"job {job_id} is {job['status']} ({job['progress']}%)", ogc=True)
+    return job, json.loads(job["results"])
+
+
+@router.api_route("/jobs/{job_id}/results", methods=["GET", "HEAD"], tags=["jobs"],
+                  summary="Results of a job (links), or one format with ?f=")
+def get_results(job_id: str, request: Request, who: Caller,
+                f: FormatName | None = None) -> Response:
+    job, manifest = _results_of(request, who, job_id)
+    if f is not None:
+        name = FORMATS[f][0]
+        if name not in manifest["files"]:
+            raise Problem(404, "format-not-available",
+                          f"format {f} is not available on this server (have "
+                          f"{', '.join(manifest['formats'])})")
+        return _file(request, job_id, name, manifest["files"][name])
+    base = f"{base_url(request)}/jobs/{job_id}/results"
+
+    def link(name: str) -> dict:
+        meta = manifest["files"][name]
+        return {"href": f"{base}/{name}", "type": meta["type"], "bytes": meta["bytes"],
+                "sha256": meta["sha256"]}
+
+    main = "stack.exr" if "stack.exr" in manifest["files"] else "stack.npz"
+    doc = {
+        "stack": link(main),
+        "formats": {fmt: link(FORMATS[fmt][0]) for fmt in manifest["formats"]},
+        "previews": [{**link(p["name"]), "z": p["z"]} for p in manifest["previews"]],
+        "depth": None if manifest["depth"] is None else link(manifest["depth"]),
+        "extras": {n: link(n) for n in ("mip.png", "contact_sheet.png", "all_in_focus.png",
+                                        "depth.tif", "xz.png") if n in manifest["files"]},
+        "planes": manifest["planes"],
+        "meta": manifest["meta"],
+        "compute_seconds": manifest.get("compute_seconds"),
+        "refocus_seconds": manifest.get("refocus_seconds"),
+    }
+    return JSONResponse(doc)
+
+
+@router.api_route("/jobs/{job_id}/results/{name}", methods=["GET", "HEAD"], tags=["jobs"],
+                  summary="Download one result file (ETag, Repr-Digest, Range)")
+def get_result_file(job_id: str, name: str, request: Request,
+                    who: Caller) -> Response:
+    _job_row, manifest = _results_of(request, who, job_id)
+    meta = manifest["files"].get(name)
+    if meta is None:
+        known = ", ".join(FORMATS[f][0] for f in available_formats())
+        raise Problem(404, "no-such-result", f"job {job_id} has no result {name!r} ({known}, "
+                      "preview-NNNN.png, depth.png)")
+    return _file(request, job_id, name, meta)
+
+
+def _file(request: Request, job_id: str, name: str, meta: dict) -> Response:
+    path = request.app.state.settings.data_dir / "jobs" / job_id / "results" / name
+    if not path.is_file():
+        raise Problem(410, "job-dismissed", f"the results of job {job_id} are gone")
+    etag = f'"{meta["sha256"]}"'
+    headers = {"ETag": etag, "Repr-Digest": digest_header(meta["sha256"]),
+               "Cache-Control": "private, max-age=0, must-revalidate"}
+    inm = request.headers.get("if-none-match")
+    if inm is not None and (inm.strip() == "*" or etag in [t.strip().removeprefix("W/")
+                                                          for t in inm.split(",")]):
+        return Response(status_code=304, headers=headers)
+    rng = request.headers.get("range")
+    if rng is not None:
+        _check_range(rng, meta["bytes"])
+    return FileResponse(path, media_type=meta["type"], headers=headers,
+                        filename=None if name.endswith(".png") else name)
+
+
+def _check_range(value: str, size: int) -> None:
+    """Refuse an unsatisfiable single range with a problem body (RFC 9110 section 15.5.17)."""
+    unit, _, spec = value.partition("=")
+    if unit.strip() != "bytes" or "," in spec:
+        return
+    first, _, last = spec.strip().partition("-")
+    if first.isdigit() and int(first) >= size or (not first and last == "0"):
+        raise Problem(416, "range-not-satisfiable", f"range {value!r} is outside the "
+                      f"{size}-byte file", headers={"Content-Range": f"bytes */{size}"})
+    if not (first.isdigit() or (not first and last.isdigit())) or \
+            (first.isdigit() and last and (not last.isdigit() or int(last) < int(first))):
+        raise Problem(416, "range-not-satisfiable", f"malformed range {value!r}",
+                      headers={"Content-Range": f"bytes */{size}"})
+
+
+JOB_STATUS_VALUES = JOB_STATUSES

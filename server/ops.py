@@ -1,0 +1,56 @@
+"""Operations: ``/livez``, ``/readyz``, ``/metrics``, ``/admin/workers``."""
+
+from __future__ import annotations
+
+import shutil
+import time
+
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
+
+from server.auth import Caller
+from server.problems import Problem
+
+router = APIRouter(tags=["operations"])
+
+
+@router.get("/livez", summary="The process is up")
+def livez() -> dict:
+    return {"status": "ok"}
+
+
+@router.get("/readyz", summary="Store, disk and an OpenCL worker are ready",
+            responses={503: {"description": "not ready (the body says which check failed)"}})
+def readyz(request: Request) -> Response:
+    st = request.app.state
+    checks: dict[str, dict] = {}
+    try:
+        checks["store"] = {"ok": st.store.ping()}
+    except Exception as exc:  # the store file is gone or corrupt
+        checks["store"] = {"ok": False, "error": str(exc)}
+    free = shutil.disk_usage(st.settings.data_dir).free
+    checks["disk"] = {"ok": free >= st.settings.min_free_bytes, "free_bytes": free}
+    if st.executor is None:
+        checks["device"] = {"ok": True, "note": "no local workers (--workers 0)"}
+    else:
+        recent = [w for w in st.store.workers() if time.time() - w["heartbeat"] < 10]
+        devices = sorted({w["device"] for w in recent if w["device"]})
+        checks["device"] = {"ok": bool(devices), "devices": devices, "workers": len(recent)}
+    ok = all(c["ok"] for c in checks.values())
+    return JSONResponse({"status": "ready" if ok else "not ready", "checks": checks},
+                        status_code=200 if ok else 503)
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+def metrics(request: Request) -> Response:
+    return Response(request.app.state.metrics.render(),
+                    media_type="text/plain; version=0.0.4; charset=utf-8")
+
+
+@router.get("/admin/workers", summary="Worker processes (admin)")
+def workers(request: Request, who: Caller) -> dict:
+    if not who.admin:
+        raise Problem(403, "admin-only", "this needs an admin token")
+    st = request.app.state
+    return {"workers": st.store.workers(),
+            "processes": [] if st.executor is None else st.executor.describe()}

@@ -1,0 +1,246 @@
+"""The processes (OGC API - Processes): input models, descriptions, and plan building.
+
+The JSON inputs mean exactly what the ``cpi-cl refocus`` flags mean: they are turned into the
+same ``argparse.Namespace`` and planned by :func:`cpi_cl.cli.options.plan_from_args`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from cpi_cl.cli.options import plan_from_args
+from cpi_cl.errors import CPIError
+from cpi_cl.optics import MAX_PLANES, RefocusPlan
+from cpi_cl.planes import plan_layouts
+from server.datasets import header_dataset
+
+_STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+Transform = Literal["aperture", "rotation", "shear-a", "shear-b"]
+Axes = Annotated[str, Field(pattern=r"^(|x|y|xy|yx)$", description="mirrored axes: x, y or xy")]
+
+
+class ArbitraryPlanes(BaseModel):
+    """CPI between arbitrary planes: lens of focal length f imaging za onto D_A, zb onto D_B."""
+
+    model_config = _STRICT
+    model: Literal["arbitrary-planes"]
+    f: float
+    za: float
+    zb: float
+
+
+class CorrelationLightFieldMicroscope(BaseModel):
+    """Correlation light-field microscope: objective f, magnifications ma (D_A), mb (D_B)."""
+
+    model_config = _STRICT
+    model: Literal["clm"]
+    f: float
+    ma: float
+    mb: float
+
+
+class Explicit(BaseModel):
+    """Per-plane coefficients alpha, beta given directly."""
+
+    model_config = _STRICT
+    model: Literal["explicit"]
+    alpha: Annotated[list[float], Field(min_length=1, max_length=MAX_PLANES)]
+    beta: Annotated[list[float], Field(min_length=1, max_length=MAX_PLANES)]
+
+
+Optics = Annotated[ArbitraryPlanes | CorrelationLightFieldMicroscope | Explicit,
+                   Field(discriminator="model")]
+
+
+class RefocusInputs(BaseModel):
+    """Inputs of ``refocus``; each field is the CLI flag of the same name."""
+
+    model_config = _STRICT
+    dataset: Annotated[str, Field(min_length=1, max_length=64,
+                                  description="id of a dataset (GET /datasets)")]
+    optics: Optics
+    z: Annotated[list[float] | None, Field(min_length=1, max_length=MAX_PLANES,
+                                           description="planes to refocus (--z)")] = None
+    z_range: Annotated[list[float] | None, Field(
+        min_length=3, max_length=3, description="[start, stop, step], stop inclusive")] = None
+    transform: Transform | Annotated[list[float], Field(min_length=2, max_length=2)] | None = None
+    aperture: Annotated[float | None, Field(gt=0, description="aperture radius")] = None
+    p: Annotated[list[float] | None, Field(min_length=2, max_length=2,
+                                           description="[p1, p2] overriding the model")] = None
+    flip_a: Axes = ""
+    flip_b: Axes = ""
+    correction: bool = True
+    interpolation: Literal["linear", "nearest"] = "linear"
+
+
+class ReconstructInputs(RefocusInputs):
+    """Inputs of ``reconstruct``: a frames dataset, correlated, then refocused."""
+
+    roi_a: Annotated[list[int] | None, Field(min_length=4, max_length=4,
+                                             description="[x, y, w, h] of D_A")] = None
+    roi_b: Annotated[list[int] | None, Field(min_length=4, max_length=4,
+                                             description="[x, y, w, h] of D_B")] = None
+    binning: Annotated[int | None, Field(ge=1, le=64)] = None
+
+
+class RefocusRequest(BaseModel):
+    """``POST /processes/refocus/execution`` body (OGC execute request)."""
+
+    model_config = ConfigDict(extra="forbid")
+    inputs: RefocusInputs
+    outputs: dict | None = None
+    response: Literal["document"] | None = None
+
+
+class ReconstructRequest(BaseModel):
+    """``POST /processes/reconstruct/execution`` body (OGC execute request)."""
+
+    model_config = ConfigDict(extra="forbid")
+    inputs: ReconstructInputs
+    outputs: dict | None = None
+    response: Literal["document"] | None = None
+
+
+PROCESSES = {
+    "refocus": {
+        "title": "Refocus a correlation dataset into a 3D stack",
+        "description": "Refocus Gamma onto the requested planes (the cpi-cl refocus command).",
+        "model": RefocusInputs,
+        "kind": "gamma",
+    },
+    "reconstruct": {
+        "title": "Correlate camera frames, then refocus",
+        "description": "Correlate a [t, y, x] frame stack into Gamma on the two ROIs, then "
+                       "refocus it onto the requested planes.",
+        "model": ReconstructInputs,
+        "kind": "frames",
+    },
+}
+
+
+def reconstruct_available() -> bool:
+    """True once the frame-correlation module is installed."""
+    try:
+        return importlib.util.find_spec("cpi_cl.correlation.correlator") is not None
+    except ImportError:
+        return False
+
+
+class InputError(CPIError):
+    """Inputs that are well-formed JSON but give no plan; ``kind`` is the problem type."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+def _namespace(inputs: dict) -> argparse.Namespace:
+    optics = inputs["optics"]
+    transform = inputs.get("transform")
+    c = d = None
+    if isinstance(transform, list):
+        c, d = transform
+        transform = None
+    p = inputs.get("p") or (None, None)
+    return argparse.Namespace(
+        optics=optics["model"],
+        f=optics.get("f"), za=optics.get("za"), zb=optics.get("zb"),
+        ma=optics.get("ma"), mb=optics.get("mb"),
+        alpha=optics.get("alpha"), beta=optics.get("beta"),
+        p1=p[0], p2=p[1],
+        flip_a=tuple(inputs.get("flip_a") or ""), flip_b=tuple(inputs.get("flip_b") or ""),
+        z=inputs.get("z"), z_range=inputs.get("z_range"),
+        transform=transform, c=c, d=d,
+        aperture=inputs.get("aperture"),
+        interpolation=inputs.get("interpolation", "linear"),
+        no_correction=not inputs.get("correction", True),
+    )
+
+
+def build_plan(inputs: dict, four_d: bool) -> RefocusPlan:
+    """The refocus plan for validated ``inputs`` (a dict of :class:`RefocusInputs`)."""
+    if inputs.get("z") is not None and inputs.get("z_range") is not None:
+        raise InputError("invalid-parameter", "give either z or z_range, not both")
+    zr = inputs.get("z_range")
+    if zr is not None and (zr[2] == 0 or (zr[1] - zr[0]) / zr[2] < 0):
+        raise InputError("no-valid-plane", f"z_range {zr} gives no planes")
+    try:
+        return plan_from_args(_namespace(inputs), four_d=four_d)
+    except CPIError as exc:
+        msg = str(exc)
+        kind = "no-valid-plane" if ("no planes" in msg or "gives no" in msg) else \
+            "invalid-parameter"
+        raise InputError(kind, str(exc)) from exc
+
+
+def check_plan(inputs: dict, dataset_info: dict) -> RefocusPlan:
+    """Plan against the dataset's header: every plane must give a valid grid."""
+    if dataset_info["kind"] == "gamma":
+        ds = header_dataset(dataset_info)
+    else:
+        ds = None
+    plan = build_plan(inputs, four_d=True if ds is None else ds.four_d)
+    if ds is not None:
+        try:
+            plan_layouts(ds, plan)
+        except CPIError as exc:
+            raise InputError("no-valid-plane", f"no valid plane for this dataset: {exc}") from exc
+    return plan
+
+
+def _inline(schema: dict) -> dict:
+    """A JSON schema with its ``$defs`` references resolved (for process descriptions)."""
+    defs = schema.get("$defs", {})
+
+    def walk(node):
+        if isinstance(node, dict):
+            if "$ref" in node:
+                return walk(defs[node["$ref"].split("/")[-1]])
+            return {k: walk(v) for k, v in node.items() if k != "$defs"}
+        if isinstance(node, list):
+            return [walk(v) for v in node]
+        return node
+
+    return walk(schema)
+
+
+def describe(pid: str, base: str, summary: bool = False) -> dict:
+    """The OGC process (summary) document."""
+    spec = PROCESSES[pid]
+    doc = {
+        "id": pid,
+        "title": spec["title"],
+        "description": spec["description"],
+        "version": "1.0.0",
+        "jobControlOptions": ["async-execute"],
+        "outputTransmission": ["reference"],
+        "links": [
+            {"href": f"{base}/processes/{pid}", "rel": "self", "type": "application/json"},
+            {"href": f"{base}/processes/{pid}/execution",
+             "rel": "http://www.opengis.net/def/rel/ogc/1.0/execute", "type": "application/json"},
+        ],
+    }
+    if pid == "reconstruct":
+        doc["available"] = reconstruct_available()
+    if summary:
+        return doc
+    schema = _inline(spec["model"].model_json_schema())
+    required = set(schema.get("required", ()))
+    doc["inputs"] = {
+        name: {"title": prop.get("title", name), "description": prop.get("description", ""),
+               "schema": prop, "minOccurs": 1 if name in required else 0, "maxOccurs": 1}
+        for name, prop in schema["properties"].items()
+    }
+    doc["outputs"] = {
+        "stack": {"title": "refocused stack",
+                  "schema": {"type": "string", "contentMediaType": "image/x-exr"}},
+        "previews": {"title": "one PNG per plane",
+                     "schema": {"type": "string", "contentMediaType": "image/png"}},
+        "depth": {"title": "depth map", "schema": {"type": "string",
+                                                   "contentMediaType": "image/png"}},
+    }
+    return doc

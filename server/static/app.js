@@ -1,0 +1,226 @@
+// The service's page: sign in, upload (tus), submit, job list with live progress, job viewer.
+"use strict";
+
+const $ = (sel) => document.querySelector(sel);
+const state = { token: localStorage.getItem("cpi-token") || "", job: null, timer: null, urls: [] };
+
+function headers(extra) {
+  const h = { ...(extra || {}) };
+  if (state.token) h.Authorization = `Bearer ${state.token}`;
+  return h;
+}
+
+async function api(path, opts = {}) {
+  const r = await fetch(path, { ...opts, headers: headers(opts.headers) });
+  if (!r.ok) {
+    let detail = r.statusText;
+    try { detail = (await r.json()).detail || detail; } catch (e) { /* not JSON */ }
+    throw new Error(`${r.status}: ${detail}`);
+  }
+  return r;
+}
+
+async function blobUrl(href) {
+  const r = await api(href);
+  const url = URL.createObjectURL(await r.blob());
+  state.urls.push(url);
+  return url;
+}
+
+function say(sel, text, error) {
+  const el = $(sel);
+  el.textContent = text;
+  el.className = error ? "error" : "muted";
+}
+
+async function signIn(ev) {
+  if (ev) ev.preventDefault();
+  state.token = $("#token").value.trim();
+  localStorage.setItem("cpi-token", state.token);
+  try {
+    await api("/jobs?limit=1");
+    say("#whoami", "signed in");
+    await refreshDatasets();
+    await refreshJobs();
+    if (!state.timer) state.timer = setInterval(tick, 700);
+  } catch (e) {
+    say("#whoami", `sign-in failed: ${e.message}`, true);
+  }
+}
+
+async function refreshDatasets(select) {
+  const r = await (await api("/datasets")).json();
+  const sel = $("#dataset");
+  sel.innerHTML = "";
+  for (const d of r.datasets.filter((d) => d.kind === "gamma")) {
+    const o = document.createElement("option");
+    o.value = d.id;
+    o.textContent = `${d.filename} ${JSON.stringify(d.shape)} (${d.id.slice(0, 8)})`;
+    sel.appendChild(o);
+  }
+  if (select) sel.value = select;
+}
+
+async function doUpload() {
+  const file = $("#file").files[0];
+  if (!file) { say("#upload-status", "choose a file first", true); return; }
+  const pitch = $("#pitch").value.trim();
+  say("#upload-status", "uploading…");
+  try {
+    const url = await Tus.upload(file, {
+      endpoint: new URL("/uploads", location.href).href, headers: headers(),
+      metadata: pitch ? { pitch_a: pitch, pitch_b: pitch } : {},
+      chunkSize: 256 * 1024,
+      onProgress: (done, total) => { $("#upload-progress").value = (100 * done) / total; },
+    });
+    const id = url.split("/").pop();
+    const d = await (await api(`/datasets/${id}`)).json();
+    say("#upload-status", `dataset ${id} ${JSON.stringify(d.shape)}`);
+    $("#upload-status").dataset.id = id;
+    await refreshDatasets(id);
+  } catch (e) {
+    say("#upload-status", `upload failed: ${e.message}`, true);
+  }
+}
+
+function number(sel) { return parseFloat($(sel).value); }
+
+async function submit(ev) {
+  ev.preventDefault();
+  const model = $("#model").value;
+  const optics = model === "clm"
+    ? { model, f: number("#f"), ma: number("#ma"), mb: number("#mb") }
+    : { model, f: number("#f"), za: number("#za"), zb: number("#zb") };
+  const inputs = {
+    dataset: $("#dataset").value, optics,
+    z_range: [number("#zstart"), number("#zstop"), number("#zstep")],
+    transform: $("#transform").value, flip_b: $("#flipb").value,
+    correction: $("#correction").checked,
+  };
+  if ($("#aperture").value !== "") inputs.aperture = number("#aperture");
+  try {
+    const r = await api("/processes/refocus/execution", {
+      method: "POST", body: JSON.stringify({ inputs }),
+      headers: { "Content-Type": "application/json" } });
+    const st = await r.json();
+    say("#submit-status", `job ${st.jobID} accepted`);
+    await refreshJobs();
+    openJob(st.jobID);
+  } catch (e) {
+    say("#submit-status", `refused: ${e.message}`, true);
+  }
+}
+
+async function refreshJobs() {
+  const r = await (await api("/jobs?limit=50")).json();
+  const body = $("#jobs tbody");
+  body.innerHTML = "";
+  for (const j of r.jobs) {
+    const tr = document.createElement("tr");
+    tr.dataset.job = j.jobID;
+    tr.dataset.status = j.status;
+    tr.innerHTML = `<td><code>${j.jobID.slice(0, 8)}</code></td><td>${j.processID}</td>
+      <td class="status-${j.status}">${j.status}${j.reason ? " (" + j.reason + ")" : ""}</td>
+      <td><progress max="100" value="${j.progress}"></progress> ${j.progress}%</td>
+      <td>${(j.created || "").replace("T", " ").slice(0, 19)}</td><td></td>`;
+    tr.addEventListener("click", () => openJob(j.jobID));
+    body.appendChild(tr);
+  }
+}
+
+async function tick() {
+  try {
+    await refreshJobs();
+    if (state.job) await showJob();
+  } catch (e) { /* keep polling */ }
+}
+
+function openJob(id) {
+  if (state.job !== id) {
+    state.urls.forEach((u) => URL.revokeObjectURL(u));
+    state.urls = [];
+    state.results = null;
+    $("#viewer").hidden = true;
+  }
+  state.job = id;
+  $("#job-section").hidden = false;
+  $("#job-id").textContent = id;
+  showJob();
+}
+
+async function showJob() {
+  const id = state.job;
+  const st = await (await api(`/jobs/${id}`)).json();
+  $("#job-status").textContent = `${st.status} ${st.progress}%`;
+  $("#job-status").className = `status-${st.status}`;
+  $("#job-section").dataset.status = st.status;
+  $("#job-message").textContent = st.message || "";
+  if (st.status === "successful" && !state.results) await showResults(id);
+}
+
+async function showResults(id) {
+  const res = await (await api(`/jobs/${id}/results`)).json();
+  state.results = res;
+  const slider = $("#zslider");
+  slider.max = String(Math.max(res.previews.length - 1, 0));
+  slider.value = "0";
+  await showPlane();
+  if (res.depth) $("#depth img").src = await blobUrl(res.depth.href);
+  const dl = $("#downloads");
+  dl.innerHTML = "";
+  for (const [fmt, link] of Object.entries(res.formats)) {
+    const b = document.createElement("button");
+    b.type = "button";
+    b.dataset.format = fmt;
+    b.textContent = `download ${fmt} (${(link.bytes / 1024).toFixed(0)} KiB)`;
+    b.addEventListener("click", () => download(link.href));
+    dl.appendChild(b);
+  }
+  $("#viewer").hidden = false;
+}
+
+async function showPlane() {
+  const res = state.results;
+  if (!res || !res.previews.length) return;
+  const k = parseInt($("#zslider").value, 10);
+  const p = res.previews[k];
+  $("#zlabel").textContent = `z = ${p.z}`;
+  const ticket = (state.planeTicket = (state.planeTicket || 0) + 1);
+  const url = await blobUrl(p.href);
+  if (ticket !== state.planeTicket) return;  // the slider moved on while this one loaded
+  const img = $("#preview img");
+  img.src = url;
+  img.dataset.index = String(k);
+}
+
+async function download(href) {
+  const r = await api(href);
+  const name = href.split("/").pop();
+  const a = document.createElement("a");
+  a.href = URL.createObjectURL(await r.blob());
+  a.download = name;
+  document.body.appendChild(a);
+  a.click();
+  a.remove();
+}
+
+async function cancel() {
+  if (!state.job) return;
+  await api(`/jobs/${state.job}`, { method: "DELETE" });
+  state.results = null;
+  $("#viewer").hidden = true;
+  await tick();
+}
+
+$("#signin-form").addEventListener("submit", signIn);
+$("#upload").addEventListener("click", doUpload);
+$("#submit-form").addEventListener("submit", submit);
+$("#zslider").addEventListener("input", showPlane);
+$("#cancel").addEventListener("click", cancel);
+$("#model").addEventListener("change", () => {
+  const clm = $("#model").value === "clm";
+  document.querySelector(".clm").hidden = !clm;
+  document.querySelector(".ap").hidden = clm;
+});
+$("#token").value = state.token;
+if (state.token) signIn();

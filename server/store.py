@@ -1,0 +1,445 @@
+"""The durable store: users, tokens, uploads, datasets, jobs, events, workers in one SQLite file.
+
+SQLite in WAL mode lets the HTTP server and every worker process read concurrently while one of
+them writes. Every read-modify-write runs in ``BEGIN IMMEDIATE`` (the write lock is taken before
+the read), so two workers can never claim the same job. A claim gives the worker a *lease*
+(``lease_expires``) that its heartbeats extend, and bumps ``attempt``: every later write from the
+worker names the attempt it holds and matches no row once the job was requeued, cancelled or
+finished, which fences a stale worker out.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sqlite3
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS users (
+    name TEXT PRIMARY KEY, admin INTEGER NOT NULL DEFAULT 0, created REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS tokens (
+    id TEXT PRIMARY KEY, user TEXT NOT NULL REFERENCES users(name), secret_hash TEXT NOT NULL,
+    created REAL NOT NULL, revoked INTEGER NOT NULL DEFAULT 0);
+CREATE TABLE IF NOT EXISTS uploads (
+    id TEXT PRIMARY KEY, user TEXT NOT NULL, filename TEXT NOT NULL, kind TEXT NOT NULL,
+    length INTEGER NOT NULL, "offset" INTEGER NOT NULL DEFAULT 0, metadata TEXT NOT NULL,
+    created REAL NOT NULL, expires REAL NOT NULL, state TEXT NOT NULL, error TEXT);
+CREATE TABLE IF NOT EXISTS datasets (
+    id TEXT PRIMARY KEY, user TEXT NOT NULL, kind TEXT NOT NULL, filename TEXT NOT NULL,
+    path TEXT NOT NULL, source TEXT NOT NULL, bytes INTEGER NOT NULL, sha256 TEXT,
+    info TEXT NOT NULL, created REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY, user TEXT NOT NULL, process TEXT NOT NULL, dataset TEXT,
+    inputs TEXT NOT NULL, status TEXT NOT NULL, reason TEXT, message TEXT,
+    progress INTEGER NOT NULL DEFAULT 0, planes_done INTEGER NOT NULL DEFAULT 0,
+    planes_total INTEGER, created REAL NOT NULL, started REAL, finished REAL, updated REAL NOT NULL,
+    attempt INTEGER NOT NULL DEFAULT 0, lost INTEGER NOT NULL DEFAULT 0,
+    max_attempts INTEGER NOT NULL, lease_owner TEXT, lease_expires REAL,
+    idem_key TEXT, request_hash TEXT, results TEXT, UNIQUE (user, idem_key));
+CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, created);
+CREATE INDEX IF NOT EXISTS jobs_by_user ON jobs (user, created);
+CREATE TABLE IF NOT EXISTS events (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, job TEXT NOT NULL, attempt INTEGER, ts REAL NOT NULL,
+    kind TEXT NOT NULL, detail TEXT);
+CREATE INDEX IF NOT EXISTS events_by_job ON events (job, id);
+CREATE TABLE IF NOT EXISTS workers (
+    id TEXT PRIMARY KEY, pid INTEGER NOT NULL, device TEXT, started REAL NOT NULL,
+    heartbeat REAL NOT NULL, job TEXT, state TEXT NOT NULL);
+"""
+
+ACTIVE = ("accepted", "running")
+FINISHED = ("successful", "failed", "dismissed")
+JOB_STATUSES = ACTIVE + FINISHED
+
+
+def now() -> float:
+    return time.time()
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
+
+
+class Store:
+    """One SQLite file; a connection per thread (each process opens its own)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._local = threading.local()
+        c = self.conn()
+        c.execute("PRAGMA journal_mode=WAL")
+        c.executescript(SCHEMA)
+
+    # -- connections and transactions ------------------------------------------------------
+    def conn(self) -> sqlite3.Connection:
+        c = getattr(self._local, "conn", None)
+        if c is None:
+            c = sqlite3.connect(self.path, timeout=30.0, isolation_level=None,
+                                check_same_thread=False)
+            c.row_factory = sqlite3.Row
+            c.execute("PRAGMA busy_timeout=30000")
+            c.execute("PRAGMA synchronous=FULL")
+            c.execute("PRAGMA foreign_keys=ON")
+            self._local.conn = c
+        return c
+
+    @contextlib.contextmanager
+    def tx(self) -> Iterator[sqlite3.Connection]:
+        """A write transaction: ``BEGIN IMMEDIATE`` takes the write lock before any read."""
+        c = self.conn()
+        c.execute("BEGIN IMMEDIATE")
+        try:
+            yield c
+        except BaseException:
+            c.execute("ROLLBACK")
+            raise
+        c.execute("COMMIT")
+
+    def one(self, sql: str, args: tuple = ()) -> dict | None:
+        row = self.conn().execute(sql, args).fetchone()
+        return None if row is None else dict(row)
+
+    def all(self, sql: str, args: tuple = ()) -> list[dict]:
+        return [dict(r) for r in self.conn().execute(sql, args).fetchall()]
+
+    def ping(self) -> bool:
+        return self.conn().execute("SELECT 1").fetchone()[0] == 1
+
+    def close(self) -> None:
+        c = getattr(self._local, "conn", None)
+        if c is not None:
+            c.close()
+            self._local.conn = None
+
+    # -- users and tokens --------------------------------------------------------------------
+    def ensure_user(self, c: sqlite3.Connection, name: str, admin: bool = False) -> None:
+        c.execute("INSERT INTO users (name, admin, created) VALUES (?, ?, ?) "
+                  "ON CONFLICT(name) DO UPDATE SET admin = max(admin, excluded.admin)",
+                  (name, int(admin), now()))
+
+    def add_token(self, user: str, token_id: str, secret_hash: str, admin: bool) -> None:
+        with self.tx() as c:
+            self.ensure_user(c, user, admin)
+            c.execute("INSERT INTO tokens (id, user, secret_hash, created) VALUES (?, ?, ?, ?)",
+                      (token_id, user, secret_hash, now()))
+
+    def token(self, token_id: str) -> dict | None:
+        return self.one("SELECT t.id, t.user, t.secret_hash, t.revoked, u.admin FROM tokens t "
+                        "JOIN users u ON u.name = t.user WHERE t.id = ?", (token_id,))
+
+    # -- uploads -----------------------------------------------------------------------------
+    def create_upload(self, row: dict) -> None:
+        with self.tx() as c:
+            self.ensure_user(c, row["user"])
+            c.execute("INSERT INTO uploads (id, user, filename, kind, length, metadata, created, "
+                      "expires, state) VALUES (:id, :user, :filename, :kind, :length, :metadata, "
+                      ":created, :expires, 'uploading')", row)
+
+    def upload(self, upload_id: str) -> dict | None:
+        return self.one("SELECT * FROM uploads WHERE id = ?", (upload_id,))
+
+    def advance_upload(self, upload_id: str, old: int, new: int) -> bool:
+        """Move the committed offset from ``old`` to ``new``; False if it was not ``old``."""
+        with self.tx() as c:
+            cur = c.execute('UPDATE uploads SET "offset" = ? WHERE id = ? AND "offset" = ? '
+                            "AND state = 'uploading'", (new, upload_id, old))
+            return cur.rowcount == 1
+
+    def end_upload(self, upload_id: str, state: str, error: str | None = None,
+                   dataset: dict | None = None) -> None:
+        """Close an upload (``complete`` with its dataset row, or rejected/expired/terminated)."""
+        with self.tx() as c:
+            c.execute("UPDATE uploads SET state = ?, error = ? WHERE id = ?",
+                      (state, error, upload_id))
+            if dataset is not None:
+                self._insert_dataset(c, dataset)
+
+    def expired_uploads(self, t: float) -> list[dict]:
+        return self.all("SELECT * FROM uploads WHERE state = 'uploading' AND expires < ?", (t,))
+
+    def pending_complete_uploads(self) -> list[dict]:
+        """Uploads whose bytes all arrived but which were never closed (crash in between)."""
+        return self.all("SELECT * FROM uploads WHERE state = 'uploading' AND \"offset\" = length")
+
+    def user_bytes(self, user: str) -> int:
+        row = self.one(
+            "SELECT (SELECT coalesce(sum(bytes), 0) FROM datasets WHERE user = ? AND "
+            "source = 'upload') + (SELECT coalesce(sum(length), 0) FROM uploads WHERE user = ? "
+            "AND state = 'uploading') AS total", (user, user))
+        return int(row["total"])
+
+    # -- datasets ----------------------------------------------------------------------------
+    @staticmethod
+    def _insert_dataset(c: sqlite3.Connection, d: dict) -> None:
+        c.execute("INSERT INTO datasets (id, user, kind, filename, path, source, bytes, sha256, "
+                  "info, created) VALUES (:id, :user, :kind, :filename, :path, :source, :bytes, "
+                  ":sha256, :info, :created)", {**d, "info": json.dumps(d["info"])})
+
+    def add_dataset(self, d: dict) -> None:
+        with self.tx() as c:
+            self.ensure_user(c, d["user"])
+            self._insert_dataset(c, d)
+
+    def dataset(self, dataset_id: str) -> dict | None:
+        d = self.one("SELECT * FROM datasets WHERE id = ?", (dataset_id,))
+        if d is not None:
+            d["info"] = json.loads(d["info"])
+        return d
+
+    def datasets(self, user: str | None, limit: int = 100) -> list[dict]:
+        if user is None:
+            rows = self.all("SELECT * FROM datasets ORDER BY created DESC LIMIT ?", (limit,))
+        else:
+            rows = self.all("SELECT * FROM datasets WHERE user = ? ORDER BY created DESC LIMIT ?",
+                            (user, limit))
+        for d in rows:
+            d["info"] = json.loads(d["info"])
+        return rows
+
+    def delete_dataset(self, dataset_id: str) -> str:
+        """Remove a dataset row: 'deleted', or 'busy' while an active job uses it."""
+        with self.tx() as c:
+            busy = c.execute("SELECT 1 FROM jobs WHERE dataset = ? AND status IN "
+                             "('accepted', 'running') LIMIT 1", (dataset_id,)).fetchone()
+            if busy:
+                return "busy"
+            c.execute("DELETE FROM datasets WHERE id = ?", (dataset_id,))
+            return "deleted"
+
+    # -- jobs: the API side ------------------------------------------------------------------
+    def create_job(self, job: dict, max_active: int) -> tuple[dict, bool]:
+        """Insert a job; ``(job, created)``. With an idempotency key already used by the same
+        user, the existing job is returned (``created`` False). Raises ``QuotaExceeded``."""
+        with self.tx() as c:
+            if job.get("idem_key"):
+                old = c.execute("SELECT * FROM jobs WHERE user = ? AND idem_key = ?",
+                                (job["user"], job["idem_key"])).fetchone()
+                if old is not None:
+                    return dict(old), False
+            active = c.execute("SELECT count(*) FROM jobs WHERE user = ? AND status IN "
+                               "('accepted', 'running')", (job["user"],)).fetchone()[0]
+            if active >= max_active:
+                raise QuotaExceeded(active)
+            self.ensure_user(c, job["user"])
+            t = now()
+            row = {"status": "accepted", "created": t, "updated": t, "progress": 0, **job}
+            c.execute("INSERT INTO jobs (id, user, process, dataset, inputs, status, created, "
+                      "updated, max_attempts, idem_key, request_hash, planes_total) VALUES (:id, "
+                      ":user, :process, :dataset, :inputs, :status, :created, :updated, "
+                      ":max_attempts, :idem_key, :request_hash, :planes_total)", row)
+            self._event(c, job["id"], 0, "accepted", None)
+        return self.job(job["id"]), True
+
+    def job(self, job_id: str) -> dict | None:
+        return self.one("SELECT * FROM jobs WHERE id = ?", (job_id,))
+
+    def jobs(self, user: str | None, status: list[str] | None = None,
+             process: list[str] | None = None, limit: int = 100) -> list[dict]:
+        where, args = [], []
+        if user is not None:
+            where.append("user = ?")
+            args.append(user)
+        if status:
+            where.append(f"status IN ({','.join('?' * len(status))})")
+            args.extend(status)
+        if process:
+            where.append(f"process IN ({','.join('?' * len(process))})")
+            args.extend(process)
+        sql = "SELECT * FROM jobs"
+        if where:
+            sql += " WHERE " + " AND ".join(where)
+        return self.all(sql + " ORDER BY created DESC, rowid DESC LIMIT ?", (*args, limit))
+
+    def dismiss(self, job_id: str, cleanup: Callable[[dict], None]) -> dict | None:
+        """Cancel an active job or remove a finished one: status ``dismissed``. ``cleanup(job)``
+        deletes its files inside the transaction, so a worker can't finish it meanwhile."""
+        with self.tx() as c:
+            job = c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if job is None:
+                return None
+            job = dict(job)
+            t = now()
+            if job["status"] in ACTIVE:
+                c.execute("UPDATE jobs SET status = 'dismissed', reason = 'cancelled', "
+                          "message = 'cancelled by the user', finished = ?, updated = ?, "
+                          "lease_owner = NULL, lease_expires = NULL WHERE id = ?", (t, t, job_id))
+                self._event(c, job_id, job["attempt"], "cancelled", f"was {job['status']}")
+            elif job["status"] != "dismissed":
+                c.execute("UPDATE jobs SET status = 'dismissed', results = NULL, updated = ?, "
+                          "message = 'results removed by the user' WHERE id = ?", (t, job_id))
+                self._event(c, job_id, job["attempt"], "removed", f"was {job['status']}")
+            cleanup(job)
+        return self.job(job_id)
+
+    # -- jobs: the worker side ---------------------------------------------------------------
+    def claim(self, worker: str, lease: float) -> dict | None:
+        """Take the oldest accepted job: running, leased to ``worker``, attempt + 1."""
+        with self.tx() as c:
+            row = c.execute("SELECT id FROM jobs WHERE status = 'accepted' "
+                            "ORDER BY created, rowid LIMIT 1").fetchone()
+            if row is None:
+                return None
+            t = now()
+            c.execute("UPDATE jobs SET status = 'running', attempt = attempt + 1, "
+                      "lease_owner = ?, lease_expires = ?, started = coalesce(started, ?), "
+                      "updated = ?, message = 'running' WHERE id = ?",
+                      (worker, t + lease, t, t, row["id"]))
+            job = dict(c.execute("SELECT * FROM jobs WHERE id = ?", (row["id"],)).fetchone())
+            self._event(c, job["id"], job["attempt"], "claimed", worker)
+            c.execute("UPDATE workers SET job = ?, state = 'busy', heartbeat = ? WHERE id = ?",
+                      (job["id"], t, worker))
+            return job
+
+    def claim_if_any(self, worker: str, lease: float) -> dict | None:
+        """:meth:`claim` after a lock-free look, so idle workers don't contend for the lock."""
+        if self.one("SELECT 1 AS x FROM jobs WHERE status = 'accepted' LIMIT 1") is None:
+            return None
+        return self.claim(worker, lease)
+
+    def requeue_expired_if_any(self) -> list[tuple[str, str]]:
+        if self.one("SELECT 1 AS x FROM jobs WHERE status = 'running' AND lease_expires < ? "
+                    "LIMIT 1", (now(),)) is None:
+            return []
+        return self.requeue_expired()
+
+    _FENCE = "id = ? AND attempt = ? AND lease_owner = ? AND status = 'running'"
+
+    def heartbeat(self, job_id: str, attempt: int, worker: str, lease: float,
+                  done: int | None = None, total: int | None = None) -> bool:
+        """Extend the lease (and record progress); False when this attempt was fenced out."""
+        t = now()
+        with self.tx() as c:
+            if done is None:
+                cur = c.execute(f"UPDATE jobs SET lease_expires = ? WHERE {self._FENCE}",
+                                (t + lease, job_id, attempt, worker))
+            else:
+                pct = int(100 * done / total) if total else 0
+                cur = c.execute(
+                    "UPDATE jobs SET lease_expires = ?, updated = ?, planes_done = ?, "
+                    "planes_total = ?, progress = ?, message = ? WHERE " + self._FENCE,
+                    (t + lease, t, done, total, min(pct, 99), f"plane {done} of {total}",
+                     job_id, attempt, worker))
+            c.execute("UPDATE workers SET heartbeat = ? WHERE id = ?", (t, worker))
+            return cur.rowcount == 1
+
+    def finish(self, job_id: str, attempt: int, worker: str, status: str, *,
+               reason: str | None = None, message: str | None = None,
+               results: dict | None = None, commit_files: Callable[[], None] | None = None,
+               ) -> bool:
+        """End this attempt (``successful`` or ``failed``). ``commit_files()`` (the rename of
+        the attempt's outputs into place) runs under the write lock, after the fence check."""
+        with self.tx() as c:
+            ok = c.execute(f"SELECT 1 FROM jobs WHERE {self._FENCE}",
+                           (job_id, attempt, worker)).fetchone()
+            if not ok:
+                return False
+            if commit_files is not None:
+                commit_files()
+            t = now()
+            c.execute("UPDATE jobs SET status = ?, reason = ?, message = ?, results = ?, "
+                      "finished = ?, updated = ?, progress = CASE WHEN ? = 'successful' THEN 100 "
+                      "ELSE progress END, lease_owner = NULL, lease_expires = NULL WHERE id = ?",
+                      (status, reason, message, None if results is None else json.dumps(results),
+                       t, t, status, job_id))
+            self._event(c, job_id, attempt, status, message)
+            c.execute("UPDATE workers SET job = NULL, state = 'idle' WHERE id = ?", (worker,))
+            return True
+
+    def release(self, job_id: str, attempt: int, worker: str, why: str) -> bool:
+        """Give a job back to the queue without counting a lost attempt (worker shutdown)."""
+        with self.tx() as c:
+            cur = c.execute(f"UPDATE jobs SET status = 'accepted', lease_owner = NULL, "
+                            f"lease_expires = NULL, message = ?, updated = ? WHERE {self._FENCE}",
+                            (f"requeued: {why}", now(), job_id, attempt, worker))
+            if cur.rowcount:
+                self._event(c, job_id, attempt, "released", why)
+            return cur.rowcount == 1
+
+    def requeue_expired(self) -> list[tuple[str, str]]:
+        """Requeue running jobs whose lease expired, or fail them past ``max_attempts`` lost
+        attempts. Returns ``(job_id, new_status)`` pairs."""
+        changed = []
+        t = now()
+        with self.tx() as c:
+            rows = c.execute("SELECT * FROM jobs WHERE status = 'running' AND lease_expires < ?",
+                             (t,)).fetchall()
+            for r in rows:
+                lost = r["lost"] + 1
+                if lost >= r["max_attempts"]:
+                    msg = (f"worker lost {lost} times (last: {r['lease_owner']}); "
+                           f"giving up after {r['max_attempts']} attempts")
+                    c.execute("UPDATE jobs SET status = 'failed', reason = 'system-error', "
+                              "message = ?, lost = ?, finished = ?, updated = ?, "
+                              "lease_owner = NULL, lease_expires = NULL WHERE id = ?",
+                              (msg, lost, t, t, r["id"]))
+                    changed.append((r["id"], "failed"))
+                else:
+                    msg = f"requeued: lease of {r['lease_owner']} expired (attempt {r['attempt']})"
+                    c.execute("UPDATE jobs SET status = 'accepted', message = ?, lost = ?, "
+                              "updated = ?, lease_owner = NULL, lease_expires = NULL "
+                              "WHERE id = ?", (msg, lost, t, r["id"]))
+                    changed.append((r["id"], "accepted"))
+                self._event(c, r["id"], r["attempt"], "lease-expired", msg)
+        return changed
+
+    # -- events ------------------------------------------------------------------------------
+    @staticmethod
+    def _event(c: sqlite3.Connection, job: str, attempt: int, kind: str, detail) -> None:
+        c.execute("INSERT INTO events (job, attempt, ts, kind, detail) VALUES (?, ?, ?, ?, ?)",
+                  (job, attempt, now(), kind, None if detail is None else str(detail)))
+
+    def add_event(self, job: str, attempt: int, kind: str, detail=None) -> None:
+        with self.tx() as c:
+            self._event(c, job, attempt, kind, detail)
+
+    def events(self, job: str) -> list[dict]:
+        return self.all("SELECT attempt, ts, kind, detail FROM events WHERE job = ? ORDER BY id",
+                        (job,))
+
+    # -- workers -----------------------------------------------------------------------------
+    def register_worker(self, worker: str, pid: int, device: str | None) -> None:
+        t = now()
+        with self.tx() as c:
+            c.execute("INSERT OR REPLACE INTO workers (id, pid, device, started, heartbeat, "
+                      "state) VALUES (?, ?, ?, ?, ?, 'idle')", (worker, pid, device, t, t))
+
+    def worker_alive(self, worker: str) -> None:
+        with self.tx() as c:
+            c.execute("UPDATE workers SET heartbeat = ? WHERE id = ?", (now(), worker))
+
+    def remove_worker(self, worker: str) -> None:
+        with self.tx() as c:
+            c.execute("DELETE FROM workers WHERE id = ?", (worker,))
+
+    def forget_process(self, pid: int) -> None:
+        """Drop the rows of a dead worker process (its jobs wait for their leases to expire)."""
+        with self.tx() as c:
+            c.execute("DELETE FROM workers WHERE pid = ?", (pid,))
+
+    def workers(self) -> list[dict]:
+        return self.all("SELECT * FROM workers ORDER BY id")
+
+    # -- metrics -----------------------------------------------------------------------------
+    def job_counts(self) -> dict[str, int]:
+        rows = self.all("SELECT status, count(*) AS n FROM jobs GROUP BY status")
+        counts = dict.fromkeys(JOB_STATUSES, 0)
+        counts.update({r["status"]: r["n"] for r in rows})
+        return counts
+
+    def durations(self) -> list[float]:
+        rows = self.all("SELECT finished - started AS d FROM jobs WHERE status = 'successful' "
+                        "AND started IS NOT NULL AND finished IS NOT NULL")
+        return [r["d"] for r in rows]
+
+
+class QuotaExceeded(Exception):
+    """The user already has the maximum number of accepted + running jobs."""
+
+    def __init__(self, active: int) -> None:
+        super().__init__(f"{active} jobs already accepted or running")
+        self.active = active

@@ -1,0 +1,255 @@
+"""A worker process: claims jobs from the store, refocuses them, writes results per attempt.
+
+Run by the local executor as ``python -m server.worker --settings FILE --index K`` with
+``PYOPENCL_CTX`` naming its device. Everything it knows about a job lives in the store: the lease
+it holds, the attempt number that fences it, progress, and cancellation (a cancelled job simply
+stops matching the worker's fenced updates, which aborts the run at the next plane).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import shutil
+import signal
+import sqlite3
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cpi_cl.errors import CPIError
+from server import logs
+from server.artifacts import write_results
+from server.config import Settings
+from server.datasets import load_frames, load_gamma
+from server.processes import build_plan
+from server.store import Store
+
+log = logs.get("worker")
+
+
+class Fenced(Exception):
+    """This attempt no longer owns the job (cancelled, requeued after a lost lease, finished)."""
+
+
+class Shutdown(Exception):
+    """The worker was asked to stop; the job goes back to the queue."""
+
+
+def _die_with_parent() -> None:
+    """Ask Linux to send SIGTERM when the server process dies (no orphaned workers)."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def make_engine(name: str):
+    """The worker's engine; the OpenCL one reports after every plane (one plane per batch),
+    which is what makes progress and cancellation per plane."""
+    if name == "opencl":
+        from cpi_cl.engines.opencl import OpenCLEngine
+
+        return OpenCLEngine(h_budget_bytes=1)
+    from cpi_cl.refocus import make_engine as make
+
+    return make(name)
+
+
+class Heartbeat(threading.Thread):
+    """Extends the lease every lease/3 seconds; flags ``lost`` once the attempt is fenced."""
+
+    def __init__(self, store: Store, job: dict, worker: str, lease: float) -> None:
+        super().__init__(daemon=True)
+        self.store, self.job, self.worker, self.lease = store, job, worker, lease
+        self.done = threading.Event()
+        self.lost = threading.Event()
+
+    def run(self) -> None:
+        while not self.done.wait(self.lease / 3):
+            try:
+                ok = self.store.heartbeat(self.job["id"], self.job["attempt"], self.worker,
+                                          self.lease)
+            except Exception:  # a busy store: try again next beat
+                log.exception("heartbeat failed", extra={"job_id": self.job["id"]})
+                continue
+            if not ok:
+                self.lost.set()
+                return
+
+
+class Worker:
+    def __init__(self, settings: Settings, index: int) -> None:
+        self.settings = settings
+        self.store = Store(settings.db_path)
+        self.id = f"w{index}-{os.getpid()}"
+        self.stop = threading.Event()
+        self.engine = make_engine(settings.engine)
+
+    def serve(self) -> None:
+        device = self.engine.device_description()
+        self.store.register_worker(self.id, os.getpid(), device)
+        log.info("worker ready", extra={"worker": self.id, "device": device})
+        last_alive = 0.0
+        try:
+            while not self.stop.is_set():
+                try:
+                    self.store.requeue_expired_if_any()
+                    job = self.store.claim_if_any(self.id, self.settings.lease_seconds)
+                    if job is None:
+                        if time.time() - last_alive > 1.0:
+                            self.store.worker_alive(self.id)
+                            last_alive = time.time()
+                        self.stop.wait(self.settings.poll_seconds)
+                        continue
+                    self.run(job)
+                except sqlite3.OperationalError:
+                    # the store stayed locked past the busy timeout (another process frozen
+                    # inside a transaction): try again; a job left running is requeued when
+                    # its lease expires
+                    log.exception("store unavailable", extra={"worker": self.id})
+                    self.stop.wait(1.0)
+        finally:
+            with contextlib.suppress(sqlite3.OperationalError):
+                self.store.remove_worker(self.id)
+            log.info("worker stopped", extra={"worker": self.id})
+
+    # -------------------------------------------------------------------------------------
+    def run(self, job: dict) -> None:
+        jid, attempt = job["id"], job["attempt"]
+        ctx = {"job_id": jid, "attempt": attempt, "worker": self.id}
+        folder = self.settings.data_dir / "jobs" / jid / f"attempt-{attempt}"
+        hb = Heartbeat(self.store, job, self.id, self.settings.lease_seconds)
+        hb.start()
+        state = {"done": 0}
+
+        def progress(done: int, total: int) -> None:
+            state["done"] = done
+            if self.stop.is_set():
+                raise Shutdown()
+            if hb.lost.is_set():
+                raise Fenced()
+            try:
+                ok = self.store.heartbeat(jid, attempt, self.id, self.settings.lease_seconds,
+                                          done, total)
+            except sqlite3.OperationalError:  # busy store: keep computing, report next plane
+                log.warning("progress not recorded (store busy)", extra=ctx)
+                return
+            if not ok:
+                raise Fenced()
+
+        log.info("job started", extra=ctx)
+        t0 = time.perf_counter()
+        try:
+            stack = self.compute(job, progress)
+            t_refocus = time.perf_counter() - t0
+            if hb.lost.is_set():
+                raise Fenced()
+            manifest = write_results(stack, folder)
+            manifest["compute_seconds"] = round(time.perf_counter() - t0, 4)
+            manifest["refocus_seconds"] = round(t_refocus, 4)
+            results = folder.parent / "results"
+
+            def commit() -> None:
+                if results.exists():
+                    shutil.rmtree(results)
+                os.replace(folder, results)
+
+            if self.store.finish(jid, attempt, self.id, "successful", results=manifest,
+                                 message=f"{len(stack)} planes", commit_files=commit):
+                log.info("job successful", extra={**ctx, "seconds": manifest["compute_seconds"]})
+                self._clean_attempts(folder.parent)
+            else:
+                raise Fenced()
+        except Fenced:
+            self.store.add_event(jid, attempt, "stopped", f"after plane {state['done']}")
+            log.info("attempt fenced out", extra={**ctx, "plane": state["done"]})
+            shutil.rmtree(folder, ignore_errors=True)
+        except Shutdown:
+            self.store.release(jid, attempt, self.id, f"worker {self.id} shutting down")
+            shutil.rmtree(folder, ignore_errors=True)
+        except CPIError as exc:
+            self._fail(job, "bad-input", str(exc), folder, ctx)
+        except Exception as exc:  # device failures and bugs: the job fails, the worker lives
+            log.exception("job failed", extra=ctx)
+            self._fail(job, "system-error", f"{type(exc).__name__}: {exc}", folder, ctx)
+        finally:
+            hb.done.set()
+
+    def _fail(self, job: dict, reason: str, message: str, folder: Path, ctx: dict) -> None:
+        shutil.rmtree(folder, ignore_errors=True)
+        if self.store.finish(job["id"], job["attempt"], self.id, "failed", reason=reason,
+                             message=message):
+            log.info("job failed", extra={**ctx, "reason": reason, "detail": message})
+
+    @staticmethod
+    def _clean_attempts(job_dir: Path) -> None:
+        for p in job_dir.glob("attempt-*"):
+            shutil.rmtree(p, ignore_errors=True)
+
+    def compute(self, job: dict, progress):
+        from cpi_cl.refocus import refocus_stack
+
+        inputs = json.loads(job["inputs"])
+        row = self.store.dataset(job["dataset"])
+        if row is None:
+            raise CPIError(f"dataset {job['dataset']} no longer exists")
+        info = row["info"]
+        if job["process"] == "reconstruct":
+            ds = correlate(load_frames(row["path"], info), info, inputs)
+        else:
+            ds = load_gamma(row["path"], info)
+        plan = build_plan(inputs, four_d=ds.four_d)
+        return refocus_stack(ds, plan, self.engine, progress=progress)
+
+
+def correlate(frames, info: dict, inputs: dict):
+    """Gamma of a frame stack (two ROIs of one sensor) through :mod:`cpi_cl.correlation`."""
+    try:
+        from cpi_cl.correlation.correlator import correlate_arrays
+        from cpi_cl.correlation.frames import Binning, Roi
+    except ImportError as exc:
+        raise CPIError("the reconstruct process needs cpi_cl.correlation") from exc
+    roi_a = inputs.get("roi_a") or info.get("roi_a")
+    roi_b = inputs.get("roi_b") or info.get("roi_b")
+    if roi_a is None or roi_b is None:
+        raise CPIError("reconstruct needs roi_a and roi_b (inputs or dataset metadata)")
+    b = int(inputs.get("binning") or info.get("binning") or 1)
+    pitch = info.get("pitch") or [1.0]
+    result = correlate_arrays(np.asarray(frames), roi_a=Roi(*roi_a), roi_b=Roi(*roi_b),
+                              bin_a=Binning(b, b), bin_b=Binning(b, b),
+                              pitch_a=pitch[0], pitch_b=pitch[0])
+    return result.to_dataset()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m server.worker")
+    ap.add_argument("--settings", required=True, help="settings JSON written by the server")
+    ap.add_argument("--index", type=int, default=0)
+    args = ap.parse_args(argv)
+    settings = Settings.from_json(Path(args.settings).read_text())
+    logs.setup()
+    _die_with_parent()
+    try:
+        worker = Worker(settings, args.index)
+    except Exception:
+        log.exception("worker could not start")
+        return 3
+
+    def on_term(signum, frame) -> None:
+        worker.stop.set()
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
+    worker.serve()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""The web page in headless Debian chromium (Playwright): sign in, upload (the page's own tus
+script), submit, watch progress, move the z-slider, download; a screenshot that is not blank."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+from cpi_cl.refocus import refocus_stack
+from cpi_cl.stack import load_stack_npz
+from tests.server_fixtures import Server, assert_same_stack, dataset_file, expected_plan, make_token
+
+CHROMIUM = "/usr/bin/chromium"
+
+
+def test_web_page_upload_submit_watch_slide_download(tmp_path):
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium; .ci/system-deps.sh "
+                    "installs it as root)")
+    sync_api = pytest.importorskip("playwright.sync_api",
+                                   reason="playwright is not installed (pip install '.[test]')")
+    from PIL import Image
+
+    data = tmp_path / "data"
+    tok = make_token(data, "webby")
+    path, ds = dataset_file(tmp_path, 32, "scene.npz")
+    zs = np.arange(189.0, 203.0 + 1e-9, 0.25)
+    with Server(data, workers=1) as srv, sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
+                                     args=["--no-sandbox", "--disable-gpu"])
+        page = browser.new_page(viewport={"width": 1280, "height": 1000}, accept_downloads=True)
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(srv.url + "/")
+        page.fill("#token", tok)
+        page.click("#signin")
+        page.wait_for_function("document.querySelector('#whoami').textContent === 'signed in'")
+
+        page.set_input_files("#file", str(path))
+        page.click("#upload")
+        page.wait_for_selector("#upload-status[data-id]", timeout=60_000)
+        dataset = page.get_attribute("#upload-status", "data-id")
+        assert page.input_value("#dataset") == dataset
+        assert page.evaluate("document.querySelector('#upload-progress').value") == 100
+
+        page.fill("#zstep", "0.25")
+        page.click("#submit")
+        page.wait_for_selector("#job-section:not([hidden])")
+        seen = set()
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            status = page.get_attribute("#job-section", "data-status") or ""
+            seen.add(page.text_content("#job-status"))
+            if status == "successful":
+                break
+            assert status in ("", "accepted", "running"), page.text_content("#job-message")
+            time.sleep(0.1)
+        assert any(s and s.startswith("running") for s in seen), seen  # progress was shown
+        page.wait_for_selector("#viewer:not([hidden])")
+        page.wait_for_function("document.querySelector('#preview img').naturalWidth > 0")
+        first = (page.get_attribute("#preview img", "src"), page.text_content("#zlabel"))
+        assert first[1] == f"z = {zs[0]:g}"
+        page.focus("#zslider")
+        for _ in range(16):
+            page.keyboard.press("ArrowRight")
+        page.wait_for_function("document.querySelector('#preview img').dataset.index === '16'")
+        page.wait_for_function("document.querySelector('#preview img').naturalWidth > 0")
+        assert page.text_content("#zlabel") == f"z = {zs[16]:g}"
+        assert page.get_attribute("#preview img", "src") != first[0]
+        page.wait_for_function("document.querySelector('#depth img').naturalWidth > 0")
+        buttons = page.eval_on_selector_all("#downloads button",
+                                            "bs => bs.map(b => b.dataset.format)")
+        assert "npz" in buttons
+        with page.expect_download() as dl:
+            page.click("#downloads button[data-format=npz]")
+        got_path = tmp_path / "from-browser.npz"
+        dl.value.save_as(got_path)
+        shot = tmp_path / "page.png"
+        page.screenshot(path=str(shot), full_page=True)
+        browser.close()
+        assert not errors, errors
+    assert_same_stack(load_stack_npz(got_path), refocus_stack(ds, expected_plan(zs), "opencl"))
+    img = np.asarray(Image.open(shot).convert("L"), dtype=np.float64)
+    assert img.shape[0] > 500 and img.shape[1] >= 1280
+    assert img.std() > 10 and len(np.unique(img)) > 50, "the screenshot looks blank"
+    print(f"screenshot: {shot}")
