@@ -14,7 +14,9 @@ from cpi_cl import __version__
 from cpi_cl.errors import CPIError, DeviceError
 
 #: Command modules under ``cpi_cl.cli``; each defines ``register(subparsers)``.
-COMMAND_MODULES = ("simulate_cmd", "optics_cmd", "refocus_cmd", "demo_cmd", "devices_cmd")
+COMMAND_MODULES = ("simulate_cmd", "optics_cmd", "refocus_cmd", "demo_cmd", "devices_cmd",
+                   "info_cmd", "preview_cmd", "serve_cmd", "token_cmd", "submit_cmd",
+                   "correlate_cmd")
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_DEVICE, EXIT_EXISTS = 0, 1, 2, 3, 4
 
