@@ -9,6 +9,17 @@ from collections.abc import Iterator
 from pathlib import Path
 
 
+def _read_umask() -> int:
+    # os.umask can only be read by setting it; done once, at import, before any threads write
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: The process umask, applied to files and folders created under temporary names.
+UMASK = _read_umask()
+
+
 @contextlib.contextmanager
 def atomic_path(final: str | os.PathLike, *, overwrite: bool = True) -> Iterator[Path]:
     """Yield a temporary path next to ``final``; on success rename it onto ``final``.
@@ -25,6 +36,8 @@ def atomic_path(final: str | os.PathLike, *, overwrite: bool = True) -> Iterator
     fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".part", dir=parent)
     os.close(fd)
     tmp_path = Path(tmp)
+    # mkstemp creates 0600; results are shared in labs, so give them the usual umask mode
+    os.chmod(tmp_path, 0o666 & ~UMASK)
     try:
         yield tmp_path
         with open(tmp_path, "rb") as fh:

@@ -333,3 +333,15 @@ def test_demo_runs_and_reports(tmp_path):
     assert summary["planes"] > 5
     for p in summary["outputs"]:
         assert Path(p).is_file()
+
+
+def test_outputs_get_the_umask_mode_not_0600(fig1_file, tmp_path):
+    import os
+    import stat
+
+    out = tmp_path / "s.npz"
+    cli("refocus", str(fig1_file), "-o", str(out), "--alpha", "0.4", "--beta", "0.6", "--quiet")
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~mask
+    assert not list(tmp_path.glob(".s.npz.*"))  # no temporary left behind

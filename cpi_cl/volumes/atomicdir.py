@@ -9,6 +9,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from cpi_cl.atomic import UMASK
+
 
 @contextlib.contextmanager
 def atomic_directory(final: str | os.PathLike, *, overwrite: bool = False) -> Iterator[Path]:
@@ -25,6 +27,7 @@ def atomic_directory(final: str | os.PathLike, *, overwrite: bool = False) -> It
     if not parent.is_dir():
         raise FileNotFoundError(f"output folder does not exist: {parent}")
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".part", dir=parent))
+    os.chmod(tmp, 0o777 & ~UMASK)  # mkdtemp makes 0700; outputs get the usual umask mode
     try:
         yield tmp
         _fsync_tree(tmp)
