@@ -61,18 +61,9 @@ def run_cli(args: list[str]) -> dict:
 
 def sgemm_gflops(pa: int, pb: int, k: int, repeats: int = 3) -> float:
     """NumPy/SciPy SGEMM ``M[pa, pb] += Xa^T Xb`` (the product the host path runs)."""
-    from scipy.linalg import blas
+    from cpi_cl.correlation.opencl_path import gemm_numpy_seconds
 
-    rng = np.random.default_rng(0)
-    xa = rng.standard_normal((k, pa), dtype=np.float32)
-    xb = rng.standard_normal((k, pb), dtype=np.float32)
-    m = np.zeros((pa, pb), dtype=np.float32)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        blas.sgemm(1.0, xb.T, xa.T, beta=1.0, c=m.T, trans_b=1, overwrite_c=1)
-        best = min(best, time.perf_counter() - t0)
-    return 2.0 * pa * pb * k / best * 1e-9
+    return 2.0 * pa * pb * k / gemm_numpy_seconds(pa, pb, k, repeats) * 1e-9
 
 
 def main() -> int:

@@ -272,7 +272,8 @@ def _gemm_opencl_seconds(rt: Runtime, pa: int, pb: int, k: int, repeats: int = 2
     return best
 
 
-def _gemm_numpy_seconds(pa: int, pb: int, k: int, repeats: int = 2) -> float:
+def gemm_numpy_seconds(pa: int, pb: int, k: int, repeats: int = 2) -> float:
+    """Best time of the host path's SGEMM ``M[pa, pb] += Xa^T Xb`` with ``k`` frames."""
     from scipy.linalg import blas
 
     rng = np.random.default_rng(0)
@@ -294,7 +295,7 @@ def calibrate(rt: Runtime, p_a: int, p_b: int, frames: int = 256) -> dict:
     key = (rt.device.int_ptr, pa, pb, frames)
     if key not in _CALIBRATION:
         flop = 2.0 * pa * pb * frames
-        t_np = _gemm_numpy_seconds(pa, pb, frames)
+        t_np = gemm_numpy_seconds(pa, pb, frames)
         t_cl = _gemm_opencl_seconds(rt, pa, pb, frames)
         _CALIBRATION[key] = {
             "pixels": [pa, pb],

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl import __version__
+from cpi_cl.atomic import atomic_directory
 from cpi_cl.errors import CPIError
 from cpi_cl.stack import Stack
-from cpi_cl.volumes.atomicdir import atomic_directory
 from cpi_cl.volumes.grid import Volume, volume_from_stack
 from cpi_cl.volumes.meta import FORMAT_MARKER, FORMAT_VERSION, jsonable, unit_names
 from cpi_cl.volumes.ometiff import grid_record, volume_from_record
