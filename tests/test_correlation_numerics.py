@@ -280,8 +280,10 @@ def test_product_kernel_variants(rng, runtime, variant):
     assert rel_err(got, ref) <= 1e-5
 
 
-def test_opencl_under_pocl_cbs_work_group_method(rng, tmp_path):
-    """PoCL's other work-group method must give the same result (fresh process)."""
+@pytest.mark.parametrize("method", ["workitemloops", "loopvec"])
+def test_opencl_under_each_pocl_work_group_method(rng, tmp_path, method):
+    """PoCL's work-group methods must give the same result (fresh process). PoCL 3.0 knows
+    'loopvec' and 'workitemloops' ('cbs' came later and falls back to 'auto' here)."""
     import os
     import subprocess
     import sys
@@ -316,8 +318,9 @@ def test_opencl_under_pocl_cbs_work_group_method(rng, tmp_path):
         "    ref = xa.astype(np.float64).T @ xb.astype(np.float64)\n"
         "    assert rel_err(out, ref) <= 1e-5, variant\n"
     )
-    env = dict(os.environ, POCL_WORK_GROUP_METHOD="cbs", POCL_KERNEL_CACHE="0")
+    env = dict(os.environ, POCL_WORK_GROUP_METHOD=method, POCL_KERNEL_CACHE="0")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     proc = subprocess.run([sys.executable, "-c", code], env=env, cwd=root, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "Unknown work group generation method" not in proc.stderr
