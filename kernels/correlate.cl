@@ -25,7 +25,7 @@
  *   accumulate_products_vec   the same update for CPU devices (PoCL): no local memory and no
  *                         barriers (PoCL runs work-groups with barriers as separate loops and
  *                         spills the per-item accumulators: the tiled kernel runs at ~1 GFLOP/s
- *                         there, this one at 10-20 GFLOP/s on the 2-core machine). Each
+ *                         there). Each
  *                         work-item accumulates VEC_ROWS rows x 16 consecutive columns as float16
  *                         vectors over all k.
  *                         global (ldm / 16, band_rows / VEC_ROWS), any local size dividing it.
@@ -115,7 +115,7 @@ void accumulate_products(const int k_pad, const int lda, const int a_col0,
             }
             for (int r = 0; r < RT; ++r)
                 for (int c = 0; c < RT; ++c)
-                    acc[r][c] = fma(a[r], b[c], acc[r][c]);
+                    acc[r][c] += a[r] * b[c];
         }
         barrier(CLK_LOCAL_MEM_FENCE);
     }
@@ -138,14 +138,16 @@ __kernel void accumulate_products_vec(const int k_pad, const int lda, const int 
     float16 acc[VEC_ROWS];
     for (int r = 0; r < VEC_ROWS; ++r)
         acc[r] = (float16)(0.0f);
+    /* Plain aligned float16 pointers and multiply-adds rather than vload16/vstore16/fma, which
+     * PoCL 3.0 (PyPI) leaves as out-of-line calls; ldb, ldm and j0 are multiples of 16 floats. */
     for (int k = 0; k < k_pad; ++k) {
-        const float16 b = vload16(0, xb + (size_t)k * (size_t)ldb + j0);
+        const float16 b = *(__global const float16 *)(xb + (size_t)k * (size_t)ldb + j0);
         __global const float *a = xa + (size_t)k * (size_t)lda + a_col0 + i0;
         for (int r = 0; r < VEC_ROWS; ++r)
-            acc[r] = fma((float16)(a[r]), b, acc[r]);
+            acc[r] += (float16)(a[r]) * b;
     }
     for (int r = 0; r < VEC_ROWS; ++r) {
-        __global float *o = m + (size_t)(i0 + r) * (size_t)ldm + j0;
-        vstore16(vload16(0, o) + acc[r], 0, o);
+        __global float16 *o = (__global float16 *)(m + (size_t)(i0 + r) * (size_t)ldm + j0);
+        *o += acc[r];
     }
 }
