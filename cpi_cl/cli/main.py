@@ -16,7 +16,7 @@ from cpi_cl.errors import CPIError, DeviceError
 #: Command modules under ``cpi_cl.cli``; each defines ``register(subparsers)``.
 COMMAND_MODULES = ("simulate_cmd", "optics_cmd", "refocus_cmd", "demo_cmd", "devices_cmd",
                    "info_cmd", "preview_cmd", "serve_cmd", "token_cmd", "submit_cmd",
-                   "correlate_cmd")
+                   "correlate_cmd", "batch_cmd")
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_DEVICE, EXIT_EXISTS = 0, 1, 2, 3, 4
 

@@ -1,0 +1,241 @@
+"""``cpi-cl batch MANIFEST``: refocus a list of datasets on a Dask cluster.
+
+Runs on a ``LocalCluster`` on this machine by default, on an existing scheduler with
+``--dask tcp://HOST:8786``, or on SLURM with ``--slurm`` (see ``docs/cluster.md``). Outputs whose
+sidecar ``OUTPUT.cpi-done.json`` verifies (hash of the output and of the inputs) are skipped, so
+rerunning an interrupted batch does only what is left; Ctrl-C (or SIGTERM) cancels it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+
+from cpi_cl.errors import CPIError
+
+EXIT_FAILED, EXIT_CANCELLED = 1, 130
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("batch", help="refocus the datasets of a manifest on a Dask cluster "
+                       "(local, --dask ADDRESS or --slurm)")
+    p.add_argument("manifest", type=Path, help="TOML or YAML manifest: [[job]] dataset, output, "
+                   "optics, z, transform, aperture, correction, ...")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--dask", metavar="ADDRESS",
+                       help="scheduler of a running cluster, e.g. tcp://HOST:8786")
+    where.add_argument("--slurm", action="store_true",
+                       help="start workers as SLURM jobs (dask-jobqueue; the manifest's "
+                       "[slurm] table and the --slurm-* flags configure them)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local cluster: worker processes (default: one per OpenCL device)")
+    p.add_argument("--device", default=None,
+                   help="PYOPENCL_CTX-style device for every worker (default: each worker's "
+                   "PYOPENCL_CTX, else the first GPU)")
+    p.add_argument("--chunk-planes", type=int, default=None,
+                   help="planes per task (default: the manifest's [batch] chunk_planes, else 8)")
+    p.add_argument("--shared-root", type=Path, default=None,
+                   help="every dataset and output must lie under it (default: the manifest's "
+                   "folder); all workers must see it at the same path")
+    p.add_argument("--scratch", type=Path, default=None,
+                   help="chunk files (default SHARED_ROOT/.cpi-cl-chunks)")
+    p.add_argument("--retries", type=int, default=None,
+                   help="reruns of a failed task (default 2); lost workers are rerun by Dask")
+    p.add_argument("--resource", default=None, metavar="NAME",
+                   help="run chunks only on workers with this resource, e.g. GPU or OPENCL "
+                   "(dask worker --resources GPU=1)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace outputs that exist but are not verified results of the inputs")
+    p.add_argument("--dry-run", action="store_true",
+                   help="plan and print what would run or be skipped; start nothing")
+    p.add_argument("--connect-timeout", type=float, default=30.0,
+                   help="seconds to wait for the scheduler")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    s = p.add_argument_group("SLURM (with --slurm; override the manifest's [slurm] table)")
+    for name, kind, text in (
+        ("queue", str, "partition"), ("account", str, "account"),
+        ("gres", str, "generic resources per job (default gpu:1)"),
+        ("walltime", str, "HH:MM:SS per job"), ("memory", str, "memory per job, e.g. 32GB"),
+        ("cpus", int, "CPU cores per job"), ("jobs", int, "jobs (= workers = GPUs)"),
+        ("device", str, "PYOPENCL_CTX inside each job (default 0:0)"),
+    ):
+        s.add_argument(f"--slurm-{name}", type=kind, default=None, help=text)
+    p.set_defaults(func=run)
+
+
+def _slurm_options(args: argparse.Namespace, table: dict):
+    from cpi_cl.distributed.slurm import SlurmOptions
+
+    d = dict(table)
+    for name in ("queue", "account", "gres", "walltime", "memory", "cpus", "jobs", "device"):
+        v = getattr(args, f"slurm_{name}")
+        if v is not None:
+            d[name] = v
+    return SlurmOptions.from_dict(d)
+
+
+def _local_devices() -> list[str]:
+    try:
+        from cpi_cl.opencl_runtime import list_devices
+
+        return [line.split()[0] for line in list_devices()]
+    except Exception:
+        return []
+
+
+@contextlib.contextmanager
+def _cluster(args: argparse.Namespace, manifest):
+    """``(client, description, devices)`` for the chosen cluster; closed on exit."""
+    from distributed import Client, LocalCluster
+
+    cluster = None
+    devices: list[str] = []
+    try:
+        if args.dask:
+            client = Client(args.dask, timeout=args.connect_timeout)
+            what = f"scheduler {args.dask}"
+        elif args.slurm:
+            from cpi_cl.distributed.slurm import make_cluster
+
+            opts = _slurm_options(args, manifest.slurm)
+            cluster = make_cluster(opts)
+            client = Client(cluster, timeout=args.connect_timeout)
+            what = f"SLURM ({opts.jobs} job(s), {opts.gres}, scheduler {cluster.scheduler_address})"
+        else:
+            local = _local_devices()
+            n = args.workers or max(1, len(local))
+            if n < 1:
+                raise CPIError("--workers must be >= 1")
+            if n > 1 and len(local) > 1:
+                devices = local
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=logging.ERROR)
+            client = Client(cluster, timeout=args.connect_timeout)
+            what = f"local cluster ({n} worker{'s' if n != 1 else ''})"
+        try:
+            yield client, what, devices
+        finally:
+            with contextlib.suppress(Exception):
+                client.close(timeout=10)
+    finally:
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close(timeout=20)
+
+
+def _table(rows: list[dict]) -> str:
+    cols = [("#", lambda i, r: str(i + 1)), ("dataset", lambda i, r: Path(r["dataset"]).name),
+            ("output", lambda i, r: Path(r["output"]).name),
+            ("planes", lambda i, r: str(r["planes"])), ("status", lambda i, r: r["status"]),
+            ("chunks", lambda i, r: f"{r['chunks_done']}/{r['chunks']}" if r["chunks"] else "-"),
+            ("seconds", lambda i, r: f"{r['compute_seconds']:.2f}" if r["chunks"] else "-"),
+            ("note", lambda i, r: _short(r["error"] or r.get("note", "")))]
+    cells = [[f(i, r) for _, f in cols] for i, r in enumerate(rows)]
+    widths = [max(len(h), *(len(c[k]) for c in cells)) for k, (h, _) in enumerate(cols)]
+    lines = ["  ".join(h.ljust(w) for (h, _), w in zip(cols, widths, strict=True))]
+    lines.append("  ".join("-" * w for w in widths))
+    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) for row in cells]
+    return "\n".join(lines)
+
+
+def _short(text: str, n: int = 90) -> str:
+    text = " ".join(text.split())
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt()
+
+
+def run(args: argparse.Namespace) -> int:
+    from cpi_cl.distributed.batch import DEFAULT_CHUNK_PLANES, BatchRunner, Outcome
+    from cpi_cl.distributed.manifest import plan_batch, read_manifest
+    from cpi_cl.distributed.paths import as_roots, inside
+    from cpi_cl.distributed.plugin import OpenCLPlugin
+
+    manifest = read_manifest(args.manifest)
+    opts = manifest.batch
+    roots = as_roots(args.shared_root or manifest.folder)
+    chunk_planes = args.chunk_planes or int(opts.get("chunk_planes", DEFAULT_CHUNK_PLANES))
+    retries = args.retries if args.retries is not None else int(opts.get("retries", 2))
+    if chunk_planes < 1 or retries < 0:
+        raise CPIError("--chunk-planes must be >= 1 and --retries >= 0")
+    scratch = inside(args.scratch or opts.get("scratch") or roots[0] / ".cpi-cl-chunks", roots,
+                     base=manifest.folder)
+    jobs = plan_batch(manifest, roots, overwrite=args.overwrite)
+    pending = [j for j in jobs if j.status == "pending"]
+    t0 = time.perf_counter()
+    outcomes: list[Outcome]
+    code = 0
+    where = "-"
+    if args.dry_run or not pending:
+        outcomes = [Outcome(j, "skipped" if j.status == "skipped" else "would run",
+                            chunks=0) for j in jobs]
+        where = "dry run, no cluster started" if args.dry_run else \
+            "nothing to do, no cluster started"
+    else:
+        old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
+        try:
+            with _cluster(args, manifest) as (client, where, devices):
+                client.register_plugin(OpenCLPlugin(device=args.device, devices=devices))
+                runner = BatchRunner(client, jobs, roots=roots, scratch=scratch,
+                                     chunk_planes=chunk_planes, retries=retries,
+                                     resource=args.resource or opts.get("resource"))
+                outcomes = runner.outcomes
+                if not (args.quiet or args.json):
+                    print(f"cpi-cl batch: {len(pending)} to run, {len(jobs) - len(pending)} "
+                          f"complete, on {where}", file=sys.stderr)
+                bar = None
+                if not args.quiet:
+                    from tqdm import tqdm
+
+                    bar = tqdm(total=sum(j.planes for j in pending), unit="plane",
+                               desc="planes", file=sys.stderr, disable=args.json)
+                finished = [0]
+
+                def on_job(oc: Outcome) -> None:
+                    finished[0] += 1
+                    if bar is not None:
+                        bar.set_postfix_str(f"datasets {finished[0]}/{len(pending)}")
+
+                try:
+                    runner.submit()
+                    runner.wait(on_planes=None if bar is None else bar.update, on_job=on_job)
+                except KeyboardInterrupt:
+                    runner.cancel()
+                    code = EXIT_CANCELLED
+                    print("cpi-cl batch: cancelled; finished outputs are kept, a rerun "
+                          "resumes the rest", file=sys.stderr)
+                finally:
+                    if bar is not None:
+                        bar.close()
+        finally:
+            signal.signal(signal.SIGTERM, old_term)
+            with contextlib.suppress(OSError):
+                scratch.rmdir()  # only when empty: kept chunks let a rerun resume
+    rows = []
+    for oc in sorted(outcomes, key=lambda o: o.job.index):
+        row = oc.row()
+        row["note"] = oc.job.note
+        rows.append(row)
+    if code == 0 and any(r["status"] == "failed" for r in rows):
+        code = EXIT_FAILED
+    summary = {"cluster": where, "seconds": round(time.perf_counter() - t0, 3),
+               "jobs": rows, "exit": code}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(_table(rows))
+        counts = {s: sum(r["status"] == s for r in rows) for s in
+                  ("done", "skipped", "failed", "cancelled", "would run")}
+        started = not (args.dry_run or not pending)
+        print(", ".join(f"{v} {k}" for k, v in counts.items() if v)
+              + f" in {summary['seconds']:.1f} s " + (f"on {where}" if started else f"({where})"))
+    return code

@@ -1,0 +1,12 @@
+"""Cluster reconstructions on Dask distributed: a worker plugin holding one OpenCL engine per
+worker, chunk tasks that read and write shared storage, batch manifests, SLURM (dask-jobqueue).
+
+See ``docs/cluster.md``. Modules: :mod:`~cpi_cl.distributed.plugin` (the worker plugin),
+:mod:`~cpi_cl.distributed.tasks` (the tasks), :mod:`~cpi_cl.distributed.chunks` (chunk files),
+:mod:`~cpi_cl.distributed.manifest` (manifests, resumption), :mod:`~cpi_cl.distributed.batch`
+(running a batch), :mod:`~cpi_cl.distributed.slurm` (``SLURMCluster`` configuration).
+"""
+
+from cpi_cl.distributed.plugin import PLUGIN_NAME, OpenCLPlugin
+
+__all__ = ["PLUGIN_NAME", "OpenCLPlugin"]

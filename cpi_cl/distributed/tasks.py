@@ -1,0 +1,207 @@
+"""The Dask tasks: refocus a chunk of planes, assemble chunks into an output.
+
+Every argument and result is small (a plan, paths, counters): Gamma is read by the worker from
+shared storage and each chunk's planes are written back there (atomically), so nothing large goes
+through the scheduler. A task given a cancel ``Event`` name checks it between planes and stops
+with :class:`Cancelled`; a chunk file that already exists is reused, which makes every task safe
+to rerun (Dask reruns the tasks of a lost worker, ``retries=`` reruns failed ones).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import socket
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from cpi_cl import __version__
+from cpi_cl.atomic import atomic_path
+from cpi_cl.distributed.chunks import assemble, load_chunk, save_chunk
+from cpi_cl.distributed.paths import inside, tree_sha256
+from cpi_cl.distributed.plugin import current_plugin
+from cpi_cl.optics import RefocusPlan
+
+DONE_SUFFIX = ".cpi-done.json"
+DONE_FORMAT = "cpi-cl-done/1"
+
+
+class Cancelled(Exception):
+    """The job was cancelled; raised between planes."""
+
+    def __init__(self, done: int = 0, total: int = 0) -> None:
+        super().__init__(f"cancelled after plane {done} of {total}")
+        self.done, self.total = done, total
+
+
+@dataclass(frozen=True)
+class ChunkSpec:
+    """Planes ``start:stop`` of ``plan`` for the dataset at ``dataset``, written to ``output``.
+
+    ``roots``: the shared-storage roots every path must lie in; ``cancel``: name of a
+    ``distributed.Event`` that cancels the job; ``info``: a service dataset description (its
+    loader is used), None for a plain ``.npz``/``.h5`` dataset.
+    """
+
+    dataset: str
+    plan: RefocusPlan
+    start: int
+    stop: int
+    output: str
+    roots: tuple[str, ...]
+    cancel: str | None = None
+    info: dict | None = None
+
+    @property
+    def planes(self) -> int:
+        return self.stop - self.start
+
+
+def chunk_ranges(total: int, size: int) -> list[tuple[int, int]]:
+    """``[(start, stop), ...]`` covering ``range(total)`` in pieces of at most ``size``."""
+    size = max(1, int(size))
+    return [(s, min(total, s + size)) for s in range(0, total, size)]
+
+
+def chunk_name(start: int, stop: int) -> str:
+    return f"chunk-{start:05d}-{stop:05d}.npz"
+
+
+class CancelCheck:
+    """Raises :class:`Cancelled` once the Event is set; asks the scheduler at most every
+    ``interval`` seconds (and always on the first call)."""
+
+    def __init__(self, name: str | None, interval: float = 0.1) -> None:
+        self.name, self.interval, self.last = name, interval, -1e9
+        self._event = None
+
+    def __call__(self, done: int = 0, total: int = 0) -> None:
+        if self.name is None:
+            return
+        now = time.monotonic()
+        if now - self.last < self.interval:
+            return
+        self.last = now
+        if self._event is None:
+            from distributed import Event
+
+            self._event = Event(self.name)
+        if self._event.is_set():
+            raise Cancelled(done, total)
+
+
+def _where() -> str:
+    try:
+        from distributed import get_worker
+
+        return str(get_worker().address)
+    except ValueError:
+        return socket.gethostname()
+
+
+def refocus_chunk(spec: ChunkSpec, dataset: str | None = None) -> dict:
+    """Refocus one chunk into its file; ``dataset`` (e.g. a future's result) overrides
+    ``spec.dataset``. Returns a small summary."""
+    t0 = time.time()
+    out = inside(spec.output, spec.roots)
+    where = _where()
+    if out.is_file():  # a rerun after a lost worker or an interrupted batch
+        first, st = load_chunk(out)
+        if first == spec.start and len(st) == spec.planes:
+            return {"chunk": str(out), "first": spec.start, "planes": spec.planes,
+                    "seconds": 0.0, "worker": where, "reused": True, "started": t0}
+    check = CancelCheck(spec.cancel)
+    check(0, spec.planes)
+    path = inside(dataset if dataset is not None else spec.dataset, spec.roots)
+    plugin = current_plugin()
+    ds = plugin.dataset(path, spec.info)
+    sub = replace(spec.plan, planes=spec.plan.planes[spec.start:spec.stop])
+    from cpi_cl.refocus import refocus_stack
+
+    try:
+        with plugin.lock:
+            engine = plugin.get_engine()
+            t1 = time.time()
+            stack = refocus_stack(ds, sub, engine, progress=check)
+    except Cancelled as exc:
+        _mark_cancelled(out, exc)
+        raise
+    save_chunk(out, stack, spec.start)
+    return {"chunk": str(out), "first": spec.start, "planes": spec.planes,
+            "seconds": round(time.time() - t1, 4), "worker": where, "reused": False,
+            "started": t0, "device": stack.meta.get("device")}
+
+
+def _mark_cancelled(out: Path, exc: Cancelled) -> None:
+    """Leave ``chunk-….cancelled.json`` saying where the chunk stopped (if its folder is still
+    there: a cancelled service job's folder is removed)."""
+    marker = out.with_name(out.name[: -len(".npz")] + ".cancelled.json")
+    with contextlib.suppress(OSError):
+        with atomic_path(marker) as tmp:
+            tmp.write_text(json.dumps({"after_plane": exc.done, "of": exc.total,
+                                       "worker": _where(), "time": time.time()}))
+
+
+def done_path(output: str | os.PathLike) -> Path:
+    """The sidecar that records a finished output: ``OUTPUT.cpi-done.json``."""
+    p = Path(output)
+    return p.with_name(p.name + DONE_SUFFIX)
+
+
+def write_output(chunks: Sequence[dict], output: str, roots: Sequence[str], total: int,
+                 record: dict, scratch: str | None = None, cancel: str | None = None) -> dict:
+    """Assemble ``chunks`` (results of :func:`refocus_chunk`) into ``output`` (the extension
+    picks the format), then write its sidecar with the output's sha256 and ``record``, and
+    remove the scratch folder. Replaces an existing output (the client decided it may)."""
+    from cpi_cl.outputs import write_stack
+
+    CancelCheck(cancel)()
+    t0 = time.time()
+    out = inside(output, roots)
+    stack = assemble([inside(c["chunk"], roots) for c in chunks], total)
+    write_stack(out, stack, overwrite=True)
+    digest = tree_sha256(out)
+    doc = {"format": DONE_FORMAT, "output": out.name, "output_sha256": digest,
+           "planes": len(stack), "software": f"cpi-cl {__version__}",
+           "device": stack.meta.get("device"), "finished": time.time(), **record}
+    with atomic_path(done_path(out)) as tmp:
+        tmp.write_text(json.dumps(doc, indent=1, sort_keys=True))
+    if scratch is not None:
+        shutil.rmtree(inside(scratch, roots), ignore_errors=True)
+    return {"output": str(out), "output_sha256": digest, "planes": len(stack),
+            "seconds": round(time.time() - t0, 4), "worker": _where()}
+
+
+def write_service_results(chunks: Sequence[dict], folder: str, roots: Sequence[str],
+                          total: int, cancel: str | None = None) -> dict:
+    """Assemble a service job's chunks and write its result files into the attempt ``folder``
+    (:func:`server.artifacts.write_results`); returns the results manifest."""
+    from server.artifacts import write_results
+
+    CancelCheck(cancel)()
+    dest = inside(folder, roots)
+    stack = assemble([inside(c["chunk"], roots) for c in chunks], total)
+    manifest = write_results(stack, dest)
+    shutil.rmtree(dest / "chunks", ignore_errors=True)
+    return manifest
+
+
+def correlate_to_file(frames: str, info: dict, inputs: dict, output: str,
+                      roots: Sequence[str], cancel: str | None = None) -> str:
+    """The ``reconstruct`` process's first step: correlate a frame stack into Gamma, saved as
+    an ``.npz`` dataset on shared storage; returns its path (the chunks' dataset)."""
+    from cpi_cl.dataset import save_dataset_npz
+    from server.datasets import load_frames
+    from server.worker import correlate
+
+    CancelCheck(cancel)()
+    out = inside(output, roots)
+    if out.is_file():
+        return str(out)
+    ds = correlate(load_frames(inside(frames, roots), info), info, inputs)
+    save_dataset_npz(out, ds)
+    return str(out)
