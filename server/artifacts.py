@@ -8,12 +8,8 @@ import hashlib
 import json
 import os
 import shutil
-import struct
 import zipfile
-import zlib
 from pathlib import Path
-
-import numpy as np
 
 from cpi_cl.outputs import WRITERS, write_stack
 from cpi_cl.stack import Stack
@@ -57,48 +53,12 @@ def digest_header(hex_digest: str) -> str:
     return "sha-256=:" + base64.b64encode(bytes.fromhex(hex_digest)).decode() + ":"
 
 
-# --- PNG -----------------------------------------------------------------------------------
-def png_bytes(image: np.ndarray) -> bytes:
-    """An 8-bit greyscale (2D array) or RGB (``[h, w, 3]``) PNG."""
-    img = np.ascontiguousarray(image, dtype=np.uint8)
-    if img.ndim == 1:
-        img = img[None, :]
-    colour = 2 if img.ndim == 3 else 0
-    h, w = img.shape[:2]
-    raw = b"".join(b"\x00" + img[r].tobytes() for r in range(h))
-
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return (struct.pack(">I", len(data)) + tag + data
-                + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF))
-
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
-
-
-def to_uint8(image: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
-    a = np.nan_to_num(np.asarray(image, dtype=np.float64))
-    lo = float(a.min()) if lo is None else lo
-    hi = float(a.max()) if hi is None else hi
-    if hi <= lo:
-        return np.zeros(a.shape, np.uint8)
-    return np.clip((a - lo) / (hi - lo) * 255.0 + 0.5, 0, 255).astype(np.uint8)
-
-
 def _write_previews(stack: Stack, folder: Path) -> tuple[list[dict], str | None]:
-    """Previews through :mod:`cpi_cl.volumes.previews` when installed (scale bars, robust
-    stretch, focus-based depth map), else plain ones. Returns ([{name, z}], depth name);
-    the volumes previews come in ascending z."""
-    try:
-        from cpi_cl.volumes.previews import write_previews
-    except ImportError:
-        write_previews = None
-    if write_previews is None:
-        names = []
-        for k, png in enumerate(previews(stack)):
-            names.append({"name": f"preview-{k:04d}.png", "z": stack.planes[k].z})
-            (folder / names[-1]["name"]).write_bytes(png)
-        (folder / "depth.png").write_bytes(depth_png(stack))
-        return names, "depth.png"
+    """Plane previews, depth map, MIP, contact sheet and all-in-focus image through
+    :mod:`cpi_cl.volumes.previews`. Returns ([{name, z}], depth file name); previews are in
+    ascending z."""
+    from cpi_cl.volumes.previews import write_previews
+
     order = list(range(len(stack.planes)))
     if all(p.z is not None for p in stack.planes):
         order.sort(key=lambda k: stack.planes[k].z)
@@ -119,41 +79,29 @@ def _write_previews(stack: Stack, folder: Path) -> tuple[list[dict], str | None]
     return names, depth
 
 
-def previews(stack: Stack) -> list[bytes]:
-    """Plain previews: one PNG per plane, all on the stack's common intensity scale."""
-    lo = min(float(np.nanmin(p.image)) for p in stack.planes)
-    hi = max(float(np.nanmax(p.image)) for p in stack.planes)
-    return [png_bytes(to_uint8(p.image, lo, hi)) for p in stack.planes]
-
-
-def depth_png(stack: Stack) -> bytes:
-    """A plain depth map: per pixel of the common grid, the z of the brightest plane (colour
-    = depth, brightness = that plane's intensity)."""
-    volume, _, _ = stack.to_common_grid()
-    if volume.ndim == 2:
-        volume = volume[:, None, :]
-    idx = np.argmax(volume, axis=0)
-    peak = np.max(volume, axis=0)
-    n = max(volume.shape[0] - 1, 1)
-    t = idx / n
-    v = to_uint8(peak).astype(np.float64) / 255.0
-    rgb = np.stack([t, 1.0 - np.abs(2 * t - 1), 1.0 - t], axis=-1) * v[..., None]
-    return png_bytes((rgb * 255).astype(np.uint8))
-
-
 # --- writing a job's results -----------------------------------------------------------------
 def write_results(stack: Stack, folder: Path) -> dict:
     """Write every output into ``folder`` (the attempt's own folder) and its manifest."""
+    from cpi_cl.volumes.checks import StackError
+
     folder.mkdir(parents=True, exist_ok=True)
+    skipped = {}
     for fmt in available_formats():
         name, ext, _ = FORMATS[fmt]
-        if fmt == "ome-zarr":
-            store = folder / "stack.ome.zarr"
-            write_stack(store, stack, overwrite=True)
-            _zip_folder(store, folder / name)
-            shutil.rmtree(store, ignore_errors=True)
-        else:
-            write_stack(folder / name, stack, overwrite=True)
+        try:
+            if fmt == "ome-zarr":
+                store = folder / "stack.ome.zarr"
+                write_stack(store, stack, overwrite=True)
+                _zip_folder(store, folder / name)
+                shutil.rmtree(store, ignore_errors=True)
+            else:
+                write_stack(folder / name, stack, overwrite=True)
+        except StackError as exc:
+            # the cube formats need equally spaced z; a stack without them still has its
+            # per-plane formats (EXR, npz), and the manifest says why the others are missing
+            if fmt in ("exr", "npz"):
+                raise
+            skipped[fmt] = str(exc)
     preview_names, depth = _write_previews(stack, folder)
     files = {}
     for p in sorted(folder.iterdir()):
@@ -163,6 +111,7 @@ def write_results(stack: Stack, folder: Path) -> dict:
     manifest = {
         "files": files,
         "formats": [f for f in FORMATS if FORMATS[f][0] in files],
+        "skipped_formats": skipped,
         "planes": [{"index": k, "z": pl.z, "shape": list(pl.image.shape)}
                    for k, pl in enumerate(stack.planes)],
         "previews": preview_names,

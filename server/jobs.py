@@ -253,9 +253,11 @@ def get_results(job_id: str, request: Request, who: Caller,
     if f is not None:
         name = FORMATS[f][0]
         if name not in manifest["files"]:
+            why = manifest.get("skipped_formats", {}).get(f)
             raise Problem(404, "format-not-available",
-                          f"format {f} is not available on this server (have "
-                          f"{', '.join(manifest['formats'])})")
+                          f"format {f} is not available for this job: "
+                          + (why or "no writer on this server")
+                          + f" (have {', '.join(manifest['formats'])})")
         return _file(request, job_id, name, manifest["files"][name])
     base = f"{base_url(request)}/jobs/{job_id}/results"
 
@@ -268,6 +270,7 @@ def get_results(job_id: str, request: Request, who: Caller,
     doc = {
         "stack": link(main),
         "formats": {fmt: link(FORMATS[fmt][0]) for fmt in manifest["formats"]},
+        "skipped_formats": manifest.get("skipped_formats", {}),
         "previews": [{**link(p["name"]), "z": p["z"]} for p in manifest["previews"]],
         "depth": None if manifest["depth"] is None else link(manifest["depth"]),
         "extras": {n: link(n) for n in ("mip.png", "contact_sheet.png", "all_in_focus.png",

@@ -251,3 +251,21 @@ def test_bad_data_fails_the_job_with_reason_bad_input(env, tmp_path):
     assert st["status"] == "failed" and st["reason"] == "bad-input" and "NaN" in st["message"]
     r = requests.get(f"{env['srv'].url}/jobs/{job}/results", headers=auth(env["tokens"]["bob"]))
     assert r.status_code == 404 and r.json()["reason"] == "bad-input"
+
+
+def test_unequal_z_steps_give_the_per_plane_formats_and_say_why_not_the_cubes(env, finished):
+    """OME-TIFF/OME-Zarr need a regular z grid; a job with irregular z still succeeds with EXR
+    and npz, and its results document names the skipped formats and the reason."""
+    tok, url = env["tokens"]["alice"], env["srv"].url
+    z = [190.0, 191.0, 195.0]
+    body = inputs(finished["dataset"], z)["inputs"]
+    client = Client(url, tok)
+    job = client.submit(body.pop("dataset"), **body)
+    status = client.wait(job, progress=False, timeout=120)
+    assert status["status"] == "successful", status
+    results = client.results(job)
+    assert "exr" in results["formats"] and "npz" in results["formats"]
+    assert "ome-tiff" not in results["formats"]
+    assert set(results.get("skipped_formats", {})) == {"ome-tiff", "ome-zarr"}
+    got = requests.get(f"{url}/jobs/{job}/results/stack.npz", headers=auth(tok))
+    assert got.status_code == 200
