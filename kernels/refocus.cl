@@ -45,8 +45,12 @@
 #define EACH_V(X) X(0) X(1) X(2)
 #elif NV == 4
 #define EACH_V(X) X(0) X(1) X(2) X(3)
+#elif NV == 6
+#define EACH_V(X) X(0) X(1) X(2) X(3) X(4) X(5)
+#elif NV == 8
+#define EACH_V(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
 #else
-#error "NV must be 1, 2, 3 or 4"
+#error "NV must be 1, 2, 3, 4, 6 or 8"
 #endif
 
 /* Plain vector loads/stores through aligned float16 pointers and plain multiply-adds, not

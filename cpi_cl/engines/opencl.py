@@ -49,10 +49,18 @@ class Profile:
         self._pending = []
 
 
+#: Relative stage-1 throughput per column by float16 vectors per work-item (PoCL, 2-core
+#: Xeon, 64^4 and CLM runs): more vectors = more independent accumulators per loaded index.
+VECTOR_EFFICIENCY = {1: 0.5, 2: 0.75, 3: 0.9, 4: 0.95, 6: 1.0, 8: 1.0}
+
+
 def choose_vector_count(n_xb: int) -> int:
-    """float16 vectors per stage-1 work-item: the fewest padded columns, then the widest."""
-    best = min((-(-n_xb // (16 * nv)) * 16 * nv, -nv) for nv in (4, 3, 2, 1))
-    return -best[1]
+    """float16 vectors per stage-1 work-item: the least padded-columns / efficiency cost (at the
+    CLM size 95 -> 6 vectors = one padded row of 96, measured 11 % faster than 3)."""
+    def cost(nv: int) -> tuple[float, int]:
+        return (-(-n_xb // (16 * nv)) * 16 * nv / VECTOR_EFFICIENCY[nv], -nv)
+
+    return min(VECTOR_EFFICIENCY, key=cost)
 
 
 def execution_order(ops: list[AxisWeights]) -> np.ndarray:
