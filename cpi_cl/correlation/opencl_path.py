@@ -9,8 +9,8 @@ by band straight into the host array (rectangular reads) and can release each ba
 so host + device never hold much more than one ``M`` (PoCL's device memory is host memory).
 
 Path choice (:func:`choose_path`): on a CPU OpenCL device (PoCL) the OpenCL product competes
-for the same cores as the host BLAS, which is ~25x faster there (notes Sec. 3; measured again in
-``benchmarks/RESULTS-correlate.md``), so ``auto`` takes the host path without measuring. On any
+for the same cores as the host BLAS, which is ~5x faster there (233 vs 50 GFLOP/s measured in
+``BENCHMARKS.md``), so ``auto`` takes the host path without measuring. On any
 other device ``auto`` runs a short calibration (both products on the problem's own pixel counts,
 capped at 1024 x 1024 pixels and 256 frames, best of two) and takes the faster; the timings are
 reported in the diagnostics.
