@@ -23,3 +23,19 @@ def runtime():
     from cpi_cl.opencl_runtime import default_runtime
 
     return default_runtime()
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    """A real ``dask scheduler`` and two ``dask worker --nthreads 1`` processes on 127.0.0.1,
+    each with its own PoCL context; stopped (killed if need be) after the test."""
+    from tests.distributed_fixtures import DaskCluster
+
+    c = DaskCluster(tmp_path / "cluster", workers=2)
+    try:
+        c.start()
+    except BaseException:
+        c.stop()
+        raise
+    yield c
+    c.stop()

@@ -19,15 +19,11 @@ import numpy as np
 from cpi_cl.dataset import save_dataset_npz
 from cpi_cl.demo import demo_dataset
 from cpi_cl.optics import ArbitraryPlanes, Orientation, plan_from_model
+from tests.helpers import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 MODEL = {"model": "arbitrary-planes", "f": 100.0, "za": 210.0, "zb": 190.0}
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def dask_command() -> list[str]:

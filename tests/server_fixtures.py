@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -18,15 +17,11 @@ import requests
 from cpi_cl.dataset import Dataset, save_dataset_npz
 from cpi_cl.demo import demo_dataset
 from cpi_cl.optics import ArbitraryPlanes, Orientation, plan_from_model
+from tests.helpers import free_port, wait_until  # noqa: F401 (used by the server tests)
 
 ROOT = Path(__file__).resolve().parent.parent
 MODEL = {"model": "arbitrary-planes", "f": 100.0, "za": 210.0, "zb": 190.0}
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
@@ -104,15 +99,6 @@ class Server:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-
-def wait_until(pred, timeout: float = 60.0, interval: float = 0.05, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def auth(token: str | None) -> dict[str, str]:

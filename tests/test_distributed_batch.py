@@ -8,7 +8,6 @@ import signal
 import time
 
 import numpy as np
-import pytest
 
 from cpi_cl.dataset import load_dataset
 from cpi_cl.distributed.tasks import done_path
@@ -17,7 +16,6 @@ from cpi_cl.refocus import refocus_stack
 from cpi_cl.volumes.read import read_stack
 from tests.distributed_fixtures import (
     MODEL,
-    DaskCluster,
     assert_same_stack,
     expected_plan,
     popen_cli,
@@ -26,20 +24,11 @@ from tests.distributed_fixtures import (
     toml_manifest,
     write_datasets,
 )
+from tests.helpers import wait_until
 
 DEFAULTS = {"optics": MODEL, "aperture": 50.0, "flip_b": "y"}
 
 
-@pytest.fixture
-def cluster(tmp_path):
-    c = DaskCluster(tmp_path / "cluster", workers=2)
-    try:
-        c.start()
-    except BaseException:
-        c.stop()
-        raise
-    yield c
-    c.stop()
 
 
 def _chunk_keys(client, name: str | None = None) -> list[str]:
@@ -49,15 +38,6 @@ def _chunk_keys(client, name: str | None = None) -> list[str]:
             if str(k).startswith("cpi-chunk") and (name is None or info.get(addr, {})
                                                    .get("name") == name)]
 
-
-def _wait(pred, timeout: float, what: str, interval: float = 0.01):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def _expected(path, z, out_name, tmp_path, runtime, **plan_kw):
@@ -132,7 +112,7 @@ def test_worker_killed_mid_batch_loses_no_dataset(tmp_path, cluster, runtime) ->
                      "--retries", "0", "--json", log=tmp_path / "batch.log")
     try:
         # kill w1 while it holds chunk tasks (SIGKILL of its whole process group)
-        held = _wait(lambda: _chunk_keys(cluster.client, "w1"), 60, "w1 to run a chunk")
+        held = wait_until(lambda: _chunk_keys(cluster.client, "w1"), 60, 0.01, "w1 to run a chunk")
         cluster.kill("w1")
         out, _ = proc.communicate(timeout=120)
     finally:
@@ -163,12 +143,12 @@ def test_cancel_stops_running_and_remaining_tasks(tmp_path, cluster) -> None:
     scratch = data / ".cpi-cl-chunks"
     try:
         # once a first chunk is written the workers are refocusing their next ones
-        _wait(lambda: list(scratch.rglob("chunk-*.npz")), 90, "a first chunk", interval=0.05)
+        wait_until(lambda: list(scratch.rglob("chunk-*.npz")), 90, 0.05, "a first chunk")
         time.sleep(0.3)
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
         # no chunk keeps running: the running ones stop between planes, the rest never start
-        _wait(lambda: not _chunk_keys(cluster.client), 15, "the cluster to be idle")
+        wait_until(lambda: not _chunk_keys(cluster.client), 15, 0.01, "the cluster to be idle")
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -180,8 +160,8 @@ def test_cancel_stops_running_and_remaining_tasks(tmp_path, cluster) -> None:
     assert not any((data / f"{p.stem}.exr").exists() for p in paths)
     # the chunks that were running stop at their next plane and say where (the scheduler
     # forgets cancelled keys at once; the worker threads notice the Event within ~0.1 s)
-    found = _wait(lambda: list(scratch.rglob("*.cancelled.json")), 10,
-                  "a running chunk to stop between planes", interval=0.05)
+    found = wait_until(lambda: list(scratch.rglob("*.cancelled.json")), 10, 0.05,
+                       "a running chunk to stop between planes")
     markers = [json.loads(m.read_text()) for m in found]
     assert all(0 <= m["after_plane"] < m["of"] == 150 for m in markers), markers
     finished = list(scratch.rglob("chunk-*.npz"))

@@ -15,22 +15,15 @@ from cpi_cl.distributed.plugin import describe_worker
 from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.refocus import refocus_stack
 from cpi_cl.stack import load_stack_npz
-from tests.distributed_fixtures import DaskCluster, assert_same_stack, write_datasets
+from tests.distributed_fixtures import (
+    assert_same_stack,
+    write_datasets,
+)
 from tests.server_fixtures import Server, expected_plan, inputs, wait_until
 
 Z = [189.0 + 1.75 * k for k in range(9)]  # regular: the service also writes OME cubes
 
 
-@pytest.fixture
-def cluster(tmp_path):
-    c = DaskCluster(tmp_path / "cluster", workers=2)
-    try:
-        c.start()
-    except BaseException:
-        c.stop()
-        raise
-    yield c
-    c.stop()
 
 
 def _register(url: str, path: str) -> str:
