@@ -51,12 +51,12 @@ def _die_with_parent() -> None:
 
 
 def make_engine(name: str):
-    """The worker's engine; the OpenCL one reports after every plane (one plane per batch),
-    which is what makes progress and cancellation per plane."""
+    """The worker's engine. The OpenCL engine reports progress after every plane (and a cancel
+    raised from that report stops it there) while it still reads gamma once per batch of planes."""
     if name == "opencl":
         from cpi_cl.engines.opencl import OpenCLEngine
 
-        return OpenCLEngine(h_budget_bytes=1)
+        return OpenCLEngine()
     from cpi_cl.refocus import make_engine as make
 
     return make(name)

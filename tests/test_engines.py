@@ -202,3 +202,28 @@ def test_small_batches_give_the_same_stack(rng, runtime):
     split = refocus_stack(ds, plan, OpenCLEngine(runtime, h_budget_bytes=1))
     for a, b in zip(whole.planes, split.planes, strict=True):
         np.testing.assert_array_equal(a.image, b.image)
+
+
+@pytest.mark.parametrize("four_d", [False, True], ids=["2d", "4d"])
+def test_progress_per_plane_and_an_exception_from_it_stops_the_run(rng, runtime, four_d):
+    """Progress comes once per plane, in order, even when planes share a pass over gamma; an
+    exception raised from the callback (how the service cancels) stops at that plane."""
+    ds = random_dataset(rng, four_d)
+    plan = random_plan(rng, ds, n_planes=6, with_aperture=True, correction=True)
+    seen = []
+    refocus_stack(ds, plan, OpenCLEngine(runtime), progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(k, 6) for k in range(1, 7)]
+
+    class Stop(Exception):
+        pass
+
+    calls = []
+
+    def cancel_at_two(done, total):
+        calls.append(done)
+        if done == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        refocus_stack(ds, plan, OpenCLEngine(runtime), progress=cancel_at_two)
+    assert calls == [1, 2]

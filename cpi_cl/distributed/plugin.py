@@ -29,15 +29,15 @@ log = logging.getLogger("cpi_cl.distributed")
 class OpenCLPlugin(WorkerPlugin):
     """Holds the worker's runtime, engine and the dataset it read last.
 
-    ``h_budget_bytes`` is the OpenCL engine's stage-1 budget; the default 1 makes the engine
-    report (and so check for cancellation) after every plane, as the service's workers do.
+    ``h_budget_bytes`` is the OpenCL engine's stage-1 budget (planes per pass over gamma); the
+    engine reports progress, and so checks for cancellation, after every plane in any case.
     """
 
     idempotent = True  # a second client registering it keeps the open device
     name = PLUGIN_NAME
 
     def __init__(self, device: str | None = None, devices: Sequence[str] = (),
-                 engine: str = "opencl", h_budget_bytes: int = 1) -> None:
+                 engine: str = "opencl", h_budget_bytes: int = 256 << 20) -> None:
         self.device = device
         self.devices = tuple(devices)
         self.engine_name = engine

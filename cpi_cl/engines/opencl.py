@@ -273,26 +273,18 @@ class OpenCLEngine:
         out_offsets, total = self._offsets(layouts)
         out_buf = self._buffer(nbytes=4 * total)
         self.profile.upload = time.perf_counter() - t
-        self._gather_all(
-            layouts,
-            csr_x,
-            bufs_x,
-            g_buf,
-            [0] * len(layouts),
-            0,
-            out_buf,
-            out_offsets,
-            range(len(layouts)),
-        )
+        for p in range(len(layouts)):
+            self._gather_all(layouts, csr_x, bufs_x, g_buf, [0] * len(layouts), 0, out_buf,
+                             out_offsets, [p])
+            if progress is not None:
+                self.rt.queue.finish()
+                progress(p + 1)  # a cancel raised here stops after this plane
         images = self._read_images(out_buf, layouts, out_offsets, total)
         self.profile.settle()
         if plan.correction:
             for k, op in enumerate(wx):
                 div = op.row_sums() if mask is None else op.apply(mask.astype(np.float64))
                 images[k] = (images[k] / np.maximum(div, 1.0)).astype(np.float32)
-        if progress is not None:
-            for k in range(len(layouts)):
-                progress(k + 1)
         return images
 
     # ----------------------------------------------------------------------------------------
@@ -378,80 +370,60 @@ class OpenCLEngine:
         dummy = self._buffer(nbytes=4)
 
         orders = [self._buffer(execution_order([wy[p] for p in b])) for b in batches]
+        mask_pass = plan.correction and plan.aperture is not None
+        if mask_pass:
+            rank, thr = self._mask_ranks(ds, plan, pitch)
+            rank_of_entry = np.concatenate([rank[op.ia, op.ib] for op in wy]).astype(np.int32)
+            rank_bufs = (bufs_y[0], self._buffer(rank_of_entry), bufs_y[2])
+            thr_buf = self._buffer(thr)
+            div_buf = self._scratch("divisor", 4 * total)
+        lanes = self.stage1 == "lanes"
+        name = "contract_pairs_lanes" if lanes else "contract_pairs"
 
-        def run(stage1_options, y_bufs, data_buf, thr_buf, out, report):
-            lanes = self.stage1 == "lanes"
-            name = "contract_pairs_lanes" if lanes else "contract_pairs"
-            knl = self.rt.kernel(KERNELS, name, stage1_options)
-            done = 0
-            for batch, order in zip(batches, orders, strict=True):
-                rows = [layouts[p].gy.n_x for p in batch]
-                n_rows = sum(rows)
-                common = (
-                    np.int32(n_rows),
-                    np.int32(csr_y.row0[batch[0]]),
-                    np.int32(pitch),
-                    np.int32(nyb * pitch),
-                )
-                if lanes:
-                    ln = 64
-                    ev = knl(
-                        self.rt.queue,
-                        (-(-n_cols // ln) * ln, n_rows),
-                        (ln, 1),
-                        *common,
-                        np.int32(n_cols),
-                        order,
-                        *y_bufs,
-                        data_buf,
-                        thr_buf,
-                        h_buf,
-                    )
-                else:
-                    lr = self.local_rows
-                    gsize = (-(-n_rows // lr) * lr, nxa, pitch // (16 * nv))
-                    ev = knl(
-                        self.rt.queue,
-                        gsize,
-                        (lr, 1, 1),
-                        *common,
-                        order,
-                        *y_bufs,
-                        data_buf,
-                        thr_buf,
-                        h_buf,
-                    )
-                self.profile.add(name, ev)
-                h_rows = dict(zip(batch, np.cumsum([0, *rows[:-1]]).tolist(), strict=True))
-                self._gather_all(
-                    layouts, csr_x, bufs_x, h_buf, h_rows, n_cols, out, out_offsets, batch
-                )
-                self.rt.queue.finish()
-                done += len(batch)
+        def stage1(options, y_bufs, data_buf, threshold_buf, batch, order) -> None:
+            knl = self.rt.kernel(KERNELS, name, options)
+            n_rows = sum(layouts[p].gy.n_x for p in batch)
+            common = (np.int32(n_rows), np.int32(csr_y.row0[batch[0]]), np.int32(pitch),
+                      np.int32(nyb * pitch))
+            if lanes:
+                ln = 64
+                ev = knl(self.rt.queue, (-(-n_cols // ln) * ln, n_rows), (ln, 1), *common,
+                         np.int32(n_cols), order, *y_bufs, data_buf, threshold_buf, h_buf)
+            else:
+                lr = self.local_rows
+                gsize = (-(-n_rows // lr) * lr, nxa, pitch // (16 * nv))
+                ev = knl(self.rt.queue, gsize, (lr, 1, 1), *common, order, *y_bufs, data_buf,
+                         threshold_buf, h_buf)
+            self.profile.add(name, ev)
+
+        def stage2(batch, out, report: bool) -> None:
+            rows = np.cumsum([0] + [layouts[p].gy.n_x for p in batch[:-1]]).tolist()
+            h_rows = dict(zip(batch, rows, strict=True))
+            for p in batch:
+                self._gather_all(layouts, csr_x, bufs_x, h_buf, h_rows, n_cols, out,
+                                 out_offsets, [p])
                 if report and progress is not None:
-                    for k in range(done - len(batch), done):
-                        progress(k + 1)
+                    # per plane, so that a cancel raised from progress stops within one plane
+                    self.rt.queue.finish()
+                    progress(p + 1)
 
-        run(opts, bufs_y, g_buf, dummy, out_buf, report=True)
+        # Batches are consecutive planes. Each batch makes one pass over gamma for all its
+        # planes (and, with the aperture correction, one over the mask); progress is reported
+        # per plane after its last gather.
+        for batch, order in zip(batches, orders, strict=True):
+            stage1(opts, bufs_y, g_buf, dummy, batch, order)
+            stage2(batch, out_buf, report=not mask_pass)
+            if mask_pass:
+                stage1(opts + ("-DMASK_FROM_RANKS",), rank_bufs, dummy, thr_buf, batch, order)
+                stage2(batch, div_buf, report=True)
+            self.rt.queue.finish()
         images = self._read_images(out_buf, layouts, out_offsets, total)
         if plan.correction:
-            if plan.aperture is None:
-                divisors = [
-                    np.outer(oy.row_sums(), ox.row_sums()) for oy, ox in zip(wy, wx, strict=True)
-                ]
+            if mask_pass:
+                divisors = self._read_images(div_buf, layouts, out_offsets, total)
             else:
-                rank, thr = self._mask_ranks(ds, plan, pitch)
-                rank_of_entry = np.concatenate([rank[op.ia, op.ib] for op in wy]).astype(np.int32)
-                rank_bufs = (bufs_y[0], self._buffer(rank_of_entry), bufs_y[2])
-                run(
-                    opts + ("-DMASK_FROM_RANKS",),
-                    rank_bufs,
-                    dummy,
-                    self._buffer(thr),
-                    out_buf,
-                    report=False,
-                )
-                divisors = self._read_images(out_buf, layouts, out_offsets, total)
+                divisors = [np.outer(oy.row_sums(), ox.row_sums())
+                            for oy, ox in zip(wy, wx, strict=True)]
             for k, div in enumerate(divisors):
                 images[k] = (images[k] / np.maximum(div, 1.0)).astype(np.float32)
         self.profile.settle()
