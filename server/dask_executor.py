@@ -10,6 +10,11 @@ which running chunks check between planes, and cancels the queued tasks. A lost 
 chunks are rerun by the scheduler; a lost service loses its leases, and the jobs are requeued
 for the next one.
 
+A ``reconstruct`` job first correlates its frame stack in frame-range tasks (each writes the
+partial co-moment of its frames), merged exactly, in frame order, into Gamma by one task; the
+refocus chunks then read that Gamma. Its progress counts the frame-range tasks first, then the
+planes (``planes_done``/``planes_total`` are then in those units).
+
 The service's data folder (and ``--shared-root``) must be on storage that every Dask worker
 mounts at the same path: datasets are read and results written there by the workers.
 """
@@ -45,6 +50,7 @@ class _Run:
     cancel: str
     total: int
     chunks: list = field(default_factory=list)  # (future, planes)
+    frame_chunks: list = field(default_factory=list)  # correlation futures, one unit each
     others: list = field(default_factory=list)  # correlation + results futures
     final: object = None
     done: int = -1
@@ -58,8 +64,13 @@ class _Run:
     def attempt(self) -> int:
         return self.job["attempt"]
 
+    @property
+    def units(self) -> int:
+        """Progress units: frame-range tasks, then planes."""
+        return len(self.frame_chunks) + self.total
+
     def futures(self) -> list:
-        return [f for f, _ in self.chunks] + self.others
+        return [f for f, _ in self.chunks] + self.frame_chunks + self.others
 
 
 class DaskExecutor:
@@ -67,16 +78,19 @@ class DaskExecutor:
 
     ``chunk_planes``: planes per task; ``retries``: reruns of a task that raised; ``resource``:
     a worker resource (e.g. ``GPU``) chunks require; ``max_jobs``: jobs in flight at once
-    (default twice the number of workers).
+    (default twice the number of workers); ``chunk_frames``: frames per correlation task of a
+    ``reconstruct`` job (default: :func:`cpi_cl.distributed.tasks.frame_chunk_size`).
     """
 
     def __init__(self, settings: Settings, address: str, *,
                  chunk_planes: int = DEFAULT_CHUNK_PLANES, retries: int = 2,
                  resource: str | None = None, max_jobs: int | None = None,
-                 connect_timeout: float = 30.0, device: str | None = None) -> None:
+                 connect_timeout: float = 30.0, device: str | None = None,
+                 chunk_frames: int | None = None) -> None:
         self.settings = settings
         self.address = address
         self.chunk_planes = max(1, int(chunk_planes))
+        self.chunk_frames = None if chunk_frames is None else max(1, int(chunk_frames))
         self.retries = int(retries)
         self.resources = {resource: 1} if resource else None
         self.max_jobs = max_jobs
@@ -164,9 +178,13 @@ class DaskExecutor:
     def _launch(self, store: Store, job: dict) -> None:
         from cpi_cl.distributed.tasks import (
             ChunkSpec,
+            FrameChunkSpec,
             chunk_name,
             chunk_ranges,
-            correlate_to_file,
+            correlate_frame_chunk,
+            frame_chunk_size,
+            merge_frame_chunks,
+            partial_name,
             refocus_chunk,
             write_service_results,
         )
@@ -186,10 +204,18 @@ class DaskExecutor:
         tag = f"{jid}-a{attempt}"
         submit = self.client.submit
         if job["process"] == "reconstruct":
-            gamma = submit(correlate_to_file, row["path"], info, inputs,
-                           str(chunks / "gamma.npz"), self.roots, run.cancel,
-                           key=f"cpi-correlate-{tag}", retries=self.retries,
-                           resources=self.resources, pure=False)
+            n_frames = int(info["shape"][0])
+            for start, stop in chunk_ranges(n_frames, frame_chunk_size(n_frames,
+                                                                       self.chunk_frames)):
+                fspec = FrameChunkSpec(row["path"], info, inputs, start, stop,
+                                       str(chunks / partial_name(start, stop)), self.roots,
+                                       run.cancel)
+                run.frame_chunks.append(submit(
+                    correlate_frame_chunk, fspec, key=f"cpi-frames-{tag}-{start}",
+                    retries=self.retries, resources=self.resources, pure=False))
+            gamma = submit(merge_frame_chunks, run.frame_chunks, row["path"], info, inputs,
+                           str(chunks / "gamma.npz"), self.roots, n_frames, run.cancel,
+                           key=f"cpi-merge-{tag}", retries=self.retries, pure=False)
             run.others.append(gamma)
             dataset, ds_info = gamma, None
         else:
@@ -207,7 +233,8 @@ class DaskExecutor:
         run.others.append(run.final)
         self.runs[jid] = run
         log.info("job submitted to dask", extra={"job_id": jid, "attempt": attempt,
-                                                 "planes": run.total, "chunks": len(futures)})
+                                                 "planes": run.total, "chunks": len(futures),
+                                                 "frame_chunks": len(run.frame_chunks)})
 
     def _owned(self, store: Store, run: _Run) -> bool:
         row = store.job(run.id)
@@ -236,11 +263,12 @@ class DaskExecutor:
             store.release(run.id, run.attempt, self.id, f"its dask tasks were {lost}")
             shutil.rmtree(run.folder, ignore_errors=True)
             return
-        done = sum(n for f, n in run.chunks if f.status == "finished")
+        done = (sum(1 for f in run.frame_chunks if f.status == "finished")
+                + sum(n for f, n in run.chunks if f.status == "finished"))
         now = time.monotonic()
         if done != run.done or now - run.beat > self.settings.lease_seconds / 3:
             ok = store.heartbeat(run.id, run.attempt, self.id, self.settings.lease_seconds,
-                                 done, run.total)
+                                 done, run.units)
             run.done, run.beat = done, now
             if not ok:
                 self._abort(store, run, "fenced out")
@@ -248,7 +276,9 @@ class DaskExecutor:
     def _commit(self, store: Store, run: _Run) -> None:
         manifest = run.final.result()
         chunk_results = [f.result() for f, _ in run.chunks]
-        manifest["compute_seconds"] = round(sum(r["seconds"] for r in chunk_results), 4)
+        frame_results = [f.result() for f in run.frame_chunks]
+        manifest["compute_seconds"] = round(sum(r["seconds"] for r in
+                                                chunk_results + frame_results), 4)
         results = run.folder.parent / "results"
 
         def commit() -> None:
@@ -284,7 +314,8 @@ class DaskExecutor:
     def _abort(self, store: Store, run: _Run, why: str) -> None:
         done = max(run.done, 0)
         self._drop(run)
-        store.add_event(run.id, run.attempt, "stopped", f"after {done} of {run.total} planes "
+        what = "planes" if not run.frame_chunks else "units (frame ranges, then planes)"
+        store.add_event(run.id, run.attempt, "stopped", f"after {done} of {run.units} {what} "
                         f"({why}); dask tasks cancelled")
         log.info("job stopped on dask", extra={"job_id": run.id, "attempt": run.attempt,
                                                "planes_done": done, "why": why})

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl.dataset import Dataset, load_dataset
-from cpi_cl.errors import DatasetError
+from cpi_cl.errors import CPIError, DatasetError
 
 GAMMA_FORMATS = (".npz", ".h5", ".hdf5", ".npy")
 FRAME_FORMATS = (".tif", ".tiff", ".npy")
@@ -262,3 +262,18 @@ def load_frames(path: str | os.PathLike, info: dict) -> np.ndarray:
     import tifffile
 
     return tifffile.imread(p)
+
+
+def frame_parameters(info: dict, inputs: dict):
+    """``(roi_a, roi_b, binning, pitch)`` of a ``reconstruct`` job on a frame stack: the job's
+    inputs first, then the dataset's upload metadata. ROIs are ``(x, y, w, h)`` on the sensor;
+    one binning for both detectors; pitch in the dataset's length unit."""
+    from cpi_cl.correlation.frames import Binning, Roi
+
+    roi_a = inputs.get("roi_a") or info.get("roi_a")
+    roi_b = inputs.get("roi_b") or info.get("roi_b")
+    if roi_a is None or roi_b is None:
+        raise CPIError("reconstruct needs roi_a and roi_b (inputs or dataset metadata)")
+    b = int(inputs.get("binning") or info.get("binning") or 1)
+    pitch = float((info.get("pitch") or [1.0])[0])
+    return Roi(*roi_a), Roi(*roi_b), Binning(b, b), pitch

@@ -26,7 +26,7 @@ from cpi_cl.errors import CPIError
 from server import logs
 from server.artifacts import write_results
 from server.config import Settings
-from server.datasets import load_frames, load_gamma
+from server.datasets import frame_parameters, load_frames, load_gamma
 from server.processes import build_plan
 from server.store import Store
 
@@ -211,20 +211,11 @@ class Worker:
 
 def correlate(frames, info: dict, inputs: dict):
     """Gamma of a frame stack (two ROIs of one sensor) through :mod:`cpi_cl.correlation`."""
-    try:
-        from cpi_cl.correlation.correlator import correlate_arrays
-        from cpi_cl.correlation.frames import Binning, Roi
-    except ImportError as exc:
-        raise CPIError("the reconstruct process needs cpi_cl.correlation") from exc
-    roi_a = inputs.get("roi_a") or info.get("roi_a")
-    roi_b = inputs.get("roi_b") or info.get("roi_b")
-    if roi_a is None or roi_b is None:
-        raise CPIError("reconstruct needs roi_a and roi_b (inputs or dataset metadata)")
-    b = int(inputs.get("binning") or info.get("binning") or 1)
-    pitch = info.get("pitch") or [1.0]
-    result = correlate_arrays(np.asarray(frames), roi_a=Roi(*roi_a), roi_b=Roi(*roi_b),
-                              bin_a=Binning(b, b), bin_b=Binning(b, b),
-                              pitch_a=pitch[0], pitch_b=pitch[0])
+    from cpi_cl.correlation.correlator import correlate_arrays
+
+    roi_a, roi_b, binning, pitch = frame_parameters(info, inputs)
+    result = correlate_arrays(np.asarray(frames), roi_a=roi_a, roi_b=roi_b, bin_a=binning,
+                              bin_b=binning, pitch_a=pitch, pitch_b=pitch)
     return result.to_dataset()
 
 

@@ -129,8 +129,9 @@ def test_cancelling_a_dask_job_stops_its_tasks(tmp_path, cluster) -> None:
 
 
 def test_reconstruct_and_bad_input_on_dask(tmp_path, cluster, rng) -> None:
-    """``reconstruct`` correlates in one task, then refocuses in chunks; a dataset whose data is
-    bad fails the job with reason bad-input (not a retry loop, not a system error)."""
+    """``reconstruct`` correlates in frame-range tasks merged exactly, then refocuses in
+    chunks; a dataset whose data is bad fails the job with reason bad-input (not a retry loop,
+    not a system error)."""
     from server.processes import reconstruct_available
 
     if not reconstruct_available():

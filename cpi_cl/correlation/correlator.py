@@ -430,17 +430,7 @@ def correlate_sources(
     hasher = _FileHasher(files).start() if hash_inputs else None
     ok = False
     try:
-        for k0 in range(0, n, corr.chunk_frames):
-            k1 = min(k0 + corr.chunk_frames, n)
-            ca = source_a.read(k0, k1)
-            cb = ca if same else sb.read(k0, k1)
-            corr.add_chunk(ca, cb)
-            del ca, cb
-            source_a.release(k0, k1)
-            if not same:
-                sb.release(k0, k1)
-            if progress is not None:
-                progress(k1, n)
+        feed_frames(corr, source_a, None if same else sb, 0, n, progress)
         res = corr.result(copy=False)
         ok = True
     finally:
@@ -453,6 +443,27 @@ def correlate_sources(
     res.offset_b = (float(offset_b[0]), float(offset_b[1]))
     res.inputs = _inputs(source_a, sb, same, digests, n)
     return res
+
+
+def feed_frames(corr: Correlator, source_a: FrameSource, source_b: FrameSource | None,
+                start: int, stop: int,
+                progress: Callable[[int, int], None] | None = None) -> None:
+    """Add frames ``[start, stop)`` of the sources to ``corr``, one chunk read at a time
+    (``source_b=None``: both detectors are ROIs of ``source_a``); ``progress(done, total)``
+    after every chunk, counted from ``start``."""
+    same = source_b is None or source_b is source_a
+    sb = source_a if same else source_b
+    for k0 in range(start, stop, corr.chunk_frames):
+        k1 = min(k0 + corr.chunk_frames, stop)
+        ca = source_a.read(k0, k1)
+        cb = ca if same else sb.read(k0, k1)
+        corr.add_chunk(ca, cb)
+        del ca, cb
+        source_a.release(k0, k1)
+        if not same:
+            sb.release(k0, k1)
+        if progress is not None:
+            progress(k1 - start, stop - start)
 
 
 def _inputs(sa: FrameSource, sb: FrameSource, same: bool, digests: dict, n: int) -> list[dict]:

@@ -1,10 +1,16 @@
-"""The Dask tasks: refocus a chunk of planes, assemble chunks into an output.
+"""The Dask tasks: correlate a range of frames, merge the ranges into Gamma, refocus a chunk of
+planes, assemble chunks into an output.
 
 Every argument and result is small (a plan, paths, counters): Gamma is read by the worker from
 shared storage and each chunk's planes are written back there (atomically), so nothing large goes
 through the scheduler. A task given a cancel ``Event`` name checks it between planes and stops
 with :class:`Cancelled`; a chunk file that already exists is reused, which makes every task safe
 to rerun (Dask reruns the tasks of a lost worker, ``retries=`` reruns failed ones).
+
+Correlation splits the same way: :func:`correlate_frame_chunk` writes the partial co-moment of
+frames ``start:stop`` (:mod:`cpi_cl.correlation.partial`) to a file, checking the cancel Event
+between chunks of frames, and :func:`merge_frame_chunks` merges the partials in frame order
+(exact: Chan et al.) into the Gamma dataset file that the refocus chunks read.
 """
 
 from __future__ import annotations
@@ -92,6 +98,39 @@ class CancelCheck:
             self._event = Event(self.name)
         if self._event.is_set():
             raise Cancelled(done, total)
+
+
+@dataclass(frozen=True)
+class FrameChunkSpec:
+    """Frames ``start:stop`` of the service frame stack at ``frames`` (dataset description
+    ``info``, job ``inputs``), correlated into the partial file ``output``."""
+
+    frames: str
+    info: dict
+    inputs: dict
+    start: int
+    stop: int
+    output: str
+    roots: tuple[str, ...]
+    cancel: str | None = None
+
+
+#: a frame stack is split into this many correlation tasks unless told otherwise
+DEFAULT_FRAME_TASKS = 4
+#: ... but no task gets fewer frames than this (each partial is a Gamma-sized file)
+MIN_TASK_FRAMES = 64
+
+
+def frame_chunk_size(n_frames: int, chunk_frames: int | None = None) -> int:
+    """Frames per correlation task: ``chunk_frames`` if given, else enough for
+    :data:`DEFAULT_FRAME_TASKS` tasks (at least :data:`MIN_TASK_FRAMES` frames each)."""
+    if chunk_frames is not None:
+        return max(1, int(chunk_frames))
+    return max(MIN_TASK_FRAMES, -(-int(n_frames) // DEFAULT_FRAME_TASKS))
+
+
+def partial_name(start: int, stop: int) -> str:
+    return f"frames-{start:09d}-{stop:09d}.npz"
 
 
 def _where() -> str:
@@ -190,18 +229,69 @@ def write_service_results(chunks: Sequence[dict], folder: str, roots: Sequence[s
     return manifest
 
 
-def correlate_to_file(frames: str, info: dict, inputs: dict, output: str,
-                      roots: Sequence[str], cancel: str | None = None) -> str:
-    """The ``reconstruct`` process's first step: correlate a frame stack into Gamma, saved as
-    an ``.npz`` dataset on shared storage; returns its path (the chunks' dataset)."""
+def _frame_setup(frames: str, info: dict, inputs: dict, roots: Sequence[str]):
+    """``(source, layout_a, layout_b)`` of a service frame stack: two ROIs of one sensor, the
+    ROIs, binning and pitch read as :func:`server.worker.correlate` reads them."""
+    import numpy as np
+
+    from cpi_cl.correlation.frames import ArraySource, resolve_layout
+    from server.datasets import frame_parameters, load_frames
+
+    roi_a, roi_b, binning, pitch = frame_parameters(info, inputs)
+    src = ArraySource(np.asarray(load_frames(inside(frames, roots), info)), name="frames_a")
+    la = resolve_layout("a", src, roi_a, binning, (pitch, pitch))
+    lb = resolve_layout("b", src, roi_b, binning, (pitch, pitch))
+    return src, la, lb
+
+
+def correlate_frame_chunk(spec: FrameChunkSpec) -> dict:
+    """Correlate frames ``spec.start:spec.stop`` into a partial-moment file (reused when it is
+    already there); the cancel Event is checked between chunks of frames."""
+    from cpi_cl.correlation.partial import correlate_range, read_partial_header, save_partial
+    from cpi_cl.errors import CPIError
+
+    t0 = time.time()
+    out = inside(spec.output, spec.roots)
+    where = _where()
+    if out.is_file():  # a rerun after a lost worker
+        with contextlib.suppress(CPIError):
+            h = read_partial_header(out)
+            if (h["start"], h["stop"]) == (spec.start, spec.stop):
+                return {"partial": str(out), "start": spec.start, "stop": spec.stop,
+                        "seconds": 0.0, "worker": where, "reused": True, "started": t0}
+    check = CancelCheck(spec.cancel)
+    n = spec.stop - spec.start
+    check(0, n)
+    src, la, lb = _frame_setup(spec.frames, spec.info, spec.inputs, spec.roots)
+    plugin = current_plugin()
+    with plugin.lock:  # one task per device at a time
+        t1 = time.time()
+        part = correlate_range(src, None, la, lb, spec.start, spec.stop, progress=check)
+    save_partial(out, part)
+    return {"partial": str(out), "start": spec.start, "stop": spec.stop,
+            "seconds": round(time.time() - t1, 4), "worker": where, "reused": False,
+            "started": t0, "device": part.meta.get("device")}
+
+
+def merge_frame_chunks(parts: Sequence[dict], frames: str, info: dict, inputs: dict,
+                       output: str, roots: Sequence[str], total: int,
+                       cancel: str | None = None) -> str:
+    """Merge the partials (results of :func:`correlate_frame_chunk`) in frame order into Gamma,
+    saved as an ``.npz`` dataset at ``output``; returns its path (the refocus chunks' dataset).
+    ``total``: frames expected (a missing range is an error)."""
+    from cpi_cl.correlation.partial import finalize_partial, merge_partial_files
     from cpi_cl.dataset import save_dataset_npz
-    from server.datasets import load_frames
-    from server.worker import correlate
+    from cpi_cl.errors import CPIError
 
     CancelCheck(cancel)()
     out = inside(output, roots)
     if out.is_file():
         return str(out)
-    ds = correlate(load_frames(inside(frames, roots), info), info, inputs)
-    save_dataset_npz(out, ds)
+    merged = merge_partial_files([inside(p["partial"], roots) for p in parts])
+    if (merged.start, merged.stop) != (0, total):
+        raise CPIError(f"the partials cover frames {merged.start}:{merged.stop}, "
+                       f"expected 0:{total}")
+    _src, la, lb = _frame_setup(frames, info, inputs, roots)
+    res = finalize_partial(merged, la, lb)
+    save_dataset_npz(out, res.to_dataset())
     return str(out)
