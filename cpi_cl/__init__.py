@@ -10,7 +10,14 @@ Conventions used throughout (see README):
   sampled on pixel centres ``x_j = x_c + (j - (M - 1) / 2) * dx``.
 """
 
-from cpi_cl.errors import CPIError, DatasetError, DeviceError, GeometryError, ResourceLimitError
+from cpi_cl.errors import (
+    CPIError,
+    DatasetError,
+    DeviceError,
+    FramesError,
+    GeometryError,
+    ResourceLimitError,
+)
 
 __version__ = "0.1.0"
 
@@ -18,6 +25,7 @@ __all__ = [
     "CPIError",
     "DatasetError",
     "DeviceError",
+    "FramesError",
     "GeometryError",
     "ResourceLimitError",
     "__version__",
