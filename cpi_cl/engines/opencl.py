@@ -139,6 +139,7 @@ class OpenCLEngine:
             raise ValueError(f"stage1 must be 'blocks' or 'lanes', got {self.stage1!r}")
         self.profile = Profile()
         self._pool: dict[str, object] = {}
+        self._prepared: tuple | None = None
 
     def device_description(self) -> str:
         return self.rt.describe()
@@ -181,8 +182,9 @@ class OpenCLEngine:
         return buf
 
     def release(self) -> None:
-        """Free the device buffers kept between calls."""
+        """Free the device buffers and operators kept between calls."""
         self._pool.clear()
+        self._prepared = None
 
     def _buffer(self, host: np.ndarray | None = None, nbytes: int = 0):
         import pyopencl as cl
@@ -347,8 +349,9 @@ class OpenCLEngine:
         t = time.perf_counter()
         wy = self._weights(ds, layouts, "y", plan.interpolation)
         wx = self._weights(ds, layouts, "x", plan.interpolation)
-        csr_y = _concat(wy, lambda op: op.ia * stride_ya + op.ib * pitch)
-        csr_x = _concat(wx, lambda op: op.ia * pitch + op.ib)
+        n_cols = nxa * pitch
+        prep = self._prepare_operators(wy, wx, layouts, (nya, nxa, nyb, nxb), pitch)
+        csr_y, csr_x, bufs_y, bufs_x, batches, orders = prep
         self.profile.host_weights = time.perf_counter() - t
 
         opts = (f"-DNV={nv}",)
@@ -356,20 +359,15 @@ class OpenCLEngine:
             opts += ("-DUNALIGNED_BUFFERS",)
         t = time.perf_counter()
         g_buf = self._upload_gamma_4d(ds, plan, pitch)
-        bufs_y = self._csr_buffers(csr_y)
-        bufs_x = self._csr_buffers(csr_x)
         out_offsets, total = self._offsets(layouts)
         out_buf = self._scratch("out", 4 * total)
         self.profile.upload = time.perf_counter() - t
 
-        n_cols = nxa * pitch
-        batches = self._batches([lay.gy.n_x for lay in layouts], n_cols)
         max_rows = max(sum(layouts[p].gy.n_x for p in b) for b in batches)
         self._check_alloc(4 * max_rows * n_cols, "the stage-1 intermediate")
         h_buf = self._scratch("h", 4 * max_rows * n_cols)
         dummy = self._buffer(nbytes=4)
 
-        orders = [self._buffer(execution_order([wy[p] for p in b])) for b in batches]
         mask_pass = plan.correction and plan.aperture is not None
         if mask_pass:
             rank, thr = self._mask_ranks(ds, plan, pitch)
@@ -428,6 +426,23 @@ class OpenCLEngine:
                 images[k] = (images[k] / np.maximum(div, 1.0)).astype(np.float32)
         self.profile.settle()
         return images
+
+    def _prepare_operators(self, wy, wx, layouts, shape, pitch: int):
+        """Device CSR operators, batches and stage-1 visiting orders for these planes; kept for
+        the next call when the operators are the same (a repeated geometry: the operator cache
+        hands back the same objects), so a live-imaging loop skips this host work."""
+        nya, nxa, nyb, nxb = shape
+        key = (tuple(map(id, wy)), tuple(map(id, wx)), shape, pitch, self.h_budget_bytes)
+        if self._prepared is not None and self._prepared[0] == key:
+            return self._prepared[2]
+        csr_y = _concat(wy, lambda op: op.ia * (nxa * nyb * pitch) + op.ib * pitch)
+        csr_x = _concat(wx, lambda op: op.ia * pitch + op.ib)
+        batches = self._batches([lay.gy.n_x for lay in layouts], nxa * pitch)
+        orders = [self._buffer(execution_order([wy[p] for p in b])) for b in batches]
+        prep = (csr_y, csr_x, self._csr_buffers(csr_y), self._csr_buffers(csr_x), batches, orders)
+        # the operators are held too, so their ids cannot be reused while the key is alive
+        self._prepared = (key, (wy, wx), prep)
+        return prep
 
     def _batches(self, rows_per_plane: list[int], n_cols: int) -> list[list[int]]:
         """Group consecutive planes so that each batch's H fits ``h_budget_bytes``."""
