@@ -46,6 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "local workers; the data dir must be on storage every Dask worker shares "
                    "(docs/cluster.md)")
     p.add_argument("--dask-chunk-planes", type=int, default=8, help="planes per Dask task")
+    p.add_argument("--dask-chunk-frames", type=int, default=None,
+                   help="frames per correlation task of reconstruct jobs (default: a few tasks)")
     p.set_defaults(func=run)
 
 
@@ -87,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     if args.dask:
         from server.dask_executor import attach
 
-        attach(app, args.dask, chunk_planes=args.dask_chunk_planes)
+        attach(app, args.dask, chunk_planes=args.dask_chunk_planes,
+               chunk_frames=args.dask_chunk_frames)
     print(f"cpi-cl service on http://{settings.host}:{settings.port}/ "
           f"(data in {settings.data_dir}{', no auth' if settings.no_auth else ''})", flush=True)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
