@@ -21,6 +21,16 @@ def _read_umask() -> int:
 UMASK = _read_umask()
 
 
+def _writable_parent(final: Path, overwrite: bool) -> Path:
+    """The folder ``final`` goes in; refuses an existing ``final`` unless ``overwrite``."""
+    if final.exists() and not overwrite:
+        raise FileExistsError(f"{final} exists (use --overwrite to replace it)")
+    parent = final.parent if str(final.parent) else Path(".")
+    if not parent.is_dir():
+        raise FileNotFoundError(f"output folder does not exist: {parent}")
+    return parent
+
+
 @contextlib.contextmanager
 def atomic_path(final: str | os.PathLike, *, overwrite: bool = True) -> Iterator[Path]:
     """Yield a temporary path next to ``final``; on success rename it onto ``final``.
@@ -29,11 +39,7 @@ def atomic_path(final: str | os.PathLike, *, overwrite: bool = True) -> Iterator
     leaves a truncated file under the final name.
     """
     final = Path(final)
-    if final.exists() and not overwrite:
-        raise FileExistsError(f"{final} exists (use --overwrite to replace it)")
-    parent = final.parent if str(final.parent) else Path(".")
-    if not parent.is_dir():
-        raise FileNotFoundError(f"output folder does not exist: {parent}")
+    parent = _writable_parent(final, overwrite)
     fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".part", dir=parent)
     os.close(fd)
     tmp_path = Path(tmp)
@@ -59,11 +65,7 @@ def atomic_directory(final: str | os.PathLike, *, overwrite: bool = False) -> It
     folder is in place, so a crash never leaves a half-written folder under the final name.
     """
     final = Path(final)
-    if final.exists() and not overwrite:
-        raise FileExistsError(f"{final} exists (use --overwrite to replace it)")
-    parent = final.parent if str(final.parent) else Path(".")
-    if not parent.is_dir():
-        raise FileNotFoundError(f"output folder does not exist: {parent}")
+    parent = _writable_parent(final, overwrite)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".part", dir=parent))
     os.chmod(tmp, 0o777 & ~UMASK)  # mkdtemp makes 0700; outputs get the usual umask mode
     try:

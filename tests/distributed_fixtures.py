@@ -198,3 +198,15 @@ def assert_same_stack(got, want, rtol: float = 1e-5) -> None:
         assert g.image.shape == w.image.shape
         scale = float(np.abs(w.image).max()) or 1.0
         np.testing.assert_allclose(g.image, w.image, rtol=rtol, atol=rtol * scale)
+
+
+def register_frames(url: str, path: str = "frames.npy"):
+    """Register a frame stack under the server's shared root as a dataset: two 8 x 8 ROIs side
+    by side on a 16-pixel-wide sensor, 0.2 mm pitch. Returns the (201) response."""
+    import requests
+
+    r = requests.post(f"{url}/datasets", json={
+        "path": path, "kind": "frames", "roi_a": [0, 0, 8, 8], "roi_b": [8, 0, 8, 8],
+        "pitch": 0.2}, timeout=30)
+    assert r.status_code == 201, r.text
+    return r

@@ -33,7 +33,7 @@ from cpi_cl.distributed.tasks import (
 from cpi_cl.errors import CPIError
 from cpi_cl.refocus import refocus_stack
 from cpi_cl.stack import load_stack_npz
-from tests.distributed_fixtures import assert_same_stack
+from tests.distributed_fixtures import assert_same_stack, register_frames
 from tests.helpers import rel_err
 from tests.server_fixtures import Server, expected_plan, inputs, wait_until
 
@@ -132,10 +132,7 @@ def test_reconstruct_on_dask_runs_frame_chunks(tmp_path, cluster, rng) -> None:
     z = [190.0, 196.0, 202.0]
     with Server(tmp_path / "data", "--no-auth", "--shared-root", str(shared),
                 "--dask", cluster.address, "--dask-chunk-planes", "1") as srv:
-        r = requests.post(f"{srv.url}/datasets", json={
-            "path": "frames.npy", "kind": "frames", "roi_a": [0, 0, 8, 8],
-            "roi_b": [8, 0, 8, 8], "pitch": 0.2}, timeout=30)
-        assert r.status_code == 201, r.text
+        r = register_frames(srv.url)
         r = requests.post(f"{srv.url}/processes/reconstruct/execution",
                           json=inputs(r.json()["id"], z), timeout=30)
         assert r.status_code == 201, r.text
