@@ -345,3 +345,31 @@ def test_outputs_get_the_umask_mode_not_0600(fig1_file, tmp_path):
     os.umask(mask)
     assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~mask
     assert not list(tmp_path.glob(".s.npz.*"))  # no temporary left behind
+
+
+HEAVY = ("scipy", "server", "fastapi", "uvicorn", "dask", "distributed", "tifffile", "zarr",
+         "h5py", "OpenEXR", "pyopencl", "PIL", "requests")
+
+
+@pytest.mark.parametrize("argv", [["--version"], ["refocus", "--help"], ["optics", "--help"]])
+def test_a_command_imports_only_what_it_uses(argv):
+    """Building the parser for one subcommand must not import the others' dependencies (the
+    demo pulled in SciPy and the server for every refocus: 0.9 s of a cold run)."""
+    code = ("import sys\nfrom cpi_cl.cli.main import main\n"
+            f"try:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
+            "print(sorted({m.split('.')[0] for m in sys.modules}))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       cwd=Path(__file__).resolve().parent.parent)
+    assert r.returncode == 0, r.stderr
+    loaded = set(json.loads(r.stdout.strip().splitlines()[-1].replace("'", '"')))
+    assert not loaded & set(HEAVY), sorted(loaded & set(HEAVY))
+
+
+def test_every_command_is_registered_for_help():
+    r = subprocess.run([sys.executable, "-m", "cpi_cl.cli.main", "--help"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0
+    from cpi_cl.cli.main import COMMANDS
+
+    for name in COMMANDS:
+        assert f"    {name} " in r.stdout or f"    {name}\n" in r.stdout, name

@@ -13,15 +13,17 @@ import sys
 from cpi_cl import __version__
 from cpi_cl.errors import CPIError, DeviceError
 
-#: Command modules under ``cpi_cl.cli``; each defines ``register(subparsers)``.
-COMMAND_MODULES = ("simulate_cmd", "optics_cmd", "refocus_cmd", "demo_cmd", "devices_cmd",
-                   "info_cmd", "preview_cmd", "serve_cmd", "token_cmd", "submit_cmd",
-                   "correlate_cmd", "batch_cmd")
+#: Subcommands; ``cpi_cl.cli.<name>_cmd`` defines ``register(subparsers)`` for each.
+COMMANDS = ("simulate", "optics", "refocus", "demo", "devices", "info", "preview", "serve",
+            "token", "submit", "correlate", "batch")
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_DEVICE, EXIT_EXISTS = 0, 1, 2, 3, 4
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``cpi-cl`` parser; with ``only`` (a name in COMMANDS) just that subcommand is
+    registered, so a run imports the one command module it needs (each pulls in its own
+    writers, engines or server) instead of all of them."""
     parser = argparse.ArgumentParser(
         prog="cpi-cl",
         description="Correlation plenoptic imaging: simulate, correlate and refocus CPI data "
@@ -30,13 +32,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"cpi-cl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(f"cpi_cl.cli.{name}").register(sub)
+    for name in (only,) if only in COMMANDS else COMMANDS:
+        importlib.import_module(f"cpi_cl.cli.{name}_cmd").register(sub)
     return parser
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The subcommand that ``argv`` names (its first word), or None for top-level options
+    such as ``--version``, which then need no command module at all."""
+    if argv and argv[0] == "--version":
+        return "--version"
+    return argv[0] if argv and argv[0] in COMMANDS else None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = _command_of(argv)
+    if command == "--version":
+        print(f"cpi-cl {__version__}")
+        return EXIT_OK
+    parser = build_parser(command)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
