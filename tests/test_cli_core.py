@@ -373,3 +373,11 @@ def test_every_command_is_registered_for_help():
 
     for name in COMMANDS:
         assert f"    {name} " in r.stdout or f"    {name}\n" in r.stdout, name
+
+
+def test_a_negative_number_taken_for_a_flag_names_the_equals_form():
+    r = subprocess.run([sys.executable, "-m", "cpi_cl.cli.main", "refocus", "x.npz", "-o",
+                        "o.exr", "--alpha", "-0.3,0.2", "--beta", "1"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2
+    assert "--alpha: expected one argument" in r.stderr and "--alpha=-0.3,0.2" in r.stderr

@@ -20,11 +20,21 @@ COMMANDS = ("simulate", "optics", "refocus", "demo", "devices", "info", "preview
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_DEVICE, EXIT_EXISTS = 0, 1, 2, 3, 4
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a hint where a negative number was taken for an option: ``--alpha
+    -0.3,0.2`` reads ``-0.3,0.2`` as a flag and says only "expected one argument"."""
+
+    def error(self, message: str):
+        if message.endswith("expected one argument"):
+            message += " (for a negative number use the = form, e.g. --alpha=-0.3,0.2)"
+        super().error(message)
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The ``cpi-cl`` parser; with ``only`` (a name in COMMANDS) just that subcommand is
     registered, so a run imports the one command module it needs (each pulls in its own
     writers, engines or server) instead of all of them."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="cpi-cl",
         description="Correlation plenoptic imaging: simulate, correlate and refocus CPI data "
         "into 3D stacks with OpenCL.",
