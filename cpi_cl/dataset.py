@@ -18,6 +18,7 @@ import hashlib
 import math
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -134,57 +135,61 @@ def _check_finite(g: np.ndarray) -> None:
 DATASET_KEYS = ("gamma", "pitch_a", "pitch_b", "offset_a", "offset_b")
 
 
-def load_dataset(path: str | os.PathLike) -> Dataset:
-    """Read a dataset from ``.npz`` or HDF5 (see module docstring)."""
+def load_dataset(path: str | os.PathLike, *, max_bytes: int | None = None) -> Dataset:
+    """Read a dataset from ``.npz`` or HDF5 (see module docstring).
+
+    The file is treated as untrusted (:mod:`cpi_cl.safeio`): only data stored in the file itself
+    is read (no HDF5 external storage, virtual datasets, soft or external links), and every
+    declared size is checked before anything is allocated, so reading Gamma costs at most its
+    declared uncompressed size, which must be at most ``max_bytes`` (None: no limit beyond the
+    file's own consistency). Pitches and offsets are at most 2 numbers each."""
     p = Path(path)
     if not p.is_file():
         raise DatasetError(f"dataset file not found: {p}")
     suffix = p.suffix.lower()
     try:
         if suffix == ".npz":
-            return _load_npz(p)
+            return _load_npz(p, max_bytes)
         if suffix in (".h5", ".hdf5", ".cpi"):
-            return _load_h5(p)
+            return _load_h5(p, max_bytes)
     except DatasetError:
         raise
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+    except (OSError, ValueError, KeyError, EOFError, RuntimeError, zipfile.BadZipFile,
+            zlib.error) as exc:
         raise DatasetError(f"cannot read dataset {p}: {exc}") from exc
     raise DatasetError(f"unknown dataset format {suffix!r} (expected .npz, .h5 or .hdf5)")
 
 
-def _load_npz(p: Path) -> Dataset:
-    with np.load(p, allow_pickle=False) as z:
-        missing = [k for k in ("gamma", "pitch_a", "pitch_b") if k not in z.files]
+def _load_npz(p: Path, max_bytes: int | None) -> Dataset:
+    from cpi_cl.safeio import NpzReader
+
+    with NpzReader(p, max_bytes) as z:
+        missing = [k for k in ("gamma", "pitch_a", "pitch_b") if k not in z]
         if missing:
-            raise DatasetError(f"{p}: missing arrays {missing} (has {z.files})")
-        items = {k: z[k] for k in DATASET_KEYS if k in z.files}
+            raise DatasetError(f"{p}: missing arrays {missing} (has {z.names})")
+        items = {k: z.read(k, max_elements=None if k == "gamma" else 2)
+                 for k in DATASET_KEYS if k in z}
     return Dataset.create(**items)
 
 
-def _load_h5(p: Path) -> Dataset:
+def _load_h5(p: Path, max_bytes: int | None) -> Dataset:
     import h5py
 
+    from cpi_cl.safeio import h5_attribute, h5_dataset, h5_read, h5_small
+
     with h5py.File(p, "r") as f:
-        if "cpi_cl_format_version" in f.attrs:  # the versioned layout of `cpi-cl correlate`
+        version = h5_attribute(f, "cpi_cl_format_version", 1)
+        if version is not None:  # the versioned layout of `cpi-cl correlate`
             from cpi_cl.correlation.h5file import check_version
 
-            check_version(f.attrs["cpi_cl_format_version"], p)
-        if "gamma" not in f:
+            check_version(version.reshape(-1)[0] if version.size else None, p)
+        g = h5_dataset(f, "gamma")
+        if g is None:
             raise DatasetError(f"{p}: no 'gamma' dataset in the HDF5 file")
-
-        def get(name: str):
-            if name in f:
-                return f[name][()]
-            if name in f.attrs:
-                return f.attrs[name]
-            if "gamma" in f and name in f["gamma"].attrs:
-                return f["gamma"].attrs[name]
-            return None
-
-        items = {k: get(k) for k in DATASET_KEYS[1:]}
+        items = {k: h5_small(f, k, gamma=g) for k in DATASET_KEYS[1:]}
         if items["pitch_a"] is None or items["pitch_b"] is None:
             raise DatasetError(f"{p}: pitch_a and pitch_b are required (dataset or attribute)")
-        gamma = f["gamma"][()]
+        gamma = h5_read(g, "gamma", max_bytes=max_bytes)
     return Dataset.create(gamma, **items)
 
 

@@ -11,13 +11,24 @@ from __future__ import annotations
 
 import math
 import os
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from cpi_cl.dataset import Dataset, load_dataset
 from cpi_cl.errors import CPIError, DatasetError
+from cpi_cl.safeio import (
+    NpzReader,
+    check_limit,
+    check_real,
+    h5_attribute,
+    h5_check_storage,
+    h5_dataset,
+    h5_small,
+    nbytes,
+    npy_file_header,
+    strip_path,
+)
 
 GAMMA_FORMATS = (".npz", ".h5", ".hdf5", ".npy")
 FRAME_FORMATS = (".tif", ".tiff", ".npy")
@@ -87,131 +98,129 @@ def check_metadata(ext: str, kind: str, metadata: dict[str, str]) -> dict:
 
 
 # --- header inspection -------------------------------------------------------------------------
-def _npy_header(fh) -> tuple[tuple[int, ...], np.dtype, int]:
-    from numpy.lib import format as npf
+def inspect(path: Path, ext: str, kind: str, extra: dict, *,
+            max_data_bytes: int | None = None) -> dict:
+    """Validate an untrusted dataset file by its headers; the dataset description (``info``).
 
-    start = fh.tell()
-    version = npf.read_magic(fh)
-    reader = npf.read_array_header_1_0 if version == (1, 0) else npf.read_array_header_2_0
-    shape, _fortran, dtype = reader(fh)
-    if dtype.hasobject:
-        raise DatasetError("object arrays are not accepted")
-    return tuple(int(s) for s in shape), dtype, fh.tell() - start
+    ``info`` has ``format`` (``ext``), ``kind``, ``shape``, ``dtype`` (of the file's primary
+    array: Gamma or the frame stack), ``data_bytes`` (that array's uncompressed bytes, shape x
+    itemsize: what a worker will hold in memory and what a quota should count), the pitches and
+    offsets found in the file (lists of 1 or 2 floats) and then ``extra`` (upload metadata) for
+    keys the file does not set.
 
+    Nothing outside the file is read and nothing is allocated beyond small headers (pitches,
+    offsets: at most 2 numbers each); see :mod:`cpi_cl.safeio` for the rules. Data of more than
+    ``max_data_bytes`` uncompressed bytes is refused (None: no limit beyond the file's own
+    consistency, i.e. about a thousand times its size at most).
 
-def _check_numeric(name: str, dtype: np.dtype) -> None:
-    if not (np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)):
-        raise DatasetError(f"{name} must hold real numbers, not {dtype}")
-
-
-def _check_size(name: str, shape, dtype, available: int) -> None:
-    need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    if need != available:
-        raise DatasetError(
-            f"the header of {name} declares {tuple(shape)} {dtype} = {need} bytes of data, "
-            f"but the file holds {available} bytes"
-        )
-
-
-def inspect(path: Path, ext: str, kind: str, extra: dict) -> dict:
-    """Validate the file's header against its size; the dataset description (``info``)."""
-    size = path.stat().st_size
+    Every failure, whatever the file holds, is a :class:`DatasetError` (never an IndexError,
+    TypeError, MemoryError...) whose message does not name the server's folders, so that the
+    caller can answer it as a 422 problem and reject the upload."""
     try:
-        if ext == ".npy":
-            with open(path, "rb") as fh:
-                shape, dtype, header = _npy_header(fh)
-            _check_size("the .npy array", shape, dtype, size - header)
-            _check_numeric("the array", dtype)
-            info = {"shape": list(shape), "dtype": str(dtype)}
-        elif ext == ".npz":
-            info = _inspect_npz(path)
-        elif ext in (".h5", ".hdf5"):
-            info = _inspect_h5(path, size)
+        info = _inspect(Path(path), ext, max_data_bytes)
+        info = {"format": ext, "kind": kind, **info,
+                **{k: v for k, v in extra.items() if k not in info}}
+        if kind == "gamma":
+            _check_gamma(info)
         else:
-            info = _inspect_tif(path, size)
-    except DatasetError:
-        raise
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-        raise DatasetError(f"cannot read the {ext} file: {exc}") from exc
-    info = {"format": ext, "kind": kind, **info, **{k: v for k, v in extra.items()
-                                                    if k not in info}}
-    if kind == "gamma":
-        _check_gamma(info)
-    else:
-        _check_frames(info)
+            _check_frames(info)
+        return info
+    except DatasetError as exc:
+        raise DatasetError(strip_path(str(exc), path)) from exc
+    except Exception as exc:  # noqa: BLE001 - a hostile file may raise anything while parsed
+        raise DatasetError(f"cannot read the {ext} file: {type(exc).__name__}: "
+                           f"{strip_path(str(exc), path)}") from exc
+
+
+def _inspect(path: Path, ext: str, max_bytes: int | None) -> dict:
+    if ext == ".npy":
+        h = npy_file_header(path, max_bytes)
+        return {"shape": list(h.shape), "dtype": str(h.dtype), "data_bytes": h.nbytes}
+    if ext == ".npz":
+        return _inspect_npz(path, max_bytes)
+    if ext in (".h5", ".hdf5"):
+        return _inspect_h5(path, max_bytes)
+    if ext in (".tif", ".tiff"):
+        return _inspect_tif(path, max_bytes)
+    raise DatasetError(f"unsupported dataset format {ext!r}")
+
+
+SMALL_KEYS = ("pitch_a", "pitch_b", "offset_a", "offset_b")
+
+
+def _inspect_npz(path: Path, max_bytes: int | None) -> dict:
+    with NpzReader(path, max_bytes) as z:
+        missing = [k for k in ("gamma", "pitch_a", "pitch_b") if k not in z]
+        if missing:
+            raise DatasetError(f"the .npz has no {', '.join(missing)} (has {z.names[:20]})")
+        h = z.header("gamma")
+        check_real("gamma", h.dtype)
+        check_limit("gamma", h.nbytes, max_bytes)
+        info: dict = {"shape": list(h.shape), "dtype": str(h.dtype), "data_bytes": h.nbytes}
+        for key in SMALL_KEYS:
+            if key in z:
+                info[key] = [float(v) for v in z.read(key, max_elements=2).ravel()]
     return info
 
 
-def _inspect_npz(path: Path) -> dict:
-    arrays: dict[str, tuple] = {}
-    with zipfile.ZipFile(path) as zf:
-        for zi in zf.infolist():
-            if not zi.filename.endswith(".npy"):
-                continue
-            with zf.open(zi) as fh:
-                shape, dtype, header = _npy_header(fh)
-            _check_size(f"array {zi.filename[:-4]!r}", shape, dtype, zi.file_size - header)
-            arrays[zi.filename[:-4]] = (shape, dtype)
-    missing = [k for k in ("gamma", "pitch_a", "pitch_b") if k not in arrays]
-    if missing:
-        raise DatasetError(f"the .npz has no {', '.join(missing)} (has {sorted(arrays)})")
-    shape, dtype = arrays["gamma"]
-    _check_numeric("gamma", dtype)
-    info: dict = {"shape": list(shape), "dtype": str(dtype)}
-    with np.load(path, allow_pickle=False) as z:
-        for key in ("pitch_a", "pitch_b", "offset_a", "offset_b"):
-            if key in arrays:
-                if int(np.prod(arrays[key][0])) > 2:
-                    raise DatasetError(f"{key} must be a scalar or a (y, x) pair")
-                info[key] = [float(v) for v in np.asarray(z[key], dtype=np.float64).ravel()]
-    return info
-
-
-def _inspect_h5(path: Path, size: int) -> dict:
+def _inspect_h5(path: Path, max_bytes: int | None) -> dict:
     import h5py
 
+    from cpi_cl.correlation.h5file import check_version
+
     with h5py.File(path, "r") as f:
-        if "gamma" not in f or not isinstance(f["gamma"], h5py.Dataset):
+        version = h5_attribute(f, "cpi_cl_format_version", 1)
+        if version is not None:
+            check_version(version.reshape(-1)[0] if version.size else None, "the HDF5 file")
+        g = h5_dataset(f, "gamma")
+        if g is None:
             raise DatasetError("the HDF5 file has no 'gamma' dataset")
-        g = f["gamma"]
-        _check_numeric("gamma", g.dtype)
-        offset = g.id.get_offset()
-        if offset is not None:  # contiguous storage: the data must lie inside the file
-            need = int(np.prod(g.shape, dtype=np.int64)) * g.dtype.itemsize
-            if offset + need > size:
-                raise DatasetError(
-                    f"the HDF5 header places {need} bytes of gamma at offset {offset}, past the "
-                    f"end of the {size}-byte file"
-                )
-        info: dict = {"shape": [int(s) for s in g.shape], "dtype": str(g.dtype)}
-        for key in ("pitch_a", "pitch_b", "offset_a", "offset_b"):
-            v = f[key][()] if key in f else f.attrs.get(key, g.attrs.get(key))
+        size = h5_check_storage(g, "gamma", path.stat().st_size, max_bytes=max_bytes,
+                                inflate_check=True)
+        info: dict = {"shape": [int(s) for s in g.shape], "dtype": str(g.dtype),
+                      "data_bytes": size}
+        for key in SMALL_KEYS:
+            v = h5_small(f, key, gamma=g)
             if v is not None:
-                arr = np.asarray(v, dtype=np.float64).ravel()
-                if arr.size > 2:
-                    raise DatasetError(f"{key} must be a scalar or a (y, x) pair")
-                info[key] = [float(x) for x in arr]
+                info[key] = [float(x) for x in v.ravel()]
     for key in ("pitch_a", "pitch_b"):
         if key not in info:
             raise DatasetError(f"the HDF5 file has no {key} (dataset or attribute)")
     return info
 
 
-def _inspect_tif(path: Path, size: int) -> dict:
+def _inspect_tif(path: Path, max_bytes: int | None) -> dict:
+    """Uncompressed TIFF pages only: a compressed strip is inflated by tifffile without a bound
+    (zlib.decompress), so its memory would not follow from the declared sizes."""
     try:
         import tifffile
     except ImportError as exc:  # pragma: no cover - optional dependency
         raise DatasetError("TIFF frames need the tifffile package on the server") from exc
+    size = path.stat().st_size
     with tifffile.TiffFile(path) as tf:
+        stored = 0
         for page in tf.pages:
-            for off, count in zip(page.dataoffsets, page.databytecounts, strict=False):
+            key = page.keyframe
+            if key.compression != 1 or page.compression != 1:
+                raise DatasetError("TIFF frames must be stored uncompressed (or send a .npy "
+                                   "[t, y, x] stack)")
+            for off, count in zip(page.dataoffsets, page.databytecounts, strict=True):
                 if off + count > size:
                     raise DatasetError(
                         f"the TIFF header places {count} bytes at offset {off}, past the end of "
                         f"the {size}-byte file"
                     )
+                stored += count
         series = tf.series[0]
-        return {"shape": [int(s) for s in series.shape], "dtype": str(series.dtype)}
+        dtype = np.dtype(series.dtype)
+        check_real("the frames", dtype)
+        shape = [int(s) for s in series.shape]
+        data = nbytes(tuple(shape), dtype.itemsize)
+        if data > stored:
+            raise DatasetError(f"the TIFF declares {shape} {dtype} = {data} bytes of frames, but "
+                               f"its pages hold {stored} bytes")
+        check_limit("the frames", data, max_bytes)
+        return {"shape": shape, "dtype": str(dtype), "data_bytes": data}
 
 
 def _check_gamma(info: dict) -> None:
@@ -244,24 +253,55 @@ def header_dataset(info: dict) -> Dataset:
     return Dataset(gamma, probe.pitch_a, probe.pitch_b, probe.offset_a, probe.offset_b)
 
 
+def validated_bytes(info: dict) -> int:
+    """The uncompressed bytes of a dataset's primary array as validated at registration
+    (``data_bytes``; from shape and dtype for records registered before it was kept)."""
+    if "data_bytes" in info:
+        return int(info["data_bytes"])
+    return nbytes(tuple(info["shape"]), np.dtype(info["dtype"]).itemsize)
+
+
 def load_gamma(path: str | os.PathLike, info: dict) -> Dataset:
-    """The full dataset, in a worker."""
+    """The full dataset, in a worker.
+
+    The file is read again as untrusted (defence in depth: a record validated by older code, or
+    a file changed since): no external storage or links, and no more than the validated
+    uncompressed size (``info``) is allocated. Errors do not name the server's folders."""
     p = Path(path)
-    if info["format"] == ".npy":
-        arr = np.load(p, mmap_mode="r", allow_pickle=False)
-        return Dataset.create(arr, info["pitch_a"], info["pitch_b"], info.get("offset_a"),
-                              info.get("offset_b"))
-    return load_dataset(p)
+    limit = validated_bytes(info)
+    try:
+        if info["format"] == ".npy":
+            header = npy_file_header(p, limit)
+            if list(header.shape) != list(info["shape"]):
+                raise DatasetError(f"the .npy array is {list(header.shape)}, registered as "
+                                   f"{info['shape']}")
+            arr = np.load(p, mmap_mode="r", allow_pickle=False)
+            return Dataset.create(arr, info["pitch_a"], info["pitch_b"], info.get("offset_a"),
+                                  info.get("offset_b"))
+        return load_dataset(p, max_bytes=limit)
+    except DatasetError as exc:
+        raise DatasetError(strip_path(str(exc), p)) from exc
 
 
 def load_frames(path: str | os.PathLike, info: dict) -> np.ndarray:
-    """The frame stack ``[t, y, x]``, in a worker."""
+    """The frame stack ``[t, y, x]``, in a worker; its headers checked again first (at most the
+    validated uncompressed size, uncompressed TIFF pages inside the file)."""
     p = Path(path)
-    if info["format"] == ".npy":
-        return np.load(p, mmap_mode="r", allow_pickle=False)
-    import tifffile
+    limit = validated_bytes(info)
+    try:
+        if info["format"] == ".npy":
+            header = npy_file_header(p, limit)
+            if list(header.shape) != list(info["shape"]):
+                raise DatasetError(f"the .npy stack is {list(header.shape)}, registered as "
+                                   f"{info['shape']}")
+            return np.load(p, mmap_mode="r", allow_pickle=False)
+        import tifffile
 
-    return tifffile.imread(p)
+        if _inspect_tif(p, limit)["shape"] != list(info["shape"]):
+            raise DatasetError(f"the TIFF stack is no longer {info['shape']}")
+        return tifffile.imread(p)
+    except DatasetError as exc:
+        raise DatasetError(strip_path(str(exc), p)) from exc
 
 
 def frame_parameters(info: dict, inputs: dict):
