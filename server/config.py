@@ -31,6 +31,7 @@ class Settings:
     engine: str = "opencl"
     shared_root: Path | None = None
     max_upload_bytes: int = 64 * GiB
+    max_dataset_bytes: int = 64 * GiB  #: uncompressed bytes of one dataset's primary array
     min_free_bytes: int = 1 * GiB  #: keep at least this much disk free after an upload
     quota_bytes: int = 500 * GiB  #: per user: datasets + uploads in progress
     max_active_jobs: int = 16  #: per user: accepted + running

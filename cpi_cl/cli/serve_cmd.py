@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shared-root", type=Path, default=None,
                    help="folder whose files may be registered as datasets without upload")
     p.add_argument("--max-upload-gib", type=float, default=d.max_upload_bytes / GiB)
+    p.add_argument("--max-dataset-bytes", type=int, default=d.max_dataset_bytes,
+                   help="uncompressed bytes of one dataset's Gamma or frame stack (a small "
+                   "compressed upload can declare a huge array; default %(default)s)")
     p.add_argument("--min-free-gib", type=float, default=d.min_free_bytes / GiB,
                    help="disk kept free: uploads that would eat into it are refused")
     p.add_argument("--quota-gib", type=float, default=d.quota_bytes / GiB,
@@ -58,12 +61,15 @@ def settings_from_args(args: argparse.Namespace):
         raise CPIError(f"--port must be 0-65535, got {args.port}")
     if args.workers is not None and args.workers < 0:
         raise CPIError("--workers must be >= 0")
+    if args.max_dataset_bytes < 1:
+        raise CPIError("--max-dataset-bytes must be >= 1")
     return Settings(
         data_dir=(args.data_dir or default_data_dir()).resolve(),
         host=args.host, port=args.port, workers=args.workers, no_auth=args.no_auth,
         engine=args.engine,
         shared_root=None if args.shared_root is None else args.shared_root.resolve(),
         max_upload_bytes=int(args.max_upload_gib * GiB),
+        max_dataset_bytes=args.max_dataset_bytes,
         min_free_bytes=int(args.min_free_gib * GiB),
         quota_bytes=int(args.quota_gib * GiB),
         max_active_jobs=args.max_active_jobs,
