@@ -76,6 +76,8 @@ def refocus_stack(
         "dataset_sha256": dataset_sha256,
         "engine": eng.name,
         "device": eng.device_description(),
+        # why this device (PYOPENCL_CTX or the ranking of cpi_cl.opencl_runtime)
+        "device_choice": getattr(eng, "device_choice", lambda: "host CPU (no OpenCL)")(),
         "correction": plan.correction,
         "interpolation": plan.interpolation,
         "aperture_radius": None if plan.aperture is None else plan.aperture.radius,

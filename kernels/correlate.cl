@@ -9,18 +9,20 @@
  *                         bit-packed bytes with PACKED1) and converted here. Rows k >= n hold the
  *                         extra rank-1 rows (extra[k - n, p]), rows past n + n_extra and columns
  *                         past n_pix are zero, so padded sizes add nothing to M.
- *                         global (ld, k_pad), ld and k_pad padded to the local size (64, 1).
+ *                         global (ld, k_pad), ld a multiple of 64, local (any power of two <= 64, 1).
  *                         Block sums of integer frames are exact (uint accumulator); they are
  *                         converted to float once.
  *
  *   accumulate_products   M[i, j] += sum_k XA[k, a_col0 + i] * XB[k, j] for one band of rows
- *                         of M (i < band rows). Tiled: each 16 x 16 work-group computes a
- *                         64 x 64 tile of M, each work-item a 4 x 4 block (rows ty + 16 r,
- *                         columns tx + 16 c, so loads and stores are consecutive along tx),
- *                         k in steps of 16 through local memory.
+ *                         of M (i < band rows). Tiled: each LX x LY work-group (-D, chosen on the
+ *                         host within the kernel's work-group limit; 16 x 16 by default) computes
+ *                         a (4 LY) x (4 LX) tile of M, each work-item a 4 x 4 block (rows
+ *                         ty + LY r, columns tx + LX c, so loads and stores are consecutive along
+ *                         tx), k in steps of 16 through local memory.
  *                         global (ldm / 4, band_rows / 4) with ldm, band_rows multiples of 64 and
- *                         k_pad a multiple of 16: no partial work-groups, and the barriers are in
- *                         a loop whose trip count is the same for every work-item.
+ *                         k_pad a multiple of 16, LX and LY in {16, 8, 4}: no partial
+ *                         work-groups, and the barriers are in a loop whose trip count is the
+ *                         same for every work-item.
  *
  *   accumulate_products_vec   the same update for CPU devices (PoCL): no local memory and no
  *                         barriers (PoCL runs work-groups with barriers as separate loops and
@@ -76,42 +78,54 @@ __kernel void prepare_frames(__global const RAW_T *raw, const int n, const int f
     out[(size_t)k * (size_t)ld + p] = v;
 }
 
-#define TS 64  /* tile of M per work-group (rows and columns) */
-#define TK 16  /* frames per step through local memory */
-#define RT 4   /* rows and columns of M per work-item */
+/* Work-group shape of accumulate_products, chosen on the host from the kernel's work-group
+ * limit on the device (16 x 16 where 256 items fit, 16 x 8 at 128, 8 x 4 at 32, ...). */
+#ifndef LX
+#define LX 16
+#endif
+#ifndef LY
+#define LY 16
+#endif
+#define RT 4             /* rows and columns of M per work-item */
+#define TSX (LX * RT)    /* columns of the M tile of a work-group (divides 64) */
+#define TSY (LY * RT)    /* rows of the M tile of a work-group (divides 64) */
+#define TK 16            /* frames per step through local memory */
 
-__kernel __attribute__((reqd_work_group_size(16, 16, 1)))
+__kernel __attribute__((reqd_work_group_size(LX, LY, 1)))
 void accumulate_products(const int k_pad, const int lda, const int a_col0,
                          __global const float *xa, const int ldb, __global const float *xb,
                          const int ldm, __global float *m)
 {
     const int tx = get_local_id(0);
     const int ty = get_local_id(1);
-    const int j0 = get_group_id(0) * TS;
-    const int i0 = get_group_id(1) * TS;
-    const int lid = ty * 16 + tx;
-    __local float as[TK][TS];
-    __local float bs[TK][TS];
+    const int j0 = get_group_id(0) * TSX;
+    const int i0 = get_group_id(1) * TSY;
+    const int lid = ty * LX + tx;
+    __local float as[TK][TSY];
+    __local float bs[TK][TSX];
     float acc[RT][RT];
     for (int r = 0; r < RT; ++r)
         for (int c = 0; c < RT; ++c)
             acc[r][c] = 0.0f;
 
     for (int k0 = 0; k0 < k_pad; k0 += TK) {
-        for (int l = 0; l < (TK * TS) / 256; ++l) {
-            const int e = lid + 256 * l;
-            const int kk = e / TS;
-            const int c = e - kk * TS;
-            const size_t row = (size_t)(k0 + kk);
-            as[kk][c] = xa[row * (size_t)lda + (size_t)(a_col0 + i0 + c)];
-            bs[kk][c] = xb[row * (size_t)ldb + (size_t)(j0 + c)];
+        /* same trip counts for every work-item: TK * TSY and TK * TSX are multiples of LX * LY */
+        for (int e = lid; e < TK * TSY; e += LX * LY) {
+            const int kk = e / TSY;
+            const int c = e - kk * TSY;
+            as[kk][c] = xa[(size_t)(k0 + kk) * (size_t)lda + (size_t)(a_col0 + i0 + c)];
+        }
+        for (int e = lid; e < TK * TSX; e += LX * LY) {
+            const int kk = e / TSX;
+            const int c = e - kk * TSX;
+            bs[kk][c] = xb[(size_t)(k0 + kk) * (size_t)ldb + (size_t)(j0 + c)];
         }
         barrier(CLK_LOCAL_MEM_FENCE);
         for (int kk = 0; kk < TK; ++kk) {
             float a[RT], b[RT];
             for (int r = 0; r < RT; ++r) {
-                a[r] = as[kk][ty + 16 * r];
-                b[r] = bs[kk][tx + 16 * r];
+                a[r] = as[kk][ty + LY * r];
+                b[r] = bs[kk][tx + LX * r];
             }
             for (int r = 0; r < RT; ++r)
                 for (int c = 0; c < RT; ++c)
@@ -120,9 +134,9 @@ void accumulate_products(const int k_pad, const int lda, const int a_col0,
         barrier(CLK_LOCAL_MEM_FENCE);
     }
     for (int r = 0; r < RT; ++r) {
-        __global float *mr = m + (size_t)(i0 + ty + 16 * r) * (size_t)ldm + j0 + tx;
+        __global float *mr = m + (size_t)(i0 + ty + LY * r) * (size_t)ldm + j0 + tx;
         for (int c = 0; c < RT; ++c)
-            mr[16 * c] += acc[r][c];
+            mr[LX * c] += acc[r][c];
     }
 }
 

@@ -1,19 +1,72 @@
-"""``cpi-cl devices``: list OpenCL devices and the one ``PYOPENCL_CTX`` selects."""
+"""``cpi-cl devices``: list OpenCL devices, the one chosen (``PYOPENCL_CTX`` or the ranking of
+:mod:`cpi_cl.opencl_runtime`) and why, and the local work sizes each kernel gets on it.
+
+``--json`` prints one object: ``devices`` (every device, in enumeration order, with its
+``spec``, ``class``, ``rank``...), ``selected`` (the chosen one plus ``choice`` = why and
+``host_path`` = which kernel variants run) and ``work_sizes`` (kernel name -> ``local`` size and
+the limits it was chosen from: the kernel's ``work_group_size``, ``preferred_multiple``,
+``local_mem_bytes``...). ``work_sizes_error`` says why the table is missing when a kernel failed
+to build.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 
-from cpi_cl.opencl_runtime import create_runtime, list_devices
+from cpi_cl.errors import DeviceError
+from cpi_cl.opencl_runtime import create_runtime, enumerate_devices
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("devices", help="list OpenCL platforms and devices")
+    p = sub.add_parser("devices", help="list OpenCL devices, the one chosen and why")
+    p.add_argument("--json", action="store_true",
+                   help="one JSON object: devices, selected (with why) and the work-size table")
     p.set_defaults(func=run)
 
 
+def _public(entry: dict) -> dict:
+    return {k: v for k, v in entry.items() if k != "device"}
+
+
+def report() -> dict:
+    """What ``cpi-cl devices --json`` prints (see the module docstring)."""
+    from cpi_cl.correlation.opencl_path import work_sizes as correlation_sizes
+    from cpi_cl.engines.opencl import OpenCLEngine
+
+    devices = enumerate_devices()
+    rt = create_runtime()
+    selected = next((e for e in devices if e["device"] == rt.device), None)
+    out = {
+        "devices": [_public(e) for e in devices],
+        "selected": {**(_public(selected) if selected else {"name": rt.device.name.strip()}),
+                     "description": rt.describe(), "choice": rt.choice,
+                     "host_path": rt.host_path()},
+    }
+    try:
+        sizes = {**OpenCLEngine(rt).work_sizes(), **correlation_sizes(rt)}
+        out["work_sizes"] = dict(sorted(sizes.items()))
+    except DeviceError as exc:
+        out["work_sizes"] = {}
+        out["work_sizes_error"] = str(exc)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
-    for line in list_devices():
-        print(line)
-    print(f"selected: {create_runtime().describe()}")
+    rep = report()
+    if args.json:
+        print(json.dumps(rep, indent=2))
+        return 0
+    for e in rep["devices"]:
+        print(f"{e['spec']}  {e['name']}  [{e['platform']}, {e['version']}]  "
+              f"class={e['class']} rank={e['rank']}")
+    sel = rep["selected"]
+    print(f"selected: {sel['description']}")
+    print(f"why: {sel['choice']}")
+    print(f"kernel variants: {sel['host_path']}")
+    for name, ws in rep["work_sizes"].items():
+        print(f"  {name}: local {ws['local']} (kernel limit {ws['work_group_size']}, "
+              f"preferred multiple {ws['preferred_multiple']})")
+    if "work_sizes_error" in rep:
+        print(f"work sizes: {rep['work_sizes_error']}")
     return 0

@@ -13,12 +13,21 @@ for the same cores as the host BLAS, which is ~5x faster there (233 vs 50 GFLOP/
 ``BENCHMARKS.md``), so ``auto`` takes the host path without measuring. On any
 other device ``auto`` runs a short calibration (both products on the problem's own pixel counts,
 capped at 1024 x 1024 pixels and 256 frames, best of two) and takes the faster; the timings are
-reported in the diagnostics.
+reported in the diagnostics. Any OpenCL failure while choosing (a kernel that does not build or
+launch, a calibration that fails) makes ``auto`` and ``measure`` fall back to the host path with a
+warning, and the reason says why.
+
+Work sizes come from the device (``CL_KERNEL_WORK_GROUP_SIZE`` of each compiled kernel, see
+:meth:`cpi_cl.opencl_runtime.Runtime.local_size`): ``prepare_frames`` runs with the largest power
+of two <= 64 the kernel allows, the tiled product with the largest LX x LY work-group of
+:data:`TILED_SHAPES` that fits (its ``reqd_work_group_size`` is compiled from the same ``-D``
+values, so the device can always honour it), the vector product with the largest of 16/8/4/2/1.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 
@@ -30,7 +39,10 @@ from cpi_cl.opencl_runtime import Runtime
 KERNELS = "correlate.cl"
 TILE = 64  # rows and columns of M per work-group
 K_STEP = 16  # frames per local-memory step
-PREP_LOCAL = 64
+PREP_LOCAL = 64  # preferred local size of prepare_frames (the device may allow less)
+#: work-group shapes (LX, LY) of the tiled product, best first; each tile (4 LY x 4 LX) divides
+#: the 64-padding of M, and 16 frames x (4 LX + 4 LY) floats of local memory (<= 8 KiB)
+TILED_SHAPES = ((16, 16), (16, 8), (8, 8), (8, 4), (4, 4), (4, 2), (2, 2), (2, 1), (1, 1))
 DEFAULT_BAND_BYTES = 128 << 20
 
 _RAW_TYPES = {
@@ -74,6 +86,7 @@ class _Detector:
         self.shift = cl.Buffer(ctx, mf.READ_ONLY, size=4 * layout.n_pix)
         self.extra = cl.Buffer(ctx, mf.READ_ONLY, size=4 * N_EXTRA * layout.n_pix)
         self.kernel = rt.kernel(KERNELS, "prepare_frames", build_options(dtype, layout.packed))
+        self.local = rt.local_size("prepare_frames", self.kernel, PREP_LOCAL)
 
     @staticmethod
     def nbytes(layout: DetectorLayout, itemsize: int, max_frames: int, k_max: int) -> int:
@@ -94,7 +107,7 @@ class _Detector:
         lay = self.layout
         bw = lay.shape[-1]
         return self.kernel(
-            q, (self.ld, k_pad), (PREP_LOCAL, 1),
+            q, (self.ld, k_pad), (self.local, 1),
             self.raw, np.int32(n), np.int32(self.frame_elems), np.int32(self.row_elems),
             np.int32(bit0), np.int32(bw), np.int32(lay.by), np.int32(lay.bx),
             np.float32(lay.scale), self.shift, self.extra, np.int32(N_EXTRA),
@@ -211,21 +224,64 @@ class ProductKernel:
     def __init__(self, rt: Runtime, variant: str | None = None) -> None:
         self.rt = rt
         self.variant = variant or ("vec" if rt.is_cpu else "tiled")
-        name = {"tiled": "accumulate_products", "vec": "accumulate_products_vec"}[self.variant]
-        self.kernel = rt.kernel(KERNELS, name)
+        if self.variant == "tiled":
+            self.kernel, self.shape = tiled_product_kernel(rt)
+        elif self.variant == "vec":
+            self.kernel = rt.kernel(KERNELS, "accumulate_products_vec")
+            lim = rt.kernel_limits(self.kernel)
+            self.limit = lim["work_group_size"]
+            rt.record("accumulate_products_vec", [min(16, self.limit), 1], lim,
+                      note="largest of 16/8/4/2/1 dividing ldm / 16 per call")
+        else:
+            raise ValueError(f"variant must be 'tiled' or 'vec', got {variant!r}")
 
     def __call__(self, k_pad: int, xa, lda: int, a_col0: int, rows: int, xb, ldb: int, m):
         """Enqueue on ``rows`` (multiple of 64) rows; ``lda``, ``ldb`` multiples of 64."""
         args = (np.int32(k_pad), np.int32(lda), np.int32(a_col0), xa, np.int32(ldb), xb,
                 np.int32(ldb), m)
         if self.variant == "tiled":
-            return self.kernel(self.rt.queue, (ldb // 4, rows // 4), (16, 16), *args)
+            return self.kernel(self.rt.queue, (ldb // 4, rows // 4), self.shape, *args)
         g0 = ldb // 16
-        local0 = next(v for v in (16, 8, 4) if g0 % v == 0)
+        local0 = next(v for v in (16, 8, 4, 2, 1) if g0 % v == 0 and v <= self.limit)
         return self.kernel(self.rt.queue, (g0, rows // VEC_ROWS), (local0, 1), *args)
 
 
+def tiled_product_kernel(rt: Runtime):
+    """``(kernel, (LX, LY))``: the tiled product compiled for the largest work-group shape of
+    :data:`TILED_SHAPES` that the compiled kernel can run on ``rt``'s device (its work-group
+    limit, the work-item limits per dimension, local memory); chosen once per runtime."""
+    done = rt.work_sizes.get("accumulate_products")
+    if done is not None:
+        lx, ly = done["local"]
+        return rt.kernel(KERNELS, "accumulate_products", (f"-DLX={lx}", f"-DLY={ly}")), (lx, ly)
+    dev_limit = int(rt.device.max_work_group_size)
+    items = [int(v) for v in rt.device.max_work_item_sizes]
+    tried = []
+    for lx, ly in TILED_SHAPES:
+        if lx * ly > dev_limit or lx > items[0] or ly > items[1]:
+            continue
+        knl = rt.kernel(KERNELS, "accumulate_products", (f"-DLX={lx}", f"-DLY={ly}"))
+        lim = rt.kernel_limits(knl)
+        if lx * ly <= lim["work_group_size"] and lim["local_mem_bytes"] <= lim["local_mem_size"]:
+            rt.record("accumulate_products", [lx, ly], lim, options=[f"-DLX={lx}", f"-DLY={ly}"],
+                      rejected=tried)
+            return knl, (lx, ly)
+        tried.append([lx, ly])
+    raise DeviceError(f"no work-group shape of the tiled correlation product runs on "
+                      f"{rt.describe()} (tried {tried})")
+
+
 VEC_ROWS = 8
+
+
+def work_sizes(rt: Runtime) -> dict:
+    """The local sizes the correlation kernels use on ``rt``'s device (``cpi-cl devices --json``;
+    ``prepare_frames`` built for uint16 frames)."""
+    knl = rt.kernel(KERNELS, "prepare_frames", build_options(np.dtype(np.uint16), False))
+    rt.local_size("prepare_frames", knl, PREP_LOCAL)
+    product = ProductKernel(rt)
+    names = ("prepare_frames", product.kernel.function_name)
+    return {k: v for k, v in rt.work_sizes.items() if k in names}
 
 
 def band_rows(lda: int, ldb: int, band_bytes: int, rt: Runtime) -> int:
@@ -323,13 +379,23 @@ def choose_path(requested: str, p_a: int, p_b: int, runtime_factory) -> tuple[st
             raise
         return "numpy-blas", f"no usable OpenCL device ({exc})", {}, None
     if requested == "opencl":
-        return "opencl", "requested (--path opencl)", {}, rt
+        return "opencl", f"requested (--path opencl); device {rt.choice}", {}, rt
     if requested == "auto" and rt.is_cpu:
         return ("numpy-blas",
                 f"OpenCL device is a CPU ({rt.describe()}): the host BLAS runs on the same cores "
                 "and is much faster there (rule; --path measure to time both)", {}, rt)
-    cal = calibrate(rt, p_a, p_b)
+    import pyopencl as cl
+
+    try:
+        cal = calibrate(rt, p_a, p_b)
+    except (cl.Error, DeviceError) as exc:
+        reason = (f"OpenCL failed on {rt.describe()} while calibrating, so the host path runs: "
+                  f"{type(exc).__name__}: {exc}")
+        warnings.warn(reason, RuntimeWarning, stacklevel=2)
+        return "numpy-blas", reason, {"opencl_error": f"{type(exc).__name__}: {exc}"}, rt
     faster = "opencl" if cal["opencl_gflops"] > cal["numpy_gflops"] else "numpy-blas"
     reason = (f"measured on {rt.describe()}: OpenCL {cal['opencl_gflops']:.1f} GFLOP/s vs NumPy "
               f"BLAS {cal['numpy_gflops']:.1f} GFLOP/s")
+    if faster == "opencl":
+        reason += f"; device {rt.choice}"
     return faster, reason, cal, rt

@@ -144,6 +144,28 @@ class OpenCLEngine:
     def device_description(self) -> str:
         return self.rt.describe()
 
+    def device_choice(self) -> str:
+        """Why this device (provenance ``device_choice``)."""
+        return self.rt.choice
+
+    # local sizes: wanted sizes per kernel, capped by what the compiled kernel allows on the
+    # device (cpi_cl.opencl_runtime.Runtime.local_size)
+    def _gather_local(self, knl) -> int:
+        return self.rt.local_size("gather_rows", knl, 8 if self.rt.is_cpu else 64)
+
+    def _stage1_local(self, name: str, knl) -> int:
+        return self.rt.local_size(name, knl, 64 if name == "contract_pairs_lanes"
+                                  else self.local_rows)
+
+    def work_sizes(self) -> dict:
+        """The local sizes this engine uses on its device, per kernel (built with the default
+        options; ``cpi-cl devices --json``)."""
+        name = "contract_pairs_lanes" if self.stage1 == "lanes" else "contract_pairs"
+        self._stage1_local(name, self.rt.kernel(KERNELS, name, ("-DNV=1",) if self.stage1 ==
+                                                "lanes" else ()))
+        self._gather_local(self.rt.kernel(KERNELS, "gather_rows"))
+        return {k: v for k, v in self.rt.work_sizes.items() if k in (name, "gather_rows")}
+
     # ----------------------------------------------------------------------------------------
     def refocus(
         self,
@@ -218,7 +240,7 @@ class OpenCLEngine:
             lay = layouts[p]
             n_x = lay.gx.n_x
             n_y = 1 if lay.gy is None else lay.gy.n_x
-            lx = 64 if not self.rt.is_cpu else 8
+            lx = self._gather_local(knl)
             gsize = (-(-n_x // lx) * lx, -(-n_y // GATHER_ROWS))
             ev = knl(
                 self.rt.queue,
@@ -384,11 +406,11 @@ class OpenCLEngine:
             common = (np.int32(n_rows), np.int32(csr_y.row0[batch[0]]), np.int32(pitch),
                       np.int32(nyb * pitch))
             if lanes:
-                ln = 64
+                ln = self._stage1_local(name, knl)
                 ev = knl(self.rt.queue, (-(-n_cols // ln) * ln, n_rows), (ln, 1), *common,
                          np.int32(n_cols), order, *y_bufs, data_buf, threshold_buf, h_buf)
             else:
-                lr = self.local_rows
+                lr = self._stage1_local(name, knl)
                 gsize = (-(-n_rows // lr) * lr, nxa, pitch // (16 * nv))
                 ev = knl(self.rt.queue, gsize, (lr, 1, 1), *common, order, *y_bufs, data_buf,
                          threshold_buf, h_buf)
