@@ -58,6 +58,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="Gamma = <IA IB> - kappa <IA><IB> (1: chaotic light, default)")
     g.add_argument("--g2", action="store_true",
                    help="store the normalised g2 - 1 = <IA IB>/(<IA><IB>) - 1 instead")
+    g.add_argument("--differential", action="store_true",
+                   help="differential Gamma (the authors' analysis convention): <IA IB> - [kA "
+                        "<IB SB> + <IA SA> kB - kA kB <SA SB>], kA = <IA>/<SB>, kB = <IB>/<SA>, "
+                        "with SA, SB the per-frame sums of the binned ROIs; cancels common-mode "
+                        "source fluctuations. Needs --kappa 1; with --g2 it stores "
+                        "Gamma_diff/(<IA><IB>)")
     g = p.add_argument_group("detectors")
     g.add_argument("--roi-a", metavar="X,Y,W,H", help="D_A region in sensor pixels (1D: X,W)")
     g.add_argument("--roi-b", metavar="X,Y,W,H", help="D_B region in sensor pixels (1D: X,W)")
@@ -102,13 +108,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from cpi_cl.correlation.correlator import correlate_sources
+    from cpi_cl.correlation.correlator import check_differential, correlate_sources
     from cpi_cl.correlation.frames import Binning, RawSpec, Roi, open_frames, resolve_layout
     from cpi_cl.correlation.h5file import output_kind, write_result
     from cpi_cl.correlation.memory import parse_size
 
     out = Path(args.output)
     output_kind(out)  # a bad extension fails before any work
+    check_differential(args.differential, args.kappa)
     if out.exists() and not args.overwrite:
         raise FileExistsError(f"{out} exists (use --overwrite to replace it)")
     if not out.parent.is_dir() and str(out.parent):
@@ -152,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             res = correlate_sources(
                 sa, sb, la, lb, kappa=args.kappa, quantity="g2-1" if args.g2 else "gamma",
-                path=args.path, memory_budget=budget, chunk_frames=args.chunk_frames,
+                differential=args.differential, path=args.path, memory_budget=budget,
+                chunk_frames=args.chunk_frames,
                 max_frames=args.max_frames, offset_a=args.offset_a, offset_b=args.offset_b,
                 hash_inputs=not args.no_hash, progress=progress,
             )
@@ -169,7 +177,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         st = res.stats
         print(f"correlated {res.n_frames} frames: D_A {tuple(res.layout_a['shape'])} x D_B "
-              f"{tuple(res.layout_b['shape'])} -> {res.quantity} {tuple(res.gamma.shape)} "
+              f"{tuple(res.layout_b['shape'])} -> {res.quantity}"
+              f"{' (differential)' if res.differential else ''} {tuple(res.gamma.shape)} "
               f"in {st['seconds']:.2f} s ({st['frames_per_s']} frames/s, {st['gflops']} GFLOP/s)")
         print(f"compute path: {res.compute_path} -- {res.path_reason}")
         print(f"peak memory {st['peak_rss'] / 2**20:.0f} MiB of a "

@@ -1,7 +1,11 @@
 """Streaming correlation of two detectors' frames (eq. 1 of the paper).
 
 ``Gamma(r_a, r_b) = <I_A(r_a) I_B(r_b)> - kappa <I_A(r_a)><I_B(r_b)>`` (kappa 0 or 1), or the
-normalised ``g2 - 1 = <I_A I_B> / (<I_A><I_B>) - 1``, averaged over frames. Output axis order:
+normalised ``g2 - 1 = <I_A I_B> / (<I_A><I_B>) - 1``, averaged over frames; or
+(``differential=True``) the differential Gamma of the authors' analysis code, common-mode
+source fluctuations cancelled with per-frame buckets ``S_A``, ``S_B``
+(:mod:`~cpi_cl.correlation.moments` has the formula; ``g2 - 1`` is then
+``Gamma_diff / (<I_A><I_B>)``; kappa must be 1). Output axis order:
 ``gamma[xa, xb]`` for 1D detectors (frames ``[frame, x]``), ``gamma[ya, xa, yb, xb]`` for image
 sensors (frames ``[frame, y, x]``), pixels of the binned ROIs.
 
@@ -35,7 +39,7 @@ from cpi_cl.correlation.frames import (
 )
 from cpi_cl.correlation.host_path import HostAccumulator
 from cpi_cl.correlation.memory import current_rss, default_budget, peak_rss
-from cpi_cl.correlation.moments import MomentState, finalize_inplace
+from cpi_cl.correlation.moments import MomentState, bucket_chunk, finalize_inplace
 from cpi_cl.correlation.opencl_path import (
     DEFAULT_BAND_BYTES,
     OpenCLAccumulator,
@@ -56,7 +60,10 @@ class CorrelationResult:
     ``gamma`` float32 in the module's axis order; ``mean_*`` and ``pseudo_ghost_*`` float64
     binned images of each detector (``pseudo_ghost_a[r_a] = sum_rb Gamma(r_a, r_b)`` of Gamma
     with ``kappa``, also when g2 - 1 is stored); ``frame_sums_*`` float64 per-frame sums of the
-    binned ROI (drift); pitches ``(y, x)`` of the binned pixels in detector length units.
+    binned ROI (drift; the buckets ``S_A``, ``S_B`` of a differential Gamma); pitches ``(y, x)``
+    of the binned pixels in detector length units. ``differential``: Gamma is Gamma_diff, with
+    ``buckets`` its diagnostics (:func:`~cpi_cl.correlation.moments.bucket_diagnostics`: ``k_a``
+    and ``cov_a_bucket`` images of D_A's shape, ``k_b``, ``cov_b_bucket`` of D_B's, scalars).
     """
 
     gamma: np.ndarray
@@ -84,6 +91,8 @@ class CorrelationResult:
     g2_undefined: int = 0
     created: str = ""
     software: str = f"cpi-cl {__version__}"
+    differential: bool = False
+    buckets: dict = field(default_factory=dict)
 
     def to_dataset(self):
         """The :class:`cpi_cl.dataset.Dataset` that refocusing reads."""
@@ -97,6 +106,7 @@ class CorrelationResult:
         return {
             "quantity": self.quantity,
             "kappa": self.kappa,
+            "differential": self.differential,
             "frames": self.n_frames,
             "gamma_shape": list(self.gamma.shape),
             "shape_a": self.layout_a["shape"],
@@ -134,16 +144,18 @@ class Correlator:
     ``path``: ``auto`` / ``numpy`` / ``opencl`` / ``measure`` (see
     :func:`cpi_cl.correlation.opencl_path.choose_path`); ``memory_budget``: bytes the whole
     process may use at its peak (default: 75 % of the memory available); ``chunk_frames``: frames
-    per product (default: as many as the budget allows, at most 1024).
+    per product (default: as many as the budget allows, at most 1024); ``differential``: also
+    stream the bucket moments and finish into the differential Gamma (needs ``kappa=1``).
     """
 
     def __init__(self, layout_a: DetectorLayout, layout_b: DetectorLayout, dtype_a, dtype_b, *,
                  kappa: int = 1, quantity: str = "gamma", path: str = "auto",
                  memory_budget: int | None = None, chunk_frames: int | None = None,
                  device: str | None = None, runtime=None, band_bytes: int = DEFAULT_BAND_BYTES,
-                 extra_frame_bytes: int = 0) -> None:
+                 extra_frame_bytes: int = 0, differential: bool = False) -> None:
         if kappa not in (0, 1):
             raise CPIError(f"kappa must be 0 or 1, got {kappa}")
+        check_differential(differential, kappa)
         if quantity not in QUANTITIES:
             raise CPIError(f"quantity must be one of {QUANTITIES}, got {quantity!r}")
         if layout_a.ndim != layout_b.ndim:
@@ -156,6 +168,7 @@ class Correlator:
         self.la, self.lb = layout_a, layout_b
         self.dtype_a, self.dtype_b = np.dtype(dtype_a), np.dtype(dtype_b)
         self.kappa, self.quantity = int(kappa), quantity
+        self.differential = bool(differential)
         pa, pb = layout_a.n_pix, layout_b.n_pix
 
         def factory():
@@ -176,7 +189,7 @@ class Correlator:
                                          self.dtype_b, self.chunk_frames, band_bytes)
         else:
             self.acc = HostAccumulator(layout_a, layout_b, self.chunk_frames)
-        self.state = MomentState(pa, pb)
+        self.state = MomentState(pa, pb, buckets=self.differential)
         self._sums_a: list[np.ndarray] = []
         self._sums_b: list[np.ndarray] = []
         self.seconds = 0.0
@@ -284,6 +297,9 @@ class Correlator:
                                   f"({int(bad.sum())} bad frames in frames {self.state.n}.."
                                   f"{self.state.n + n - 1})")
         terms = self.state.chunk_terms(sum_a, sum_b, n)
+        if self.state.buckets is not None:
+            terms.buckets = bucket_chunk(pa_vals, fs_a, terms.mean_a, self.la, pb_vals, fs_b,
+                                         terms.mean_b, self.lb)
         self.acc.add(chunk_a, chunk_b, terms)
         self.state.commit(terms)
         self._sums_a.append(fs_a)
@@ -297,10 +313,13 @@ class Correlator:
         if self.state.n == 0:
             raise FramesError("no frames have been correlated (empty stack)")
         t0 = time.perf_counter()
+        # zero mean buckets fail here, before the accumulator is handed over
+        buckets = bucket_images(self.state, self.la, self.lb) if self.differential else {}
         m = self.acc.comoment(copy=copy)
         if not copy:
             self._closed = True
-        fin = finalize_inplace(m, self.state, self.kappa, self.quantity, FINALIZE_ROWS)
+        fin = finalize_inplace(m, self.state, self.kappa, self.quantity, FINALIZE_ROWS,
+                               differential=self.differential)
         la, lb = self.la, self.lb
         gamma = m.reshape((*la.shape, *lb.shape))
         seconds = self.seconds + (time.perf_counter() - t0)
@@ -342,12 +361,37 @@ class Correlator:
             stats=stats,
             g2_undefined=fin.undefined,
             created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            differential=self.differential,
+            buckets=buckets,
         )
 
     def close(self) -> None:
         """Free the accumulator (device buffers included)."""
         self.acc.release()
         self._closed = True
+
+
+def check_differential(differential: bool, kappa: int) -> None:
+    """Refuse ``differential`` with ``kappa=0``: the mean products cancel in Gamma_diff, so it is
+    the kappa = 1 form only."""
+    if differential and int(kappa) != 1:
+        raise CPIError("--differential is the kappa = 1 form (the <I_A><I_B> terms cancel in "
+                       "it); kappa 0 is not defined for it")
+
+
+def bucket_images(state: MomentState, la: DetectorLayout, lb: DetectorLayout) -> dict:
+    """:func:`~cpi_cl.correlation.moments.bucket_diagnostics` with the per-pixel vectors shaped
+    as each detector's binned image; zero mean buckets raise :class:`FramesError`."""
+    from cpi_cl.correlation.moments import bucket_diagnostics
+
+    try:
+        diag = bucket_diagnostics(state)
+    except FramesError as exc:
+        raise FramesError(f"differential correlation: {exc}") from exc
+    for key, shape in (("k_a", la.shape), ("cov_a_bucket", la.shape), ("k_b", lb.shape),
+                       ("cov_b_bucket", lb.shape)):
+        diag[key] = diag[key].reshape(shape)
+    return diag
 
 
 # ------------------------------------------------------------------------------------------------
@@ -398,6 +442,7 @@ def correlate_sources(
     *,
     kappa: int = 1,
     quantity: str = "gamma",
+    differential: bool = False,
     path: str = "auto",
     memory_budget: int | None = None,
     chunk_frames: int | None = None,
@@ -423,7 +468,8 @@ def correlate_sources(
         n = min(n, max_frames)
     raw_bytes = source_a.frame_bytes + (0 if same else sb.frame_bytes)
     corr = Correlator(layout_a, layout_b, source_a.dtype, sb.dtype, kappa=kappa,
-                      quantity=quantity, path=path, memory_budget=memory_budget,
+                      quantity=quantity, differential=differential, path=path,
+                      memory_budget=memory_budget,
                       chunk_frames=chunk_frames, device=device, runtime=runtime,
                       extra_frame_bytes=2 * raw_bytes)
     files = [s.file for s in (source_a, sb) if s.file is not None]

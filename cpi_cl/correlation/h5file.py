@@ -3,9 +3,11 @@
 Layout version 1 (``docs/dataset-format.md`` has the full description and an h5py example)::
 
     /                     attrs  cpi_cl_format = "correlation-dataset", cpi_cl_format_version = 1,
-                                 quantity ("gamma" | "g2-1"), kappa, n_frames, axes, created,
+                                 quantity ("gamma" | "g2-1"), kappa, differential (bool),
+                                 definition (the formula, text), n_frames, axes, created,
                                  software
-    /gamma                float32 [xa, xb] or [ya, xa, yb, xb]; attrs axes, quantity, kappa
+    /gamma                float32 [xa, xb] or [ya, xa, yb, xb]; attrs axes, quantity, kappa,
+                          differential, definition
     /pitch_a, /pitch_b    float64 (y, x) pitch of the binned pixels, detector length units
     /offset_a, /offset_b  float64 (y, x) detector-centre offsets
     /detectors/a, /b      attrs ndim, sensor, roi, requested_roi, bin, bin_mode, shape,
@@ -13,7 +15,9 @@ Layout version 1 (``docs/dataset-format.md`` has the full description and an h5p
     /diagnostics          mean_a, mean_b, pseudo_ghost_a, pseudo_ghost_b (binned images,
                           float64), frame_sums_a, frame_sums_b (float64 [n_frames]);
                           attrs compute_path, path_reason, device, g2_undefined, and JSON
-                          strings calibration, stats
+                          strings calibration, stats; a differential Gamma adds k_a,
+                          cov_a_bucket (D_A's image shape), k_b, cov_b_bucket (D_B's),
+                          float64, and attrs mean_bucket_a, mean_bucket_b, cov_buckets
     /provenance           attrs inputs (JSON list: detector, source, file, sha256, ...),
                           input_sha256 (strings)
 
@@ -22,8 +26,10 @@ file; :func:`read_result` reads everything back.
 
 The ``.npz`` form holds ``gamma``, ``pitch_a``, ``pitch_b``, ``offset_a``, ``offset_b`` (what
 ``cpi-cl refocus`` reads), the diagnostics arrays under the same names, ``kappa``, ``n_frames``,
-``quantity`` and ``metadata`` (a JSON string with the rest); it loads with
-``allow_pickle=False``.
+``quantity`` and ``metadata`` (a JSON string with the rest, ``differential`` and
+``definition`` included); a differential Gamma adds the arrays ``k_a``, ``k_b``,
+``cov_a_bucket``, ``cov_b_bucket`` and ``metadata["buckets"]`` (the three scalars); it loads
+with ``allow_pickle=False``.
 """
 
 from __future__ import annotations
@@ -44,6 +50,21 @@ H5_SUFFIXES = (".h5", ".hdf5", ".cpi")
 NPZ_SUFFIXES = (".npz",)
 DIAGNOSTICS = ("mean_a", "mean_b", "pseudo_ghost_a", "pseudo_ghost_b", "frame_sums_a",
                "frame_sums_b")
+#: diagnostics of a differential Gamma: arrays, then scalars (written only when differential)
+BUCKET_ARRAYS = ("k_a", "k_b", "cov_a_bucket", "cov_b_bucket")
+BUCKET_SCALARS = ("mean_bucket_a", "mean_bucket_b", "cov_buckets")
+
+
+def definition(res: CorrelationResult) -> str:
+    """The stored quantity as a formula (frame averages <.>, S_A, S_B the per-frame sums of the
+    binned ROIs), for the file's ``definition`` attribute."""
+    if res.differential:
+        g = ("<IA IB> - [kA (x) <IB SB> + <IA SA> (x) kB - kA (x) kB <SA SB>], kA = <IA>/<SB>, "
+             "kB = <IB>/<SA>, SA, SB per-frame sums of the binned ROIs (differential)")
+        return f"Gamma_diff / (<IA><IB>), Gamma_diff = {g}" if res.quantity == "g2-1" else g
+    if res.quantity == "g2-1":
+        return "<IA IB> / (<IA><IB>) - 1"
+    return "<IA IB> - <IA><IB>" if res.kappa == 1 else "<IA IB>"
 
 
 def output_kind(path: str | os.PathLike) -> str:
@@ -87,6 +108,8 @@ def _write_h5(tmp: Path, res: CorrelationResult) -> None:
         f.attrs["cpi_cl_format_version"] = FORMAT_VERSION
         f.attrs["quantity"] = res.quantity
         f.attrs["kappa"] = res.kappa
+        f.attrs["differential"] = bool(res.differential)
+        f.attrs["definition"] = definition(res)
         f.attrs["n_frames"] = res.n_frames
         f.attrs["axes"] = axes_of(res.gamma)
         f.attrs["created"] = res.created
@@ -95,6 +118,8 @@ def _write_h5(tmp: Path, res: CorrelationResult) -> None:
         g.attrs["axes"] = axes_of(res.gamma)
         g.attrs["quantity"] = res.quantity
         g.attrs["kappa"] = res.kappa
+        g.attrs["differential"] = bool(res.differential)
+        g.attrs["definition"] = definition(res)
         for name in ("pitch_a", "pitch_b", "offset_a", "offset_b"):
             f.create_dataset(name, data=np.asarray(getattr(res, name), dtype=np.float64))
         det = f.create_group("detectors")
@@ -109,6 +134,11 @@ def _write_h5(tmp: Path, res: CorrelationResult) -> None:
         d.attrs["g2_undefined"] = res.g2_undefined
         d.attrs["calibration"] = json.dumps(res.calibration)
         d.attrs["stats"] = json.dumps(res.stats)
+        if res.differential:
+            for name in BUCKET_ARRAYS:
+                d.create_dataset(name, data=np.asarray(res.buckets[name], dtype=np.float64))
+            for name in BUCKET_SCALARS:
+                d.attrs[name] = float(res.buckets[name])
         prov = f.create_group("provenance")
         prov.attrs["inputs"] = json.dumps(res.inputs)
         prov.attrs["input_sha256"] = [e.get("sha256") or "" for e in res.inputs]
@@ -119,6 +149,10 @@ def _metadata(res: CorrelationResult) -> dict:
         "cpi_cl_format": FORMAT_NAME,
         "cpi_cl_format_version": FORMAT_VERSION,
         "axes": axes_of(res.gamma),
+        "differential": bool(res.differential),
+        "definition": definition(res),
+        **({"buckets": {k: float(res.buckets[k]) for k in BUCKET_SCALARS}}
+           if res.differential else {}),
         "layout_a": res.layout_a,
         "layout_b": res.layout_b,
         "compute_path": res.compute_path,
@@ -146,6 +180,9 @@ def _write_npz(tmp: Path, res: CorrelationResult) -> None:
         "metadata": np.asarray(json.dumps(_metadata(res))),
     }
     arrays.update({name: getattr(res, name) for name in DIAGNOSTICS})
+    if res.differential:
+        arrays.update({name: np.asarray(res.buckets[name], dtype=np.float64)
+                       for name in BUCKET_ARRAYS})
     with open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
 

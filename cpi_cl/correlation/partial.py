@@ -13,6 +13,12 @@ compute-path choice as :func:`~cpi_cl.correlation.correlate_sources`; :func:`sav
 :func:`load_partial` store one atomically as ``.npz``; :func:`merge_partials` and
 :func:`merge_partial_files` merge; :func:`finalize_partial` turns the merged partial into a
 :class:`~cpi_cl.correlation.CorrelationResult`.
+
+With ``differential=True`` a partial also carries the bucket moments of a differential Gamma
+(:class:`~cpi_cl.correlation.moments.BucketMoments`: arrays ``bucket_c_a``, ``bucket_c_b`` and
+``bucket_scalars`` = ``[mean_sa, mean_sb, c_s]``, float64), merged with the same formula. Files
+without them (written before, or without ``differential``) load and merge as before; finishing
+them into a differential Gamma is refused.
 """
 
 from __future__ import annotations
@@ -33,10 +39,12 @@ from cpi_cl.correlation.correlator import (
     QUANTITIES,
     CorrelationResult,
     Correlator,
+    bucket_images,
+    check_differential,
     feed_frames,
 )
 from cpi_cl.correlation.frames import DetectorLayout, FrameSource
-from cpi_cl.correlation.moments import MomentState, finalize_inplace, merge_states
+from cpi_cl.correlation.moments import BucketMoments, MomentState, finalize_inplace, merge_states
 from cpi_cl.errors import CPIError, FramesError
 
 FORMAT = "cpi-cl-partial/1"
@@ -44,8 +52,9 @@ FORMAT = "cpi-cl-partial/1"
 
 @dataclass
 class PartialMoments:
-    """Co-moment of frames ``start:stop``: ``state`` (``n``, float64 means), ``m`` float32
-    ``[P_A, P_B]``, per-frame sums and ``meta`` (layouts, compute path, device)."""
+    """Co-moment of frames ``start:stop``: ``state`` (``n``, float64 means, bucket moments or
+    None), ``m`` float32 ``[P_A, P_B]``, per-frame sums and ``meta`` (layouts, compute path,
+    device)."""
 
     start: int
     stop: int
@@ -64,9 +73,11 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
                     layout_a: DetectorLayout, layout_b: DetectorLayout, start: int, stop: int,
                     *, path: str = "auto", memory_budget: int | None = None,
                     chunk_frames: int | None = None, device: str | None = None, runtime=None,
-                    progress: Callable[[int, int], None] | None = None) -> PartialMoments:
+                    progress: Callable[[int, int], None] | None = None,
+                    differential: bool = False) -> PartialMoments:
     """The partial co-moment of frames ``[start, stop)`` (``source_b=None``: two ROIs of one
-    stack). ``progress(done, total)`` after every chunk; it may raise to stop early."""
+    stack). ``progress(done, total)`` after every chunk; it may raise to stop early.
+    ``differential``: also stream the bucket moments (for a differential Gamma)."""
     same = source_b is None or source_b is source_a
     sb = source_a if same else source_b
     n = source_a.n_frames
@@ -78,7 +89,8 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
     raw_bytes = source_a.frame_bytes + (0 if same else sb.frame_bytes)
     corr = Correlator(layout_a, layout_b, source_a.dtype, sb.dtype, path=path,
                       memory_budget=memory_budget, chunk_frames=chunk_frames, device=device,
-                      runtime=runtime, extra_frame_bytes=2 * raw_bytes)
+                      runtime=runtime, extra_frame_bytes=2 * raw_bytes,
+                      differential=differential)
     try:
         feed_frames(corr, source_a, None if same else sb, start, stop, progress)
         m = corr.acc.comoment(copy=False)
@@ -94,14 +106,18 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
 
 def save_partial(path: str | os.PathLike, p: PartialMoments) -> Path:
     """Write ``p`` atomically as an ``.npz`` (arrays + one JSON header)."""
+    bm = p.state.buckets
     header = {"format": FORMAT, "start": int(p.start), "stop": int(p.stop), "n": int(p.n),
-              "meta": p.meta}
+              "meta": p.meta, "buckets": bm is not None}
+    extra = {} if bm is None else {
+        "bucket_c_a": bm.c_a, "bucket_c_b": bm.c_b,
+        "bucket_scalars": np.array([bm.mean_sa, bm.mean_sb, bm.c_s], dtype=np.float64)}
     final = Path(path)
     with atomic_path(final, overwrite=True) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, header=np.array(json.dumps(header)), m=p.m, mean_a=p.state.mean_a,
                      mean_b=p.state.mean_b, frame_sums_a=p.frame_sums_a,
-                     frame_sums_b=p.frame_sums_b)
+                     frame_sums_b=p.frame_sums_b, **extra)
     return final
 
 
@@ -128,6 +144,11 @@ def load_partial(path: str | os.PathLike) -> PartialMoments:
             state.mean_a[:] = f["mean_a"]
             state.mean_b[:] = f["mean_b"]
             sums_a, sums_b = f["frame_sums_a"], f["frame_sums_b"]
+            if header.get("buckets"):
+                bm = BucketMoments(m.shape[0], m.shape[1])
+                bm.c_a[:], bm.c_b[:] = f["bucket_c_a"], f["bucket_c_b"]
+                bm.mean_sa, bm.mean_sb, bm.c_s = (float(v) for v in f["bucket_scalars"])
+                state.buckets = bm
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise CPIError(f"unreadable partial-moment file {path}: {exc}") from exc
     return PartialMoments(int(header["start"]), int(header["stop"]), state, m, sums_a, sums_b,
@@ -172,10 +193,17 @@ def merge_partial_files(paths: Sequence[str | os.PathLike]) -> PartialMoments:
 
 def finalize_partial(p: PartialMoments, layout_a: DetectorLayout, layout_b: DetectorLayout, *,
                      kappa: int = 1, quantity: str = "gamma",
-                     offset_a=(0.0, 0.0), offset_b=(0.0, 0.0)) -> CorrelationResult:
-    """Gamma (or g2 - 1) of a (merged) partial; converts ``p.m`` in place."""
+                     offset_a=(0.0, 0.0), offset_b=(0.0, 0.0),
+                     differential: bool = False) -> CorrelationResult:
+    """Gamma (or g2 - 1) of a (merged) partial; converts ``p.m`` in place. ``differential``
+    needs partials that all carry bucket moments (``correlate_range(differential=True)``)."""
     if kappa not in (0, 1):
         raise CPIError(f"kappa must be 0 or 1, got {kappa}")
+    check_differential(differential, kappa)
+    if differential and p.state.buckets is None:
+        raise CPIError("a differential Gamma needs bucket moments in every partial; these "
+                       "partials were computed without them (correlate_range(..., "
+                       "differential=True))")
     if quantity not in QUANTITIES:
         raise CPIError(f"quantity must be one of {QUANTITIES}, got {quantity!r}")
     if p.n == 0:
@@ -184,7 +212,9 @@ def finalize_partial(p: PartialMoments, layout_a: DetectorLayout, layout_b: Dete
     if p.m.shape != (la.n_pix, lb.n_pix):
         raise CPIError(f"partial of shape {p.m.shape} does not match the layouts "
                        f"({la.n_pix}, {lb.n_pix})")
-    fin = finalize_inplace(p.m, p.state, kappa, quantity, FINALIZE_ROWS)
+    buckets = bucket_images(p.state, la, lb) if differential else {}  # checks before m changes
+    fin = finalize_inplace(p.m, p.state, kappa, quantity, FINALIZE_ROWS,
+                           differential=differential)
     meta = p.meta
     devices = meta.get("devices") or [meta.get("device", "")]
     return CorrelationResult(
@@ -211,4 +241,6 @@ def finalize_partial(p: PartialMoments, layout_a: DetectorLayout, layout_b: Dete
         stats={"frame_ranges": "merged partial moments"},
         g2_undefined=fin.undefined,
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        differential=bool(differential),
+        buckets=buckets,
     )
