@@ -4,6 +4,8 @@
 # Installed when missing and we are root; otherwise the tests that need them are skipped with a
 # printed reason.
 set -u
+# OpenCL implementations of the test matrix (own script: libraries only, no ICD registration)
+bash "$(dirname "$0")/opencl-implementations.sh"
 need=()
 command -v oclgrind >/dev/null 2>&1 || need+=(oclgrind)
 [ -x /usr/bin/chromium ] || need+=(chromium)
