@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import sqlite3
 import time
 import uuid
 from pathlib import Path
@@ -23,7 +24,7 @@ from server.config import Settings
 from server.executor import LocalPoolExecutor
 from server.metrics import Metrics
 from server.problems import MEDIA_TYPE, PROBLEM_SCHEMA, Problem
-from server.store import Store
+from server.store import Store, disk_full
 
 log = logs.get("http")
 STATIC = Path(__file__).resolve().parent / "static"
@@ -66,6 +67,20 @@ def _problem_handlers(app: FastAPI) -> None:
         p = Problem(500, "internal-error", "internal error; see the server log for the "
                     f"request id {getattr(request.state, 'request_id', '')}")
         return p.response(request.url.path, extra(request))
+
+    async def on_storage_error(request: Request, exc: Exception):
+        """A full disk (an OSError ENOSPC/EDQUOT/EFBIG, SQLite's "database or disk is full") is
+        507 Insufficient Storage, never 500; any other OSError or SQLite error is internal."""
+        if not disk_full(exc):
+            return await on_error(request, exc)
+        log.warning("disk full", extra={"request_id": getattr(request.state, "request_id", ""),
+                                        "path": request.url.path, "error": str(exc)})
+        p = Problem(507, "insufficient-storage", "the server's disk is full; retry later",
+                    headers={"Retry-After": "60"})
+        return p.response(request.url.path, extra(request))
+
+    app.add_exception_handler(OSError, on_storage_error)
+    app.add_exception_handler(sqlite3.DatabaseError, on_storage_error)
 
 
 def create_app(settings: Settings) -> FastAPI:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 import time
 from typing import Annotated, Literal
@@ -314,17 +315,23 @@ def _file(request: Request, job_id: str, name: str, meta: dict) -> Response:
                         filename=None if name.endswith(".png") else name)
 
 
+#: ``first-last`` of a byte range: ASCII digits only (``str.isdigit`` also takes '²', which
+#: ``int`` refuses), at most 19 of them (``int`` refuses more than 4300)
+_BYTE_RANGE = re.compile(r"([0-9]{0,19})-([0-9]{0,19})")
+
+
 def _check_range(value: str, size: int) -> None:
-    """Refuse an unsatisfiable single range with a problem body (RFC 9110 section 15.5.17)."""
+    """Refuse an unsatisfiable or malformed single range with a problem body (RFC 9110 section
+    15.5.17); other units and multiple ranges are left to the file response."""
     unit, _, spec = value.partition("=")
     if unit.strip() != "bytes" or "," in spec:
         return
-    first, _, last = spec.strip().partition("-")
-    if first.isdigit() and int(first) >= size or (not first and last == "0"):
+    m = _BYTE_RANGE.fullmatch(spec.strip())
+    first, last = (m[1], m[2]) if m else ("", "")
+    if m and (first and int(first) >= size or (not first and last and int(last) == 0)):
         raise Problem(416, "range-not-satisfiable", f"range {value!r} is outside the "
                       f"{size}-byte file", headers={"Content-Range": f"bytes */{size}"})
-    if not (first.isdigit() or (not first and last.isdigit())) or \
-            (first.isdigit() and last and (not last.isdigit() or int(last) < int(first))):
+    if not m or not (first or last) or (first and last and int(last) < int(first)):
         raise Problem(416, "range-not-satisfiable", f"malformed range {value!r}",
                       headers={"Content-Range": f"bytes */{size}"})
 

@@ -11,6 +11,7 @@ finished, which fences a stale worker out.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import sqlite3
 import threading
@@ -133,8 +134,34 @@ class Store:
                         "JOIN users u ON u.name = t.user WHERE t.id = ?", (token_id,))
 
     # -- uploads -----------------------------------------------------------------------------
-    def create_upload(self, row: dict) -> None:
+    #: bytes a dataset counts against its owner's quota: the file, or its uncompressed Gamma
+    #: when that is larger (a compressed ``.npz`` or HDF5 file expands to it in a worker)
+    _CHARGE = "max(bytes, coalesce(json_extract(info, '$.data_bytes'), 0))"
+
+    def create_upload(self, row: dict, *, quota_bytes: int, min_free_bytes: int,
+                      free_bytes: Callable[[], int]) -> None:
+        """Accept an upload of ``row["length"]`` bytes, or raise :class:`UploadRefused`.
+
+        The user's quota and the disk's free space are checked under the same write lock that
+        inserts the row, so that concurrent uploads cannot all pass one check. ``free_bytes()``
+        (the data folder's free bytes, measured under the lock) is reduced by the bytes every
+        upload in progress has yet to write: those are promised already."""
+        length = row["length"]
         with self.tx() as c:
+            reserved = c.execute('SELECT coalesce(sum(length - "offset"), 0) FROM uploads '
+                                 "WHERE state = 'uploading'").fetchone()[0]
+            free = free_bytes() - reserved
+            if free - length < min_free_bytes:
+                raise UploadRefused(
+                    "insufficient-storage",
+                    f"the server has {max(free, 0)} bytes free (after {reserved} promised to "
+                    f"uploads in progress) and keeps {min_free_bytes} in reserve; {length} "
+                    "bytes do not fit")
+            used = self._user_bytes(c, row["user"])
+            if used + length > quota_bytes:
+                raise UploadRefused(
+                    "quota-exceeded", f"user {row['user']} uses {used} of {quota_bytes} bytes; "
+                    f"{length} more would exceed the quota")
             self.ensure_user(c, row["user"])
             c.execute("INSERT INTO uploads (id, user, filename, kind, length, metadata, created, "
                       "expires, state) VALUES (:id, :user, :filename, :kind, :length, :metadata, "
@@ -150,14 +177,34 @@ class Store:
                             "AND state = 'uploading'", (new, upload_id, old))
             return cur.rowcount == 1
 
-    def end_upload(self, upload_id: str, state: str, error: str | None = None,
-                   dataset: dict | None = None) -> None:
-        """Close an upload (``complete`` with its dataset row, or rejected/expired/terminated)."""
+    def end_upload(self, upload_id: str, state: str, error: str | None = None) -> None:
+        """Close an upload that registers nothing (rejected, expired or terminated)."""
         with self.tx() as c:
             c.execute("UPDATE uploads SET state = ?, error = ? WHERE id = ?",
                       (state, error, upload_id))
-            if dataset is not None:
-                self._insert_dataset(c, dataset)
+
+    def register_upload(self, dataset: dict, quota_bytes: int) -> str:
+        """Close upload ``dataset["id"]`` as complete and insert its dataset row, in one
+        transaction: ``"registered"``; ``"over-quota"`` (the upload is rejected instead) when
+        the dataset's charge (its file or uncompressed Gamma, whichever is larger) does not fit
+        the owner's quota; ``"gone"`` when the upload was closed meanwhile (nothing written)."""
+        with self.tx() as c:
+            up = c.execute("SELECT length FROM uploads WHERE id = ? AND state = 'uploading'",
+                           (dataset["id"],)).fetchone()
+            if up is None:
+                return "gone"
+            charge = max(int(dataset["bytes"]), int(dataset["info"].get("data_bytes") or 0))
+            used = self._user_bytes(c, dataset["user"]) - up["length"]  # less this upload
+            if used + charge > quota_bytes:
+                c.execute("UPDATE uploads SET state = 'rejected', error = ? WHERE id = ?",
+                          (f"the dataset counts {charge} bytes (uncompressed); with the "
+                           f"{used} bytes its owner uses that exceeds the quota of "
+                           f"{quota_bytes}", dataset["id"]))
+                return "over-quota"
+            c.execute("UPDATE uploads SET state = 'complete', error = NULL WHERE id = ?",
+                      (dataset["id"],))
+            self._insert_dataset(c, dataset)
+            return "registered"
 
     def expired_uploads(self, t: float) -> list[dict]:
         return self.all("SELECT * FROM uploads WHERE state = 'uploading' AND expires < ?", (t,))
@@ -167,11 +214,16 @@ class Store:
         return self.all("SELECT * FROM uploads WHERE state = 'uploading' AND \"offset\" = length")
 
     def user_bytes(self, user: str) -> int:
-        row = self.one(
-            "SELECT (SELECT coalesce(sum(bytes), 0) FROM datasets WHERE user = ? AND "
+        """Bytes counted against ``user``'s quota: uploaded datasets (see ``_CHARGE``) and the
+        full length of uploads in progress."""
+        return self._user_bytes(self.conn(), user)
+
+    def _user_bytes(self, c: sqlite3.Connection, user: str) -> int:
+        row = c.execute(
+            f"SELECT (SELECT coalesce(sum({self._CHARGE}), 0) FROM datasets WHERE user = ? AND "
             "source = 'upload') + (SELECT coalesce(sum(length), 0) FROM uploads WHERE user = ? "
-            "AND state = 'uploading') AS total", (user, user))
-        return int(row["total"])
+            "AND state = 'uploading')", (user, user)).fetchone()
+        return int(row[0])
 
     # -- datasets ----------------------------------------------------------------------------
     @staticmethod
@@ -443,3 +495,30 @@ class QuotaExceeded(Exception):
     def __init__(self, active: int) -> None:
         super().__init__(f"{active} jobs already accepted or running")
         self.active = active
+
+
+class UploadRefused(Exception):
+    """An upload that does not fit; ``kind`` names the problem (``quota-exceeded``,
+    ``insufficient-storage``)."""
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(detail)
+        self.kind = kind
+        self.detail = detail
+
+
+#: errno values of a write that found no room: a full disk, a full quota, a file-size limit
+NO_SPACE = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` says the disk (or a quota) is full: an OSError with a NO_SPACE errno, or
+    SQLite's ``SQLITE_FULL`` ("database or disk is full")."""
+    if isinstance(exc, OSError):
+        return exc.errno in NO_SPACE
+    if isinstance(exc, sqlite3.DatabaseError):
+        code = getattr(exc, "sqlite_errorcode", None)
+        if code is not None:
+            return code & 0xFF == sqlite3.SQLITE_FULL
+        return "database or disk is full" in str(exc)
+    return False

@@ -1,11 +1,15 @@
 """Uploads: tus 1.0 (core, creation, termination, checksum, expiration) at ``/uploads``.
 
-Bytes are streamed to ``uploads/<id>.part`` in bounded buffers and the committed offset is kept in
-the store (after an fsync), so an upload resumes after a dropped connection or a server restart.
-When the last byte arrives the whole file's sha256 is checked against the ``sha256`` metadata
-(when given), the header is validated, the file is moved under ``datasets/<id>/`` and the dataset
-row is written in the same transaction that closes the upload: a dataset is either fully
-registered or not at all. The upload id is the dataset id.
+Bytes are streamed to ``uploads/<id>.part`` in bounded buffers, written whole (a short write is
+resumed; a full disk is a 507 problem that keeps nothing of the chunk) and fsynced before the
+committed offset moves in the store, so an upload resumes after a dropped connection, a full disk
+or a server restart. The running sha256 is fed from the bytes read back from the file, never from
+the bytes received. The quota and the free space are reserved when the upload is created, in the
+transaction that accepts it. When the last byte arrives the file's sha256 is checked against the
+``sha256`` metadata (when given), the file is validated (any failure: a 422 problem and a
+rejected upload), moved under ``datasets/<id>/``, and the dataset row is written in the same
+transaction that closes the upload and re-checks the quota against the uncompressed Gamma: a
+dataset is either fully registered or not at all. The upload id is the dataset id.
 """
 
 from __future__ import annotations
@@ -15,27 +19,35 @@ import base64
 import binascii
 import contextlib
 import email.utils
+import errno
 import hashlib
 import json
+import math
 import os
+import re
 import shutil
 from pathlib import Path
 
 import anyio
+import numpy as np
 from fastapi import APIRouter, Request, Response
 from starlette.requests import ClientDisconnect
 
 from cpi_cl.errors import DatasetError
 from server import logs
+from server.artifacts import sha256_file
 from server.auth import Caller, Principal
 from server.datasets import check_metadata, extension, inspect, kind_of
 from server.problems import Problem, not_found
-from server.store import new_id, now
+from server.store import NO_SPACE, UploadRefused, disk_full, new_id, now
 
 TUS_VERSION = "1.0.0"
 EXTENSIONS = "creation,termination,checksum,expiration"
 CHECKSUMS = {"sha256": hashlib.sha256, "sha1": hashlib.sha1, "md5": hashlib.md5}
 BUFFER = 4 << 20  #: bytes held in memory per PATCH before they are written
+READ_BLOCK = 1 << 20  #: bytes per read when hashing what is on disk
+#: a tus integer header: ASCII digits only (``str.isdigit`` also takes '²', which ``int`` refuses)
+_DECIMAL = re.compile(r"[0-9]{1,19}")
 
 router = APIRouter(tags=["uploads"])
 log = logs.get("tus")
@@ -61,7 +73,7 @@ def _int_header(request: Request, name: str) -> int | None:
     raw = request.headers.get(name)
     if raw is None:
         return None
-    if not raw.isdigit() or len(raw) > 19:
+    if not _DECIMAL.fullmatch(raw):
         raise Problem(400, "invalid-header", f"{name} must be a non-negative integer, got {raw!r}")
     return int(raw)
 
@@ -149,16 +161,6 @@ def create(request: Request, who: Caller) -> Response:
         raise Problem(413, "upload-too-large",
                       f"Upload-Length {length} exceeds the maximum of {s.max_upload_bytes} bytes",
                       max_bytes=s.max_upload_bytes)
-    free = shutil.disk_usage(s.data_dir).free
-    if free - length < s.min_free_bytes:
-        raise Problem(413, "insufficient-storage",
-                      f"the server has {free} bytes free and keeps {s.min_free_bytes} in "
-                      f"reserve; {length} bytes do not fit")
-    used = store.user_bytes(who.user)
-    if used + length > s.quota_bytes:
-        raise Problem(413, "quota-exceeded",
-                      f"user {who.user} uses {used} of {s.quota_bytes} bytes; {length} more "
-                      "would exceed the quota")
     raw_meta = request.headers.get("upload-metadata")
     meta = parse_metadata(raw_meta)
     filename = meta.get("filename")
@@ -178,8 +180,16 @@ def create(request: Request, who: Caller) -> Response:
            "length": length, "metadata": json.dumps({"raw": raw_meta or "", "meta": meta,
                                                      "extra": extra}),
            "created": t, "expires": t + s.upload_expiry_seconds}
-    _part(request, upload_id).touch()
-    store.create_upload(row)
+    part = _part(request, upload_id)
+    part.touch()  # before the row: a PATCH never has to create it
+    try:
+        store.create_upload(row, quota_bytes=s.quota_bytes, min_free_bytes=s.min_free_bytes,
+                            free_bytes=lambda: shutil.disk_usage(s.data_dir).free)
+    except BaseException as exc:
+        part.unlink(missing_ok=True)
+        if isinstance(exc, UploadRefused):
+            raise Problem(413, exc.kind, exc.detail) from exc
+        raise
     log.info("upload created", extra={"upload": upload_id, "user": who.user, "bytes": length})
     return Response(status_code=201, headers=tus_headers(
         Location=location(request, upload_id), **{"Upload-Expires": http_date(row["expires"])}))
@@ -211,6 +221,7 @@ def terminate(upload_id: str, request: Request, who: Caller) -> Response:
     with contextlib.suppress(FileNotFoundError):
         _part(request, upload_id).unlink()
     request.app.state.hashers.pop(upload_id, None)
+    request.app.state.upload_locks.pop(upload_id, None)
     return Response(status_code=204, headers=tus_headers())
 
 
@@ -245,23 +256,30 @@ async def patch(upload_id: str, request: Request,
     offset = _int_header(request, "upload-offset")
     if offset is None:
         raise Problem(400, "invalid-header", "Upload-Offset is required")
+    declared = _int_header(request, "content-length")
+    if up["state"] == "complete":
+        return _patch_complete(up, offset, declared)
     check = _checksum(request)
     lock = app.state.upload_locks.setdefault(upload_id, asyncio.Lock())
     if lock.locked():
         raise Problem(423, "upload-locked", "another PATCH to this upload is in progress")
     async with lock:
         up = await anyio.to_thread.run_sync(_load, request, who, upload_id)
+        if up["state"] == "complete":
+            return _patch_complete(up, offset, declared)
         if offset != up["offset"]:
             raise Problem(409, "offset-mismatch",
                           f"Upload-Offset {offset} does not match the upload's offset "
                           f"{up['offset']}", headers=tus_headers(
                               **{"Upload-Offset": str(up["offset"])}))
-        declared = _int_header(request, "content-length")
         if declared is not None and offset + declared > up["length"]:
             raise Problem(400, "exceeds-upload-length",
                           f"{declared} bytes at offset {offset} go past Upload-Length "
                           f"{up['length']}")
-        new_offset = await _receive(request, up, check)
+        if offset == up["length"]:  # all bytes are in; closing failed before (a full disk)
+            new_offset = offset
+        else:
+            new_offset = await _receive(request, up, check)
         if new_offset == up["length"]:
             try:
                 await anyio.to_thread.run_sync(finalize, app, up)
@@ -271,26 +289,73 @@ async def patch(upload_id: str, request: Request,
         "Upload-Offset": str(new_offset), "Upload-Expires": http_date(up["expires"])}))
 
 
+def _patch_complete(up: dict, offset: int, declared: int | None) -> Response:
+    """A PATCH to a complete upload writes nothing and leaves its dataset alone: an empty one at
+    the end (a client retrying its last PATCH) is answered 204, anything else 409."""
+    headers = tus_headers(**{"Upload-Offset": str(up["length"])})
+    if offset == up["length"] and declared == 0:
+        return Response(status_code=204, headers=headers)
+    raise Problem(409, "upload-complete",
+                  f"upload {up['id']} is complete ({up['length']} bytes, dataset {up['id']}); "
+                  "it takes no more bytes", headers=headers)
+
+
+def _write_all(fd: int, data: memoryview, pos: int) -> None:
+    """``os.pwrite`` until every byte of ``data`` is at ``pos``: a short write goes on where it
+    stopped, a write that makes no progress is a full disk (ENOSPC)."""
+    while data:
+        n = os.pwrite(fd, data, pos)
+        if n <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        data = data[n:]
+        pos += n
+
+
+def _hash_range(fd: int, h, start: int, stop: int) -> None:
+    """Feed ``h`` the bytes ``[start, stop)`` of ``fd`` as the file holds them."""
+    pos = start
+    while pos < stop:
+        block = os.pread(fd, min(READ_BLOCK, stop - pos), pos)
+        if not block:
+            raise OSError(errno.EIO, f"the file ends at {pos}, not {stop}")
+        h.update(block)
+        pos += len(block)
+
+
 async def _receive(request: Request, up: dict, check) -> int:
-    """Stream the body to the part file; returns the new committed offset."""
+    """Stream the body to the part file; returns the new committed offset. The bytes are written
+    whole and fsynced, and the running sha256 is fed from what the file then holds, before the
+    offset moves; on any failure (a full disk: 507) the file is cut back to the old offset."""
     app = request.app
     s = app.state.settings
     path = _part(request, up["id"])
     start = up["offset"]
     cached = app.state.hashers.get(up["id"])
     whole = cached[1].copy() if cached is not None and cached[0] == start else None
-    if whole is None and start == 0:
-        whole = hashlib.sha256()
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT)
+    try:
+        fd = os.open(path, os.O_RDWR)  # never O_CREAT: the part file exists while uploading
+    except FileNotFoundError:
+        raise not_found("upload", up["id"]) from None
     written = 0
     disconnected = timed_out = False
     buf = bytearray()
 
     def flush() -> None:
         nonlocal written
-        os.pwrite(fd, bytes(buf), start + written)
+        with memoryview(buf) as view:
+            _write_all(fd, view, start + written)
         written += len(buf)
         buf.clear()
+
+    def settle() -> None:
+        nonlocal whole
+        os.ftruncate(fd, start + written)
+        os.fsync(fd)
+        if whole is None:  # after a restart the running hash is gone: rebuild it from the disk
+            whole = hashlib.sha256()
+            _hash_range(fd, whole, 0, start + written)
+        else:
+            _hash_range(fd, whole, start, start + written)
 
     try:
         stream = request.stream().__aiter__()
@@ -310,8 +375,6 @@ async def _receive(request: Request, up: dict, check) -> int:
                               f"the body goes past Upload-Length {up['length']}")
             if check is not None:
                 check[0].update(chunk)
-            if whole is not None:
-                whole.update(chunk)
             buf += chunk
             if len(buf) >= BUFFER:
                 await anyio.to_thread.run_sync(flush)
@@ -324,12 +387,17 @@ async def _receive(request: Request, up: dict, check) -> int:
                 raise Problem(460, "checksum-mismatch",
                               "the chunk's Upload-Checksum does not match its bytes",
                               headers=tus_headers(**{"Upload-Offset": str(start)}))
-        await anyio.to_thread.run_sync(os.ftruncate, fd, start + written)
-        await anyio.to_thread.run_sync(os.fsync, fd)
-    except BaseException:
+        await anyio.to_thread.run_sync(settle)
+    except BaseException as exc:
         # nothing of a rejected chunk is kept: the offset stays where it was
         with contextlib.suppress(OSError):
             os.ftruncate(fd, start)
+        if isinstance(exc, OSError) and exc.errno in NO_SPACE:
+            raise Problem(507, "insufficient-storage",
+                          f"the server's disk is full; none of this chunk's bytes were kept "
+                          f"(the upload stays at offset {start}): retry later",
+                          headers=tus_headers(**{"Upload-Offset": str(start),
+                                                 "Retry-After": "60"})) from exc
         raise
     finally:
         os.close(fd)
@@ -339,10 +407,7 @@ async def _receive(request: Request, up: dict, check) -> int:
         if not ok:
             raise Problem(409, "offset-mismatch", "the upload moved on concurrently")
         app.state.metrics.upload_bytes.inc(written)
-    if whole is not None:
-        app.state.hashers[up["id"]] = (new, whole)
-    else:  # after a restart the running hash is gone: rebuild it once from the disk
-        await anyio.to_thread.run_sync(_rehash_prefix, app, up["id"], path, new)
+    app.state.hashers[up["id"]] = (new, whole)
     if timed_out:  # the bytes that did arrive are kept: HEAD tells where to resume
         raise Problem(408, "request-timeout",
                       f"the body stalled for {s.request_timeout:g} s; {written} bytes were kept",
@@ -350,22 +415,12 @@ async def _receive(request: Request, up: dict, check) -> int:
     return new
 
 
-def _rehash_prefix(app, upload_id: str, path: Path, upto: int) -> None:
-    """Seed the running sha256 from the bytes already on disk (after a restart)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        left = upto
-        while left:
-            block = fh.read(min(left, 1 << 20))
-            if not block:
-                break
-            h.update(block)
-            left -= len(block)
-    app.state.hashers[upload_id] = (upto, h)
-
-
 def finalize(app, up: dict) -> None:
-    """Check the whole file, validate its header, register the dataset (or reject it)."""
+    """Check the whole file, validate it, register the dataset (or reject the upload).
+
+    Every refusal closes the upload as rejected and raises a problem: 410 (the stored bytes
+    are incomplete), 460 (sha256 mismatch), 422 (not a valid dataset, whatever the reader
+    raised), 413 (its uncompressed Gamma exceeds the owner's quota)."""
     s, store = app.state.settings, app.state.store
     part = s.data_dir / "uploads" / f"{up['id']}.part"
     meta = json.loads(up["metadata"])
@@ -377,11 +432,18 @@ def finalize(app, up: dict) -> None:
     else:
         src = part
     cached = app.state.hashers.pop(up["id"], None)
+    try:
+        size = src.stat().st_size
+    except FileNotFoundError:
+        size = 0
+    if size != up["length"]:
+        why = f"the server holds {size} of its {up['length']} bytes"
+        _reject(app, up, src, why)
+        raise Problem(410, "upload-lost", f"upload {up['id']}: {why}; start a new one",
+                      headers=tus_headers())
     if cached is not None and cached[0] == up["length"]:
-        digest = cached[1].hexdigest()
+        digest = cached[1].hexdigest()  # fed from the file's bytes as each PATCH wrote them
     else:
-        from server.artifacts import sha256_file
-
         digest = sha256_file(src)
     want = _expected_sha256(meta["meta"])
     if want is not None and want != digest:
@@ -389,21 +451,49 @@ def finalize(app, up: dict) -> None:
         raise Problem(460, "checksum-mismatch",
                       f"whole-file sha256 {digest} does not match the declared {want}",
                       headers=tus_headers())
-    try:
-        info = inspect(src, ext, up["kind"], meta["extra"])
-    except DatasetError as exc:
-        _reject(app, up, src, str(exc))
-        raise Problem(422, "invalid-dataset", f"{up['filename']}: {exc}",
-                      headers=tus_headers()) from exc
+    info = _validate(app, up, src, ext, meta["extra"])
     folder.mkdir(parents=True, exist_ok=True)
     if src != final:
         os.replace(src, final)
-    store.end_upload(up["id"], "complete", dataset={
+    outcome = store.register_upload({
         "id": up["id"], "user": up["user"], "kind": up["kind"], "filename": up["filename"],
         "path": str(final), "source": "upload", "bytes": up["length"], "sha256": digest,
-        "info": info, "created": now()})
+        "info": info, "created": now()}, s.quota_bytes)
+    if outcome != "registered":
+        shutil.rmtree(folder, ignore_errors=True)
+        log.info("upload rejected", extra={"upload": up["id"], "reason": outcome})
+        if outcome == "over-quota":
+            raise Problem(413, "quota-exceeded",
+                          f"{up['filename']} holds {info['data_bytes']} bytes of data "
+                          f"uncompressed, which exceed the quota of {s.quota_bytes} bytes of "
+                          f"user {up['user']}", headers=tus_headers())
+        raise not_found("upload", up["id"])
     log.info("dataset registered", extra={"dataset": up["id"], "user": up["user"],
                                           "kind": up["kind"], "shape": info["shape"]})
+
+
+def _validate(app, up: dict, src: Path, ext: str, extra: dict) -> dict:
+    """The dataset's ``info``; whatever the reader raises rejects the upload with a 422: a
+    hostile file must never become a 500 (nor an upload left half-closed for the next start)."""
+    limit = getattr(app.state.settings, "max_dataset_bytes", None)  # until it is in Settings
+    limits = {} if limit is None else {"max_data_bytes": limit}
+    try:
+        info = inspect(src, ext, up["kind"], extra, **limits)
+    except Exception as exc:
+        if isinstance(exc, DatasetError):
+            why = str(exc)
+        else:  # a reader bug: the client learns the file was refused, the log says why
+            log.warning("dataset reader failed", exc_info=True, extra={"upload": up["id"]})
+            why = f"the file cannot be read as {ext} ({type(exc).__name__})"
+        _reject(app, up, src, why)
+        raise Problem(422, "invalid-dataset", f"{up['filename']}: {why}",
+                      headers=tus_headers()) from exc
+    if "data_bytes" not in info:  # until every reader reports it: shape x item size
+        try:
+            info["data_bytes"] = math.prod(info["shape"]) * np.dtype(info["dtype"]).itemsize
+        except (KeyError, TypeError, ValueError):
+            info["data_bytes"] = up["length"]
+    return info
 
 
 def _reject(app, up: dict, src: Path, why: str) -> None:
@@ -418,18 +508,39 @@ def expire(app, up: dict) -> None:
     with contextlib.suppress(FileNotFoundError):
         (app.state.settings.data_dir / "uploads" / f"{up['id']}.part").unlink()
     app.state.hashers.pop(up["id"], None)
+    app.state.upload_locks.pop(up["id"], None)
 
 
 def recover(app) -> None:
-    """At start-up: cut part files back to their committed offsets, finish uploads whose last
-    byte arrived before a crash, and expire the stale ones."""
+    """At start-up: expire the stale uploads, cut part files back to their committed offsets,
+    and finish uploads whose last byte arrived before a crash. One bad record never stops the
+    start: it is rejected (or, on a full disk, left for the next try) and the rest go on."""
     store, s = app.state.store, app.state.settings
-    for up in store.expired_uploads(now()):
-        expire(app, up)
-    for up in store.all("SELECT * FROM uploads WHERE state = 'uploading'"):
+
+    def cut(app, up: dict) -> None:
         part = s.data_dir / "uploads" / f"{up['id']}.part"
         if part.exists() and part.stat().st_size > up["offset"]:
             os.truncate(part, up["offset"])
+
+    for up in store.expired_uploads(now()):
+        _recover_one(app, up, expire)
+    for up in store.all("SELECT * FROM uploads WHERE state = 'uploading'"):
+        _recover_one(app, up, cut)
     for up in store.pending_complete_uploads():
-        with contextlib.suppress(Problem):
-            finalize(app, up)
+        _recover_one(app, up, finalize)
+
+
+def _recover_one(app, up: dict, step) -> None:
+    try:
+        step(app, up)
+    except Problem:
+        pass  # finalize closed the upload (rejected) and logged why
+    except Exception as exc:
+        if disk_full(exc):  # not the upload's fault: it stays as it is for the next start
+            log.warning("upload recovery postponed: the disk is full",
+                        extra={"upload": up["id"]})
+            return
+        log.exception("upload recovery failed; rejecting it", extra={"upload": up["id"]})
+        with contextlib.suppress(Exception):
+            app.state.store.end_upload(up["id"], "rejected",
+                                       error=f"start-up recovery failed ({type(exc).__name__})")
