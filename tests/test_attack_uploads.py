@@ -294,7 +294,7 @@ def fill(disk: Path, leave: int = 0) -> Path:
 
 
 def test_a_full_disk_is_507_keeps_nothing_and_the_upload_resumes(small_disk, tmp_path):
-    data = small_disk / "data"
+    data = small_disk  # the mount itself: the server log (in its parent) stays off it
     tok = make_token(data, "filler")
     big, _ = dataset_file(tmp_path, 16, "big.npz")  # off the small disk
     payload = big.read_bytes()
@@ -346,7 +346,7 @@ def test_a_full_disk_is_507_keeps_nothing_and_the_upload_resumes(small_disk, tmp
 
 def test_free_space_is_reserved_for_uploads_in_progress(small_disk):
     """Three 9.25 MB uploads on a 20 MiB disk: the third does not fit beside the two promised."""
-    data = small_disk / "data"
+    data = small_disk  # the mount itself: the server log (in its parent) stays off it
     tok = make_token(data, "hog")
     length = 9_250_000
     with Server(data, "--min-free-gib", "0", workers=0) as server:
