@@ -199,16 +199,17 @@ def _h5_with_a_group_named_pitch_a(folder: Path) -> bytes:
     return p.read_bytes()
 
 
-def _crash_left_pending(data: Path, user: str, filename: str, payload: bytes | None) -> str:
+def _crash_left_pending(data: Path, user: str, filename: str, payload: bytes | None,
+                        metadata: str | None = None) -> str:
     """An upload as a crash leaves it: every byte committed, never closed. ``payload`` None:
-    its part file is gone too."""
+    its part file is gone too; ``metadata``: the row's metadata column instead of valid JSON."""
     st = Store(data / "store.sqlite")
     uid = os.urandom(16).hex()
     length = len(payload) if payload is not None else 5000
     kind = "frames" if filename.endswith(".tif") else "gamma"
     st.create_upload({"id": uid, "user": user, "filename": filename, "kind": kind,
-                      "length": length, "metadata": json.dumps({"raw": "", "meta": {
-                          "filename": filename}, "extra": {}}),
+                      "length": length, "metadata": metadata or json.dumps({
+                          "raw": "", "meta": {"filename": filename}, "extra": {}}),
                       "created": time.time(), "expires": time.time() + 3600},
                      quota_bytes=1 << 40, min_free_bytes=0, free_bytes=lambda: 1 << 40)
     assert st.advance_upload(uid, 0, length)
@@ -239,7 +240,8 @@ def test_hostile_files_are_422_and_restarts_stay_clean(tmp_path):
         server.stop()
         # records a crash could leave behind: they must not keep the next start from finishing
         pending = [_crash_left_pending(data, "mallory", "x.tif", _not_a_tiff(rng)),
-                   _crash_left_pending(data, "mallory", "lost.npz", None)]
+                   _crash_left_pending(data, "mallory", "lost.npz", None),
+                   _crash_left_pending(data, "mallory", "torn.npz", good.read_bytes(), "{")]
         server.start()  # waits for /readyz 200
         assert requests.get(f"{url}/readyz").status_code == 200
         for uid in pending:
