@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test system-deps lint bench
+.PHONY: demo test system-deps lint bench mutants
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,3 +28,9 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/run.py
+
+# One-line mutants of the numerical core and the service store, each run against its fast test
+# subset in a private copy of HEAD (not part of `make test`; ~15 min on 2 cores). MUTANTS_ARGS:
+# e.g. --max 20, --worktree, --files server/tus.py, --list.
+mutants: $(STAMP)
+	$(PY) tools/mutants.py $(MUTANTS_ARGS)
