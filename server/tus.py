@@ -22,14 +22,12 @@ import email.utils
 import errno
 import hashlib
 import json
-import math
 import os
 import re
 import shutil
 from pathlib import Path
 
 import anyio
-import numpy as np
 from fastapi import APIRouter, Request, Response
 from starlette.requests import ClientDisconnect
 
@@ -37,7 +35,7 @@ from cpi_cl.errors import DatasetError
 from server import logs
 from server.artifacts import sha256_file
 from server.auth import Caller, Principal
-from server.datasets import check_metadata, extension, inspect, kind_of
+from server.datasets import check_metadata, extension, inspect, kind_of, validated_bytes
 from server.problems import Problem, not_found
 from server.store import NO_SPACE, UploadRefused, disk_full, new_id, now
 
@@ -475,10 +473,9 @@ def finalize(app, up: dict) -> None:
 def _validate(app, up: dict, src: Path, ext: str, extra: dict) -> dict:
     """The dataset's ``info``; whatever the reader raises rejects the upload with a 422: a
     hostile file must never become a 500 (nor an upload left half-closed for the next start)."""
-    limit = getattr(app.state.settings, "max_dataset_bytes", None)  # until it is in Settings
-    limits = {} if limit is None else {"max_data_bytes": limit}
     try:
-        info = inspect(src, ext, up["kind"], extra, **limits)
+        info = inspect(src, ext, up["kind"], extra,
+                       max_data_bytes=app.state.settings.max_dataset_bytes)
     except Exception as exc:
         if isinstance(exc, DatasetError):
             why = str(exc)
@@ -488,11 +485,7 @@ def _validate(app, up: dict, src: Path, ext: str, extra: dict) -> dict:
         _reject(app, up, src, why)
         raise Problem(422, "invalid-dataset", f"{up['filename']}: {why}",
                       headers=tus_headers()) from exc
-    if "data_bytes" not in info:  # until every reader reports it: shape x item size
-        try:
-            info["data_bytes"] = math.prod(info["shape"]) * np.dtype(info["dtype"]).itemsize
-        except (KeyError, TypeError, ValueError):
-            info["data_bytes"] = up["length"]
+    info["data_bytes"] = validated_bytes(info)  # what the quota counts
     return info
 
 
