@@ -109,9 +109,15 @@ class BatchRunner:
         ``on_job(outcome)`` per finished job."""
         from distributed import as_completed
 
-        for fut in as_completed(self.futures):
+        queue = as_completed(self.futures)
+        for fut in queue:
             kind, oc = self._by_key[fut.key]
             if oc.status in ("failed", "cancelled"):
+                continue
+            if fut.status in ("lost", "pending"):
+                # it finished, then its result went with a lost worker (a scancelled SLURM
+                # job): Dask computes it again, so wait for it again
+                queue.add(fut)
                 continue
             if fut.status == "finished":
                 res = fut.result()
