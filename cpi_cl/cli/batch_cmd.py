@@ -20,6 +20,24 @@ from pathlib import Path
 from cpi_cl.errors import CPIError
 
 EXIT_FAILED, EXIT_CANCELLED = 1, 130
+#: ``--slurm-NAME`` flags: (key of the [slurm] table, type, help)
+SLURM_FLAGS = (
+    ("queue", str, "partition"), ("account", str, "account"),
+    ("gres", str, "generic resources per job, e.g. gpu:1 (default: none)"),
+    ("walltime", str, "HH:MM:SS per job"),
+    ("memory", str, "memory per job, e.g. 32GB (default: the partition's, at most 16GiB)"),
+    ("cpus", int, "CPU cores per job (default: the partition's, at most 4)"),
+    ("jobs", int, "jobs (= workers)"),
+    ("device", str, "PYOPENCL_CTX inside each job (default 0:0)"),
+    ("interface", str, "network interface of the scheduler and the workers, e.g. ib0"),
+    ("scheduler_host", str, "address the scheduler listens on (default 127.0.0.1)"),
+    ("scheduler_interface", str, "network interface of the scheduler alone"),
+    ("worker_host", str, "address the workers listen on (default 127.0.0.1)"),
+    ("dashboard", str, "scheduler dashboard HOST:PORT (default: none)"),
+    ("worker_dashboard", str, "workers' dashboard HOST:PORT, e.g. 127.0.0.1:0 (default: none)"),
+    ("start_timeout", float, "seconds to wait for the first worker before cancelling the "
+     "jobs (default 600)"),
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -59,14 +77,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     s = p.add_argument_group("SLURM (with --slurm; override the manifest's [slurm] table)")
-    for name, kind, text in (
-        ("queue", str, "partition"), ("account", str, "account"),
-        ("gres", str, "generic resources per job (default gpu:1)"),
-        ("walltime", str, "HH:MM:SS per job"), ("memory", str, "memory per job, e.g. 32GB"),
-        ("cpus", int, "CPU cores per job"), ("jobs", int, "jobs (= workers = GPUs)"),
-        ("device", str, "PYOPENCL_CTX inside each job (default 0:0)"),
-    ):
-        s.add_argument(f"--slurm-{name}", type=kind, default=None, help=text)
+    for name, kind, text in SLURM_FLAGS:
+        s.add_argument(f"--slurm-{name.replace('_', '-')}", dest=f"slurm_{name}", type=kind,
+                       default=None, help=text)
+    s.add_argument("--slurm-dry-run", action="store_true",
+                   help="print the job script of one worker and exit (implies --slurm; "
+                   "nothing is submitted or started)")
     p.set_defaults(func=run)
 
 
@@ -74,11 +90,42 @@ def _slurm_options(args: argparse.Namespace, table: dict):
     from cpi_cl.distributed.slurm import SlurmOptions
 
     d = dict(table)
-    for name in ("queue", "account", "gres", "walltime", "memory", "cpus", "jobs", "device"):
-        v = getattr(args, f"slurm_{name}")
+    for name, _, _ in SLURM_FLAGS:
+        v = getattr(args, f"slurm_{name}", None)
         if v is not None:
             d[name] = v
     return SlurmOptions.from_dict(d)
+
+
+def _check_resource(resource: str | None, opts) -> None:
+    """A chunk resource no SLURM worker advertises would leave every chunk queued forever."""
+    if resource and resource not in opts.worker_resources:
+        have = ", ".join(opts.worker_resources) or "none"
+        raise CPIError(f"--resource {resource}: the SLURM workers advertise {have} "
+                       "(GPU=1 comes with a gres that asks for a GPU, e.g. --slurm-gres gpu:1)")
+
+
+def _print_job_script(args: argparse.Namespace, manifest) -> int:
+    """``--slurm-dry-run``: the job script, with the partition's defaults when SLURM answers."""
+    from cpi_cl.distributed import slurm
+
+    opts = _slurm_options(args, manifest.slurm)
+    nodes = None
+    note = "SLURM not reachable: cpus and memory are the fallbacks"
+    if opts.cpus is None or opts.memory is None:
+        try:
+            nodes = slurm.preflight(opts.queue)
+            note = "cpus and memory from the partition"
+        except CPIError as exc:
+            note += f" ({exc})"
+    else:
+        note = ""
+    opts = opts.resolved(nodes)
+    _check_resource(args.resource or manifest.batch.get("resource"), opts)
+    print(slurm.job_script(opts))
+    print(f"cpi-cl batch: --slurm-dry-run, {opts.describe()}; nothing submitted"
+          + (f"; {note}" if note else ""), file=sys.stderr)
+    return 0
 
 
 def _local_devices() -> list[str]:
@@ -90,9 +137,21 @@ def _local_devices() -> list[str]:
         return []
 
 
+def _slurm_ready(args: argparse.Namespace, manifest):
+    """The resolved ``[slurm]`` options, SLURM checked (before planning: a missing ``sbatch``
+    or a bad partition fails in a second, not after hashing a campaign)."""
+    from cpi_cl.distributed import slurm
+
+    opts = _slurm_options(args, manifest.slurm)
+    opts = opts.resolved(slurm.preflight(opts.queue))
+    _check_resource(args.resource or manifest.batch.get("resource"), opts)
+    return opts
+
+
 @contextlib.contextmanager
-def _cluster(args: argparse.Namespace, manifest):
-    """``(client, description, devices)`` for the chosen cluster; closed on exit."""
+def _cluster(args: argparse.Namespace, slurm_opts=None):
+    """``(client, description, devices)`` for the chosen cluster (``slurm_opts`` from
+    :func:`_slurm_ready` with ``--slurm``); closed on exit."""
     from distributed import Client, LocalCluster
 
     cluster = None
@@ -102,12 +161,18 @@ def _cluster(args: argparse.Namespace, manifest):
             client = Client(args.dask, timeout=args.connect_timeout)
             what = f"scheduler {args.dask}"
         elif args.slurm:
-            from cpi_cl.distributed.slurm import make_cluster
+            from cpi_cl.distributed import slurm
 
-            opts = _slurm_options(args, manifest.slurm)
-            cluster = make_cluster(opts)
+            opts = slurm_opts
+            cluster = slurm.make_cluster(opts)
             client = Client(cluster, timeout=args.connect_timeout)
-            what = f"SLURM ({opts.jobs} job(s), {opts.gres}, scheduler {cluster.scheduler_address})"
+            ids = slurm.submit_jobs(cluster, opts.jobs)
+            try:
+                slurm.wait_for_workers(client, ids, opts.start_timeout)
+            except BaseException:
+                slurm.cancel_jobs(ids)
+                raise
+            what = f"SLURM ({opts.describe()}, scheduler {cluster.scheduler_address})"
         else:
             local = _local_devices()
             n = args.workers or max(1, len(local))
@@ -155,12 +220,21 @@ def _raise_interrupt(signum, frame) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from cpi_cl.distributed.manifest import read_manifest
+
+    manifest = read_manifest(args.manifest)
+    if getattr(args, "slurm_dry_run", False):
+        if args.dask:
+            raise CPIError("--slurm-dry-run is for --slurm, not --dask")
+        return _print_job_script(args, manifest)
+    # SLURM first: without it --slurm fails at once, before planning hashes the datasets
+    slurm_opts = _slurm_ready(args, manifest) if args.slurm and not args.dry_run else None
+
     from cpi_cl.distributed.batch import DEFAULT_CHUNK_PLANES, BatchRunner, Outcome
-    from cpi_cl.distributed.manifest import plan_batch, read_manifest
+    from cpi_cl.distributed.manifest import plan_batch
     from cpi_cl.distributed.paths import as_roots, inside
     from cpi_cl.distributed.plugin import OpenCLPlugin
 
-    manifest = read_manifest(args.manifest)
     opts = manifest.batch
     roots = as_roots(args.shared_root or manifest.folder)
     chunk_planes = args.chunk_planes or int(opts.get("chunk_planes", DEFAULT_CHUNK_PLANES))
@@ -183,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
-            with _cluster(args, manifest) as (client, where, devices):
+            with _cluster(args, slurm_opts) as (client, where, devices):
                 client.register_plugin(OpenCLPlugin(device=args.device, devices=devices))
                 runner = BatchRunner(client, jobs, roots=roots, scratch=scratch,
                                      chunk_planes=chunk_planes, retries=retries,
