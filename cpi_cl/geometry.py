@@ -10,10 +10,14 @@ Conventions
 * Detector pixel ``n`` (0-based) of an axis with ``N`` pixels of pitch ``delta`` has its centre at
   ``(n - (N - 1) / 2) * delta + offset``; the photosensitive strip spans
   ``offset +- N * delta / 2``.
-* Output grids are regular and centred: ``x_j = x_c + (j - (M - 1) / 2) * dx`` with
-  ``M = round(FOV / dx)``, and likewise ``t_i`` with ``N_t = round(T / dt)``. ``x_c`` is the centre
-  of the field of view, ``alpha * offset_a + beta * offset_b`` (the optical axis when the detectors
-  are centred on it). ``round`` rounds halves up.
+* Output grids are regular and, by default (origin ``"centre"``), centred:
+  ``x_j = x_c + (j - (M - 1) / 2) * dx`` with ``M = round(FOV / dx)``, and likewise ``t_i`` with
+  ``N_t = round(T / dt)``. ``x_c`` is the centre of the field of view,
+  ``alpha * offset_a + beta * offset_b`` (the optical axis when the detectors are centred on it).
+  ``round`` rounds halves up. Origin ``"edge"`` is the paper's (Sec. 3.3, eq. 17): each axis starts
+  at the lower bound of its range, ``x_j = x_0 + j * dx`` with ``x_0 = x_c - FOV / 2`` and
+  ``t_i = t_c - T / 2 + i * dt`` (``-radius + i * dt`` with the aperture cut), same ``M`` and
+  ``N_t``; its samples sit ``(FOV - (M - 1) dx) / 2`` (about half a step) below the centred ones.
 * Interpolation is linear between pixel centres (or nearest-neighbour) and zero beyond the
   outermost pixel centres; a sample within ``EDGE_TOLERANCE`` pixels of the outermost centre counts
   as on it, so that samples which land exactly on pixel centres are not lost to rounding.
@@ -33,6 +37,9 @@ EDGE_TOLERANCE = 1e-9
 
 #: Refuse axis grids with more samples (x * t) than this; each sample costs ~32 bytes on the host.
 MAX_AXIS_SAMPLES = 200_000_000
+
+#: Where output grids start (module docstring): centred (default) or at the range's lower edge.
+GRID_ORIGINS = ("centre", "edge")
 
 
 @dataclass(frozen=True)
@@ -192,7 +199,8 @@ class AxisGrid:
 
     ``x`` and ``t`` are float64 pixel-centre coordinates. ``x`` has ``M = round(FOV / dx)``
     points; ``t`` has ``N_t = round(T / dt)`` points, with ``T`` from eq. (14) or ``2 * radius``
-    when the aperture cut with ``c = p1, d = p2`` is used (eqs. 15-16).
+    when the aperture cut with ``c = p1, d = p2`` is used (eqs. 15-16). ``origin``: where both
+    start (:data:`GRID_ORIGINS`, module docstring).
     """
 
     coefficients: AxisCoefficients
@@ -204,6 +212,7 @@ class AxisGrid:
     t_span: float
     x: np.ndarray
     t: np.ndarray
+    origin: str = "centre"
 
     @property
     def n_x(self) -> int:
@@ -218,18 +227,29 @@ def _centred_grid(centre: float, step: float, n: int) -> np.ndarray:
     return centre + (np.arange(n) - (n - 1) / 2) * step
 
 
+def _edge_grid(centre: float, span: float, step: float, n: int) -> np.ndarray:
+    """The paper's ``x_0 + j * step`` with ``x_0 = centre - span / 2``, the range's lower bound."""
+    return (centre - span / 2) + np.arange(n) * step
+
+
 def axis_grid(
     coefficients: AxisCoefficients,
     da: DetectorAxis,
     db: DetectorAxis,
     aperture_radius: float | None = None,
+    origin: str = "centre",
 ) -> AxisGrid:
     """Build the (x, t) grid of one axis.
 
     With ``aperture_radius`` (the transform is then expected to be ``c = p1, d = p2``) the t
     range is ``[-radius, +radius]`` around t = 0, the aperture centre; otherwise it is the
-    rectangular range of eq. (14) centred on ``c * offset_a + d * offset_b``.
+    rectangular range of eq. (14) centred on ``c * offset_a + d * offset_b``. ``origin``
+    ``"centre"`` centres both grids on their ranges, ``"edge"`` starts them at the lower bounds
+    (the paper's ``x_0``).
     """
+    if origin not in GRID_ORIGINS:
+        raise GeometryError(f"grid origin must be one of {', '.join(GRID_ORIGINS)}, got "
+                            f"{origin!r}")
     co = coefficients
     b = co.matrix()
     a = inverse_matrix(b)
@@ -253,6 +273,12 @@ def axis_grid(
             f"c={co.c}, d={co.d}) and the aperture radius"
         )
     x_centre = co.alpha * da.offset + co.beta * db.offset
+    if origin == "edge":
+        x = _edge_grid(x_centre, fov, dx, n_x)
+        t = _edge_grid(t_centre, t_span, dt, n_t)
+    else:
+        x = _centred_grid(x_centre, dx, n_x)
+        t = _centred_grid(t_centre, dt, n_t)
     return AxisGrid(
         coefficients=co,
         b=b,
@@ -261,6 +287,7 @@ def axis_grid(
         dx=dx,
         dt=dt,
         t_span=t_span,
-        x=_centred_grid(x_centre, dx, n_x),
-        t=_centred_grid(t_centre, dt, n_t),
+        x=x,
+        t=t,
+        origin=origin,
     )

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cpi_cl.errors import GeometryError
-from cpi_cl.geometry import AxisCoefficients
+from cpi_cl.geometry import GRID_ORIGINS, AxisCoefficients
 
 TRANSFORMS = ("aperture", "rotation", "shear-a", "shear-b")
 
@@ -171,13 +171,15 @@ class PlaneSpec:
 
 @dataclass(frozen=True)
 class RefocusPlan:
-    """Everything that defines a stack: planes, aperture cut, interpolation, correction."""
+    """Everything that defines a stack: planes, aperture cut, interpolation, correction, and
+    where the output grids start (``grid_origin``, :data:`cpi_cl.geometry.GRID_ORIGINS`)."""
 
     planes: tuple[PlaneSpec, ...]
     aperture: Aperture | None = None
     interpolation: str = "linear"
     correction: bool = True
     meta: dict = field(default_factory=dict, compare=False)
+    grid_origin: str = "centre"
 
     def __post_init__(self) -> None:
         if not self.planes:
@@ -185,6 +187,10 @@ class RefocusPlan:
         if self.interpolation not in ("linear", "nearest"):
             raise GeometryError(
                 f"interpolation must be 'linear' or 'nearest', got {self.interpolation!r}"
+            )
+        if self.grid_origin not in GRID_ORIGINS:
+            raise GeometryError(
+                f"grid origin must be one of {', '.join(GRID_ORIGINS)}, got {self.grid_origin!r}"
             )
 
 

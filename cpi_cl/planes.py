@@ -38,10 +38,12 @@ def _t_radius(aperture: Aperture | None, axis: str, co) -> float | None:
     return aperture.radius if (co.c, co.d) == p else None
 
 
-def plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> PlaneLayout:
-    """Grids of one plane for ``ds`` (steps 2-6 of Sec. 4); errors name the plane."""
+def plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None,
+                 grid_origin: str = "centre") -> PlaneLayout:
+    """Grids of one plane for ``ds`` (steps 2-6 of Sec. 4), starting at ``grid_origin``
+    (:data:`cpi_cl.geometry.GRID_ORIGINS`); errors name the plane."""
     try:
-        return _plane_layout(ds, spec, aperture)
+        return _plane_layout(ds, spec, aperture, grid_origin)
     except (GeometryError, ResourceLimitError) as exc:
         where = (
             f"z={spec.z:g}"
@@ -51,7 +53,8 @@ def plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> Pla
         raise type(exc)(f"plane {where}: {exc}") from exc
 
 
-def _plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> PlaneLayout:
+def _plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None,
+                  grid_origin: str) -> PlaneLayout:
     if ds.four_d != (spec.y is not None):
         raise GeometryError(
             "plane coefficients do not match the dataset: "
@@ -62,6 +65,7 @@ def _plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> Pl
         ds.axis_a("x"),
         ds.axis_b("x"),
         _t_radius(aperture, "x", spec.x),
+        grid_origin,
     )
     gy = None
     if spec.y is not None:
@@ -70,6 +74,7 @@ def _plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> Pl
             ds.axis_a("y"),
             ds.axis_b("y"),
             _t_radius(aperture, "y", spec.y),
+            grid_origin,
         )
     layout = PlaneLayout(spec, gx, gy)
     if int(np.prod(layout.shape)) > MAX_IMAGE_PIXELS:
@@ -80,7 +85,8 @@ def _plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None) -> Pl
 
 
 def plan_layouts(ds: Dataset, plan: RefocusPlan) -> list[PlaneLayout]:
-    return [plane_layout(ds, s, plan.aperture) for s in plan.planes]
+    """The grids of every plane of ``plan`` (its aperture cut and grid origin)."""
+    return [plane_layout(ds, s, plan.aperture, plan.grid_origin) for s in plan.planes]
 
 
 def aperture_coordinate_sq(ds: Dataset, aperture: Aperture, axis: str) -> np.ndarray:

@@ -80,6 +80,7 @@ def refocus_stack(
         "device_choice": getattr(eng, "device_choice", lambda: "host CPU (no OpenCL)")(),
         "correction": plan.correction,
         "interpolation": plan.interpolation,
+        "grid_origin": plan.grid_origin,
         "aperture_radius": None if plan.aperture is None else plan.aperture.radius,
         **{f"optics_{k}": v for k, v in plan.meta.items()},
     }

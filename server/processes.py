@@ -75,6 +75,9 @@ class RefocusInputs(BaseModel):
     flip_b: Axes = ""
     correction: bool = True
     interpolation: Literal["linear", "nearest"] = "linear"
+    grid_origin: Annotated[Literal["centre", "edge"], Field(
+        description="where the output grids start: centred, or the paper's x0 = -FOV/2 "
+                    "(--grid-origin)")] = "centre"
 
 
 class ReconstructInputs(RefocusInputs):
@@ -158,6 +161,7 @@ def _namespace(inputs: dict) -> argparse.Namespace:
         aperture=inputs.get("aperture"),
         interpolation=inputs.get("interpolation", "linear"),
         no_correction=not inputs.get("correction", True),
+        grid_origin=inputs.get("grid_origin", "centre"),
     )
 
 

@@ -6,10 +6,12 @@ Numbers may be negative; use the ``=`` form for them (``--alpha=-0.3,0.2``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import numpy as np
 
 from cpi_cl.errors import CPIError
+from cpi_cl.geometry import GRID_ORIGINS
 from cpi_cl.optics import (
     TRANSFORMS,
     ArbitraryPlanes,
@@ -21,6 +23,32 @@ from cpi_cl.optics import (
 )
 
 MODELS = ("arbitrary-planes", "clm", "explicit")
+
+#: ``--setup NAME``: flag sets of known instruments (argparse destinations and values).
+#: ``authors-clm``: the authors' correlation light-field microscope, whose D_B arm is mirrored
+#: along y (their code uses beta_y = -beta_x, p2_y = -p2_x).
+SETUPS: dict[str, dict] = {
+    "authors-clm": {"optics": "clm", "flip_b": ("y",)},
+}
+
+
+def _setup_flags(name: str) -> str:
+    """The flags a preset stands for, as a user would type them."""
+    out = []
+    for dest, value in SETUPS[name].items():
+        text = "".join(value) if isinstance(value, tuple) else str(value)
+        out.append(f"--{dest.replace('_', '-')} {text}")
+    return " ".join(out)
+
+
+class _SetupAction(argparse.Action):
+    """Fill in a preset's flags; flags given explicitly (before or after) take precedence."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        for dest, value in SETUPS[values].items():
+            if getattr(namespace, dest, None) == parser.get_default(dest):
+                setattr(namespace, dest, value)
+        setattr(namespace, self.dest, values)
 
 
 def float_list(text: str) -> list[float]:
@@ -92,6 +120,15 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
         metavar="AXES",
         help="axes along which D_B is mirrored (real setups: --flip-b y)",
     )
+    g.add_argument(
+        "--setup",
+        choices=tuple(SETUPS),
+        action=_SetupAction,
+        help="a known instrument's flags; "
+        + "; ".join(f"{k} = {_setup_flags(k)}" for k in SETUPS)
+        + " (the authors' CLM with its mirrored D_B arm). Flags given explicitly win; give "
+        "--f, --ma, --mb of the acquisition as usual",
+    )
 
 
 def add_plane_options(p: argparse.ArgumentParser) -> None:
@@ -120,6 +157,14 @@ def add_plane_options(p: argparse.ArgumentParser) -> None:
         type=float,
         metavar="RADIUS",
         help="cut gamma to the aperture |p1 r_a + p2 r_b| <= RADIUS",
+    )
+    g.add_argument(
+        "--grid-origin",
+        choices=GRID_ORIGINS,
+        default="centre",
+        help="where the output x (and t) grids start: centre (default, centred on the field of "
+        "view) or edge (the paper's x_j = x0 + j dx with x0 = -FOV/2, for comparison with "
+        "published results)",
     )
 
 
@@ -185,11 +230,16 @@ def plan_from_args(args: argparse.Namespace, *, four_d: bool) -> RefocusPlan:
             if args.c is not None
             else (args.transform or ("aperture" if p is not None else "shear-a"))
         )
-        return plan_from_coefficients(
+        return _with_grid_origin(plan_from_coefficients(
             args.alpha, args.beta, z=z_values(args), transform=transform, **common
-        )
+        ), args)
     z = z_values(args)
     if z is None:
         raise CPIError("give the planes with --z Z1,Z2,... or --z-range START STOP STEP")
     transform = (args.c, args.d) if args.c is not None else (args.transform or "aperture")
-    return plan_from_model(model, z, transform=transform, **common)
+    return _with_grid_origin(plan_from_model(model, z, transform=transform, **common), args)
+
+
+def _with_grid_origin(plan: RefocusPlan, args: argparse.Namespace) -> RefocusPlan:
+    origin = getattr(args, "grid_origin", None) or "centre"
+    return plan if origin == plan.grid_origin else dataclasses.replace(plan, grid_origin=origin)

@@ -67,6 +67,8 @@ def inputs_from_args(args: argparse.Namespace) -> dict:
         inputs["flip_a"] = "".join(args.flip_a)
     if args.flip_b:
         inputs["flip_b"] = "".join(args.flip_b)
+    if getattr(args, "grid_origin", "centre") != "centre":
+        inputs["grid_origin"] = args.grid_origin
     return inputs
 
 
