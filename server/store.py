@@ -53,6 +53,7 @@ CREATE TABLE IF NOT EXISTS workers (
     heartbeat REAL NOT NULL, job TEXT, state TEXT NOT NULL);
 """
 
+BUSY_TIMEOUT_MS = 30000  #: how long a write waits for the lock by default
 ACTIVE = ("accepted", "running")
 FINISHED = ("successful", "failed", "dismissed")
 JOB_STATUSES = ACTIVE + FINISHED
@@ -80,26 +81,45 @@ class Store:
     def conn(self) -> sqlite3.Connection:
         c = getattr(self._local, "conn", None)
         if c is None:
-            c = sqlite3.connect(self.path, timeout=30.0, isolation_level=None,
+            c = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_MS / 1000, isolation_level=None,
                                 check_same_thread=False)
             c.row_factory = sqlite3.Row
-            c.execute("PRAGMA busy_timeout=30000")
+            c.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
             c.execute("PRAGMA synchronous=FULL")
             c.execute("PRAGMA foreign_keys=ON")
             self._local.conn = c
         return c
 
     @contextlib.contextmanager
-    def tx(self) -> Iterator[sqlite3.Connection]:
-        """A write transaction: ``BEGIN IMMEDIATE`` takes the write lock before any read."""
+    def tx(self, durable: bool = True,
+           busy_seconds: float | None = None) -> Iterator[sqlite3.Connection]:
+        """A write transaction: ``BEGIN IMMEDIATE`` takes the write lock before any read.
+
+        ``durable=False`` commits without fsync (``synchronous=NORMAL``: still atomic and safe
+        from corruption, and kept through a process crash, but a power loss may roll it back):
+        for soft state written often (leases, progress), so that the write lock is never held
+        across a disk flush. A failed ``COMMIT`` (a deferred constraint, a full disk) leaves
+        SQLite inside the transaction; it is rolled back here so that the connection never
+        keeps the write lock after ``tx`` returns or raises. ``busy_seconds`` replaces the
+        30 s wait for the lock, for writes that may as well be skipped when the store is busy."""
         c = self.conn()
-        c.execute("BEGIN IMMEDIATE")
+        if not durable:
+            c.execute("PRAGMA synchronous=NORMAL")  # only takes effect outside a transaction
+        if busy_seconds is not None:
+            c.execute(f"PRAGMA busy_timeout={int(busy_seconds * 1000)}")
         try:
-            yield c
-        except BaseException:
-            c.execute("ROLLBACK")
-            raise
-        c.execute("COMMIT")
+            c.execute("BEGIN IMMEDIATE")
+            try:
+                yield c
+                c.execute("COMMIT")
+            finally:
+                if c.in_transaction:
+                    c.execute("ROLLBACK")
+        finally:
+            if not durable:
+                c.execute("PRAGMA synchronous=FULL")
+            if busy_seconds is not None:
+                c.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
 
     def one(self, sql: str, args: tuple = ()) -> dict | None:
         row = self.conn().execute(sql, args).fetchone()
@@ -361,11 +381,22 @@ class Store:
 
     _FENCE = "id = ? AND attempt = ? AND lease_owner = ? AND status = 'running'"
 
+    def holds(self, job_id: str, attempt: int, worker: str) -> bool:
+        """Whether this attempt still owns the job: a read, which never waits for (nor takes)
+        the write lock, so that a worker can check for cancellation after every plane."""
+        return self.one(f"SELECT 1 AS x FROM jobs WHERE {self._FENCE}",
+                        (job_id, attempt, worker)) is not None
+
     def heartbeat(self, job_id: str, attempt: int, worker: str, lease: float,
-                  done: int | None = None, total: int | None = None) -> bool:
-        """Extend the lease (and record progress); False when this attempt was fenced out."""
+                  done: int | None = None, total: int | None = None,
+                  busy_seconds: float | None = None) -> bool:
+        """Extend the lease (and record progress); False when this attempt was fenced out.
+
+        Not fsynced (a lease or progress figure rolled back by a power loss only makes a job
+        run again): a worker writes these often and must not hold the write lock across a disk
+        flush, where a SIGSTOP would freeze it with the lock held."""
         t = now()
-        with self.tx() as c:
+        with self.tx(durable=False, busy_seconds=busy_seconds) as c:
             if done is None:
                 cur = c.execute(f"UPDATE jobs SET lease_expires = ? WHERE {self._FENCE}",
                                 (t + lease, job_id, attempt, worker))
@@ -383,8 +414,11 @@ class Store:
                reason: str | None = None, message: str | None = None,
                results: dict | None = None, commit_files: Callable[[], None] | None = None,
                ) -> bool:
-        """End this attempt (``successful`` or ``failed``). ``commit_files()`` (the rename of
-        the attempt's outputs into place) runs under the write lock, after the fence check."""
+        """End this attempt (``successful`` or ``failed``); False, with nothing written and
+        ``commit_files`` not called, when the attempt was fenced out (requeued, cancelled or
+        finished). ``commit_files()`` (the rename of the attempt's outputs into place) runs under
+        the write lock after the fence check, so that a stale attempt can never move its files
+        over a newer attempt's; it must be quick (renames, no copying or deleting)."""
         with self.tx() as c:
             ok = c.execute(f"SELECT 1 FROM jobs WHERE {self._FENCE}",
                            (job_id, attempt, worker)).fetchone()
@@ -461,7 +495,7 @@ class Store:
                       "state) VALUES (?, ?, ?, ?, ?, 'idle')", (worker, pid, device, t, t))
 
     def worker_alive(self, worker: str) -> None:
-        with self.tx() as c:
+        with self.tx(durable=False) as c:  # soft state, written every second: no fsync
             c.execute("UPDATE workers SET heartbeat = ? WHERE id = ?", (now(), worker))
 
     def remove_worker(self, worker: str) -> None:

@@ -12,6 +12,7 @@ import argparse
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import sqlite3
@@ -31,6 +32,41 @@ from server.processes import build_plan
 from server.store import Store
 
 log = logs.get("worker")
+
+#: Progress (and the lease with it) is written to the store at most this often, seconds (and
+#: after the last plane, while the results are written); between writes each plane only *reads*
+#: whether the attempt still owns the job, so a cancel still stops it within one plane while the
+#: store's write lock is taken a few times a second at most.
+PROGRESS_SECONDS = 0.25
+#: How long a progress write waits for the store's write lock before it is skipped (the next
+#: plane tries again; the heartbeat thread keeps the lease either way).
+PROGRESS_BUSY_SECONDS = 0.5
+
+
+# an absolute path of two or more components (not a URL, not a ratio like 3/4)
+_ABS_PATH = re.compile(r"(?<![\w.:/~-])/(?:[^\s'\"/:,;()\[\]]+/)+([^\s'\"/:,;()\[\]]*)")
+
+
+def _spellings(path: str | os.PathLike) -> list[str]:
+    """``path`` as given and resolved, longest first (both may appear in a message)."""
+    p = Path(path)
+    return sorted({str(p), str(p.resolve())}, key=len, reverse=True)
+
+
+def public_message(message: str, settings: Settings, dataset: dict | None) -> str:
+    """A failed job's message as its owner may see it, without the server's absolute paths:
+    the dataset's file becomes ``dataset <id>``, other files under the data dir (or the shared
+    root) their path relative to it, and any other absolute path its last component. (The
+    server's log keeps the full message.)"""
+    if dataset is not None:
+        for text in _spellings(dataset["path"]):
+            message = message.replace(text, f"dataset {dataset['id']}")
+    for root in (settings.data_dir, settings.shared_root):
+        if root is not None:
+            for text in _spellings(root):
+                if os.path.isabs(text):  # a relative one could match inside a word
+                    message = message.replace(text.rstrip(os.sep) + os.sep, "")
+    return _ABS_PATH.sub(r"\1", message)
 
 
 class Fenced(Exception):
@@ -127,7 +163,7 @@ class Worker:
         folder = self.settings.data_dir / "jobs" / jid / f"attempt-{attempt}"
         hb = Heartbeat(self.store, job, self.id, self.settings.lease_seconds)
         hb.start()
-        state = {"done": 0}
+        state = {"done": 0, "written": -float("inf")}
 
         def progress(done: int, total: int) -> None:
             state["done"] = done
@@ -135,12 +171,18 @@ class Worker:
                 raise Shutdown()
             if hb.lost.is_set():
                 raise Fenced()
+            t = time.monotonic()
+            if t - state["written"] < PROGRESS_SECONDS and done < total:
+                if not self.store.holds(jid, attempt, self.id):
+                    raise Fenced()
+                return
             try:
                 ok = self.store.heartbeat(jid, attempt, self.id, self.settings.lease_seconds,
-                                          done, total)
+                                          done, total, busy_seconds=PROGRESS_BUSY_SECONDS)
             except sqlite3.OperationalError:  # busy store: keep computing, report next plane
                 log.warning("progress not recorded (store busy)", extra=ctx)
                 return
+            state["written"] = t
             if not ok:
                 raise Fenced()
 
@@ -155,10 +197,12 @@ class Worker:
             manifest["compute_seconds"] = round(time.perf_counter() - t0, 4)
             manifest["refocus_seconds"] = round(t_refocus, 4)
             results = folder.parent / "results"
+            replaced = folder.parent / f"replaced-{attempt}"
 
             def commit() -> None:
-                if results.exists():
-                    shutil.rmtree(results)
+                # renames only: this runs under the store's write lock
+                if results.exists():  # left by an attempt that crashed inside finish()
+                    os.replace(results, replaced)
                 os.replace(folder, results)
 
             if self.store.finish(jid, attempt, self.id, "successful", results=manifest,
@@ -184,14 +228,17 @@ class Worker:
 
     def _fail(self, job: dict, reason: str, message: str, folder: Path, ctx: dict) -> None:
         shutil.rmtree(folder, ignore_errors=True)
+        message = public_message(message, self.settings, self.store.dataset(job["dataset"])
+                                 if job["dataset"] else None)
         if self.store.finish(job["id"], job["attempt"], self.id, "failed", reason=reason,
                              message=message):
             log.info("job failed", extra={**ctx, "reason": reason, "detail": message})
 
     @staticmethod
     def _clean_attempts(job_dir: Path) -> None:
-        for p in job_dir.glob("attempt-*"):
-            shutil.rmtree(p, ignore_errors=True)
+        for pattern in ("attempt-*", "replaced-*"):
+            for p in job_dir.glob(pattern):
+                shutil.rmtree(p, ignore_errors=True)
 
     def compute(self, job: dict, progress):
         from cpi_cl.refocus import refocus_stack

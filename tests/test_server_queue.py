@@ -1,5 +1,6 @@
 """The durable queue with real worker processes: a worker SIGKILLed mid-job, a stale worker
-fenced out, the server killed mid-queue, cancellation between planes, dismissal."""
+fenced out (frozen without stalling the store), the server killed mid-queue, cancellation
+between planes, dismissal."""
 
 from __future__ import annotations
 
@@ -48,7 +49,10 @@ def worker_of(url: str, admin: str, job: str) -> dict:
     return next(w for w in ws if w["job"] == job)
 
 
-def running_past(url: str, tok: str, job: str, pct: int) -> dict:
+def running_past(url: str, tok: str, job: str, pct: int = 0) -> dict:
+    """The job's status once it is running at ``pct`` % or more. (The worker computes planes in
+    batches and records progress a few times a second, so the figure moves in jumps: a test
+    that must act mid-job acts as soon as it is running, 0 %.)"""
     return wait_until(lambda: (s := status(url, tok, job))["status"] == "running"
                       and s["progress"] >= pct and s, timeout=120, what=f"{job} at {pct}%")
 
@@ -66,7 +70,7 @@ def env(tmp_path_factory):
     base = tmp_path_factory.mktemp("queue")
     data = base / "data"
     tok, admin = make_token(data, "alice"), make_token(data, "ops", admin=True)
-    path, ds = dataset_file(base, 32)
+    path, ds = dataset_file(base, 48)  # planes slow enough to act between two of them
     with Server(data, workers=2, lease=1.5) as srv:
         dataset = Client(srv.url, tok).upload(path, resume=False)
         expected = refocus_stack(ds, expected_plan(LONG_Z), "opencl")
@@ -77,7 +81,7 @@ def env(tmp_path_factory):
 def test_sigkilled_worker_job_is_requeued_and_completes_identically(env, tmp_path):
     url, tok = env["url"], env["tok"]
     job = submit(url, tok, env["dataset"], LONG_Z)
-    running_past(url, tok, job, 10)
+    running_past(url, tok, job)
     victim = worker_of(url, env["admin"], job)
     os.kill(victim["pid"], signal.SIGKILL)
     st = Client(url, tok).wait(job, progress=False, timeout=180)
@@ -99,8 +103,9 @@ def _stopped(pid: int) -> bool:
         return fh.read().rsplit(")", 1)[1].split()[0] in ("T", "t")
 
 
-def _write_lock_free(db_path) -> bool:
-    db = sqlite3.connect(db_path, timeout=0.3)
+def _write_lock_free(db_path, timeout: float) -> bool:
+    """Whether another process can take the store's write lock within ``timeout`` s."""
+    db = sqlite3.connect(db_path, timeout=timeout)
     try:
         db.execute("BEGIN IMMEDIATE")
         db.execute("ROLLBACK")
@@ -111,22 +116,32 @@ def _write_lock_free(db_path) -> bool:
         db.close()
 
 
+def freeze_outside_the_write_lock(pid: int, db_path) -> None:
+    """SIGSTOP ``pid`` at a moment it cannot hold the store's write lock: while this test holds
+    it. (A process frozen inside a write transaction stalls every SQLite writer; this makes the
+    freeze a known point instead of a matter of luck with signal timing.)"""
+    db = sqlite3.connect(db_path, timeout=60, isolation_level=None)
+    try:
+        db.execute("BEGIN IMMEDIATE")  # waits until the worker's current transaction ends
+        os.kill(pid, signal.SIGSTOP)
+        wait_until(lambda: _stopped(pid), timeout=30, what="the worker to stop")
+        db.execute("ROLLBACK")
+    finally:
+        db.close()
+
+
 def test_a_stale_worker_is_fenced_out(env, tmp_path):
     """A worker frozen past its lease (SIGSTOP) loses the job to another worker; when it
     wakes up its writes match nothing and it stops; the job completes once, identically."""
     url, tok = env["url"], env["tok"]
     job = submit(url, tok, env["dataset"], LONG_Z)
-    running_past(url, tok, job, 5)
+    running_past(url, tok, job)
     stale = worker_of(url, env["admin"], job)
-    for _ in range(20):  # never freeze it while it holds the store's write lock
-        os.kill(stale["pid"], signal.SIGSTOP)
-        wait_until(lambda: _stopped(stale["pid"]), timeout=10, what="the worker to stop")
-        if _write_lock_free(env["srv"].data_dir / "store.sqlite"):
-            break
-        os.kill(stale["pid"], signal.SIGCONT)
-    else:
-        pytest.fail("the worker held the store's write lock every time it was frozen")
+    db_path = env["srv"].data_dir / "store.sqlite"
+    freeze_outside_the_write_lock(stale["pid"], db_path)
     try:
+        # frozen between two transactions, the worker must not keep the store from others
+        assert _write_lock_free(db_path, timeout=30), "a frozen worker holds the write lock"
         wait_until(lambda: status(url, tok, job)["attempt"] >= 2, timeout=60,
                    what="the job taken over by the other worker")
     finally:
@@ -142,10 +157,10 @@ def test_a_stale_worker_is_fenced_out(env, tmp_path):
     assert_same_stack(got, env["expected"])
 
 
-def test_cancel_stops_within_one_plane_and_dismissed_results_are_gone(env):
+def test_cancel_stops_the_job_and_dismissed_results_are_gone(env):
     url, tok = env["url"], env["tok"]
     job = submit(url, tok, env["dataset"], LONG_Z)
-    running_past(url, tok, job, 10)
+    running_past(url, tok, job)
     r = requests.delete(f"{url}/jobs/{job}", headers=auth(tok))
     assert r.status_code == 200
     st = r.json()
@@ -154,8 +169,9 @@ def test_cancel_stops_within_one_plane_and_dismissed_results_are_gone(env):
     stop = wait_until(lambda: [e for e in events(url, tok, job) if e["kind"] == "stopped"],
                       timeout=30, what="the worker to stop")
     stopped_after = int(stop[0]["detail"].rsplit(" ", 1)[1])
-    assert done_at_cancel <= stopped_after <= done_at_cancel + 1
-    assert stopped_after < len(LONG_Z)
+    # the store's figure lags the worker by up to PROGRESS_SECONDS of planes; that the worker
+    # stops at the very next plane is tested exactly in test_server_fencing
+    assert done_at_cancel <= stopped_after < len(LONG_Z)
     res = requests.get(f"{url}/jobs/{job}/results", headers=auth(tok))
     assert res.status_code == 410 and res.json()["type"].endswith("job-dismissed")
     assert not (env["srv"].data_dir / "jobs" / job).exists()
