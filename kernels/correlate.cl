@@ -165,3 +165,13 @@ __kernel void accumulate_products_vec(const int k_pad, const int lda, const int 
         *o += acc[r];
     }
 }
+
+/* m[i] = 0 for i < n: initialises the co-moment bands. A kernel rather than
+ * clEnqueueFillBuffer, whose writes Oclgrind does not track (its checked runs then report every
+ * later read of M as uninitialised). Global (n padded to the local size), any local size. */
+__kernel void zero_floats(const ulong n, __global float *m)
+{
+    const size_t i = get_global_id(0);
+    if (i < n)
+        m[i] = 0.0f;
+}

@@ -1,5 +1,6 @@
 """Kernels under oclgrind (out-of-bounds accesses, races, uninitialised reads, API misuse) and
-under each PoCL work-group method. Each runs the small workload in a fresh process."""
+under each PoCL work-group method. Each runs a small workload (refocus.cl: refocus_small,
+correlate.cl: correlate_small) in a fresh process."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import sys
 
 import pytest
 
+from tests.workloads.correlate_small import CASES as CORRELATION_CASES
 from tests.workloads.refocus_small import CASES
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -29,10 +31,11 @@ KERNEL_ERRORS = re.compile(
 
 
 def _workload(
-    case: int, env: dict[str, str], wrapper: list[str], *extra: str
+    case: int, env: dict[str, str], wrapper: list[str], *extra: str,
+    module: str = "tests.workloads.refocus_small",
 ) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [*wrapper, sys.executable, "-m", "tests.workloads.refocus_small", "7", str(case), *extra],
+        [*wrapper, sys.executable, "-m", module, "7", str(case), *extra],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -51,6 +54,25 @@ def test_kernels_clean_under_oclgrind(case, stage1):
                      stage1)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "device=Oclgrind" in proc.stdout  # the kernels really ran on oclgrind's device
+    report = BENIGN.sub("", proc.stderr)
+    assert not KERNEL_ERRORS.search(report), report[:4000]
+    assert "rel_err" in proc.stdout
+
+
+@pytest.mark.skipif(OCLGRIND is None, reason="oclgrind not installed (make test installs it)")
+@pytest.mark.parametrize("path", ["cpu", "gpu"])
+@pytest.mark.parametrize("case", range(len(CORRELATION_CASES)),
+                         ids=[c.__name__ for c in CORRELATION_CASES])
+def test_correlation_kernels_clean_under_oclgrind(case, path):
+    """correlate.cl: prepare_frames, the zeroing of M and the vector (cpu) or tiled local-memory
+    product (gpu, forced), with data-race checks on the tiled kernel's barriers. M is zeroed by
+    a kernel, not clEnqueueFillBuffer, whose writes Oclgrind does not track (it then reported
+    every read of M as uninitialised)."""
+    env = {"CPI_CL_FORCE_GPU_PATH": "1" if path == "gpu" else "0"}
+    proc = _workload(case, env, [OCLGRIND, "--data-races", "--uninitialized", "--check-api"],
+                     module="tests.workloads.correlate_small")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "device=Oclgrind" in proc.stdout
     report = BENIGN.sub("", proc.stderr)
     assert not KERNEL_ERRORS.search(report), report[:4000]
     assert "rel_err" in proc.stdout

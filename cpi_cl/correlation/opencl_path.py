@@ -133,10 +133,13 @@ class OpenCLAccumulator:
         self.band_rows = band_rows(self.a.ld, self.b.ld, band_bytes, rt)
         self.bands: list[tuple[int, int, object]] = []
         q = rt.queue
+        zero = rt.kernel(KERNELS, "zero_floats")
+        local = rt.local_size("zero_floats", zero, 64)
         for r0 in range(0, self.a.ld, self.band_rows):
             rows = min(self.band_rows, self.a.ld - r0)
-            buf = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE, size=4 * rows * self.b.ld)
-            cl.enqueue_fill_buffer(q, buf, np.float32(0), 0, 4 * rows * self.b.ld)
+            n = rows * self.b.ld
+            buf = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE, size=4 * n)
+            zero(q, (_round_up(n, local),), (local,), np.uint64(n), buf)
             self.bands.append((r0, rows, buf))
         q.finish()
         self.product = ProductKernel(rt)
