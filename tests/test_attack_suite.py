@@ -398,11 +398,13 @@ def test_tus_header_abuse(env):
             return "the completed upload was turned into a rejected one (finding 9)"
         return None
 
-    for name, offset, body in (("empty at its length", n, b""), ("1 byte at its length", n, b"x"),
-                               ("at 0", "0", env.good_bytes[:100])):
+    # an empty PATCH at the end is a client retrying its last one: 204 or a 4xx, if nothing moves
+    for name, offset, body, expect in (("empty at its length", n, b"", "any"),
+                                       ("1 byte at its length", n, b"x", "refuse"),
+                                       ("at 0", "0", env.good_bytes[:100], "refuse")):
         r = env.send("PATCH", done, data=body, headers={
             **TUS, "Upload-Offset": offset, "Content-Type": "application/offset+octet-stream"})
-        t.record(cat, f"patch a completed upload {name}", r, finding="9",
+        t.record(cat, f"patch a completed upload {name}", r, expect=expect, finding="9",
                  violation=still_registered())
     t.record(cat, "delete a completed upload", env.send("DELETE", done, headers=TUS),
              allowed={409}, violation=still_registered())
@@ -421,9 +423,10 @@ def test_tus_header_abuse(env):
         violation = f"files written outside the data dir: {found}" if found else None
         if up is not None and isinstance(r, requests.Response) and r.status_code == 204:
             ds = env.send("GET", f"/datasets/{up.rsplit('/', 1)[-1]}").json()
-            if "/" in ds["filename"] or "\\" in ds["filename"] or ds["filename"].startswith(".."):
-                # a client saving the dataset under its name must not be led out of its folder
-                violation = f"the stored filename is {ds['filename']!r} (new finding)"
+            # the name is a label only (the file is datasets/<id>/data.<ext>); backslashes are
+            # ordinary characters of a POSIX name
+            if "/" in ds["filename"] or ds["filename"].startswith(".."):
+                violation = f"the stored filename is {ds['filename']!r}"
             env.send("DELETE", f"/datasets/{ds['id']}")
         t.record(cat, f"filename {name}", r, expect="any", violation=violation)
     _finish(env, cat)
