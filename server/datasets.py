@@ -3,8 +3,12 @@
 A dataset is a correlation function Gamma (``kind = "gamma"``: ``.npz``, ``.h5``/``.hdf5``, or a
 bare ``.npy`` array with the detector pitches given in the upload metadata) or a stack of camera
 frames (``kind = "frames"``: ``.tif``/``.tiff`` or ``.npy`` ``[t, y, x]``, with ROI and binning
-metadata) for the ``reconstruct`` process. Validation reads headers only - never the whole
-array - and checks that the sizes they declare fit the bytes that are actually in the file.
+metadata) for the ``reconstruct`` process.
+
+Every file is untrusted (:mod:`cpi_cl.safeio` has the rules). Validation reads headers and small
+members only - never the whole array, except that the deflated chunks of an HDF5 Gamma are
+inflated once, each with a bound of one chunk - and checks that the sizes they declare fit the
+bytes actually in the file and the configured limit. Workers check again before they read.
 """
 
 from __future__ import annotations

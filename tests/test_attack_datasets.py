@@ -34,7 +34,6 @@ from cpi_cl.errors import CPIError, DatasetError
 from server.datasets import inspect, load_frames, load_gamma
 from tests.server_fixtures import ROOT, Server, auth, make_token
 
-GiB = 1 << 30
 PITCHES = {"pitch_a": [0.2], "pitch_b": [0.2]}
 #: a recognisable float32 pattern: the "other user's" bytes that must never come back
 SECRET = (np.arange(64, dtype=np.float32) * 7 + 12345).reshape(8, 8)
@@ -261,8 +260,9 @@ def test_declared_bombs_are_refused_without_allocating(tmp_path):
     assert out["maxrss_kib"] < 400 * 1024, out["maxrss_kib"]
 
 
-def _deflate_bomb_npz(path: Path, shape=(256, 256, 64, 64)) -> Path:
-    """A ~1 MB npz whose gamma inflates to 1 GiB (honest headers: deflate really does that)."""
+def _deflate_bomb_npz(path: Path, shape: tuple[int, ...]) -> Path:
+    """A small npz whose gamma inflates ~1000-fold (honest headers: deflate really does that;
+    the issue's was 1 MB for 1 GiB)."""
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
         with z.open("gamma.npy", "w", force_zip64=True) as fh:
             npf.write_array_header_1_0(fh, {"shape": shape, "fortran_order": False,
@@ -276,13 +276,13 @@ def _deflate_bomb_npz(path: Path, shape=(256, 256, 64, 64)) -> Path:
 
 
 def test_the_uncompressed_size_is_reported_and_limited(tmp_path):
-    p = _deflate_bomb_npz(tmp_path / "bomb.npz")
-    assert p.stat().st_size < 2 << 20
+    p = _deflate_bomb_npz(tmp_path / "bomb.npz", shape=(128, 128, 64, 64))
+    assert p.stat().st_size < 1 << 20
     info = inspect(p, ".npz", "gamma", {})
-    assert info["data_bytes"] == GiB and info["shape"] == [256, 256, 64, 64]
-    assert "allowed" in _refused(p, ".npz", max_data_bytes=GiB - 1)
+    assert info["data_bytes"] == 256 << 20 and info["shape"] == [128, 128, 64, 64]
+    assert "allowed" in _refused(p, ".npz", max_data_bytes=(256 << 20) - 1)
     with pytest.raises(DatasetError, match="allowed"):  # the worker's limit, before allocating
-        load_dataset(p, max_bytes=256 << 20)
+        load_dataset(p, max_bytes=128 << 20)
     with pytest.raises(DatasetError, match="allowed"):
         load_gamma(p, {**info, "data_bytes": 1 << 20})
 
@@ -488,12 +488,15 @@ def _upload(url: str, tok: str, filename: str, payload: bytes) -> tuple[str, req
     return loc.rsplit("/", 1)[1], p
 
 
+SERVICE_LIMIT = 128 << 20  #: --max-dataset-bytes of the test service
+
+
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
     base = tmp_path_factory.mktemp("attack-datasets")
     data = base / "data"
     tok = make_token(data, "mallory")
-    with Server(data, workers=1) as srv:
+    with Server(data, "--max-dataset-bytes", str(SERVICE_LIMIT), workers=1) as srv:
         yield {"srv": srv, "tok": tok, "base": base}
 
 
@@ -520,8 +523,10 @@ def test_hostile_uploads_are_422_and_the_server_restarts_cleanly(service):
     }
     (base / "x.tif").write_bytes(np.random.default_rng(5).bytes(3000))
     files["x.tif"] = base / "x.tif"
+    refused = []
     for name, path in files.items():
         uid, r = _upload(srv.url, tok, name, path.read_bytes())
+        refused.append(uid)
         assert r.status_code == 422, (name, r.status_code, r.text)
         body = r.json()
         assert body["type"].endswith("invalid-dataset"), body
@@ -530,7 +535,21 @@ def test_hostile_uploads_are_422_and_the_server_restarts_cleanly(service):
         assert got.status_code == 404, (name, got.text)
     srv.restart()  # start-up recovery finds no upload left half-finished
     listed = requests.get(f"{srv.url}/datasets", headers=auth(tok), timeout=30).json()
-    assert listed["datasets"] == []
+    assert not {d["id"] for d in listed["datasets"]} & set(refused)
+    for uid in refused:  # and each upload is closed (rejected), not left for the next start
+        assert requests.head(f"{srv.url}/uploads/{uid}", headers={**TUS, **auth(tok)},
+                             timeout=30).status_code in (404, 410)
+
+
+def test_a_small_upload_declaring_a_large_gamma_is_refused_by_the_limit(service):
+    srv, tok, base = service["srv"], service["tok"], service["base"]
+    bomb = _deflate_bomb_npz(base / "bomb.npz", shape=(128, 128, 64, 64))  # 256 MiB in ~260 kB
+    assert bomb.stat().st_size < 1 << 20
+    uid, r = _upload(srv.url, tok, "bomb.npz", bomb.read_bytes())
+    assert r.status_code == 422, r.text
+    assert r.json()["type"].endswith("invalid-dataset") and "allowed" in r.json()["detail"]
+    assert requests.get(f"{srv.url}/datasets/{uid}", headers=auth(tok),
+                        timeout=30).status_code == 404
 
 
 def test_a_refocus_job_never_returns_another_files_bytes(service):
