@@ -8,7 +8,6 @@ import contextlib
 import logging
 import sqlite3
 import time
-import uuid
 from pathlib import Path
 
 import anyio
@@ -22,13 +21,13 @@ from cpi_cl import __version__
 from server import jobs, logs, ops, routes_datasets, tus
 from server.config import Settings
 from server.executor import LocalPoolExecutor
+from server.guard import Guard
 from server.metrics import Metrics
-from server.problems import MEDIA_TYPE, PROBLEM_SCHEMA, Problem
+from server.problems import MEDIA_TYPE, PROBLEM_SCHEMA, Problem, hide_path
 from server.store import Store, disk_full
 
 log = logs.get("http")
 STATIC = Path(__file__).resolve().parent / "static"
-MAX_JSON_BYTES = 4 << 20
 
 
 def _problem_handlers(app: FastAPI) -> None:
@@ -83,9 +82,23 @@ def _problem_handlers(app: FastAPI) -> None:
     app.add_exception_handler(sqlite3.DatabaseError, on_storage_error)
 
 
+class Service(FastAPI):
+    """The FastAPI application with :class:`server.guard.Guard` outermost, so that its limits
+    and headers cover every answer, Starlette's own 500 included."""
+
+    guard: Guard
+
+    async def __call__(self, scope, receive, send) -> None:
+        await self.guard(scope, receive, send)
+
+    async def _inner(self, scope, receive, send) -> None:
+        await super().__call__(scope, receive, send)
+
+
 def create_app(settings: Settings) -> FastAPI:
     """The service for ``settings``; the store opens and the workers start in the lifespan."""
     settings.prepare()
+    hide_path(settings.data_dir, "<data-dir>")
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -104,7 +117,7 @@ def create_app(settings: Settings) -> FastAPI:
             if app.state.executor is not None:
                 await anyio.to_thread.run_sync(app.state.executor.stop)
 
-    app = FastAPI(
+    app = Service(
         title="cpi-cl service",
         version=__version__,
         summary="Refocus correlation plenoptic imaging data into 3D volumes (OGC API - Processes)",
@@ -118,22 +131,14 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.hashers = {}
     app.state.upload_locks = {}
     app.state.executor = None
+    app.guard = Guard(app._inner, settings, on_answer=lambda method, status:
+                      app.state.metrics.requests.labels(method, str(status)).inc())
     _problem_handlers(app)
 
     @app.middleware("http")
-    async def request_id(request: Request, call_next):
-        rid = request.headers.get("x-request-id") or uuid.uuid4().hex[:16]
-        request.state.request_id = rid[:64]
+    async def request_log(request: Request, call_next):
         t0 = time.perf_counter()
-        size = request.headers.get("content-length", "")
-        if request.method != "PATCH" and size.isdigit() and int(size) > MAX_JSON_BYTES:
-            # only tus PATCH bodies may be large; everything else is small JSON
-            response = Problem(413, "body-too-large", f"request bodies are limited to "
-                               f"{MAX_JSON_BYTES} bytes (uploads go through /uploads)").response(
-                request.url.path, {"X-Request-ID": request.state.request_id})
-        else:
-            response = await call_next(request)
-        response.headers["X-Request-ID"] = request.state.request_id
+        response = await call_next(request)  # the guard set request.state.request_id
         app.state.metrics.requests.labels(request.method, str(response.status_code)).inc()
         quiet = request.url.path in ("/livez", "/readyz", "/metrics")
         log.log(logging.DEBUG if quiet else logging.INFO, "request", extra={

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from dataclasses import asdict, dataclass, field
@@ -40,6 +41,16 @@ class Settings:
     upload_expiry_seconds: float = 24 * 3600.0
     request_timeout: float = 60.0  #: idle time allowed while reading a request body
     poll_seconds: float = 0.1  #: how often an idle worker looks for work
+    # -- the HTTP layer (server/guard.py, server/serving.py) ---------------------------------
+    max_json_bytes: int = 1 << 20  #: bytes of any request body other than a tus PATCH
+    header_timeout: float = 10.0  #: seconds to receive a whole request head
+    body_timeout: float = 30.0  #: seconds any body may take before min_body_rate applies
+    min_body_rate: float = 1024.0  #: bytes/s a body must average once body_timeout passed
+    keep_alive_timeout: float = 5.0  #: seconds an idle keep-alive connection stays open
+    max_connections: int | None = None  #: open sockets; None: from RLIMIT_NOFILE
+    public_url: str | None = None  #: absolute links start with it (else the local address)
+    trusted_proxies: str = ""  #: comma-separated peers whose X-Forwarded-Proto/-Host count
+    metrics_public: bool = False  #: /metrics without a token
 
     @property
     def db_path(self) -> Path:
@@ -59,6 +70,26 @@ class Settings:
         return cls(**d)
 
     def prepare(self) -> None:
-        """Create the folder layout under ``data_dir``."""
+        """Create the folder layout under ``data_dir``, private to the service's account:
+        folders 0700 and the store 0600 (existing ones are narrowed too)."""
+        self.data_dir.mkdir(parents=True, exist_ok=True, mode=PRIVATE_DIR)
+        os.chmod(self.data_dir, PRIVATE_DIR)
         for sub in ("uploads", "datasets", "jobs"):
-            (self.data_dir / sub).mkdir(parents=True, exist_ok=True)
+            (self.data_dir / sub).mkdir(exist_ok=True, mode=PRIVATE_DIR)
+            os.chmod(self.data_dir / sub, PRIVATE_DIR)
+        # SQLite gives the -wal and -shm files the main file's mode, so create that one 0600
+        os.close(os.open(self.db_path, os.O_WRONLY | os.O_CREAT, PRIVATE_FILE))
+        for suffix in ("", "-wal", "-shm"):
+            with contextlib.suppress(FileNotFoundError):
+                os.chmod(f"{self.db_path}{suffix}", PRIVATE_FILE)
+
+
+PRIVATE_DIR = 0o700
+PRIVATE_FILE = 0o600
+
+
+def private_umask() -> None:
+    """Files and folders the service creates from now on are its account's alone (umask 077).
+
+    Call it before :mod:`cpi_cl.atomic` is imported: that module reads the umask once."""
+    os.umask(0o077)

@@ -26,15 +26,12 @@ from server.processes import (
     reconstruct_available,
 )
 from server.store import JOB_STATUSES, QuotaExceeded, new_id
+from server.urls import base_url
 
 router = APIRouter()
 log = logs.get("jobs")
 Status = Literal["accepted", "running", "successful", "failed", "dismissed"]
 FormatName = Literal["exr", "ome-tiff", "ome-zarr", "npz"]
-
-
-def base_url(request: Request) -> str:
-    return str(request.base_url).rstrip("/")
 
 
 def iso(t: float | None) -> str | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from http import HTTPStatus
 
 from fastapi.responses import JSONResponse
@@ -26,10 +27,11 @@ class Problem(Exception):
         self.extra = extra
 
     def body(self, instance: str | None = None) -> dict:
-        d = {"type": self.type, "title": self.title, "status": self.status, "detail": self.detail}
+        d = {"type": self.type, "title": self.title, "status": self.status,
+             "detail": redact(self.detail)}
         if instance:
             d["instance"] = instance
-        d.update(self.extra)
+        d.update({k: redact(v) if isinstance(v, str) else v for k, v in self.extra.items()})
         return d
 
     def response(self, instance: str | None = None,
@@ -37,6 +39,25 @@ class Problem(Exception):
         headers = {**self.headers, **(extra_headers or {})}
         return JSONResponse(self.body(instance), status_code=self.status, headers=headers,
                             media_type=MEDIA_TYPE)
+
+
+#: (absolute server folder, what a client is shown instead), longest first
+_HIDDEN: list[tuple[str, str]] = []
+
+
+def hide_path(folder: str | os.PathLike, shown_as: str) -> None:
+    """Problem details show ``shown_as`` wherever ``folder`` (absolute) appears in them."""
+    for variant in {os.fspath(folder), os.path.realpath(folder)}:
+        if len(variant) > 1 and (variant, shown_as) not in _HIDDEN:
+            _HIDDEN.append((variant, shown_as))
+    _HIDDEN.sort(key=lambda h: -len(h[0]))
+
+
+def redact(text: str) -> str:
+    """``text`` with the server's folders hidden (see :func:`hide_path`)."""
+    for folder, shown_as in _HIDDEN:
+        text = text.replace(folder + os.sep, shown_as + "/").replace(folder, shown_as)
+    return text
 
 
 def _title(status: int) -> str:

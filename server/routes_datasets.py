@@ -15,6 +15,7 @@ from server.auth import Caller
 from server.datasets import check_metadata, extension, inspect, kind_of
 from server.problems import Problem, not_found
 from server.store import new_id, now
+from server.urls import base_url
 
 router = APIRouter(tags=["datasets"])
 Number = float | list[float]
@@ -48,7 +49,7 @@ def describe(d: dict, base: str) -> dict:
 
 
 def _base(request: Request) -> str:
-    return str(request.base_url).rstrip("/")
+    return base_url(request)
 
 
 @router.get("/datasets", summary="List your datasets")

@@ -54,6 +54,9 @@ CREATE TABLE IF NOT EXISTS workers (
 """
 
 BUSY_TIMEOUT_MS = 30000  #: how long a write waits for the lock by default
+#: tokens columns added after the first release: name -> declaration (ALTER TABLE ADD COLUMN)
+TOKEN_COLUMNS = {"expires": "REAL", "scope": "TEXT NOT NULL DEFAULT 'all'"}
+
 ACTIVE = ("accepted", "running")
 FINISHED = ("successful", "failed", "dismissed")
 JOB_STATUSES = ACTIVE + FINISHED
@@ -76,6 +79,7 @@ class Store:
         c = self.conn()
         c.execute("PRAGMA journal_mode=WAL")
         c.executescript(SCHEMA)
+        self._migrate_tokens()
 
     # -- connections and transactions ------------------------------------------------------
     def conn(self) -> sqlite3.Connection:
@@ -143,15 +147,54 @@ class Store:
                   "ON CONFLICT(name) DO UPDATE SET admin = max(admin, excluded.admin)",
                   (name, int(admin), now()))
 
-    def add_token(self, user: str, token_id: str, secret_hash: str, admin: bool) -> None:
+    def _migrate_tokens(self) -> None:
+        """Add the token columns newer versions need to a store made before them (idempotent;
+        the check runs under the write lock, so concurrent openers add each column once)."""
+        def columns(c: sqlite3.Connection) -> set[str]:
+            return {r["name"] for r in c.execute("PRAGMA table_info(tokens)")}
+
+        if columns(self.conn()) >= TOKEN_COLUMNS.keys():
+            return  # the usual case: no write lock taken
         with self.tx() as c:
-            self.ensure_user(c, user, admin)
-            c.execute("INSERT INTO tokens (id, user, secret_hash, created) VALUES (?, ?, ?, ?)",
-                      (token_id, user, secret_hash, now()))
+            have = columns(c)
+            for column, decl in TOKEN_COLUMNS.items():
+                if column not in have:
+                    c.execute(f"ALTER TABLE tokens ADD COLUMN {column} {decl}")
+
+    def add_token(self, user: str, token_id: str, secret_hash: str, admin: bool, *,
+                  expires: float | None = None, scope: str = "all") -> None:
+        """Store a token; ``expires`` is a Unix time (None: never); ``scope`` 'all' or
+        'metrics' (reads /metrics only)."""
+        with self.tx() as c:
+            self.ensure_user(c, user, admin and scope == "all")
+            c.execute("INSERT INTO tokens (id, user, secret_hash, created, expires, scope) "
+                      "VALUES (?, ?, ?, ?, ?, ?)",
+                      (token_id, user, secret_hash, now(), expires, scope))
 
     def token(self, token_id: str) -> dict | None:
-        return self.one("SELECT t.id, t.user, t.secret_hash, t.revoked, u.admin FROM tokens t "
-                        "JOIN users u ON u.name = t.user WHERE t.id = ?", (token_id,))
+        return self.one("SELECT t.id, t.user, t.secret_hash, t.revoked, t.expires, t.scope, "
+                        "u.admin FROM tokens t JOIN users u ON u.name = t.user WHERE t.id = ?",
+                        (token_id,))
+
+    def tokens(self, user: str | None = None) -> list[dict]:
+        """Every token (never its hash), oldest first; only ``user``'s when given."""
+        sql = ("SELECT t.id, t.user, t.created, t.expires, t.revoked, t.scope, u.admin "
+               "FROM tokens t JOIN users u ON u.name = t.user")
+        if user is None:
+            return self.all(sql + " ORDER BY t.created, t.id")
+        return self.all(sql + " WHERE t.user = ? ORDER BY t.created, t.id", (user,))
+
+    def revoke_tokens(self, *, token_id: str | None = None, user: str | None = None) -> int:
+        """Revoke one token by id, or every token of ``user``; returns how many were not
+        revoked yet."""
+        with self.tx() as c:
+            if token_id is not None:
+                cur = c.execute("UPDATE tokens SET revoked = 1 WHERE id = ? AND revoked = 0",
+                                (token_id,))
+            else:
+                cur = c.execute("UPDATE tokens SET revoked = 1 WHERE user = ? AND revoked = 0",
+                                (user,))
+            return cur.rowcount
 
     # -- uploads -----------------------------------------------------------------------------
     #: bytes a dataset counts against its owner's quota: the file, or its uncompressed Gamma

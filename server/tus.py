@@ -38,6 +38,7 @@ from server.auth import Caller, Principal
 from server.datasets import check_metadata, extension, inspect, kind_of, validated_bytes
 from server.problems import Problem, not_found
 from server.store import NO_SPACE, UploadRefused, disk_full, new_id, now
+from server.urls import base_url
 
 TUS_VERSION = "1.0.0"
 EXTENSIONS = "creation,termination,checksum,expiration"
@@ -129,7 +130,7 @@ def _load(request: Request, who: Principal, upload_id: str) -> dict:
 
 
 def location(request: Request, upload_id: str) -> str:
-    return f"{str(request.base_url).rstrip('/')}/uploads/{upload_id}"
+    return f"{base_url(request)}/uploads/{upload_id}"
 
 
 @router.options("/uploads", include_in_schema=False)

@@ -41,8 +41,9 @@ class Server:
     """``cpi-cl serve`` in a subprocess; ``restart()`` keeps the data dir and port."""
 
     def __init__(self, data_dir: Path, *args: str, workers: int = 1,
-                 lease: float = 2.0, ready: str = "/readyz") -> None:
+                 lease: float = 2.0, ready: str = "/readyz", preexec_fn=None) -> None:
         self.ready = ready
+        self.preexec_fn = preexec_fn  #: run in the child before exec (e.g. lower a limit)
         self.data_dir = Path(data_dir)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -59,7 +60,7 @@ class Server:
             [sys.executable, "-m", "cpi_cl.cli.main", "serve", "--data-dir", str(self.data_dir),
              "--host", "127.0.0.1", "--port", str(self.port), *self.args],
             cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+            env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=self.preexec_fn)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -182,9 +182,11 @@ def test_health_and_metrics(env, finished):
     url = env["srv"].url
     Client(url, env["tokens"]["alice"]).wait(finished["job"], progress=False, timeout=120)
     assert requests.get(url + "/livez").json() == {"status": "ok"}
-    ready = requests.get(url + "/readyz").json()
+    admin = auth(make_token(env["srv"].data_dir, "ops", admin=True))  # checks, metrics: admin
+    assert requests.get(url + "/readyz").json() == {"status": "ready"}
+    ready = requests.get(url + "/readyz", headers=admin).json()
     assert ready["status"] == "ready" and ready["checks"]["device"]["devices"]
-    text = wait_until(lambda: (t := requests.get(url + "/metrics").text)
+    text = wait_until(lambda: (t := requests.get(url + "/metrics", headers=admin).text)
                       and 'cpi_cl_jobs{status="successful"}' in t and t, what="metrics")
     values = {line.split(" ")[0]: float(line.split(" ")[1]) for line in text.splitlines()
               if line and not line.startswith("#")}

@@ -273,8 +273,11 @@ def test_expired_uploads_are_gone(tmp_path):
 def test_free_disk_check(tmp_path):
     data = tmp_path / "data"
     tok = make_token(data, "erin")
+    admin = make_token(data, "ops", admin=True)  # /readyz names the failed check to admins
     with Server(data, "--min-free-gib", "1000000", workers=0, ready="/livez") as srv:
-        assert requests.get(srv.url + "/readyz").json()["checks"]["disk"]["ok"] is False
+        assert requests.get(srv.url + "/readyz").json() == {"status": "not ready"}
+        assert requests.get(srv.url + "/readyz", headers=auth(admin)).json()["checks"]["disk"][
+            "ok"] is False
         assert_problem(create(srv.url, tok, 1000, filename="g.npz"), 413, "insufficient-storage")
         with pytest.raises(ServiceError) as exc:
             Client(srv.url, tok, url_store=tmp_path / "u.json").upload(dataset_file(tmp_path,

@@ -34,10 +34,16 @@ def test_web_page_upload_submit_watch_slide_download(tmp_path):
         page = browser.new_page(viewport={"width": 1280, "height": 1000}, accept_downloads=True)
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
+        page.on("console", lambda m: errors.append(m.text)
+                if "Content Security Policy" in m.text else None)  # the page keeps to its CSP
         page.goto(srv.url + "/")
         page.fill("#token", tok)
         page.click("#signin")
-        page.wait_for_function("document.querySelector('#whoami').textContent === 'signed in'")
+        page.wait_for_function(  # functions, not strings: the page's CSP forbids eval
+            "() => document.querySelector('#whoami').textContent === 'signed in'")
+        # the token lives in the tab's sessionStorage, not on disk in localStorage
+        assert page.evaluate("() => sessionStorage.getItem('cpi-token')") == tok
+        assert page.evaluate("() => localStorage.getItem('cpi-token')") is None
 
         page.set_input_files("#file", str(path))
         page.click("#upload")
@@ -60,17 +66,18 @@ def test_web_page_upload_submit_watch_slide_download(tmp_path):
             time.sleep(0.1)
         assert any(s and s.startswith("running") for s in seen), seen  # progress was shown
         page.wait_for_selector("#viewer:not([hidden])")
-        page.wait_for_function("document.querySelector('#preview img').naturalWidth > 0")
+        page.wait_for_function("() => document.querySelector('#preview img').naturalWidth > 0")
         first = (page.get_attribute("#preview img", "src"), page.text_content("#zlabel"))
         assert first[1] == f"z = {zs[0]:g}"
         page.focus("#zslider")
         for _ in range(16):
             page.keyboard.press("ArrowRight")
-        page.wait_for_function("document.querySelector('#preview img').dataset.index === '16'")
-        page.wait_for_function("document.querySelector('#preview img').naturalWidth > 0")
+        page.wait_for_function(
+            "() => document.querySelector('#preview img').dataset.index === '16'")
+        page.wait_for_function("() => document.querySelector('#preview img').naturalWidth > 0")
         assert page.text_content("#zlabel") == f"z = {zs[16]:g}"
         assert page.get_attribute("#preview img", "src") != first[0]
-        page.wait_for_function("document.querySelector('#depth img').naturalWidth > 0")
+        page.wait_for_function("() => document.querySelector('#depth img').naturalWidth > 0")
         buttons = page.eval_on_selector_all("#downloads button",
                                             "bs => bs.map(b => b.dataset.format)")
         assert "npz" in buttons

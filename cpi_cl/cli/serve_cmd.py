@@ -43,6 +43,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--upload-expiry-hours", type=float, default=d.upload_expiry_seconds / 3600)
     p.add_argument("--request-timeout", type=float, default=d.request_timeout,
                    help="seconds a request body may stall")
+    # -- the HTTP layer: slow clients, body sizes, links, metrics (server/guard.py, serving.py)
+    p.add_argument("--max-json-kib", type=float, default=d.max_json_bytes / 1024,
+                   help="bytes of any request body but a tus PATCH, counted as they arrive "
+                   f"(default {d.max_json_bytes // 1024} KiB)")
+    p.add_argument("--header-timeout", type=float, default=d.header_timeout,
+                   help="seconds a connection has to send a whole request head "
+                   f"(default {d.header_timeout:g})")
+    p.add_argument("--body-timeout", type=float, default=d.body_timeout,
+                   help="seconds a body may take before --min-body-rate applies "
+                   f"(default {d.body_timeout:g})")
+    p.add_argument("--min-body-rate", type=float, default=d.min_body_rate,
+                   help="bytes/s a body must average after --body-timeout "
+                   f"(default {d.min_body_rate:g}; 0: no rate)")
+    p.add_argument("--keep-alive-timeout", type=float, default=d.keep_alive_timeout,
+                   help=f"seconds an idle connection stays open (default {d.keep_alive_timeout:g})")
+    p.add_argument("--max-connections", type=int, default=None,
+                   help="open client sockets (default and ceiling: from the file-descriptor "
+                   "limit, raised to its hard limit at start)")
+    p.add_argument("--public-url", default=None,
+                   help="absolute links and Location start with this URL (behind a reverse "
+                   "proxy); default: the address the connection arrived on, never Host")
+    p.add_argument("--trusted-proxy", action="append", default=[], metavar="ADDRESS",
+                   help="a peer address whose X-Forwarded-Proto/-Host are believed (repeatable)")
+    p.add_argument("--metrics-public", action="store_true",
+                   help="serve /metrics without a token (default: an admin or metrics token)")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     p.add_argument("--dask", metavar="ADDRESS", default=None,
                    help="run jobs on the Dask scheduler at ADDRESS (tcp://HOST:8786) instead of "
@@ -56,11 +81,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def settings_from_args(args: argparse.Namespace):
     from server.config import Settings, default_data_dir
+    from server.urls import check_public_url
 
     if args.port < 0 or args.port > 65535:
         raise CPIError(f"--port must be 0-65535, got {args.port}")
     if args.workers is not None and args.workers < 0:
         raise CPIError("--workers must be >= 0")
+    for flag in ("header_timeout", "body_timeout", "keep_alive_timeout", "max_json_kib"):
+        if not getattr(args, flag) > 0:
+            raise CPIError(f"--{flag.replace('_', '-')} must be positive")
+    if args.min_body_rate < 0:
+        raise CPIError("--min-body-rate must be >= 0")
+    if args.max_connections is not None and args.max_connections < 1:
+        raise CPIError("--max-connections must be >= 1")
+    try:
+        public_url = None if args.public_url is None else check_public_url(args.public_url)
+    except ValueError as exc:
+        raise CPIError(str(exc)) from exc
     if args.max_dataset_bytes < 1:
         raise CPIError("--max-dataset-bytes must be >= 1")
     return Settings(
@@ -76,14 +113,21 @@ def settings_from_args(args: argparse.Namespace):
         lease_seconds=args.lease_seconds, max_attempts=args.max_attempts,
         upload_expiry_seconds=args.upload_expiry_hours * 3600,
         request_timeout=args.request_timeout,
+        max_json_bytes=int(args.max_json_kib * 1024), header_timeout=args.header_timeout,
+        body_timeout=args.body_timeout, min_body_rate=args.min_body_rate,
+        keep_alive_timeout=args.keep_alive_timeout, max_connections=args.max_connections,
+        public_url=public_url, trusted_proxies=",".join(args.trusted_proxy),
+        metrics_public=args.metrics_public,
     )
 
 
 def run(args: argparse.Namespace) -> int:
-    import uvicorn
+    from server.config import private_umask
 
+    private_umask()  # first: cpi_cl.atomic reads the umask once, when imported
     from server import logs
     from server.app import create_app
+    from server.serving import serve
 
     settings = settings_from_args(args)
     if args.dask:  # the Dask executor replaces the local worker pool
@@ -99,6 +143,5 @@ def run(args: argparse.Namespace) -> int:
                chunk_frames=args.dask_chunk_frames)
     print(f"cpi-cl service on http://{settings.host}:{settings.port}/ "
           f"(data in {settings.data_dir}{', no auth' if settings.no_auth else ''})", flush=True)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
-                access_log=False, timeout_keep_alive=30, timeout_graceful_shutdown=10)
+    serve(app, settings, args.log_level)
     return 0

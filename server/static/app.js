@@ -2,7 +2,16 @@
 "use strict";
 
 const $ = (sel) => document.querySelector(sel);
-const state = { token: localStorage.getItem("cpi-token") || "", job: null, timer: null, urls: [] };
+// the token lives as long as the tab (sessionStorage), not on disk for every later visitor
+localStorage.removeItem("cpi-token");  // where versions before kept it
+const state = { token: sessionStorage.getItem("cpi-token") || "", job: null, timer: null, urls: [] };
+
+// The page talks to its own origin only: the server's absolute links may name the same service
+// by another host name (its --public-url or the address it listens on).
+function here(href) {
+  const u = new URL(href, location.href);
+  return u.pathname + u.search;
+}
 
 function headers(extra) {
   const h = { ...(extra || {}) };
@@ -11,7 +20,7 @@ function headers(extra) {
 }
 
 async function api(path, opts = {}) {
-  const r = await fetch(path, { ...opts, headers: headers(opts.headers) });
+  const r = await fetch(here(path), { ...opts, headers: headers(opts.headers) });
   if (!r.ok) {
     let detail = r.statusText;
     try { detail = (await r.json()).detail || detail; } catch (e) { /* not JSON */ }
@@ -36,7 +45,7 @@ function say(sel, text, error) {
 async function signIn(ev) {
   if (ev) ev.preventDefault();
   state.token = $("#token").value.trim();
-  localStorage.setItem("cpi-token", state.token);
+  sessionStorage.setItem("cpi-token", state.token);
   try {
     await api("/jobs?limit=1");
     say("#whoami", "signed in");

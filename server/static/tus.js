@@ -33,7 +33,9 @@ const Tus = (() => {
       const r = await fetch(opts.endpoint, { method: "POST", headers: {
         ...base, "Upload-Length": String(file.size), "Upload-Metadata": meta } });
       if (r.status !== 201) throw new Error(await problem(r));
-      url = new URL(r.headers.get("Location"), opts.endpoint).href;
+      // same origin as the endpoint: the server's Location may name it by another host name
+      const loc = new URL(r.headers.get("Location"), opts.endpoint);
+      url = new URL(loc.pathname + loc.search, opts.endpoint).href;
       localStorage.setItem(key, url);
     }
     while (offset < file.size) {

@@ -1,0 +1,186 @@
+"""The outermost ASGI layer: a request id, security headers, and limits on every request body.
+
+A body is counted as it arrives, whether it declares ``Content-Length`` or comes chunked: past
+``max_json_bytes`` (a tus PATCH: past ``max_upload_bytes``; tus checks the upload's remaining
+length itself) the request is answered 413. A body must also keep coming: no wait longer than
+``request_timeout`` seconds for the next chunk, and once ``body_timeout`` seconds have passed, an
+average of at least ``min_body_rate`` bytes/s since the head arrived, or it is answered 408. Either
+answer closes the connection; the application sees the client disconnect and its own answer is
+dropped (a tus PATCH keeps the bytes that did arrive, as on any disconnect).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+import uuid
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from server import logs
+from server.config import Settings
+from server.problems import Problem
+
+log = logs.get("http")
+
+Scope = dict[str, Any]
+Message = dict[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+#: The page's own scripts, styles and images (results arrive as blob: URLs); nothing framed.
+PAGE_CSP = ("default-src 'self'; img-src 'self' blob: data:; object-src 'none'; "
+            "base-uri 'none'; form-action 'self'; frame-ancestors 'none'")
+#: Swagger UI at /docs loads its script and style from a CDN and starts with an inline script.
+DOCS_PREFIXES = ("/docs",)
+SECURITY_HEADERS = (
+    (b"x-content-type-options", b"nosniff"),
+    (b"x-frame-options", b"DENY"),
+    (b"referrer-policy", b"no-referrer"),
+)
+
+
+def _header(scope: Scope, name: bytes) -> bytes | None:
+    for k, v in scope.get("headers", ()):
+        if k == name:
+            return v
+    return None
+
+
+def is_tus_patch(scope: Scope) -> bool:
+    """A tus PATCH carries file bytes: the only request whose body may be large."""
+    return scope.get("method") == "PATCH" and scope.get("path", "").startswith("/uploads/")
+
+
+class Guard:
+    """ASGI middleware around the whole application (Starlette's error handler included).
+
+    ``on_answer(method, status)`` is called for every request this layer answers itself."""
+
+    def __init__(self, app: ASGIApp, settings: Settings,
+                 on_answer: Callable[[str, int], None] | None = None) -> None:
+        self.app = app
+        self.settings = settings
+        self.on_answer = on_answer
+
+    def limit(self, scope: Scope) -> int:
+        """Bytes the body of this request may have."""
+        s = self.settings
+        return s.max_upload_bytes if is_tus_patch(scope) else s.max_json_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        rid = (_header(scope, b"x-request-id") or b"").decode("latin-1")[:64] \
+            or uuid.uuid4().hex[:16]
+        scope.setdefault("state", {})["request_id"] = rid
+        path = scope.get("path", "")
+        extra = [(b"x-request-id", rid.encode("latin-1"))]
+        extra += SECURITY_HEADERS
+        if not path.startswith(DOCS_PREFIXES):
+            extra.append((b"content-security-policy", PAGE_CSP.encode()))
+        body = _Body(self, scope, receive, send, extra)
+        declared = _header(scope, b"content-length")
+        limit = self.limit(scope)
+        if declared is not None and declared.isdigit() and int(declared) > limit:
+            await body.answer(body.too_large(limit))
+            return
+        try:
+            await self.app(scope, body.receive, body.send)
+        except Exception:
+            if not body.answered:
+                raise
+            # the application failed on the body this layer cut off; the client has its answer
+            log.debug("after a guard answer", exc_info=True, extra={"request_id": rid})
+
+
+class _Body:
+    """The state of one request's body: bytes seen, deadlines, whether this layer answered."""
+
+    def __init__(self, guard: Guard, scope: Scope, receive: Receive, send: Send,
+                 extra: list[tuple[bytes, bytes]]) -> None:
+        self.guard = guard
+        self.scope = scope
+        self._receive = receive
+        self._send = send
+        self.extra = extra
+        self.t0 = time.monotonic()
+        self.received = 0
+        self.complete = False
+        self.started = False
+        self.answered = False
+
+    # -- what the application sees ----------------------------------------------------------
+    async def send(self, message: Message) -> None:
+        if self.answered:
+            return  # this layer already answered: the application's answer is dropped
+        if message["type"] == "http.response.start":
+            self.started = True
+            present = {k.lower() for k, _ in message.get("headers", ())}
+            message = {**message, "headers": [*message.get("headers", ()),
+                                              *(h for h in self.extra if h[0] not in present)]}
+        await self._send(message)
+
+    async def receive(self) -> Message:
+        if self.answered:
+            return {"type": "http.disconnect"}
+        if self.complete:  # e.g. waiting for a disconnect while streaming a response
+            return await self._receive()
+        s = self.guard.settings
+        elapsed = time.monotonic() - self.t0
+        # the body falls behind min_body_rate at max(body_timeout, received / rate) seconds
+        behind = max(s.body_timeout, self.received / s.min_body_rate) if s.min_body_rate > 0 \
+            else float("inf")
+        wait = max(0.0, min(s.request_timeout, behind - elapsed))
+        try:
+            message = await asyncio.wait_for(self._receive(), wait)
+        except asyncio.TimeoutError:
+            await self.answer(self.too_slow())
+            return {"type": "http.disconnect"}
+        if message["type"] == "http.request":
+            self.received += len(message.get("body", b""))
+            limit = self.guard.limit(self.scope)
+            if self.received > limit:
+                await self.answer(self.too_large(limit))
+                return {"type": "http.disconnect"}
+            if not message.get("more_body", False):
+                self.complete = True
+        return message
+
+    # -- this layer's own answers -----------------------------------------------------------
+    def too_large(self, limit: int) -> Problem:
+        where = " (uploads go through /uploads)" if not is_tus_patch(self.scope) else ""
+        return Problem(413, "body-too-large",
+                       f"request bodies are limited to {limit} bytes{where}", max_bytes=limit)
+
+    def too_slow(self) -> Problem:
+        s = self.guard.settings
+        return Problem(408, "request-timeout",
+                       f"the request body stalled: after {self.received} bytes in "
+                       f"{time.monotonic() - self.t0:.1f} s (no chunk may take longer than "
+                       f"{s.request_timeout:g} s, and after {s.body_timeout:g} s a body must "
+                       f"average {s.min_body_rate:g} bytes/s)")
+
+    async def answer(self, problem: Problem) -> None:
+        """Answer ``problem`` and close the connection (its body was not read to the end)."""
+        if self.answered or self.started:
+            self.answered = True  # too late for a status; the disconnect still stops the app
+            return
+        headers = {"Connection": "close"}
+        path = self.scope.get("path", "")
+        if path.startswith("/uploads"):
+            from server.tus import TUS_VERSION  # tus imports the app's modules; late on purpose
+
+            headers["Tus-Resumable"] = TUS_VERSION
+        response = problem.response(path, headers)
+        await response({**self.scope}, self._receive, self.send)
+        self.answered = True
+        rid = self.scope["state"]["request_id"]
+        log.log(logging.WARNING, "request refused", extra={
+            "request_id": rid, "method": self.scope.get("method"), "path": path,
+            "status": problem.status, "bytes": self.received})
+        if self.guard.on_answer is not None:
+            self.guard.on_answer(self.scope.get("method", ""), problem.status)
