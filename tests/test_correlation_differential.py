@@ -5,6 +5,9 @@ partials merged equal one pass, the dataset file and the CLI."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -12,6 +15,7 @@ import pytest
 
 from cpi_cl.cli.main import EXIT_BAD_INPUT, main
 from cpi_cl.correlation import ArraySource, Binning, Roi, correlate_arrays, resolve_layout
+from cpi_cl.correlation.memory import parse_size
 from cpi_cl.correlation.partial import (
     correlate_range,
     finalize_partial,
@@ -251,3 +255,26 @@ def test_cli_end_to_end(rng, tmp_path, capsys):
     assert rc == EXIT_BAD_INPUT
     assert "kappa" in capsys.readouterr().err
     assert not (tmp_path / "k0.h5").exists()
+
+
+def test_streams_a_stack_larger_than_the_budget(rng, tmp_path):
+    """The bucket moments keep the memory bound: 400 frames of 512 x 512 uint16 (200 MiB) under
+    a 250 MiB budget for the whole process, as the plain correlation."""
+    path = tmp_path / "cam.npy"
+    mm = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint16, shape=(400, 512, 512))
+    for k in range(0, 400, 100):
+        mm[k : k + 100] = rng.integers(900, 1100, size=(100, 512, 512), dtype=np.uint16)
+    mm.flush()
+    del mm
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run(
+        [sys.executable, "-m", "cpi_cl.cli.main", "correlate", str(path), "--roi-a",
+         "0,0,512,256", "--roi-b", "0,256,512,256", "--bin-a", "8", "--bin-b", "16",
+         "--path", "numpy", "--memory-budget", "250M", "--differential", "--json", "-o",
+         str(tmp_path / "g.h5")],
+        cwd=root, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    s = json.loads(proc.stdout)
+    print(f"peak RSS {s['peak_rss'] / 2**20:.0f} MiB, chunk {s['chunk_frames']} frames")
+    assert s["differential"] is True and s["peak_rss"] <= parse_size("250M")

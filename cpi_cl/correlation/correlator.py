@@ -234,6 +234,8 @@ class Correlator:
         la, lb = self.la, self.lb
         pa, pb = la.n_pix, lb.n_pix
         final_tmp = 3 * 8 * FINALIZE_ROWS * pb
+        if self.differential:  # bucket moments: a float64 weighted ROI sum and its binned copy
+            final_tmp += max(2 * 8 * lay.roi.h * lay.roi.w for lay in (la, lb))
         per_frame = extra_frame_bytes
         for lay, dt in ((la, self.dtype_a), (lb, self.dtype_b)):
             crop = lay.roi.h * (packed_row_bytes(lay.roi.w + 7) if lay.packed else lay.roi.w)
