@@ -231,6 +231,7 @@ def env(tmp_path_factory, request):
         report = e.tally.report()
         restarts = sum(1 for v in e.restarts.values() if not v)
         report += f"\n\nrestarts: {restarts} of {len(e.restarts)} clean"
+        report += "".join(f"\n  after {c}: {p[:300]}" for c, ps in e.restarts.items() for p in ps)
         (base / "attack-report.txt").write_text(report + "\n")
         e.tally.save(base / "attack-outcomes.txt")
         print("\n" + report)
@@ -423,9 +424,9 @@ def test_tus_header_abuse(env):
         violation = f"files written outside the data dir: {found}" if found else None
         if up is not None and isinstance(r, requests.Response) and r.status_code == 204:
             ds = env.send("GET", f"/datasets/{up.rsplit('/', 1)[-1]}").json()
-            # the name is a label only (the file is datasets/<id>/data.<ext>); backslashes are
-            # ordinary characters of a POSIX name
-            if "/" in ds["filename"] or ds["filename"].startswith(".."):
+            # the name is a label only (the file is datasets/<id>/data.<ext>); backslashes and
+            # dots are ordinary characters of a POSIX file name, a slash is not
+            if "/" in ds["filename"]:
                 violation = f"the stored filename is {ds['filename']!r}"
             env.send("DELETE", f"/datasets/{ds['id']}")
         t.record(cat, f"filename {name}", r, expect="any", violation=violation)
