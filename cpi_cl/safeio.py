@@ -39,7 +39,7 @@ DEFLATE_MAX_RATIO = 1032
 MAX_ZIP_MEMBERS = 4096
 MAX_CHUNKS = 1 << 20  #: chunks of one HDF5 dataset (each one is looked at)
 MAX_SMALL_CHUNK_BYTES = 64 << 10  #: chunk size of a small (pitch, offset) HDF5 member
-READ_PIECE = 16 << 20  #: bytes per read while filling an array from a zip member
+READ_PIECE = 1 << 20  #: bytes per read while filling an array from a zip member
 
 
 def nbytes(shape: tuple[int, ...], itemsize: int) -> int:
@@ -127,12 +127,17 @@ class NpzReader:
     Refused before any array is read: more than :data:`MAX_ZIP_MEMBERS` members, two members
     with the same name (``a`` and ``a.npy`` count as the same name, as in ``numpy.load``),
     encrypted members, compression other than stored or deflate (bzip2 and lzma decoders can be
-    asked for huge dictionaries), a declared uncompressed size that the compressed bytes cannot
-    produce. A member's ``.npy`` header must declare exactly the member's uncompressed size.
+    asked for huge dictionaries), compressed bytes said to lie past the end of the file, a
+    declared uncompressed size that the compressed bytes cannot produce. A member's ``.npy``
+    header must declare exactly the member's uncompressed size, so an array's memory is at most
+    ~1000 times the file's size even without ``max_bytes``; and the array is filled piece by
+    piece into a buffer of exactly that size (``numpy.load`` would do the same from the header,
+    but it also reads members whose name lacks ``.npy`` and takes the last of two same names).
     """
 
     def __init__(self, path: str | os.PathLike, max_bytes: int | None = None) -> None:
         self.max_bytes = max_bytes
+        self._size = os.stat(path).st_size
         self._zip = zipfile.ZipFile(path)
         try:
             self._members = self._directory()
@@ -152,6 +157,9 @@ class NpzReader:
                 raise DatasetError(f"the .npz has two members named {name!r}")
             if zi.flag_bits & 0x1:
                 raise DatasetError(f"member {name!r} of the .npz is encrypted")
+            if zi.header_offset + zi.compress_size > self._size:
+                raise DatasetError(f"member {name!r} declares {zi.compress_size} bytes past "
+                                   f"the end of the {self._size}-byte .npz")
             if zi.compress_type == zipfile.ZIP_STORED:
                 if zi.file_size != zi.compress_size:
                     raise DatasetError(f"member {name!r} is stored uncompressed but declares "

@@ -329,6 +329,11 @@ def test_npz_directory_tricks(tmp_path):
     raw[cd + 24:cd + 28] = (1 << 31).to_bytes(4, "little")  # uncompressed size
     p.write_bytes(bytes(raw))
     assert "impossible" in _refused(p, ".npz")
+    raw[cd + 20:cd + 24] = (1 << 30).to_bytes(4, "little")  # compressed size: past the end
+    p.write_bytes(bytes(raw))
+    assert "past the end" in _refused(p, ".npz")
+    with pytest.raises(DatasetError, match="past the end"):
+        load_dataset(p)
     many = {f"m{i}.npy": b"" for i in range(5000)}
     assert "members" in _refused(_npz(tmp_path / "many.npz", {**good, **many}), ".npz")
     big_pitch = {**good, "pitch_a.npy": _npy_bytes(np.zeros(3))}
