@@ -256,8 +256,6 @@ async def patch(upload_id: str, request: Request,
     if offset is None:
         raise Problem(400, "invalid-header", "Upload-Offset is required")
     declared = _int_header(request, "content-length")
-    if up["state"] == "complete":
-        return _patch_complete(up, offset, declared)
     check = _checksum(request)
     lock = app.state.upload_locks.setdefault(upload_id, asyncio.Lock())
     if lock.locked():
@@ -265,6 +263,7 @@ async def patch(upload_id: str, request: Request,
     async with lock:
         up = await anyio.to_thread.run_sync(_load, request, who, upload_id)
         if up["state"] == "complete":
+            app.state.upload_locks.pop(upload_id, None)
             return _patch_complete(up, offset, declared)
         if offset != up["offset"]:
             raise Problem(409, "offset-mismatch",

@@ -11,6 +11,8 @@ import hashlib
 import io
 import json
 import os
+import shutil
+import sqlite3
 import subprocess
 import threading
 import time
@@ -23,7 +25,7 @@ import requests
 
 from server.jobs import _check_range
 from server.problems import Problem
-from server.store import Store
+from server.store import Store, disk_full
 from tests.server_fixtures import Server, auth, dataset_file, inputs, make_token
 from tests.test_server_tus import TUS, assert_problem, create, head, patch
 
@@ -257,12 +259,12 @@ def test_hostile_files_are_422_and_restarts_stay_clean(tmp_path):
 # --- a full disk, for real -----------------------------------------------------------------------
 @pytest.fixture
 def small_disk(tmp_path):
-    """A 20 MiB tmpfs (needs root); unmounted afterwards."""
+    """A 20 MiB tmpfs with room for 1000 files (needs root); unmounted afterwards."""
     mnt = tmp_path / "disk"
     mnt.mkdir()
     try:
-        r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=20m,mode=0700", "tmpfs",
-                            str(mnt)], capture_output=True, text=True, timeout=30)
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=20m,nr_inodes=1000,mode=0700",
+                            "tmpfs", str(mnt)], capture_output=True, text=True, timeout=30)
     except (OSError, subprocess.TimeoutExpired) as exc:
         pytest.skip(f"cannot mount a tmpfs to fill ({exc}); the full-disk tests need root")
     if r.returncode != 0:
@@ -333,6 +335,19 @@ def test_a_full_disk_is_507_keeps_nothing_and_the_upload_resumes(small_disk, tmp
         assert 500 not in seen and seen[-1] in (503, 507), seen
         assert r.headers["content-type"] == "application/problem+json"
         assert head(loc, tok).headers["upload-offset"] == str(first)
+        # no file can be created either: the upload's part file cannot be, 507
+        spares = small_disk / "spares"
+        spares.mkdir()
+        for k in range(1000):
+            try:
+                (spares / str(k)).touch()
+            except OSError as exc:
+                assert exc.errno == errno.ENOSPC, exc
+                break
+        else:
+            pytest.fail("1000 files fit on a tmpfs mounted with nr_inodes=1000")
+        assert_problem(create(url, tok, 1000, filename="more.npz"), 507, "insufficient-storage")
+        shutil.rmtree(spares)
 
         # room again: the upload resumes where it stood and the stored file is the one sent
         filler.unlink()
@@ -362,3 +377,18 @@ def test_free_space_is_reserved_for_uploads_in_progress(small_disk):
                                headers={**TUS, **auth(tok)}).status_code == 204
         with contextlib.closing(create(url, tok, length, filename="c.npz")) as third:
             assert third.status_code == 201
+
+
+def test_disk_full_tells_a_full_disk_from_other_errors(tmp_path):
+    for code in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        assert disk_full(OSError(code, os.strerror(code)))
+    assert not disk_full(OSError(errno.ENOENT, "gone"))
+    assert not disk_full(ValueError("no"))
+    c = sqlite3.connect(tmp_path / "tiny.sqlite")
+    c.execute("CREATE TABLE t (b BLOB)")
+    c.execute("PRAGMA max_page_count = 3")
+    with pytest.raises(sqlite3.OperationalError) as full:
+        c.execute("INSERT INTO t VALUES (?)", (b"x" * 100_000,))
+    c.close()
+    assert disk_full(full.value), full.value
+    assert not disk_full(sqlite3.OperationalError("database is locked"))
