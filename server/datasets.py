@@ -283,7 +283,7 @@ def load_gamma(path: str | os.PathLike, info: dict) -> Dataset:
             return Dataset.create(arr, info["pitch_a"], info["pitch_b"], info.get("offset_a"),
                                   info.get("offset_b"))
         return load_dataset(p, max_bytes=limit)
-    except DatasetError as exc:
+    except (OSError, ValueError, KeyError, EOFError, RuntimeError) as exc:  # DatasetError too
         raise DatasetError(strip_path(str(exc), p)) from exc
 
 
@@ -304,7 +304,7 @@ def load_frames(path: str | os.PathLike, info: dict) -> np.ndarray:
         if _inspect_tif(p, limit)["shape"] != list(info["shape"]):
             raise DatasetError(f"the TIFF stack is no longer {info['shape']}")
         return tifffile.imread(p)
-    except DatasetError as exc:
+    except (OSError, ValueError, KeyError, EOFError, RuntimeError) as exc:  # DatasetError too
         raise DatasetError(strip_path(str(exc), p)) from exc
 
 
