@@ -128,6 +128,12 @@ class Runtime:
             self.kernels[key] = k
         return k
 
+    def alignment_options(self) -> tuple[str, ...]:
+        """``-DUNALIGNED_BUFFERS`` when the device aligns buffers to less than 64 bytes (512
+        bits, ``CL_DEVICE_MEM_BASE_ADDR_ALIGN``): the float16-pointer kernels then use
+        vload16/vstore16. Offsets within buffers are multiples of 16 floats by construction."""
+        return ("-DUNALIGNED_BUFFERS",) if int(self.device.mem_base_addr_align) < 512 else ()
+
     def kernel_limits(self, kernel) -> dict:
         """What the device allows for this compiled kernel: ``work_group_size`` (items, also
         within the device's maximum), ``preferred_multiple`` (SIMD/warp width hint),

@@ -33,7 +33,9 @@
  *                         global (ldm / 16, band_rows / VEC_ROWS), any local size dividing it.
  *
  * Compile-time options: RAW_T (element type of the raw frames), ACC_T (its block-sum type: uint
- * for integers, float for float frames), PACKED1 (1-bit frames, 8 pixels per byte, MSB first,
+ * for integers, float for float frames), LX and LY (work-group shape of accumulate_products),
+ * UNALIGNED_BUFFERS (vload16/vstore16 in accumulate_products_vec, for devices whose buffers are
+ * aligned to less than 64 bytes), PACKED1 (1-bit frames, 8 pixels per byte, MSB first,
  * rows padded to whole bytes; bit0 is the bit offset of the ROI's first pixel).
  */
 
@@ -153,16 +155,27 @@ __kernel void accumulate_products_vec(const int k_pad, const int lda, const int 
     for (int r = 0; r < VEC_ROWS; ++r)
         acc[r] = (float16)(0.0f);
     /* Plain aligned float16 pointers and multiply-adds rather than vload16/vstore16/fma, which
-     * PoCL 3.0 (PyPI) leaves as out-of-line calls; ldb, ldm and j0 are multiples of 16 floats. */
+     * PoCL 3.0 (PyPI) leaves as out-of-line calls. Aligned by construction: ldb, ldm and j0 are
+     * multiples of 16 floats and buffers start on CL_DEVICE_MEM_BASE_ADDR_ALIGN; on a device
+     * that aligns buffers to less than 64 bytes the host defines UNALIGNED_BUFFERS. */
     for (int k = 0; k < k_pad; ++k) {
-        const float16 b = *(__global const float16 *)(xb + (size_t)k * (size_t)ldb + j0);
+        __global const float *bk = xb + (size_t)k * (size_t)ldb + j0;
+#ifdef UNALIGNED_BUFFERS
+        const float16 b = vload16(0, bk);
+#else
+        const float16 b = *(__global const float16 *)bk;
+#endif
         __global const float *a = xa + (size_t)k * (size_t)lda + a_col0 + i0;
         for (int r = 0; r < VEC_ROWS; ++r)
             acc[r] += (float16)(a[r]) * b;
     }
     for (int r = 0; r < VEC_ROWS; ++r) {
-        __global float16 *o = (__global float16 *)(m + (size_t)(i0 + r) * (size_t)ldm + j0);
-        *o += acc[r];
+        __global float *o = m + (size_t)(i0 + r) * (size_t)ldm + j0;
+#ifdef UNALIGNED_BUFFERS
+        vstore16(vload16(0, o) + acc[r], 0, o);
+#else
+        *(__global float16 *)o += acc[r];
+#endif
     }
 }
 

@@ -230,7 +230,7 @@ class ProductKernel:
         if self.variant == "tiled":
             self.kernel, self.shape = tiled_product_kernel(rt)
         elif self.variant == "vec":
-            self.kernel = rt.kernel(KERNELS, "accumulate_products_vec")
+            self.kernel = rt.kernel(KERNELS, "accumulate_products_vec", rt.alignment_options())
             lim = rt.kernel_limits(self.kernel)
             self.limit = lim["work_group_size"]
             rt.record("accumulate_products_vec", [min(16, self.limit), 1], lim,

@@ -376,9 +376,7 @@ class OpenCLEngine:
         csr_y, csr_x, bufs_y, bufs_x, batches, orders = prep
         self.profile.host_weights = time.perf_counter() - t
 
-        opts = (f"-DNV={nv}",)
-        if int(self.rt.device.mem_base_addr_align) < 512:  # bits; float16 pointers need 64 B
-            opts += ("-DUNALIGNED_BUFFERS",)
+        opts = (f"-DNV={nv}", *self.rt.alignment_options())
         t = time.perf_counter()
         g_buf = self._upload_gamma_4d(ds, plan, pitch)
         out_offsets, total = self._offsets(layouts)
