@@ -467,6 +467,12 @@ def test_fuzzed_files_are_refused_or_consistent(tmp_path_factory, name):
             return
         _consistent(info, ext, kind)
         assert info["data_bytes"] <= 1 << 20
+        # what a worker then reads: the validated array, or a DatasetError (corrupt data)
+        try:
+            got = load_frames(path, info) if kind == "frames" else load_gamma(path, info).gamma
+        except DatasetError:
+            return
+        assert list(got.shape) == info["shape"]
 
     run()
 
