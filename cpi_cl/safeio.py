@@ -263,19 +263,6 @@ def h5_dataset(group, name: str):
     return ds
 
 
-def h5_group(group, name: str):
-    """``group[name]`` if it is a hard link to a group of this file; None if absent."""
-    import h5py
-    from h5py import h5i
-
-    oid = _hard_link(group, name)
-    if oid is None:
-        return None
-    if h5i.get_type(oid) != h5i.GROUP:
-        raise DatasetError(f"{name!r} in the HDF5 file is not a group")
-    return h5py.Group(oid)
-
-
 def _hard_link(group, name: str):
     """The object that ``group``'s hard link ``name`` names (an ObjectID), None if absent."""
     from h5py import h5l, h5o
