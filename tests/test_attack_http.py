@@ -80,9 +80,9 @@ def _chunked_post(url: str, path: str, total: int, token: str | None) -> int:
             "Transfer-Encoding: chunked\r\n"
             + (f"Authorization: Bearer {token}\r\n" if token else "") + "\r\n")
     s.sendall(head.encode())
-    chunk = b" " * 65536
     with contextlib.suppress(OSError):  # the server may stop reading once it has answered
-        for _ in range(total // len(chunk)):
+        for start in range(0, total, 65536):
+            chunk = b" " * min(65536, total - start)
             s.sendall(b"%x\r\n%s\r\n" % (len(chunk), chunk))
         s.sendall(b"0\r\n\r\n")
     closed, got = _closed_within(s, 30)
@@ -174,8 +174,10 @@ def test_slow_bodies_are_answered_408_and_closed(tmp_path):
 
 
 def test_many_slow_clients_under_a_low_descriptor_limit_leave_livez_answering(tmp_path):
-    def low_limit() -> None:
-        resource.setrlimit(resource.RLIMIT_NOFILE, (256, 256))
+    def low_limit() -> None:  # soft and hard: the server cannot raise it back
+        hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]
+        n = 256 if hard == resource.RLIM_INFINITY else min(256, hard)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (n, n))
 
     with Server(tmp_path / "data", "--no-auth", workers=0, preexec_fn=low_limit) as srv:
         socks = []
