@@ -38,10 +38,11 @@ ROOT = Path(__file__).resolve().parent.parent
 TARGETS: dict[str, list[str]] = {
     "cpi_cl/geometry.py": ["tests/test_geometry.py", "tests/test_physics.py"],
     "cpi_cl/sampling.py": ["tests/test_engines.py", "tests/test_physics.py"],
-    "cpi_cl/optics.py": ["tests/test_geometry.py", "tests/test_physics.py"],
+    "cpi_cl/optics.py": ["tests/test_optics_values.py", "tests/test_geometry.py",
+                         "tests/test_physics.py"],
     "cpi_cl/correlation/moments.py": ["tests/test_correlation_numerics.py"],
     "server/tus.py": ["tests/test_server_tus.py", "tests/test_attack_uploads.py"],
-    "server/store.py": ["tests/test_server_fencing.py", "tests/test_server_queue.py",
+    "server/store.py": ["tests/test_server_fencing.py", "tests/test_server_api.py",
                         "tests/test_server_tus.py"],
 }
 
@@ -265,13 +266,16 @@ def check_isolation(tree: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--max", type=int, default=40, help="mutants in all (hand-made first)")
+    p.add_argument("--max", type=int, default=40,
+                   help="mutants in all (the hand-made ones of the files always run)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds per mutant's tests")
     p.add_argument("--seed", type=int, default=10, help="sample of the generated mutants")
     p.add_argument("--worktree", action="store_true",
                    help="mutate a copy of the working tree instead of HEAD")
     p.add_argument("--files", nargs="*", default=list(TARGETS), help="target files")
     p.add_argument("--list", action="store_true", help="list the mutants, run nothing")
+    p.add_argument("--baseline-only", action="store_true",
+                   help="only time each file's unmutated test subset")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = p.parse_args(argv)
     unknown = [f for f in args.files if f not in TARGETS]
@@ -296,6 +300,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"baseline {f}: {status} in {secs:.0f} s ({' '.join(tests)})", flush=True)
             if status != "passed":
                 raise SystemExit(f"the unmutated tests of {f} do not pass; fix that first")
+        if args.baseline_only:
+            return 0
         results = []
         for k, m in enumerate(mutants, 1):
             path = tree / m.file
