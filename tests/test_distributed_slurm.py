@@ -128,8 +128,12 @@ def test_slurm_network_defaults_are_loopback_and_user_dask_config_wins() -> None
     assert SlurmOptions.from_dict({"scheduler_host": "10.0.0.5"}).scheduler_options()["host"] \
         == "10.0.0.5"
     # interface for the workers: their dashboard address is the interface's, found on the node
-    script = job_script(SlurmOptions.from_dict({"interface": "ib0"}).resolved(None))
+    script = job_script(SlurmOptions.from_dict(
+        {"interface": "ib0", "prologue": "source /venv/bin/activate"}).resolved(None))
     cmd = _worker_line(script)
+    lines = script.splitlines()
+    k_ip = [k for k, ln in enumerate(lines) if "get_ip_interface" in ln]
+    assert len(k_ip) == 1 and lines.index("source /venv/bin/activate") < k_ip[0]
     assert "--interface ib0" in cmd and "--host" not in cmd
     assert "--dashboard-address ${CPI_CL_WORKER_IP}:0" in cmd
     assert "get_ip_interface('ib0')" in script
@@ -299,6 +303,39 @@ def test_real_slurm_batch_equals_refocus_on_loopback_and_survives_scancel(
     assert r.returncode == 0, r.stderr[-3000:]
     assert [j["status"] for j in summary_of(r.stdout)["jobs"]] == ["skipped", "skipped"]
     assert not slurm.squeue()
+
+
+def test_real_slurm_batch_stops_when_every_worker_job_is_gone(slurm, tmp_path) -> None:
+    write_datasets(tmp_path, [20, 20])
+    z = [189.0 + 0.75 * k for k in range(16)]
+    manifest = _slurm_manifest(tmp_path, [{"dataset": "scan0.npz", "output": "scan0.exr"},
+                                          {"dataset": "scan1.npz", "output": "scan1.h5"}],
+                               z, jobs=1, cpus=1, memory="2GB", start_timeout=120.0)
+    proc = slurm.popen(sys.executable, "-m", "cpi_cl.cli.main", "batch", str(manifest),
+                       "--slurm", "--chunk-planes", "1", "--json", "--quiet",
+                       log=tmp_path / "batch.log")
+    try:
+        def running():
+            assert proc.poll() is None, (tmp_path / "batch.log").read_text()[-3000:]
+            q = [j for j in slurm.squeue() if j["name"] == "cpi-cl"]
+            return q if q and q[0]["state"] == "RUNNING" and _chunk_files(tmp_path) else None
+
+        queue = wait_until(running, timeout=120, interval=0.05,
+                           what="a running worker job and a first chunk")
+        slurm.run("scancel", queue[0]["id"], timeout=30, check=True)
+        mid_batch = proc.poll() is None
+        # before: the batch waited for workers forever (the timeout would raise here)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    log = (tmp_path / "batch.log").read_text()
+    assert mid_batch, "the batch had already finished when its worker job was cancelled"
+    assert proc.returncode == 1, log[-3000:]
+    assert "every worker job" in log and "has left the SLURM queue" in log, log[-3000:]
+    statuses = [j["status"] for j in summary_of(out.decode())["jobs"]]
+    assert "cancelled" in statuses and set(statuses) <= {"done", "cancelled"}, statuses
 
 
 @pytest.mark.parametrize("case", ["gres", "memory", "cpus"])

@@ -128,6 +128,15 @@ def _print_job_script(args: argparse.Namespace, manifest) -> int:
     return 0
 
 
+def _job_watch(client, slurm_ids: list[str], on_gone):
+    """A :class:`~cpi_cl.distributed.slurm.JobWatch` over the SLURM jobs (none without)."""
+    if not slurm_ids:
+        return contextlib.nullcontext()
+    from cpi_cl.distributed.slurm import JobWatch
+
+    return JobWatch(client, slurm_ids, on_gone)
+
+
 def _local_devices() -> list[str]:
     try:
         from cpi_cl.opencl_runtime import list_devices
@@ -150,12 +159,13 @@ def _slurm_ready(args: argparse.Namespace, manifest):
 
 @contextlib.contextmanager
 def _cluster(args: argparse.Namespace, slurm_opts=None):
-    """``(client, description, devices)`` for the chosen cluster (``slurm_opts`` from
-    :func:`_slurm_ready` with ``--slurm``); closed on exit."""
+    """``(client, description, devices, SLURM job ids)`` for the chosen cluster
+    (``slurm_opts`` from :func:`_slurm_ready` with ``--slurm``); closed on exit."""
     from distributed import Client, LocalCluster
 
     cluster = None
     devices: list[str] = []
+    ids: list[str] = []
     try:
         if args.dask:
             client = Client(args.dask, timeout=args.connect_timeout)
@@ -185,7 +195,7 @@ def _cluster(args: argparse.Namespace, slurm_opts=None):
             client = Client(cluster, timeout=args.connect_timeout)
             what = f"local cluster ({n} worker{'s' if n != 1 else ''})"
         try:
-            yield client, what, devices
+            yield client, what, devices, ids
         finally:
             with contextlib.suppress(Exception):
                 client.close(timeout=10)
@@ -257,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
-            with _cluster(args, slurm_opts) as (client, where, devices):
+            with _cluster(args, slurm_opts) as (client, where, devices, slurm_ids):
                 client.register_plugin(OpenCLPlugin(device=args.device, devices=devices))
                 runner = BatchRunner(client, jobs, roots=roots, scratch=scratch,
                                      chunk_planes=chunk_planes, retries=retries,
@@ -279,9 +289,21 @@ def run(args: argparse.Namespace) -> int:
                     if bar is not None:
                         bar.set_postfix_str(f"datasets {finished[0]}/{len(pending)}")
 
+                gone: list[str] = []
+
+                def on_gone(message: str) -> None:
+                    gone.append(message)
+                    runner.cancel()
+
                 try:
                     runner.submit()
-                    runner.wait(on_planes=None if bar is None else bar.update, on_job=on_job)
+                    with _job_watch(client, slurm_ids, on_gone):
+                        runner.wait(on_planes=None if bar is None else bar.update,
+                                    on_job=on_job)
+                    if gone:
+                        code = EXIT_FAILED
+                        print(f"cpi-cl batch: stopped: {gone[0]}; finished outputs are kept, "
+                              "a rerun resumes the rest", file=sys.stderr)
                 except KeyboardInterrupt:
                     runner.cancel()
                     code = EXIT_CANCELLED

@@ -114,13 +114,21 @@ class BatchRunner:
             kind, oc = self._by_key[fut.key]
             if oc.status in ("failed", "cancelled"):
                 continue
-            if fut.status in ("lost", "pending"):
+            res = None
+            if fut.status == "finished":
+                try:
+                    res = fut.result()
+                except Exception:
+                    # its result went with a lost worker while we fetched it; what became of
+                    # it (rerun, cancelled, failed) is looked at below
+                    if fut.status == "finished":
+                        raise
+            if res is None and fut.status in ("lost", "pending"):
                 # it finished, then its result went with a lost worker (a scancelled SLURM
                 # job): Dask computes it again, so wait for it again
                 queue.add(fut)
                 continue
-            if fut.status == "finished":
-                res = fut.result()
+            if res is not None:
                 if kind == "chunk":
                     oc.chunks_done += 1
                     oc.planes_done += res["planes"]

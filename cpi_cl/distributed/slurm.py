@@ -190,8 +190,9 @@ class SlurmOptions:
 
         opts = self if self.cpus is not None and self.memory else self.resolved(None)
         worker_args, net_prologue = opts.worker_args()
+        # the network lines run python: after the user's lines, which may activate it
         prologue = [*(dask.config.get("jobqueue.slurm.job-script-prologue", []) or []),
-                    *net_prologue, *opts.prologue]
+                    *opts.prologue, *net_prologue]
         if opts.device:
             prologue.append(f"export PYOPENCL_CTX={opts.device}")
         directives = [*(dask.config.get("jobqueue.slurm.job-extra-directives", []) or []),
@@ -400,3 +401,43 @@ def cancel_jobs(ids: list[str]) -> None:
         except CPIError:
             pass
 
+
+
+class JobWatch:
+    """Watches a running batch's worker jobs from a thread: once no worker is connected and
+    none of the jobs is in the queue (every one cancelled, failed or past its walltime) on two
+    polls in a row, it calls ``on_gone(message)`` once, so that the batch stops instead of
+    waiting for workers that will never come."""
+
+    def __init__(self, client, ids: list[str], on_gone, poll: float = 5.0) -> None:
+        import threading
+
+        self.client, self.ids, self.on_gone, self.poll = client, list(ids), on_gone, poll
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="cpi-cl-slurm-watch",
+                                        daemon=True)
+
+    def __enter__(self) -> JobWatch:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=SLURM_TIMEOUT + 10)
+
+    def _gone(self) -> bool:
+        return (not self.client.scheduler_info(n_workers=-1).get("workers")
+                and not queue_states(self.ids))
+
+    def _run(self) -> None:
+        strikes = 0
+        while not self._stop.wait(self.poll):
+            try:
+                strikes = strikes + 1 if self._gone() else 0
+            except Exception:  # the batch is closing, or squeue failed once: look again
+                strikes = 0
+            if strikes >= 2:
+                self.on_gone(f"every worker job ({', '.join(self.ids)}) has left the SLURM "
+                             "queue and no worker is connected (cancelled, failed, or past "
+                             "its walltime)")
+                return
