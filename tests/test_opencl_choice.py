@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 
 from cpi_cl.correlation import correlate_arrays
+from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.errors import DeviceError
 from cpi_cl.opencl_runtime import Runtime, create_runtime, enumerate_devices
 from tests.helpers import rel_err
 from tests.test_correlation_numerics import cpi_frames, flat, reference
+from tests.test_engines import random_dataset, random_plan
 
 
 def test_specs_by_index_and_by_name(runtime):
@@ -62,3 +64,16 @@ def test_local_sizes_stay_within_the_kernel_limit(runtime):
     for lx, ly in TILED_SHAPES:  # every tile divides the 64-padding of M
         assert 64 % (4 * lx) == 0 and 64 % (4 * ly) == 0
     assert np.prod(TILED_SHAPES[0]) == 256
+
+
+def test_provenance_names_the_device_and_why(rng, runtime):
+    from cpi_cl.refocus import refocus_stack
+
+    ds = random_dataset(rng, True)
+    stack = refocus_stack(ds, random_plan(rng, ds, n_planes=1), OpenCLEngine(runtime))
+    assert stack.meta["device"] == runtime.describe()
+    assert stack.meta["device_choice"] == runtime.choice
+    assert runtime.choice.startswith(("ranking: ", "requested as "))
+    a, b = cpi_frames(rng, 40, (3, 4), (2, 5))
+    res = correlate_arrays(a, b, path="opencl", runtime=runtime)
+    assert res.device == runtime.describe() and runtime.choice in res.path_reason

@@ -99,6 +99,11 @@ def test_opencl_matrix(tmp_path, rng, impl, path, limit):
     # the ranking: the bundled PoCL first among CPU runtimes, said so
     assert report["selected"]["bundled"], report["selected"]
     assert "ranking" in report["selected"]["choice"]
+    table = report["work_sizes"]
+    assert {"prepare_frames", "gather_rows", "contract_pairs"} <= set(table), table
+    if limit is not None:  # what the device allows, in the table
+        assert all(v["work_group_size"] <= limit for v in table.values()), table
+        assert all(int(np.prod(v["local"])) <= limit for v in table.values()), table
     if impl == "pypi-pocl":
         target = report["selected"]
     else:
