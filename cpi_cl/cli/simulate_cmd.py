@@ -8,7 +8,7 @@ import json
 from cpi_cl.cli.options import add_model_options, float_list, model_from_args, pair, shape
 from cpi_cl.dataset import save_dataset_npz
 from cpi_cl.errors import CPIError
-from cpi_cl.optics import Aperture, Orientation
+from cpi_cl.optics import Orientation, plan_from_model
 from cpi_cl.simulate import PROFILES, Layer, simulate
 
 
@@ -49,7 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=run)
+    # no --alpha/--beta here: explicit coefficients describe a refocus, not a setup to simulate
+    p.set_defaults(func=run, alpha=None)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,9 +61,11 @@ def run(args: argparse.Namespace) -> int:
         raise CPIError("simulate writes .npz datasets")
     if out.exists() and not args.overwrite:
         raise FileExistsError(f"{out} exists (use --overwrite to replace it)")
-    model = model_from_args(args)
+    no_model = all(getattr(args, k) is None for k in ("optics", "f", "za", "zb", "ma", "mb"))
+    model = None if no_model else model_from_args(args)
     if model is None:
-        raise CPIError("simulate needs an optics model (--optics arbitrary-planes or clm)")
+        raise CPIError("simulate needs an optics model: --optics arbitrary-planes --f F --za ZA "
+                       "--zb ZB, or --optics clm --f F --ma MA --mb MB")
     orientation = Orientation(tuple(args.flip_a), tuple(args.flip_b))
     layers = [
         Layer(PROFILES[kind](*params), *model.coefficients(z), z=z)
@@ -70,17 +73,13 @@ def run(args: argparse.Namespace) -> int:
     ]
     aperture = None
     if args.aperture is not None:
-        p1, p2 = (args.p1, args.p2) if args.p1 is not None else model.aperture_coefficients()
-        sax, sbx = orientation.signs("x")
-        say, sby = orientation.signs("y")
-        four_d = len(args.shape_a) == 2
-        aperture = Aperture(
-            args.aperture,
-            sax * p1,
-            sbx * p2,
-            say * p1 if four_d else None,
-            sby * p2 if four_d else None,
-        )
+        if (args.p1 is None) != (args.p2 is None):
+            raise CPIError("--p1 and --p2 go together")
+        p = None if args.p1 is None else (args.p1, args.p2)
+        # the aperture of a refocus plan of this setup: one sign rule for both (optics.py)
+        aperture = plan_from_model(model, [args.layer[0][0]], aperture_radius=args.aperture, p=p,
+                                   orientation=orientation,
+                                   four_d=len(args.shape_a) == 2).aperture
     ds = simulate(
         layers,
         args.shape_a,
