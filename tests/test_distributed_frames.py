@@ -94,8 +94,8 @@ def test_frame_chunk_tasks_write_the_gamma_of_the_service(tmp_path, rng) -> None
 
     frames = _frames(rng, 500)
     np.save(tmp_path / "frames.npy", frames)
-    info = {"format": ".npy", "shape": list(frames.shape), "roi_a": [0, 0, 8, 8],
-            "roi_b": [8, 0, 8, 8], "pitch": [0.2]}
+    info = {"format": ".npy", "shape": list(frames.shape), "dtype": str(frames.dtype),
+            "roi_a": [0, 0, 8, 8], "roi_b": [8, 0, 8, 8], "pitch": [0.2]}
     job = {"binning": 2}
     roots = (str(tmp_path),)
     size = frame_chunk_size(len(frames))
@@ -166,8 +166,8 @@ def test_reconstruct_on_dask_runs_frame_chunks(tmp_path, cluster, rng) -> None:
     from distributed import Event
 
     Event("cpi-test-cancel", client=cluster.client).set()
-    info = {"format": ".npy", "shape": list(frames.shape), "roi_a": [0, 0, 8, 8],
-            "roi_b": [8, 0, 8, 8]}
+    info = {"format": ".npy", "shape": list(frames.shape), "dtype": str(frames.dtype),
+            "roi_a": [0, 0, 8, 8], "roi_b": [8, 0, 8, 8]}
     spec = FrameChunkSpec("frames.npy", info, {}, 0, 300, str(shared / "p.npz"),
                           (str(shared),), "cpi-test-cancel")
     fut = cluster.client.submit(correlate_frame_chunk, spec, pure=False)
