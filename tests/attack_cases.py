@@ -483,7 +483,7 @@ def hostile_files(victims: dict[str, str], good_npz: bytes, good_h5: bytes,
     F.append(HostileFile("tif-big-endian-garbage", "be.tif", b"MM\0*" + rng.bytes(3000), "2"))
     F.append(HostileFile("tif-ifd-past-eof", "ifd.tif", b"II*\0" + struct.pack("<I", 10**9)
                          + bytes(64), "2"))
-    good_tif = tif_of(np.ones((3, 8, 8), np.uint16))
+    good_tif = tif_of(np.ones((3, 8, 8), np.uint16), photometric="minisblack")
     F.append(HostileFile("tif-truncated", "cut.tif", good_tif[: len(good_tif) // 2], "2"))
     F.append(HostileFile("tif-compressed-64MiB-frames", "bomb.tif",
                          tif_of(np.zeros((2, 4096, 4096), np.uint16), compression="zlib"), "4"))

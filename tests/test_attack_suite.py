@@ -48,6 +48,8 @@ RSS_JUMP = 256 * MiB
 TIMEOUT = 30.0
 CATEGORIES = ("tus-headers", "json-bodies", "range", "host-header", "cross-user",
               "hypothesis", "hostile-uploads")
+#: after these the server is killed (SIGKILL) instead of stopped: nothing may be lost either way
+KILLED_AFTER = ("tus-headers", "json-bodies", "cross-user", "hostile-uploads")
 HYPOTHESIS = settings(max_examples=40, derandomize=True, deadline=None, database=None,
                       suppress_health_check=list(HealthCheck))
 
@@ -147,11 +149,16 @@ def _listed(env: Env, tok: str) -> dict[str, dict]:
 
 
 def _restart_and_check(env: Env, category: str) -> list[str]:
-    """Restart; the server must be ready within the fixture's bound and still hold the
-    known-good datasets (listed, same sha256, same bytes on disk). Returns what went wrong."""
+    """Restart (after a SIGKILL for the categories of ``KILLED_AFTER``); the server must be
+    ready within the fixture's bound and still hold the known-good datasets (listed, same
+    sha256, same bytes on disk). Returns what went wrong."""
     problems: list[str] = []
     try:
-        env.srv.restart()
+        if category in KILLED_AFTER:
+            env.srv.kill()
+            env.srv.start()
+        else:
+            env.srv.restart()
     except RuntimeError as exc:
         problems.append(f"restart after {category} failed (finding 2): {str(exc)[-600:]}")
         env.restarts[category] = problems
@@ -230,7 +237,9 @@ def env(tmp_path_factory, request):
     if "e" in locals():
         report = e.tally.report()
         restarts = sum(1 for v in e.restarts.values() if not v)
-        report += f"\n\nrestarts: {restarts} of {len(e.restarts)} clean"
+        killed = sum(1 for c in e.restarts if c in KILLED_AFTER)
+        report += (f"\n\nrestarts: {restarts} of {len(e.restarts)} clean ({killed} of them after"
+                   " a kill -9)")
         report += "".join(f"\n  after {c}: {p[:300]}" for c, ps in e.restarts.items() for p in ps)
         (base / "attack-report.txt").write_text(report + "\n")
         e.tally.save(base / "attack-outcomes.txt")
