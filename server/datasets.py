@@ -39,6 +39,16 @@ FRAME_FORMATS = (".tif", ".tiff", ".npy")
 FORMATS = tuple(sorted(set(GAMMA_FORMATS + FRAME_FORMATS)))
 
 
+def display_name(filename: str) -> str:
+    """The label kept for an uploaded file: its last path component under POSIX and Windows
+    separators alike (old browsers send ``C:\\Users\\me\\gamma.npz``), without control
+    characters, at most 255 characters. Only a label: the file is stored as
+    ``datasets/<id>/data<ext>``."""
+    name = filename.replace("\\", "/").rsplit("/", 1)[-1]
+    name = "".join(c for c in name if c.isprintable())
+    return name[-255:]
+
+
 def extension(filename: str) -> str:
     """The format of ``filename`` (lower-case extension); DatasetError if unsupported."""
     ext = Path(filename).suffix.lower()

@@ -35,7 +35,14 @@ from cpi_cl.errors import DatasetError
 from server import logs
 from server.artifacts import sha256_file
 from server.auth import Caller, Principal
-from server.datasets import check_metadata, extension, inspect, kind_of, validated_bytes
+from server.datasets import (
+    check_metadata,
+    display_name,
+    extension,
+    inspect,
+    kind_of,
+    validated_bytes,
+)
 from server.problems import Problem, not_found
 from server.store import NO_SPACE, UploadRefused, disk_full, new_id, now
 from server.urls import base_url
@@ -162,7 +169,7 @@ def create(request: Request, who: Caller) -> Response:
                       max_bytes=s.max_upload_bytes)
     raw_meta = request.headers.get("upload-metadata")
     meta = parse_metadata(raw_meta)
-    filename = meta.get("filename")
+    filename = display_name(meta.get("filename") or "")
     if not filename:
         raise Problem(400, "invalid-metadata",
                       "Upload-Metadata must include filename (its extension names the format)")
@@ -175,7 +182,7 @@ def create(request: Request, who: Caller) -> Response:
     _expected_sha256(meta)
     upload_id = new_id()
     t = now()
-    row = {"id": upload_id, "user": who.user, "filename": Path(filename).name, "kind": kind,
+    row = {"id": upload_id, "user": who.user, "filename": filename, "kind": kind,
            "length": length, "metadata": json.dumps({"raw": raw_meta or "", "meta": meta,
                                                      "extra": extra}),
            "created": t, "expires": t + s.upload_expiry_seconds}

@@ -392,3 +392,16 @@ def test_disk_full_tells_a_full_disk_from_other_errors(tmp_path):
     c.close()
     assert disk_full(full.value), full.value
     assert not disk_full(sqlite3.OperationalError("database is locked"))
+
+
+@pytest.mark.parametrize(("sent", "kept"), [
+    ("C:\\Users\\me\\gamma.npz", "gamma.npz"), ("..\\..\\..\\e3.npz", "e3.npz"),
+    ("a/../../x.npz", "x.npz"), ("tab\there.npz", "tabhere.npz")])
+def test_the_stored_filename_is_a_bare_label(srv, tmp_path, sent, kept):
+    """Windows paths, dot-dot segments and control characters never reach the stored name."""
+    path, _ = dataset_file(tmp_path, n=4)
+    up, status = upload_whole(srv["url"], srv["alice"], path.read_bytes(), sent)
+    assert status == 204
+    r = requests.get(f"{srv['url']}/datasets/{up}", headers=auth(srv["alice"]), timeout=30)
+    assert r.status_code == 200 and r.json()["filename"] == kept
+    requests.delete(f"{srv['url']}/datasets/{up}", headers=auth(srv["alice"]), timeout=30)
