@@ -123,7 +123,10 @@ def write_results(stack: Stack, folder: Path) -> dict:
 
 
 def _zip_folder(src: Path, dest: Path) -> None:
+    """Zip the Zarr store ``src`` with its root group at the zip's root (``.zgroup``,
+    ``.zattrs``, ``0/.zarray``...), uncompressed (the chunks are compressed already), so that
+    ``zarr.storage.ZipStore(dest, mode="r")`` opens it as it is."""
     with zipfile.ZipFile(dest, "w", compression=zipfile.ZIP_STORED) as zf:
         for p in sorted(src.rglob("*")):
             if p.is_file():
-                zf.write(p, Path(src.name) / p.relative_to(src))
+                zf.write(p, p.relative_to(src).as_posix())

@@ -9,9 +9,10 @@ import json
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "info", help="describe a stack, volume or dataset file (planes, z range, pitches, values)",
-        description="Describe any file cpi-cl writes (.exr, .ome.tif, .tif, .ome.zarr, .h5, "
-                    ".npz stacks; .npz/.h5 datasets). Exit codes: 0 ok, 2 unreadable or not "
-                    "a cpi-cl file.")
+        description="Describe any file cpi-cl writes (.exr, .ome.tif, .tif, .ome.zarr, "
+                    ".ome.zarr.zip (the service's zipped store), .h5, .npz stacks; the "
+                    "depth.tif depth map; .npz/.h5 datasets). Exit codes: 0 ok, 2 unreadable "
+                    "or not a cpi-cl file.")
     p.add_argument("file", help="the file (or .ome.zarr folder) to describe")
     p.add_argument("--json", action="store_true", help="print the description as JSON")
     p.set_defaults(func=run)

@@ -1,8 +1,8 @@
 """Describe any file the project writes: stacks, volumes and correlation datasets.
 
 :func:`describe` returns a JSON-able dict (``format``, ``kind`` = ``stack`` | ``volume`` |
-``dataset``, planes, z range and step, pitches, value range, provenance); :func:`summary_lines`
-turns it into text for people.
+``dataset`` | ``depth`` (a ``depth.tif``), planes, z range and step, pitches, value range,
+provenance); :func:`summary_lines` turns it into text for people.
 """
 
 from __future__ import annotations
@@ -16,7 +16,13 @@ from cpi_cl.errors import CPIError
 from cpi_cl.stack import Stack
 from cpi_cl.volumes.grid import Volume
 from cpi_cl.volumes.meta import jsonable, stack_unit
-from cpi_cl.volumes.read import CUBE_FORMATS, file_format, read_stack, read_volume
+from cpi_cl.volumes.read import (
+    CUBE_FORMATS,
+    content_format,
+    file_format,
+    read_stack,
+    read_volume,
+)
 
 PROVENANCE = ("software", "dataset_sha256", "engine", "device", "correction", "interpolation")
 
@@ -98,10 +104,15 @@ def _is_dataset(path: Path, fmt: str) -> bool:
 def describe(path: str | os.PathLike) -> dict:
     """A description of ``path`` (see the module docstring); CPIError for unreadable files."""
     p = Path(path)
-    fmt = file_format(p)
+    file_format(p)  # an unknown suffix is refused before anything else
     if not p.exists():
         raise FileNotFoundError(f"no such file: {p}")
+    fmt = content_format(p)
     head = {"path": str(p), "format": fmt, "bytes": _size(p)}
+    if fmt == "depth-tiff":
+        from cpi_cl.volumes.depthfile import describe_depth, read_depth_tiff
+
+        return {**head, **describe_depth(read_depth_tiff(p))}
     if _is_dataset(p, fmt):
         return {**head, **describe_dataset(p)}
     if fmt in CUBE_FORMATS:
@@ -123,11 +134,9 @@ def describe(path: str | os.PathLike) -> dict:
 
 
 def _zarr_levels(p: Path) -> list[list[int]]:
-    import zarr
+    from cpi_cl.volumes.omezarr import level_shapes
 
-    root = zarr.open_group(str(p), mode="r", zarr_format=2)
-    ms = root.attrs["multiscales"][0]
-    return [list(root[d["path"]].shape) for d in ms["datasets"]]
+    return level_shapes(p)
 
 
 def _h5_has_volume(p: Path) -> bool:
@@ -152,6 +161,10 @@ def summary_lines(d: dict) -> list[str]:
                   f"  values {d['value_min']:.6g} ... {d['value_max']:.6g}",
                   f"  gamma sha256 {d['gamma_sha256']}"]
         return lines
+    if d["kind"] == "depth":
+        from cpi_cl.volumes.depthfile import depth_summary_lines
+
+        return lines + depth_summary_lines(d)
     unit = d["unit"]
     step = f", step {d['z_step']:.6g} {unit}" if d.get("z_step") else ""
     lines.append(f"  planes {d['planes']}, z = {_range(d['z_min'], d['z_max'], unit)}{step}")

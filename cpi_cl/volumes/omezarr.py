@@ -13,7 +13,9 @@ stack is written with the two space axes ``z``, ``x``.
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -141,29 +143,54 @@ def write_ome_zarr(path: str | os.PathLike, stack: Stack | Volume, *, overwrite:
     return final
 
 
-def read_ome_zarr(path: str | os.PathLike, level: int = 0) -> Volume:
-    """Read level ``level`` of a cube written by :func:`write_ome_zarr` (level > 0: its own
-    pitch and origin from the NGFF transformations)."""
+@contextlib.contextmanager
+def open_root(path: str | os.PathLike) -> Iterator[object]:
+    """The root Zarr v2 group of an OME-Zarr folder, or of a zip holding the store at its root
+    (the service's ``stack.ome.zarr.zip``, opened through ``zarr.storage.ZipStore``, read
+    only). FileNotFoundError or CPIError for a missing or unreadable store."""
     p = Path(path)
-    if not p.is_dir():
-        raise FileNotFoundError(f"no such OME-Zarr folder: {p}")
+    zipped = p.is_file() and p.name.lower().endswith(".zip")
+    if not (zipped or p.is_dir()):
+        raise FileNotFoundError(f"no such OME-Zarr folder or zipped store: {p}")
     zarr = _zarr()
+    store = None
     try:
-        root = zarr.open_group(str(p), mode="r", zarr_format=2)
-        attrs = root.attrs.asdict()
-    except Exception as exc:  # zarr raises many types for damaged stores
-        raise CPIError(f"{p} is not a readable Zarr v2 group: {exc}") from exc
-    rec = attrs.get("cpi")
-    if not isinstance(rec, dict) or not str(rec.get("format", "")).startswith(FORMAT_MARKER):
-        raise CPIError(f"{p} is not a cpi-cl OME-Zarr (no 'cpi' attributes)")
+        if zipped:
+            store = zarr.storage.ZipStore(str(p), mode="r")
+        root = zarr.open_group(store if zipped else str(p), mode="r", zarr_format=2)
+    except Exception as exc:  # zarr (and zipfile) raise many types for damaged stores
+        if store is not None:
+            store.close()
+        hint = (" (a zip must hold .zgroup at its root, not inside a folder)"
+                if zipped else "")
+        raise CPIError(f"{p} is not a readable Zarr v2 group{hint}: {exc}") from exc
     try:
-        ms = attrs["multiscales"][0]
-        ds = ms["datasets"][level]
-        data = np.asarray(root[ds["path"]][...])
-    except (KeyError, IndexError, TypeError) as exc:
-        raise CPIError(f"{p}: no level {level} in the multiscales metadata") from exc
-    except Exception as exc:
-        raise CPIError(f"{p} is truncated or corrupt: {exc}") from exc
+        yield root
+    finally:
+        if store is not None:
+            store.close()
+
+
+def read_ome_zarr(path: str | os.PathLike, level: int = 0) -> Volume:
+    """Read level ``level`` of a cube written by :func:`write_ome_zarr`, from its folder or a
+    zip of it (level > 0: its own pitch and origin from the NGFF transformations)."""
+    p = Path(path)
+    with open_root(p) as root:
+        try:
+            attrs = root.attrs.asdict()
+        except Exception as exc:
+            raise CPIError(f"{p} is not a readable Zarr v2 group: {exc}") from exc
+        rec = attrs.get("cpi")
+        if not isinstance(rec, dict) or not str(rec.get("format", "")).startswith(FORMAT_MARKER):
+            raise CPIError(f"{p} is not a cpi-cl OME-Zarr (no 'cpi' attributes)")
+        try:
+            ms = attrs["multiscales"][0]
+            ds = ms["datasets"][level]
+            data = np.asarray(root[ds["path"]][...])
+        except (KeyError, IndexError, TypeError) as exc:
+            raise CPIError(f"{p}: no level {level} in the multiscales metadata") from exc
+        except Exception as exc:
+            raise CPIError(f"{p} is truncated or corrupt: {exc}") from exc
     vol = volume_from_record(rec, np.ascontiguousarray(data, dtype=np.float32), str(p))
     if level:
         t = ds["coordinateTransformations"]
@@ -172,3 +199,10 @@ def read_ome_zarr(path: str | os.PathLike, level: int = 0) -> Volume:
     if vol.data.shape[0] != vol.z.size:
         raise CPIError(f"{p}: {vol.data.shape[0]} slices but {vol.z.size} z values")
     return vol
+
+
+def level_shapes(path: str | os.PathLike) -> list[list[int]]:
+    """The array shape of each pyramid level, from the ``multiscales`` metadata."""
+    with open_root(path) as root:
+        ms = root.attrs["multiscales"][0]
+        return [list(root[d["path"]].shape) for d in ms["datasets"]]

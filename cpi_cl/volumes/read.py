@@ -1,4 +1,9 @@
-"""Read any stack or volume file the project writes; the file name picks the reader."""
+"""Read any stack or volume file the project writes; the file name picks the reader.
+
+An OME-Zarr is read from its folder or from a zip holding the store at its root (the service's
+``stack.ome.zarr.zip``). A ``.tif`` is an ImageJ cube or, when its ImageJ ``Info`` says so, a
+depth map (``depth.tif`` of the previews: :mod:`cpi_cl.volumes.depthfile`), which is no stack.
+"""
 
 from __future__ import annotations
 
@@ -13,7 +18,7 @@ from cpi_cl.volumes.grid import Volume, stack_from_volume, volume_from_stack
 SUFFIXES = {
     ".exr": "exr", ".ome.tif": "ome-tiff", ".ome.tiff": "ome-tiff", ".tif": "imagej-tiff",
     ".tiff": "imagej-tiff", ".ome.zarr": "ome-zarr", ".zarr": "ome-zarr", ".h5": "hdf5",
-    ".hdf5": "hdf5", ".npz": "npz",
+    ".hdf5": "hdf5", ".npz": "npz", ".ome.zarr.zip": "ome-zarr", ".zarr.zip": "ome-zarr",
 }
 #: formats that store a cube (the rest store native planes)
 CUBE_FORMATS = ("ome-tiff", "imagej-tiff", "ome-zarr")
@@ -29,6 +34,17 @@ def file_format(path: str | os.PathLike) -> str:
                    f"{', '.join(sorted(SUFFIXES))}")
 
 
+def content_format(path: str | os.PathLike) -> str:
+    """:func:`file_format`, except ``depth-tiff`` for a depth map TIFF (looked at inside)."""
+    fmt = file_format(path)
+    if fmt == "imagej-tiff":
+        from cpi_cl.volumes.depthfile import is_depth_tiff
+
+        if is_depth_tiff(path):
+            return "depth-tiff"
+    return fmt
+
+
 def read_volume(path: str | os.PathLike) -> Volume:
     """The common-grid cube of ``path`` (resampled from the planes for per-plane formats)."""
     fmt = file_format(path)
@@ -39,6 +55,9 @@ def read_volume(path: str | os.PathLike) -> Volume:
     if fmt == "imagej-tiff":
         from cpi_cl.volumes.imagej import read_imagej_tiff
 
+        if content_format(path) == "depth-tiff":
+            raise CPIError(f"{path} is a depth map (z of best focus per pixel), not a stack: "
+                           "cpi-cl info and cpi-cl preview read it")
         return read_imagej_tiff(path)
     if fmt == "ome-zarr":
         from cpi_cl.volumes.omezarr import read_ome_zarr
