@@ -3,8 +3,9 @@
 Layout (all lengths in the root attribute ``unit``):
 
 * root attributes: ``cpi_format`` (``"cpi-cl stack hdf5 1"``), ``unit``, ``meta`` (JSON of the
-  provenance) and each provenance item as its own attribute (``software``, ``engine``,
-  ``dataset_sha256``, ...);
+  provenance, what the reader uses) and each provenance item as its own attribute in its own
+  type (:func:`attribute_value`: numbers as numbers, booleans as booleans, lists of numbers as
+  arrays, lists of strings as string arrays, mappings as JSON text, None omitted);
 * ``/planes/z0000``, ``/planes/z0001``, ... (ascending z): groups with datasets ``image``
   (float32 ``[y, x]`` or ``[x]``), ``x`` and ``y`` (float64 pixel centres) and attributes ``z``
   (NaN if unknown), ``alpha``, ``beta``, ``x0``, ``dx``, ``y0``, ``dy``, ``coefficients`` (JSON);
@@ -12,6 +13,14 @@ Layout (all lengths in the root attribute ``unit``):
   (``"zyx"``), ``origin``, ``spacing`` (ZYX), ``unit``, with dimension scales ``/grid/z``,
   ``/grid/y``, ``/grid/x`` attached. Absent (root attribute ``volume_skipped`` says why) when
   the planes have no z or unequal z steps.
+
+NeXus (so that silx, h5web and nexusformat show the axes): the root is ``NXroot`` with
+``default = "entry"``; ``/entry`` is an ``NXentry`` and, with a volume, ``default = "data"``;
+``/entry/data`` is an ``NXdata`` whose ``volume``, ``z``, ``y``, ``x`` are hard links to
+``/volume`` and ``/grid/*`` (no copy), with ``signal = "volume"``, ``axes = ["z", "y", "x"]``
+and ``z_indices = 0``, ... ; ``/planes`` is an ``NXcollection`` and each plane group an
+``NXdata`` (``signal = "image"``, ``axes = ["y", "x"]``). Every coordinate dataset has
+``units`` (the stack's unit) and ``long_name``.
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -32,6 +42,8 @@ from cpi_cl.volumes.meta import FORMAT_MARKER, FORMAT_VERSION, dumps, loads, met
 FORMAT = f"{FORMAT_MARKER} hdf5 {FORMAT_VERSION}"
 #: root attributes of the layout itself; provenance items of these names live in ``meta`` only
 RESERVED = ("cpi_format", "unit", "meta", "volume_skipped")
+#: root attributes that NeXus gives a meaning; provenance items of these names stay in ``meta``
+NEXUS_RESERVED = ("NX_class", "default", "file_name", "file_time", "HDF5_Version", "h5py_version")
 
 
 def write_h5(path: str | os.PathLike, stack: Stack, *, overwrite: bool = False,
@@ -54,23 +66,68 @@ def write_h5(path: str | os.PathLike, stack: Stack, *, overwrite: bool = False,
         vol, skipped = None, str(exc)
     final = Path(path)
     with atomic_path(final, overwrite=overwrite) as tmp, h5py.File(tmp, "w") as f:
+        unit = stack_unit(st.meta)
         f.attrs["cpi_format"] = FORMAT
-        f.attrs["unit"] = stack_unit(st.meta)
+        f.attrs["unit"] = unit
         f.attrs["meta"] = dumps(st.meta)
         for k, v in st.meta.items():
-            if str(k) not in RESERVED:
-                f.attrs[str(k)] = meta_text(v)
+            value = attribute_value(v)
+            if str(k) not in RESERVED + NEXUS_RESERVED and value is not None:
+                f.attrs[str(k)] = value
+        f.attrs.update({"NX_class": "NXroot", "default": "entry"})
+        entry = f.create_group("entry")
+        entry.attrs["NX_class"] = "NXentry"
         planes = f.create_group("planes")
+        planes.attrs["NX_class"] = "NXcollection"
         for k, p in enumerate(st.planes):
-            _write_plane(planes.create_group(f"z{k:04d}"), p, opts)
+            _write_plane(planes.create_group(f"z{k:04d}"), p, opts, unit)
         if vol is not None:
             _write_volume(f, vol, opts)
+            _link_nxdata(entry, f, vol)
         else:
             f.attrs["volume_skipped"] = skipped
     return final
 
 
-def _write_plane(g, p: Plane, opts: dict) -> None:
+def attribute_value(v: Any) -> Any:
+    """A provenance value as an HDF5 attribute of its own type: None -> None (not written),
+    bool -> numpy bool, numbers -> numbers, strings -> strings, a rectangular list of numbers
+    (or of booleans) -> a numpy array, a list of strings -> a string array; anything else
+    (mappings, mixed lists, lists with None) -> its JSON text."""
+    import h5py
+
+    v = v.tolist() if isinstance(v, np.ndarray) else v
+    if v is None:
+        return None
+    if isinstance(v, (bool, np.bool_)):
+        return np.bool_(v)
+    if isinstance(v, (int, float, np.integer, np.floating, str)):
+        return v
+    if isinstance(v, (list, tuple)) and v:
+        if all(isinstance(x, str) for x in v):
+            return np.array(v, dtype=h5py.string_dtype())
+        try:
+            arr = np.asarray(v)
+        except ValueError:  # ragged
+            arr = None
+        if arr is not None and arr.dtype.kind in "biuf":
+            return arr
+    return dumps(v)
+
+
+def _nx_axes(g, names: str | tuple[str, ...], signal: str, unit: str) -> None:
+    """NXdata attributes of group ``g``: ``signal``, ``axes`` and ``<axis>_indices``, and
+    ``units``/``long_name`` on each axis dataset."""
+    import h5py
+
+    g.attrs.update({"NX_class": "NXdata", "signal": signal,
+                    "axes": np.array(list(names), dtype=h5py.string_dtype())})
+    for i, a in enumerate(names):
+        g.attrs[f"{a}_indices"] = np.int64(i)
+        g[a].attrs.update({"units": unit, "long_name": f"{a} ({unit})"})
+
+
+def _write_plane(g, p: Plane, opts: dict, unit: str) -> None:
     img = np.asarray(p.image, dtype=np.float32)
     g.create_dataset("image", data=img, **(opts if img.size > 1 else {}))
     g.create_dataset("x", data=np.asarray(p.x, dtype=np.float64))
@@ -80,6 +137,19 @@ def _write_plane(g, p: Plane, opts: dict) -> None:
     if p.y is not None:
         g.create_dataset("y", data=np.asarray(p.y, dtype=np.float64))
         g.attrs.update({"y0": float(p.y[0]), "dy": p.dy})
+    _nx_axes(g, ("x",) if p.y is None else ("y", "x"), "image", unit)
+    g["image"].attrs["long_name"] = "intensity"
+
+
+def _link_nxdata(entry, f, vol: Volume) -> None:
+    """``/entry/data``: the NXdata view of ``/volume`` and ``/grid/*`` through hard links."""
+    data = entry.create_group("data")
+    data["volume"] = f["volume"]
+    for a in vol.axes:
+        data[a] = f["grid"][a]
+    _nx_axes(data, tuple(vol.axes), "volume", vol.unit)
+    f["volume"].attrs["long_name"] = "intensity"
+    entry.attrs["default"] = "data"
 
 
 def _write_volume(f, vol: Volume, opts: dict) -> None:
