@@ -219,10 +219,11 @@ def slurm(tmp_path_factory):
 
 def _slurm_manifest(folder: Path, entries: list[dict], z: list[float], **slurm) -> Path:
     """A manifest of ``entries`` whose ``[slurm]`` table (``slurm``) sends the job logs to
-    ``folder/logs``."""
+    ``folder/logs`` and the workers' scratch to ``folder/scratch``."""
     path = toml_manifest(folder / "batch.toml", entries, {**DEFAULTS, "z": z})
     (folder / "logs").mkdir(exist_ok=True)
-    table = {"log_directory": str(folder / "logs"), "device": opencl_spec(), **slurm}
+    table = {"log_directory": str(folder / "logs"), "local_directory": str(folder / "scratch"),
+             "device": opencl_spec(), **slurm}
     lines = ["[slurm]"] + [f"{k} = {json.dumps(v)}" for k, v in table.items()]
     path.write_text("\n".join(lines) + "\n\n" + path.read_text())
     return path

@@ -200,9 +200,19 @@ def _cluster(args: argparse.Namespace, slurm_opts=None):
             with contextlib.suppress(Exception):
                 client.close(timeout=10)
     finally:
+        submitted = []
+        if cluster is not None and args.slurm:
+            from cpi_cl.distributed.slurm import job_ids
+
+            submitted = job_ids(cluster)
         if cluster is not None:
             with contextlib.suppress(Exception):
                 cluster.close(timeout=20)
+        if submitted:
+            from cpi_cl.distributed.slurm import cancel_jobs
+
+            # the cluster's close cancels its jobs, unless it timed out: no job outlives us
+            cancel_jobs(submitted)
 
 
 def _table(rows: list[dict]) -> str:
