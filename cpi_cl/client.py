@@ -10,6 +10,8 @@
 Uploads go through ``tuspy`` with a sha256 ``Upload-Checksum`` per chunk and the whole file's
 sha256 in the metadata; the upload URL is remembered per file (fingerprint) in a small JSON
 file, so calling :meth:`Client.upload` again after an interruption resumes where it stopped.
+:meth:`Client.dataset_for` uploads a file only when none of the caller's datasets on the server
+already has its sha256 (``GET /datasets?sha256=``).
 """
 
 from __future__ import annotations
@@ -29,6 +31,27 @@ from cpi_cl.errors import CPIError
 #: download format for an output file name (longest suffix first)
 SUFFIX_FORMATS = ((".ome.zarr.zip", "ome-zarr"), (".ome.tiff", "ome-tiff"),
                   (".ome.tif", "ome-tiff"), (".exr", "exr"), (".npz", "npz"))
+
+
+#: dataset names the service cannot take: a Zarr store is a folder (or a zip of one), and the
+#: service's datasets are single .npz, .h5/.hdf5 or .npy files (.tif/.npy frames)
+UNSUPPORTED_DATASETS = (".zarr", ".zarr.zip")
+
+
+def check_uploadable(path: str | os.PathLike) -> Path:
+    """``path`` as a Path if it is a single file the service may take; CPIError (with what to
+    do instead) for a folder or a Zarr store, FileNotFoundError if it does not exist."""
+    p = Path(path)
+    name = p.name.lower().rstrip("/")
+    if name.endswith(UNSUPPORTED_DATASETS):
+        raise CPIError(f"{p.name}: the service does not accept Zarr datasets; upload the "
+                       "dataset as one .npz or .h5 file (cpi-cl correlate -o NAME.h5 writes one)")
+    if p.is_dir():
+        raise CPIError(f"{p} is a folder; the service takes one dataset file (.npz, .h5, "
+                       ".hdf5 or .npy; .tif or .npy frames)")
+    if not p.is_file():
+        raise FileNotFoundError(f"no such dataset file: {p}")
+    return p
 
 
 class ServiceError(CPIError):
@@ -98,15 +121,16 @@ class Client:
     # -- uploads -----------------------------------------------------------------------------
     def upload(self, path: str | os.PathLike, *, chunk_size: int = 8 << 20,
                metadata: dict[str, str] | None = None, resume: bool = True,
-               stop_at: int | None = None) -> str:
+               stop_at: int | None = None, sha256: str | None = None) -> str:
         """Upload a dataset file through tus; returns the dataset id. ``stop_at`` stops after
-        that many bytes (the upload stays resumable; returns the upload id then)."""
+        that many bytes (the upload stays resumable; returns the upload id then). ``sha256``:
+        the file's digest if already computed (hex)."""
         from tusclient import client as tus_client
         from tusclient.exceptions import TusCommunicationError
         from tusclient.storage import filestorage
 
-        p = Path(path)
-        digest = file_sha256(p)
+        p = check_uploadable(path)
+        digest = sha256 or file_sha256(p)
         meta = {"filename": p.name, "sha256": digest, **(metadata or {})}
         tc = tus_client.TusClient(f"{self.url}/uploads", headers=dict(self.http.headers))
         storage = None
@@ -138,6 +162,34 @@ class Client:
             if storage is not None:
                 storage.close()
         return up.url.rstrip("/").rsplit("/", 1)[-1]
+
+    def find_dataset(self, sha256: str, *, kind: str | None = None,
+                     suffix: str | None = None) -> dict | None:
+        """The newest of your datasets whose file has ``sha256`` (hex), of ``kind`` and with a
+        file name ending in ``suffix`` when given (the suffix picks the server's reader), or
+        None."""
+        digest = sha256.lower()
+        rows = self.get("/datasets", params={"sha256": digest})["datasets"]
+        for d in rows:  # filtered again: a server without ?sha256= lists every dataset
+            if d.get("sha256") != digest or (kind is not None and d.get("kind") != kind):
+                continue
+            if suffix is None or str(d.get("filename", "")).lower().endswith(suffix.lower()):
+                return d
+        return None
+
+    def dataset_for(self, path: str | os.PathLike, *, kind: str = "gamma",
+                    reuse: bool = True, **upload_options) -> tuple[str, bool]:
+        """``(dataset id, reused)``: one of your datasets holding exactly the bytes of ``path``
+        (same sha256, same kind and suffix), else a fresh upload (``reuse=False``: always).
+        ``upload_options`` go to :meth:`upload`; with ``metadata`` (which changes how the
+        server reads the file) nothing is reused."""
+        p = check_uploadable(path)
+        digest = file_sha256(p)
+        if reuse and not upload_options.get("metadata"):
+            found = self.find_dataset(digest, kind=kind, suffix=p.suffix)
+            if found is not None:
+                return found["id"], True
+        return self.upload(p, sha256=digest, **upload_options), False
 
     def register_shared(self, path: str, **metadata) -> str:
         """Register a file under the server's shared root; returns the dataset id."""

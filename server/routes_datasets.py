@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -15,6 +16,7 @@ from server.auth import Caller
 from server.datasets import check_metadata, extension, inspect, kind_of
 from server.problems import Problem, not_found
 from server.store import new_id, now
+from server.times import rfc3339
 from server.urls import base_url
 
 router = APIRouter(tags=["datasets"])
@@ -42,7 +44,7 @@ def describe(d: dict, base: str) -> dict:
     info = d["info"]
     return {
         "id": d["id"], "kind": d["kind"], "filename": d["filename"], "source": d["source"],
-        "bytes": d["bytes"], "sha256": d["sha256"], "created": d["created"],
+        "bytes": d["bytes"], "sha256": d["sha256"], "created": rfc3339(d["created"]),
         **{k: v for k, v in info.items() if k not in ("kind",)},
         "links": [{"href": f"{base}/datasets/{d['id']}", "rel": "self"}],
     }
@@ -52,10 +54,33 @@ def _base(request: Request) -> str:
     return base_url(request)
 
 
+Sha256 = Annotated[str | None, Query(
+    pattern="^[0-9a-fA-F]{64}$",
+    description="only the datasets whose file has this sha256 (64 hex digits): a client "
+                "looks for a file it already uploaded before uploading it again")]
+
+
 @router.get("/datasets", summary="List your datasets")
-def list_datasets(request: Request, who: Caller) -> dict:
-    rows = request.app.state.store.datasets(None if who.admin else who.user)
+def list_datasets(request: Request, who: Caller, sha256: Sha256 = None) -> dict:
+    store = request.app.state.store
+    if sha256 is not None:
+        rows = _with_sha256(store, None if who.admin else who.user, sha256.lower())
+    else:
+        rows = store.datasets(None if who.admin else who.user)
     return {"datasets": [describe(d, _base(request)) for d in rows]}
+
+
+def _with_sha256(store, user: str | None, digest: str) -> list[dict]:
+    """The datasets (of ``user``; all for None) whose file has sha256 ``digest``, newest first.
+    Only uploads have one: the server computed it from the bytes it stored."""
+    sql = "SELECT * FROM datasets WHERE sha256 = ?"
+    args: tuple = (digest,)
+    if user is not None:
+        sql, args = sql + " AND user = ?", (digest, user)
+    rows = store.all(sql + " ORDER BY created DESC LIMIT 100", args)
+    for d in rows:
+        d["info"] = json.loads(d["info"])
+    return rows
 
 
 @router.get("/datasets/{dataset_id}", summary="Describe a validated dataset")

@@ -1,8 +1,9 @@
 """``cpi-cl submit DATASET --z ... -o stack.exr --server URL``: refocus through the service.
 
-The dataset is uploaded (resumably), the job submitted with the same optics and plane flags
-as ``cpi-cl refocus``, its progress shown, and the result downloaded in the format that the
-output's extension names.
+The dataset is uploaded (resumably) unless one of the caller's datasets on the server already
+has the file's sha256 (then that one is used; ``--reupload`` uploads anyway), the job submitted
+with the same optics and plane flags as ``cpi-cl refocus``, its progress shown, and the result
+downloaded in the format that the output's extension names.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 
 from cpi_cl.cli.options import add_model_options, add_plane_options, model_from_args, z_values
 from cpi_cl.errors import CPIError
@@ -17,7 +19,9 @@ from cpi_cl.errors import CPIError
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("submit", help="refocus a dataset on a cpi-cl service and download it")
-    p.add_argument("dataset", help="dataset file to upload, or a dataset id with --dataset-id")
+    p.add_argument("dataset", help="dataset file to upload (.npz, .h5 or .hdf5; not .zarr, "
+                                   "which the service does not take), or a dataset id with "
+                                   "--dataset-id")
     p.add_argument("-o", "--output", required=True,
                    help="result file: .exr, .ome.tif, .ome.zarr.zip or .npz")
     p.add_argument("--server", default=os.environ.get("CPI_CL_SERVER", "http://127.0.0.1:8765"),
@@ -25,6 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--token", default=None, help="bearer token (default $CPI_CL_TOKEN)")
     p.add_argument("--dataset-id", action="store_true",
                    help="DATASET is the id of a dataset already on the server")
+    p.add_argument("--reupload", action="store_true",
+                   help="upload the file even if one of your datasets on the server has the "
+                        "same sha256 (default: reuse that dataset, nothing sent)")
     add_model_options(p)
     add_plane_options(p)
     p.add_argument("--no-correction", action="store_true")
@@ -73,18 +80,28 @@ def inputs_from_args(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cpi_cl.client import Client, format_for
+    from cpi_cl.client import Client, check_uploadable, format_for
 
     format_for(args.output)  # fail on a bad extension before any upload
     if os.path.exists(args.output) and not args.overwrite:
         raise FileExistsError(f"{args.output} exists (use --overwrite to replace it)")
     inputs = inputs_from_args(args)
+    if not args.dataset_id:
+        check_uploadable(args.dataset)  # a folder or a Zarr store: refused before any request
     client = Client(args.server, args.token)
-    dataset = args.dataset if args.dataset_id else client.upload(args.dataset)
+    reused = False
+    if args.dataset_id:
+        dataset = args.dataset
+    else:
+        dataset, reused = client.dataset_for(args.dataset, reuse=not args.reupload)
+        if reused and not (args.quiet or args.json):
+            print(f"dataset {dataset} on the server has the same sha256 as {args.dataset}; "
+                  "not uploaded again (--reupload to send it anyway)", file=sys.stderr)
     job = client.submit(dataset, **inputs)
     status = client.wait(job, progress=not (args.quiet or args.json))
     path = client.download(job, args.output, overwrite=args.overwrite)
-    summary = {"dataset": dataset, "job": job, "status": status["status"], "output": str(path)}
+    summary = {"dataset": dataset, "reused": reused, "job": job, "status": status["status"],
+               "output": str(path)}
     if args.json:
         print(json.dumps(summary))
     else:
