@@ -230,7 +230,7 @@ def env(tmp_path_factory, request):
         e = Env(srv, base, alice, bob, good, hashlib.sha256(good_path.read_bytes()).hexdigest(),
                 good_path.read_bytes(), bob_dataset, bob_path,
                 hashlib.sha256(bob_file.read_bytes()).hexdigest(), bob_upload, 10,
-                jobs[0], _path(files["href"]).rsplit("/", 1)[-1], files["bytes"], jobs[1])
+                jobs[0], _path(files["href"]).rsplit("/", 1)[-1], files["length"], jobs[1])
         yield e
     finally:
         srv.stop()
@@ -378,6 +378,12 @@ def test_tus_header_abuse(env):
     t.record(cat, "offset ahead by 2^40", patch(str(2**40), b"x"), allowed={409})
     t.record(cat, "chunk past length (32+40 > 64)", patch("32", bytes(40)),
              allowed={400, 413}, violation=None if offset_now() == 32 else "offset moved")
+    # without Content-Length (chunked) only the streaming check sees the overflow, in the last
+    # piece of the body or in its only one
+    for name, pieces in (("in its last piece", [bytes(20), bytes(20)]), ("alone", [bytes(40)])):
+        r = patch("32", iter(pieces))
+        t.record(cat, f"chunked body past length, {name}", r, allowed={400, 413},
+                 violation=None if offset_now() == 32 else f"offset moved to {offset_now()}")
     h = env.send("HEAD", loc, headers={"Tus-Resumable": "0.1"})
     t.record(cat, "head with wrong tus-resumable", h, allowed={412})
     for ident in ("nope", "..%2F..%2Fstore.sqlite", "%00", "a" * 300, "%2e%2e"):
