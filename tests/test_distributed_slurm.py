@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import dask
+import numpy as np
 import pytest
 
 from cpi_cl.cli.batch_cmd import _slurm_options
@@ -295,8 +296,11 @@ def test_real_slurm_batch_equals_refocus_on_loopback_and_survives_scancel(
     assert [j["status"] for j in summary["jobs"]] == ["done", "done"]
     assert "SLURM (2 job(s) of 1 CPU(s), 2GB" in summary["cluster"]
     for path, name in ((paths[0], "scan0.exr"), (paths[1], "scan1.h5")):
-        assert_same_stack(read_stack(tmp_path / name),
-                          _expected(path, z, name, tmp_path, runtime))
+        got, want = read_stack(tmp_path / name), _expected(path, z, name, tmp_path, runtime)
+        assert_same_stack(got, want)
+        worst = max(float(np.abs(g.image - w.image).max()) / float(np.abs(w.image).max())
+                    for g, w in zip(got.planes, want.planes, strict=True))
+        print(f"{name}: max |SLURM - refocus| / max |refocus| = {worst:.3g}")
     assert wait_until(lambda: not slurm.squeue(), timeout=60, interval=0.2,
                       what="the batch's jobs to leave the queue")
     # a rerun finds everything complete and starts no job

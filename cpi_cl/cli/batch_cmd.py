@@ -177,6 +177,9 @@ def _cluster(args: argparse.Namespace, slurm_opts=None):
             cluster = slurm.make_cluster(opts)
             client = Client(cluster, timeout=args.connect_timeout)
             ids = slurm.submit_jobs(cluster, opts.jobs)
+            if not (args.quiet or args.json):
+                print(f"cpi-cl batch: submitted SLURM job(s) {', '.join(ids)}; waiting up to "
+                      f"{opts.start_timeout:g} s for the first worker", file=sys.stderr)
             try:
                 slurm.wait_for_workers(client, ids, opts.start_timeout)
             except BaseException:
