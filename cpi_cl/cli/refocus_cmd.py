@@ -26,8 +26,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="skip step 9 (division by the refocused characteristic function)",
     )
-    p.add_argument("--interpolation", choices=("linear", "nearest"), default="linear")
-    p.add_argument("--engine", choices=ENGINES, default="opencl")
+    p.add_argument("--interpolation", choices=("linear", "nearest"), default="linear",
+                   help="how Gamma is sampled at the refocused detector coordinates: "
+                        "linear (default: the two pixel centres around, weights 1-w "
+                        "and w, per axis) or nearest (the closest pixel centre)")
+    p.add_argument("--engine", choices=ENGINES, default="opencl",
+                   help="opencl (default): float32 on the OpenCL device (PYOPENCL_CTX or the "
+                        "best found); reference: NumPy float64, slow, the ground truth "
+                        "of the tests")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

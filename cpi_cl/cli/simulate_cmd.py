@@ -41,12 +41,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--shape-a", type=shape, required=True, help="D_A pixels: N (2D gamma) or NY,NX")
     p.add_argument("--shape-b", type=shape, required=True, help="D_B pixels: N or NY,NX")
-    p.add_argument("--pitch-a", type=pair, required=True)
-    p.add_argument("--pitch-b", type=pair, required=True)
+    p.add_argument("--pitch-a", type=pair, required=True,
+                   help="D_A pixel pitch: P or PY,PX (in the length unit of all lengths)")
+    p.add_argument("--pitch-b", type=pair, required=True,
+                   help="D_B pixel pitch: P or PY,PX")
     p.add_argument("--aperture", type=float, metavar="RADIUS", help="limiting aperture radius")
     p.add_argument("--supersample", type=int, default=2, help="sub-samples per pixel axis")
     p.add_argument("--noise", type=float, default=0.0, help="gaussian noise, relative to max")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the --noise generator (default 0: the same noise each run)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--json", action="store_true")
     # no --alpha/--beta here: explicit coefficients describe a refocus, not a setup to simulate

@@ -34,8 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "same sha256 (default: reuse that dataset, nothing sent)")
     add_model_options(p)
     add_plane_options(p)
-    p.add_argument("--no-correction", action="store_true")
-    p.add_argument("--interpolation", choices=("linear", "nearest"), default="linear")
+    p.add_argument("--no-correction", action="store_true",
+                   help="skip step 9 (division by the refocused characteristic function)")
+    p.add_argument("--interpolation", choices=("linear", "nearest"), default="linear",
+                   help="how Gamma is sampled at the refocused detector coordinates: "
+                        "linear (default: the two pixel centres around, weights 1-w "
+                        "and w, per axis) or nearest (the closest pixel centre)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

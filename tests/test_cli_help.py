@@ -1,0 +1,33 @@
+"""Every option the issue found without a help text has one (issue 15, part 4: ``--engine``,
+``--interpolation``, ``--pitch-a``, ``--seed``), read from the real parser of each command."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from cpi_cl.cli.main import build_parser
+
+OPTIONS = {
+    "refocus": ("--engine", "--interpolation", "--no-correction"),
+    "demo": ("--engine",),
+    "submit": ("--interpolation", "--no-correction", "--reupload"),
+    "simulate": ("--pitch-a", "--pitch-b", "--seed"),
+}
+
+
+def _subparser(name: str) -> argparse.ArgumentParser:
+    parser = build_parser(name)
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices[name]
+
+
+@pytest.mark.parametrize(("command", "option"),
+                         [(c, o) for c, opts in OPTIONS.items() for o in opts])
+def test_option_has_a_help_text(command, option):
+    p = _subparser(command)
+    action = next(a for a in p._actions if option in a.option_strings)
+    assert action.help and len(action.help) > 10, f"cpi-cl {command} {option} has no help"
+    shown = " ".join(p.format_help().split())  # argparse formats it (a stray % would raise)
+    assert " ".join(action.help.split()[:4]) in shown
