@@ -184,6 +184,8 @@ def _cluster(args: argparse.Namespace, slurm_opts=None):
                 slurm.wait_for_workers(client, ids, opts.start_timeout)
             except BaseException:
                 slurm.cancel_jobs(ids)
+                with contextlib.suppress(Exception):
+                    client.close(timeout=10)
                 raise
             what = f"SLURM ({opts.describe()}, scheduler {cluster.scheduler_address})"
         else:
