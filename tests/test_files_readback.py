@@ -85,17 +85,22 @@ def test_zipped_store_reads_like_the_folder(results, tmp_path):
     assert len(read_stack(results / "stack.ome.zarr.zip").planes) == len(Z)
 
 
-def test_a_zip_with_the_store_in_a_folder_is_refused_with_a_hint(results, tmp_path):
+def test_a_zip_of_the_older_layout_still_reads(results, tmp_path):
+    """Zips written before the group moved to the root hold it in one top folder."""
     pytest.importorskip("zarr", reason="OME-Zarr needs zarr >= 3 (Python >= 3.11)")
     from cpi_cl.volumes.omezarr import read_ome_zarr
 
-    nested = tmp_path / "nested.ome.zarr.zip"
+    nested, empty = tmp_path / "nested.ome.zarr.zip", tmp_path / "empty.ome.zarr.zip"
     with zipfile.ZipFile(results / "stack.ome.zarr.zip") as src, \
             zipfile.ZipFile(nested, "w") as dst:
         for n in src.namelist():
             dst.writestr(f"stack.ome.zarr/{n}", src.read(n))
-    with pytest.raises(CPIError, match="at its root"):
-        read_ome_zarr(nested)
+    new = read_ome_zarr(results / "stack.ome.zarr.zip")
+    assert np.array_equal(read_ome_zarr(nested).data, new.data)
+    with zipfile.ZipFile(empty, "w") as z:
+        z.writestr("readme.txt", "no store here")
+    with pytest.raises(CPIError, match="no Zarr group"):
+        read_ome_zarr(empty)
 
 
 def test_cli_info_and_preview_read_the_service_zip(results, tmp_path):

@@ -146,8 +146,9 @@ def write_ome_zarr(path: str | os.PathLike, stack: Stack | Volume, *, overwrite:
 @contextlib.contextmanager
 def open_root(path: str | os.PathLike) -> Iterator[object]:
     """The root Zarr v2 group of an OME-Zarr folder, or of a zip holding the store at its root
-    (the service's ``stack.ome.zarr.zip``, opened through ``zarr.storage.ZipStore``, read
-    only). FileNotFoundError or CPIError for a missing or unreadable store."""
+    (the service's ``stack.ome.zarr.zip``; older ones hold it in one top folder), opened
+    through ``zarr.storage.ZipStore``, read only. FileNotFoundError or CPIError for a missing
+    or unreadable store."""
     p = Path(path)
     zipped = p.is_file() and p.name.lower().endswith(".zip")
     if not (zipped or p.is_dir()):
@@ -156,19 +157,39 @@ def open_root(path: str | os.PathLike) -> Iterator[object]:
     store = None
     try:
         if zipped:
+            where = _zip_group_path(p)
             store = zarr.storage.ZipStore(str(p), mode="r")
-        root = zarr.open_group(store if zipped else str(p), mode="r", zarr_format=2)
+            root = zarr.open_group(store, mode="r", zarr_format=2, path=where)
+        else:
+            root = zarr.open_group(str(p), mode="r", zarr_format=2)
+    except CPIError:
+        raise
     except Exception as exc:  # zarr (and zipfile) raise many types for damaged stores
         if store is not None:
-            store.close()
-        hint = (" (a zip must hold .zgroup at its root, not inside a folder)"
-                if zipped else "")
-        raise CPIError(f"{p} is not a readable Zarr v2 group{hint}: {exc}") from exc
+            with contextlib.suppress(Exception):  # a store that never opened cannot close
+                store.close()
+        raise CPIError(f"{p} is not a readable Zarr v2 group: {exc}") from exc
     try:
         yield root
     finally:
         if store is not None:
             store.close()
+
+
+def _zip_group_path(p: Path) -> str:
+    """Where the root group of a zipped store is: ``""`` (the zip's root, as the service writes
+    it now), or the one folder holding it (zips written before the group moved to the root)."""
+    import zipfile
+
+    with zipfile.ZipFile(p) as zf:
+        names = set(zf.namelist())
+    if ".zgroup" in names:
+        return ""
+    tops = sorted(n[: -len("/.zgroup")] for n in names
+                  if n.endswith("/.zgroup") and n.count("/") == 1)
+    if len(tops) != 1:
+        raise CPIError(f"{p}: no Zarr group (.zgroup) at the zip's root or in one top folder")
+    return tops[0]
 
 
 def read_ome_zarr(path: str | os.PathLike, level: int = 0) -> Volume:
