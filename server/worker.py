@@ -38,8 +38,8 @@ log = logs.get("worker")
 #: whether the attempt still owns the job, so a cancel still stops it within one plane while the
 #: store's write lock is taken a few times a second at most.
 PROGRESS_SECONDS = 0.25
-#: How long a progress write waits for the store's write lock before it is skipped (the next
-#: plane tries again; the heartbeat thread keeps the lease either way).
+#: How long a progress write waits for the store's write lock before it is skipped (tried
+#: again PROGRESS_SECONDS later; the heartbeat thread keeps the lease either way).
 PROGRESS_BUSY_SECONDS = 0.5
 
 
@@ -179,10 +179,12 @@ class Worker:
             try:
                 ok = self.store.heartbeat(jid, attempt, self.id, self.settings.lease_seconds,
                                           done, total, busy_seconds=PROGRESS_BUSY_SECONDS)
-            except sqlite3.OperationalError:  # busy store: keep computing, report next plane
+            except sqlite3.OperationalError:
+                # the store is busy (or held by a frozen process): keep computing, fence by a
+                # read, and try again PROGRESS_SECONDS later, not at every plane
                 log.warning("progress not recorded (store busy)", extra=ctx)
-                return
-            state["written"] = t
+                ok = self.store.holds(jid, attempt, self.id)
+            state["written"] = time.monotonic()  # after the wait for the lock, if any
             if not ok:
                 raise Fenced()
 

@@ -18,7 +18,7 @@ from server.config import Settings
 from server.datasets import inspect
 from server.processes import RefocusInputs
 from server.store import Store, new_id, now
-from server.worker import PROGRESS_SECONDS, Worker
+from server.worker import PROGRESS_BUSY_SECONDS, PROGRESS_SECONDS, Worker
 from tests.server_fixtures import MODEL, dataset_file
 
 Z = np.linspace(189.0, 203.0, 40)
@@ -193,6 +193,61 @@ def test_progress_writes_are_rare_and_never_flushed_under_the_write_lock(site):
         ["PRAGMA synchronous=NORMAL"] * len(progress_writes)
     assert 2 <= len(progress_writes) <= 2 + elapsed / PROGRESS_SECONDS  # + the last plane
     assert len(progress_writes) < len(Z)
+
+
+class LockedOut(Worker):
+    """The real worker, while another process holds the store's write lock (as one frozen
+    inside a transaction would) from its first plane until its last, or for ``window`` s at
+    most (so that a regression fails in bounded time)."""
+
+    window = 30.0
+
+    def compute(self, job, progress):
+        other = sqlite3.connect(self.settings.db_path, isolation_level=None)
+        self.released_at: int | None = None
+        t0 = 0.0
+
+        def report(done: int, total: int) -> None:
+            nonlocal t0
+            if done == 1:
+                other.execute("BEGIN IMMEDIATE")
+                t0 = time.monotonic()
+            elif self.released_at is None and (
+                    done == total or time.monotonic() - t0 > self.window):
+                other.execute("ROLLBACK")
+                self.released_at, self.locked_seconds = done, time.monotonic() - t0
+            progress(done, total)
+
+        try:
+            return super().compute(job, report)
+        finally:
+            other.close()
+
+
+def test_a_locked_store_does_not_hold_up_the_planes(site):
+    """Progress writes that find the store locked give up after PROGRESS_BUSY_SECONDS and are
+    tried again only PROGRESS_SECONDS later, not at every plane (which cost the busy timeout
+    per plane: 30 s, then 0.5 s): all 200 planes are computed while the lock is held, and the
+    attempt's fence is checked by reads meanwhile."""
+    store = site["store"]
+    worker = LockedOut(site["settings"], 3)
+    z = np.linspace(189.0, 203.0, 200)
+    jid = submit(store, "ds1", z)
+    sql: list[str] = []
+    conn = worker.store.conn()
+    conn.set_trace_callback(sql.append)
+    try:
+        worker.run(claim(store, worker.id, jid))
+    finally:
+        conn.set_trace_callback(None)
+    assert store.job(jid)["status"] == "successful"
+    assert worker.released_at == len(z), \
+        f"only {worker.released_at} planes in {LockedOut.window} s with the store locked"
+    tries = sql.count("BEGIN IMMEDIATE") - 2  # less the last plane's write and finish()'s
+    # each failed try waits PROGRESS_BUSY_SECONDS, then PROGRESS_SECONDS pass before the next
+    assert 1 <= tries <= 1 + worker.locked_seconds / (PROGRESS_SECONDS + PROGRESS_BUSY_SECONDS)
+    fence_reads = sum(s.startswith("SELECT 1 AS x FROM jobs WHERE id") for s in sql)
+    assert fence_reads >= len(z) - 2 - tries
 
 
 def test_a_failed_commit_leaves_no_transaction_open(site, tmp_path):
