@@ -256,10 +256,16 @@ def _batch_sockets(cluster: SlurmCluster) -> list[str]:
     return out
 
 
+#: planes of the scancel tests, one chunk each: enough chunks (tens of ms each, mostly Dask
+#: round trips) that the batch is still running seconds after its first chunk, whatever the
+#: load, when the test cancels a worker job (16 planes could all finish on a quiet machine).
+SCANCEL_PLANES = [189.0 + 0.2 * k for k in range(64)]
+
+
 def test_real_slurm_batch_equals_refocus_on_loopback_and_survives_scancel(
         slurm, tmp_path, runtime) -> None:
     paths = write_datasets(tmp_path, [20, 20])
-    z = [189.0 + 0.75 * k for k in range(16)]
+    z = SCANCEL_PLANES
     jobs = [{"dataset": "scan0.npz", "output": "scan0.exr"},
             {"dataset": "scan1.npz", "output": "scan1.h5"}]
     manifest = _slurm_manifest(tmp_path, jobs, z, jobs=2, cpus=1, memory="2GB",
@@ -312,7 +318,7 @@ def test_real_slurm_batch_equals_refocus_on_loopback_and_survives_scancel(
 
 def test_real_slurm_batch_stops_when_every_worker_job_is_gone(slurm, tmp_path) -> None:
     write_datasets(tmp_path, [20, 20])
-    z = [189.0 + 0.75 * k for k in range(16)]
+    z = SCANCEL_PLANES
     manifest = _slurm_manifest(tmp_path, [{"dataset": "scan0.npz", "output": "scan0.exr"},
                                           {"dataset": "scan1.npz", "output": "scan1.h5"}],
                                z, jobs=1, cpus=1, memory="2GB", start_timeout=120.0)
