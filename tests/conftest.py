@@ -17,6 +17,27 @@ def rng(request) -> np.random.Generator:
     return np.random.default_rng(seed)
 
 
+def pytest_report_header(config) -> list[str]:
+    """The OpenCL device the suite runs on and why (PYOPENCL_CTX or the ranking); the matrix
+    (tests/test_opencl_matrix.py) runs its own subset on every installed implementation.
+    Asked in a subprocess: no OpenCL context in pytest's process before a test wants one."""
+    import subprocess
+    import sys
+
+    code = ("from cpi_cl.opencl_runtime import create_runtime\n"
+            "rt = create_runtime()\n"
+            "print(f'opencl: {rt.describe()}'); print(f'opencl choice: {rt.choice}')\n"
+            "print(f'opencl kernel variants: {rt.host_path()}')\n")
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              timeout=120)
+    except subprocess.TimeoutExpired:
+        return ["opencl: no answer within 120 s"]
+    if proc.returncode != 0:
+        return [f"opencl: no device ({proc.stderr.strip().splitlines()[-1:]})"]
+    return proc.stdout.splitlines()
+
+
 @pytest.fixture(scope="session")
 def runtime():
     """The OpenCL runtime (PoCL here and in CI). Missing OpenCL is a failure, not a skip."""

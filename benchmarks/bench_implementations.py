@@ -1,0 +1,148 @@
+"""The same refocus and correlation figures on every installed OpenCL implementation, in one run.
+
+    .venv/bin/python benchmarks/bench_implementations.py            # 48^4 x 50 + product
+    .venv/bin/python benchmarks/bench_implementations.py --clm      # also the CLM case (0.87 GB)
+
+Implementations and how each is selected are those of the test matrix
+(``tests/test_opencl_matrix.py``: a private ``OCL_ICD_VENDORS`` folder per implementation);
+each measurement runs in its own process with the implementation's default kernel variants
+(``--gpu-path`` forces the GPU ones). Figures:
+
+* ``48^4``: Gamma (48, 48, 48, 48) float32, 50 planes of the arbitrary-planes setup of
+  ``benchmarks/run.py`` (aperture transform, correction on); best of 3 after a warm-up;
+* ``clm``: ``benchmarks/run.py``'s CLM case, Gamma (155, 155, 95, 95), 50 planes; best of 2;
+* ``product``: the correlation product ``M += XA^T XB`` at 1024 x 1024 pixels x 256 frames in
+  GFLOP/s (the calibration of ``--path measure``), with the host BLAS of the same process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _refocus(shape, planes: int, model: str, pitch, z, repeats: int) -> dict:
+    from cpi_cl.dataset import Dataset
+    from cpi_cl.engines.opencl import OpenCLEngine
+    from cpi_cl.optics import ArbitraryPlanes, CorrelationLightFieldMicroscope, plan_from_model
+    from cpi_cl.refocus import refocus_stack
+
+    gamma = np.random.default_rng(1).random(shape, dtype=np.float32)
+    ds = Dataset.create(gamma, pitch[0], pitch[1])
+    m = (ArbitraryPlanes(100.0, 210.0, 190.0) if model == "arbitrary"
+         else CorrelationLightFieldMicroscope(30.0, 4.2, 0.32))
+    plan = plan_from_model(m, np.linspace(*z, planes), transform="aperture")
+    engine = OpenCLEngine()
+    t0 = time.perf_counter()
+    refocus_stack(ds, plan, engine)  # kernel builds, first touch
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        refocus_stack(ds, plan, engine)
+        times.append(time.perf_counter() - t0)
+    engine.release()
+    return {"seconds": min(times), "first_call": first, "stage1": engine.stage1}
+
+
+def worker(case: str) -> dict:
+    from cpi_cl.opencl_runtime import default_runtime
+
+    rt = default_runtime()
+    out = {"device": rt.describe(), "host_path": rt.host_path()}
+    if case == "48^4":
+        out.update(_refocus((48, 48, 48, 48), 50, "arbitrary", (0.2, 0.2), (185.0, 205.0), 3))
+    elif case == "clm":
+        out.update(_refocus((155, 155, 95, 95), 50, "clm", (0.013, 0.026), (28.0, 30.0), 2))
+    elif case == "product":
+        from cpi_cl.correlation.opencl_path import calibrate
+
+        out.update(calibrate(rt, 1024, 1024, 256))
+    return out
+
+
+def run(impl: str, case: str, gpu_path: bool, timeout: float) -> dict:
+    from tests.test_opencl_matrix import IMPLEMENTATIONS
+
+    find, extra, hint = IMPLEMENTATIONS[impl]
+    lib = find()
+    if lib is None:
+        return {"skipped": f"not installed ({hint})"}
+    with tempfile.TemporaryDirectory() as vendors:
+        if lib != "bundled":
+            Path(vendors, f"{impl}.icd").write_text(lib + "\n")
+        env = {k: v for k, v in os.environ.items()
+               if k not in ("PYOPENCL_CTX", "OCL_ICD_FILENAMES", "CPI_CL_FORCE_GPU_PATH")}
+        env.update(extra, OCL_ICD_VENDORS=vendors)
+        if gpu_path:
+            env["CPI_CL_FORCE_GPU_PATH"] = "1"
+        listing = subprocess.run([sys.executable, "-m", "cpi_cl.cli.main", "devices", "--json"],
+                                 env=env, capture_output=True, text=True, cwd=ROOT, timeout=600)
+        devices = json.loads(listing.stdout)["devices"]
+        want = [d for d in devices if d["bundled"] == (impl == "pypi-pocl")]
+        if not want:
+            return {"skipped": "the library reports no device here"}
+        env["PYOPENCL_CTX"] = want[0]["spec"]
+        try:
+            proc = subprocess.run([sys.executable, __file__, "--worker", case], env=env,
+                                  capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return {"skipped": f"over {timeout:.0f} s"}
+    if proc.returncode != 0:
+        return {"skipped": f"failed: {proc.stderr.strip().splitlines()[-1:]}"}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    from tests.test_opencl_matrix import IMPLEMENTATIONS
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    p.add_argument("--clm", action="store_true", help="also the CLM case (0.87 GB Gamma)")
+    p.add_argument("--gpu-path", action="store_true", help="force the GPU kernel variants")
+    p.add_argument("--only", nargs="*", default=None, help="implementations to run")
+    p.add_argument("--timeout", type=float, default=900.0, help="seconds per measurement")
+    p.add_argument("--json", type=Path, help="also write the figures to this file")
+    args = p.parse_args()
+    if args.worker:
+        print(json.dumps(worker(args.worker)))
+        return 0
+    cases = ["48^4", "product"] + (["clm"] if args.clm else [])
+    rows = {}
+    for impl in args.only or list(IMPLEMENTATIONS):
+        rows[impl] = {case: run(impl, case, args.gpu_path, args.timeout) for case in cases}
+        print(impl, json.dumps(rows[impl]), flush=True)
+    base = rows.get("pypi-pocl", {})
+    print(f"\n{'implementation':18} {'48^4 x 50 (s)':>14} {'vs PoCL':>8} {'CLM x 50 (s)':>13} "
+          f"{'product GFLOP/s':>16} {'host BLAS':>10}")
+    for impl, r in rows.items():
+        def sec(case, r=r):
+            v = r.get(case, {}).get("seconds")
+            return "-" if v is None else f"{v:.3f}"
+
+        rel = (f"{r['48^4']['seconds'] / base['48^4']['seconds']:.2f}x"
+               if "seconds" in r["48^4"] and "seconds" in base.get("48^4", {}) else "-")
+        prod = r["product"]
+        print(f"{impl:18} {sec('48^4'):>14} {rel:>8} {sec('clm'):>13} "
+              f"{prod.get('opencl_gflops', '-'):>16} {prod.get('numpy_gflops', '-'):>10}")
+        for case, v in r.items():
+            if "skipped" in v:
+                print(f"    {case}: skipped ({v['skipped']})")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
