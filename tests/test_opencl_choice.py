@@ -77,3 +77,15 @@ def test_provenance_names_the_device_and_why(rng, runtime):
     a, b = cpi_frames(rng, 40, (3, 4), (2, 5))
     res = correlate_arrays(a, b, path="opencl", runtime=runtime)
     assert res.device == runtime.describe() and runtime.choice in res.path_reason
+
+
+def test_auto_on_a_working_non_cpu_device_measures_without_warning(rng, runtime):
+    rt = Runtime(runtime.context, runtime.queue, runtime.device, choice=runtime.choice,
+                 force_gpu_path=True)
+    a, b = cpi_frames(rng, 60, (4, 6), (5, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        res = correlate_arrays(a, b, path="auto", runtime=rt)
+    assert res.path_reason.startswith("measured on "), res.path_reason
+    assert {"opencl_gflops", "numpy_gflops"} <= set(res.calibration)
+    assert rel_err(flat(res), reference(a, b)) <= 1e-4

@@ -13,9 +13,10 @@ for the same cores as the host BLAS, which is ~5x faster there (233 vs 50 GFLOP/
 ``BENCHMARKS.md``), so ``auto`` takes the host path without measuring. On any
 other device ``auto`` runs a short calibration (both products on the problem's own pixel counts,
 capped at 1024 x 1024 pixels and 256 frames, best of two) and takes the faster; the timings are
-reported in the diagnostics. Any OpenCL failure while choosing (a kernel that does not build or
-launch, a calibration that fails) makes ``auto`` and ``measure`` fall back to the host path with a
-warning, and the reason says why.
+reported in the diagnostics. Before that, :func:`probe` runs the whole OpenCL pipeline once on a
+few tiny frames. Any OpenCL failure while choosing (a kernel that does not build or launch, a
+wrong probe result, a calibration that fails) makes ``auto`` and ``measure`` fall back to the host
+path with a warning, and the reason says why.
 
 Work sizes come from the device (``CL_KERNEL_WORK_GROUP_SIZE`` of each compiled kernel, see
 :meth:`cpi_cl.opencl_runtime.Runtime.local_size`): ``prepare_frames`` runs with the largest power
@@ -347,6 +348,33 @@ def gemm_numpy_seconds(pa: int, pb: int, k: int, repeats: int = 2) -> float:
     return best
 
 
+def probe(rt: Runtime, dtype_a=np.uint16, dtype_b=np.uint16) -> float:
+    """Run the whole OpenCL pipeline once on tiny frames of these dtypes (build, zeroing,
+    prepare_frames, product, read-back) and return its relative error against float64, so that
+    ``auto`` learns of a kernel that fails on this device before it commits to OpenCL."""
+    from cpi_cl.correlation.frames import ArraySource, Binning, resolve_layout
+    from cpi_cl.correlation.moments import MomentState
+
+    rng = np.random.default_rng(0)
+    n = 5
+    frames = []
+    for dt in (dtype_a, dtype_b):
+        x = rng.integers(0, 200, size=(n, 3, 7)).astype(dt)
+        frames.append(x)
+    la, lb = (resolve_layout(name, ArraySource(f), None, Binning())
+              for name, f in zip("ab", frames, strict=True))
+    acc = OpenCLAccumulator(rt, la, lb, np.dtype(dtype_a), np.dtype(dtype_b), n)
+    try:
+        zero_a, zero_b = np.zeros(la.n_pix), np.zeros(lb.n_pix)
+        acc.add(frames[0], frames[1], MomentState(la.n_pix, lb.n_pix).chunk_terms(zero_a, zero_b,
+                                                                                  n))
+        got = acc.comoment(copy=False)
+    finally:
+        acc.release()
+    ref = frames[0].reshape(n, -1).astype(np.float64).T @ frames[1].reshape(n, -1)
+    return float(np.linalg.norm(got - ref) / np.linalg.norm(ref))
+
+
 def calibrate(rt: Runtime, p_a: int, p_b: int, frames: int = 256) -> dict:
     """Time both products on ``min(P, 1024)`` pixels and ``frames`` frames (cached per device
     and size); returns GFLOP/s of each."""
@@ -390,10 +418,14 @@ def choose_path(requested: str, p_a: int, p_b: int, runtime_factory) -> tuple[st
     import pyopencl as cl
 
     try:
+        err = probe(rt)
+        if not err <= 1e-5:
+            raise DeviceError(f"the correlation kernels give a relative error of {err:.1e} on "
+                              "a 5-frame probe")
         cal = calibrate(rt, p_a, p_b)
     except (cl.Error, DeviceError) as exc:
-        reason = (f"OpenCL failed on {rt.describe()} while calibrating, so the host path runs: "
-                  f"{type(exc).__name__}: {exc}")
+        reason = (f"OpenCL failed on {rt.describe()} while choosing the path (probe, "
+                  f"calibration), so the host path runs: {type(exc).__name__}: {exc}")
         warnings.warn(reason, RuntimeWarning, stacklevel=2)
         return "numpy-blas", reason, {"opencl_error": f"{type(exc).__name__}: {exc}"}, rt
     faster = "opencl" if cal["opencl_gflops"] > cal["numpy_gflops"] else "numpy-blas"
