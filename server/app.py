@@ -9,11 +9,12 @@ import logging
 import sqlite3
 import time
 from pathlib import Path
+from typing import Literal
 
 import anyio
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -151,16 +152,48 @@ def create_app(settings: Settings) -> FastAPI:
     for r in (ops.router, tus.router, routes_datasets.router, jobs.router):
         app.include_router(r)
 
-    @app.get("/", include_in_schema=False)
-    def index(request: Request):
-        """The web page; the OGC landing page for clients that ask for JSON."""
-        if "application/json" in request.headers.get("accept", ""):
-            return jobs.landing(request)
-        return FileResponse(STATIC / "index.html", media_type="text/html")
+    @app.get("/", tags=["processes"], summary="Landing page (JSON; the web page for ?f=html "
+             "or a browser's Accept)")
+    def index(request: Request, f: Literal["json", "html"] | None = None):
+        """The OGC landing page, JSON unless the client asks for HTML: ``?f=html``, or an
+        ``Accept`` that prefers text/html to JSON (a browser's); ``?f=json`` always JSON."""
+        if f == "html" or (f is None and _prefers_html(request.headers.get("accept", ""))):
+            return FileResponse(STATIC / "index.html", media_type="text/html")
+        return JSONResponse(jobs.landing(request))
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     _document_problems(app)
     return app
+
+
+def _media_ranges(accept: str) -> list[tuple[str, float]]:
+    """``(type/subtype, q)`` of an ``Accept`` header (RFC 9110 section 12.5.1); a malformed q
+    counts as 0."""
+    ranges = []
+    for part in accept.split(","):
+        kind, *params = (p.strip() for p in part.split(";"))
+        q = 1.0
+        for param in params:
+            name, _, value = param.partition("=")
+            if name.strip().lower() == "q":
+                try:
+                    q = min(max(float(value), 0.0), 1.0)
+                except ValueError:
+                    q = 0.0
+        if kind:
+            ranges.append((kind.lower(), q))
+    return ranges
+
+
+def _prefers_html(accept: str) -> bool:
+    """True when ``accept`` rates text/html above JSON: named explicitly, with a higher q than
+    the best range that matches application/json (``*/*`` alone asks for neither)."""
+    ranges = _media_ranges(accept)
+    html = max((q for t, q in ranges if t == "text/html"), default=0.0)
+    json_q = max((q for t, q in ranges if t in ("application/json", "application/*", "*/*")),
+                 default=0.0)
+    return html > 0 and html >= json_q and not any(
+        t == "application/json" and q >= html for t, q in ranges)
 
 
 async def _reap(app: FastAPI) -> None:

@@ -74,7 +74,7 @@ def run_demo_via_service(out: str | Path = "cpi-cl-demo", size: int = 48, *,
                                         "za": MODEL.za, "zb": MODEL.zb},
                        z=z, aperture=APERTURE_RADIUS, flip_b="y", transform="aperture")
         status = c.wait(job, progress=progress)
-        formats = c.results(job)["formats"]
+        formats = status["manifest"]["formats"]  # the job's document lists every format
         name = "stack.exr" if "exr" in formats else "stack.npz"
         path = c.download(job, out / name, overwrite=True)
         seconds = time.perf_counter() - t0

@@ -6,8 +6,8 @@ import hashlib
 import json
 import re
 import shutil
-import time
 from typing import Annotated, Literal
+from urllib.parse import urlencode
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, JSONResponse
@@ -23,9 +23,10 @@ from server.processes import (
     RefocusRequest,
     check_plan,
     describe,
-    reconstruct_available,
+    process_available,
 )
 from server.store import JOB_STATUSES, QuotaExceeded, new_id
+from server.times import rfc3339
 from server.urls import base_url
 
 router = APIRouter()
@@ -35,28 +36,34 @@ FormatName = Literal["exr", "ome-tiff", "ome-zarr", "npz"]
 
 
 def iso(t: float | None) -> str | None:
-    if t is None:
-        return None
-    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d}Z"
+    """``t`` as RFC 3339, or None when unknown."""
+    return None if t is None else rfc3339(t)
 
 
-def status_info(job: dict, base: str) -> dict:
-    """The OGC statusInfo of a job (plus ``reason`` for failures and cancellations)."""
+def link(href: str, rel: str, type_: str = "application/json", **extra) -> dict:
+    """An OGC link object (``href``, ``rel``, ``type``; ``title``, ``length``... as given)."""
+    return {"href": href, "rel": rel, "type": type_, **extra}
+
+
+def status_info(job: dict, base: str, manifest: dict | None = None) -> dict:
+    """The OGC statusInfo of a job (plus ``reason`` for failures and cancellations, ``planes``
+    for progress, and for a successful job's own document the ``manifest``: every format,
+    extra image and the stack's metadata, which the results document does not hold).
+
+    ``started`` and ``finished`` are left out until known: statusInfo declares them date-time
+    strings, and a null is not one."""
     href = f"{base}/jobs/{job['id']}"
-    links = [{"href": href, "rel": "self", "type": "application/json", "title": "status"}]
+    links = [link(href, "self", title="status")]
     if job["status"] == "successful":
-        links.append({"href": f"{href}/results", "type": "application/json", "title": "results",
-                      "rel": "http://www.opengis.net/def/rel/ogc/1.0/results"})
+        links.append(link(f"{href}/results", REL + "results", title="results"))
     info = {
         "jobID": job["id"],
         "processID": job["process"],
         "type": "process",
         "status": job["status"],
         "message": job["message"] or job["status"],
-        "created": iso(job["created"]),
-        "started": iso(job["started"]),
-        "finished": iso(job["finished"]),
-        "updated": iso(job["updated"]),
+        **{k: iso(job[k]) for k in ("created", "started", "finished", "updated")
+           if job[k] is not None},
         "progress": int(job["progress"]),
         "attempt": int(job["attempt"]),
         "links": links,
@@ -65,35 +72,72 @@ def status_info(job: dict, base: str) -> dict:
         info["reason"] = job["reason"]
     if job["planes_total"]:
         info["planes"] = {"done": int(job["planes_done"]), "total": int(job["planes_total"])}
+    if manifest is not None:
+        info["manifest"] = _manifest_doc(manifest, f"{href}/results")
     return info
 
 
+def _file_link(manifest: dict, base: str, name: str, **extra) -> dict:
+    """The link to the result file ``name``; ``length`` in bytes, ``sha256`` its digest."""
+    meta = manifest["files"][name]
+    return link(f"{base}/{name}", "enclosure", meta["type"], length=meta["bytes"],
+                sha256=meta["sha256"], **extra)
+
+
+def _manifest_doc(manifest: dict, base: str) -> dict:
+    """What a successful job wrote beyond its declared outputs (job document, ``manifest``)."""
+    return {
+        "formats": {fmt: _file_link(manifest, base, FORMATS[fmt][0])
+                    for fmt in manifest["formats"]},
+        "skipped_formats": manifest.get("skipped_formats", {}),
+        "extras": {n: _file_link(manifest, base, n)
+                   for n in ("mip.png", "contact_sheet.png", "all_in_focus.png", "depth.tif",
+                             "xz.png") if n in manifest["files"]},
+        "planes": manifest["planes"],
+        "meta": manifest["meta"],
+        **{k: manifest[k] for k in ("compute_seconds", "refocus_seconds") if k in manifest},
+    }
+
+
 # --- landing and conformance -------------------------------------------------------------------
+REL = "http://www.opengis.net/def/rel/ogc/1.0/"
+#: no ``oas30``: FastAPI serves OpenAPI 3.1, for which Part 1 (1.0) has no conformance class
 CONFORMANCE = [
     "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/core",
     "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/ogc-process-description",
     "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/json",
     "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/job-list",
     "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/dismiss",
-    "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/oas30",
 ]
 
 
-@router.get("/api", tags=["processes"], summary="Landing page (JSON)")
+def openapi_media_type(request: Request) -> str:
+    """The media type of the OpenAPI document as served (its ``openapi`` major.minor)."""
+    version = request.app.openapi()["openapi"]
+    return "application/vnd.oai.openapi+json;version=" + ".".join(version.split(".")[:2])
+
+
 def landing(request: Request) -> dict:
+    """The OGC landing page (``GET /``, JSON)."""
     base = base_url(request)
-    return {"title": "cpi-cl service", "links": [
-        {"href": f"{base}/api", "rel": "self", "type": "application/json"},
-        {"href": f"{base}/openapi.json", "rel": "service-desc",
-         "type": "application/vnd.oai.openapi+json;version=3.0"},
-        {"href": f"{base}/docs", "rel": "service-doc", "type": "text/html"},
-        {"href": f"{base}/conformance", "type": "application/json",
-         "rel": "http://www.opengis.net/def/rel/ogc/1.0/conformance"},
-        {"href": f"{base}/processes", "type": "application/json",
-         "rel": "http://www.opengis.net/def/rel/ogc/1.0/processes"},
-        {"href": f"{base}/jobs", "type": "application/json",
-         "rel": "http://www.opengis.net/def/rel/ogc/1.0/job-list"},
-    ]}
+    return {"title": "cpi-cl service",
+            "description": "Refocus correlation plenoptic imaging data into 3D volumes",
+            "links": [
+                link(f"{base}/", "self", title="this document"),
+                link(f"{base}/?f=html", "alternate", "text/html", title="the web page"),
+                link(f"{base}/api", "service-desc", openapi_media_type(request),
+                     title="the OpenAPI document"),
+                link(f"{base}/docs", "service-doc", "text/html", title="API documentation"),
+                link(f"{base}/conformance", REL + "conformance", title="conformance classes"),
+                link(f"{base}/processes", REL + "processes", title="processes"),
+                link(f"{base}/jobs", REL + "job-list", title="your jobs"),
+            ]}
+
+
+@router.get("/api", tags=["processes"], summary="The OpenAPI document (service-desc)",
+            response_class=JSONResponse)
+def openapi_document(request: Request) -> Response:
+    return JSONResponse(request.app.openapi(), media_type=openapi_media_type(request))
 
 
 @router.get("/conformance", tags=["processes"], summary="Conformance classes")
@@ -106,7 +150,7 @@ def conformance() -> dict:
 def list_processes(request: Request) -> dict:
     base = base_url(request)
     return {"processes": [describe(p, base, summary=True) for p in PROCESSES],
-            "links": [{"href": f"{base}/processes", "rel": "self", "type": "application/json"}]}
+            "links": [link(f"{base}/processes", "self")]}
 
 
 @router.get("/processes/{process_id}", tags=["processes"], summary="Describe a process")
@@ -116,9 +160,25 @@ def get_process(process_id: str, request: Request) -> dict:
     return describe(process_id, base_url(request))
 
 
-def _submit(request: Request, who: Principal, pid: str, inputs: dict,
+def refuse_unsupported(body: RefocusRequest | ReconstructRequest) -> None:
+    """``response: raw`` and a ``subscriber`` (Part 1's callback class) are refused with 501,
+    the standard's answer for functionality a server does not support: the results are several
+    files (the document links them), and the service calls no URL a client names."""
+    if body.response == "raw":
+        raise Problem(501, "raw-response-not-supported",
+                      'response "raw" is not supported: a job has several outputs; ask for '
+                      '"document" (the default) and follow its links')
+    if body.subscriber is not None:
+        raise Problem(501, "callback-not-supported",
+                      "subscriber callbacks are not supported; poll the job's status "
+                      "(GET /jobs/{jobID})")
+
+
+def _submit(request: Request, who: Principal, pid: str, body: RefocusRequest | ReconstructRequest,
             idempotency_key: str | None) -> Response:
     store, s = request.app.state.store, request.app.state.settings
+    refuse_unsupported(body)
+    inputs = body.inputs.model_dump()
     if idempotency_key is not None and not (0 < len(idempotency_key) <= 255):
         raise Problem(400, "invalid-header", "Idempotency-Key must be 1-255 characters")
     ds = store.dataset(inputs["dataset"])
@@ -129,7 +189,7 @@ def _submit(request: Request, who: Principal, pid: str, inputs: dict,
         raise Problem(400, "wrong-dataset-kind",
                       f"process {pid} needs a {want} dataset; {ds['id']} holds "
                       f"{ds['info']['kind']}")
-    if pid == "reconstruct" and not reconstruct_available():
+    if not process_available(pid):
         raise Problem(501, "process-unavailable",
                       "reconstruct needs the frame-correlation module (cpi_cl.correlation), which "
                       "this server does not have yet")
@@ -169,7 +229,7 @@ _EXEC_RESPONSES = {201: {"description": "job accepted; Location names it"},
 def execute_refocus(body: RefocusRequest, request: Request,
                     who: Caller,
                     idempotency_key: Annotated[str | None, Header()] = None) -> Response:
-    return _submit(request, who, "refocus", body.inputs.model_dump(), idempotency_key)
+    return _submit(request, who, "refocus", body, idempotency_key)
 
 
 @router.post("/processes/reconstruct/execution", tags=["processes"], status_code=201,
@@ -177,7 +237,7 @@ def execute_refocus(body: RefocusRequest, request: Request,
 def execute_reconstruct(body: ReconstructRequest, request: Request,
                         who: Caller,
                         idempotency_key: Annotated[str | None, Header()] = None) -> Response:
-    return _submit(request, who, "reconstruct", body.inputs.model_dump(), idempotency_key)
+    return _submit(request, who, "reconstruct", body, idempotency_key)
 
 
 @router.post("/processes/{process_id}/execution", tags=["processes"], include_in_schema=False)
@@ -190,11 +250,26 @@ def execute_unknown(process_id: str) -> Response:
 def list_jobs(request: Request, who: Caller,
               status: Annotated[list[Status] | None, Query()] = None,
               processID: Annotated[list[str] | None, Query()] = None,  # noqa: N803 (OGC name)
-              limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> dict:
-    rows = request.app.state.store.jobs(None if who.admin else who.user, status, processID, limit)
+              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+              offset: Annotated[int, Query(ge=0, le=10**9,
+                                           description="jobs to skip (follow next/prev)")] = 0,
+              ) -> dict:
+    """Newest first, ``limit`` a page; ``next`` and ``prev`` links keep the filters."""
+    rows = request.app.state.store.jobs(None if who.admin else who.user, status, processID,
+                                        limit + 1, offset)
     base = base_url(request)
-    return {"jobs": [status_info(r, base) for r in rows],
-            "links": [{"href": f"{base}/jobs", "rel": "self", "type": "application/json"}]}
+
+    def page(at: int) -> str:
+        query = [("status", v) for v in status or ()] + \
+                [("processID", v) for v in processID or ()] + [("limit", limit), ("offset", at)]
+        return f"{base}/jobs?{urlencode(query)}"
+
+    links = [link(page(offset), "self")]
+    if len(rows) > limit:
+        links.append(link(page(offset + limit), "next"))
+    if offset > 0:
+        links.append(link(page(max(offset - limit, 0)), "prev"))
+    return {"jobs": [status_info(r, base) for r in rows[:limit]], "links": links}
 
 
 def _job(request: Request, who: Principal, job_id: str) -> dict:
@@ -206,7 +281,10 @@ def _job(request: Request, who: Principal, job_id: str) -> dict:
 
 @router.get("/jobs/{job_id}", tags=["jobs"], summary="Status of a job")
 def get_job(job_id: str, request: Request, who: Caller) -> dict:
-    return status_info(_job(request, who, job_id), base_url(request))
+    """statusInfo; a successful job's also has its ``manifest`` (formats, extras, metadata)."""
+    job = _job(request, who, job_id)
+    manifest = json.loads(job["results"]) if job["status"] == "successful" else None
+    return status_info(job, base_url(request), manifest)
 
 
 @router.get("/jobs/{job_id}/events", tags=["jobs"], summary="The job's history")
@@ -258,26 +336,14 @@ def get_results(job_id: str, request: Request, who: Caller,
                           + f" (have {', '.join(manifest['formats'])})")
         return _file(request, job_id, name, manifest["files"][name])
     base = f"{base_url(request)}/jobs/{job_id}/results"
-
-    def link(name: str) -> dict:
-        meta = manifest["files"][name]
-        return {"href": f"{base}/{name}", "type": meta["type"], "bytes": meta["bytes"],
-                "sha256": meta["sha256"]}
-
+    # the declared outputs only (results.yaml); the other formats, extra images and metadata
+    # are in the job's document (``manifest``)
     main = "stack.exr" if "stack.exr" in manifest["files"] else "stack.npz"
-    doc = {
-        "stack": link(main),
-        "formats": {fmt: link(FORMATS[fmt][0]) for fmt in manifest["formats"]},
-        "skipped_formats": manifest.get("skipped_formats", {}),
-        "previews": [{**link(p["name"]), "z": p["z"]} for p in manifest["previews"]],
-        "depth": None if manifest["depth"] is None else link(manifest["depth"]),
-        "extras": {n: link(n) for n in ("mip.png", "contact_sheet.png", "all_in_focus.png",
-                                        "depth.tif", "xz.png") if n in manifest["files"]},
-        "planes": manifest["planes"],
-        "meta": manifest["meta"],
-        "compute_seconds": manifest.get("compute_seconds"),
-        "refocus_seconds": manifest.get("refocus_seconds"),
-    }
+    doc = {"stack": _file_link(manifest, base, main),
+           "previews": [_file_link(manifest, base, p["name"], z=p["z"])
+                        for p in manifest["previews"]]}
+    if manifest["depth"] is not None:
+        doc["depth"] = _file_link(manifest, base, manifest["depth"])
     return JSONResponse(doc)
 
 

@@ -354,7 +354,9 @@ class Store:
         return self.one("SELECT * FROM jobs WHERE id = ?", (job_id,))
 
     def jobs(self, user: str | None, status: list[str] | None = None,
-             process: list[str] | None = None, limit: int = 100) -> list[dict]:
+             process: list[str] | None = None, limit: int = 100,
+             offset: int = 0) -> list[dict]:
+        """Jobs newest first; ``offset`` skips that many (the job list's pages)."""
         where, args = [], []
         if user is not None:
             where.append("user = ?")
@@ -368,7 +370,8 @@ class Store:
         sql = "SELECT * FROM jobs"
         if where:
             sql += " WHERE " + " AND ".join(where)
-        return self.all(sql + " ORDER BY created DESC, rowid DESC LIMIT ?", (*args, limit))
+        return self.all(sql + " ORDER BY created DESC, rowid DESC LIMIT ? OFFSET ?",
+                        (*args, limit, offset))
 
     def dismiss(self, job_id: str, cleanup: Callable[[dict], None]) -> dict | None:
         """Cancel an active job or remove a finished one: status ``dismissed``. ``cleanup(job)``

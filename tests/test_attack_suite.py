@@ -568,7 +568,9 @@ def test_json_body_abuse(env):
         t.record(cat, f"without {key}", _post_job(env, body), allowed={422})
     for name, body in (("top-level extra", {**good, "evil": 1}),
                        ("outputs string", {**good, "outputs": "x"}),
-                       ("response raw", {**good, "response": "raw"}),
+                       # "raw" itself is well-formed and refused with the standard's 501
+                       # (tests/test_ogc_clients.py); a response mode that does not exist is 422
+                       ("response rawest", {**good, "response": "rawest"}),
                        ("inputs list", {"inputs": []})):
         t.record(cat, name, _post_job(env, body), allowed={422})
     for name, ds, allowed in (("unknown dataset", "0" * 32, {404}),

@@ -59,7 +59,7 @@ def test_process_list_and_descriptions(env):
     assert any(c.endswith("/conf/core") for c in conf)
     landing = requests.get(env["url"] + "/", headers={"Accept": "application/json"}).json()
     assert {"service-desc", "self"} <= {link["rel"] for link in landing["links"]}
-    assert "<html" in requests.get(env["url"] + "/").text
+    assert "<html" in requests.get(env["url"] + "/", headers={"Accept": "text/html"}).text
 
 
 def test_submission_answers_201_with_location_and_status_info(env):
@@ -68,7 +68,7 @@ def test_submission_answers_201_with_location_and_status_info(env):
     st = r.json()
     assert r.headers["location"] == f"{env['url']}/jobs/{st['jobID']}"
     assert st["status"] == "accepted" and st["progress"] == 0 and st["processID"] == "refocus"
-    assert st["created"].endswith("Z") and st["started"] is None
+    assert st["created"].endswith("Z") and "started" not in st
     not_ready = requests.get(f"{env['url']}/jobs/{st['jobID']}/results", headers=auth(env["tok"]))
     body = problem(not_ready, 404, "result-not-ready")
     assert body["type"] == OGC + "result-not-ready"

@@ -84,7 +84,7 @@ def test_poll_shows_progress_and_the_downloads_equal_the_library(env, finished, 
     assert {s for s, _ in seen} <= {"accepted", "running", "successful"}
     expected = refocus_stack(finished["ds"], expected_plan(Z), "opencl")
     assert_same_stack(load_stack_npz(c.download(finished["job"], tmp_path / "s.npz")), expected)
-    formats = c.results(finished["job"])["formats"]
+    formats = st["manifest"]["formats"]
     if "exr" not in formats:
         pytest.skip(f"no EXR writer on this server (formats: {sorted(formats)})")
     from cpi_cl.volumes.read import read_stack
@@ -95,9 +95,10 @@ def test_poll_shows_progress_and_the_downloads_equal_the_library(env, finished, 
 def test_results_document_previews_and_depth(env, finished):
     tok = env["tokens"]["alice"]
     c = Client(env["srv"].url, tok)
-    c.wait(finished["job"], progress=False, timeout=120)
+    st = c.wait(finished["job"], progress=False, timeout=120)
     doc = c.results(finished["job"])
-    assert doc["stack"]["href"].endswith("/stack.exr" if "exr" in doc["formats"] else ".npz")
+    assert doc["stack"]["href"].endswith(
+        "/stack.exr" if "exr" in st["manifest"]["formats"] else ".npz")
     assert len(doc["previews"]) == len(Z)
     assert sorted(p["z"] for p in doc["previews"]) == list(Z)
     for link in [doc["previews"][0], doc["previews"][-1], doc["depth"]]:
@@ -265,7 +266,7 @@ def test_unequal_z_steps_give_the_per_plane_formats_and_say_why_not_the_cubes(en
     job = client.submit(body.pop("dataset"), **body)
     status = client.wait(job, progress=False, timeout=120)
     assert status["status"] == "successful", status
-    results = client.results(job)
+    results = status["manifest"]  # the job's document: every format, and why one is missing
     assert "exr" in results["formats"] and "npz" in results["formats"]
     assert "ome-tiff" not in results["formats"]
     assert set(results.get("skipped_formats", {})) == {"ome-tiff", "ome-zarr"}

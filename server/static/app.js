@@ -164,10 +164,12 @@ async function showJob() {
   $("#job-status").className = `status-${st.status}`;
   $("#job-section").dataset.status = st.status;
   $("#job-message").textContent = st.message || "";
-  if (st.status === "successful" && !state.results) await showResults(id);
+  if (st.status === "successful" && !state.results) await showResults(id, st);
 }
 
-async function showResults(id) {
+// the results document holds the declared outputs (stack, previews, depth); every format's
+// link is in the job's own document (st.manifest)
+async function showResults(id, st) {
   const res = await (await api(`/jobs/${id}/results`)).json();
   state.results = res;
   const slider = $("#zslider");
@@ -177,11 +179,11 @@ async function showResults(id) {
   if (res.depth) $("#depth img").src = await blobUrl(res.depth.href);
   const dl = $("#downloads");
   dl.innerHTML = "";
-  for (const [fmt, link] of Object.entries(res.formats)) {
+  for (const [fmt, link] of Object.entries(st.manifest.formats)) {
     const b = document.createElement("button");
     b.type = "button";
     b.dataset.format = fmt;
-    b.textContent = `download ${fmt} (${(link.bytes / 1024).toFixed(0)} KiB)`;
+    b.textContent = `download ${fmt} (${(link.length / 1024).toFixed(0)} KiB)`;
     b.addEventListener("click", () => download(link.href));
     dl.appendChild(b);
   }
