@@ -33,6 +33,7 @@ router = APIRouter()
 log = logs.get("jobs")
 Status = Literal["accepted", "running", "successful", "failed", "dismissed"]
 FormatName = Literal["exr", "ome-tiff", "ome-zarr", "npz"]
+REL = "http://www.opengis.net/def/rel/ogc/1.0/"
 
 
 def iso(t: float | None) -> str | None:
@@ -100,7 +101,6 @@ def _manifest_doc(manifest: dict, base: str) -> dict:
 
 
 # --- landing and conformance -------------------------------------------------------------------
-REL = "http://www.opengis.net/def/rel/ogc/1.0/"
 #: no ``oas30``: FastAPI serves OpenAPI 3.1, for which Part 1 (1.0) has no conformance class
 CONFORMANCE = [
     "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/core",
