@@ -70,9 +70,9 @@ def _env(tmp_path: Path, impl: str, limit: int | None) -> dict[str, str]:
     vendors.mkdir()
     if lib != "bundled":
         (vendors / f"{impl}.icd").write_text(lib + "\n")
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("PYOPENCL_CTX", "OCL_ICD_FILENAMES", "CPI_CL_FORCE_GPU_PATH")
-           and not k.startswith("POCL_")}
+    env = {k: v for k, v in os.environ.items() if k not in (
+        "PYOPENCL_CTX", "OCL_ICD_FILENAMES", "CPI_CL_FORCE_GPU_PATH", "POCL_MAX_WORK_GROUP_SIZE",
+        "POCL_WORK_GROUP_METHOD", "RUSTICL_ENABLE")}
     env.update(extra, OCL_ICD_VENDORS=str(vendors))
     if limit is not None:
         env["POCL_MAX_WORK_GROUP_SIZE"] = str(limit)
