@@ -264,10 +264,11 @@ def axis_grid(
             raise GeometryError(f"aperture radius must be positive, got {aperture_radius!r}")
         t_span = 2.0 * aperture_radius
         t_centre = 0.0
-    if not (math.isfinite(fov / dx) and math.isfinite(t_span / dt)):  # 2 * 1e308 is inf
+    # fov / dx <= N_A + N_B (eqs. 4, 22), but t_span / dt overflows: 2 * 1e308 is inf
+    if not math.isfinite(float(t_span) / float(dt)):
         raise ResourceLimitError(
-            f"plane grid of {fov / dx:g} x {t_span / dt:g} samples per axis is not finite; check "
-            f"the coefficients and the aperture radius ({aperture_radius!r})")
+            "plane grid with an infinite number of t samples per axis; check the coefficients "
+            f"and the aperture radius ({aperture_radius!r})")
     n_x = max(1, round_half_up(fov / dx))
     n_t = max(1, round_half_up(t_span / dt))
     if n_x * n_t > MAX_AXIS_SAMPLES:

@@ -9,7 +9,8 @@ The mutants are applied in a private copy of the tree (``git archive HEAD`` by d
 working tree with ``--worktree``) under a temporary folder, never in the checkout itself; the
 copy is run with the checkout's interpreter and no bytecode cache, so every run imports the
 mutated source. Mutants: the hand-made ones of issue 10 (``HAND``) plus a deterministic sample
-of generated ones per file (``--max`` in all, ``--seed``).
+of generated ones per file (``--max`` in all, ``--seed``), leaving out the generated mutants
+judged equivalent (``EQUIVALENT``, each with its reason).
 
 Usage: ``python tools/mutants.py [--max 40] [--timeout 300] [--worktree] [--list]``.
 """
@@ -36,12 +37,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 #: the files under test and the fast test subset that guards each (paths relative to ROOT)
 TARGETS: dict[str, list[str]] = {
-    "cpi_cl/geometry.py": ["tests/test_geometry.py", "tests/test_physics.py"],
+    "cpi_cl/geometry.py": ["tests/test_mutation_gaps.py", "tests/test_geometry.py",
+                           "tests/test_physics.py"],
     "cpi_cl/sampling.py": ["tests/test_engines.py", "tests/test_physics.py"],
-    "cpi_cl/optics.py": ["tests/test_optics_values.py", "tests/test_geometry.py",
-                         "tests/test_physics.py"],
+    "cpi_cl/optics.py": ["tests/test_mutation_gaps.py", "tests/test_optics_values.py",
+                         "tests/test_geometry.py", "tests/test_physics.py"],
     "cpi_cl/correlation/moments.py": ["tests/test_correlation_numerics.py"],
-    "server/tus.py": ["tests/test_server_tus.py", "tests/test_attack_uploads.py"],
+    "server/tus.py": ["tests/test_mutation_gaps.py", "tests/test_server_tus.py",
+                      "tests/test_attack_uploads.py"],
     "server/store.py": ["tests/test_server_fencing.py", "tests/test_server_api.py",
                         "tests/test_server_tus.py"],
 }
@@ -79,9 +82,9 @@ HAND = [
     Hand("cpi_cl/geometry.py", "n_t = max(1, round_half_up(t_span / dt))",
          "n_t = max(1, round_half_up(t_span / dt) - 1)",
          "geometry: one t sample too few per axis"),
-    Hand("cpi_cl/sampling.py", "last = np.floor((t_hi - t0) / grid.dt) + 1",
-         "last = np.floor((t_hi - t0) / grid.dt)",
-         "sampling: the last t sample of a range dropped"),
+    Hand("cpi_cl/sampling.py", "xb = grid.a[1, 0] * x + grid.a[1, 1] * t",
+         "xb = grid.a[1, 0] * x - grid.a[1, 1] * t",
+         "sampling: detector B's coordinate takes t with the wrong sign"),
     Hand("cpi_cl/correlation/moments.py", "da, db = s2.mean_a - s1.mean_a,",
          "da, db = s1.mean_a - s2.mean_a,",
          "moments: merging two partial states, detector A's mean difference has the wrong sign"),
@@ -95,6 +98,31 @@ HAND = [
     Hand("server/store.py", "if busy:", "if not busy:",
          "store: a dataset with running jobs deleted, an idle one kept"),
 ]
+
+#: Generated mutants that no test can tell from the original, left out of the sample:
+#: (file, text in the original line, mutation label, why).
+EQUIVALENT = [
+    ("cpi_cl/optics.py", "zip(zs, alpha, beta, strict=True)", "True -> False",
+     "the three lengths are checked just before"),
+    ("server/store.py", "check_same_thread=False", "False -> True",
+     "each thread opens its own connection (threading.local)"),
+    ("server/store.py", "PRAGMA busy_timeout={BUSY_TIMEOUT_MS}", "call c.execute() dropped",
+     "sqlite3.connect(timeout=...) sets the same busy timeout"),
+    ("cpi_cl/sampling.py", "EDGE_TOLERANCE * da.pitch, EDGE_TOLERANCE * db.pitch", "* -> /",
+     "the tolerance only widens the candidate t range; the stencil decides what is inside"),
+    ("cpi_cl/sampling.py", "last = np.floor((t_hi - t0) / grid.dt) + 1", "+ -> -",
+     "the one-sample widening of the candidate range; the stencil decides what is inside"),
+    ("cpi_cl/sampling.py", "first = np.ceil((t_lo - t0) / grid.dt) - 1", "- -> +",
+     "the one-sample widening of the candidate range; the stencil decides what is inside"),
+    ("cpi_cl/sampling.py", "if n_samples * n_stencil > MAX_AXIS_NNZ:", "> -> >=",
+     "an operator of exactly MAX_AXIS_NNZ entries (hundreds of MB) is beyond a unit test"),
+]
+
+
+def equivalent(m: Mutant) -> bool:
+    return any(m.file == f and text in m.old and m.label == label
+               for f, text, label, _ in EQUIVALENT)
+
 
 SWAPS = {"==": "!=", "!=": "==", "<": "<=", "<=": "<", ">": ">=", ">=": ">", "+": "-",
          "-": "+", "*": "/", "/": "*", "//": "/", "and": "or", "or": "and", "True": "False",
@@ -150,9 +178,11 @@ def generated(file: str, source: str) -> list[Mutant]:
 
     def add(line: int, new: str, label: str) -> None:
         old = lines[line - 1]
+        m = Mutant(file, line, old, new, label)
         if new != old and line in inside and line not in docstrings and \
-                "log." not in old and _compiles(_with_line(source, line, new)):
-            out.append(Mutant(file, line, old, new, label))
+                "log." not in old and not equivalent(m) and \
+                _compiles(_with_line(source, line, new)):
+            out.append(m)
 
     for tok in tokenize.generate_tokens(io.StringIO(source).readline):
         (row, col), (erow, ecol) = tok.start, tok.end
@@ -206,7 +236,9 @@ def choose(tree: Path, budget: int, seed: int, files: list[str]) -> tuple[list[M
     hand = [m for m in hand if m.file in files]
     left = max(0, budget - len(hand))
     rng = random.Random(seed)
-    per = {f: generated(f, (tree / f).read_text()) for f in files}
+    known = {(m.file, m.line, m.new) for m in hand}
+    per = {f: [m for m in generated(f, (tree / f).read_text())
+               if (m.file, m.line, m.new) not in known] for f in files}
     picked: list[Mutant] = []
     order = list(files)
     while left and any(per.values()):

@@ -1,0 +1,68 @@
+"""The gaps that ``make mutants`` (tools/mutants.py) found: each test here kills a one-line mutant
+that survived every other test of its file (the mutant is named in the test's comment)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import requests
+
+from cpi_cl.errors import GeometryError, ResourceLimitError
+from cpi_cl.geometry import AxisCoefficients, DetectorAxis, axis_grid
+from cpi_cl.optics import ArbitraryPlanes
+from tests.attack_cases import TUS, metadata
+from tests.server_fixtures import Server, auth, make_token
+
+
+@pytest.mark.parametrize("pitch", [0.0, -0.1, math.inf, math.nan])
+def test_a_detector_pitch_must_be_finite_and_positive(pitch):
+    # geometry.py: `math.isfinite(self.pitch) and self.pitch > 0` with `or`
+    with pytest.raises(GeometryError, match="pitch"):
+        DetectorAxis(8, pitch)
+
+
+def test_only_a_zero_focal_length_is_refused():
+    # optics.py: `if self.f == 0` with 1 (a lens of f = 1 is as good as any other)
+    with pytest.raises(GeometryError, match="focal length"):
+        ArbitraryPlanes(0.0, 210.0, 190.0)
+    assert ArbitraryPlanes(1.0, 210.0, 190.0).magnifications() == (1 / 209, 1 / 189)
+
+
+def test_a_t_grid_too_fine_to_count_is_a_resource_limit():
+    # geometry.py: `float(t_span) / float(dt)` with `*` (1e300 * 1e-12 is finite,
+    # 1e300 / 1e-12 is not; the count would end in an OverflowError, a 500 in the service)
+    da, db = DetectorAxis(8, 1e-12), DetectorAxis(8, 1e-12)
+    co = AxisCoefficients(1.0, 1.0, 1.0, -1.0)
+    with pytest.raises(ResourceLimitError, match="infinite number of t samples"):
+        axis_grid(co, da, db, aperture_radius=1e300)
+
+
+def test_a_chunked_patch_past_upload_length_keeps_nothing(tmp_path):
+    # tus.py: `start + written + len(buf) + len(chunk) > length` without `+ len(chunk)`: a body
+    # without Content-Length that overflows in its last piece was written past the end
+    data = tmp_path / "data"
+    tok = make_token(data, "alice")
+    with Server(data, workers=0) as srv:
+        r = requests.post(f"{srv.url}/uploads", timeout=30, headers={
+            **TUS, **auth(tok), "Upload-Length": "64",
+            "Upload-Metadata": metadata(filename="g.npz")})
+        assert r.status_code == 201, r.text
+        loc = srv.url + "/uploads/" + r.headers["location"].rstrip("/").rsplit("/", 1)[-1]
+
+        def patch(offset: int, body) -> requests.Response:
+            return requests.patch(loc, data=body, timeout=30, headers={
+                **TUS, **auth(tok), "Upload-Offset": str(offset),
+                "Content-Type": "application/offset+octet-stream"})
+
+        def offset() -> int:
+            h = requests.head(loc, headers={**TUS, **auth(tok)}, timeout=30)
+            return int(h.headers["upload-offset"])
+
+        assert patch(0, bytes(32)).status_code == 204
+        for pieces in ([bytes(20), bytes(20)], [bytes(40)], [bytes(16), bytes(16), b"x"]):
+            r = patch(32, iter(pieces))
+            assert r.status_code == 400, (pieces, r.status_code, r.text)
+            assert offset() == 32
+        assert patch(32, iter([bytes(16), bytes(15)])).status_code == 204  # up to the end: fine
+        assert offset() == 63
