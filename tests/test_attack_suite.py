@@ -227,10 +227,11 @@ def env(tmp_path_factory, request):
         for tok, job in zip((alice, bob), jobs, strict=True):
             Client(srv.url, tok).wait(job, progress=False, timeout=240)
         files = Client(srv.url, alice).results(jobs[0])["stack"]
+        size = files.get("length", files.get("bytes"))  # OGC links say length (issue 15)
         e = Env(srv, base, alice, bob, good, hashlib.sha256(good_path.read_bytes()).hexdigest(),
                 good_path.read_bytes(), bob_dataset, bob_path,
                 hashlib.sha256(bob_file.read_bytes()).hexdigest(), bob_upload, 10,
-                jobs[0], _path(files["href"]).rsplit("/", 1)[-1], files["length"], jobs[1])
+                jobs[0], _path(files["href"]).rsplit("/", 1)[-1], size, jobs[1])
         yield e
     finally:
         srv.stop()
