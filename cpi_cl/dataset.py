@@ -3,11 +3,14 @@
 Axis order: a 2D Gamma is ``gamma[xa, xb]`` (1D detectors); a 4D Gamma is
 ``gamma[ya, xa, yb, xb]`` (two image sensors, row-major images). Pitches and offsets are in
 detector length units (the unit of the optics model's lengths), given per detector either as a
-scalar (same for y and x) or as a ``(y, x)`` pair.
+scalar (same for y and x) or as a ``(y, x)`` pair. That unit is the dataset's ``unit``
+(:mod:`cpi_cl.units`: ``mm``, ``um``...), or ``unknown`` when the file does not say: it is
+carried into everything refocused from the dataset, never assumed.
 
 Files: ``.npz`` with arrays ``gamma``, ``pitch_a``, ``pitch_b`` and optional ``offset_a``,
-``offset_b`` (read with ``allow_pickle=False``); HDF5 (``.h5``/``.hdf5``) with a dataset
-``gamma`` and the same names as datasets or as attributes of the root group. Files written by
+``offset_b`` and an optional 0-d string array ``unit`` (read with ``allow_pickle=False``); HDF5
+(``.h5``/``.hdf5``) with a dataset ``gamma`` and the same names as datasets or as attributes of
+the root group (``unit``: a string attribute of the root group or of ``gamma``). Files written by
 ``cpi-cl correlate`` (versioned layout, ``docs/dataset-format.md``) are read the same way; a
 layout version newer than this code knows is refused.
 """
@@ -25,8 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.errors import DatasetError
+from cpi_cl.errors import CPIError, DatasetError
 from cpi_cl.geometry import DetectorAxis
+from cpi_cl.units import UNKNOWN, parse_unit
 
 MAX_NAN_SCAN_CHUNK = 1 << 24
 
@@ -50,13 +54,15 @@ def _pair(name: str, value: object, default: float | None = None) -> tuple[float
 
 @dataclass(frozen=True)
 class Dataset:
-    """Gamma with its detectors. ``pitch_*``/``offset_*`` are ``(y, x)`` pairs (y unused in 2D)."""
+    """Gamma with its detectors. ``pitch_*``/``offset_*`` are ``(y, x)`` pairs (y unused in 2D),
+    in ``unit`` (a canonical id of :mod:`cpi_cl.units`, or ``unknown``)."""
 
     gamma: np.ndarray
     pitch_a: tuple[float, float]
     pitch_b: tuple[float, float]
     offset_a: tuple[float, float] = (0.0, 0.0)
     offset_b: tuple[float, float] = (0.0, 0.0)
+    unit: str = UNKNOWN
 
     @classmethod
     def create(
@@ -67,9 +73,11 @@ class Dataset:
         offset_a: object = None,
         offset_b: object = None,
         *,
+        unit: object = None,
         check_finite: bool = True,
     ) -> Dataset:
-        """Validate and build a dataset; Gamma is kept as float32 (copied only if needed)."""
+        """Validate and build a dataset; Gamma is kept as float32 (copied only if needed).
+        ``unit``: any spelling :func:`cpi_cl.units.parse_unit` takes; None = unknown."""
         g = np.asarray(gamma)
         if g.ndim not in (2, 4):
             raise DatasetError(
@@ -86,7 +94,18 @@ class Dataset:
         for name, p in (("pitch_a", pa), ("pitch_b", pb)):
             if min(p) <= 0:
                 raise DatasetError(f"{name} must be positive, got {p}")
-        return cls(g, pa, pb, _pair("offset_a", offset_a, 0.0), _pair("offset_b", offset_b, 0.0))
+        try:
+            u = parse_unit(unit, "dataset length unit")
+        except CPIError as exc:
+            raise DatasetError(str(exc)) from exc
+        return cls(g, pa, pb, _pair("offset_a", offset_a, 0.0), _pair("offset_b", offset_b, 0.0),
+                   u)
+
+    def with_unit(self, unit: object) -> Dataset:
+        """This dataset with its length unit set to ``unit`` (an override: nothing rescaled)."""
+        from dataclasses import replace
+
+        return replace(self, unit=parse_unit(unit, "length unit"))
 
     @property
     def four_d(self) -> bool:
@@ -169,13 +188,14 @@ def _load_npz(p: Path, max_bytes: int | None) -> Dataset:
             raise DatasetError(f"{p}: missing arrays {missing} (has {z.names})")
         items = {k: z.read(k, max_elements=None if k == "gamma" else 2)
                  for k in DATASET_KEYS if k in z}
-    return Dataset.create(**items)
+        unit = z.read_text("unit") if "unit" in z else None
+    return Dataset.create(**items, unit=unit)
 
 
 def _load_h5(p: Path, max_bytes: int | None) -> Dataset:
     import h5py
 
-    from cpi_cl.safeio import h5_attribute, h5_dataset, h5_read, h5_small
+    from cpi_cl.safeio import h5_attribute, h5_dataset, h5_read, h5_small, h5_text_attribute
 
     with h5py.File(p, "r") as f:
         version = h5_attribute(f, "cpi_cl_format_version", 1)
@@ -189,12 +209,16 @@ def _load_h5(p: Path, max_bytes: int | None) -> Dataset:
         items = {k: h5_small(f, k, gamma=g) for k in DATASET_KEYS[1:]}
         if items["pitch_a"] is None or items["pitch_b"] is None:
             raise DatasetError(f"{p}: pitch_a and pitch_b are required (dataset or attribute)")
+        unit = h5_text_attribute(f, "unit")
+        if unit is None:
+            unit = h5_text_attribute(g, "unit")
         gamma = h5_read(g, "gamma", max_bytes=max_bytes)
-    return Dataset.create(gamma, **items)
+    return Dataset.create(gamma, **items, unit=unit)
 
 
 def save_dataset_npz(path: str | os.PathLike, ds: Dataset) -> Path:
-    """Write a dataset as ``.npz`` atomically (temporary name, then rename)."""
+    """Write a dataset as ``.npz`` atomically (temporary name, then rename); ``unit`` is
+    written only when known (a file without it reads back as unknown)."""
     from cpi_cl.atomic import atomic_path
 
     p = Path(path)
@@ -207,5 +231,6 @@ def save_dataset_npz(path: str | os.PathLike, ds: Dataset) -> Path:
                 pitch_b=np.asarray(ds.pitch_b),
                 offset_a=np.asarray(ds.offset_a),
                 offset_b=np.asarray(ds.offset_b),
+                **({"unit": np.asarray(ds.unit)} if ds.unit != UNKNOWN else {}),
             )
     return p

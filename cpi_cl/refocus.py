@@ -40,6 +40,8 @@ def refocus_stack(
 
     ``progress(done, total)`` is called after each plane; an exception raised from it stops the
     run (used for cancellation).
+    The stack's lengths (x, y, z, pitches) are in the dataset's unit, recorded as
+    ``meta["unit"]`` (``unknown`` when the dataset does not say).
     """
     eng = make_engine(engine) if isinstance(engine, str) else engine
     layouts = plan_layouts(ds, plan)
@@ -73,6 +75,8 @@ def refocus_stack(
         )
     meta = {
         "software": f"cpi-cl {__version__}",
+        # the dataset's length unit (cpi_cl.units), or "unknown": every writer labels with it
+        "unit": ds.unit,
         "dataset_sha256": dataset_sha256,
         "engine": eng.name,
         "device": eng.device_description(),

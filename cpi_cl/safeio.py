@@ -218,6 +218,22 @@ class NpzReader:
             return flat.reshape(h.shape[::-1]).T
         return flat.reshape(h.shape)
 
+    def read_text(self, name: str, max_chars: int = 64) -> str:
+        """Member ``name`` as one short string (a 0-d or 1-element unicode or bytes array of at
+        most ``max_chars`` characters, e.g. a unit): type and size checked on the header."""
+        h = self.header(name)
+        if h.dtype.kind not in "US" or math.prod(h.shape) != 1 or h.fortran:
+            raise DatasetError(f"array {name!r} of the .npz must be one string")
+        if h.dtype.itemsize > 4 * max_chars:
+            raise DatasetError(f"array {name!r} of the .npz is longer than {max_chars} characters")
+        with self._zip.open(self._members[name]) as fh:
+            fh.read(h.length)
+            raw = fh.read(h.nbytes + 1)
+        if len(raw) != h.nbytes:
+            raise DatasetError(f"array {name!r} of the .npz is truncated or too long")
+        value = np.frombuffer(raw, dtype=h.dtype)[0]
+        return value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
+
     def close(self) -> None:
         self._zip.close()
 
@@ -384,6 +400,31 @@ def h5_attribute(obj, name: str, max_elements: int):
         raise DatasetError(f"attribute {name!r} has no value")
     check_small(f"attribute {name!r}", shape, max_elements)
     return np.asarray(obj.attrs[name], dtype=np.float64)
+
+
+def h5_text_attribute(obj, name: str, max_chars: int = 64) -> str | None:
+    """Attribute ``name`` of ``obj`` as one short string (e.g. a unit); None if absent. Its type
+    (a string, scalar or one element) and, for fixed-length strings, its size are checked
+    before its value is read; the value must be at most ``max_chars`` characters."""
+    from h5py import h5a, h5t
+
+    key = name.encode()
+    if not h5a.exists(obj.id, key):
+        return None
+    aid = h5a.open(obj.id, key)
+    tid = aid.get_type()
+    if tid.get_class() != h5t.STRING:
+        raise DatasetError(f"attribute {name!r} must be a string")
+    if aid.shape is None:
+        raise DatasetError(f"attribute {name!r} has no value")
+    check_small(f"attribute {name!r}", aid.shape, 1)
+    if not tid.is_variable_str() and tid.get_size() > 4 * max_chars:
+        raise DatasetError(f"attribute {name!r} is longer than {max_chars} characters")
+    value = np.asarray(obj.attrs[name]).reshape(-1)[0]
+    text = value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
+    if len(text) > max_chars:
+        raise DatasetError(f"attribute {name!r} is longer than {max_chars} characters")
+    return text
 
 
 def h5_small(f, name: str, max_elements: int = 2, gamma=None):

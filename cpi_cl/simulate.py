@@ -115,12 +115,14 @@ def simulate(
     supersample: int = 2,
     noise: float = 0.0,
     seed: int | None = 0,
+    unit: str | None = None,
 ) -> Dataset:
     """Simulate Gamma for ``layers`` on detectors of ``shape_a``/``shape_b`` pixels.
 
     ``shape_*`` is ``(n,)`` for a 2D gamma or ``(ny, nx)`` for 4D. ``aperture`` carries p1, p2
     (already oriented) and the radius. ``noise`` adds gaussian noise of that standard deviation
-    relative to Gamma's maximum.
+    relative to Gamma's maximum. ``unit``: the length unit of every length given (pitches,
+    offsets, the layers' coordinates), recorded in the dataset (None: unknown).
     """
     if len(shape_a) != len(shape_b) or len(shape_a) not in (1, 2):
         raise CPIError("shape_a and shape_b must both be (n,) or both (ny, nx)")
@@ -152,7 +154,7 @@ def simulate(
     if noise > 0:
         rng = np.random.default_rng(seed)
         gamma += rng.normal(0.0, noise * float(np.abs(gamma).max() or 1.0), gamma.shape)
-    return Dataset.create(gamma.astype(np.float32), pa, pb, offset_a, offset_b)
+    return Dataset.create(gamma.astype(np.float32), pa, pb, offset_a, offset_b, unit=unit)
 
 
 def _centres(n: int, pitch: float, offset: float) -> np.ndarray:

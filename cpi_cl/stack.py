@@ -1,7 +1,8 @@
 """Refocused planes and stacks: per-plane grids, a common voxel grid, and the stack ``.npz``.
 
 A :class:`Plane` keeps its own grid (FOV and dx change with z): ``image[y, x]`` (or ``image[x]``
-for a 2D gamma) with pixel-centre coordinates ``x`` and ``y`` in object-space length units.
+for a 2D gamma) with pixel-centre coordinates ``x`` and ``y`` in object-space length units:
+the dataset's unit, kept as ``meta["unit"]`` (:mod:`cpi_cl.units`; absent = unknown).
 :meth:`Stack.to_common_grid` resamples every plane onto one regular cube ``volume[z, y, x]``.
 """
 
@@ -51,6 +52,13 @@ class Stack:
 
     def __len__(self) -> int:
         return len(self.planes)
+
+    @property
+    def unit(self) -> str:
+        """The canonical length unit of the coordinates (``unknown`` when the meta lacks it)."""
+        from cpi_cl.units import parse_unit
+
+        return parse_unit(self.meta.get("unit"), "stack length unit")
 
     @property
     def four_d(self) -> bool:
@@ -110,7 +118,8 @@ def _ascending(coord: np.ndarray, image: np.ndarray, axis: int):
 
 def save_stack_npz(path: str | os.PathLike, stack: Stack, *, overwrite: bool = True) -> Path:
     """The stack ``.npz``: ``z``, ``alpha``, ``beta`` per plane; ``image_{p:04d}``, ``x_{p:04d}``
-    (and ``y_{p:04d}`` in 4D); metadata as 0-d string arrays ``meta_<key>``. Written atomically."""
+    (and ``y_{p:04d}`` in 4D); metadata as 0-d string arrays ``meta_<key>`` (``meta_unit``: the
+length unit, e.g. ``um``, or ``unknown``). Written atomically."""
     arrays: dict[str, np.ndarray] = {
         "z": stack.z_values(),
         "alpha": np.array([p.alpha for p in stack.planes]),

@@ -29,10 +29,12 @@ from cpi_cl.safeio import (
     h5_check_storage,
     h5_dataset,
     h5_small,
+    h5_text_attribute,
     nbytes,
     npy_file_header,
     strip_path,
 )
+from cpi_cl.units import UNKNOWN, parse_unit
 
 GAMMA_FORMATS = (".npz", ".h5", ".hdf5", ".npy")
 FRAME_FORMATS = (".tif", ".tiff", ".npy")
@@ -96,6 +98,11 @@ def check_metadata(ext: str, kind: str, metadata: dict[str, str]) -> dict:
         v = numbers(key, metadata.get(key))
         if v is not None:
             extra[key] = v
+    if metadata.get("unit"):  # the length unit of the pitches, for files that do not say
+        try:
+            extra["unit"] = parse_unit(metadata["unit"], "metadata unit")
+        except CPIError as exc:
+            raise DatasetError(str(exc)) from exc
     if kind == "frames":
         for key in ("roi_a", "roi_b"):
             v = numbers(key, metadata.get(key), (4,))
@@ -119,8 +126,9 @@ def inspect(path: Path, ext: str, kind: str, extra: dict, *,
     ``info`` has ``format`` (``ext``), ``kind``, ``shape``, ``dtype`` (of the file's primary
     array: Gamma or the frame stack), ``data_bytes`` (that array's uncompressed bytes, shape x
     itemsize: what a worker will hold in memory and what a quota should count), the pitches and
-    offsets found in the file (lists of 1 or 2 floats) and then ``extra`` (upload metadata) for
-    keys the file does not set.
+    offsets found in the file (lists of 1 or 2 floats), ``unit`` (the length unit the file or
+    else the upload metadata gives, canonical; ``unknown`` when neither does) and then ``extra``
+    (upload metadata) for keys the file does not set.
 
     Nothing outside the file is read and nothing is allocated beyond small headers (pitches,
     offsets: at most 2 numbers each); see :mod:`cpi_cl.safeio` for the rules. Data of more than
@@ -134,6 +142,7 @@ def inspect(path: Path, ext: str, kind: str, extra: dict, *,
         info = _inspect(Path(path), ext, max_data_bytes)
         info = {"format": ext, "kind": kind, **info,
                 **{k: v for k, v in extra.items() if k not in info}}
+        info["unit"] = info.get("unit") or UNKNOWN
         if kind == "gamma":
             _check_gamma(info)
         else:
@@ -174,7 +183,19 @@ def _inspect_npz(path: Path, max_bytes: int | None) -> dict:
         for key in SMALL_KEYS:
             if key in z:
                 info[key] = [float(v) for v in z.read(key, max_elements=2).ravel()]
+        if "unit" in z:
+            _set_unit(info, z.read_text("unit"))
     return info
+
+
+def _set_unit(info: dict, text: str | None) -> None:
+    """``info["unit"]`` from the file's unit, when it gives a known one."""
+    try:
+        unit = parse_unit(text, "dataset length unit")
+    except CPIError as exc:
+        raise DatasetError(str(exc)) from exc
+    if unit != UNKNOWN:
+        info["unit"] = unit
 
 
 def _inspect_h5(path: Path, max_bytes: int | None) -> dict:
@@ -197,6 +218,8 @@ def _inspect_h5(path: Path, max_bytes: int | None) -> dict:
             v = h5_small(f, key, gamma=g)
             if v is not None:
                 info[key] = [float(x) for x in v.ravel()]
+        unit = h5_text_attribute(f, "unit")
+        _set_unit(info, unit if unit is not None else h5_text_attribute(g, "unit"))
     for key in ("pitch_a", "pitch_b"):
         if key not in info:
             raise DatasetError(f"the HDF5 file has no {key} (dataset or attribute)")
@@ -291,8 +314,11 @@ def load_gamma(path: str | os.PathLike, info: dict) -> Dataset:
                                    f"{info['shape']}")
             arr = np.load(p, mmap_mode="r", allow_pickle=False)
             return Dataset.create(arr, info["pitch_a"], info["pitch_b"], info.get("offset_a"),
-                                  info.get("offset_b"))
-        return load_dataset(p, max_bytes=limit)
+                                  info.get("offset_b"), unit=info.get("unit"))
+        ds = load_dataset(p, max_bytes=limit)
+        if ds.unit == UNKNOWN and info.get("unit"):  # given at upload for a file that lacks it
+            ds = ds.with_unit(info["unit"])
+        return ds
     except (OSError, ValueError, KeyError, EOFError, RuntimeError) as exc:  # DatasetError too
         raise DatasetError(strip_path(str(exc), p)) from exc
 

@@ -264,7 +264,8 @@ def correlate(frames, info: dict, inputs: dict):
 
     roi_a, roi_b, binning, pitch = frame_parameters(info, inputs)
     result = correlate_arrays(np.asarray(frames), roi_a=roi_a, roi_b=roi_b, bin_a=binning,
-                              bin_b=binning, pitch_a=pitch, pitch_b=pitch)
+                              bin_b=binning, pitch_a=pitch, pitch_b=pitch,
+                              unit=info.get("unit"))  # the pitch's unit, from the upload
     return result.to_dataset()
 
 

@@ -7,8 +7,9 @@ import numpy as np
 
 from cpi_cl.stack import Plane, Stack
 
+#: provenance of the synthetic stacks; their lengths are in mm, and they say so
 META = {"software": "cpi-cl test", "engine": "reference", "device": "none", "correction": True,
-        "dataset_sha256": "0" * 64, "aperture_radius": None, "optics_f": 100.0}
+        "dataset_sha256": "0" * 64, "aperture_radius": None, "optics_f": 100.0, "unit": "mm"}
 
 
 def field(x: np.ndarray, y: np.ndarray, z: float) -> np.ndarray:

@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from cpi_cl.cli.options import pair
+from cpi_cl.cli.options import add_unit_option, pair
 from cpi_cl.errors import CPIError
 
 
@@ -74,13 +74,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--crop", action="store_true",
                    help="drop trailing rows/columns that do not fill a bin (default: error)")
     g.add_argument("--pitch-a", type=pair, default=(1.0, 1.0), metavar="P|PY,PX",
-                   help="D_A sensor pixel pitch before binning (default 1: pixel units)")
+                   help="D_A sensor pixel pitch before binning, in --unit (default 1: pixel "
+                        "units)")
     g.add_argument("--pitch-b", type=pair, default=(1.0, 1.0), metavar="P|PY,PX",
                    help="D_B sensor pixel pitch before binning")
     g.add_argument("--offset-a", type=pair, default=(0.0, 0.0), metavar="O|OY,OX",
                    help="D_A centre offset (refocusing geometry)")
     g.add_argument("--offset-b", type=pair, default=(0.0, 0.0), metavar="O|OY,OX",
                    help="D_B centre offset")
+    add_unit_option(g, "length unit of --pitch-a, --pitch-b, --offset-a, --offset-b, recorded "
+                       "in the dataset and carried into everything refocused from it. Default: "
+                       "unknown (the outputs then claim no physical unit)")
     g = p.add_argument_group("input formats")
     g.add_argument("--raw-dtype", choices=tuple(RAW_DTYPES),
                    help="raw binary input: element type (bit1 = bit-packed 1-bit, MSB first)")
@@ -162,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
                 differential=args.differential, path=args.path, memory_budget=budget,
                 chunk_frames=args.chunk_frames,
                 max_frames=args.max_frames, offset_a=args.offset_a, offset_b=args.offset_b,
-                hash_inputs=not args.no_hash, progress=progress,
+                hash_inputs=not args.no_hash, progress=progress, unit=args.unit,
             )
         finally:
             if bar is not None:

@@ -90,6 +90,15 @@ def flip_axes(text: str) -> tuple[str, ...]:
     return axes
 
 
+def add_unit_option(p, help_text: str) -> None:
+    """``--unit U``: a length unit (``mm``, ``um``/``µm``/``micron``, ``nm``, ``m``...), parsed
+    to its canonical id by :func:`cpi_cl.units.parse_unit`; default None (not given)."""
+    from cpi_cl.units import argparse_unit
+
+    p.add_argument("--unit", type=argparse_unit, default=None, metavar="UNIT",
+                   help=help_text + " (mm, um or µm or micron, nm, m, cm)")
+
+
 def add_model_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("optics model")
     g.add_argument(

@@ -6,11 +6,12 @@ import argparse
 import json
 import time
 
-from cpi_cl.cli.options import add_model_options, add_plane_options, plan_from_args
+from cpi_cl.cli.options import add_model_options, add_plane_options, add_unit_option, plan_from_args
 from cpi_cl.cli.progress import plane_progress
 from cpi_cl.dataset import load_dataset
 from cpi_cl.outputs import output_format, write_stack
 from cpi_cl.refocus import ENGINES, make_engine, refocus_stack
+from cpi_cl.units import symbol
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,6 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_model_options(p)
     add_plane_options(p)
+    add_unit_option(p, "length unit of the dataset's pitches and of all lengths given here "
+                       "(--f, --z...), written into every output; overrides the unit the "
+                       "dataset carries (nothing is rescaled). Default: the dataset's, or "
+                       "unknown")
     p.add_argument(
         "--no-correction",
         action="store_true",
@@ -43,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     output_format(args.output)  # fail on a bad extension before any work
     ds = load_dataset(args.dataset)
+    if args.unit is not None:
+        ds = ds.with_unit(args.unit)
     plan = plan_from_args(args, four_d=ds.four_d)
     engine = make_engine(args.engine)
     update, close = plane_progress(len(plan.planes), enabled=not (args.quiet or args.json))
@@ -58,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         "planes": len(stack),
         "engine": stack.meta["engine"],
         "device": stack.meta["device"],
+        "unit": ds.unit,
         "seconds": round(elapsed, 4),
         "shapes": [list(p.image.shape) for p in stack.planes],
     }
@@ -65,5 +73,5 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print(f"refocused {len(stack)} planes in {elapsed:.2f} s on {summary['device']}")
-        print(f"wrote {path}")
+        print(f"wrote {path} (lengths in {symbol(ds.unit)})")
     return 0

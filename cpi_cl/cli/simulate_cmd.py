@@ -5,11 +5,19 @@ from __future__ import annotations
 import argparse
 import json
 
-from cpi_cl.cli.options import add_model_options, float_list, model_from_args, pair, shape
+from cpi_cl.cli.options import (
+    add_model_options,
+    add_unit_option,
+    float_list,
+    model_from_args,
+    pair,
+    shape,
+)
 from cpi_cl.dataset import save_dataset_npz
 from cpi_cl.errors import CPIError
 from cpi_cl.optics import Orientation, plan_from_model
 from cpi_cl.simulate import PROFILES, Layer, simulate
+from cpi_cl.units import symbol
 
 
 def layer_spec(text: str) -> tuple[float, str, list[float]]:
@@ -45,6 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="D_A pixel pitch: P or PY,PX (in the length unit of all lengths)")
     p.add_argument("--pitch-b", type=pair, required=True,
                    help="D_B pixel pitch: P or PY,PX")
+    add_unit_option(p, "the length unit of every length given (--f, --za, --pitch-a, layer "
+                       "positions...), recorded in the dataset. Default: unknown")
     p.add_argument("--aperture", type=float, metavar="RADIUS", help="limiting aperture radius")
     p.add_argument("--supersample", type=int, default=2, help="sub-samples per pixel axis")
     p.add_argument("--noise", type=float, default=0.0, help="gaussian noise, relative to max")
@@ -94,10 +104,12 @@ def run(args: argparse.Namespace) -> int:
         supersample=args.supersample,
         noise=args.noise,
         seed=args.seed,
+        unit=args.unit,
     )
     path = save_dataset_npz(out, ds)
     if args.json:
-        print(json.dumps({"output": str(path), "gamma_shape": list(ds.gamma.shape)}))
+        print(json.dumps({"output": str(path), "gamma_shape": list(ds.gamma.shape),
+                          "unit": ds.unit}))
     else:
-        print(f"wrote {path} (gamma {tuple(ds.gamma.shape)})")
+        print(f"wrote {path} (gamma {tuple(ds.gamma.shape)}, lengths in {symbol(ds.unit)})")
     return 0

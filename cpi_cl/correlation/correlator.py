@@ -46,6 +46,7 @@ from cpi_cl.correlation.opencl_path import (
     choose_path,
 )
 from cpi_cl.errors import CPIError, FramesError, ResourceLimitError
+from cpi_cl.units import UNKNOWN, parse_unit
 
 QUANTITIES = ("gamma", "g2-1")
 DEFAULT_MAX_CHUNK = 1024
@@ -61,7 +62,8 @@ class CorrelationResult:
     binned images of each detector (``pseudo_ghost_a[r_a] = sum_rb Gamma(r_a, r_b)`` of Gamma
     with ``kappa``, also when g2 - 1 is stored); ``frame_sums_*`` float64 per-frame sums of the
     binned ROI (drift; the buckets ``S_A``, ``S_B`` of a differential Gamma); pitches ``(y, x)``
-    of the binned pixels in detector length units. ``differential``: Gamma is Gamma_diff, with
+    of the binned pixels in detector length units, ``unit`` (:mod:`cpi_cl.units`: ``um``, ``mm``...
+    or ``unknown``). ``differential``: Gamma is Gamma_diff, with
     ``buckets`` its diagnostics (:func:`~cpi_cl.correlation.moments.bucket_diagnostics`: ``k_a``
     and ``cov_a_bucket`` images of D_A's shape, ``k_b``, ``cov_b_bucket`` of D_B's, scalars).
     """
@@ -93,13 +95,14 @@ class CorrelationResult:
     software: str = f"cpi-cl {__version__}"
     differential: bool = False
     buckets: dict = field(default_factory=dict)
+    unit: str = UNKNOWN
 
     def to_dataset(self):
         """The :class:`cpi_cl.dataset.Dataset` that refocusing reads."""
         from cpi_cl.dataset import Dataset
 
         return Dataset.create(self.gamma, self.pitch_a, self.pitch_b, self.offset_a,
-                              self.offset_b)
+                              self.offset_b, unit=self.unit)
 
     def summary(self) -> dict:
         """A JSON-friendly summary (no arrays)."""
@@ -113,6 +116,7 @@ class CorrelationResult:
             "shape_b": self.layout_b["shape"],
             "pitch_a": list(self.pitch_a),
             "pitch_b": list(self.pitch_b),
+            "unit": self.unit,
             "compute_path": self.compute_path,
             "path_reason": self.path_reason,
             "device": self.device,
@@ -455,9 +459,12 @@ def correlate_sources(
     offset_b=(0.0, 0.0),
     hash_inputs: bool = True,
     progress: Callable[[int, int], None] | None = None,
+    unit: str | None = None,
 ) -> CorrelationResult:
     """Correlate two stacks (or, ``source_b=None``, two ROIs of one stack), reading each chunk
-    of frames once. ``progress(done, total)`` after every chunk."""
+    of frames once. ``progress(done, total)`` after every chunk. ``unit``: the length unit of
+    the pitches and offsets, recorded in the result (None: unknown)."""
+    unit = parse_unit(unit)  # a bad spelling fails before any work
     same = source_b is None or source_b is source_a
     sb = source_a if same else source_b
     n = source_a.n_frames
@@ -490,6 +497,7 @@ def correlate_sources(
     res.offset_a = (float(offset_a[0]), float(offset_a[1]))
     res.offset_b = (float(offset_b[0]), float(offset_b[1]))
     res.inputs = _inputs(source_a, sb, same, digests, n)
+    res.unit = unit
     return res
 
 

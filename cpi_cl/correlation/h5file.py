@@ -5,7 +5,8 @@ Layout version 1 (``docs/dataset-format.md`` has the full description and an h5p
     /                     attrs  cpi_cl_format = "correlation-dataset", cpi_cl_format_version = 1,
                                  quantity ("gamma" | "g2-1"), kappa, differential (bool),
                                  definition (the formula, text), n_frames, axes, created,
-                                 software
+                                 software, unit (length unit of the pitches and offsets:
+                                 "um", "mm"...; absent when unknown)
     /gamma                float32 [xa, xb] or [ya, xa, yb, xb]; attrs axes, quantity, kappa,
                           differential, definition
     /pitch_a, /pitch_b    float64 (y, x) pitch of the binned pixels, detector length units
@@ -26,7 +27,8 @@ file; :func:`read_result` reads everything back.
 
 The ``.npz`` form holds ``gamma``, ``pitch_a``, ``pitch_b``, ``offset_a``, ``offset_b`` (what
 ``cpi-cl refocus`` reads), the diagnostics arrays under the same names, ``kappa``, ``n_frames``,
-``quantity`` and ``metadata`` (a JSON string with the rest, ``differential`` and
+``quantity``, ``unit`` (0-d string, only when the unit is known) and ``metadata`` (a JSON string
+with the rest, ``differential`` and
 ``definition`` included); a differential Gamma adds the arrays ``k_a``, ``k_b``,
 ``cov_a_bucket``, ``cov_b_bucket`` and ``metadata["buckets"]`` (the three scalars); it loads
 with ``allow_pickle=False``.
@@ -43,6 +45,7 @@ import numpy as np
 from cpi_cl.atomic import atomic_path
 from cpi_cl.correlation.correlator import CorrelationResult
 from cpi_cl.errors import CPIError, DatasetError
+from cpi_cl.units import is_known, parse_unit
 
 FORMAT_NAME = "correlation-dataset"
 FORMAT_VERSION = 1
@@ -114,6 +117,8 @@ def _write_h5(tmp: Path, res: CorrelationResult) -> None:
         f.attrs["axes"] = axes_of(res.gamma)
         f.attrs["created"] = res.created
         f.attrs["software"] = res.software
+        if is_known(res.unit):
+            f.attrs["unit"] = res.unit
         g = f.create_dataset("gamma", data=res.gamma)
         g.attrs["axes"] = axes_of(res.gamma)
         g.attrs["quantity"] = res.quantity
@@ -164,6 +169,7 @@ def _metadata(res: CorrelationResult) -> dict:
         "stats": res.stats,
         "created": res.created,
         "software": res.software,
+        "unit": res.unit,
     }
 
 
@@ -178,6 +184,7 @@ def _write_npz(tmp: Path, res: CorrelationResult) -> None:
         "n_frames": np.asarray(res.n_frames),
         "quantity": np.asarray(res.quantity),
         "metadata": np.asarray(json.dumps(_metadata(res))),
+        **({"unit": np.asarray(res.unit)} if is_known(res.unit) else {}),
     }
     arrays.update({name: getattr(res, name) for name in DIAGNOSTICS})
     if res.differential:
@@ -261,6 +268,7 @@ def _read_h5(p: Path) -> CorrelationResult:
             g2_undefined=int(d.attrs["g2_undefined"]),
             created=_str(f.attrs["created"]),
             software=_str(f.attrs["software"]),
+            unit=parse_unit(_str(f.attrs["unit"]) if "unit" in f.attrs else None),
         )
 
 
@@ -291,4 +299,5 @@ def _read_npz(p: Path) -> CorrelationResult:
             g2_undefined=int(meta["g2_undefined"]),
             created=meta["created"],
             software=meta["software"],
+            unit=parse_unit(str(z["unit"]) if "unit" in z.files else meta.get("unit")),
         )

@@ -9,7 +9,8 @@ its own size, ``(0, 0)-(nx-1, ny-1)``; the shared display window is the union of
 Per-part attributes (doubles unless noted; lengths in ``cpi.unit``): ``cpi.z`` (NaN when the
 plane has no z), ``cpi.dx``, ``cpi.dy`` (object-space pitch), ``cpi.x0``, ``cpi.y0``
 (coordinates of the centre of pixel [0, 0]), ``cpi.alpha``, ``cpi.beta`` (x-axis coefficients),
-``cpi.unit`` (string), ``cpi.dims`` (string ``"yx"`` or ``"x"``), ``cpi.coefficients`` (JSON
+``cpi.unit`` (string: the canonical unit of :mod:`cpi_cl.units`, ``mm``, ``um``..., or
+``unknown``), ``cpi.dims`` (string ``"yx"`` or ``"x"``), ``cpi.coefficients`` (JSON
 string, B of each axis). First part only: ``cpi.format`` (string), ``cpi.software``,
 ``cpi.dataset_sha256``, ``cpi.engine``, ``cpi.device`` (strings), ``cpi.correction`` (int 0/1),
 ``cpi.meta`` (JSON string of the whole provenance dict), ``cpi.planes`` (int).
@@ -195,7 +196,12 @@ def read_exr(path: str | os.PathLike) -> Stack:
         )
     planes = [_plane(p, part.name(), dict(part.header), part.channels) for part in parts]
     meta = loads(headers[0]["cpi.meta"], f"{p}") if "cpi.meta" in headers[0] else {}
+    meta.setdefault("unit", _text(headers[0].get("cpi.unit")))
     return Stack(planes, meta)
+
+
+def _text(v) -> str | None:
+    return v.decode("utf-8", "replace") if isinstance(v, bytes) else None if v is None else str(v)
 
 
 def _plane(path: Path, name: str, header: dict, channels: dict) -> Plane:

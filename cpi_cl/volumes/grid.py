@@ -1,11 +1,11 @@
 """The common-grid cube of a stack: :class:`Volume`, and conversions to and from a Stack.
 
 A :class:`Volume` is a regular cube ``data[z, y, x]`` (``data[z, x]`` for a 2D gamma), float32,
-with ``origin`` = coordinates of the centre of voxel ``[0, 0, 0]`` and ``spacing`` = voxel steps,
-both in ZYX order and in ``unit``. Row 0 is the smallest y, column 0 the smallest x, slice 0 the
-smallest z. The cube formats (OME-TIFF, ImageJ, OME-Zarr, the HDF5 ``/volume``) need planes of
-known z with equal steps; the per-plane formats (EXR, HDF5 ``/planes``, NPZ) take any stack.
-"""
+with ``origin`` = coordinates of the centre of voxel ``[0, 0, 0]`` and ``spacing`` = voxel
+steps, both in ZYX order and in ``unit`` (:mod:`cpi_cl.units`; ``unknown`` unless the stack
+says). Row 0 is the smallest y, column 0 the smallest x, slice 0 the smallest z. The cube
+formats (OME-TIFF, ImageJ, OME-Zarr, the HDF5 ``/volume``) need planes of known z with equal
+steps; the per-plane formats (EXR, HDF5 ``/planes``, NPZ) take any stack."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cpi_cl.stack import Plane, Stack
+from cpi_cl.units import UNKNOWN
 from cpi_cl.volumes.checks import StackError, check_stack, z_sorted
 from cpi_cl.volumes.meta import stack_unit
 
@@ -30,7 +31,7 @@ class Volume:
     origin: tuple[float, ...]
     spacing: tuple[float, ...]
     z: np.ndarray
-    unit: str = "mm"
+    unit: str = UNKNOWN
     meta: dict = field(default_factory=dict)
 
     @property

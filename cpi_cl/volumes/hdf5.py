@@ -1,6 +1,7 @@
 """HDF5 stacks: the native planes (exact grids) and, when the z steps allow, the common cube.
 
-Layout (all lengths in the root attribute ``unit``):
+Layout (all lengths in the root attribute ``unit``: the canonical unit of :mod:`cpi_cl.units`,
+``mm``, ``um``..., or ``unknown``):
 
 * root attributes: ``cpi_format`` (``"cpi-cl stack hdf5 1"``), ``unit``, ``meta`` (JSON of the
   provenance, what the reader uses) and each provenance item as its own attribute in its own
@@ -20,7 +21,9 @@ NeXus (so that silx, h5web and nexusformat show the axes): the root is ``NXroot`
 ``/volume`` and ``/grid/*`` (no copy), with ``signal = "volume"``, ``axes = ["z", "y", "x"]``
 and ``z_indices = 0``, ... ; ``/planes`` is an ``NXcollection`` and each plane group an
 ``NXdata`` (``signal = "image"``, ``axes = ["y", "x"]``). Every coordinate dataset has
-``units`` (the stack's unit) and ``long_name``.
+``long_name`` (``"x (µm)"``) and ``units``, the NeXus/UDUNITS symbol of the stack's unit
+(``um``, ``mm``...); a stack of unknown unit has no ``units`` attribute (and ``long_name``
+``"x (unknown unit)"``): nothing claims a unit the data do not have.
 """
 
 from __future__ import annotations
@@ -35,9 +38,18 @@ import numpy as np
 from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
 from cpi_cl.stack import Plane, Stack
+from cpi_cl.units import nexus_unit, symbol
 from cpi_cl.volumes.checks import StackError, check_stack, z_sorted
 from cpi_cl.volumes.grid import Volume, volume_from_stack
-from cpi_cl.volumes.meta import FORMAT_MARKER, FORMAT_VERSION, dumps, loads, meta_text, stack_unit
+from cpi_cl.volumes.meta import (
+    FORMAT_MARKER,
+    FORMAT_VERSION,
+    dumps,
+    loads,
+    meta_text,
+    stack_unit,
+    unit_from_name,
+)
 
 FORMAT = f"{FORMAT_MARKER} hdf5 {FORMAT_VERSION}"
 #: root attributes of the layout itself; provenance items of these names live in ``meta`` only
@@ -117,14 +129,17 @@ def attribute_value(v: Any) -> Any:
 
 def _nx_axes(g, names: str | tuple[str, ...], signal: str, unit: str) -> None:
     """NXdata attributes of group ``g``: ``signal``, ``axes`` and ``<axis>_indices``, and
-    ``units``/``long_name`` on each axis dataset."""
+    ``long_name`` and (known unit only) ``units`` on each axis dataset."""
     import h5py
 
     g.attrs.update({"NX_class": "NXdata", "signal": signal,
                     "axes": np.array(list(names), dtype=h5py.string_dtype())})
+    units = nexus_unit(unit)
     for i, a in enumerate(names):
         g.attrs[f"{a}_indices"] = np.int64(i)
-        g[a].attrs.update({"units": unit, "long_name": f"{a} ({unit})"})
+        g[a].attrs["long_name"] = f"{a} ({symbol(unit)})"
+        if units is not None:
+            g[a].attrs["units"] = units
 
 
 def _write_plane(g, p: Plane, opts: dict, unit: str) -> None:
@@ -186,6 +201,7 @@ def read_h5(path: str | os.PathLike) -> Stack:
     with _open(path) as f:
         try:
             meta = loads(f.attrs["meta"], str(path))
+            meta.setdefault("unit", meta_text(f.attrs.get("unit")) or None)
             planes = [_read_plane(f["planes"][name]) for name in sorted(f["planes"])]
         except (KeyError, OSError, ValueError) as exc:
             raise CPIError(f"{path} is truncated or corrupt: {exc}") from exc
@@ -210,6 +226,7 @@ def read_h5_volume(path: str | os.PathLike) -> Volume:
             d = f["volume"]
             return Volume(d[()], tuple(float(v) for v in d.attrs["origin"]),
                           tuple(float(v) for v in d.attrs["spacing"]), f["grid"]["z"][()],
-                          str(d.attrs["unit"]), loads(d.attrs["meta"], str(path)))
+                          unit_from_name(meta_text(d.attrs.get("unit"))),
+                          loads(d.attrs["meta"], str(path)))
         except (KeyError, OSError, ValueError) as exc:
             raise CPIError(f"{path} is truncated or corrupt: {exc}") from exc

@@ -2,12 +2,14 @@
 
 Fiji reads the calibration directly: ``XResolution``/``YResolution`` = pixels per unit (1/dx,
 1/dy), and the ImageJ description carries ``unit``, ``spacing`` (= dz) and ``xorigin``,
-``yorigin``, ``zorigin`` (in pixels: the physical coordinate of pixel index i is
-``(i - xorigin) * dx``, so index 0 is the centre of pixel [0, 0] at ``x0``). Each slice is
-labelled ``z=<value> <unit>``. The exact grid and provenance are kept as JSON in the ImageJ
-``Info`` property (shown by Image > Show Info). ImageJ shows row 0 (the smallest y) at the top.
-2D-gamma stacks are refused. Classic TIFF: files must stay under 4 GB.
-"""
+``yorigin``, ``zorigin`` (in pixels: the physical coordinate of pixel index i is ``(i - xorigin)
+* dx``, so index 0 is the centre of pixel [0, 0] at ``x0``). Each slice is labelled ``z=<value>
+<unit>``. ``unit`` is ImageJ's spelling of the stack's unit (``micron`` for µm: Fiji shows
+"microns"; ``mm``, ``nm``...), or the free text ``unknown`` for a stack of unknown unit (Fiji
+shows "unknown" on every length, keeping the voxel proportions). The exact grid and provenance
+are kept as JSON in the ImageJ ``Info`` property (shown by Image > Show Info). ImageJ shows row
+0 (the smallest y) at the top. 2D-gamma stacks are refused. Classic TIFF: files must stay under
+4 GB."""
 
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ from pathlib import Path
 from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
 from cpi_cl.stack import Stack
+from cpi_cl.units import symbol
 from cpi_cl.volumes.checks import StackError
 from cpi_cl.volumes.grid import Volume, volume_from_stack
 from cpi_cl.volumes.meta import FORMAT_MARKER, FORMAT_VERSION, dumps, loads, unit_names
@@ -44,7 +47,7 @@ def write_imagej_tiff(path: str | os.PathLike, stack: Stack | Volume, *,
     metadata = {
         "axes": "ZYX", "unit": ij_unit, "spacing": dz,
         "xorigin": -x0 / dx, "yorigin": -y0 / dy, "zorigin": -z0 / dz,
-        "Labels": [f"z={v:.6g} {vol.unit}" for v in vol.z],
+        "Labels": [f"z={v:.6g} {symbol(vol.unit)}" for v in vol.z],
         "Info": dumps(grid_record(vol, FORMAT)),
     }
     final = Path(path)

@@ -2,7 +2,9 @@
 
 :func:`describe` returns a JSON-able dict (``format``, ``kind`` = ``stack`` | ``volume`` |
 ``dataset`` | ``depth`` (a ``depth.tif``), planes, z range and step, pitches, value range,
-provenance); :func:`summary_lines` turns it into text for people.
+``unit`` (canonical, :mod:`cpi_cl.units`; ``unknown`` when the file does not say),
+provenance); :func:`summary_lines` turns it into text for people, and says so when the unit is
+unknown.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from cpi_cl.errors import CPIError
 from cpi_cl.stack import Stack
+from cpi_cl.units import is_known, symbol
 from cpi_cl.volumes.grid import Volume
 from cpi_cl.volumes.meta import jsonable, stack_unit
 from cpi_cl.volumes.read import (
@@ -79,7 +82,7 @@ def describe_dataset(path: Path) -> dict:
     g = ds.gamma
     return {"kind": "dataset", "gamma_shape": list(g.shape), "four_d": ds.four_d,
             "pitch_a": list(ds.pitch_a), "pitch_b": list(ds.pitch_b),
-            "offset_a": list(ds.offset_a), "offset_b": list(ds.offset_b),
+            "offset_a": list(ds.offset_a), "offset_b": list(ds.offset_b), "unit": ds.unit,
             "gamma_sha256": gamma_sha256(g), **_values([g])}
 
 
@@ -149,15 +152,27 @@ def _h5_has_volume(p: Path) -> bool:
 def _range(lo, hi, unit: str) -> str:
     if lo is None:
         return "unknown"
-    return f"{lo:.6g} {unit}" if lo == hi else f"{lo:.6g} ... {hi:.6g} {unit}"
+    tail = f" {unit}" if unit else ""
+    return f"{lo:.6g}{tail}" if lo == hi else f"{lo:.6g} ... {hi:.6g}{tail}"
+
+
+def unit_line(unit: str, what: str) -> str:
+    """The line naming a file's length unit; an unknown one is said to be unknown."""
+    if is_known(unit):
+        return f"  lengths in {symbol(unit)}"
+    return (f"  length unit: unknown (the {what} does not say; lengths are shown without a unit"
+            + ("; give refocus --unit" if what == "dataset" else "") + ")")
 
 
 def summary_lines(d: dict) -> list[str]:
     """Human-readable lines of a :func:`describe` dict."""
     lines = [f"{d['path']}: {d['format']} {d['kind']}, {d['bytes'] / 1e6:.3g} MB"]
     if d["kind"] == "dataset":
+        unit = d.get("unit", "unknown")
         lines += [f"  gamma {tuple(d['gamma_shape'])} ({'4D' if d['four_d'] else '2D'})",
-                  f"  pitch_a {d['pitch_a']}, pitch_b {d['pitch_b']}",
+                  unit_line(unit, "dataset"),
+                  f"  pitch_a {d['pitch_a']}, pitch_b {d['pitch_b']}"
+                  + (f" {symbol(unit)}" if is_known(unit) else ""),
                   f"  values {d['value_min']:.6g} ... {d['value_max']:.6g}",
                   f"  gamma sha256 {d['gamma_sha256']}"]
         return lines
@@ -165,8 +180,9 @@ def summary_lines(d: dict) -> list[str]:
         from cpi_cl.volumes.depthfile import depth_summary_lines
 
         return lines + depth_summary_lines(d)
-    unit = d["unit"]
-    step = f", step {d['z_step']:.6g} {unit}" if d.get("z_step") else ""
+    lines.append(unit_line(d["unit"], "file"))
+    unit = symbol(d["unit"]) if is_known(d["unit"]) else ""
+    step = f", step {_range(d['z_step'], d['z_step'], unit)}" if d.get("z_step") else ""
     lines.append(f"  planes {d['planes']}, z = {_range(d['z_min'], d['z_max'], unit)}{step}")
     if d["kind"] == "volume":
         sp = ", ".join(f"d{a} = {s:.6g}" for a, s in zip(d["axes"], d["spacing"], strict=True))
@@ -190,4 +206,4 @@ def summary_lines(d: dict) -> list[str]:
     for key in PROVENANCE:
         if key in meta and meta[key] not in (None, ""):
             lines.append(f"  {key}: {meta[key]}")
-    return lines
+    return [ln.rstrip() for ln in lines]

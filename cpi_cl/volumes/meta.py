@@ -7,44 +7,28 @@ import math
 from typing import Any
 
 from cpi_cl.errors import CPIError
+from cpi_cl.units import imagej_unit, ngff_unit, ome_unit, parse_unit
 
 #: Marker written by every cpi-cl volume file; readers refuse files without it.
 FORMAT_MARKER = "cpi-cl stack"
 FORMAT_VERSION = 1
-DEFAULT_UNIT = "mm"
-
-# our unit -> (OME-XML UnitsLength symbol, NGFF/UDUNITS-2 name, ImageJ unit)
-_UNITS = {
-    "m": ("m", "meter", "m"),
-    "cm": ("cm", "centimeter", "cm"),
-    "mm": ("mm", "millimeter", "mm"),
-    "um": ("µm", "micrometer", "micron"),
-    "nm": ("nm", "nanometer", "nm"),
-}
-_ALIASES = {"µm": "um", "μm": "um", "micron": "um", "micrometer": "um", "millimeter": "mm",
-            "nanometer": "nm", "meter": "m", "centimeter": "cm"}
 
 
 def stack_unit(meta: dict) -> str:
-    """The length unit of a stack's coordinates: ``meta['unit']`` or ``mm`` (the paper's)."""
-    u = str(meta.get("unit") or DEFAULT_UNIT)
-    return _ALIASES.get(u, u)
+    """The length unit of a stack's coordinates, canonical (:mod:`cpi_cl.units`):
+    ``meta['unit']``, or ``unknown`` when the stack does not say (nothing is assumed mm)."""
+    return parse_unit(meta.get("unit"), "stack length unit")
 
 
-def unit_names(unit: str) -> tuple[str, str, str]:
-    """``(ome, ngff, imagej)`` spellings of a length unit; CPIError if unknown."""
-    u = _ALIASES.get(unit, unit)
-    if u not in _UNITS:
-        raise CPIError(f"unknown length unit {unit!r}; use one of {', '.join(_UNITS)}")
-    return _UNITS[u]
+def unit_names(unit: str) -> tuple[str | None, str | None, str]:
+    """``(ome, ngff, imagej)`` spellings of a length unit (:mod:`cpi_cl.units`); the OME and
+    NGFF ones are None for an unknown unit. CPIError for a spelling that is no unit."""
+    return ome_unit(unit), ngff_unit(unit), imagej_unit(unit)
 
 
 def unit_from_name(name: str) -> str:
-    """Our unit from an OME, NGFF or ImageJ spelling."""
-    u = _ALIASES.get(name, name)
-    if u not in _UNITS:
-        raise CPIError(f"unknown length unit {name!r} in file")
-    return u
+    """Our canonical unit from an OME, NGFF or ImageJ spelling (``unknown`` stays unknown)."""
+    return parse_unit(name, "length unit in file")
 
 
 def jsonable(value: Any) -> Any:

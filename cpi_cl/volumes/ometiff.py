@@ -1,13 +1,15 @@
 """OME-TIFF of the common-grid cube: BigTIFF, float32, one page per z slice (ZYX).
 
 OME-XML (read by Fiji/Bio-Formats, napari, QuPath, tifffile): ``DimensionOrder="XYCZT"``,
-``SizeC=SizeT=1``, ``PhysicalSizeX/Y/Z`` = voxel steps with ``PhysicalSize*Unit`` (``mm`` by
-default, the OME symbol of the stack's unit); per plane ``PositionX/Y`` = centre of pixel [0, 0]
-and ``PositionZ`` = the plane's z. The Image ``Description`` holds the exact grid and provenance
-as JSON (``format``, ``origin``, ``spacing``, ``z``, ``unit``, ``meta``) and a ``MapAnnotation``
-(namespace ``cpi-cl``) lists the provenance as key/value strings. A 2D-gamma stack has no y axis
-and is refused (write ``.ome.zarr``, ``.exr``, ``.h5`` or ``.npz``).
-"""
+``SizeC=SizeT=1``, ``PhysicalSizeX/Y/Z`` = voxel steps with ``PhysicalSize*Unit`` (the OME
+``UnitsLength`` symbol of the stack's unit: ``µm``, ``mm``...); per plane ``PositionX/Y`` =
+centre of pixel [0, 0] and ``PositionZ`` = the plane's z. A stack of unknown unit has no
+``PhysicalSize*`` nor ``Position*`` at all (OME's default unit is µm, so numbers without a unit
+would claim µm): Fiji and napari then show it uncalibrated, in pixels. The Image ``Description``
+holds the exact grid and provenance as JSON (``format``, ``origin``, ``spacing``, ``z``,
+``unit``, ``meta``) and a ``MapAnnotation`` (namespace ``cpi-cl``) lists the provenance as
+key/value strings. A 2D-gamma stack has no y axis and is refused (write ``.ome.zarr``, ``.exr``,
+``.h5`` or ``.npz``)."""
 
 from __future__ import annotations
 
@@ -49,9 +51,10 @@ def volume_from_record(rec: dict, data: np.ndarray, what: str) -> Volume:
     try:
         return Volume(data, tuple(float(v) for v in rec["origin"]),
                       tuple(float(v) for v in rec["spacing"]),
-                      np.asarray(rec["z"], dtype=np.float64), str(rec["unit"]),
+                      np.asarray(rec["z"], dtype=np.float64),
+                      unit_from_name(rec.get("unit")),
                       dict(rec.get("meta", {})))
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, CPIError) as exc:
         raise CPIError(f"{what}: incomplete cpi-cl grid metadata ({exc})") from exc
 
 
@@ -72,18 +75,22 @@ def write_ome_tiff(path: str | os.PathLike, stack: Stack | Volume, *, overwrite:
         "axes": "ZYX",
         "Name": "cpi-cl stack",
         "Description": dumps(grid_record(vol, FORMAT)),
-        "PhysicalSizeX": dx, "PhysicalSizeXUnit": ome,
-        "PhysicalSizeY": dy, "PhysicalSizeYUnit": ome,
-        "PhysicalSizeZ": dz, "PhysicalSizeZUnit": ome,
-        "Plane": {
-            "PositionX": [x0] * n, "PositionXUnit": [ome] * n,
-            "PositionY": [y0] * n, "PositionYUnit": [ome] * n,
-            "PositionZ": [float(v) for v in vol.z], "PositionZUnit": [ome] * n,
-        },
         "MapAnnotation": {"Namespace": NAMESPACE,
-                          "Value": {str(k): meta_text(v) for k, v in vol.meta.items()
-                                    if not isinstance(v, (list, dict))}},
+                          "Value": {**{str(k): meta_text(v) for k, v in vol.meta.items()
+                                       if not isinstance(v, (list, dict))},
+                                    "unit": vol.unit}},
     }
+    if ome is not None:
+        metadata.update({
+            "PhysicalSizeX": dx, "PhysicalSizeXUnit": ome,
+            "PhysicalSizeY": dy, "PhysicalSizeYUnit": ome,
+            "PhysicalSizeZ": dz, "PhysicalSizeZUnit": ome,
+            "Plane": {
+                "PositionX": [x0] * n, "PositionXUnit": [ome] * n,
+                "PositionY": [y0] * n, "PositionYUnit": [ome] * n,
+                "PositionZ": [float(v) for v in vol.z], "PositionZUnit": [ome] * n,
+            },
+        })
     final = Path(path)
     with atomic_path(final, overwrite=overwrite) as tmp:
         tifffile.imwrite(tmp, vol.data, bigtiff=True, ome=True, photometric="minisblack",
@@ -131,6 +138,4 @@ def read_ome_tiff(path: str | os.PathLike) -> Volume:
             raise CPIError(f"{p}: expected one float32 channel, got Type={pixels.get('Type')}")
         check_complete(tif, p, shape[0])
         data = read_pages(tif, p, shape)
-    vol = volume_from_record(rec, data, str(p))
-    unit_from_name(vol.unit)
-    return vol
+    return volume_from_record(rec, data, str(p))

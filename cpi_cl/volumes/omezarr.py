@@ -2,8 +2,10 @@
 
 Layout (Zarr format 2, nested ``/`` chunk keys, Blosc-zstd level 3 with shuffle, chunks of
 whole slices of about 2 MiB): the root group's ``.zattrs`` has
-``multiscales`` (version ``0.4``; axes ``z``, ``y``, ``x`` of type ``space`` with the UDUNITS-2
-unit, e.g. ``millimeter``; one dataset per level ``0``, ``1``, ... with a ``scale`` then a
+``multiscales`` (version ``0.4``; axes ``z``, ``y``, ``x`` of type ``space`` with the NGFF
+(UDUNITS-2) name of the stack's unit, e.g. ``micrometer``, ``millimeter``; for a stack of unknown
+unit the axes have no ``unit`` key, which NGFF makes optional, so napari shows no unit while the
+scales keep the voxel proportions; one dataset per level ``0``, ``1``, ... with a ``scale`` then a
 ``translation`` transformation), ``omero`` (one channel with a display window) and ``cpi`` (the
 exact grid and provenance). Level ``k`` averages 2^k x 2^k blocks in y and x (z is kept); the
 trailing odd row or column of a level is dropped; its scale is ``2^k`` times the base pitch and
@@ -94,7 +96,8 @@ def multiscales(vol: Volume, n_levels: int, name: str) -> dict:
     return {
         "version": "0.4",
         "name": name,
-        "axes": [{"name": a, "type": "space", "unit": ngff} for a in vol.axes],
+        "axes": [{"name": a, "type": "space", **({"unit": ngff} if ngff else {})}
+                 for a in vol.axes],
         "datasets": [{"path": str(k), "coordinateTransformations": level_transforms(vol, k)}
                      for k in range(n_levels)],
         "type": "mean",
