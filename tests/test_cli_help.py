@@ -31,3 +31,12 @@ def test_option_has_a_help_text(command, option):
     assert action.help and len(action.help) > 10, f"cpi-cl {command} {option} has no help"
     shown = " ".join(p.format_help().split())  # argparse formats it (a stray % would raise)
     assert " ".join(action.help.split()[:4]) in shown
+
+
+def test_every_serve_limit_has_a_help_text():
+    """Operators read ``cpi-cl serve --help`` to set the limits: none may be bare."""
+    p = _subparser("serve")
+    bare = [a.option_strings[0] for a in p._actions
+            if a.option_strings and a.help in (None, "") and a.dest != "help"]
+    assert not bare, f"serve options without help: {bare}"
+    p.format_help()  # a stray % in a help string would raise here

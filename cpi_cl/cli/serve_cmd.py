@@ -23,10 +23,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="worker processes (default: one per OpenCL device; 0: none)")
     p.add_argument("--no-auth", action="store_true",
                    help="single-user laptop mode: no tokens, every request is the admin 'local'")
-    p.add_argument("--engine", choices=("opencl", "reference"), default=d.engine)
+    p.add_argument("--engine", choices=("opencl", "reference"), default=d.engine,
+                   help="refocus engine of the workers: opencl (float32, default) or reference "
+                   "(NumPy float64, slow; for checking)")
     p.add_argument("--shared-root", type=Path, default=None,
                    help="folder whose files may be registered as datasets without upload")
-    p.add_argument("--max-upload-gib", type=float, default=d.max_upload_bytes / GiB)
+    p.add_argument("--max-upload-gib", type=float, default=d.max_upload_bytes / GiB,
+                   help="largest file one upload may declare, in GiB (default %(default)g)")
     p.add_argument("--max-dataset-bytes", type=int, default=d.max_dataset_bytes,
                    help="uncompressed bytes of one dataset's Gamma or frame stack (a small "
                    "compressed upload can declare a huge array; default %(default)s)")
@@ -40,7 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a worker that misses heartbeats this long loses its job")
     p.add_argument("--max-attempts", type=int, default=d.max_attempts,
                    help="lost-worker attempts before a job fails")
-    p.add_argument("--upload-expiry-hours", type=float, default=d.upload_expiry_seconds / 3600)
+    p.add_argument("--upload-expiry-hours", type=float, default=d.upload_expiry_seconds / 3600,
+                   help="an unfinished upload is discarded this long after it was created "
+                   "(default %(default)g)")
     p.add_argument("--request-timeout", type=float, default=d.request_timeout,
                    help="seconds a request body may stall")
     # -- the HTTP layer: slow clients, body sizes, links, metrics (server/guard.py, serving.py)
@@ -68,7 +73,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a peer address whose X-Forwarded-Proto/-Host are believed (repeatable)")
     p.add_argument("--metrics-public", action="store_true",
                    help="serve /metrics without a token (default: an admin or metrics token)")
-    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
+                   help="JSON log lines on stderr at this level and above")
     p.add_argument("--dask", metavar="ADDRESS", default=None,
                    help="run jobs on the Dask scheduler at ADDRESS (tcp://HOST:8786) instead of "
                    "local workers; the data dir must be on storage every Dask worker shares "
