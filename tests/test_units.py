@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from cpi_cl.cli.main import main
+from cpi_cl.correlation import read_result
 from cpi_cl.dataset import Dataset, load_dataset, save_dataset_npz
 from cpi_cl.errors import CPIError, DatasetError
 from cpi_cl.optics import ArbitraryPlanes, plan_from_model
@@ -336,6 +337,7 @@ def test_correlate_unit_carries_through_to_the_refocused_files(rng, tmp_path, ca
                             "µm", "--json", "--no-hash"))
         assert s["unit"] == "um"
         assert load_dataset(tmp_path / out).unit == "um"
+        assert read_result(tmp_path / out).unit == "um"
     with h5py.File(tmp_path / "g.h5", "r") as f:
         assert _text(f.attrs["unit"]) == "um"
     _run(capsys, "refocus", tmp_path / "g.h5", "-o", tmp_path / "r.ome.zarr", "--engine",
@@ -381,3 +383,30 @@ def test_service_inspection_reports_the_unit(tmp_path):
     assert info["unit"] == "um" and load_gamma(tmp_path / "g.npy", info).unit == "um"
     with pytest.raises(DatasetError, match="unknown metadata unit"):
         check_metadata(".npz", "gamma", {"unit": "furlong"})
+
+
+def test_the_service_carries_the_unit_from_upload_to_results(tmp_path):
+    """A real ``cpi-cl serve``: a µm .npz (unit in the file) and a bare .npy gamma (unit in the
+    upload metadata) come back from refocus jobs labelled µm; the dataset description says so."""
+    from cpi_cl.client import Client
+    from tests.server_fixtures import Server, make_token
+
+    ds, _ = _scene("um")
+    npz = save_dataset_npz(tmp_path / "um.npz", ds)
+    np.save(tmp_path / "bare.npy", ds.gamma)
+    data = tmp_path / "data"
+    data.mkdir()
+    token = make_token(data, "alice")
+    optics = {"model": "arbitrary-planes", "f": 100_000.0, "za": 210_000.0, "zb": 190_000.0}
+    with Server(data, workers=1) as srv:
+        c = Client(srv.url, token, url_store=tmp_path / "tus.json")
+        ids = [c.upload(npz),
+               c.upload(tmp_path / "bare.npy",
+                        metadata={"pitch_a": "200", "pitch_b": "200", "unit": "micron"})]
+        for k, dataset in enumerate(ids):
+            assert c.dataset(dataset)["unit"] == "um"
+            job = c.submit(dataset, optics=optics, z=[193_000.0, 196_000.0], flip_b="y",
+                           aperture=50_000.0)
+            c.wait(job, progress=False, timeout=180)
+            with np.load(c.download(job, tmp_path / f"s{k}.npz"), allow_pickle=False) as z:
+                assert str(z["meta_unit"]) == "um"

@@ -10,9 +10,10 @@ Formats (the file name picks one, see :data:`cpi_cl.outputs.WRITERS`):
 * ``.npz``   the project's stack ``.npz`` (:mod:`cpi_cl.stack`).
 
 Conventions everywhere: axis order ZYX (``volume[z, y, x]``, ``image[y, x]``); coordinates are
-pixel centres in object-space length units (``unit``, default ``mm``); row 0 is the smallest y
-and column 0 the smallest x. Heavy third-party modules are imported only by the module that
-needs them, so ``import cpi_cl.volumes`` is cheap.
+pixel centres in object-space length units (``unit``: the dataset's, :mod:`cpi_cl.units`, or
+``unknown``: never assumed); row 0 is the smallest y and column 0 the smallest x. Heavy
+third-party modules are imported only by the module that needs them, so ``import cpi_cl.volumes``
+is cheap.
 """
 
 from cpi_cl.volumes.grid import Volume, stack_from_volume, volume_from_stack
