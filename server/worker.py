@@ -254,6 +254,8 @@ class Worker:
             ds = correlate(load_frames(row["path"], info), info, inputs)
         else:
             ds = load_gamma(row["path"], info)
+        if inputs.get("unit"):  # the job's override of the dataset's length unit
+            ds = ds.with_unit(inputs["unit"])
         plan = build_plan(inputs, four_d=ds.four_d)
         return refocus_stack(ds, plan, self.engine, progress=progress)
 

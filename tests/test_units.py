@@ -387,7 +387,8 @@ def test_service_inspection_reports_the_unit(tmp_path):
 
 def test_the_service_carries_the_unit_from_upload_to_results(tmp_path):
     """A real ``cpi-cl serve``: a µm .npz (unit in the file) and a bare .npy gamma (unit in the
-    upload metadata) come back from refocus jobs labelled µm; the dataset description says so."""
+    upload metadata) come back from refocus jobs labelled µm; the dataset description says so;
+    a job's ``unit`` input overrides the dataset's."""
     from cpi_cl.client import Client
     from tests.server_fixtures import Server, make_token
 
@@ -410,3 +411,7 @@ def test_the_service_carries_the_unit_from_upload_to_results(tmp_path):
             c.wait(job, progress=False, timeout=180)
             with np.load(c.download(job, tmp_path / f"s{k}.npz"), allow_pickle=False) as z:
                 assert str(z["meta_unit"]) == "um"
+        job = c.submit(ids[0], optics=optics, z=[193_000.0], flip_b="y", unit="nm")
+        c.wait(job, progress=False, timeout=180)  # the job's unit overrides the dataset's
+        with np.load(c.download(job, tmp_path / "nm.npz"), allow_pickle=False) as z:
+            assert str(z["meta_unit"]) == "nm"
