@@ -80,6 +80,10 @@ class RefocusInputs(BaseModel):
     grid_origin: Annotated[Literal["centre", "edge"], Field(
         description="where the output grids start: centred, or the paper's x0 = -FOV/2 "
                     "(--grid-origin)")] = "centre"
+    unit: Annotated[Literal["m", "cm", "mm", "um", "µm", "nm"] | None, Field(
+        description="length unit of the dataset's pitches and of every length here (f, z, "
+                    "aperture...), overriding the dataset's own (--unit; nothing is "
+                    "rescaled). Default: the dataset's unit, or unknown")] = None
 
 
 class ReconstructInputs(RefocusInputs):
