@@ -4,6 +4,7 @@ that survived every other test of its file (the mutant is named in the test's co
 from __future__ import annotations
 
 import math
+import socket
 
 import pytest
 import requests
@@ -38,12 +39,31 @@ def test_a_t_grid_too_fine_to_count_is_a_resource_limit():
         axis_grid(co, da, db, aperture_radius=1e300)
 
 
+def _status_of_stalled_patch(srv: Server, tok: str, path: str, offset: int, body: bytes) -> int:
+    """Send a chunked PATCH whose body stops (without its last chunk) after ``body``; the status
+    of the answer (the server answers at once or after its --request-timeout)."""
+    head = (f"PATCH {path} HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n"
+            f"Authorization: Bearer {tok}\r\nTus-Resumable: 1.0.0\r\n"
+            f"Upload-Offset: {offset}\r\nContent-Type: application/offset+octet-stream\r\n"
+            "Transfer-Encoding: chunked\r\n\r\n").encode()
+    with socket.create_connection(("127.0.0.1", srv.port), timeout=60) as sock:
+        sock.sendall(head + f"{len(body):x}\r\n".encode() + body + b"\r\n")
+        answer = b""
+        while b"\r\n" not in answer:
+            block = sock.recv(4096)
+            if not block:
+                break
+            answer += block
+    return int(answer.split(b" ", 2)[1])
+
+
 def test_a_chunked_patch_past_upload_length_keeps_nothing(tmp_path):
     # tus.py: `start + written + len(buf) + len(chunk) > length` without `+ len(chunk)`: a body
-    # without Content-Length that overflows in its last piece was written past the end
+    # without Content-Length whose piece overflows is caught only at its end (Starlette's last,
+    # empty piece); one that stalls there instead was written past Upload-Length
     data = tmp_path / "data"
     tok = make_token(data, "alice")
-    with Server(data, workers=0) as srv:
+    with Server(data, "--request-timeout", "1", workers=0) as srv:
         r = requests.post(f"{srv.url}/uploads", timeout=30, headers={
             **TUS, **auth(tok), "Upload-Length": "64",
             "Upload-Metadata": metadata(filename="g.npz")})
@@ -64,5 +84,8 @@ def test_a_chunked_patch_past_upload_length_keeps_nothing(tmp_path):
             r = patch(32, iter(pieces))
             assert r.status_code == 400, (pieces, r.status_code, r.text)
             assert offset() == 32
+        path = "/uploads/" + loc.rsplit("/", 1)[-1]
+        assert _status_of_stalled_patch(srv, tok, path, 32, bytes(40)) == 400
+        assert offset() == 32
         assert patch(32, iter([bytes(16), bytes(15)])).status_code == 204  # up to the end: fine
         assert offset() == 63
