@@ -415,3 +415,16 @@ def test_the_service_carries_the_unit_from_upload_to_results(tmp_path):
         c.wait(job, progress=False, timeout=180)  # the job's unit overrides the dataset's
         with np.load(c.download(job, tmp_path / "nm.npz"), allow_pickle=False) as z:
             assert str(z["meta_unit"]) == "nm"
+
+
+def test_previews_label_lengths_with_the_units_symbol():
+    """Scale bars, colour bars and plane titles are read by people: µm, not the key ``um``."""
+    from cpi_cl.stack import Plane
+    from cpi_cl.volumes.previews import plane_title
+    from cpi_cl.volumes.render import format_length
+
+    assert format_length(5, "um") == "5 µm"
+    assert format_length(2, "unknown") == "2 unknown unit"
+    plane = Plane(z=193000.0, alpha=1.0, beta=0.0, image=np.zeros((2, 2), np.float32),
+                  x=np.arange(2.0), y=np.arange(2.0))
+    assert plane_title(plane, 0, "um") == "z = 193000 µm"

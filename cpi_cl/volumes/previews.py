@@ -20,6 +20,7 @@ import numpy as np
 from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
 from cpi_cl.stack import Plane, Stack
+from cpi_cl.units import symbol
 from cpi_cl.volumes import render
 from cpi_cl.volumes.checks import check_stack, z_sorted
 from cpi_cl.volumes.depth import DepthMap, depth_map, fov_masks, plane_extents
@@ -47,7 +48,9 @@ def preview_volume(stack: Stack) -> tuple[Stack, Volume]:
 
 
 def plane_title(p: Plane, k: int, unit: str) -> str:
-    return f"z = {p.z:.6g} {unit}" if p.z is not None else f"plane {k} (alpha = {p.alpha:.4g})"
+    if p.z is None:
+        return f"plane {k} (alpha = {p.alpha:.4g})"
+    return f"z = {p.z:.6g} {symbol(unit)}"
 
 
 def has_depth(stack: Stack) -> bool:
@@ -57,7 +60,7 @@ def has_depth(stack: Stack) -> bool:
 
 def z_range_text(stack: Stack, vol: Volume) -> str:
     if all(p.z is not None for p in stack.planes):
-        return f"z = {vol.z[0]:.6g} ... {vol.z[-1]:.6g} {vol.unit}"
+        return f"z = {vol.z[0]:.6g} ... {vol.z[-1]:.6g} {symbol(vol.unit)}"
     return f"planes 0 ... {len(stack.planes) - 1}"
 
 

@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 
+from cpi_cl.units import symbol
+
 #: Control points of a perceptually uniform blue-green-yellow map (viridis-like), 0..1.
 _CMAP = np.array([
     [0.267, 0.005, 0.329], [0.283, 0.141, 0.458], [0.254, 0.265, 0.530],
@@ -79,7 +81,8 @@ def nice_length(target: float) -> float:
 
 
 def format_length(value: float, unit: str) -> str:
-    return f"{value:g} {unit}"
+    """``"5 µm"``: the value with the unit's symbol (``"5 unknown unit"`` when it is not known)."""
+    return f"{value:g} {symbol(unit)}"
 
 
 def _font(size: int):
@@ -147,7 +150,7 @@ def colorbar(height: int, lo: float, hi: float, unit: str, width: int = 90):
         v = hi + frac * (lo - hi)
         d.line([(22, y), (28, y)], fill=(255, 255, 255))
         d.text((30, y - size // 2), f"{v:.4g}", fill=(255, 255, 255), font=_font(size))
-    d.text((6, 2), f"z ({unit})", fill=(255, 255, 255), font=_font(size))
+    d.text((6, 2), f"z ({symbol(unit)})", fill=(255, 255, 255), font=_font(size))
     return img
 
 
