@@ -6,12 +6,14 @@ from __future__ import annotations
 import math
 import socket
 
+import numpy as np
 import pytest
 import requests
 
 from cpi_cl.errors import GeometryError, ResourceLimitError
 from cpi_cl.geometry import AxisCoefficients, DetectorAxis, axis_grid
-from cpi_cl.optics import ArbitraryPlanes
+from cpi_cl.optics import MAX_PLANES, ArbitraryPlanes, plan_from_model
+from server.store import Store, new_id, now
 from tests.attack_cases import TUS, metadata
 from tests.server_fixtures import Server, auth, make_token
 
@@ -37,6 +39,33 @@ def test_a_t_grid_too_fine_to_count_is_a_resource_limit():
     co = AxisCoefficients(1.0, 1.0, 1.0, -1.0)
     with pytest.raises(ResourceLimitError, match="infinite number of t samples"):
         axis_grid(co, da, db, aperture_radius=1e300)
+
+
+def test_exactly_max_planes_planes_are_allowed():
+    # optics.py: `len(zs) > MAX_PLANES` with `>=`
+    model = ArbitraryPlanes(100.0, 210.0, 190.0)
+    z = np.linspace(150.0, 250.0, MAX_PLANES)
+    assert len(plan_from_model(model, z, transform="shear-a").planes) == MAX_PLANES
+    with pytest.raises(GeometryError, match="limit"):
+        plan_from_model(model, np.linspace(150.0, 250.0, MAX_PLANES + 1), transform="shear-a")
+
+
+def test_the_reaper_requeues_an_expired_lease(tmp_path):
+    # store.py: requeue_expired_if_any's lock-free look `is None` with `is not None` (the
+    # reaper's entry point: it then requeued nothing that had expired)
+    store = Store(tmp_path / "store.sqlite")
+    store.add_dataset({"id": "ds", "user": "alice", "kind": "gamma", "filename": "g.npz",
+                       "path": str(tmp_path / "g.npz"), "source": "upload", "bytes": 1,
+                       "sha256": None, "info": {"kind": "gamma"}, "created": now()})
+    job = {"id": new_id(), "user": "alice", "process": "refocus", "dataset": "ds",
+           "inputs": "{}", "max_attempts": 3, "idem_key": None, "request_hash": "h",
+           "planes_total": 1}
+    store.create_job(job, max_active=10)
+    assert store.claim("w1", 30.0)["id"] == job["id"]
+    assert store.requeue_expired_if_any() == []  # the lease holds
+    store.conn().execute("UPDATE jobs SET lease_expires = ? WHERE id = ?", (now() - 1, job["id"]))
+    assert store.requeue_expired_if_any() == [(job["id"], "accepted")]
+    assert store.job(job["id"])["status"] == "accepted"
 
 
 def _status_of_stalled_patch(srv: Server, tok: str, path: str, offset: int, body: bytes) -> int:

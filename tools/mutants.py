@@ -45,8 +45,8 @@ TARGETS: dict[str, list[str]] = {
     "cpi_cl/correlation/moments.py": ["tests/test_correlation_numerics.py"],
     "server/tus.py": ["tests/test_mutation_gaps.py", "tests/test_server_tus.py",
                       "tests/test_attack_uploads.py"],
-    "server/store.py": ["tests/test_server_fencing.py", "tests/test_server_api.py",
-                        "tests/test_server_tus.py"],
+    "server/store.py": ["tests/test_mutation_gaps.py", "tests/test_server_fencing.py",
+                        "tests/test_server_api.py", "tests/test_server_tus.py"],
 }
 
 
@@ -104,6 +104,8 @@ HAND = [
 EQUIVALENT = [
     ("cpi_cl/optics.py", "zip(zs, alpha, beta, strict=True)", "True -> False",
      "the three lengths are checked just before"),
+    ("cpi_cl/optics.py", '_finite("z", v)', "call _finite() dropped",
+     "every model's coefficients(z) checks z again"),
     ("server/store.py", "check_same_thread=False", "False -> True",
      "each thread opens its own connection (threading.local)"),
     ("server/store.py", "PRAGMA busy_timeout={BUSY_TIMEOUT_MS}", "call c.execute() dropped",
