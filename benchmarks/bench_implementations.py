@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_implementations.py            # 48^4 x 50 + product
     .venv/bin/python benchmarks/bench_implementations.py --clm      # also the CLM case (0.87 GB)
+    .venv/bin/python benchmarks/bench_implementations.py --clm --rounds 3   # best of 3 rounds
 
 Implementations and how each is selected are those of the test matrix
 (``tests/test_opencl_matrix.py``: a private ``OCL_ICD_VENDORS`` folder per implementation);
@@ -104,6 +105,15 @@ def run(impl: str, case: str, gpu_path: bool, timeout: float) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def better(new: dict, old: dict | None) -> bool:
+    """Whether ``new`` beats ``old`` (less time, or a higher product rate)."""
+    if old is None or "skipped" in new:
+        return old is None
+    if "seconds" in new:
+        return new["seconds"] < old["seconds"]
+    return new["opencl_gflops"] > old["opencl_gflops"]
+
+
 def main() -> int:
     from tests.test_opencl_matrix import IMPLEMENTATIONS
 
@@ -113,16 +123,26 @@ def main() -> int:
     p.add_argument("--gpu-path", action="store_true", help="force the GPU kernel variants")
     p.add_argument("--only", nargs="*", default=None, help="implementations to run")
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per measurement")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="run every measurement this many times, interleaved across the "
+                   "implementations, and keep each one's best (a shared machine's load moves)")
     p.add_argument("--json", type=Path, help="also write the figures to this file")
     args = p.parse_args()
     if args.worker:
         print(json.dumps(worker(args.worker)))
         return 0
     cases = ["48^4", "product"] + (["clm"] if args.clm else [])
-    rows = {}
-    for impl in args.only or list(IMPLEMENTATIONS):
-        rows[impl] = {case: run(impl, case, args.gpu_path, args.timeout) for case in cases}
-        print(impl, json.dumps(rows[impl]), flush=True)
+    rows: dict[str, dict] = {}
+    for _ in range(max(1, args.rounds)):
+        for impl in args.only or list(IMPLEMENTATIONS):
+            row = rows.setdefault(impl, {})
+            for case in cases:
+                if "skipped" in row.get(case, {}):
+                    continue
+                got = run(impl, case, args.gpu_path, args.timeout)
+                if better(got, row.get(case)):
+                    row[case] = got
+            print(impl, json.dumps(row), flush=True)
     base = rows.get("pypi-pocl", {})
     print(f"\n{'implementation':18} {'48^4 x 50 (s)':>14} {'vs PoCL':>8} {'CLM x 50 (s)':>13} "
           f"{'product GFLOP/s':>16} {'host BLAS':>10}")
