@@ -50,7 +50,7 @@ def test_exactly_max_planes_planes_are_allowed():
         plan_from_model(model, np.linspace(150.0, 250.0, MAX_PLANES + 1), transform="shear-a")
 
 
-def test_the_reaper_requeues_an_expired_lease(tmp_path):
+def test_the_reaper_requeues_an_expired_lease_and_the_counts_say_so(tmp_path):
     # store.py: requeue_expired_if_any's lock-free look `is None` with `is not None` (the
     # reaper's entry point: it then requeued nothing that had expired)
     store = Store(tmp_path / "store.sqlite")
@@ -66,6 +66,9 @@ def test_the_reaper_requeues_an_expired_lease(tmp_path):
     store.conn().execute("UPDATE jobs SET lease_expires = ? WHERE id = ?", (now() - 1, job["id"]))
     assert store.requeue_expired_if_any() == [(job["id"], "accepted")]
     assert store.job(job["id"])["status"] == "accepted"
+    # store.py: job_counts' `dict.fromkeys(JOB_STATUSES, 0)` with 1 (the /metrics gauges)
+    assert store.job_counts() == {"accepted": 1, "running": 0, "successful": 0, "failed": 0,
+                                  "dismissed": 0}
 
 
 def _status_of_stalled_patch(srv: Server, tok: str, path: str, offset: int, body: bytes) -> int:
