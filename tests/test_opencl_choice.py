@@ -19,7 +19,8 @@ from tests.test_engines import random_dataset, random_plan
 
 def test_specs_by_index_and_by_name(runtime):
     first = enumerate_devices()[0]
-    for spec in ("0", "0:0", first["spec"], "portable", "Portable Computing:0",
+    word = first["platform"].split()[0]  # platform 0 is the first that can match its name
+    for spec in ("0", "0:0", first["spec"], word.lower(), f"{word.upper()}:0",
                  f"0:{first['name'][:8]}"):
         rt = create_runtime(spec)
         assert rt.device == first["device"], spec
