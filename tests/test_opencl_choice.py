@@ -32,10 +32,16 @@ def test_specs_by_index_and_by_name(runtime):
 
 class _BrokenCompiler(Runtime):
     """The real device, with a compiler that rejects every program (as a broken driver does):
-    each build gets an option the compiler does not know."""
+    each build hands the device's compiler a source it cannot compile, through the same error
+    path as Runtime.program (some compilers ignore unknown options, so the source is broken)."""
 
     def program(self, source_name, options=()):
-        return super().program(source_name, (*options, "-cl-no-such-option"))
+        import pyopencl as cl
+
+        try:
+            return cl.Program(self.context, "__kernel void broken(__global float *x) {").build()
+        except cl.Error as exc:
+            raise DeviceError(f"building {source_name} failed: {exc}") from exc
 
 
 def test_auto_falls_back_to_the_host_when_opencl_fails(rng, runtime):
