@@ -234,7 +234,10 @@ def enumerate_devices(platforms=None) -> list[dict]:
     import pyopencl as cl
 
     if platforms is None:
-        platforms = cl.get_platforms()
+        try:
+            platforms = cl.get_platforms()
+        except cl.Error:  # no ICD at all: no devices (create_runtime says how to get one)
+            platforms = []
     out = []
     for i, p in enumerate(platforms):
         try:
