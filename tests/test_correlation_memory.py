@@ -53,9 +53,12 @@ def test_chunk_follows_the_budget():
     assert plan["fixed"] >= 4 * 4096 * 1024
     used = plan["fixed"] + small.chunk_frames * plan["per_frame"]
     assert plan["baseline"] + used <= small.memory_budget
+    del small, large
+    # room for Gamma and hundreds of frames over what the process holds *now* (its RSS grows
+    # with what ran before in the same pytest process), but not for 100000 frames (~4 GB)
     with pytest.raises(ResourceLimitError, match="chunk of 100000"):
         Correlator(la, lb, np.uint16, np.uint16, path="numpy", chunk_frames=100_000,
-                   memory_budget=base + (100 << 20))
+                   memory_budget=current_rss() + (400 << 20))
 
 
 def test_opencl_accumulator_counts_on_a_cpu_device(runtime):
