@@ -27,14 +27,20 @@ class Executor(Protocol):
 
 
 def opencl_devices() -> list[str]:
-    """``PYOPENCL_CTX`` specs (``platform:device``) of every OpenCL device; [] without any."""
+    """``PYOPENCL_CTX`` specs (``platform:device``) of the devices that get a worker each: every
+    GPU, or, when there is none, the best-ranked device alone (several CPU runtimes drive the
+    same cores, and a simulator such as Oclgrind is never chosen unasked); [] without any."""
     try:
-        import pyopencl as cl
+        from cpi_cl.opencl_runtime import enumerate_devices
 
-        return [f"{p}:{d}" for p, plat in enumerate(cl.get_platforms())
-                for d, _ in enumerate(plat.get_devices())]
+        devices = enumerate_devices()
     except Exception:
         return []
+    gpus = [d["spec"] for d in devices if d["class"] == "gpu"]
+    if gpus:
+        return gpus
+    ranked = sorted((d for d in devices if d["class"] != "simulator"), key=lambda d: d["rank"])
+    return [ranked[0]["spec"]] if ranked else []
 
 
 class LocalPoolExecutor:

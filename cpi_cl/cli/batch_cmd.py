@@ -55,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="local cluster: worker processes (default: one per OpenCL device)")
     p.add_argument("--device", default=None,
                    help="PYOPENCL_CTX-style device for every worker (default: each worker's "
-                   "PYOPENCL_CTX, else the first GPU)")
+                   "PYOPENCL_CTX, else the ranked best device: see cpi-cl devices)")
     p.add_argument("--chunk-planes", type=int, default=None,
                    help="planes per task (default: the manifest's [batch] chunk_planes, else 8)")
     p.add_argument("--shared-root", type=Path, default=None,

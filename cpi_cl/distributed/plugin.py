@@ -4,7 +4,7 @@ Register it once from any client (``client.register_plugin(OpenCLPlugin())``); e
 is or later joins the cluster opens its device in :meth:`OpenCLPlugin.setup`. The device is the
 plugin's ``device`` argument, else the worker's ``PYOPENCL_CTX``, else (``devices=[...]``, for a
 ``LocalCluster`` on a multi-GPU machine) ``devices[worker name % len(devices)]``, else the
-runtime's default (first GPU, else first device). Tasks on one worker take turns on its device
+runtime's ranked default (`cpi-cl devices`). Tasks on one worker take turns on its device
 (a lock), so ``--nthreads 1`` is not required for correctness, only recommended.
 """
 
