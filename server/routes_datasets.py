@@ -38,6 +38,8 @@ class SharedDataset(BaseModel):
     roi_a: list[int] | None = None
     roi_b: list[int] | None = None
     binning: int | None = None
+    unit: Annotated[str, Field(max_length=32, description="length unit of the pitches when the "
+                               "file does not say (um, mm, nm, cm, m)")] | None = None
 
 
 def describe(d: dict, base: str) -> dict:
@@ -135,7 +137,8 @@ def register_shared(body: SharedDataset, request: Request,
     try:
         ext = extension(path.name)
         kind = kind_of(ext, meta)
-        info = inspect(path, ext, kind, check_metadata(ext, kind, meta))
+        info = inspect(path, ext, kind, check_metadata(ext, kind, meta),
+                       max_data_bytes=s.max_dataset_bytes)
     except DatasetError as exc:
         raise Problem(422, "invalid-dataset", f"{body.path}: {exc}") from exc
     d = {"id": new_id(), "user": who.user, "kind": kind, "filename": path.name,

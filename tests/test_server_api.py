@@ -32,7 +32,7 @@ def env(tmp_path_factory):
     tok = make_token(data, "alice")
     # no workers: accepted jobs stay queued, so "not ready" and the job limit can be seen
     with Server(data, "--shared-root", str(shared), "--max-active-jobs", "3",
-                workers=0) as srv:
+                "--max-dataset-bytes", str(64 << 20), workers=0) as srv:
         path, _ = dataset_file(base, 12)
         dataset = Client(srv.url, tok).upload(path, resume=False)
         yield {"url": srv.url, "tok": tok, "dataset": dataset, "shared": shared, "base": base,
@@ -191,3 +191,24 @@ def test_shared_storage_registration(env):
     assert requests.delete(f"{url}/datasets/{d['id']}", headers=auth(tok)).status_code == 204
     assert path.exists()
     problem(requests.get(f"{url}/datasets/{d['id']}", headers=auth(tok)), 404, "no-such-dataset")
+
+
+def test_shared_registration_has_the_upload_limits_and_carries_a_unit(env):
+    """A file on shared storage is as untrusted as an upload: the uncompressed-size limit holds
+    (a sparse 340 MB .npy against --max-dataset-bytes 64 MiB), and its unit can be given."""
+    url, tok, shared = env["url"], env["tok"], env["shared"]
+    big = shared / "big.npy"
+    with open(big, "wb") as fh:
+        np.lib.format.write_array_header_1_0(
+            fh, {"descr": "<f4", "fortran_order": False, "shape": (96, 96, 96, 96)})
+        fh.truncate(fh.tell() + 96 ** 4 * 4)
+    problem(requests.post(f"{url}/datasets", json={"path": "big.npy", "pitch_a": 0.2,
+                                                   "pitch_b": 0.2}, headers=auth(tok)),
+            422, "invalid-dataset")
+    np.savez(shared / "um.npz", gamma=np.ones((6, 6, 6, 6), np.float32), pitch_a=13.0,
+             pitch_b=13.0)  # says no unit
+    r = requests.post(f"{url}/datasets", json={"path": "um.npz", "unit": "um"},
+                      headers=auth(tok))
+    assert r.status_code == 201, r.text
+    got = requests.get(f"{url}/datasets/{r.json()['id']}", headers=auth(tok)).json()
+    assert got.get("unit", got.get("info", {}).get("unit")) == "um", got
