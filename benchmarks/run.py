@@ -17,6 +17,14 @@ Gamma transposed to [ya, yb, xa, xb] first — the best single-process NumPy/Sci
 have), ``map_coordinates`` (direct 4D sampling with scipy.ndimage, the textbook method). The
 baselines are timed on a few planes and scaled to the case's plane count (marked ``*``).
 
+Whole-process rows (``--cold``, default: ``clm`` when the ``clm`` case runs, else ``48^4``):
+``cpi-cl refocus FILE.h5 -o o.exr --optics clm --f 30 --ma 4.2 --mb 0.32 --z-range 28 30 0.04``
+(51 planes) timed as a subprocess, median of 3, with its own peak RSS (``wait4``), next to the
+warm engine refocusing the same file with the same plan in one process (best of 3), and their
+ratio. The HDF5 files are written once under ``$CPI_BENCH_DIR`` (default
+``/tmp/cpi-cl-bench``) and read from the page cache after the first run. Sizes: ``clm`` =
+Gamma (155, 155, 95, 95) float32 (0.87 GB), ``48^4``, ``64^4``, ``96^4`` (same optics).
+
 Floors, measured in the same run: bytes the engine must move (Gamma read once per stage-1 batch,
 the stage-1 intermediate written and read once) over the measured copy bandwidth, and its
 multiply-adds over the measured SGEMM rate; the floor is the larger of the two.
@@ -247,12 +255,107 @@ def _timed(fn) -> float:
     fn()
     return time.perf_counter() - t0
 
+# ----------------------------------------------------------------------------------------------
+#: Whole-process cases: Gamma shape, pitches (mm) of the CLM setup; all share COLD_ARGS.
+COLD_CASES = {
+    "clm": ((155, 155, 95, 95), (0.013, 0.026)),
+    "96^4": ((96, 96, 96, 96), (0.013, 0.026)),
+    "64^4": ((64, 64, 64, 64), (0.013, 0.026)),
+    "48^4": ((48, 48, 48, 48), (0.013, 0.026)),
+}
+COLD_ARGS = ["--optics", "clm", "--f", "30", "--ma", "4.2", "--mb", "0.32",
+             "--z-range", "28", "30", "0.04"]
+
+
+def cold_dataset(case: str) -> Path:
+    """The case's HDF5 file (random Gamma, seed 1), written once, slab by slab, then reused."""
+    import h5py
+
+    shape, (pa, pb) = COLD_CASES[case]
+    folder = Path(os.environ.get("CPI_BENCH_DIR", "/tmp/cpi-cl-bench"))
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"cold-{case.replace('^', 'p')}.h5"
+    if path.is_file():
+        with h5py.File(path, "r") as f:
+            if f["gamma"].shape == shape:
+                return path
+    tmp = path.with_suffix(".tmp.h5")
+    rng = np.random.default_rng(1)
+    with h5py.File(tmp, "w") as f:
+        d = f.create_dataset("gamma", shape=shape, dtype=np.float32)
+        for ya in range(shape[0]):
+            d[ya] = rng.random(shape[1:], dtype=np.float32)
+        f.attrs["pitch_a"] = pa
+        f.attrs["pitch_b"] = pb
+        f.attrs["unit"] = "mm"
+    os.replace(tmp, path)
+    return path
+
+
+def cli_argv(data: Path, out: Path) -> list[str]:
+    return [str(ROOT / ".venv" / "bin" / "cpi-cl"), "refocus", str(data), "-o", str(out),
+            *COLD_ARGS, "--quiet", "--overwrite"]
+
+
+def worker_cli(case: str, repeats: int) -> dict:
+    """The CLI as a user runs it: one process per run, wall time and that process's peak RSS."""
+    import tempfile
+
+    data = cold_dataset(case)
+    times, rss = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "o.exr"
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            proc = subprocess.Popen(cli_argv(data, out), stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.PIPE)
+            _, status, usage = os.wait4(proc.pid, 0)
+            times.append(time.perf_counter() - t0)
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            err = proc.stderr.read().decode(errors="replace")
+            proc.stderr.close()
+            if proc.returncode != 0:
+                raise SystemExit(f"cpi-cl refocus failed ({proc.returncode}):\n{err}")
+            rss.append(usage.ru_maxrss / 2**20)  # KiB -> GiB
+    return {"time": float(np.median(times)), "times": times, "rss_gb": max(rss),
+            "gamma_gb": float(np.prod(COLD_CASES[case][0])) * 4 / 2**30}
+
+
+def worker_cli_warm(case: str, repeats: int) -> dict:
+    """The warm engine on the CLI's file and plan: loaded once, refocused 1 + ``repeats``
+    times in this process, best of the repeats."""
+    from cpi_cl.cli import refocus_cmd
+    from cpi_cl.cli.main import build_parser
+    from cpi_cl.cli.options import plan_from_args
+    from cpi_cl.dataset import load_dataset
+    from cpi_cl.engines.opencl import OpenCLEngine
+    from cpi_cl.refocus import refocus_stack
+
+    data = cold_dataset(case)
+    args = build_parser("refocus").parse_args(["refocus", str(data), "-o", "o.exr", *COLD_ARGS])
+    assert args.func is refocus_cmd.run
+    ds = load_dataset(data)
+    plan = plan_from_args(args, four_d=ds.four_d)
+    engine = OpenCLEngine()
+    t0 = time.perf_counter()
+    refocus_stack(ds, plan, engine)
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        refocus_stack(ds, plan, engine)
+        times.append(time.perf_counter() - t0)
+    return {"time": min(times), "first_call": first, "planes": len(plan.planes),
+            "rss_gb": peak_rss_gb()}
+
 
 WORKERS = {
     "opencl": worker_opencl,
     "sparse": worker_sparse,
     "map_coordinates": worker_map_coordinates,
     "floors": worker_floors,
+    "cli": worker_cli,
+    "cli_warm": worker_cli_warm,
 }
 
 
@@ -274,6 +377,11 @@ def main() -> int:
     p.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")
     p.add_argument("--cases", default=None, help="comma-separated subset of: 64^4,clm")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--cold", default=None,
+                   help="comma-separated whole-process (CLI) sizes of: " + ",".join(COLD_CASES)
+                   + "; 'none' skips them (default: clm with the clm case, else 48^4)")
+    p.add_argument("--cold-only", action="store_true",
+                   help="only the whole-process rows (no engine cases, no floors)")
     p.add_argument("--json", type=Path, help="also write all figures to this file")
     p.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -283,6 +391,16 @@ def main() -> int:
         return 0
 
     cases = ["quick"] if args.quick else (args.cases.split(",") if args.cases else ["64^4", "clm"])
+    if args.cold is None:
+        cold = ["clm"] if "clm" in cases else ["48^4"]
+    else:
+        cold = [] if args.cold == "none" else args.cold.split(",")
+    unknown = sorted(set(cold) - set(COLD_CASES))
+    if unknown:
+        p.error(f"unknown --cold size(s) {unknown}; known: {sorted(COLD_CASES)}")
+    if args.cold_only:
+        print_cold(cold, args.repeats, None)
+        return 0
     floors = run_worker("floors", "quick", args.repeats)
     results = {
         "floors": floors,
@@ -379,9 +497,32 @@ def main() -> int:
         "(* baselines timed on a few planes and scaled to the case's plane count; "
         "'x sparse' and 'x map_coord' are how many times faster than that baseline)"
     )
+    print_cold(cold, args.repeats, results)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0
+
+
+def print_cold(cold: list[str], repeats: int, results: dict | None) -> None:
+    """The whole-process table: CLI cold (median of ``repeats``) vs the warm engine."""
+    if not cold:
+        return
+    print()
+    print("| case | CLI cold s (median) | CLI peak GiB | warm engine s | warm peak GiB | "
+          "cold / warm | planes |")
+    print("|---|---|---|---|---|---|---|")
+    for case in cold:
+        cli = run_worker("cli", case, repeats)
+        warm = run_worker("cli_warm", case, repeats)
+        if results is not None:
+            results.setdefault("cold", {})[case] = {"cli": cli, "warm": warm}
+        print(f"| {case} ({cli['gamma_gb']:.2f} GiB) | {cli['time']:.2f} | {cli['rss_gb']:.2f} | "
+              f"{warm['time']:.3f} | {warm['rss_gb']:.2f} | {cli['time'] / warm['time']:.1f}x | "
+              f"{warm['planes']} |")
+    load = os.getloadavg()
+    print(f"(cpi-cl refocus {' '.join(COLD_ARGS)} as a subprocess, HDF5 in the page cache; warm: "
+          f"the same file and plan, engine kept, best of {repeats}; load average "
+          f"{load[0]:.1f} {load[1]:.1f} {load[2]:.1f})")
 
 
 if __name__ == "__main__":
