@@ -32,6 +32,22 @@ def test_only_a_zero_focal_length_is_refused():
     assert ArbitraryPlanes(1.0, 210.0, 190.0).magnifications() == (1 / 209, 1 / 189)
 
 
+@pytest.mark.parametrize("f, za, zb", [(math.nan, 210.0, 190.0), (100.0, math.inf, 190.0),
+                                       (100.0, 210.0, -math.inf)])
+def test_arbitrary_planes_need_finite_lengths(f, za, zb):
+    # optics.py: ArbitraryPlanes' `_finite(n, getattr(self, n))` dropped
+    with pytest.raises(GeometryError, match="finite"):
+        ArbitraryPlanes(f, za, zb)
+
+
+@pytest.mark.parametrize("za, zb", [(100.0, 190.0), (210.0, 100.0)])
+def test_either_plane_at_the_focal_length_is_refused(za, zb):
+    # optics.py: `self.za == self.f or self.zb == self.f` with `and` (M = f / (z - f) divides
+    # by zero as soon as one of them is)
+    with pytest.raises(GeometryError, match="differ from f"):
+        ArbitraryPlanes(100.0, za, zb)
+
+
 def test_a_t_grid_too_fine_to_count_is_a_resource_limit():
     # geometry.py: `float(t_span) / float(dt)` with `*` (1e300 * 1e-12 is finite,
     # 1e300 / 1e-12 is not; the count would end in an OverflowError, a 500 in the service)
