@@ -11,9 +11,10 @@ extremes of eqs. (10)-(12), taken on the outermost pixel centres, give each row'
 
 from __future__ import annotations
 
+import sys
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -34,6 +35,9 @@ class AxisWeights:
     ib: np.ndarray  # int64 [nnz] pixel index on D_B
     weight: np.ndarray  # float64 [nnz]
     n_samples: int  # t samples visited (inside the per-x extremes)
+    #: Identifies the geometry it was built for (set by :func:`cached_axis_weights`; "" when
+    #: unknown): a key for caches of what is derived from it.
+    key: str = field(default="", compare=False)
 
     @property
     def n_rows(self) -> int:
@@ -135,12 +139,60 @@ def _grid_key(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis, method: str) -
             float(grid.t[0]), grid.dt)
 
 
+def _code_fingerprint() -> str:
+    global _FINGERPRINT
+    if _FINGERPRINT is None:
+        import cpi_cl.geometry
+        import cpi_cl.interpolation
+        from cpi_cl import diskcache
+
+        _FINGERPRINT = diskcache.source_fingerprint(
+            sys.modules[__name__], cpi_cl.geometry, cpi_cl.interpolation)
+    return _FINGERPRINT
+
+
+_FINGERPRINT: str | None = None
+DISK_NAMESPACE = "axis-weights"
+
+
+def _from_disk(key: str, da: DetectorAxis, db: DetectorAxis, n_rows: int) -> AxisWeights | None:
+    """The operator stored under ``key`` if the entry is whole and every index is in range."""
+    from cpi_cl import diskcache
+
+    z = diskcache.load(DISK_NAMESPACE, key)
+    if z is None or set(z) != {"row_ptr", "ia", "ib", "weight", "n_samples"}:
+        return None
+    row_ptr, ia, ib, w = (z[k] for k in ("row_ptr", "ia", "ib", "weight"))
+    if not (row_ptr.shape == (n_rows + 1,) and ia.ndim == ib.ndim == w.ndim == 1
+            and ia.size == ib.size == w.size and row_ptr.dtype.kind == ia.dtype.kind
+            == ib.dtype.kind == "i" and w.dtype == np.float64 and z["n_samples"].shape == ()):
+        return None
+    if not (row_ptr[0] == 0 and row_ptr[-1] == w.size and np.all(np.diff(row_ptr) >= 0)):
+        return None
+    if w.size and not (0 <= ia.min() and ia.max() < da.n and 0 <= ib.min() and ib.max() < db.n
+                       and np.isfinite(w).all()):
+        return None
+    return AxisWeights(row_ptr.astype(np.int64), ia.astype(np.int64), ib.astype(np.int64), w,
+                       int(z["n_samples"]), key)
+
+
+def _to_disk(key: str, op: AxisWeights, da: DetectorAxis, db: DetectorAxis) -> None:
+    from cpi_cl import diskcache
+
+    small = np.int16 if max(da.n, db.n) < 2**15 else np.int32
+    diskcache.store(DISK_NAMESPACE, key, {
+        "row_ptr": op.row_ptr, "ia": op.ia.astype(small), "ib": op.ib.astype(small),
+        "weight": op.weight, "n_samples": np.asarray(op.n_samples, np.int64)})
+
+
 def cached_axis_weights(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis,
                         method: str) -> AxisWeights:
-    """:func:`axis_weights`, remembered for recent geometries (least recently used first out).
+    """:func:`axis_weights`, remembered for recent geometries (least recently used first out),
+    and on disk (:mod:`cpi_cl.diskcache`, keyed by the geometry and this code's source).
 
     The x and y axes of symmetric setups, and every repeat refocus of the same geometry (live
-    imaging: new gamma, same optics), reuse the operator instead of rebuilding it.
+    imaging: new gamma, same optics), reuse the operator instead of rebuilding it; so does
+    another process (the next CLI run, a service worker, a batch task).
     """
     key = _grid_key(grid, da, db, method)
     with _CACHE_LOCK:
@@ -148,7 +200,13 @@ def cached_axis_weights(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis,
         if hit is not None:
             _CACHE.move_to_end(key)
             return hit
-    op = axis_weights(grid, da, db, method)
+    disk_key = f"{_code_fingerprint()}\0{key!r}"
+    op = _from_disk(disk_key, da, db, grid.n_x)
+    if op is None:
+        built = axis_weights(grid, da, db, method)
+        op = AxisWeights(built.row_ptr, built.ia, built.ib, built.weight, built.n_samples,
+                         disk_key)
+        _to_disk(disk_key, op, da, db)
     with _CACHE_LOCK:
         _CACHE[key] = op
         total = sum(v.nnz for v in _CACHE.values())

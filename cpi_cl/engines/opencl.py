@@ -115,6 +115,100 @@ def _concat(ops: list[AxisWeights], index_of: Callable[[AxisWeights], np.ndarray
     )
 
 
+def _host_operators(wy: list[AxisWeights], wx: list[AxisWeights], shape, pitch: int,
+                    batches: list[list[int]]) -> tuple[_Csr, _Csr, list[np.ndarray]]:
+    """The concatenated stage-1 (y) and stage-2 (x) CSR operators and each batch's stage-1
+    visiting order (:func:`execution_order`)."""
+    nya, nxa, nyb, nxb = shape
+    csr_y = _concat(wy, lambda op: op.ia * (nxa * nyb * pitch) + op.ib * pitch)
+    csr_x = _concat(wx, lambda op: op.ia * pitch + op.ib)
+    return csr_y, csr_x, [execution_order([wy[p] for p in b]) for b in batches]
+
+
+DISK_NAMESPACE = "opencl-operators"
+
+
+def _host_operators_cached(wy, wx, shape, pitch: int, batches):
+    """:func:`_host_operators`, kept on disk (:mod:`cpi_cl.diskcache`) when every operator
+    carries its geometry key: a second process with the same geometry loads it. A loaded entry
+    is used only if its every device index is in range and each order is a permutation."""
+    from cpi_cl import diskcache
+
+    if not all(op.key for op in (*wy, *wx)):
+        return _host_operators(wy, wx, shape, pitch, batches)
+    digest = [diskcache.key_digest(op.key) for op in (*wy, *wx)]
+    key = f"{_fingerprint()}\0{digest}\0{len(wy)}\0{tuple(shape)}\0{pitch}\0{batches}"
+    z = diskcache.load(DISK_NAMESPACE, key)
+    if z is not None:
+        loaded = _checked_host_operators(z, wy, wx, shape, pitch, batches)
+        if loaded is not None:
+            return loaded
+    csr_y, csr_x, orders = _host_operators(wy, wx, shape, pitch, batches)
+    diskcache.store(DISK_NAMESPACE, key, {
+        **{f"y_{k}": getattr(csr_y, k) for k in ("row_ptr", "index", "weight")},
+        **{f"x_{k}": getattr(csr_x, k) for k in ("row_ptr", "index", "weight")},
+        "orders": np.concatenate(orders)})
+    return csr_y, csr_x, orders
+
+
+def _checked_host_operators(z: dict, wy, wx, shape, pitch: int, batches):
+    """The operators of a cache entry ``z``, or None if anything could make the device read
+    outside its buffers (or is not the shape these planes need)."""
+    nya, nxa, nyb, nxb = shape
+
+    def csr(prefix, ops, valid_index) -> _Csr | None:
+        names = [f"{prefix}_{k}" for k in ("row_ptr", "index", "weight")]
+        if not all(n in z for n in names):
+            return None
+        row_ptr, index, weight = (z[n] for n in names)
+        n_rows, nnz = sum(op.n_rows for op in ops), sum(op.nnz for op in ops)
+        if not (row_ptr.dtype == index.dtype == np.int32 and weight.dtype == np.float32
+                and row_ptr.shape == (n_rows + 1,) and index.shape == weight.shape == (nnz,)):
+            return None
+        if not (row_ptr[0] == 0 and row_ptr[-1] == nnz and np.all(np.diff(row_ptr) >= 0)
+                and (nnz == 0 or bool(valid_index(index)))):
+            return None
+        row0 = np.cumsum([0] + [op.n_rows for op in ops[:-1]]).tolist()
+        return _Csr(row_ptr, index, weight, row0)
+
+    # bounds that keep every read in its buffer: a stage-1 index starts a (ya, yb) row whose
+    # columns reach (nxa - 1) * nyb * pitch + pitch - 1 further; a stage-2 index is an H column
+    y_last = nya * nxa * nyb * pitch - ((nxa - 1) * nyb + 1) * pitch
+
+    def y_ok(i):
+        return i.min() >= 0 and i.max() <= y_last
+
+    def x_ok(i):
+        return i.min() >= 0 and i.max() < nxa * pitch
+
+    csr_y, csr_x = csr("y", wy, y_ok), csr("x", wx, x_ok)
+    if csr_y is None or csr_x is None or "orders" not in z:
+        return None
+    flat = z["orders"]
+    sizes = [sum(wy[p].n_rows for p in b) for b in batches]
+    if flat.dtype != np.int32 or flat.shape != (sum(sizes),):
+        return None
+    orders = np.split(flat, np.cumsum(sizes)[:-1])
+    if not all(o.size == 0 or (o.min() >= 0 and o.max() < o.size
+                              and np.bincount(o, minlength=o.size).max() == 1) for o in orders):
+        return None
+    return csr_y, csr_x, orders
+
+
+_FINGERPRINT: str | None = None
+
+
+def _fingerprint() -> str:
+    global _FINGERPRINT
+    if _FINGERPRINT is None:
+        import sys
+
+        from cpi_cl import diskcache, sampling
+
+        _FINGERPRINT = diskcache.source_fingerprint(sys.modules[__name__], sampling)
+    return _FINGERPRINT
+
+
 class OpenCLEngine:
     """Refocus on an OpenCL device. ``h_budget_bytes`` bounds the stage-1 intermediate."""
 
@@ -455,10 +549,10 @@ class OpenCLEngine:
         key = (tuple(map(id, wy)), tuple(map(id, wx)), shape, pitch, self.h_budget_bytes)
         if self._prepared is not None and self._prepared[0] == key:
             return self._prepared[2]
-        csr_y = _concat(wy, lambda op: op.ia * (nxa * nyb * pitch) + op.ib * pitch)
-        csr_x = _concat(wx, lambda op: op.ia * pitch + op.ib)
         batches = self._batches([lay.gy.n_x for lay in layouts], nxa * pitch)
-        orders = [self._buffer(execution_order([wy[p] for p in b])) for b in batches]
+        host = _host_operators_cached(wy, wx, shape, pitch, batches)
+        csr_y, csr_x, order_arrays = host
+        orders = [self._buffer(o) for o in order_arrays]
         prep = (csr_y, csr_x, self._csr_buffers(csr_y), self._csr_buffers(csr_x), batches, orders)
         # the operators are held too, so their ids cannot be reused while the key is alive
         self._prepared = (key, (wy, wx), prep)
