@@ -2,8 +2,12 @@
 queue with worker processes, bearer-token auth and a web page (see docs/service.md).
 
 Modules: :mod:`.app` (the FastAPI app), :mod:`.store` (SQLite: leases, fencing),
-:mod:`.tus` (uploads), :mod:`.datasets` / :mod:`.routes_datasets` (validation, shared root),
+:mod:`.tus` (uploads), :mod:`.routes_datasets` (registration, shared root),
 :mod:`.processes` / :mod:`.jobs` (OGC), :mod:`.worker` / :mod:`.executor` (execution),
-:mod:`.artifacts` (result files), :mod:`.auth`, :mod:`.problems`, :mod:`.metrics`, :mod:`.ops`,
-:mod:`.logs`, :mod:`.config`, :mod:`.embedded` (the demo through the service).
+:mod:`.artifacts` (result headers), :mod:`.auth`, :mod:`.problems`, :mod:`.metrics`, :mod:`.ops`,
+:mod:`.logs`, :mod:`.config`.
+
+The service builds on the library and never the reverse: dataset-file validation is
+:mod:`cpi_cl.dataset_files`, result files :mod:`cpi_cl.results`, the job inputs
+:mod:`cpi_cl.request_models`, plans :mod:`cpi_cl.planning` (tests/test_layers.py checks it).
 """

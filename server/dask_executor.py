@@ -188,7 +188,7 @@ class DaskExecutor:
             refocus_chunk,
             write_service_results,
         )
-        from server.processes import build_plan
+        from cpi_cl.request_models import build_plan
 
         jid, attempt = job["id"], job["attempt"]
         row = store.dataset(job["dataset"])

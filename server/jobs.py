@@ -12,16 +12,16 @@ from urllib.parse import urlencode
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, JSONResponse
 
+from cpi_cl.request_models import InputError, check_plan
+from cpi_cl.results import FORMATS, available_formats
 from server import logs
-from server.artifacts import FORMATS, available_formats, digest_header
+from server.artifacts import digest_header
 from server.auth import Caller, Principal
 from server.problems import Problem, not_found
 from server.processes import (
     PROCESSES,
-    InputError,
     ReconstructRequest,
     RefocusRequest,
-    check_plan,
     describe,
     process_available,
 )

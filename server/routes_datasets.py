@@ -11,9 +11,9 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from cpi_cl.dataset_files import check_metadata, extension, inspect, kind_of
 from cpi_cl.errors import DatasetError
 from server.auth import Caller
-from server.datasets import check_metadata, extension, inspect, kind_of
 from server.problems import Problem, not_found
 from server.store import new_id, now
 from server.times import rfc3339

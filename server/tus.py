@@ -31,11 +31,7 @@ import anyio
 from fastapi import APIRouter, Request, Response
 from starlette.requests import ClientDisconnect
 
-from cpi_cl.errors import DatasetError
-from server import logs
-from server.artifacts import sha256_file
-from server.auth import Caller, Principal
-from server.datasets import (
+from cpi_cl.dataset_files import (
     check_metadata,
     display_name,
     extension,
@@ -43,6 +39,10 @@ from server.datasets import (
     kind_of,
     validated_bytes,
 )
+from cpi_cl.errors import DatasetError
+from cpi_cl.results import sha256_file
+from server import logs
+from server.auth import Caller, Principal
 from server.problems import Problem, not_found
 from server.store import NO_SPACE, UploadRefused, disk_full, new_id, now
 from server.urls import base_url

@@ -23,12 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
+from cpi_cl.dataset_files import frame_parameters, load_frames, load_gamma
 from cpi_cl.errors import CPIError
+from cpi_cl.request_models import build_plan
+from cpi_cl.results import write_results
 from server import logs
-from server.artifacts import write_results
 from server.config import Settings
-from server.datasets import frame_parameters, load_frames, load_gamma
-from server.processes import build_plan
 from server.store import Store
 
 log = logs.get("worker")

@@ -47,7 +47,7 @@ def focus_stack() -> Stack:
 @pytest.fixture(scope="module")
 def results(tmp_path_factory) -> Path:
     """A job's result folder written by the service's own code (``write_results``)."""
-    from server.artifacts import write_results
+    from cpi_cl.results import write_results
 
     folder = tmp_path_factory.mktemp("results")
     manifest = write_results(focus_stack(), folder)

@@ -137,7 +137,7 @@ def test_setup_authors_clm_is_the_clm_with_the_mirrored_arm():
 
 def test_service_inputs_and_submit_carry_the_grid_origin():
     from cpi_cl.cli.submit_cmd import inputs_from_args
-    from server.processes import RefocusInputs, build_plan
+    from cpi_cl.request_models import RefocusInputs, build_plan
 
     argv = ["submit", "d.npz", "-o", "s.npz", "--setup", "authors-clm", "--f", "30", "--ma",
             "4.2", "--mb", "0.32", "--z", "29", "--grid-origin", "edge"]

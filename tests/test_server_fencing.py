@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cpi_cl.dataset_files import inspect
+from cpi_cl.request_models import RefocusInputs
 from server.config import Settings
-from server.datasets import inspect
-from server.processes import RefocusInputs
 from server.store import Store, new_id, now
 from server.worker import PROGRESS_BUSY_SECONDS, PROGRESS_SECONDS, Worker
 from tests.server_fixtures import MODEL, dataset_file

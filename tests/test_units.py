@@ -368,7 +368,7 @@ def test_the_demo_dataset_says_mm():
 
 # --- the service's dataset inspection -----------------------------------------------------------
 def test_service_inspection_reports_the_unit(tmp_path):
-    from server.datasets import check_metadata, inspect, load_gamma
+    from cpi_cl.dataset_files import check_metadata, inspect, load_gamma
 
     ds = Dataset.create(np.ones((4, 4), np.float32), 13.0, 13.0, unit="um")
     p = save_dataset_npz(tmp_path / "g.npz", ds)

@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "service", False):
-        from server.embedded import run_demo_via_service
+        from cpi_cl.cli.service_demo import run_demo_via_service
 
         summary = run_demo_via_service(args.out, args.size, progress=not args.json)
         print(json.dumps(summary) if args.json else f"wrote {summary['output']} via the "

@@ -3,7 +3,7 @@ already complete.
 
 A manifest is a list of jobs (``[[job]]`` in TOML, ``jobs:`` in YAML), each with ``dataset``,
 ``output`` (its extension picks the format) and the refocus inputs of the service
-(:class:`server.processes.RefocusInputs`: ``optics``, ``z`` or ``z_range``, ``transform``,
+(:class:`cpi_cl.request_models.RefocusInputs`: ``optics``, ``z`` or ``z_range``, ``transform``,
 ``aperture``, ``p``, ``flip_a``, ``flip_b``, ``correction``, ``interpolation``), which mean what the
 ``cpi-cl refocus`` flags mean. An optional ``[defaults]`` table is merged into every job and an
 optional ``[slurm]`` table configures ``--slurm`` (:mod:`cpi_cl.distributed.slurm`). Relative
@@ -150,7 +150,7 @@ def is_complete(output: Path, expected_inputs_sha256: str) -> tuple[bool, str]:
 def _validate(job: dict, where: str) -> dict:
     from pydantic import ValidationError
 
-    from server.processes import RefocusInputs
+    from cpi_cl.request_models import RefocusInputs
 
     for key in ("dataset", "output"):
         if not isinstance(job.get(key), str) or not job.get(key):
@@ -207,8 +207,8 @@ def plan_batch(manifest: Manifest, roots=None, *, overwrite: bool = False,
 
 def _plan_job(k: int, raw: dict, where: str, manifest: Manifest, rs: tuple[Path, ...],
               seen: dict[Path, int], verify: bool) -> BatchJob:
-    from server.datasets import extension, inspect, kind_of
-    from server.processes import check_plan
+    from cpi_cl.dataset_files import extension, inspect, kind_of
+    from cpi_cl.request_models import check_plan
 
     inputs = _validate(raw, where)
     ds_path = inside(raw["dataset"], rs, base=manifest.folder)

@@ -107,7 +107,7 @@ class OpenCLPlugin(WorkerPlugin):
             if info is None:
                 ds = load_dataset(p)
             else:
-                from server.datasets import load_gamma
+                from cpi_cl.dataset_files import load_gamma
 
                 ds = load_gamma(p, info)
             self._cache = (key, ds)

@@ -218,8 +218,8 @@ def write_output(chunks: Sequence[dict], output: str, roots: Sequence[str], tota
 def write_service_results(chunks: Sequence[dict], folder: str, roots: Sequence[str],
                           total: int, cancel: str | None = None) -> dict:
     """Assemble a service job's chunks and write its result files into the attempt ``folder``
-    (:func:`server.artifacts.write_results`); returns the results manifest."""
-    from server.artifacts import write_results
+    (:func:`cpi_cl.results.write_results`); returns the results manifest."""
+    from cpi_cl.results import write_results
 
     CancelCheck(cancel)()
     dest = inside(folder, roots)
@@ -235,7 +235,7 @@ def _frame_setup(frames: str, info: dict, inputs: dict, roots: Sequence[str]):
     import numpy as np
 
     from cpi_cl.correlation.frames import ArraySource, resolve_layout
-    from server.datasets import frame_parameters, load_frames
+    from cpi_cl.dataset_files import frame_parameters, load_frames
 
     roi_a, roi_b, binning, pitch = frame_parameters(info, inputs)
     src = ArraySource(np.asarray(load_frames(inside(frames, roots), info)), name="frames_a")

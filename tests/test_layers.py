@@ -1,0 +1,188 @@
+"""The import layers, read from the source (every module's AST; nothing is imported):
+
+- the library never imports the service: no module of ``cpi_cl/`` outside ``cpi_cl/cli/``
+  imports ``server``, not even inside a function (the CLI commands that start or talk to the
+  service may);
+- the service never imports the CLI: nothing under ``server/`` imports ``cpi_cl.cli``;
+- no import cycle among the ``cpi_cl`` modules at module level (the imports that run when a
+  module is imported: function bodies and ``if TYPE_CHECKING:`` blocks excluded).
+"""
+
+from __future__ import annotations
+
+import ast
+from collections.abc import Iterator
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def module_name(path: Path, root: Path) -> str:
+    """``cpi_cl/correlation/h5file.py`` -> ``cpi_cl.correlation.h5file`` (packages: their
+    ``__init__`` as the package's name)."""
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def modules(root: Path, package: str) -> dict[str, Path]:
+    """Every module of ``package`` (a folder under ``root``) by dotted name."""
+    return {module_name(p, root): p for p in sorted((root / package).rglob("*.py"))}
+
+
+def _is_type_checking(node: ast.If) -> bool:
+    t = node.test
+    return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or (
+        isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING")
+
+
+def _walk(body: list[ast.stmt], top_level: bool) -> Iterator[ast.Import | ast.ImportFrom]:
+    """The import statements of ``body``; with ``top_level`` only those that run when the
+    module is imported (not in functions, not under ``if TYPE_CHECKING:``)."""
+    for node in body:
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+        if top_level and isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            continue
+        if top_level and isinstance(node, ast.If) and _is_type_checking(node):
+            yield from _walk(node.orelse, top_level)
+            continue
+        for field in ("body", "orelse", "finalbody", "handlers", "cases"):
+            children = getattr(node, field, None)
+            if isinstance(children, list):
+                yield from _walk([c for c in children if isinstance(c, ast.AST)], top_level)
+
+
+def imported(path: Path, name: str, *, top_level: bool, known: set[str] = frozenset()
+             ) -> set[str]:
+    """The dotted modules that ``path`` (module ``name``) imports. ``from a.b import c`` names
+    ``a.b.c`` when that is a module of ``known``, else ``a.b``; relative imports resolved."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+    is_pkg = path.name == "__init__.py"
+    out: set[str] = set()
+    for node in _walk(tree.body, top_level):
+        if isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+            continue
+        base = node.module or ""
+        if node.level:
+            anchor = name.split(".") if is_pkg else name.split(".")[:-1]
+            anchor = anchor[: len(anchor) - (node.level - 1)]
+            base = ".".join([*anchor, base] if base else anchor)
+        for alias in node.names:
+            full = f"{base}.{alias.name}"
+            out.add(full if full in known else base)
+    return out
+
+
+def _under(target: str, package: str) -> bool:
+    return target == package or target.startswith(package + ".")
+
+
+def library_imports_of_server(root: Path) -> list[str]:
+    """``module -> server...`` for every import of the service below the CLI."""
+    found = []
+    for name, path in modules(root, "cpi_cl").items():
+        if _under(name, "cpi_cl.cli"):
+            continue
+        found += [f"{name} -> {t}" for t in sorted(imported(path, name, top_level=False))
+                  if _under(t, "server")]
+    return found
+
+
+def server_imports_of_cli(root: Path) -> list[str]:
+    """``module -> cpi_cl.cli...`` for every import of the CLI by the service."""
+    found = []
+    for name, path in modules(root, "server").items():
+        targets = imported(path, name, top_level=False, known=set(modules(root, "cpi_cl")))
+        found += [f"{name} -> {t}" for t in sorted(targets) if _under(t, "cpi_cl.cli")]
+    return found
+
+
+def module_cycles(root: Path) -> list[list[str]]:
+    """The import cycles among the ``cpi_cl`` modules at module level (strongly connected
+    components of more than one module, or a module importing itself)."""
+    mods = modules(root, "cpi_cl")
+    known = set(mods)
+    graph = {n: sorted(t for t in imported(p, n, top_level=True, known=known) if t in known)
+             for n, p in mods.items()}
+    # Tarjan's algorithm, iterative (no recursion limit on deep chains)
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles: list[list[str]] = []
+    counter = 0
+    for start in graph:
+        if start in index:
+            continue
+        work = [(start, iter(graph[start]))]
+        index[start] = low[start] = counter
+        counter += 1
+        stack.append(start)
+        on_stack.add(start)
+        while work:
+            node, it = work[-1]
+            nxt = next(it, None)
+            if nxt is not None:
+                if nxt not in index:
+                    index[nxt] = low[nxt] = counter
+                    counter += 1
+                    stack.append(nxt)
+                    on_stack.add(nxt)
+                    work.append((nxt, iter(graph[nxt])))
+                elif nxt in on_stack:
+                    low[node] = min(low[node], index[nxt])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                comp = []
+                while True:
+                    m = stack.pop()
+                    on_stack.discard(m)
+                    comp.append(m)
+                    if m == node:
+                        break
+                if len(comp) > 1 or node in graph[node]:
+                    cycles.append(sorted(comp))
+    return cycles
+
+
+def test_the_library_never_imports_the_server():
+    found = library_imports_of_server(ROOT)
+    assert not found, "modules of cpi_cl/ (outside cpi_cl/cli/) import the service:\n" + \
+        "\n".join(found)
+
+
+def test_the_server_never_imports_the_cli():
+    found = server_imports_of_cli(ROOT)
+    assert not found, "server/ imports the CLI:\n" + "\n".join(found)
+
+
+def test_no_import_cycles_among_library_modules():
+    cycles = module_cycles(ROOT)
+    assert not cycles, "module-level import cycles:\n" + "\n".join(" <-> ".join(c)
+                                                                   for c in cycles)
+
+
+def test_the_checks_see_imports_inside_functions_and_cycles(tmp_path):
+    """The checks themselves: an import of the service hidden in a function, a relative import
+    of the CLI, and a two-module cycle are all found; a TYPE_CHECKING import is no cycle."""
+    lib = tmp_path / "cpi_cl"
+    (lib / "cli").mkdir(parents=True)
+    (tmp_path / "server").mkdir()
+    for p in (lib / "__init__.py", lib / "cli" / "__init__.py", lib / "cli" / "options.py",
+              tmp_path / "server" / "__init__.py"):
+        p.write_text("")
+    (lib / "a.py").write_text("import cpi_cl.b\n\ndef f():\n    from server.x import y\n")
+    (lib / "b.py").write_text("from cpi_cl import a\n")
+    (lib / "c.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                              "    from cpi_cl import d\n")
+    (lib / "d.py").write_text("from cpi_cl.c import TYPE_CHECKING\n")
+    (tmp_path / "server" / "p.py").write_text("def g():\n    from cpi_cl.cli import options\n")
+    assert library_imports_of_server(tmp_path) == ["cpi_cl.a -> server.x"]
+    assert server_imports_of_cli(tmp_path) == ["server.p -> cpi_cl.cli.options"]
+    assert module_cycles(tmp_path) == [["cpi_cl.a", "cpi_cl.b"]]
