@@ -76,15 +76,18 @@ class DaskCluster:
                 raise RuntimeError(f"scheduler did not start:\n{self.tail('scheduler')}")
             time.sleep(0.1)
         self.client = Client(self.address, timeout=timeout)
-        self.client.wait_for_workers(self.n, timeout=max(1.0, deadline - time.monotonic()))
+        if self.n:  # none: the caller adds its own (add_worker)
+            self.client.wait_for_workers(self.n, timeout=max(1.0, deadline - time.monotonic()))
         return self
 
-    def add_worker(self, name: str) -> subprocess.Popen:
+    def add_worker(self, name: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+        """A ``dask worker`` named ``name``; ``env`` is added to (and wins over) its
+        environment, whose ``PYOPENCL_CTX`` is otherwise the first device's."""
         return self._spawn(name, [
             *dask_command(), "worker", self.address, "--nthreads", "1", "--name", name,
             "--host", "127.0.0.1", "--no-dashboard", "--death-timeout", "30",
             "--local-directory", str(self.folder / name), *self.worker_args,
-        ], env={"PYOPENCL_CTX": opencl_spec()})
+        ], env={"PYOPENCL_CTX": opencl_spec(), **(env or {})})
 
     def worker_address(self, name: str) -> str:
         for addr, w in self.client.scheduler_info(n_workers=-1)["workers"].items():

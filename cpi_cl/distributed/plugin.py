@@ -93,6 +93,15 @@ class OpenCLPlugin(WorkerPlugin):
             raise DeviceError(f"worker {self.worker_name} has no OpenCL engine: {self.error}")
         return self.engine
 
+    def runtime(self):
+        """The worker's OpenCL runtime (its engine's: the device this plugin assigned), for
+        tasks that run OpenCL work of their own (frame correlation); None with the reference
+        engine (the correlation then picks its device as in one process). DeviceError when the
+        device could not be opened, as for refocusing: never another device instead."""
+        if self.engine_name == "reference":
+            return None
+        return self.get_engine().rt
+
     def dataset(self, path: str | os.PathLike, info: dict | None = None) -> Dataset:
         """The dataset at ``path``, read once while it is unchanged (chunks of one dataset on
         one worker read it once). ``info`` (a service dataset description) selects the

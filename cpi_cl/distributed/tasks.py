@@ -113,6 +113,8 @@ class FrameChunkSpec:
     output: str
     roots: tuple[str, ...]
     cancel: str | None = None
+    #: the correlation's compute path (:data:`cpi_cl.correlation.opencl_path.PATHS`)
+    path: str = "auto"
 
 
 #: a frame stack is split into this many correlation tasks unless told otherwise
@@ -264,9 +266,11 @@ def correlate_frame_chunk(spec: FrameChunkSpec) -> dict:
     check(0, n)
     src, la, lb = _frame_setup(spec.frames, spec.info, spec.inputs, spec.roots)
     plugin = current_plugin()
+    runtime = plugin.runtime()  # the device the plugin assigned to this worker
     with plugin.lock:  # one task per device at a time
         t1 = time.time()
-        part = correlate_range(src, None, la, lb, spec.start, spec.stop, progress=check)
+        part = correlate_range(src, None, la, lb, spec.start, spec.stop, path=spec.path,
+                               runtime=runtime, progress=check)
     save_partial(out, part)
     return {"partial": str(out), "start": spec.start, "stop": spec.stop,
             "seconds": round(time.time() - t1, 4), "worker": where, "reused": False,
