@@ -200,7 +200,7 @@ def _load_h5(p: Path, max_bytes: int | None) -> Dataset:
     with h5py.File(p, "r") as f:
         version = h5_attribute(f, "cpi_cl_format_version", 1)
         if version is not None:  # the versioned layout of `cpi-cl correlate`
-            from cpi_cl.correlation.h5file import check_version
+            from cpi_cl.dataset_version import check_version
 
             check_version(version.reshape(-1)[0] if version.size else None, p)
         g = h5_dataset(f, "gamma")

@@ -201,7 +201,7 @@ def _set_unit(info: dict, text: str | None) -> None:
 def _inspect_h5(path: Path, max_bytes: int | None) -> dict:
     import h5py
 
-    from cpi_cl.correlation.h5file import check_version
+    from cpi_cl.dataset_version import check_version
 
     with h5py.File(path, "r") as f:
         version = h5_attribute(f, "cpi_cl_format_version", 1)

@@ -5,7 +5,9 @@
   service may);
 - the service never imports the CLI: nothing under ``server/`` imports ``cpi_cl.cli``;
 - no import cycle among the ``cpi_cl`` modules at module level (the imports that run when a
-  module is imported: function bodies and ``if TYPE_CHECKING:`` blocks excluded).
+  module is imported: function bodies and ``if TYPE_CHECKING:`` blocks excluded), nor when the
+  imports inside functions count too (a cycle hidden in a function is still a tangle: a module
+  that needs its own importer).
 """
 
 from __future__ import annotations
@@ -37,31 +39,35 @@ def _is_type_checking(node: ast.If) -> bool:
         isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING")
 
 
-def _walk(body: list[ast.stmt], top_level: bool) -> Iterator[ast.Import | ast.ImportFrom]:
-    """The import statements of ``body``; with ``top_level`` only those that run when the
-    module is imported (not in functions, not under ``if TYPE_CHECKING:``)."""
+def _walk(body: list[ast.stmt], top_level: bool, typing: bool
+          ) -> Iterator[ast.Import | ast.ImportFrom]:
+    """The import statements of ``body``: with ``top_level`` only those that run when the
+    module is imported (not in functions); with ``typing`` those under ``if TYPE_CHECKING:``
+    too (they never run, but still say what a module depends on)."""
     for node in body:
         if isinstance(node, (ast.Import, ast.ImportFrom)):
             yield node
         if top_level and isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
             continue
-        if top_level and isinstance(node, ast.If) and _is_type_checking(node):
-            yield from _walk(node.orelse, top_level)
+        if not typing and isinstance(node, ast.If) and _is_type_checking(node):
+            yield from _walk(node.orelse, top_level, typing)
             continue
         for field in ("body", "orelse", "finalbody", "handlers", "cases"):
             children = getattr(node, field, None)
             if isinstance(children, list):
-                yield from _walk([c for c in children if isinstance(c, ast.AST)], top_level)
+                yield from _walk([c for c in children if isinstance(c, ast.AST)], top_level,
+                                 typing)
 
 
-def imported(path: Path, name: str, *, top_level: bool, known: set[str] = frozenset()
-             ) -> set[str]:
-    """The dotted modules that ``path`` (module ``name``) imports. ``from a.b import c`` names
-    ``a.b.c`` when that is a module of ``known``, else ``a.b``; relative imports resolved."""
+def imported(path: Path, name: str, *, top_level: bool, known: set[str] = frozenset(),
+             typing: bool = True) -> set[str]:
+    """The dotted modules that ``path`` (module ``name``) imports (``top_level``, ``typing``:
+    as for :func:`_walk`). ``from a.b import c`` names ``a.b.c`` when that is a module of
+    ``known``, else ``a.b``; relative imports resolved."""
     tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
     is_pkg = path.name == "__init__.py"
     out: set[str] = set()
-    for node in _walk(tree.body, top_level):
+    for node in _walk(tree.body, top_level, typing):
         if isinstance(node, ast.Import):
             out.update(alias.name for alias in node.names)
             continue
@@ -100,12 +106,14 @@ def server_imports_of_cli(root: Path) -> list[str]:
     return found
 
 
-def module_cycles(root: Path) -> list[list[str]]:
-    """The import cycles among the ``cpi_cl`` modules at module level (strongly connected
-    components of more than one module, or a module importing itself)."""
+def module_cycles(root: Path, *, top_level: bool = True) -> list[list[str]]:
+    """The import cycles among the ``cpi_cl`` modules (strongly connected components of more
+    than one module, or a module importing itself), at module level or (``top_level=False``)
+    counting the imports inside functions too."""
     mods = modules(root, "cpi_cl")
     known = set(mods)
-    graph = {n: sorted(t for t in imported(p, n, top_level=True, known=known) if t in known)
+    graph = {n: sorted(t for t in imported(p, n, top_level=top_level, known=known,
+                                           typing=False) if t in known)
              for n, p in mods.items()}
     # Tarjan's algorithm, iterative (no recursion limit on deep chains)
     index: dict[str, int] = {}
@@ -168,6 +176,12 @@ def test_no_import_cycles_among_library_modules():
                                                                    for c in cycles)
 
 
+def test_no_import_cycles_even_inside_functions():
+    cycles = module_cycles(ROOT, top_level=False)
+    assert not cycles, "import cycles (imports in functions included):\n" + "\n".join(
+        " <-> ".join(c) for c in cycles)
+
+
 def test_the_checks_see_imports_inside_functions_and_cycles(tmp_path):
     """The checks themselves: an import of the service hidden in a function, a relative import
     of the CLI, and a two-module cycle are all found; a TYPE_CHECKING import is no cycle."""
@@ -186,3 +200,6 @@ def test_the_checks_see_imports_inside_functions_and_cycles(tmp_path):
     assert library_imports_of_server(tmp_path) == ["cpi_cl.a -> server.x"]
     assert server_imports_of_cli(tmp_path) == ["server.p -> cpi_cl.cli.options"]
     assert module_cycles(tmp_path) == [["cpi_cl.a", "cpi_cl.b"]]
+    (lib / "b.py").write_text("def h():\n    from cpi_cl import a\n")
+    assert module_cycles(tmp_path) == []
+    assert module_cycles(tmp_path, top_level=False) == [["cpi_cl.a", "cpi_cl.b"]]

@@ -44,11 +44,11 @@ import numpy as np
 
 from cpi_cl.atomic import atomic_path
 from cpi_cl.correlation.correlator import CorrelationResult
+from cpi_cl.dataset_version import FORMAT_VERSION, check_version
 from cpi_cl.errors import CPIError, DatasetError
 from cpi_cl.units import is_known, parse_unit
 
 FORMAT_NAME = "correlation-dataset"
-FORMAT_VERSION = 1
 H5_SUFFIXES = (".h5", ".hdf5", ".cpi")
 NPZ_SUFFIXES = (".npz",)
 DIAGNOSTICS = ("mean_a", "mean_b", "pseudo_ghost_a", "pseudo_ghost_b", "frame_sums_a",
@@ -207,17 +207,6 @@ def read_result(path: str | os.PathLike) -> CorrelationResult:
         if isinstance(exc, CPIError):
             raise
         raise DatasetError(f"{p}: not a cpi-cl correlation dataset ({exc})") from exc
-
-
-def check_version(value, where) -> None:
-    """Refuse files written in a newer, incompatible layout."""
-    try:
-        v = int(value)
-    except (TypeError, ValueError) as exc:
-        raise DatasetError(f"{where}: unreadable cpi_cl_format_version {value!r}") from exc
-    if v > FORMAT_VERSION:
-        raise DatasetError(f"{where}: dataset layout version {v} is newer than this cpi-cl "
-                           f"reads ({FORMAT_VERSION}); upgrade cpi-cl")
 
 
 def _str(v) -> str:
