@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import mmap
 import os
 import zipfile
 import zlib
@@ -138,8 +139,27 @@ def gamma_sha256(gamma: np.ndarray) -> str:
     flat = np.ascontiguousarray(gamma, dtype=np.float32).reshape(-1)
     step = 1 << 24
     for i in range(0, flat.size, step):
-        h.update(flat[i : i + step].tobytes())
+        piece = flat[i : i + step]
+        h.update(piece)
+        release_pages(piece)
     return h.hexdigest()
+
+
+def release_pages(view: np.ndarray) -> None:
+    """Let go of the resident pages under ``view`` when it lies in a read-only file map (a
+    Gamma from ``load_dataset(..., mmap=True)``): a pass over Gamma then keeps only its current
+    piece resident, and the data stays in the page cache for the next pass. No-op otherwise."""
+    base = view.base
+    while base is not None and not isinstance(base, mmap.mmap):
+        base = getattr(base, "base", None)
+    if base is None or view.nbytes == 0:
+        return
+    start = np.frombuffer(base, np.uint8, 1).ctypes.data
+    lo = view.ctypes.data - start
+    hi = lo + view.nbytes  # views passed here are contiguous
+    lo -= lo % mmap.PAGESIZE
+    hi = min(-(-hi // mmap.PAGESIZE) * mmap.PAGESIZE, len(base))
+    base.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
 
 
 def _check_finite(g: np.ndarray) -> None:
@@ -149,13 +169,20 @@ def _check_finite(g: np.ndarray) -> None:
         if not np.isfinite(chunk).all():
             bad = int(np.count_nonzero(~np.isfinite(chunk)))
             raise DatasetError(f"gamma contains {bad}+ NaN or Inf values (first near {start})")
+        release_pages(chunk)
 
 
 DATASET_KEYS = ("gamma", "pitch_a", "pitch_b", "offset_a", "offset_b")
 
 
-def load_dataset(path: str | os.PathLike, *, max_bytes: int | None = None) -> Dataset:
+def load_dataset(path: str | os.PathLike, *, max_bytes: int | None = None,
+                 mmap: bool = False) -> Dataset:
     """Read a dataset from ``.npz`` or HDF5 (see module docstring).
+
+    ``mmap``: an HDF5 Gamma stored contiguously as little-endian float32 is mapped read-only
+    from the file instead of read into memory (no copy of Gamma in the process; the passes over
+    it release their pages as they go, :func:`release_pages`). For a process that owns the file
+    for its run (the CLI): a file truncated while mapped ends the process (SIGBUS).
 
     The file is treated as untrusted (:mod:`cpi_cl.safeio`): only data stored in the file itself
     is read (no HDF5 external storage, virtual datasets, soft or external links), and every
@@ -170,7 +197,7 @@ def load_dataset(path: str | os.PathLike, *, max_bytes: int | None = None) -> Da
         if suffix == ".npz":
             return _load_npz(p, max_bytes)
         if suffix in (".h5", ".hdf5", ".cpi"):
-            return _load_h5(p, max_bytes)
+            return _load_h5(p, max_bytes, mmap)
     except DatasetError:
         raise
     except (OSError, ValueError, KeyError, EOFError, RuntimeError, zipfile.BadZipFile,
@@ -192,10 +219,17 @@ def _load_npz(p: Path, max_bytes: int | None) -> Dataset:
     return Dataset.create(**items, unit=unit)
 
 
-def _load_h5(p: Path, max_bytes: int | None) -> Dataset:
+def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False) -> Dataset:
     import h5py
 
-    from cpi_cl.safeio import h5_attribute, h5_dataset, h5_read, h5_small, h5_text_attribute
+    from cpi_cl.safeio import (
+        h5_attribute,
+        h5_check_storage,
+        h5_dataset,
+        h5_read,
+        h5_small,
+        h5_text_attribute,
+    )
 
     with h5py.File(p, "r") as f:
         version = h5_attribute(f, "cpi_cl_format_version", 1)
@@ -212,8 +246,32 @@ def _load_h5(p: Path, max_bytes: int | None) -> Dataset:
         unit = h5_text_attribute(f, "unit")
         if unit is None:
             unit = h5_text_attribute(g, "unit")
-        gamma = h5_read(g, "gamma", max_bytes=max_bytes)
+        gamma = None
+        if mapped:
+            size = h5_check_storage(g, "gamma", os.stat(p).st_size, max_bytes=max_bytes)
+            gamma = _map_contiguous(p, g, size)
+        if gamma is None:
+            gamma = h5_read(g, "gamma", max_bytes=max_bytes)
     return Dataset.create(gamma, **items, unit=unit)
+
+
+def _map_contiguous(p: Path, g, size: int) -> np.ndarray | None:
+    """``g`` (checked by ``h5_check_storage``) as a read-only array over the file's bytes, or
+    None when it is not stored as one contiguous little-endian float32 block."""
+    from h5py import h5d
+
+    if (g.dtype != np.dtype("<f4") or size == 0
+            or g.id.get_create_plist().get_layout() != h5d.CONTIGUOUS):
+        return None
+    offset = g.id.get_offset()
+    if offset is None or offset + size > os.stat(p).st_size:
+        return None
+    aligned = offset - offset % mmap.ALLOCATIONGRANULARITY
+    with open(p, "rb") as fh:
+        m = mmap.mmap(fh.fileno(), offset + size - aligned, access=mmap.ACCESS_READ,
+                      offset=aligned)
+    return np.ndarray(tuple(int(n) for n in g.shape), np.float32, buffer=m,
+                      offset=offset - aligned)
 
 
 def save_dataset_npz(path: str | os.PathLike, ds: Dataset) -> Path:

@@ -220,3 +220,94 @@ def test_cli_twice_same_output(rng, tmp_path):
         for name, v in outs[0].items():
             if v.dtype.kind == "f":
                 np.testing.assert_array_equal(v, other[name])
+
+
+# --- Gamma mapped from the HDF5 file instead of read (no second copy in the process) ----------
+def write_h5(path: Path, gamma: np.ndarray, **create) -> Path:
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        f.create_dataset("gamma", data=gamma, **create)
+        f.attrs["pitch_a"] = 0.013
+        f.attrs["pitch_b"] = 0.026
+        f.attrs["unit"] = "mm"
+    return path
+
+
+def test_a_mapped_gamma_is_the_file_s_and_read_only(rng, tmp_path):
+    from cpi_cl.dataset import load_dataset
+
+    gamma = rng.random((7, 6, 5, 9), dtype=np.float32)
+    path = write_h5(tmp_path / "g.h5", gamma)
+    mapped, read = load_dataset(path, mmap=True), load_dataset(path)
+    np.testing.assert_array_equal(mapped.gamma, gamma)
+    assert not mapped.gamma.flags.writeable and read.gamma.flags.writeable
+    assert mapped.sha256 == read.sha256
+    assert (mapped.pitch_a, mapped.pitch_b, mapped.unit) == (read.pitch_a, read.pitch_b, read.unit)
+
+
+@pytest.mark.parametrize("create", [dict(chunks=(1, 5, 6, 7)), dict(compression="gzip"),
+                                    dict(dtype=">f4"), dict(dtype="<f8")])
+def test_layouts_that_cannot_be_mapped_are_read(rng, tmp_path, create):
+    from cpi_cl.dataset import load_dataset
+
+    gamma = rng.random((4, 5, 6, 7), dtype=np.float32)
+    ds = load_dataset(write_h5(tmp_path / "g.h5", gamma, **create), mmap=True)
+    assert ds.gamma.flags.writeable  # a copy in memory, as without mmap
+    np.testing.assert_array_equal(ds.gamma, gamma)
+
+
+def test_a_mapped_gamma_with_nan_is_refused(rng, tmp_path):
+    from cpi_cl.dataset import load_dataset
+    from cpi_cl.errors import DatasetError
+
+    gamma = rng.random((4, 5, 6, 7), dtype=np.float32)
+    gamma[3, 4, 5, 6] = np.nan
+    with pytest.raises(DatasetError, match="NaN or Inf"):
+        load_dataset(write_h5(tmp_path / "g.h5", gamma), mmap=True)
+
+
+@pytest.mark.parametrize("aperture", [False, True])
+def test_refocusing_a_mapped_gamma_gives_the_same_images(rng, tmp_path, cache, aperture):
+    from cpi_cl.dataset import load_dataset
+
+    ds, plan = clm_case(rng, aperture)
+    path = write_h5(tmp_path / "g.h5", ds.gamma)
+    mapped = load_dataset(path, mmap=True)
+    for a, b in zip(images(ds, plan), images(mapped, plan), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_passes_over_a_mapped_gamma_keep_little_of_it_resident(rng, tmp_path):
+    """Loading (the finiteness pass) and hashing a 256 MiB mapped Gamma leave its pages in the
+    page cache, not in the process: resident memory grows by well under the size of Gamma (a
+    read, as before, grows by all of it). Measured in a fresh process."""
+    import h5py
+
+    path = tmp_path / "big.h5"
+    with h5py.File(path, "w") as f:
+        d = f.create_dataset("gamma", shape=(64, 64, 128, 128), dtype=np.float32)
+        for ya in range(64):
+            d[ya] = rng.random((64, 128, 128), dtype=np.float32)
+        f.attrs["pitch_a"] = 0.013
+        f.attrs["pitch_b"] = 0.026
+    code = (
+        "import sys\n"
+        "from cpi_cl.dataset import load_dataset\n"
+        "def hwm():\n"
+        "    for line in open('/proc/self/status'):\n"
+        "        if line.startswith('VmHWM:'):\n"
+        "            return int(line.split()[1]) << 10\n"
+        "before = hwm()\n"
+        "ds = load_dataset(sys.argv[1], mmap=sys.argv[2] == 'map')\n"
+        "ds.sha256\n"
+        "print(hwm() - before)\n"
+    )
+    grown = {}
+    for how in ("map", "read"):
+        out = subprocess.run([sys.executable, "-c", code, str(path), how], capture_output=True,
+                             text=True, check=True, timeout=300)
+        grown[how] = int(out.stdout.split()[-1])
+    size = 64 * 64 * 128 * 128 * 4
+    assert grown["read"] > 0.9 * size  # the measurement sees a copy when there is one
+    assert grown["map"] < 0.5 * size, grown

@@ -47,7 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     output_format(args.output)  # fail on a bad extension before any work
-    ds = load_dataset(args.dataset)
+    # mapped, not read: the engine copies Gamma from the file's pages straight into its device
+    # layout, so the process never holds a second full copy (issue 13)
+    ds = load_dataset(args.dataset, mmap=True)
     if args.unit is not None:
         ds = ds.with_unit(args.unit)
     plan = plan_from_args(args, four_d=ds.four_d)

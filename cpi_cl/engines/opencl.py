@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset
+from cpi_cl.dataset import Dataset, release_pages
 from cpi_cl.errors import DeviceError, ResourceLimitError
 from cpi_cl.opencl_runtime import Runtime, default_runtime
 from cpi_cl.optics import RefocusPlan
@@ -429,15 +429,18 @@ class OpenCLEngine:
         )
         try:
             mapped[..., nxb:] = 0.0
-            if plan.aperture is None:
-                mapped[..., :nxb] = g
-            else:
+            if plan.aperture is not None:
                 r2 = plan.aperture.radius**2
                 ux = aperture_coordinate_sq(ds, plan.aperture, "x")  # [xa, xb]
                 vy = aperture_coordinate_sq(ds, plan.aperture, "y")  # [ya, yb]
-                for ya in range(nya):
+            # slab by slab, so that a file-mapped gamma keeps one slab resident
+            for ya in range(nya):
+                if plan.aperture is None:
+                    mapped[ya, ..., :nxb] = g[ya]
+                else:
                     keep = vy[ya][None, :, None] <= (r2 - ux)[:, None, :]
                     np.multiply(g[ya], keep, out=mapped[ya, ..., :nxb])
+                release_pages(g[ya])
         finally:
             mapped.base.release()
         return buf
