@@ -19,11 +19,12 @@ baselines are timed on a few planes and scaled to the case's plane count (marked
 
 Whole-process rows (``--cold``, default: ``clm`` when the ``clm`` case runs, else ``48^4``):
 ``cpi-cl refocus FILE.h5 -o o.exr --optics clm --f 30 --ma 4.2 --mb 0.32 --z-range 28 30 0.04``
-(51 planes) timed as a subprocess, median of 3, with its own peak RSS (``wait4``), next to the
-warm engine refocusing the same file with the same plan in one process (best of 3), and their
-ratio. The HDF5 files are written once under ``$CPI_BENCH_DIR`` (default
-``/tmp/cpi-cl-bench``) and read from the page cache after the first run. Sizes: ``clm`` =
-Gamma (155, 155, 95, 95) float32 (0.87 GB), ``48^4``, ``64^4``, ``96^4`` (same optics).
+(51 planes) timed as a subprocess, median of 3, with its own peak RSS (``wait4``), with the
+on-disk operator cache off and warm (alternating), next to the warm engine refocusing the same
+file with the same plan in one process (best of 3), and their ratio. The HDF5 files are
+written once under ``$CPI_BENCH_DIR`` (default ``/tmp/cpi-cl-bench``) and read from the page
+cache after the first run. Sizes: ``clm`` = Gamma (155, 155, 95, 95) float32 (0.87 GB),
+``48^4``, ``64^4``, ``96^4`` (same optics).
 
 Floors, measured in the same run: bytes the engine must move (Gamma read once per stage-1 batch,
 the stage-1 intermediate written and read once) over the measured copy bandwidth, and its
@@ -298,27 +299,39 @@ def cli_argv(data: Path, out: Path) -> list[str]:
 
 
 def worker_cli(case: str, repeats: int) -> dict:
-    """The CLI as a user runs it: one process per run, wall time and that process's peak RSS."""
+    """The CLI as a user runs it: one process per run, wall time and that process's peak RSS;
+    runs with the on-disk operator cache off (a first run on a geometry) and warm (every later
+    one: a private cache folder filled by one untimed run) alternate."""
     import tempfile
 
     data = cold_dataset(case)
-    times, rss = [], []
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "o.exr"
+        modes = {"cache_off": {"CPI_CL_DISK_CACHE": "0"},
+                 "cache_warm": {"CPI_CL_CACHE_DIR": str(Path(tmp) / "cache")}}
+        _run_cli(data, out, modes["cache_warm"])  # fills the cache
+        runs = {m: [] for m in modes}
         for _ in range(repeats):
-            t0 = time.perf_counter()
-            proc = subprocess.Popen(cli_argv(data, out), stdout=subprocess.DEVNULL,
-                                    stderr=subprocess.PIPE)
-            _, status, usage = os.wait4(proc.pid, 0)
-            times.append(time.perf_counter() - t0)
-            proc.returncode = os.waitstatus_to_exitcode(status)
-            err = proc.stderr.read().decode(errors="replace")
-            proc.stderr.close()
-            if proc.returncode != 0:
-                raise SystemExit(f"cpi-cl refocus failed ({proc.returncode}):\n{err}")
-            rss.append(usage.ru_maxrss / 2**20)  # KiB -> GiB
-    return {"time": float(np.median(times)), "times": times, "rss_gb": max(rss),
-            "gamma_gb": float(np.prod(COLD_CASES[case][0])) * 4 / 2**30}
+            for m, env in modes.items():
+                runs[m].append(_run_cli(data, out, env))
+    res = {m: {"time": float(np.median([t for t, _ in r])), "times": [t for t, _ in r],
+               "rss_gb": max(g for _, g in r)} for m, r in runs.items()}
+    return {**res, "gamma_gb": float(np.prod(COLD_CASES[case][0])) * 4 / 2**30}
+
+
+def _run_cli(data: Path, out: Path, env: dict) -> tuple[float, float]:
+    """Seconds and peak RSS (GiB, of that process alone: wait4) of one ``cpi-cl refocus``."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cli_argv(data, out), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, env={**os.environ, **env})
+    err = proc.stderr.read().decode(errors="replace")
+    _, status, usage = os.wait4(proc.pid, 0)
+    seconds = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    proc.stderr.close()
+    if proc.returncode != 0:
+        raise SystemExit(f"cpi-cl refocus failed ({proc.returncode}):\n{err}")
+    return seconds, usage.ru_maxrss / 2**20  # KiB -> GiB
 
 
 def worker_cli_warm(case: str, repeats: int) -> dict:
@@ -508,17 +521,21 @@ def print_cold(cold: list[str], repeats: int, results: dict | None) -> None:
     if not cold:
         return
     print()
-    print("| case | CLI cold s (median) | CLI peak GiB | warm engine s | warm peak GiB | "
-          "cold / warm | planes |")
-    print("|---|---|---|---|---|---|---|")
+    print("| case | run | time s (median) | peak GiB | vs warm engine |")
+    print("|---|---|---|---|---|")
     for case in cold:
         cli = run_worker("cli", case, repeats)
         warm = run_worker("cli_warm", case, repeats)
         if results is not None:
             results.setdefault("cold", {})[case] = {"cli": cli, "warm": warm}
-        print(f"| {case} ({cli['gamma_gb']:.2f} GiB) | {cli['time']:.2f} | {cli['rss_gb']:.2f} | "
-              f"{warm['time']:.3f} | {warm['rss_gb']:.2f} | {cli['time'] / warm['time']:.1f}x | "
-              f"{warm['planes']} |")
+        label = f"{case} ({cli['gamma_gb']:.2f} GiB, {warm['planes']} planes)"
+        for mode, what in (("cache_off", "CLI cold, operator cache empty"),
+                           ("cache_warm", "CLI cold, operator cache warm")):
+            r = cli[mode]
+            print(f"| {label} | {what} | {r['time']:.2f} | {r['rss_gb']:.2f} | "
+                  f"{r['time'] / warm['time']:.1f}x |")
+        print(f"| {label} | warm engine (same file and plan) | {warm['time']:.3f} | "
+              f"{warm['rss_gb']:.2f} | 1.0x |")
     load = os.getloadavg()
     print(f"(cpi-cl refocus {' '.join(COLD_ARGS)} as a subprocess, HDF5 in the page cache; warm: "
           f"the same file and plan, engine kept, best of {repeats}; load average "
