@@ -42,10 +42,14 @@ def cache_dir() -> Path | None:
 
 def source_fingerprint(*modules) -> str:
     """SHA-256 of the source files of ``modules``: part of a key, so that an entry built by
-    other code (another version, a local edit) is never used."""
+    other code (another version, a local edit) is never used; "" (callers then keep nothing
+    on disk) when a source cannot be read."""
     h = hashlib.sha256()
     for m in modules:
-        h.update(Path(m.__file__).read_bytes())
+        try:
+            h.update(Path(m.__file__).read_bytes())
+        except (OSError, TypeError):  # no source to read (frozen, zipped): no cache
+            return ""
     return h.hexdigest()
 
 

@@ -200,13 +200,15 @@ def cached_axis_weights(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis,
         if hit is not None:
             _CACHE.move_to_end(key)
             return hit
-    disk_key = f"{_code_fingerprint()}\0{key!r}"
-    op = _from_disk(disk_key, da, db, grid.n_x)
+    fingerprint = _code_fingerprint()
+    disk_key = f"{fingerprint}\0{key!r}" if fingerprint else ""
+    op = _from_disk(disk_key, da, db, grid.n_x) if disk_key else None
     if op is None:
         built = axis_weights(grid, da, db, method)
         op = AxisWeights(built.row_ptr, built.ia, built.ib, built.weight, built.n_samples,
                          disk_key)
-        _to_disk(disk_key, op, da, db)
+        if disk_key:
+            _to_disk(disk_key, op, da, db)
     with _CACHE_LOCK:
         _CACHE[key] = op
         total = sum(v.nnz for v in _CACHE.values())

@@ -134,7 +134,7 @@ def _host_operators_cached(wy, wx, shape, pitch: int, batches):
     is used only if its every device index is in range and each order is a permutation."""
     from cpi_cl import diskcache
 
-    if not all(op.key for op in (*wy, *wx)):
+    if not _fingerprint() or not all(op.key for op in (*wy, *wx)):
         return _host_operators(wy, wx, shape, pitch, batches)
     digest = [diskcache.key_digest(op.key) for op in (*wy, *wx)]
     key = f"{_fingerprint()}\0{digest}\0{len(wy)}\0{tuple(shape)}\0{pitch}\0{batches}"
