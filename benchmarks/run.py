@@ -309,6 +309,9 @@ def worker_cli(case: str, repeats: int) -> dict:
         out = Path(tmp) / "o.exr"
         modes = {"cache_off": {"CPI_CL_DISK_CACHE": "0"},
                  "cache_warm": {"CPI_CL_CACHE_DIR": str(Path(tmp) / "cache")}}
+        if os.environ.get("CPI_BENCH_BASELINE"):  # another source tree (before a change)
+            modes["baseline"] = {"PYTHONPATH": os.environ["CPI_BENCH_BASELINE"],
+                                 "CPI_CL_DISK_CACHE": "0"}
         _run_cli(data, out, modes["cache_warm"])  # fills the cache
         runs = {m: [] for m in modes}
         for _ in range(repeats):
@@ -320,10 +323,12 @@ def worker_cli(case: str, repeats: int) -> dict:
 
 
 def _run_cli(data: Path, out: Path, env: dict) -> tuple[float, float]:
-    """Seconds and peak RSS (GiB, of that process alone: wait4) of one ``cpi-cl refocus``."""
+    """Seconds and peak RSS (GiB, of that process alone: wait4) of one ``cpi-cl refocus``
+    (run from the output's folder, so that PYTHONPATH, not the current folder, picks the
+    source tree)."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cli_argv(data, out), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, env={**os.environ, **env})
+                            stderr=subprocess.PIPE, env={**os.environ, **env}, cwd=out.parent)
     err = proc.stderr.read().decode(errors="replace")
     _, status, usage = os.wait4(proc.pid, 0)
     seconds = time.perf_counter() - t0
@@ -393,6 +398,9 @@ def main() -> int:
     p.add_argument("--cold", default=None,
                    help="comma-separated whole-process (CLI) sizes of: " + ",".join(COLD_CASES)
                    + "; 'none' skips them (default: clm with the clm case, else 48^4)")
+    p.add_argument("--baseline-tree", type=Path,
+                   help="also time the CLI of this source tree (e.g. `git archive REV | tar -x "
+                        "-C DIR`), alternating with this one, in the whole-process rows")
     p.add_argument("--cold-only", action="store_true",
                    help="only the whole-process rows (no engine cases, no floors)")
     p.add_argument("--json", type=Path, help="also write all figures to this file")
@@ -411,6 +419,8 @@ def main() -> int:
     unknown = sorted(set(cold) - set(COLD_CASES))
     if unknown:
         p.error(f"unknown --cold size(s) {unknown}; known: {sorted(COLD_CASES)}")
+    if args.baseline_tree:
+        os.environ["CPI_BENCH_BASELINE"] = str(args.baseline_tree.resolve())
     if args.cold_only:
         print_cold(cold, args.repeats, None)
         return 0
@@ -529,8 +539,11 @@ def print_cold(cold: list[str], repeats: int, results: dict | None) -> None:
         if results is not None:
             results.setdefault("cold", {})[case] = {"cli": cli, "warm": warm}
         label = f"{case} ({cli['gamma_gb']:.2f} GiB, {warm['planes']} planes)"
-        for mode, what in (("cache_off", "CLI cold, operator cache empty"),
+        for mode, what in (("baseline", "CLI cold, baseline tree"),
+                           ("cache_off", "CLI cold, operator cache empty"),
                            ("cache_warm", "CLI cold, operator cache warm")):
+            if mode not in cli:
+                continue
             r = cli[mode]
             print(f"| {label} | {what} | {r['time']:.2f} | {r['rss_gb']:.2f} | "
                   f"{r['time'] / warm['time']:.1f}x |")
