@@ -128,6 +128,11 @@ def settings_from_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    from cpi_cl.extras import require
+
+    require("service")
+    if args.dask:
+        require("cluster", ("dask", "distributed"))
     from server.config import private_umask
 
     private_umask()  # first: cpi_cl.atomic reads the umask once, when imported

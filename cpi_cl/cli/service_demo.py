@@ -17,6 +17,7 @@ from cpi_cl.client import Client
 from cpi_cl.dataset import save_dataset_npz
 from cpi_cl.demo import APERTURE_RADIUS, MODEL, SCENE_Z, demo_dataset
 from cpi_cl.errors import CPIError
+from cpi_cl.extras import require
 
 
 def _free_port() -> int:
@@ -61,6 +62,7 @@ def run_demo_via_service(out: str | Path = "cpi-cl-demo", size: int = 48, *,
                          progress: bool = True) -> dict:
     """Simulate the demo scene, refocus it through an embedded service, download the stack
     (EXR when the server writes it, else ``.npz``) into ``out``. Returns a summary dict."""
+    require("service")  # the embedded server is `cpi-cl serve`
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     dataset_path = save_dataset_npz(out / "dataset.npz", demo_dataset(size))

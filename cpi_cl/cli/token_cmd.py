@@ -46,6 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _store(args: argparse.Namespace):
+    from cpi_cl.extras import require
+
+    require("service")  # the tokens are the service's (server.auth)
     from server.config import Settings, default_data_dir, private_umask
     from server.store import Store
 
@@ -56,6 +59,9 @@ def _store(args: argparse.Namespace):
 
 
 def run_create(args: argparse.Namespace) -> int:
+    from cpi_cl.extras import require
+
+    require("service")
     from server.auth import create_token
 
     if args.admin and args.metrics:

@@ -7,6 +7,10 @@ See ``docs/cluster.md``. Modules: :mod:`~cpi_cl.distributed.plugin` (the worker 
 (running a batch), :mod:`~cpi_cl.distributed.slurm` (``SLURMCluster`` configuration).
 """
 
-from cpi_cl.distributed.plugin import PLUGIN_NAME, OpenCLPlugin
+from cpi_cl.extras import require
+
+require("cluster", ("dask", "distributed"))  # a message naming the extra if Dask is missing
+
+from cpi_cl.distributed.plugin import PLUGIN_NAME, OpenCLPlugin  # noqa: E402 (after the check)
 
 __all__ = ["PLUGIN_NAME", "OpenCLPlugin"]

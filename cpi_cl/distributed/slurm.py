@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass, fields, replace
 
 from cpi_cl.errors import CPIError
+from cpi_cl.extras import require
 
 DEFAULT_CPUS = 4  #: cores per job when neither the manifest nor a flag sets them
 DEFAULT_MEMORY = "16GiB"  #: memory per job when unset (less when the partition's nodes have less)
@@ -283,16 +284,16 @@ def partition_nodes(queue: str | None) -> list[tuple[int, int]]:
 def make_cluster(opts: SlurmOptions, **extra):
     """A ``SLURMCluster`` for ``opts`` with no job submitted yet (:func:`submit_jobs`);
     ``extra`` keyword arguments go to ``SLURMCluster`` as they are."""
-    try:
-        from dask_jobqueue import SLURMCluster
-    except ImportError as exc:  # pragma: no cover - a dependency of the package
-        raise CPIError(f"--slurm needs dask-jobqueue: {exc}") from exc
+    require("cluster", ("dask_jobqueue",))
+    from dask_jobqueue import SLURMCluster
+
     return SLURMCluster(**{**opts.cluster_kwargs(),
                            "scheduler_options": opts.scheduler_options(), **extra})
 
 
 def job_script(opts: SlurmOptions, scheduler: str = "tcp://127.0.0.1:<port>") -> str:
     """The job script of one worker, without starting a scheduler (``--slurm-dry-run``)."""
+    require("cluster", ("dask_jobqueue",))
     from dask_jobqueue.slurm import SLURMJob
 
     if opts.scheduler_host:

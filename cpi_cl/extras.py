@@ -1,0 +1,44 @@
+"""The optional parts of cpi-cl and the extra that installs each.
+
+``pip install cpi-cl`` gives the library, the CLI and the service client. The HTTP service
+(``cpi-cl serve``, ``cpi-cl token``, ``cpi-cl demo --service``) needs ``cpi-cl[service]``
+(FastAPI, uvicorn, prometheus-client); cluster runs (``cpi-cl batch``, ``cpi-cl serve --dask``,
+:mod:`cpi_cl.distributed`) need ``cpi-cl[cluster]`` (Dask distributed, dask-jobqueue);
+``cpi-cl[all]`` installs both. :func:`require` turns a missing one into a message that says what
+to install, before anything fails halfway.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+
+from cpi_cl.errors import CPIError
+
+#: extra -> (what it enables, the top-level modules it installs)
+EXTRAS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "service": ("the HTTP service", ("fastapi", "uvicorn", "prometheus_client")),
+    "cluster": ("running on a Dask cluster", ("dask", "distributed", "dask_jobqueue")),
+}
+
+
+class MissingExtraError(CPIError, ImportError):
+    """An optional part of cpi-cl was used without its extra installed (a :class:`CPIError`
+    for the CLI, an ImportError for ``import``)."""
+
+
+def _installed(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def require(extra: str, modules: tuple[str, ...] | None = None) -> None:
+    """Raise :class:`MissingExtraError` unless the modules of ``extra`` (or just ``modules``)
+    can be imported; looks them up without importing them."""
+    what, wanted = EXTRAS[extra]
+    missing = [m for m in (wanted if modules is None else modules) if not _installed(m)]
+    if missing:
+        raise MissingExtraError(
+            f"{what} needs the optional packages of cpi-cl[{extra}] ({', '.join(missing)} not "
+            f"installed): pip install 'cpi-cl[{extra}]' (or 'cpi-cl[all]')")
