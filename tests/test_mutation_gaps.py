@@ -3,6 +3,8 @@ that survived every other test of its file (the mutant is named in the test's co
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import math
 import socket
 
@@ -66,7 +68,7 @@ def test_exactly_max_planes_planes_are_allowed():
         plan_from_model(model, np.linspace(150.0, 250.0, MAX_PLANES + 1), transform="shear-a")
 
 
-def test_the_reaper_requeues_an_expired_lease_and_the_counts_say_so(tmp_path):
+def test_the_reaper_requeues_an_expired_lease_and_progress_and_counts_say_so(tmp_path):
     # store.py: requeue_expired_if_any's lock-free look `is None` with `is not None` (the
     # reaper's entry point: it then requeued nothing that had expired)
     store = Store(tmp_path / "store.sqlite")
@@ -82,18 +84,24 @@ def test_the_reaper_requeues_an_expired_lease_and_the_counts_say_so(tmp_path):
     store.conn().execute("UPDATE jobs SET lease_expires = ? WHERE id = ?", (now() - 1, job["id"]))
     assert store.requeue_expired_if_any() == [(job["id"], "accepted")]
     assert store.job(job["id"])["status"] == "accepted"
+    # store.py: heartbeat's progress `int(100 * done / total)` with `* total`
+    claimed = store.claim("w2", 30.0)
+    assert store.heartbeat(job["id"], claimed["attempt"], "w2", 30.0, done=1, total=4)
+    assert store.job(job["id"])["progress"] == 25
+    store.release(job["id"], claimed["attempt"], "w2", "test")
     # store.py: job_counts' `dict.fromkeys(JOB_STATUSES, 0)` with 1 (the /metrics gauges)
     assert store.job_counts() == {"accepted": 1, "running": 0, "successful": 0, "failed": 0,
                                   "dismissed": 0}
 
 
-def _status_of_stalled_patch(srv: Server, tok: str, path: str, offset: int, body: bytes) -> int:
+def _status_of_stalled_patch(srv: Server, tok: str, path: str, offset: int, body: bytes,
+                             extra: str = "") -> int:
     """Send a chunked PATCH whose body stops (without its last chunk) after ``body``; the status
     of the answer (the server answers at once or after its --request-timeout)."""
     head = (f"PATCH {path} HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n"
             f"Authorization: Bearer {tok}\r\nTus-Resumable: 1.0.0\r\n"
             f"Upload-Offset: {offset}\r\nContent-Type: application/offset+octet-stream\r\n"
-            "Transfer-Encoding: chunked\r\n\r\n").encode()
+            f"{extra}Transfer-Encoding: chunked\r\n\r\n").encode()
     with socket.create_connection(("127.0.0.1", srv.port), timeout=60) as sock:
         sock.sendall(head + f"{len(body):x}\r\n".encode() + body + b"\r\n")
         answer = b""
@@ -134,6 +142,11 @@ def test_a_chunked_patch_past_upload_length_keeps_nothing(tmp_path):
             assert offset() == 32
         path = "/uploads/" + loc.rsplit("/", 1)[-1]
         assert _status_of_stalled_patch(srv, tok, path, 32, bytes(40)) == 400
+        assert offset() == 32
+        # tus.py: `408 if timed_out else 400` for a checksummed chunk cut short, with 409
+        digest = base64.b64encode(hashlib.sha256(bytes(8)).digest()).decode()
+        assert _status_of_stalled_patch(srv, tok, path, 32, bytes(4),
+                                        f"Upload-Checksum: sha256 {digest}\r\n") == 408
         assert offset() == 32
         assert patch(32, iter([bytes(16), bytes(15)])).status_code == 204  # up to the end: fine
         assert offset() == 63
