@@ -332,12 +332,13 @@ class Correlator:
         n = self.state.n
         gflop = 2.0 * la.n_pix * lb.n_pix * n * 1e-9
         product_s = self.acc.product_seconds
+        # rates to 4 significant digits, not decimals: a tiny run's 0.0004 GFLOP/s is no 0
         stats = {
             "seconds": round(seconds, 4),
             "product_seconds": round(product_s, 4),
-            "gflop": round(gflop, 3),
-            "gflops": round(gflop / seconds, 3) if seconds > 0 else None,
-            "product_gflops": round(gflop / product_s, 3) if product_s > 0 else None,
+            "gflop": float(f"{gflop:.4g}"),
+            "gflops": float(f"{gflop / seconds:.4g}") if seconds > 0 else None,
+            "product_gflops": float(f"{gflop / product_s:.4g}") if product_s > 0 else None,
             "frames_per_s": round(n / seconds, 2) if seconds > 0 else None,
             "chunk_frames": self.chunk_frames,
             "memory_budget": self.memory_budget,

@@ -387,8 +387,8 @@ def calibrate(rt: Runtime, p_a: int, p_b: int, frames: int = 256) -> dict:
         _CALIBRATION[key] = {
             "pixels": [pa, pb],
             "frames": frames,
-            "numpy_gflops": round(flop / t_np * 1e-9, 3),
-            "opencl_gflops": round(flop / t_cl * 1e-9, 3),
+            "numpy_gflops": float(f"{flop / t_np * 1e-9:.4g}"),
+            "opencl_gflops": float(f"{flop / t_cl * 1e-9:.4g}"),
         }
     return dict(_CALIBRATION[key])
 
