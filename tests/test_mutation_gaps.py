@@ -94,6 +94,26 @@ def test_the_reaper_requeues_an_expired_lease_and_progress_and_counts_say_so(tmp
                                   "dismissed": 0}
 
 
+def test_an_idempotency_key_returns_the_first_job(tmp_path):
+    # store.py: create_job's idempotency look-up without `.fetchone()` (a cursor is never None)
+    store = Store(tmp_path / "store.sqlite")
+    store.add_dataset({"id": "ds", "user": "alice", "kind": "gamma", "filename": "g.npz",
+                       "path": str(tmp_path / "g.npz"), "source": "upload", "bytes": 1,
+                       "sha256": None, "info": {"kind": "gamma"}, "created": now()})
+
+    def job(key: str | None) -> dict:
+        return {"id": new_id(), "user": "alice", "process": "refocus", "dataset": "ds",
+                "inputs": "{}", "max_attempts": 3, "idem_key": key, "request_hash": "h",
+                "planes_total": 1}
+
+    first, created = store.create_job(job("k1"), max_active=10)
+    assert created and first["idem_key"] == "k1"
+    again, created = store.create_job(job("k1"), max_active=10)
+    assert not created and again["id"] == first["id"]
+    other, created = store.create_job(job("k2"), max_active=10)
+    assert created and other["id"] != first["id"]
+
+
 def _status_of_stalled_patch(srv: Server, tok: str, path: str, offset: int, body: bytes,
                              extra: str = "") -> int:
     """Send a chunked PATCH whose body stops (without its last chunk) after ``body``; the status
