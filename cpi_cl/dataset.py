@@ -252,7 +252,28 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False) -> Dataset:
             gamma = _map_contiguous(p, g, size)
         if gamma is None:
             gamma = h5_read(g, "gamma", max_bytes=max_bytes)
-    return Dataset.create(gamma, **items, unit=unit)
+            return Dataset.create(gamma, **items, unit=unit)
+    # one pass over the file's pages checks finiteness and hashes (each piece cache-hot),
+    # instead of a second pass for the provenance hash while the device works
+    digest = _check_finite_and_hash(gamma)
+    ds = Dataset.create(gamma, **items, unit=unit, check_finite=False)
+    ds.__dict__["sha256"] = digest  # the cached_property's slot
+    return ds
+
+
+def _check_finite_and_hash(g: np.ndarray, piece: int = 1 << 20) -> str:
+    """:func:`_check_finite` and :func:`gamma_sha256` of a C-contiguous float32 ``g`` in one
+    pass of ``piece``-element pieces, releasing each piece's pages after it."""
+    h = hashlib.sha256()
+    flat = g.reshape(-1)
+    for start in range(0, flat.size, piece):
+        chunk = flat[start : start + piece]
+        if not np.isfinite(chunk).all():
+            bad = int(np.count_nonzero(~np.isfinite(chunk)))
+            raise DatasetError(f"gamma contains {bad}+ NaN or Inf values (first near {start})")
+        h.update(chunk)
+        release_pages(chunk)
+    return h.hexdigest()
 
 
 def _map_contiguous(p: Path, g, size: int) -> np.ndarray | None:

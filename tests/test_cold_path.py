@@ -242,6 +242,7 @@ def test_a_mapped_gamma_is_the_file_s_and_read_only(rng, tmp_path):
     mapped, read = load_dataset(path, mmap=True), load_dataset(path)
     np.testing.assert_array_equal(mapped.gamma, gamma)
     assert not mapped.gamma.flags.writeable and read.gamma.flags.writeable
+    assert "sha256" in mapped.__dict__  # hashed in the load's one pass over the file
     assert mapped.sha256 == read.sha256
     assert (mapped.pitch_a, mapped.pitch_b, mapped.unit) == (read.pitch_a, read.pitch_b, read.unit)
 
