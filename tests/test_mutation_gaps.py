@@ -14,7 +14,7 @@ import requests
 
 from cpi_cl.errors import GeometryError, ResourceLimitError
 from cpi_cl.geometry import AxisCoefficients, DetectorAxis, axis_grid
-from cpi_cl.optics import MAX_PLANES, ArbitraryPlanes, plan_from_model
+from cpi_cl.optics import MAX_PLANES, Aperture, ArbitraryPlanes, plan_from_model
 from server.store import Store, new_id, now
 from tests.attack_cases import TUS, metadata
 from tests.server_fixtures import Server, auth, make_token
@@ -48,6 +48,21 @@ def test_either_plane_at_the_focal_length_is_refused(za, zb):
     # by zero as soon as one of them is)
     with pytest.raises(GeometryError, match="differ from f"):
         ArbitraryPlanes(100.0, za, zb)
+
+
+def test_an_edge_grid_starts_at_the_lower_bounds():
+    # geometry.py: _edge_grid's `centre - span / 2` with `span * 2` (--grid-origin edge)
+    da, db = DetectorAxis(8, 0.1), DetectorAxis(8, 0.1)
+    g = axis_grid(AxisCoefficients(1.0, 1.0, 1.0, -1.0), da, db, aperture_radius=0.5,
+                  origin="edge")
+    assert g.x[0] == pytest.approx(-g.fov / 2) and g.t[0] == pytest.approx(-0.5)
+
+
+@pytest.mark.parametrize("radius", [0.0, -1.0, math.inf])
+def test_an_aperture_radius_must_be_finite_and_positive(radius):
+    # optics.py: Aperture's `self.radius > 0` with `>=`
+    with pytest.raises(GeometryError, match="aperture radius"):
+        Aperture(radius=radius, p1_x=0.0, p2_x=1.0)
 
 
 def test_a_t_grid_too_fine_to_count_is_a_resource_limit():
@@ -89,6 +104,10 @@ def test_the_reaper_requeues_an_expired_lease_and_progress_and_counts_say_so(tmp
     assert store.heartbeat(job["id"], claimed["attempt"], "w2", 30.0, done=1, total=4)
     assert store.job(job["id"])["progress"] == 25
     store.release(job["id"], claimed["attempt"], "w2", "test")
+    # store.py: remove_worker's DELETE dropped (a stopped worker stayed listed)
+    store.register_worker("w3", 1234, "cpu")
+    store.remove_worker("w3")
+    assert "w3" not in [w["id"] for w in store.workers()]
     # store.py: job_counts' `dict.fromkeys(JOB_STATUSES, 0)` with 1 (the /metrics gauges)
     assert store.job_counts() == {"accepted": 1, "running": 0, "successful": 0, "failed": 0,
                                   "dismissed": 0}
