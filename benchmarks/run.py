@@ -366,6 +366,47 @@ def worker_cli_warm(case: str, repeats: int) -> dict:
     return {"time": min(times), "first_call": first, "planes": len(plan.planes),
             "rss_gb": peak_rss_gb()}
 
+def worker_service(case: str, _repeats: int) -> dict:
+    """The service on loopback (``cpi-cl serve --no-auth``, one worker, warmed up on a tiny
+    job): the case's file uploaded (timed apart), then its first job (the CLI's planes) from
+    ``POST .../execution`` to the results document (the stack and a PNG preview per plane)."""
+    import tempfile
+
+    from cpi_cl.cli.service_demo import embedded_server
+    from cpi_cl.client import Client
+    from cpi_cl.dataset import save_dataset_npz
+    from cpi_cl.demo import demo_dataset
+
+    data = cold_dataset(case)
+    optics = {"model": "clm", "f": 30.0, "ma": 4.2, "mb": 0.32}
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "data"
+        folder.mkdir()
+        with embedded_server(folder) as url:
+            c = Client(url, token="")
+
+            def job(dataset: str, **inputs) -> tuple[float, dict]:
+                t0 = time.perf_counter()
+                jid = c.submit(dataset, optics=optics, **inputs)
+                deadline = time.monotonic() + 600
+                while (state := c.status(jid)["status"]) not in ("successful", "failed"):
+                    if time.monotonic() > deadline:
+                        raise SystemExit(f"service job {jid} still {state} after 600 s")
+                    time.sleep(0.01)
+                seconds = time.perf_counter() - t0
+                if state != "successful":
+                    raise SystemExit(f"service job {jid} failed: {c.status(jid)}")
+                return seconds, c.results(jid)
+
+            small = c.upload(save_dataset_npz(Path(tmp) / "s.npz", demo_dataset(16)),
+                             resume=False)
+            job(small, z=[28.0])  # the worker's imports and OpenCL context
+            t0 = time.perf_counter()
+            dataset = c.upload(data, resume=False)
+            upload = time.perf_counter() - t0
+            seconds, res = job(dataset, z_range=[float(v) for v in COLD_ARGS[-3:]])
+    return {"time": seconds, "upload": upload, "outputs": len(res.get("previews", [])) + 1}
+
 
 WORKERS = {
     "opencl": worker_opencl,
@@ -374,6 +415,7 @@ WORKERS = {
     "floors": worker_floors,
     "cli": worker_cli,
     "cli_warm": worker_cli_warm,
+    "service": worker_service,
 }
 
 
@@ -401,6 +443,9 @@ def main() -> int:
     p.add_argument("--baseline-tree", type=Path,
                    help="also time the CLI of this source tree (e.g. `git archive REV | tar -x "
                         "-C DIR`), alternating with this one, in the whole-process rows")
+    p.add_argument("--service", action="store_true",
+                   help="add the service row to the whole-process rows (needs the service "
+                        "extra: a real `cpi-cl serve` on loopback)")
     p.add_argument("--cold-only", action="store_true",
                    help="only the whole-process rows (no engine cases, no floors)")
     p.add_argument("--json", type=Path, help="also write all figures to this file")
@@ -421,6 +466,8 @@ def main() -> int:
         p.error(f"unknown --cold size(s) {unknown}; known: {sorted(COLD_CASES)}")
     if args.baseline_tree:
         os.environ["CPI_BENCH_BASELINE"] = str(args.baseline_tree.resolve())
+    if args.service:
+        os.environ["CPI_BENCH_SERVICE"] = "1"
     if args.cold_only:
         print_cold(cold, args.repeats, None)
         return 0
@@ -549,6 +596,14 @@ def print_cold(cold: list[str], repeats: int, results: dict | None) -> None:
                   f"{r['time'] / warm['time']:.1f}x |")
         print(f"| {label} | warm engine (same file and plan) | {warm['time']:.3f} | "
               f"{warm['rss_gb']:.2f} | 1.0x |")
+        if os.environ.get("CPI_BENCH_SERVICE"):
+            svc = run_worker("service", case, 1)
+            if results is not None:
+                results["cold"][case]["service"] = svc
+            print(f"| {label} | service: new dataset, first job → results (upload "
+                  f"{svc['upload']:.1f} s apart; EXR + {svc['outputs'] - 1} PNG previews) | "
+                  f"{svc['time']:.2f} | - | {svc['time'] / warm['time']:.1f}x "
+                  f"({svc['time'] / cli['cache_off']['time']:.2f}x CLI) |")
     load = os.getloadavg()
     print(f"(cpi-cl refocus {' '.join(COLD_ARGS)} as a subprocess, HDF5 in the page cache; warm: "
           f"the same file and plan, engine kept, best of {repeats}; load average "
