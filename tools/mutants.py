@@ -25,6 +25,7 @@ import json
 import os
 import random
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -317,6 +318,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="only time each file's unmutated test subset")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = p.parse_args(argv)
+    # a SIGTERM (timeout, kill) unwinds like Ctrl-C: the copy is removed, the test run killed
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     unknown = [f for f in args.files if f not in TARGETS]
     if unknown:
         p.error(f"no test subset for {unknown}; known: {', '.join(TARGETS)}")
