@@ -145,12 +145,18 @@ def gamma_sha256(gamma: np.ndarray) -> str:
     return h.hexdigest()
 
 
+class _FileMap(mmap.mmap):
+    """A read-only shared map made by :func:`_map_contiguous`: the only kind whose pages
+    :func:`release_pages` drops (dropping those of a private, copy-on-write map, such as a
+    caller's ``np.memmap(mode="c")``, would discard its changes)."""
+
+
 def release_pages(view: np.ndarray) -> None:
     """Let go of the resident pages under ``view`` when it lies in a read-only file map (a
     Gamma from ``load_dataset(..., mmap=True)``): a pass over Gamma then keeps only its current
     piece resident, and the data stays in the page cache for the next pass. No-op otherwise."""
     base = view.base
-    while base is not None and not isinstance(base, mmap.mmap):
+    while base is not None and not isinstance(base, _FileMap):
         base = getattr(base, "base", None)
     if base is None or view.nbytes == 0:
         return
@@ -289,8 +295,8 @@ def _map_contiguous(p: Path, g, size: int) -> np.ndarray | None:
         return None
     aligned = offset - offset % mmap.ALLOCATIONGRANULARITY
     with open(p, "rb") as fh:
-        m = mmap.mmap(fh.fileno(), offset + size - aligned, access=mmap.ACCESS_READ,
-                      offset=aligned)
+        m = _FileMap(fh.fileno(), offset + size - aligned, access=mmap.ACCESS_READ,
+                     offset=aligned)
     return np.ndarray(tuple(int(n) for n in g.shape), np.float32, buffer=m,
                       offset=offset - aligned)
 

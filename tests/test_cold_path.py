@@ -312,3 +312,19 @@ def test_passes_over_a_mapped_gamma_keep_little_of_it_resident(rng, tmp_path):
     size = 64 * 64 * 128 * 128 * 4
     assert grown["read"] > 0.9 * size  # the measurement sees a copy when there is one
     assert grown["map"] < 0.5 * size, grown
+
+
+def test_a_callers_copy_on_write_map_keeps_its_changes(rng, tmp_path, cache):
+    """Only maps the loader made are released: a caller's ``np.memmap(mode="c")`` Gamma with
+    changes in memory is refocused (and hashed) with those changes, and keeps them."""
+    ds, plan = clm_case(rng)
+    raw = tmp_path / "g.f32"
+    ds.gamma.tofile(raw)
+    cow = np.memmap(raw, dtype=np.float32, mode="c", shape=ds.gamma.shape)
+    cow[...] = cow * 2 + 1  # in memory only
+    changed = Dataset.create(cow, ds.pitch_a, ds.pitch_b, unit="mm")
+    expected = Dataset.create(np.asarray(ds.gamma) * 2 + 1, ds.pitch_a, ds.pitch_b, unit="mm")
+    assert changed.sha256 == expected.sha256
+    for a, b in zip(images(changed, plan), images(expected, plan), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(cow, np.asarray(ds.gamma) * 2 + 1)
