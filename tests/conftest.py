@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import numpy as np
 import pytest
+
+# The engine's on-disk operator cache (cpi_cl/diskcache.py): one fresh folder per test session,
+# inherited by every subprocess the tests start, so a run neither reads entries left by an
+# earlier run nor writes into the user's ~/.cache.
+os.environ["CPI_CL_CACHE_DIR"] = tempfile.mkdtemp(prefix="cpi-cl-test-cache-")
 
 
 @pytest.fixture
