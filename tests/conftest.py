@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import numpy as np
@@ -12,6 +14,7 @@ import pytest
 # inherited by every subprocess the tests start, so a run neither reads entries left by an
 # earlier run nor writes into the user's ~/.cache.
 os.environ["CPI_CL_CACHE_DIR"] = tempfile.mkdtemp(prefix="cpi-cl-test-cache-")
+atexit.register(shutil.rmtree, os.environ["CPI_CL_CACHE_DIR"], ignore_errors=True)
 
 
 @pytest.fixture
