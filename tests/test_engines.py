@@ -81,10 +81,23 @@ def random_plan(
                 interpolation=interpolation or str(rng.choice(["linear", "nearest"])),
                 correction=bool(rng.random() < 0.5) if correction is None else correction,
             )
-            plan_layouts(ds, plan)  # geometry valid for every plane (e.g. not singular)
-            return plan
+            layouts = plan_layouts(ds, plan)  # valid for every plane (e.g. not singular)
         except GeometryError:
             continue
+        # the float64 yardsticks visit every sample of the rectangular grid: a rare draw (about
+        # 1 in 100 in 4D) has 10^8-10^9 of them, minutes of reference time and, for the SciPy
+        # check, tens of GB; draw again
+        if max(_grid_samples(lay) for lay in layouts) <= MAX_REFERENCE_SAMPLES:
+            return plan
+
+
+#: samples of one plane's (x, t[, y, t_y]) grid that a random test plan may have
+MAX_REFERENCE_SAMPLES = 4_000_000
+
+
+def _grid_samples(layout) -> int:
+    n = layout.gx.n_x * layout.gx.n_t
+    return n if layout.gy is None else n * layout.gy.n_x * layout.gy.n_t
 
 
 def _describe(plan) -> str:
