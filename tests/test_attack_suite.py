@@ -245,13 +245,16 @@ def env(tmp_path_factory, request):
         (base / "attack-report.txt").write_text(report + "\n")
         e.tally.save(base / "attack-outcomes.txt")
         print("\n" + report)
+        # to the terminal whatever the capture mode (-s or not, passed or failed)
         tr = request.config.pluginmanager.get_plugin("terminalreporter")
+        cap = request.config.pluginmanager.get_plugin("capturemanager")
         if tr is not None:
-            tr.write_line("")
-            tr.write_sep("-", "attack suite (tests/test_attack_suite.py)")
-            for line in report.splitlines():
-                tr.write_line(line)
-            tr.write_line(f"(written to {base / 'attack-report.txt'})")
+            with cap.global_and_fixture_disabled() if cap else contextlib.nullcontext():
+                tr.write_line("")
+                tr.write_sep("-", "attack suite (tests/test_attack_suite.py)")
+                for line in report.splitlines():
+                    tr.write_line(line)
+                tr.write_line(f"(written to {base / 'attack-report.txt'})")
 
 
 # --- tus headers --------------------------------------------------------------------------------
