@@ -274,8 +274,10 @@ def make_copy(dest: Path, worktree: bool) -> None:
 
 
 def _env() -> dict[str, str]:
+    """One fixed test seed (``$CPI_TEST_SEED``, default 2) for every run, so that a mutant is
+    killed by the mutation and never by a random draw of the tests' inputs."""
     return {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "PYTHONHASHSEED": "0",
-            "CPI_TEST_SEED": os.environ.get("CPI_TEST_SEED", "1")}
+            "CPI_TEST_SEED": os.environ.get("CPI_TEST_SEED", "2")}
 
 
 def run_tests(tree: Path, tests: list[str], timeout: float) -> tuple[str, float]:
