@@ -298,6 +298,16 @@ def validated_bytes(info: dict) -> int:
     return nbytes(tuple(info["shape"]), np.dtype(info["dtype"]).itemsize)
 
 
+def _registered_npy(path: Path, limit: int, info: dict) -> np.ndarray:
+    """A read-only map of the ``.npy`` at ``path`` once its header is checked again: at most
+    ``limit`` bytes, and the shape it was registered with."""
+    header = npy_file_header(path, limit)
+    if list(header.shape) != list(info["shape"]):
+        raise DatasetError(f"the .npy array is {list(header.shape)}, registered as "
+                           f"{info['shape']}")
+    return np.load(path, mmap_mode="r", allow_pickle=False)
+
+
 def load_gamma(path: str | os.PathLike, info: dict) -> Dataset:
     """The full dataset, in a worker.
 
@@ -308,11 +318,7 @@ def load_gamma(path: str | os.PathLike, info: dict) -> Dataset:
     limit = validated_bytes(info)
     try:
         if info["format"] == ".npy":
-            header = npy_file_header(p, limit)
-            if list(header.shape) != list(info["shape"]):
-                raise DatasetError(f"the .npy array is {list(header.shape)}, registered as "
-                                   f"{info['shape']}")
-            arr = np.load(p, mmap_mode="r", allow_pickle=False)
+            arr = _registered_npy(p, limit, info)
             return Dataset.create(arr, info["pitch_a"], info["pitch_b"], info.get("offset_a"),
                                   info.get("offset_b"), unit=info.get("unit"))
         ds = load_dataset(p, max_bytes=limit)
@@ -330,11 +336,7 @@ def load_frames(path: str | os.PathLike, info: dict) -> np.ndarray:
     limit = validated_bytes(info)
     try:
         if info["format"] == ".npy":
-            header = npy_file_header(p, limit)
-            if list(header.shape) != list(info["shape"]):
-                raise DatasetError(f"the .npy stack is {list(header.shape)}, registered as "
-                                   f"{info['shape']}")
-            return np.load(p, mmap_mode="r", allow_pickle=False)
+            return _registered_npy(p, limit, info)
         import tifffile
 
         if _inspect_tif(p, limit)["shape"] != list(info["shape"]):
