@@ -101,9 +101,14 @@ def test_the_reaper_requeues_an_expired_lease_and_progress_and_counts_say_so(tmp
     assert store.job(job["id"])["status"] == "accepted"
     # store.py: heartbeat's progress `int(100 * done / total)` with `* total`
     claimed = store.claim("w2", 30.0)
-    assert store.heartbeat(job["id"], claimed["attempt"], "w2", 30.0, done=1, total=4)
-    assert store.job(job["id"])["progress"] == 25
+    assert store.heartbeat(job["id"], claimed["attempt"], "w2", 30.0, done=3, total=4)
+    assert store.job(job["id"])["progress"] == 75
     store.release(job["id"], claimed["attempt"], "w2", "test")
+    # store.py: tokens(user)'s `if user is None` with `is not None` (token list --user)
+    store.add_token("alice", "t1", "h1", False)
+    store.add_token("bob", "t2", "h2", False)
+    assert [t["id"] for t in store.tokens()] == ["t1", "t2"]
+    assert [t["id"] for t in store.tokens("bob")] == ["t2"]
     # store.py: remove_worker's DELETE dropped (a stopped worker stayed listed)
     store.register_worker("w3", 1234, "cpu")
     store.remove_worker("w3")
@@ -174,6 +179,8 @@ def test_a_chunked_patch_past_upload_length_keeps_nothing(tmp_path):
             h = requests.head(loc, headers={**TUS, **auth(tok)}, timeout=30)
             return int(h.headers["upload-offset"])
 
+        # tus.py: HEAD's _require_tus() dropped
+        assert requests.head(loc, headers=auth(tok), timeout=30).status_code == 412
         assert patch(0, bytes(32)).status_code == 204
         for pieces in ([bytes(20), bytes(20)], [bytes(40)], [bytes(16), bytes(16), b"x"]):
             r = patch(32, iter(pieces))

@@ -122,6 +122,10 @@ EQUIVALENT = [
      "the operator cache's bound: memory use changes, never a result"),
     ("cpi_cl/sampling.py", "while total > CACHE_NNZ and len(_CACHE) > 1:", "1 -> 2",
      "the operator cache's bound: memory use changes, never a result"),
+    ("cpi_cl/sampling.py", "while total > CACHE_NNZ and len(_CACHE) > 1:", "and -> or",
+     "the operator cache's bound: memory use changes, never a result"),
+    ("cpi_cl/sampling.py", "np.all(np.diff(row_ptr) >= 0)", ">= -> >",
+     "a stricter check of an operator read from the disk cache only rebuilds it"),
     ("cpi_cl/sampling.py", "if n_samples * n_stencil > MAX_AXIS_NNZ:", "> -> >=",
      "an operator of exactly MAX_AXIS_NNZ entries (hundreds of MB) is beyond a unit test"),
 ]
