@@ -44,6 +44,18 @@ def differential_reference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                - np.outer(k_a, k_b) * (sa * sb).mean()))
 
 
+def differential_error(got: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """``|got - Gamma_diff|`` relative to the larger of ``|Gamma_diff|`` and ``|C_AB|`` (the
+    centred co-moment / N, the float32 quantity whose rounding bounds the error): where the
+    bucket terms cancel much of C_AB, e.g. sparse binary frames, Gamma_diff alone is no scale."""
+    n = a.shape[0]
+    ia, ib = a.reshape(n, -1).astype(np.float64), b.reshape(n, -1).astype(np.float64)
+    c_ab = (ia - ia.mean(0)).T @ (ib - ib.mean(0)) / n
+    ref = differential_reference(a, b)
+    scale = max(np.linalg.norm(ref), np.linalg.norm(c_ab))
+    return float(np.linalg.norm(got - ref) / scale)
+
+
 def frames(rng: np.random.Generator, n: int, shape_a, shape_b, *, common: float = 0.02,
            dtype=np.uint16):
     """Counts ~1000 with a common-mode source amplitude (``common`` relative), a few shared
@@ -115,7 +127,7 @@ def test_buckets_are_sums_of_the_binned_rois_that_are_correlated(rng, path, mode
         out = block.reshape(n, r.h // 2, 2, r.w // 2, 2).sum(axis=(2, 4))
         return out / 4 if mode == "mean" else out
 
-    assert rel_err(flat(res), differential_reference(binned(roi_a), binned(roi_b))) <= BOUND
+    assert differential_error(flat(res), binned(roi_a), binned(roi_b)) <= BOUND
 
 
 @pytest.mark.parametrize("path", ["numpy", "opencl"])
@@ -181,7 +193,7 @@ def test_partials_merged_equal_the_single_pass(tmp_path, rng, path):
     res = finalize_partial(merged, la, lb, differential=True)
     a = stack[:, 0:4, 0:6]
     b = stack[:, 0:4, 6:12]
-    assert rel_err(flat(res), differential_reference(a, b)) <= BOUND
+    assert differential_error(flat(res), a, b) <= BOUND
     assert rel_err(flat(res), flat(single)) <= BOUND
     assert res.differential
     for key in ("k_a", "k_b", "cov_a_bucket", "cov_b_bucket"):
