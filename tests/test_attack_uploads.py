@@ -405,3 +405,23 @@ def test_the_stored_filename_is_a_bare_label(srv, tmp_path, sent, kept):
     r = requests.get(f"{srv['url']}/datasets/{up}", headers=auth(srv["alice"]), timeout=30)
     assert r.status_code == 200 and r.json()["filename"] == kept
     requests.delete(f"{srv['url']}/datasets/{up}", headers=auth(srv["alice"]), timeout=30)
+
+
+def test_terminating_an_upload_removes_its_bytes_and_frees_the_quota(srv):
+    """tus termination: the part file goes with the upload (a mutant that kept it survived),
+    and the bytes it reserved count no longer against the quota."""
+    url, tok = srv["url"], make_token(srv["srv"].data_dir, "terminator")  # nothing stored yet
+    r = create(url, tok, QUOTA - 1000, filename="big.npz")
+    assert r.status_code == 201, r.text
+    loc = r.headers["location"]
+    part = srv["srv"].data_dir / "uploads" / f"{upload_id(loc)}.part"
+    assert patch(loc, tok, 0, b"\0" * 4096).status_code == 204
+    assert part.stat().st_size == 4096
+    assert create(url, tok, 2000, filename="more.npz").status_code == 413  # reserved
+    d = requests.delete(loc, headers={**TUS, **auth(tok)}, timeout=30)
+    assert d.status_code == 204
+    assert not part.exists()
+    assert head(loc, tok).status_code == 404
+    again = create(url, tok, 2000, filename="more.npz")
+    assert again.status_code == 201, again.text
+    requests.delete(again.headers["location"], headers={**TUS, **auth(tok)}, timeout=30)
