@@ -222,13 +222,19 @@ class Client:
         if progress is True:
             from tqdm import tqdm
 
-            bar = tqdm(total=100, desc=f"job {job_id[:8]}", unit="%", leave=False)
+            # counted in planes (the job's ``planes: {done, total}``), so the rate reads
+            # planes/s; a job that does not say its total yet shows no bar length
+            bar = tqdm(total=None, desc=f"job {job_id[:8]}", unit="plane", leave=False)
         deadline = None if timeout is None else time.monotonic() + timeout
         try:
             while True:
                 st = self.status(job_id)
                 if bar is not None:
-                    bar.update(st["progress"] - bar.n)
+                    planes = st.get("planes") or {}
+                    if planes.get("total") and bar.total != planes["total"]:
+                        bar.total = int(planes["total"])
+                        bar.refresh()
+                    bar.update(int(planes.get("done") or 0) - bar.n)
                     bar.set_postfix_str(st["status"])
                 elif callable(progress):
                     progress(st)

@@ -272,3 +272,13 @@ def test_unequal_z_steps_give_the_per_plane_formats_and_say_why_not_the_cubes(en
     assert set(results.get("skipped_formats", {})) == {"ome-tiff", "ome-zarr"}
     got = requests.get(f"{url}/jobs/{job}/results/stack.npz", headers=auth(tok))
     assert got.status_code == 200
+
+
+def test_the_progress_bar_counts_planes(env, finished, capsys):
+    """The client's bar is in planes (``15/15 … plane/s``), not a percentage whose rate read
+    "390%/s" (issue 15)."""
+    url, tok = env["srv"].url, env["tokens"]["alice"]
+    Client(url, tok).wait(finished["job"], progress=True, timeout=120)
+    err = capsys.readouterr().err.replace("\r", "\n")
+    total = Client(url, tok).status(finished["job"])["planes"]["total"]
+    assert f"{total}/{total}" in err and "plane" in err and "%/s" not in err, err[-500:]
