@@ -282,3 +282,12 @@ def test_the_progress_bar_counts_planes(env, finished, capsys):
     err = capsys.readouterr().err.replace("\r", "\n")
     total = Client(url, tok).status(finished["job"])["planes"]["total"]
     assert f"{total}/{total}" in err and "plane" in err and "%/s" not in err, err[-500:]
+
+
+def test_demo_through_the_service_names_every_file_it_wrote(tmp_path):
+    r = cli("demo", "--service", "--size", "12", "--out", str(tmp_path), timeout=180)
+    assert r.returncode == 0, r.stderr
+    written = sorted(p.name for p in tmp_path.iterdir())
+    assert written == ["dataset.npz", "stack.exr"], written
+    for name in written:
+        assert str(tmp_path / name) in r.stdout, r.stdout

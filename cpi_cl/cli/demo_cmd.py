@@ -34,8 +34,10 @@ def run(args: argparse.Namespace) -> int:
         from cpi_cl.cli.service_demo import run_demo_via_service
 
         summary = run_demo_via_service(args.out, args.size, progress=not args.json)
-        print(json.dumps(summary) if args.json else f"wrote {summary['output']} via the "
-              f"service in {summary['seconds']:.2f} s (job {summary['job']})")
+        print(json.dumps(summary) if args.json else
+              f"wrote {summary['dataset']} (the simulated dataset) and {summary['output']} (the "
+              f"stack, refocused by job {summary['job']} of the embedded service) in "
+              f"{summary['seconds']:.2f} s")
         return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
