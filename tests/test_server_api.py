@@ -212,3 +212,15 @@ def test_shared_registration_has_the_upload_limits_and_carries_a_unit(env):
     assert r.status_code == 201, r.text
     got = requests.get(f"{url}/datasets/{r.json()['id']}", headers=auth(tok)).json()
     assert got.get("unit", got.get("info", {}).get("unit")) == "um", got
+
+
+def test_the_page_has_an_icon_and_labels_its_times_utc(env):
+    """Issue 15: a favicon (no 404 in every browser tab) and times said to be UTC."""
+    url = env["url"]
+    page = requests.get(f"{url}/?f=html", timeout=30)
+    assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+    assert 'rel="icon" href="/static/favicon.svg"' in page.text
+    assert "created (UTC)" in page.text
+    icon = requests.get(f"{url}/static/favicon.svg", timeout=30)
+    assert icon.status_code == 200 and icon.headers["content-type"].startswith("image/svg+xml")
+    assert icon.text.lstrip().startswith("<svg")
