@@ -37,6 +37,8 @@ def test_web_page_upload_submit_watch_slide_download(tmp_path):
         page.on("console", lambda m: errors.append(m.text)
                 if "Content Security Policy" in m.text else None)  # the page keeps to its CSP
         page.goto(srv.url + "/")
+        # signed out, the page says how to get a token
+        assert "cpi-cl token create" in page.text_content("#whoami")
         page.fill("#token", tok)
         page.click("#signin")
         page.wait_for_function(  # functions, not strings: the page's CSP forbids eval
@@ -85,6 +87,20 @@ def test_web_page_upload_submit_watch_slide_download(tmp_path):
             page.click("#downloads button[data-format=npz]")
         got_path = tmp_path / "from-browser.npz"
         dl.value.save_as(got_path)
+        # the address names the open job; opened fresh in a new tab (same session storage is
+        # not shared across tabs: sign in there too) it shows that job
+        job_id = page.text_content("#job-id")
+        assert page.evaluate("() => location.hash") == f"#job={job_id}"
+        tab = browser.new_page(viewport={"width": 1280, "height": 1000})
+        tab.on("pageerror", lambda e: errors.append(str(e)))
+        tab.goto(f"{srv.url}/#job={job_id}")
+        tab.fill("#token", tok)
+        tab.click("#signin")
+        tab.wait_for_selector("#job-section:not([hidden])")
+        assert tab.text_content("#job-id") == job_id
+        tab.wait_for_function(
+            "() => document.querySelector('#job-section').dataset.status === 'successful'")
+        tab.close()
         shot = tmp_path / "page.png"
         page.screenshot(path=str(shot), full_page=True)
         browser.close()

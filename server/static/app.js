@@ -49,9 +49,11 @@ async function signIn(ev) {
   try {
     await api("/jobs?limit=1");
     say("#whoami", "signed in");
+    state.signedIn = true;
     await refreshDatasets();
     await refreshJobs();
     if (!state.timer) state.timer = setInterval(tick, 700);
+    openLinkedJob();
   } catch (e) {
     say("#whoami", `sign-in failed: ${e.message}`, true);
   }
@@ -152,6 +154,8 @@ function openJob(id) {
     $("#viewer").hidden = true;
   }
   state.job = id;
+  // a deep link to this job: reloading or sharing the address opens it again
+  if (location.hash !== `#job=${id}`) history.replaceState(null, "", `#job=${id}`);
   $("#job-section").hidden = false;
   $("#job-id").textContent = id;
   showJob();
@@ -233,5 +237,17 @@ $("#model").addEventListener("change", () => {
   document.querySelector(".clm").hidden = !clm;
   document.querySelector(".ap").hidden = clm;
 });
+// ``#job=ID`` in the address opens that job once signed in
+function openLinkedJob() {
+  const m = /^#job=([0-9a-f]{32})$/.exec(location.hash);
+  if (m && state.job !== m[1]) openJob(m[1]);
+}
+window.addEventListener("hashchange", () => { if (state.signedIn) openLinkedJob(); });
+
 $("#token").value = state.token;
-if (state.token) signIn();
+if (state.token) {
+  signIn();
+} else {
+  say("#whoami", "not signed in: paste a token from `cpi-cl token create --user NAME` " +
+      "(leave it empty if the server runs with --no-auth) and press sign in");
+}
