@@ -9,9 +9,13 @@ import numpy as np
 
 
 def rel_err(a: np.ndarray, ref: np.ndarray) -> float:
-    """``||a - ref|| / ||ref||`` in float64."""
+    """``||a - ref|| / ||ref||`` in float64; ``||a||`` when ``ref`` is all zeros (a random
+    aperture can cut every sample of a plane: both engines must then give exactly 0, and 0/0
+    must not read as a failure)."""
     ref = np.asarray(ref, dtype=np.float64)
-    return float(np.linalg.norm(np.asarray(a, dtype=np.float64) - ref) / np.linalg.norm(ref))
+    diff = float(np.linalg.norm(np.asarray(a, dtype=np.float64) - ref))
+    scale = float(np.linalg.norm(ref))
+    return diff / scale if scale > 0 else diff
 
 
 def free_port() -> int:
