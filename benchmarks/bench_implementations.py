@@ -24,10 +24,10 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from timing import first_and_best  # benchmarks/timing.py (this script's folder)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -45,16 +45,9 @@ def _refocus(shape, planes: int, model: str, pitch, z, repeats: int) -> dict:
          else CorrelationLightFieldMicroscope(30.0, 4.2, 0.32))
     plan = plan_from_model(m, np.linspace(*z, planes), transform="aperture")
     engine = OpenCLEngine()
-    t0 = time.perf_counter()
-    refocus_stack(ds, plan, engine)  # kernel builds, first touch
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        refocus_stack(ds, plan, engine)
-        times.append(time.perf_counter() - t0)
+    first, best = first_and_best(lambda: refocus_stack(ds, plan, engine), repeats)
     engine.release()
-    return {"seconds": min(times), "first_call": first, "stage1": engine.stage1}
+    return {"seconds": best, "first_call": first, "stage1": engine.stage1}
 
 
 def worker(case: str) -> dict:

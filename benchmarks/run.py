@@ -44,6 +44,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from timing import first_and_best  # benchmarks/timing.py (this script's folder)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -355,15 +356,8 @@ def worker_cli_warm(case: str, repeats: int) -> dict:
     ds = load_dataset(data)
     plan = plan_from_args(args, four_d=ds.four_d)
     engine = OpenCLEngine()
-    t0 = time.perf_counter()
-    refocus_stack(ds, plan, engine)
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        refocus_stack(ds, plan, engine)
-        times.append(time.perf_counter() - t0)
-    return {"time": min(times), "first_call": first, "planes": len(plan.planes),
+    first, best = first_and_best(lambda: refocus_stack(ds, plan, engine), repeats)
+    return {"time": best, "first_call": first, "planes": len(plan.planes),
             "rss_gb": peak_rss_gb()}
 
 def worker_service(case: str, _repeats: int) -> dict:
