@@ -83,6 +83,14 @@ def test_web_page_upload_submit_watch_slide_download(tmp_path):
         buttons = page.eval_on_selector_all("#downloads button",
                                             "bs => bs.map(b => b.dataset.format)")
         assert "npz" in buttons
+        extras = page.eval_on_selector_all("#downloads button[data-extra]",
+                                           "bs => bs.map(b => b.dataset.extra)")
+        assert {"mip.png", "all_in_focus.png", "depth.tif"} <= set(extras), extras
+        with page.expect_download() as dl:
+            page.click("#downloads button[data-extra='mip.png']")
+        mip = tmp_path / "mip.png"
+        dl.value.save_as(mip)
+        assert Image.open(mip).size[0] > 0
         with page.expect_download() as dl:
             page.click("#downloads button[data-format=npz]")
         got_path = tmp_path / "from-browser.npz"

@@ -191,6 +191,16 @@ async function showResults(id, st) {
     b.addEventListener("click", () => download(link.href));
     dl.appendChild(b);
   }
+  // the projections and the depth map the job also wrote (MIP, contact sheet, all-in-focus
+  // image, depth.tif in the stack's unit, xz for 2D stacks)
+  for (const [name, link] of Object.entries(st.manifest.extras || {})) {
+    const b = document.createElement("button");
+    b.type = "button";
+    b.dataset.extra = name;
+    b.textContent = `${name} (${(link.length / 1024).toFixed(0)} KiB)`;
+    b.addEventListener("click", () => download(link.href));
+    dl.appendChild(b);
+  }
   $("#viewer").hidden = false;
 }
 
