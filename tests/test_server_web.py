@@ -109,6 +109,10 @@ def test_web_page_upload_submit_watch_slide_download(tmp_path):
         tab.wait_for_function(
             "() => document.querySelector('#job-section').dataset.status === 'successful'")
         tab.close()
+        # the job list scrolls in its own box: many jobs do not push the viewer down
+        box = page.evaluate("() => getComputedStyle(document.querySelector('#jobs-scroll'))"
+                            ".overflowY")
+        assert box == "auto", box
         shot = tmp_path / "page.png"
         page.screenshot(path=str(shot), full_page=True)
         browser.close()
