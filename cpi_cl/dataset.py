@@ -168,14 +168,22 @@ def release_pages(view: np.ndarray) -> None:
     base.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
 
 
-def _check_finite(g: np.ndarray) -> None:
+def _scan_gamma(g: np.ndarray, piece: int, hasher=None) -> None:
+    """One pass over ``g`` in ``piece``-element pieces: DatasetError at the first NaN/Inf,
+    each piece fed to ``hasher`` (if any), its mapped pages released after it."""
     flat = g.reshape(-1)
-    for start in range(0, flat.size, MAX_NAN_SCAN_CHUNK):
-        chunk = flat[start : start + MAX_NAN_SCAN_CHUNK]
+    for start in range(0, flat.size, piece):
+        chunk = flat[start : start + piece]
         if not np.isfinite(chunk).all():
             bad = int(np.count_nonzero(~np.isfinite(chunk)))
             raise DatasetError(f"gamma contains {bad}+ NaN or Inf values (first near {start})")
+        if hasher is not None:
+            hasher.update(chunk)
         release_pages(chunk)
+
+
+def _check_finite(g: np.ndarray) -> None:
+    _scan_gamma(g, MAX_NAN_SCAN_CHUNK)
 
 
 DATASET_KEYS = ("gamma", "pitch_a", "pitch_b", "offset_a", "offset_b")
@@ -271,14 +279,7 @@ def _check_finite_and_hash(g: np.ndarray, piece: int = 1 << 20) -> str:
     """:func:`_check_finite` and :func:`gamma_sha256` of a C-contiguous float32 ``g`` in one
     pass of ``piece``-element pieces, releasing each piece's pages after it."""
     h = hashlib.sha256()
-    flat = g.reshape(-1)
-    for start in range(0, flat.size, piece):
-        chunk = flat[start : start + piece]
-        if not np.isfinite(chunk).all():
-            bad = int(np.count_nonzero(~np.isfinite(chunk)))
-            raise DatasetError(f"gamma contains {bad}+ NaN or Inf values (first near {start})")
-        h.update(chunk)
-        release_pages(chunk)
+    _scan_gamma(g, piece, h)
     return h.hexdigest()
 
 

@@ -34,3 +34,13 @@ def wait_until(pred, timeout: float = 60.0, interval: float = 0.05, what: str = 
             return v
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def write_camera_stack(path, rng) -> None:
+    """400 frames of 512 x 512 uint16 (200 MiB) written through a memory map, 100 at a time,
+    so that the test process itself never holds the stack."""
+    mm = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint16, shape=(400, 512, 512))
+    for k in range(0, 400, 100):
+        mm[k : k + 100] = rng.integers(900, 1100, size=(100, 512, 512), dtype=np.uint16)
+    mm.flush()
+    del mm

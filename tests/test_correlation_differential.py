@@ -25,7 +25,7 @@ from cpi_cl.correlation.partial import (
     save_partial,
 )
 from cpi_cl.errors import CPIError, FramesError
-from tests.helpers import rel_err
+from tests.helpers import rel_err, write_camera_stack
 
 #: Gamma_diff vs the float64 definition, relative (Frobenius); float32 rounding of M is ~1e-7
 BOUND = 1e-6
@@ -273,11 +273,7 @@ def test_streams_a_stack_larger_than_the_budget(rng, tmp_path):
     """The bucket moments keep the memory bound: 400 frames of 512 x 512 uint16 (200 MiB) under
     a 250 MiB budget for the whole process, as the plain correlation."""
     path = tmp_path / "cam.npy"
-    mm = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint16, shape=(400, 512, 512))
-    for k in range(0, 400, 100):
-        mm[k : k + 100] = rng.integers(900, 1100, size=(100, 512, 512), dtype=np.uint16)
-    mm.flush()
-    del mm
+    write_camera_stack(path, rng)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     proc = subprocess.run(
         [sys.executable, "-m", "cpi_cl.cli.main", "correlate", str(path), "--roi-a",

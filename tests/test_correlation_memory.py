@@ -15,6 +15,7 @@ from cpi_cl.correlation import Binning, Correlator, correlate_arrays, resolve_la
 from cpi_cl.correlation.frames import ArraySource
 from cpi_cl.correlation.memory import RssSampler, current_rss, parse_size, peak_rss
 from cpi_cl.errors import CPIError, ResourceLimitError
+from tests.helpers import write_camera_stack
 
 
 @pytest.mark.parametrize("text,value", [("2G", 2 << 30), ("512M", 512 << 20), ("1.5g", 3 << 29),
@@ -88,11 +89,7 @@ def test_streaming_a_stack_larger_than_the_budget(rng, tmp_path):
     process: the mapped pages of finished chunks are dropped, so the file never becomes
     resident."""
     path = tmp_path / "cam.npy"
-    mm = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint16, shape=(400, 512, 512))
-    for k in range(0, 400, 100):
-        mm[k : k + 100] = rng.integers(900, 1100, size=(100, 512, 512), dtype=np.uint16)
-    mm.flush()
-    del mm
+    write_camera_stack(path, rng)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = tmp_path / "g.h5"
     proc = subprocess.run(
