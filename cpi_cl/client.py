@@ -27,6 +27,7 @@ import requests
 
 from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
+from cpi_cl.hashing import sha256_file
 
 #: download format for an output file name (longest suffix first)
 SUFFIX_FORMATS = ((".ome.zarr.zip", "ome-zarr"), (".ome.tiff", "ome-tiff"),
@@ -76,11 +77,7 @@ def _raise_for(resp: requests.Response) -> None:
 
 
 def file_sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    return sha256_file(path)
 
 
 def format_for(path: str | os.PathLike) -> str:

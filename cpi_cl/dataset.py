@@ -18,7 +18,6 @@ layout version newer than this code knows is refused.
 from __future__ import annotations
 
 import hashlib
-import math
 import mmap
 import os
 import zipfile
@@ -30,27 +29,15 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl.errors import CPIError, DatasetError
-from cpi_cl.geometry import DetectorAxis
+from cpi_cl.geometry import DetectorAxis, yx_pair
+from cpi_cl.hashing import array_sha256
 from cpi_cl.units import UNKNOWN, parse_unit
 
 MAX_NAN_SCAN_CHUNK = 1 << 24
 
 
 def _pair(name: str, value: object, default: float | None = None) -> tuple[float, float]:
-    if value is None:
-        if default is None:
-            raise DatasetError(f"missing {name}")
-        return (default, default)
-    arr = np.asarray(value, dtype=np.float64).ravel()
-    if arr.size == 1:
-        pair = (float(arr[0]), float(arr[0]))
-    elif arr.size == 2:
-        pair = (float(arr[0]), float(arr[1]))
-    else:
-        raise DatasetError(f"{name} must be a scalar or a (y, x) pair, got {arr.size} values")
-    if not all(math.isfinite(v) for v in pair):
-        raise DatasetError(f"{name} must be finite, got {pair}")
-    return pair
+    return yx_pair(value, name, DatasetError, default)
 
 
 @dataclass(frozen=True)
@@ -134,15 +121,8 @@ class Dataset:
 
 
 def gamma_sha256(gamma: np.ndarray) -> str:
-    """SHA-256 of an array's float32 bytes in C order, hashed in 64 MiB pieces."""
-    h = hashlib.sha256()
-    flat = np.ascontiguousarray(gamma, dtype=np.float32).reshape(-1)
-    step = 1 << 24
-    for i in range(0, flat.size, step):
-        piece = flat[i : i + step]
-        h.update(piece)
-        release_pages(piece)
-    return h.hexdigest()
+    """SHA-256 of an array's float32 bytes in C order (:func:`cpi_cl.hashing.array_sha256`)."""
+    return array_sha256(gamma, release=release_pages)
 
 
 class _FileMap(mmap.mmap):

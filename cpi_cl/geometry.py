@@ -296,3 +296,29 @@ def axis_grid(
         t=t,
         origin=origin,
     )
+
+
+def yx_pair(value: object, name: str = "value", error: type[Exception] = ValueError,
+            default: float | None = None) -> tuple[float, float]:
+    """A pitch or offset given as a scalar (same for y and x) or a ``(y, x)`` pair, as two finite
+    floats in the same length unit. ``None`` gives ``(default, default)`` when a default is given;
+    anything else (three values, NaN, text) raises ``error`` naming ``name``."""
+    import numpy as np
+
+    if value is None:
+        if default is None:
+            raise error(f"missing {name}")
+        return (float(default), float(default))
+    try:
+        arr = np.asarray(value, dtype=np.float64).ravel()
+    except (TypeError, ValueError) as exc:
+        raise error(f"{name} must be a number or a (y, x) pair, got {value!r}") from exc
+    if arr.size == 1:
+        pair = (float(arr[0]), float(arr[0]))
+    elif arr.size == 2:
+        pair = (float(arr[0]), float(arr[1]))
+    else:
+        raise error(f"{name} must be a scalar or a (y, x) pair, got {arr.size} values")
+    if not all(math.isfinite(v) for v in pair):
+        raise error(f"{name} must be finite, got {pair}")
+    return pair

@@ -6,13 +6,13 @@ the folder: :mod:`server.artifacts`)."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
 import zipfile
 from pathlib import Path
 
+from cpi_cl.hashing import sha256_file
 from cpi_cl.outputs import WRITERS, write_stack
 from cpi_cl.stack import Stack
 
@@ -40,14 +40,6 @@ def media_type(name: str) -> str:
     if name.endswith(".tif"):
         return "image/tiff"
     return "application/octet-stream"
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _write_previews(stack: Stack, folder: Path) -> tuple[list[dict], str | None]:

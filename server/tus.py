@@ -40,7 +40,7 @@ from cpi_cl.dataset_files import (
     validated_bytes,
 )
 from cpi_cl.errors import DatasetError
-from cpi_cl.results import sha256_file
+from cpi_cl.hashing import sha256_file
 from server import logs
 from server.auth import Caller, Principal
 from server.problems import Problem, not_found

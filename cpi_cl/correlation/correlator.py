@@ -46,6 +46,7 @@ from cpi_cl.correlation.opencl_path import (
     choose_path,
 )
 from cpi_cl.errors import CPIError, FramesError, ResourceLimitError
+from cpi_cl.geometry import yx_pair
 from cpi_cl.units import UNKNOWN, parse_unit
 
 QUANTITIES = ("gamma", "g2-1")
@@ -571,9 +572,4 @@ def correlate_arrays(
 
 
 def _pair(v) -> tuple[float, float]:
-    a = np.asarray(v, dtype=np.float64).ravel()
-    if a.size == 1:
-        return (float(a[0]), float(a[0]))
-    if a.size == 2:
-        return (float(a[0]), float(a[1]))
-    raise CPIError(f"expected a scalar or a (y, x) pair, got {v!r}")
+    return yx_pair(v, "pitch/offset", CPIError)

@@ -14,6 +14,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from cpi_cl.errors import CPIError
+from cpi_cl.hashing import sha256_file
 
 CHUNK = 1 << 22
 
@@ -53,12 +54,8 @@ def inside(path: str | os.PathLike, roots: Iterable[str | os.PathLike],
 
 
 def file_sha256(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(CHUNK):
-            h.update(block)
-    return h.hexdigest()
+    """SHA-256 of a file's bytes (:func:`cpi_cl.hashing.sha256_file`)."""
+    return sha256_file(path)
 
 
 def tree_sha256(path: str | os.PathLike) -> str:
