@@ -15,7 +15,7 @@ from cpi_cl.errors import CPIError, DeviceError
 
 #: Subcommands; ``cpi_cl.cli.<name>_cmd`` defines ``register(subparsers)`` for each.
 COMMANDS = ("simulate", "optics", "refocus", "demo", "devices", "info", "preview", "serve",
-            "token", "submit", "correlate", "batch")
+            "token", "submit", "correlate", "batch", "rechunk", "live")
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_DEVICE, EXIT_EXISTS = 0, 1, 2, 3, 4
 
