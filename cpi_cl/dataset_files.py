@@ -350,7 +350,7 @@ def frame_parameters(info: dict, inputs: dict):
     """``(roi_a, roi_b, binning, pitch)`` of a ``reconstruct`` job on a frame stack: the job's
     inputs first, then the dataset's upload metadata. ROIs are ``(x, y, w, h)`` on the sensor;
     one binning for both detectors; pitch in the dataset's length unit."""
-    from cpi_cl.correlation.frames import Binning, Roi
+    from cpi_cl.correlation.layout import Binning, Roi
 
     roi_a = inputs.get("roi_a") or info.get("roi_a")
     roi_b = inputs.get("roi_b") or info.get("roi_b")

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from cpi_cl.correlation import Binning, Correlator, Roi, correlate_arrays, resolve_layout
-from cpi_cl.correlation.frames import ArraySource
 from cpi_cl.correlation.moments import MomentState, merge_states
 from cpi_cl.correlation.opencl_path import OpenCLAccumulator, _Detector, _round_up
+from cpi_cl.correlation.sources import ArraySource
 from tests.helpers import rel_err
 
 BOUND = 1e-4

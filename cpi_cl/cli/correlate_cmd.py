@@ -40,8 +40,8 @@ def _shape(text: str) -> tuple[int, ...]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from cpi_cl.correlation.frames import RAW_DTYPES
     from cpi_cl.correlation.opencl_path import PATHS
+    from cpi_cl.correlation.sources import RAW_DTYPES
 
     p = sub.add_parser(
         "correlate",
@@ -113,9 +113,10 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from cpi_cl.correlation.correlator import check_differential, correlate_sources
-    from cpi_cl.correlation.frames import Binning, RawSpec, Roi, open_frames, resolve_layout
     from cpi_cl.correlation.h5file import output_kind, write_result
+    from cpi_cl.correlation.layout import Binning, Roi, resolve_layout
     from cpi_cl.correlation.memory import parse_size
+    from cpi_cl.correlation.sources import RawSpec, open_frames
 
     out = Path(args.output)
     output_kind(out)  # a bad extension fails before any work

@@ -1,6 +1,7 @@
 """Correlation function Gamma from frame stacks: streaming, numerically stable, OpenCL.
 
-Modules: :mod:`~cpi_cl.correlation.frames` (readers, ROI, binning),
+Modules: :mod:`~cpi_cl.correlation.sources` (frame readers),
+:mod:`~cpi_cl.correlation.layout` (ROI, binning),
 :mod:`~cpi_cl.correlation.moments` (centred co-moments, Chan et al. merging),
 :mod:`~cpi_cl.correlation.host_path` (NumPy BLAS), :mod:`~cpi_cl.correlation.opencl_path`
 (``kernels/correlate.cl`` and the per-device path choice),
@@ -14,17 +15,9 @@ from cpi_cl.correlation.correlator import (
     correlate_arrays,
     correlate_sources,
 )
-from cpi_cl.correlation.frames import (
-    ArraySource,
-    Binning,
-    DetectorLayout,
-    FrameSource,
-    RawSpec,
-    Roi,
-    open_frames,
-    resolve_layout,
-)
 from cpi_cl.correlation.h5file import read_result, write_result
+from cpi_cl.correlation.layout import Binning, DetectorLayout, Roi, resolve_layout
+from cpi_cl.correlation.sources import ArraySource, FrameSource, RawSpec, open_frames
 
 __all__ = [
     "ArraySource",

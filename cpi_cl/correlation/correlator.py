@@ -27,23 +27,20 @@ from datetime import datetime, timezone
 import numpy as np
 
 from cpi_cl import __version__
-from cpi_cl.correlation.frames import (
-    ArraySource,
-    Binning,
-    DetectorLayout,
-    FrameSource,
-    Roi,
-    packed_row_bytes,
-    resolve_layout,
-    storage_dtype,
-)
 from cpi_cl.correlation.host_path import HostAccumulator
+from cpi_cl.correlation.layout import Binning, DetectorLayout, Roi, resolve_layout
 from cpi_cl.correlation.memory import current_rss, default_budget, peak_rss
 from cpi_cl.correlation.moments import MomentState, bucket_chunk, finalize_inplace
 from cpi_cl.correlation.opencl_path import (
     DEFAULT_BAND_BYTES,
     OpenCLAccumulator,
     choose_path,
+)
+from cpi_cl.correlation.sources import (
+    ArraySource,
+    FrameSource,
+    packed_row_bytes,
+    storage_dtype,
 )
 from cpi_cl.errors import CPIError, FramesError, ResourceLimitError
 from cpi_cl.geometry import yx_pair

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from cpi_cl.correlation.frames import DetectorLayout
+from cpi_cl.correlation.layout import DetectorLayout
 from cpi_cl.correlation.moments import N_EXTRA, ChunkTerms
 
 

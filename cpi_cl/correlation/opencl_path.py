@@ -32,7 +32,7 @@ import warnings
 
 import numpy as np
 
-from cpi_cl.correlation.frames import DetectorLayout
+from cpi_cl.correlation.layout import DetectorLayout
 from cpi_cl.correlation.moments import N_EXTRA, ChunkTerms
 from cpi_cl.errors import CPIError, DeviceError, ResourceLimitError
 from cpi_cl.opencl_runtime import Runtime
@@ -352,8 +352,9 @@ def probe(rt: Runtime, dtype_a=np.uint16, dtype_b=np.uint16) -> float:
     """Run the whole OpenCL pipeline once on tiny frames of these dtypes (build, zeroing,
     prepare_frames, product, read-back) and return its relative error against float64, so that
     ``auto`` learns of a kernel that fails on this device before it commits to OpenCL."""
-    from cpi_cl.correlation.frames import ArraySource, Binning, resolve_layout
+    from cpi_cl.correlation.layout import Binning, resolve_layout
     from cpi_cl.correlation.moments import MomentState
+    from cpi_cl.correlation.sources import ArraySource
 
     rng = np.random.default_rng(0)
     n = 5

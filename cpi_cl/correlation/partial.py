@@ -43,8 +43,9 @@ from cpi_cl.correlation.correlator import (
     check_differential,
     feed_frames,
 )
-from cpi_cl.correlation.frames import DetectorLayout, FrameSource
+from cpi_cl.correlation.layout import DetectorLayout
 from cpi_cl.correlation.moments import BucketMoments, MomentState, finalize_inplace, merge_states
+from cpi_cl.correlation.sources import FrameSource
 from cpi_cl.errors import CPIError, FramesError
 
 FORMAT = "cpi-cl-partial/1"
