@@ -27,11 +27,12 @@ import requests
 
 from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
+from cpi_cl.formats import DOWNLOAD_SUFFIXES, FORMATS, SERVICE_FORMATS, download_format
 from cpi_cl.hashing import sha256_file
 
-#: download format for an output file name (longest suffix first)
-SUFFIX_FORMATS = ((".ome.zarr.zip", "ome-zarr"), (".ome.tiff", "ome-tiff"),
-                  (".ome.tif", "ome-tiff"), (".exr", "exr"), (".npz", "npz"))
+#: download format for an output file name (longest suffix first); derived from the service
+#: formats of :data:`cpi_cl.formats.FORMATS`
+SUFFIX_FORMATS: tuple[tuple[str, str], ...] = tuple(DOWNLOAD_SUFFIXES.items())
 
 
 #: dataset names the service cannot take: a Zarr store is a folder (or a zip of one), and the
@@ -82,12 +83,12 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 def format_for(path: str | os.PathLike) -> str:
     """The ``?f=`` format of an output file name (``stack.exr`` -> ``exr``)."""
-    name = Path(path).name.lower()
-    for suffix, fmt in SUFFIX_FORMATS:
-        if name.endswith(suffix):
-            return fmt
-    raise CPIError(f"cannot tell the format of {Path(path).name!r}; use .exr, .ome.tif, "
-                   ".ome.zarr.zip or .npz")
+    fmt = download_format(path)
+    if fmt is None:
+        names = [FORMATS[n].download_suffixes[-1] for n in SERVICE_FORMATS]
+        raise CPIError(f"cannot tell the format of {Path(path).name!r}; use "
+                       f"{', '.join(names[:-1])} or {names[-1]}")
+    return fmt.name
 
 
 class Client:

@@ -12,34 +12,35 @@ import shutil
 import zipfile
 from pathlib import Path
 
+from cpi_cl import formats
 from cpi_cl.hashing import sha256_file
-from cpi_cl.outputs import WRITERS, write_stack
+from cpi_cl.outputs import write_stack
 from cpi_cl.stack import Stack
 
-#: ``?f=`` name -> (file name served, writer extension, media type)
+
+def _writer_suffix(f: formats.OutputFormat) -> str:
+    """The suffix that writes the result file of ``f`` (the store's, for a zipped store)."""
+    return formats.write_suffix(f.download.removesuffix(".zip") if f.zipped  # type: ignore
+                                else f.download) or f.suffixes[0]
+
+
+#: ``?f=`` name -> (file name served, writer extension, media type); a view of the service
+#: formats of :data:`cpi_cl.formats.FORMATS`
 FORMATS: dict[str, tuple[str, str, str]] = {
-    "exr": ("stack.exr", ".exr", "image/x-exr"),
-    "ome-tiff": ("stack.ome.tif", ".ome.tif", "image/tiff"),
-    "ome-zarr": ("stack.ome.zarr.zip", ".ome.zarr", "application/zip"),
-    "npz": ("stack.npz", ".npz", "application/octet-stream"),
+    n: (f.download, _writer_suffix(f), f.media_type)  # type: ignore[arg-type]
+    for n, f in formats.FORMATS.items() if f.service
 }
 MANIFEST = "manifest.json"
 
 
 def available_formats() -> list[str]:
-    """The formats whose writer is installed (``cpi_cl.outputs.WRITERS``)."""
-    return [f for f, (_, ext, _) in FORMATS.items() if ext in WRITERS]
+    """The service formats this interpreter can write (their modules installed), in order."""
+    return [n for n in FORMATS if formats.FORMATS[n].available()]
 
 
 def media_type(name: str) -> str:
-    for file, _, mt in FORMATS.values():
-        if file == name:
-            return mt
-    if name.endswith(".png"):
-        return "image/png"
-    if name.endswith(".tif"):
-        return "image/tiff"
-    return "application/octet-stream"
+    """The media type of the result file ``name`` (:func:`cpi_cl.formats.media_type`)."""
+    return formats.media_type(name)
 
 
 def _write_previews(stack: Stack, folder: Path) -> tuple[list[dict], str | None]:
@@ -76,10 +77,11 @@ def write_results(stack: Stack, folder: Path) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     skipped = {}
     for fmt in available_formats():
-        name, ext, _ = FORMATS[fmt]
+        spec = formats.FORMATS[fmt]
+        name = FORMATS[fmt][0]
         try:
-            if fmt == "ome-zarr":
-                store = folder / "stack.ome.zarr"
+            if spec.zipped:
+                store = folder / name.removesuffix(".zip")
                 write_stack(store, stack, overwrite=True)
                 _zip_folder(store, folder / name)
                 shutil.rmtree(store, ignore_errors=True)
@@ -87,8 +89,9 @@ def write_results(stack: Stack, folder: Path) -> dict:
                 write_stack(folder / name, stack, overwrite=True)
         except StackError as exc:
             # the cube formats need equally spaced z; a stack without them still has its
-            # per-plane formats (EXR, npz), and the manifest says why the others are missing
-            if fmt in ("exr", "npz"):
+            # per-plane formats (EXR, npz, HDF5), and the manifest says why the others are
+            # missing
+            if spec.kind == "planes":
                 raise
             skipped[fmt] = str(exc)
     preview_names, depth = _write_previews(stack, folder)

@@ -11,27 +11,23 @@ import os
 from pathlib import Path
 
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Stack, load_stack_npz
+from cpi_cl.formats import FORMATS, READ_SUFFIXES, format_of
+from cpi_cl.stack import Stack
 from cpi_cl.volumes.grid import Volume, stack_from_volume, volume_from_stack
 
-#: suffix -> format name (longest suffix wins)
-SUFFIXES = {
-    ".exr": "exr", ".ome.tif": "ome-tiff", ".ome.tiff": "ome-tiff", ".tif": "imagej-tiff",
-    ".tiff": "imagej-tiff", ".ome.zarr": "ome-zarr", ".zarr": "ome-zarr", ".h5": "hdf5",
-    ".hdf5": "hdf5", ".npz": "npz", ".ome.zarr.zip": "ome-zarr", ".zarr.zip": "ome-zarr",
-}
+#: suffix -> format name (longest suffix wins); derived from :data:`cpi_cl.formats.FORMATS`
+SUFFIXES = dict(READ_SUFFIXES)
 #: formats that store a cube (the rest store native planes)
-CUBE_FORMATS = ("ome-tiff", "imagej-tiff", "ome-zarr")
+CUBE_FORMATS = tuple(n for n, f in FORMATS.items() if f.kind == "cube")
 
 
 def file_format(path: str | os.PathLike) -> str:
     """The format name of ``path`` from its suffix; CPIError for an unknown one."""
-    name = Path(path).name.lower().rstrip("/")
-    for suffix in sorted(SUFFIXES, key=len, reverse=True):
-        if name.endswith(suffix):
-            return SUFFIXES[suffix]
-    raise CPIError(f"unknown file type {Path(path).name!r}; expected one of "
-                   f"{', '.join(sorted(SUFFIXES))}")
+    fmt = format_of(path)
+    if fmt is None:
+        raise CPIError(f"unknown file type {Path(path).name!r}; expected one of "
+                       f"{', '.join(sorted(SUFFIXES))}")
+    return fmt.name
 
 
 def content_format(path: str | os.PathLike) -> str:
@@ -47,38 +43,20 @@ def content_format(path: str | os.PathLike) -> str:
 
 def read_volume(path: str | os.PathLike) -> Volume:
     """The common-grid cube of ``path`` (resampled from the planes for per-plane formats)."""
-    fmt = file_format(path)
-    if fmt == "ome-tiff":
-        from cpi_cl.volumes.ometiff import read_ome_tiff
-
-        return read_ome_tiff(path)
-    if fmt == "imagej-tiff":
-        from cpi_cl.volumes.imagej import read_imagej_tiff
-
-        if content_format(path) == "depth-tiff":
+    fmt = FORMATS[file_format(path)]
+    if fmt.kind == "cube":
+        if fmt.name == "imagej-tiff" and content_format(path) == "depth-tiff":
             raise CPIError(f"{path} is a depth map (z of best focus per pixel), not a stack: "
                            "cpi-cl info and cpi-cl preview read it")
-        return read_imagej_tiff(path)
-    if fmt == "ome-zarr":
-        from cpi_cl.volumes.omezarr import read_ome_zarr
-
-        return read_ome_zarr(path)
+        return fmt.read(path)
     return volume_from_stack(read_stack(path), f"a cube of {Path(path).name}")
 
 
 def read_stack(path: str | os.PathLike) -> Stack:
     """The planes of ``path`` (for cube formats: the cube's slices on the common grid)."""
-    fmt = file_format(path)
+    fmt = FORMATS[file_format(path)]
     if not Path(path).exists():
         raise FileNotFoundError(f"no such file: {path}")
-    if fmt == "exr":
-        from cpi_cl.volumes.exr import read_exr
-
-        return read_exr(path)
-    if fmt == "hdf5":
-        from cpi_cl.volumes.hdf5 import read_h5
-
-        return read_h5(path)
-    if fmt == "npz":
-        return load_stack_npz(path)
+    if fmt.kind == "planes":
+        return fmt.read(path)
     return stack_from_volume(read_volume(path))
