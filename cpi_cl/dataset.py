@@ -12,7 +12,13 @@ Files: ``.npz`` with arrays ``gamma``, ``pitch_a``, ``pitch_b`` and optional ``o
 (``.h5``/``.hdf5``) with a dataset ``gamma`` and the same names as datasets or as attributes of
 the root group (``unit``: a string attribute of the root group or of ``gamma``). Files written by
 ``cpi-cl correlate`` (versioned layout, ``docs/dataset-format.md``) are read the same way; a
-layout version newer than this code knows is refused.
+layout version newer than this code knows is refused. A Zarr v3 group (a directory ``x.zarr``
+or a zip ``x.zarr.zip``) holds the same names: an array ``gamma``, pitches and offsets as small
+arrays or as attributes of the root group or of ``gamma``, ``unit`` an attribute.
+
+``load_dataset(path, lazy=True)`` keeps Γ on disk (:class:`cpi_cl.chunked.ChunkedGamma`, read in
+slabs along axis 0) for HDF5 and Zarr; a Zarr group is always read that way (``lazy=False``
+reads all of it into memory after the same checks).
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import zlib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,6 +39,9 @@ from cpi_cl.errors import CPIError, DatasetError
 from cpi_cl.geometry import DetectorAxis, yx_pair
 from cpi_cl.hashing import array_sha256
 from cpi_cl.units import UNKNOWN, parse_unit
+
+if TYPE_CHECKING:
+    from cpi_cl.chunked import ChunkedGamma
 
 MAX_NAN_SCAN_CHUNK = 1 << 24
 
@@ -43,9 +53,10 @@ def _pair(name: str, value: object, default: float | None = None) -> tuple[float
 @dataclass(frozen=True)
 class Dataset:
     """Gamma with its detectors. ``pitch_*``/``offset_*`` are ``(y, x)`` pairs (y unused in 2D),
-    in ``unit`` (a canonical id of :mod:`cpi_cl.units`, or ``unknown``)."""
+    in ``unit`` (a canonical id of :mod:`cpi_cl.units`, or ``unknown``). ``gamma`` is a float32
+    ndarray or a lazy :class:`~cpi_cl.chunked.ChunkedGamma` (``gamma.is_lazy``; contract C1)."""
 
-    gamma: np.ndarray
+    gamma: np.ndarray | ChunkedGamma
     pitch_a: tuple[float, float]
     pitch_b: tuple[float, float]
     offset_a: tuple[float, float] = (0.0, 0.0)
@@ -65,8 +76,10 @@ class Dataset:
         check_finite: bool = True,
     ) -> Dataset:
         """Validate and build a dataset; Gamma is kept as float32 (copied only if needed).
-        ``unit``: any spelling :func:`cpi_cl.units.parse_unit` takes; None = unknown."""
-        g = np.asarray(gamma)
+        ``unit``: any spelling :func:`cpi_cl.units.parse_unit` takes; None = unknown. A lazy
+        Gamma (C1) is kept as it is: its slabs are checked finite as they are read."""
+        lazy = bool(getattr(gamma, "is_lazy", False))
+        g = gamma if lazy else np.asarray(gamma)
         if g.ndim not in (2, 4):
             raise DatasetError(
                 f"gamma must be 2D [xa, xb] or 4D [ya, xa, yb, xb], got shape {g.shape}"
@@ -75,8 +88,9 @@ class Dataset:
             raise DatasetError(f"gamma has an empty axis: shape {g.shape}")
         if not (np.issubdtype(g.dtype, np.floating) or np.issubdtype(g.dtype, np.integer)):
             raise DatasetError(f"gamma must be real numbers, got dtype {g.dtype}")
-        g = np.ascontiguousarray(g, dtype=np.float32)
-        if check_finite:
+        if not lazy:
+            g = np.ascontiguousarray(g, dtype=np.float32)
+        if check_finite and not lazy:
             _check_finite(g)
         pa, pb = _pair("pitch_a", pitch_a), _pair("pitch_b", pitch_b)
         for name, p in (("pitch_a", pa), ("pitch_b", pb)):
@@ -101,8 +115,16 @@ class Dataset:
 
     @cached_property
     def sha256(self) -> str:
-        """SHA-256 of Gamma's float32 bytes (C order), for provenance; computed once."""
+        """SHA-256 of Gamma's float32 bytes (C order), for provenance; computed once (a lazy
+        Gamma is hashed slab by slab: the same digest)."""
+        if getattr(self.gamma, "is_lazy", False):
+            return self.gamma.sha256()
         return gamma_sha256(self.gamma)
+
+    @property
+    def is_lazy(self) -> bool:
+        """Whether Gamma stays on disk (:class:`~cpi_cl.chunked.ChunkedGamma`)."""
+        return bool(getattr(self.gamma, "is_lazy", False))
 
     def axis_a(self, axis: str) -> DetectorAxis:
         """D_A along ``axis`` ('x' or 'y')."""
@@ -170,8 +192,13 @@ DATASET_KEYS = ("gamma", "pitch_a", "pitch_b", "offset_a", "offset_b")
 
 
 def load_dataset(path: str | os.PathLike, *, max_bytes: int | None = None,
-                 mmap: bool = False) -> Dataset:
-    """Read a dataset from ``.npz`` or HDF5 (see module docstring).
+                 mmap: bool = False, lazy: bool = False) -> Dataset:
+    """Read a dataset from ``.npz``, HDF5 or a Zarr v3 group (see module docstring).
+
+    ``lazy``: an HDF5 or Zarr Gamma stays on disk as a :class:`~cpi_cl.chunked.ChunkedGamma`
+    (read slab by slab along axis 0, each slab checked finite; contract C1); an ``.npz`` is read
+    into memory as without it. All checks below apply to the lazy paths too; a stored chunk may
+    decode to at most :data:`cpi_cl.chunked.MAX_CHUNK_BYTES`.
 
     ``mmap``: an HDF5 Gamma stored contiguously as little-endian float32 is mapped read-only
     from the file instead of read into memory (no copy of Gamma in the process; the passes over
@@ -183,21 +210,27 @@ def load_dataset(path: str | os.PathLike, *, max_bytes: int | None = None,
     declared size is checked before anything is allocated, so reading Gamma costs at most its
     declared uncompressed size, which must be at most ``max_bytes`` (None: no limit beyond the
     file's own consistency). Pitches and offsets are at most 2 numbers each."""
+    from cpi_cl.zarr_reader import is_zarr_path
+
     p = Path(path)
-    if not p.is_file():
+    zarr = is_zarr_path(p)
+    if not p.is_file() and not (zarr and p.is_dir()):
         raise DatasetError(f"dataset file not found: {p}")
     suffix = p.suffix.lower()
     try:
+        if zarr:
+            return _load_zarr(p, max_bytes, lazy)
         if suffix == ".npz":
             return _load_npz(p, max_bytes)
         if suffix in (".h5", ".hdf5", ".cpi"):
-            return _load_h5(p, max_bytes, mmap)
+            return _load_h5(p, max_bytes, mmap, lazy)
     except DatasetError:
         raise
     except (OSError, ValueError, KeyError, EOFError, RuntimeError, zipfile.BadZipFile,
             zlib.error) as exc:
         raise DatasetError(f"cannot read dataset {p}: {exc}") from exc
-    raise DatasetError(f"unknown dataset format {suffix!r} (expected .npz, .h5 or .hdf5)")
+    raise DatasetError(f"unknown dataset format {suffix!r} (expected .npz, .h5, .hdf5, a .zarr "
+                       "directory or a .zarr.zip)")
 
 
 def _load_npz(p: Path, max_bytes: int | None) -> Dataset:
@@ -213,7 +246,8 @@ def _load_npz(p: Path, max_bytes: int | None) -> Dataset:
     return Dataset.create(**items, unit=unit)
 
 
-def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False) -> Dataset:
+def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = False
+             ) -> Dataset:
     import h5py
 
     from cpi_cl.safeio import (
@@ -241,18 +275,72 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False) -> Dataset:
         if unit is None:
             unit = h5_text_attribute(g, "unit")
         gamma = None
-        if mapped:
+        if mapped and not lazy:
             size = h5_check_storage(g, "gamma", os.stat(p).st_size, max_bytes=max_bytes)
             gamma = _map_contiguous(p, g, size)
-        if gamma is None:
+        if gamma is None and not lazy:
             gamma = h5_read(g, "gamma", max_bytes=max_bytes)
             return Dataset.create(gamma, **items, unit=unit)
+    if lazy:
+        from cpi_cl.chunked import open_gamma
+
+        return Dataset.create(open_gamma(p, max_bytes=max_bytes, kind="hdf5"), **items,
+                              unit=unit)
     # one pass over the file's pages checks finiteness and hashes (each piece cache-hot),
     # instead of a second pass for the provenance hash while the device works
     digest = _check_finite_and_hash(gamma)
     ds = Dataset.create(gamma, **items, unit=unit, check_finite=False)
     ds.__dict__["sha256"] = digest  # the cached_property's slot
     return ds
+
+
+def _load_zarr(p: Path, max_bytes: int | None, lazy: bool) -> Dataset:
+    from cpi_cl import zarr_reader as zr
+    from cpi_cl.chunked import ChunkedGamma, ZarrBackend
+
+    store = zr.open_store(p)
+    try:
+        attrs = zr.read_group(store)
+        version = attrs.get("cpi_cl_format_version")
+        if version is not None:
+            from cpi_cl.dataset_version import check_version
+
+            check_version(version, p)
+        g = ChunkedGamma(ZarrBackend(p, "gamma", max_bytes, store=store))
+        garr = g._b.meta.attributes
+        items = {}
+        for k in DATASET_KEYS[1:]:
+            v = zr.read_small(store, k)
+            if v is None:
+                v = _zarr_small(attrs, k)
+            if v is None:
+                v = _zarr_small(garr, k)
+            items[k] = v
+        if items["pitch_a"] is None or items["pitch_b"] is None:
+            raise DatasetError(f"{p}: pitch_a and pitch_b are required (array or attribute)")
+        unit = attrs.get("unit", garr.get("unit"))
+        if unit is not None and (not isinstance(unit, str) or len(unit) > 64):
+            raise DatasetError(f"{p}: the unit attribute must be a short string")
+        if lazy:
+            g._b._own = True  # the ChunkedGamma now owns the store
+            store = None
+            return Dataset.create(g, **items, unit=unit)
+        gamma = np.asarray(g)
+    finally:
+        if store is not None:
+            store.close()
+    return Dataset.create(gamma, **items, unit=unit, check_finite=False)
+
+
+def _zarr_small(attrs: dict, name: str) -> np.ndarray | None:
+    """A pitch or offset attribute (a number or a list of at most 2 numbers) as float64."""
+    if name not in attrs:
+        return None
+    v = attrs[name]
+    vals = v if isinstance(v, list) else [v]
+    if not 1 <= len(vals) <= 2 or not all(type(x) in (int, float) for x in vals):
+        raise DatasetError(f"attribute {name!r} must be a number or a (y, x) pair of numbers")
+    return np.asarray(vals, dtype=np.float64)
 
 
 def _check_finite_and_hash(g: np.ndarray, piece: int = 1 << 20) -> str:

@@ -1,0 +1,332 @@
+"""Lazy, chunked Gamma (contract C1): Γ read from disk in slabs along its first axis.
+
+A :class:`ChunkedGamma` stands for ``gamma[ya, xa, yb, xb]`` (4D) or ``gamma[xa, xb]`` (2D)
+stored in an HDF5 dataset (chunked or contiguous) or a Zarr v3 array. It never holds Γ: every
+``g[a0:a1]`` / ``g[i]`` reads those rows of axis 0 (``ya`` in 4D, ``xa`` in 2D) into a new
+C-contiguous float32 array, checks them finite (NaN/Inf raise
+:class:`~cpi_cl.errors.DatasetError`) and returns it. Reading a slab costs the slab plus one
+decoded chunk.
+
+Files are untrusted: they are opened with the checks of :mod:`cpi_cl.safeio` (HDF5: hard links
+only, no external storage or virtual datasets, real numbers, every chunk present and inside the
+file, deflate/shuffle/fletcher32 only) or :mod:`cpi_cl.zarr_reader` (Zarr: no symbolic links or
+keys outside the store, safe codecs only, bounded decoding), plus a bound on one chunk's decoded
+size (:data:`MAX_CHUNK_BYTES`) so that a slab read stays within its budget.
+
+A ChunkedGamma pickles as its file name and key (for Dask: each worker opens its own slabs from
+shared storage); unpickling opens and checks the file again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from cpi_cl.errors import DatasetError
+
+MAX_CHUNK_BYTES = 256 << 20  #: decoded bytes of one stored chunk a lazy read may need
+HASH_SLAB_BYTES = 64 << 20  #: bytes per slab when hashing or scanning a whole Γ
+FINITE_PIECE = 1 << 22  #: elements checked for NaN/Inf at a time (bounds the bool temporary)
+
+
+def check_finite(a: np.ndarray, start: int = 0) -> None:
+    """DatasetError at the first NaN/Inf of ``a`` (flat pieces; ``start`` names axis-0 row 0)."""
+    flat = a.reshape(-1)
+    for i in range(0, flat.size, FINITE_PIECE):
+        piece = flat[i : i + FINITE_PIECE]
+        if not np.isfinite(piece).all():
+            bad = int(np.count_nonzero(~np.isfinite(piece)))
+            row = start + (i // max(1, int(np.prod(a.shape[1:]))))
+            raise DatasetError(f"gamma contains {bad}+ NaN or Inf values (near row {row} of "
+                               "axis 0)")
+
+
+class ChunkedGamma:
+    """Γ on disk, read in slabs along axis 0 (see the module docstring).
+
+    Attributes: ``shape``, ``ndim``, ``dtype`` (always float32: what reads return),
+    ``file_dtype`` (as stored), ``nbytes``/``size`` (of the float32 array), ``chunks`` (the
+    stored chunk shape; for a contiguous HDF5 dataset ``(1, *shape[1:])``, the natural read
+    unit), ``storage`` (``"hdf5-chunked"``, ``"hdf5-contiguous"``, ``"zarr"``), ``compression``
+    (codec/filter names), ``path``, ``is_lazy = True``."""
+
+    is_lazy = True
+
+    def __init__(self, backend: _Backend) -> None:
+        self._b = backend
+        self.shape: tuple[int, ...] = backend.shape
+        self.chunks: tuple[int, ...] = backend.chunks
+        self.file_dtype: np.dtype = backend.dtype
+        self.dtype = np.dtype(np.float32)
+        self.storage: str = backend.storage
+        self.compression: list[str] = backend.compression
+        self.path: Path = backend.path
+
+    # --- array-like ------------------------------------------------------------------------------
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def size(self) -> int:
+        return math.prod(self.shape)
+
+    @property
+    def nbytes(self) -> int:
+        return self.size * 4
+
+    @property
+    def row_bytes(self) -> int:
+        """float32 bytes of one row of axis 0."""
+        return math.prod(self.shape[1:]) * 4
+
+    @property
+    def chunk_bytes(self) -> int:
+        """Decoded bytes of one stored chunk."""
+        return math.prod(self.chunks) * self.file_dtype.itemsize
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __repr__(self) -> str:
+        return (f"ChunkedGamma({self.path.name}, shape={self.shape}, chunks={self.chunks}, "
+                f"{self.storage})")
+
+    def __getitem__(self, key) -> np.ndarray:
+        rest: tuple = ()
+        if isinstance(key, tuple):
+            key, rest = (key[0], key[1:]) if key else (slice(None), ())
+        n = self.shape[0]
+        if isinstance(key, (int, np.integer)):
+            i = int(key) + (n if key < 0 else 0)
+            if not 0 <= i < n:
+                raise IndexError(f"index {key} out of range for axis 0 of size {n}")
+            out = self.read(i, i + 1)[0]
+        elif isinstance(key, slice):
+            a0, a1, step = key.indices(n)
+            if step != 1:
+                raise IndexError("a lazy Gamma reads contiguous slabs only (step 1)")
+            out = self.read(a0, max(a0, a1))
+        else:
+            raise IndexError(f"a lazy Gamma is indexed along axis 0 by an int or a slice, "
+                             f"not {type(key).__name__}")
+        if rest:
+            out = np.ascontiguousarray(out[(slice(None), *rest) if out.ndim == self.ndim
+                                           else rest])
+        return out
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        """All of Γ in memory (reads the whole file: only when it fits the budget)."""
+        a = self.read(0, self.shape[0])
+        return a if dtype is None else a.astype(dtype, copy=False)
+
+    # --- reading ---------------------------------------------------------------------------------
+    def read(self, a0: int, a1: int) -> np.ndarray:
+        """Rows ``[a0, a1)`` of axis 0 as a new C-contiguous float32 array, checked finite."""
+        if not 0 <= a0 <= a1 <= self.shape[0]:
+            raise IndexError(f"rows [{a0}, {a1}) outside axis 0 of size {self.shape[0]}")
+        out = np.empty((a1 - a0, *self.shape[1:]), np.float32)
+        if a1 > a0:
+            self._b.read_into(a0, a1, out)
+            check_finite(out, a0)
+        return out
+
+    def slab_rows(self, budget_bytes: int) -> int:
+        """Rows of axis 0 per slab so that a slab (float32) fits ``budget_bytes``: at least 1,
+        rounded down to whole stored chunks when a chunk's rows fit (each chunk decoded once)."""
+        rows = max(1, int(budget_bytes) // max(1, self.row_bytes))
+        c0 = self.chunks[0]
+        if rows >= c0:
+            rows -= rows % c0
+        return min(rows, self.shape[0])
+
+    def iter_slabs(self, rows: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+        """``(start, slab)`` over all of axis 0, ``rows`` per slab (default: ~64 MiB)."""
+        rows = rows or self.slab_rows(HASH_SLAB_BYTES)
+        for a0 in range(0, self.shape[0], rows):
+            yield a0, self.read(a0, min(a0 + rows, self.shape[0]))
+
+    def sha256(self) -> str:
+        """SHA-256 of Γ's float32 C-order bytes, hashed slab by slab (equal to
+        :func:`cpi_cl.hashing.array_sha256` of the whole array); also checks it finite."""
+        h = hashlib.sha256()
+        for _, slab in self.iter_slabs():
+            h.update(slab)
+        return h.hexdigest()
+
+    def close(self) -> None:
+        self._b.close()
+
+    def __enter__(self) -> ChunkedGamma:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- pickling (Dask): the file's name, opened and checked again where unpickled ------------
+    def __getstate__(self) -> dict:
+        return {"spec": self._b.spec(), "shape": self.shape, "chunks": self.chunks}
+
+    def __setstate__(self, state: dict) -> None:
+        kind, path, name, max_bytes = state["spec"]
+        g = open_gamma(path, name=name, max_bytes=max_bytes, kind=kind)
+        if g.shape != tuple(state["shape"]) or g.chunks != tuple(state["chunks"]):
+            raise DatasetError(f"{Path(path).name}: Gamma changed since it was opened "
+                               f"({g.shape} {g.chunks}, was {state['shape']} {state['chunks']})")
+        self.__dict__.update(g.__dict__)
+
+
+# --- backends ------------------------------------------------------------------------------------
+class _Backend:
+    shape: tuple[int, ...]
+    chunks: tuple[int, ...]
+    dtype: np.dtype
+    storage: str
+    compression: list[str]
+    path: Path
+
+    def read_into(self, a0: int, a1: int, out: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def spec(self) -> tuple:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+_H5_FILTERS = {1: "deflate", 2: "shuffle", 3: "fletcher32"}
+
+
+class H5Backend(_Backend):
+    """An HDF5 dataset (``name`` below the root, a hard link), checked by :mod:`cpi_cl.safeio`
+    when opened; the file stays open read-only until :meth:`close`."""
+
+    def __init__(self, path: Path, name: str = "gamma", max_bytes: int | None = None,
+                 *, inflate_check: bool = False) -> None:
+        import h5py
+        from h5py import h5d
+
+        from cpi_cl.safeio import h5_check_storage, h5_dataset
+
+        self.path, self.name, self.max_bytes = Path(path), name, max_bytes
+        self._f = h5py.File(self.path, "r")
+        try:
+            ds = h5_dataset(self._f, name)
+            if ds is None:
+                raise DatasetError(f"{self.path.name}: no {name!r} dataset in the HDF5 file")
+            h5_check_storage(ds, name, os.stat(self.path).st_size, max_bytes=max_bytes,
+                             inflate_check=inflate_check)
+            self.shape = tuple(int(s) for s in ds.shape)
+            self.dtype = np.dtype(ds.dtype)
+            dcpl = ds.id.get_create_plist()
+            if dcpl.get_layout() == h5d.CHUNKED:
+                self.chunks = tuple(int(c) for c in ds.chunks)
+                self.storage = "hdf5-chunked"
+                self.compression = [_H5_FILTERS.get(dcpl.get_filter(i)[0], "?")
+                                    for i in range(dcpl.get_nfilters())]
+            else:
+                self.chunks = (1, *self.shape[1:]) if self.shape else ()
+                self.storage = "hdf5-contiguous"
+                self.compression = []
+            cb = math.prod(self.chunks) * self.dtype.itemsize
+            if self.storage == "hdf5-chunked" and cb > MAX_CHUNK_BYTES:
+                raise DatasetError(f"{name} has {cb}-byte chunks {self.chunks}: a lazy read "
+                                   f"decodes whole chunks (at most {MAX_CHUNK_BYTES} bytes)")
+            self._ds = ds
+        except BaseException:
+            self._f.close()
+            raise
+        self._lock = threading.Lock()
+
+    def read_into(self, a0: int, a1: int, out: np.ndarray) -> None:
+        try:
+            with self._lock:
+                self._ds.read_direct(out, source_sel=np.s_[a0:a1])
+        except (OSError, ValueError, RuntimeError, TypeError) as exc:
+            raise DatasetError(f"{self.path.name}: cannot read rows {a0}..{a1} of "
+                               f"{self.name}: {exc}") from exc
+
+    def spec(self) -> tuple:
+        return ("hdf5", str(self.path), self.name, self.max_bytes)
+
+    def close(self) -> None:
+        self._f.close()
+
+
+class ZarrBackend(_Backend):
+    """A Zarr v3 array read by :mod:`cpi_cl.zarr_reader` (never by zarr-python)."""
+
+    def __init__(self, path: Path, name: str = "gamma", max_bytes: int | None = None,
+                 *, store=None) -> None:
+        from cpi_cl import zarr_reader as zr
+
+        self.path, self.name, self.max_bytes = Path(path), name, max_bytes
+        self._own = store is None
+        self._store = zr.open_store(self.path) if store is None else store
+        try:
+            meta = zr.read_array_meta(self._store, name, max_bytes=max_bytes,
+                                      max_chunk_bytes=MAX_CHUNK_BYTES)
+            if meta is None:
+                raise DatasetError(f"{self.path.name}: no {name!r} array in the Zarr group")
+        except BaseException:
+            if self._own:
+                self._store.close()
+            raise
+        self.meta = meta
+        self.shape, self.chunks, self.dtype = meta.shape, meta.chunks, meta.dtype
+        self.storage = "zarr"
+        self.compression = [c for c in (meta.compressor, "crc32c" if meta.crc32c else None) if c]
+
+    def read_into(self, a0: int, a1: int, out: np.ndarray) -> None:
+        from cpi_cl.zarr_reader import read_chunk
+
+        m = self.meta
+        grid = m.grid
+        c0 = m.chunks[0]
+        for i0 in range(a0 // c0, (a1 - 1) // c0 + 1):
+            r0, r1 = max(a0, i0 * c0), min(a1, (i0 + 1) * c0)
+            for rest in np.ndindex(*grid[1:]):
+                chunk = read_chunk(self._store, m, (i0, *rest))
+                dst = [slice(r0 - a0, r1 - a0)]
+                src = [slice(r0 - i0 * c0, r1 - i0 * c0)]
+                for j, n, s in zip(rest, m.chunks[1:], m.shape[1:], strict=True):
+                    lo, hi = j * n, min((j + 1) * n, s)
+                    dst.append(slice(lo, hi))
+                    src.append(slice(0, hi - lo))
+                out[tuple(dst)] = chunk[tuple(src)]
+
+    def spec(self) -> tuple:
+        return ("zarr", str(self.path), self.name, self.max_bytes)
+
+    def close(self) -> None:
+        if self._own:
+            self._store.close()
+
+
+def open_gamma(path: str | os.PathLike, *, name: str = "gamma", max_bytes: int | None = None,
+               kind: str | None = None) -> ChunkedGamma:
+    """A :class:`ChunkedGamma` over ``name`` in an HDF5 file or a Zarr v3 store (``kind``
+    ``"hdf5"``/``"zarr"``, default from the path: see :func:`cpi_cl.zarr_reader.is_zarr_path`),
+    checked as untrusted; ``max_bytes`` bounds its declared (stored, uncompressed) size."""
+    from cpi_cl.zarr_reader import is_zarr_path
+
+    p = Path(path)
+    kind = kind or ("zarr" if is_zarr_path(p) else "hdf5")
+    if kind == "zarr":
+        return ChunkedGamma(ZarrBackend(p, name, max_bytes))
+    try:
+        return ChunkedGamma(H5Backend(p, name, max_bytes))
+    except OSError as exc:
+        raise DatasetError(f"{p.name}: not a readable HDF5 file ({exc})") from exc
+
+
+def is_lazy(gamma) -> bool:
+    """Whether ``gamma`` is a lazy Γ (C1) rather than an ndarray."""
+    return bool(getattr(gamma, "is_lazy", False))
