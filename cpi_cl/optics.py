@@ -8,9 +8,11 @@ coordinate on the limiting aperture, ``p1 * x_a + p2 * x_b``, and do not depend 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -18,6 +20,16 @@ from cpi_cl.errors import GeometryError
 from cpi_cl.geometry import GRID_ORIGINS, AxisCoefficients
 
 TRANSFORMS = ("aperture", "rotation", "shear-a", "shear-b")
+#: The most planes one request may ask for (a z list, a z range, alpha/beta lists): the one
+#: plane limit of the CLI, the service (its JSON schema says it too) and batch manifests.
+MAX_PLANES = 10_000
+
+
+def check_plane_count(n: int, what: str = "planes requested") -> int:
+    """``n`` if it is within :data:`MAX_PLANES` (GeometryError naming ``what`` otherwise)."""
+    if n > MAX_PLANES:
+        raise GeometryError(f"{n} {what}; the limit is {MAX_PLANES}")
+    return n
 
 
 def _finite(name: str, value: float) -> float:
@@ -39,7 +51,7 @@ class ArbitraryPlanes:
     f: float
     za: float
     zb: float
-    name = "arbitrary-planes"
+    name: ClassVar[str] = "arbitrary-planes"
 
     def __post_init__(self) -> None:
         for n in ("f", "za", "zb"):
@@ -75,7 +87,7 @@ class CorrelationLightFieldMicroscope:
     f: float
     ma: float
     mb: float
-    name = "clm"
+    name: ClassVar[str] = "clm"
 
     def __post_init__(self) -> None:
         for n in ("f", "ma", "mb"):
@@ -88,6 +100,33 @@ class CorrelationLightFieldMicroscope:
 
     def aperture_coefficients(self) -> tuple[float, float]:
         return 0.0, 1.0 / self.mb
+
+
+#: The optics models that give alpha(z), beta(z), p1, p2, by name (``--optics NAME``, the
+#: service's ``optics.model``): a frozen dataclass of float parameters (its fields are the
+#: parameters' names in every entry point: ``--f``, ``"f"``...) with ``coefficients(z)`` and
+#: ``aperture_coefficients()``. A new model goes here (and, for the service's JSON schema, as
+#: a pydantic model of the same name and fields in :mod:`cpi_cl.request_models`;
+#: tests/test_request_model.py checks that the two agree).
+MODELS: dict[str, type] = {m.name: m for m in (ArbitraryPlanes, CorrelationLightFieldMicroscope)}
+
+
+def model_parameters(model: type | object) -> tuple[str, ...]:
+    """The parameter names of an optics model (class or instance), in declaration order."""
+    return tuple(f.name for f in dataclasses.fields(model))
+
+
+@dataclass(frozen=True)
+class ExplicitCoefficients:
+    """The 'explicit' model: per-plane ``alpha``, ``beta`` given directly (no z, no p1, p2)."""
+
+    alpha: tuple[float, ...]
+    beta: tuple[float, ...]
+    name: ClassVar[str] = "explicit"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "alpha", tuple(float(v) for v in self.alpha))
+        object.__setattr__(self, "beta", tuple(float(v) for v in self.beta))
 
 
 @dataclass(frozen=True)
@@ -194,8 +233,6 @@ class RefocusPlan:
             )
 
 
-MAX_PLANES = 10_000
-
 
 def plan_from_model(
     model: ArbitraryPlanes | CorrelationLightFieldMicroscope,
@@ -210,7 +247,7 @@ def plan_from_model(
     correction: bool = True,
 ) -> RefocusPlan:
     """Plan a z-stack for an optics model. ``p`` overrides the model's aperture coefficients."""
-    zs = _check_z(z)
+    zs = check_z(z)
     p1, p2 = p if p is not None else model.aperture_coefficients()
     planes = tuple(
         _plane(zi, *model.coefficients(zi), p1, p2, transform, orientation, four_d) for zi in zs
@@ -245,14 +282,13 @@ def plan_from_coefficients(
         raise GeometryError(f"got {len(alpha)} alpha values but {len(beta)} beta values")
     if len(alpha) == 0:
         raise GeometryError("no planes to refocus: empty alpha/beta lists")
-    if len(alpha) > MAX_PLANES:
-        raise GeometryError(f"{len(alpha)} planes requested; the limit is {MAX_PLANES}")
+    check_plane_count(len(alpha))
     if z is not None and len(z) != len(alpha):
         raise GeometryError("z list must have one entry per alpha/beta pair")
     if (transform == "aperture" or aperture_radius is not None) and p is None:
         raise GeometryError("explicit coefficients need p1, p2 for the aperture transform or cut")
     p1, p2 = p if p is not None else (0.0, 0.0)
-    zs = list(z) if z is not None else [None] * len(alpha)
+    zs = check_z(z) if z is not None else [None] * len(alpha)
     planes = tuple(
         _plane(zi, _finite("alpha", a), _finite("beta", b), p1, p2, transform, orientation, four_d)
         for zi, a, b in zip(zs, alpha, beta, strict=True)
@@ -266,12 +302,13 @@ def plan_from_coefficients(
     )
 
 
-def _check_z(z: Sequence[float]) -> list[float]:
+def check_z(z: Sequence[float]) -> list[float]:
+    """The planes' z as floats: at least one, at most :data:`MAX_PLANES`, each finite (the one
+    check of a z list, for every entry point)."""
     zs = [float(v) for v in np.atleast_1d(np.asarray(z, dtype=np.float64))]
     if not zs:
         raise GeometryError("no planes to refocus: the z list is empty")
-    if len(zs) > MAX_PLANES:
-        raise GeometryError(f"{len(zs)} planes requested; the limit is {MAX_PLANES}")
+    check_plane_count(len(zs))
     for v in zs:
         _finite("z", v)
     return zs
@@ -310,3 +347,69 @@ def _aperture(
         p1_y=say * p1 if four_d else None,
         p2_y=sby * p2 if four_d else None,
     )
+
+
+# --- plans as JSON: built once per job, stored, read back by every executor -------------------
+PLAN_FORMAT = "cpi-cl-plan/1"
+
+
+def _axis_dict(co: AxisCoefficients | None) -> dict | None:
+    return None if co is None else {"alpha": co.alpha, "beta": co.beta, "c": co.c, "d": co.d}
+
+
+def _axis_from(d: dict | None) -> AxisCoefficients | None:
+    if d is None:
+        return None
+    return AxisCoefficients(*(_finite(k, d[k]) for k in ("alpha", "beta", "c", "d")))
+
+
+def plan_to_dict(plan: RefocusPlan) -> dict:
+    """``plan`` as a JSON-ready dict (:data:`PLAN_FORMAT`); floats kept exactly (JSON writes a
+    float's shortest repr, which reads back to the same double), so that
+    ``plan_from_dict(plan_to_dict(p)) == p``."""
+    ap = plan.aperture
+    return {
+        "format": PLAN_FORMAT,
+        "planes": [{"z": s.z, "x": _axis_dict(s.x), "y": _axis_dict(s.y)} for s in plan.planes],
+        "aperture": None if ap is None else dataclasses.asdict(ap),
+        "interpolation": plan.interpolation,
+        "correction": plan.correction,
+        "grid_origin": plan.grid_origin,
+        "meta": dict(plan.meta),
+    }
+
+
+def plan_from_dict(d: dict) -> RefocusPlan:
+    """The plan :func:`plan_to_dict` wrote (GeometryError for another format or a bad one)."""
+    if not isinstance(d, dict) or d.get("format") != PLAN_FORMAT:
+        got = d.get("format") if isinstance(d, dict) else type(d).__name__
+        raise GeometryError(f"not a stored refocus plan ({PLAN_FORMAT}): {got!r}")
+    try:
+        planes = tuple(PlaneSpec(None if p["z"] is None else _finite("z", p["z"]),
+                                 _axis_from(p["x"]), _axis_from(p.get("y")))
+                       for p in d["planes"])
+        ap = d.get("aperture")
+        return RefocusPlan(planes=planes, aperture=None if ap is None else Aperture(**ap),
+                           interpolation=d["interpolation"], correction=bool(d["correction"]),
+                           meta=dict(d.get("meta") or {}), grid_origin=d["grid_origin"])
+    except (KeyError, TypeError) as exc:
+        raise GeometryError(f"malformed stored refocus plan: {exc!r}") from exc
+
+
+def plan_to_json(plan: RefocusPlan) -> str:
+    """:func:`plan_to_dict` as a JSON text."""
+    import json
+
+    return json.dumps(plan_to_dict(plan), allow_nan=False)
+
+
+def plan_from_json(text: str) -> RefocusPlan:
+    """The plan of a :func:`plan_to_json` text."""
+    import json
+
+    try:
+        return plan_from_dict(json.loads(text))
+    except ValueError as exc:
+        if isinstance(exc, GeometryError):
+            raise
+        raise GeometryError(f"malformed stored refocus plan: {exc}") from exc

@@ -9,7 +9,7 @@ import argparse
 
 from cpi_cl.geometry import GRID_ORIGINS
 from cpi_cl.optics import TRANSFORMS
-from cpi_cl.planning import model_from_args, plan_from_args, z_values  # noqa: F401 (re-exported)
+from cpi_cl.planning import model_from_args, plan_from_args  # noqa: F401 (re-exported)
 
 MODELS = ("arbitrary-planes", "clm", "explicit")
 

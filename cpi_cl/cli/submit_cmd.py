@@ -13,8 +13,7 @@ import json
 import os
 import sys
 
-from cpi_cl.cli.options import add_model_options, add_plane_options, model_from_args, z_values
-from cpi_cl.errors import CPIError
+from cpi_cl.cli.options import add_model_options, add_plane_options, add_unit_option
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,6 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "same sha256 (default: reuse that dataset, nothing sent)")
     add_model_options(p)
     add_plane_options(p)
+    add_unit_option(p, "length unit of the dataset's pitches and of all lengths given here "
+                       "(--f, --z...), written into every result; overrides the unit the "
+                       "dataset carries (nothing is rescaled). Default: the dataset's, or "
+                       "unknown")
     p.add_argument("--no-correction", action="store_true",
                    help="skip step 9 (division by the refocused characteristic function)")
     p.add_argument("--interpolation", choices=("linear", "nearest"), default="linear",
@@ -47,40 +50,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def inputs_from_args(args: argparse.Namespace) -> dict:
-    """The service's ``inputs`` for the refocus flags (the same meanings)."""
-    model = model_from_args(args)
-    if model is None:
-        if args.alpha is None or args.beta is None:
-            raise CPIError("explicit coefficients need both --alpha and --beta")
-        optics = {"model": "explicit", "alpha": args.alpha, "beta": args.beta}
-    else:
-        optics = {"model": model.name, **{k: getattr(model, k) for k in ("f", "za", "zb", "ma",
-                                                                          "mb")
-                                          if hasattr(model, k)}}
-    inputs: dict = {"optics": optics, "correction": not args.no_correction,
-                    "interpolation": args.interpolation}
-    z = z_values(args)
-    if z is not None:
-        inputs["z"] = z
-    if args.c is not None or args.d is not None:
-        if args.c is None or args.d is None:
-            raise CPIError("--c and --d go together")
-        inputs["transform"] = [args.c, args.d]
-    elif args.transform:
-        inputs["transform"] = args.transform
-    if args.aperture is not None:
-        inputs["aperture"] = args.aperture
-    if args.p1 is not None or args.p2 is not None:
-        if args.p1 is None or args.p2 is None:
-            raise CPIError("--p1 and --p2 go together")
-        inputs["p"] = [args.p1, args.p2]
-    if args.flip_a:
-        inputs["flip_a"] = "".join(args.flip_a)
-    if args.flip_b:
-        inputs["flip_b"] = "".join(args.flip_b)
-    if getattr(args, "grid_origin", "centre") != "centre":
-        inputs["grid_origin"] = args.grid_origin
-    return inputs
+    """The service's ``inputs`` for the refocus flags (the same meanings: one request,
+    :meth:`cpi_cl.request.RefocusRequest.from_args`), less ``dataset``."""
+    from cpi_cl.request import RefocusRequest
+
+    return RefocusRequest.from_args(args).with_dataset(None).to_json()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,479 @@
+"""A refocus request, typed and validated once, and the plan it gives.
+
+Every entry point describes a refocus the same way and turns it into a :class:`RefocusRequest`:
+
+- the service's JSON ``inputs`` (``POST /processes/refocus/execution``):
+  :meth:`RefocusRequest.from_json` (the shape checked by the pydantic models of
+  :mod:`cpi_cl.request_schema`, from which the OGC process description is generated);
+- the ``cpi-cl refocus`` / ``submit`` / ``optics`` flags: :meth:`RefocusRequest.from_args`;
+- a job of a batch manifest: :meth:`RefocusRequest.from_manifest`.
+
+The request then gives *the* plan, :meth:`RefocusRequest.to_plan` (a
+:class:`cpi_cl.optics.RefocusPlan`), once per job; the service stores it with the job
+(:func:`cpi_cl.optics.plan_to_json`) and its executors read it back instead of planning again.
+
+Every rule about the planes lives here or in :mod:`cpi_cl.optics`, and nowhere else: z finite and
+at most :data:`cpi_cl.optics.MAX_PLANES` planes (:func:`cpi_cl.optics.check_z`,
+:func:`cpi_cl.optics.check_plane_count`), ``z`` or ``z_range`` but not both, a range that gives
+planes, the models' parameters, transform, aperture, flips, interpolation, grid origin, unit.
+Every violation is an :class:`InputError` whose ``kind`` is one of :data:`ERROR_KINDS` (the
+service answers it as a problem of that type, status 400) and whose message names the field as
+the entry point spells it (``--z-range`` on the command line, ``z_range`` in JSON).
+
+Lengths (``f``, ``za``, ``zb``, ``z``, ``aperture``) are in the dataset's unit (``unit``
+overrides the dataset's own; nothing is rescaled). Axes: ``flip_a``/``flip_b`` name the detector
+axes (``x``, ``y``) along which D_A/D_B are mirrored relative to the object frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Union
+
+from cpi_cl.errors import CPIError
+from cpi_cl.geometry import GRID_ORIGINS
+from cpi_cl.optics import (
+    MODELS,
+    TRANSFORMS,
+    ExplicitCoefficients,
+    Orientation,
+    RefocusPlan,
+    check_plane_count,
+    check_z,
+    model_parameters,
+    plan_from_coefficients,
+    plan_from_model,
+)
+
+#: The problem types of a request that is well-formed but gives no plan.
+INVALID_PARAMETER = "invalid-parameter"
+NO_VALID_PLANE = "no-valid-plane"
+ERROR_KINDS = (INVALID_PARAMETER, NO_VALID_PLANE)
+INTERPOLATIONS = ("linear", "nearest")
+#: keys of a batch manifest's job that are not refocus inputs
+MANIFEST_FIELDS = ("dataset", "output", "name")
+
+
+class InputError(CPIError):
+    """Inputs that are well-formed but give no plan; ``kind`` is one of :data:`ERROR_KINDS`."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        if kind not in ERROR_KINDS:
+            raise ValueError(f"unknown input error kind {kind!r}")
+        super().__init__(message)
+        self.kind = kind
+
+
+#: the optics a request may name: the models of :data:`cpi_cl.optics.MODELS`, or explicit
+#: coefficients
+OPTICS_TYPES: tuple[type, ...] = (*MODELS.values(), ExplicitCoefficients)
+Optics = Union[OPTICS_TYPES]  # noqa: UP007 (built from the registry)
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+@dataclass(frozen=True)
+class RefocusRequest:
+    """What to refocus: the optics model, the planes, the second row of B, the aperture cut,
+    sampling, correction, grid origin and length unit (see the module docstring).
+
+    ``z`` (a list) or ``z_range`` (start, stop, step; stop inclusive); ``transform`` one of
+    :data:`cpi_cl.optics.TRANSFORMS`, an explicit ``(c, d)`` pair, or None (the default:
+    ``aperture`` for a model, and for explicit coefficients ``aperture`` when ``p`` is given,
+    else ``shear-a``); ``p`` = ``(p1, p2)`` overrides the model's aperture coefficients;
+    ``dataset`` names the data (a service id, a path) and is not part of the plan. ``style``
+    says how messages name the fields (``json`` or ``args``) and is not part of the request's
+    value. Invalid values raise :class:`InputError` at construction."""
+
+    optics: Optics
+    z: tuple[float, ...] | None = None
+    z_range: tuple[float, float, float] | None = None
+    transform: str | tuple[float, float] | None = None
+    aperture: float | None = None
+    p: tuple[float, float] | None = None
+    flip_a: tuple[str, ...] = ()
+    flip_b: tuple[str, ...] = ()
+    correction: bool = True
+    interpolation: str = "linear"
+    grid_origin: str = "centre"
+    unit: str | None = None
+    dataset: str | None = None
+    style: str = field(default="json", compare=False, repr=False)
+
+    # -- validation: the one place ---------------------------------------------------------
+    def __post_init__(self) -> None:
+        def put(name: str, value: Any) -> None:
+            object.__setattr__(self, name, value)
+
+        n = self._name
+        if not isinstance(self.optics, OPTICS_TYPES):
+            raise InputError(INVALID_PARAMETER, f"unknown optics {self.optics!r}")
+        if self.z is not None and self.z_range is not None:
+            raise InputError(INVALID_PARAMETER,
+                             f"give either {n('z')} or {n('z_range')}, not both")
+        if self.z is not None:
+            put("z", tuple(self._checked(check_z, self.z)))
+        if self.z_range is not None:
+            put("z_range", self._range_checked(self.z_range))
+        if isinstance(self.optics, ExplicitCoefficients):
+            a, b = self.optics.alpha, self.optics.beta
+            if len(a) != len(b):
+                raise InputError(INVALID_PARAMETER,
+                                 f"got {len(a)} alpha values but {len(b)} beta values")
+            self._checked(check_plane_count, len(a))
+        elif self.z is None and self.z_range is None:
+            raise InputError(INVALID_PARAMETER, self._no_planes_message())
+        if self.transform is not None:
+            put("transform", self._transform_checked(self.transform))
+        if self.aperture is not None:
+            r = self._number("aperture", self.aperture)
+            if not r > 0:
+                raise InputError(INVALID_PARAMETER, f"{n('aperture')} must be positive, got {r}")
+            put("aperture", r)
+        if self.p is not None:
+            p = tuple(self.p)
+            if len(p) != 2:
+                raise InputError(INVALID_PARAMETER, f"p is a (p1, p2) pair, got {list(p)}")
+            put("p", (self._number("p1", p[0]), self._number("p2", p[1])))
+        for side in ("flip_a", "flip_b"):
+            axes = tuple(getattr(self, side) or ())
+            if any(a not in ("x", "y") for a in axes) or len(set(axes)) != len(axes):
+                raise InputError(INVALID_PARAMETER,
+                                 f"{n(side)} takes the axes x, y or xy, got {''.join(axes)!r}")
+            put(side, axes)
+        if self.interpolation not in INTERPOLATIONS:
+            raise InputError(INVALID_PARAMETER, f"{n('interpolation')} must be one of "
+                             f"{', '.join(INTERPOLATIONS)}, got {self.interpolation!r}")
+        if self.grid_origin not in GRID_ORIGINS:
+            raise InputError(INVALID_PARAMETER, f"{n('grid_origin')} must be one of "
+                             f"{', '.join(GRID_ORIGINS)}, got {self.grid_origin!r}")
+        put("correction", bool(self.correction))
+        if self.unit is not None:
+            from cpi_cl.units import UNKNOWN, parse_unit
+
+            u = self._checked(parse_unit, self.unit)
+            put("unit", None if u == UNKNOWN else u)
+
+    def _name(self, name: str) -> str:
+        """How this request's entry point spells a field (``--z-range`` or ``z_range``)."""
+        return _flag(name) if self.style == "args" else name
+
+    def _no_planes_message(self) -> str:
+        if self.style == "args":
+            return "give the planes with --z Z1,Z2,... or --z-range START STOP STEP"
+        return "give the planes with z (a list) or z_range ([start, stop, step])"
+
+    def _checked(self, check, value):
+        try:
+            return check(value)
+        except CPIError as exc:
+            raise InputError(INVALID_PARAMETER, str(exc)) from exc
+
+    def _number(self, name: str, value: Any) -> float:
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            v = math.nan
+        if not math.isfinite(v):
+            raise InputError(INVALID_PARAMETER, f"{self._name(name)} must be a finite number, "
+                             f"got {value!r}")
+        return v
+
+    def _range_checked(self, zr) -> tuple[float, float, float]:
+        zr = tuple(zr)
+        if len(zr) != 3:
+            raise InputError(INVALID_PARAMETER,
+                             f"{self._name('z_range')} is (start, stop, step), got {list(zr)}")
+        start, stop, step = (self._number("z_range", v) for v in zr)
+        if step == 0 or (stop - start) / step < 0:
+            shown = (f"--z-range {start} {stop} {step}" if self.style == "args"
+                     else f"z_range {[start, stop, step]}")
+            raise InputError(NO_VALID_PLANE, f"{shown} gives no planes")
+        self._checked(lambda n: check_plane_count(n, f"planes from {self._name('z_range')}"),
+                      _range_count(start, stop, step))
+        return start, stop, step
+
+    def _transform_checked(self, t) -> str | tuple[float, float]:
+        if isinstance(t, str):
+            if t not in TRANSFORMS:
+                raise InputError(INVALID_PARAMETER, f"unknown {self._name('transform')} {t!r}; "
+                                 f"choose one of {', '.join(TRANSFORMS)}")
+            return t
+        t = tuple(t)
+        if len(t) != 2:
+            raise InputError(INVALID_PARAMETER, f"a transform pair is (c, d), got {list(t)}")
+        return self._number("c", t[0]), self._number("d", t[1])
+
+    # -- what it asks for ------------------------------------------------------------------
+    def z_values(self) -> list[float] | None:
+        """The planes' z: the list, or the range expanded (``start + k * step``, stop
+        inclusive within 1e-9 of a step); None for explicit coefficients without z."""
+        if self.z_range is not None:
+            start, stop, step = self.z_range
+            return [start + k * step for k in range(_range_count(start, stop, step))]
+        return None if self.z is None else list(self.z)
+
+    @property
+    def planes(self) -> int:
+        """How many planes the plan will have."""
+        if isinstance(self.optics, ExplicitCoefficients):
+            return len(self.optics.alpha)
+        if self.z_range is not None:
+            return _range_count(*self.z_range)
+        return len(self.z or ())
+
+    def to_plan(self, geometry=None) -> RefocusPlan:
+        """The refocus plan. ``geometry``: a :class:`cpi_cl.dataset.Dataset` (or a header
+        dataset with its pitches, offsets and Gamma's shape: nothing of Gamma is read), whose
+        dimensionality picks 2D or 4D planes and against which every plane's grid is checked
+        (``no-valid-plane`` when one has none); a bool ``four_d`` alone, or None (4D), plans
+        without the check."""
+        four_d = True if geometry is None else (
+            bool(geometry) if isinstance(geometry, bool) else bool(geometry.four_d))
+        orientation = Orientation(self.flip_a, self.flip_b)
+        common = dict(aperture_radius=self.aperture, p=self.p, orientation=orientation,
+                      four_d=four_d, interpolation=self.interpolation,
+                      correction=self.correction)
+        try:
+            if isinstance(self.optics, ExplicitCoefficients):
+                transform = self.transform or ("aperture" if self.p is not None else "shear-a")
+                plan = plan_from_coefficients(self.optics.alpha, self.optics.beta,
+                                              z=self.z_values(), transform=transform, **common)
+            else:
+                plan = plan_from_model(self.optics, self.z_values(),
+                                       transform=self.transform or "aperture", **common)
+        except CPIError as exc:
+            raise InputError(INVALID_PARAMETER, str(exc)) from exc
+        if plan.grid_origin != self.grid_origin:
+            plan = dataclasses.replace(plan, grid_origin=self.grid_origin)
+        if geometry is not None and not isinstance(geometry, bool):
+            from cpi_cl.planes import plan_layouts
+
+            try:
+                plan_layouts(geometry, plan)
+            except CPIError as exc:
+                raise InputError(NO_VALID_PLANE,
+                                 f"no valid plane for this dataset: {exc}") from exc
+        return plan
+
+    def with_dataset(self, dataset: str | None) -> RefocusRequest:
+        return dataclasses.replace(self, dataset=dataset)
+
+    # -- mappings --------------------------------------------------------------------------
+    @classmethod
+    def _schema(cls):
+        from cpi_cl.request_schema import RefocusInputs
+
+        return RefocusInputs
+
+    @classmethod
+    def from_json(cls, inputs: Mapping | Any) -> RefocusRequest:
+        """The request of the service's ``inputs`` (a dict, or its pydantic model already
+        validated): shape checked by :mod:`cpi_cl.request_schema` (``invalid-parameter``
+        naming the first problems), meaning here."""
+        from pydantic import BaseModel, ValidationError
+
+        schema = cls._schema()
+        if isinstance(inputs, BaseModel):
+            inputs = inputs.model_dump()
+        try:
+            model = schema.model_validate(dict(inputs))
+        except ValidationError as exc:
+            raise InputError(INVALID_PARAMETER, _pydantic_message(exc)) from None
+        return cls._from_fields(model.model_dump(), "json")
+
+    @classmethod
+    def from_manifest(cls, entry: Mapping, where: str = "job") -> RefocusRequest:
+        """The request of one job of a batch manifest (``[defaults]`` merged in): its fields
+        other than ``dataset`` (a path), ``output`` and ``name`` are the service's inputs.
+        Errors start with ``where`` (e.g. ``job 3 (name)``)."""
+        from pydantic import ValidationError
+
+        for key in ("dataset", "output"):
+            if not isinstance(entry.get(key), str) or not entry.get(key):
+                raise InputError(INVALID_PARAMETER, f"{where}: '{key}' (a path) is required")
+        fields = {k: v for k, v in entry.items() if k not in MANIFEST_FIELDS}
+        try:
+            model = cls._schema().model_validate({**fields, "dataset": "manifest"})
+        except ValidationError as exc:
+            raise InputError(INVALID_PARAMETER, f"{where}: {_pydantic_message(exc)}") from None
+        d = model.model_dump()
+        d["dataset"] = entry["dataset"]
+        try:
+            return cls._from_fields(d, "json")
+        except InputError as exc:
+            raise InputError(exc.kind, f"{where}: {exc}") from None
+
+    @classmethod
+    def _from_fields(cls, d: dict, style: str) -> RefocusRequest:
+        optics = d["optics"]
+        name = optics["model"]
+        if name == ExplicitCoefficients.name:
+            model = ExplicitCoefficients(optics["alpha"], optics["beta"])
+        else:
+            model = _make_model(name, {k: optics.get(k) for k in model_parameters(MODELS[name])},
+                                style)
+        t = d.get("transform")
+        extra = {k: d[k] for k in cls._extra_fields() if k in d}
+        return cls(
+            optics=model, z=d.get("z"), z_range=d.get("z_range"),
+            transform=tuple(t) if isinstance(t, list) else t, aperture=d.get("aperture"),
+            p=d.get("p"), flip_a=tuple(d.get("flip_a") or ""), flip_b=tuple(d.get("flip_b") or ""),
+            correction=d.get("correction", True), interpolation=d.get("interpolation", "linear"),
+            grid_origin=d.get("grid_origin", "centre"), unit=d.get("unit"),
+            dataset=d.get("dataset"), style=style, **extra)
+
+    @classmethod
+    def _extra_fields(cls) -> tuple[str, ...]:
+        return ()
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> RefocusRequest:
+        """The request of the refocus flags (the argparse destinations of
+        :func:`cpi_cl.cli.options.add_model_options` and ``add_plane_options``, and where the
+        command has them ``--interpolation``, ``--no-correction``, ``--unit``; ``dataset`` when
+        a positional names it). Messages name the flags."""
+        if (args.c is None) != (args.d is None):
+            raise InputError(INVALID_PARAMETER, "--c and --d go together")
+        p = None
+        if args.p1 is not None or args.p2 is not None:
+            if args.p1 is None or args.p2 is None:
+                raise InputError(INVALID_PARAMETER, "--p1 and --p2 go together")
+            p = (args.p1, args.p2)
+        model = model_from_args(args)
+        if model is None:
+            if args.alpha is None or args.beta is None:
+                raise InputError(INVALID_PARAMETER,
+                                 "explicit coefficients need both --alpha and --beta")
+            model = ExplicitCoefficients(args.alpha, args.beta)
+        return cls(
+            optics=model, z=args.z, z_range=args.z_range,
+            transform=(args.c, args.d) if args.c is not None else args.transform,
+            aperture=args.aperture, p=p, flip_a=tuple(args.flip_a or ()),
+            flip_b=tuple(args.flip_b or ()),
+            correction=not getattr(args, "no_correction", False),
+            interpolation=getattr(args, "interpolation", None) or "linear",
+            grid_origin=getattr(args, "grid_origin", None) or "centre",
+            unit=getattr(args, "unit", None),
+            dataset=getattr(args, "dataset", None), style="args")
+
+    def to_json(self) -> dict:
+        """The service's ``inputs`` for this request (``dataset`` included when known); what
+        :meth:`from_json` reads back to an equal request."""
+        o = self.optics
+        if isinstance(o, ExplicitCoefficients):
+            optics = {"model": o.name, "alpha": list(o.alpha), "beta": list(o.beta)}
+        else:
+            optics = {"model": o.name, **{k: getattr(o, k) for k in model_parameters(o)}}
+        d: dict = {"optics": optics, "correction": self.correction,
+                   "interpolation": self.interpolation, "grid_origin": self.grid_origin}
+        if self.dataset is not None:
+            d["dataset"] = self.dataset
+        optional = {"z": None if self.z is None else list(self.z),
+                    "z_range": None if self.z_range is None else list(self.z_range),
+                    "transform": list(self.transform) if isinstance(self.transform, tuple)
+                    else self.transform,
+                    "aperture": self.aperture, "p": None if self.p is None else list(self.p),
+                    "unit": self.unit}
+        d.update({k: v for k, v in optional.items() if v is not None})
+        if self.flip_a:
+            d["flip_a"] = "".join(self.flip_a)
+        if self.flip_b:
+            d["flip_b"] = "".join(self.flip_b)
+        return d
+
+
+@dataclass(frozen=True)
+class ReconstructRequest(RefocusRequest):
+    """A ``reconstruct`` request: a frame stack correlated on two ROIs, then refocused as
+    :class:`RefocusRequest` says. ``roi_a``/``roi_b`` are ``(x, y, w, h)`` on the sensor in
+    pixels, ``binning`` one factor for both detectors; None: the dataset's upload metadata."""
+
+    roi_a: tuple[int, int, int, int] | None = None
+    roi_b: tuple[int, int, int, int] | None = None
+    binning: int | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("roi_a", "roi_b"):
+            roi = getattr(self, name)
+            if roi is not None:
+                roi = tuple(int(v) for v in roi)
+                if len(roi) != 4 or roi[2] < 1 or roi[3] < 1:
+                    raise InputError(INVALID_PARAMETER,
+                                     f"{name} is [x, y, w, h] with w, h >= 1, got {list(roi)}")
+                object.__setattr__(self, name, roi)
+        if self.binning is not None and not 1 <= int(self.binning) <= 64:
+            raise InputError(INVALID_PARAMETER, f"binning must be 1-64, got {self.binning}")
+
+    @classmethod
+    def _schema(cls):
+        from cpi_cl.request_schema import ReconstructInputs
+
+        return ReconstructInputs
+
+    @classmethod
+    def _extra_fields(cls) -> tuple[str, ...]:
+        return ("roi_a", "roi_b", "binning")
+
+    def to_plan(self, geometry=None) -> RefocusPlan:
+        """4D planes: the Gamma of a frame stack is always ``[ya, xa, yb, xb]``."""
+        return super().to_plan(True if geometry is None else geometry)
+
+    def to_json(self) -> dict:
+        d = super().to_json()
+        for name in ("roi_a", "roi_b"):
+            if getattr(self, name) is not None:
+                d[name] = list(getattr(self, name))
+        if self.binning is not None:
+            d["binning"] = self.binning
+        return d
+
+
+#: The request type of each service process.
+PROCESS_REQUESTS: dict[str, type[RefocusRequest]] = {"refocus": RefocusRequest,
+                                                     "reconstruct": ReconstructRequest}
+
+
+def _range_count(start: float, stop: float, step: float) -> int:
+    """Planes of a valid range (stop inclusive within 1e-9 of a step)."""
+    return int(math.floor((stop - start) / step + 1e-9)) + 1
+
+
+def _make_model(name: str, params: dict, style: str):
+    missing = [k for k, v in params.items() if v is None]
+    if missing:
+        what = " ".join(_flag(k) for k in missing) if style == "args" else ", ".join(missing)
+        raise InputError(INVALID_PARAMETER, f"--optics {name} needs {what}" if style == "args"
+                         else f"optics {name} needs {what}")
+    try:
+        return MODELS[name](**params)
+    except CPIError as exc:
+        raise InputError(INVALID_PARAMETER, str(exc)) from exc
+
+
+def model_from_args(args: argparse.Namespace):
+    """The optics model the flags name (``--optics``, else ``explicit`` with ``--alpha``,
+    ``clm`` with ``--ma``, else ``arbitrary-planes``), its parameters from the flags of the same
+    names; None for explicit coefficients. InputError naming the missing flags."""
+    name = args.optics or ("explicit" if getattr(args, "alpha", None) is not None
+                           else "clm" if getattr(args, "ma", None) is not None
+                           else "arbitrary-planes")
+    if name == ExplicitCoefficients.name:
+        return None
+    if name not in MODELS:
+        raise InputError(INVALID_PARAMETER, f"unknown --optics {name!r}; choose one of "
+                         f"{', '.join([*MODELS, ExplicitCoefficients.name])}")
+    return _make_model(name, {k: getattr(args, k, None) for k in model_parameters(MODELS[name])},
+                       "args")
+
+
+def _pydantic_message(exc) -> str:
+    return "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}"
+                     for e in exc.errors()[:5])
