@@ -4,8 +4,24 @@ Focus measure: the local variance of the intensity in a ``window`` x ``window`` 
 common-grid cube (an x window for a 2D gamma). A pixel is "measured" only where the whole box is
 inside the plane's field of view (the cube is 0 outside it, and that edge is not contrast).
 The depth of a pixel is the z of the plane with the largest focus measure, refined by the vertex
-of the parabola through that plane and its two neighbours; pixels whose best focus measure is
-below ``threshold`` x the 99th percentile of all best measures (no texture) get NaN.
+of the parabola through that plane and its two neighbours.
+
+A pixel gets a depth only where there is evidence that something is in focus there; it is NaN
+(index -1) when any of these holds (:func:`focus_evidence`):
+
+* no texture: its best focus measure is below ``threshold`` x the 99th percentile of all best
+  measures;
+* no focus peak above the noise: its best measure is less than ``contrast`` x the median of
+  its own focus curve over the other planes (a pixel that only sees noise, or a flat blur,
+  has a curve with no peak: that median is the noise floor of the pixel);
+* a defocused neighbour: its best measure is less than ``dominance`` x the largest best
+  measure within ``reach`` pixels (default 3 windows). Around a sharp object, the object's
+  blurred copy in the out-of-focus planes puts contrast on the empty background nearby; the
+  argmax there is the plane where the blur's edge passes the pixel (the yellow and purple rims
+  that depth maps had around the demo's discs), and that contrast is a small fraction of the
+  object's own in-focus contrast;
+* an unbracketed peak (stacks of 3 planes or more): the best plane is the first or the last one,
+  so the focus is at or beyond the end of the stack and its z is not known.
 """
 
 from __future__ import annotations
@@ -13,7 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import uniform_filter
+from scipy.ndimage import maximum_filter, uniform_filter
 
 from cpi_cl.errors import CPIError
 from cpi_cl.volumes.grid import Volume
@@ -86,17 +102,43 @@ def _parabola_vertex(z: np.ndarray, f: np.ndarray, k: np.ndarray) -> np.ndarray:
     return out
 
 
+def focus_evidence(f: np.ndarray, k: np.ndarray, *, threshold: float = 0.02,
+                   contrast: float = 3.0, dominance: float = 0.1,
+                   reach: int = 15) -> np.ndarray:
+    """Boolean ``[(y,) x]``: the pixels whose focus curve ``f[z, (y,) x]`` (best plane ``k``)
+    passes every test of the module docstring; ``reach`` is the side of the neighbourhood box
+    in pixels."""
+    n = f.shape[0]
+    best = np.take_along_axis(f, k[None], axis=0)[0]
+    ref = float(np.percentile(best, 99)) if best.size else 0.0
+    if not ref > 0:
+        return np.zeros(best.shape, dtype=bool)
+    ok = best > threshold * ref
+    floor = np.median(np.sort(f, axis=0)[:-1], axis=0)  # the other planes' median
+    ok &= best >= contrast * floor
+    ok &= best >= dominance * maximum_filter(best, size=max(1, reach), mode="nearest")
+    if n >= 3:
+        ok &= (k > 0) & (k < n - 1)
+    return ok
+
+
 def depth_map(vol: Volume, window: int = 5, threshold: float = 0.02,
-              extents: list[tuple[float, float, float, float]] | None = None) -> DepthMap:
-    """Depth from focus of ``vol`` (see the module docstring)."""
+              extents: list[tuple[float, float, float, float]] | None = None, *,
+              contrast: float = 3.0, dominance: float = 0.1,
+              reach: int | None = None) -> DepthMap:
+    """Depth from focus of ``vol`` (see the module docstring; ``reach`` in pixels, default
+    ``3 * window``)."""
     if vol.data.shape[0] < 2:
         raise CPIError("a depth map needs at least 2 planes")
+    for name, v in (("threshold", threshold), ("contrast", contrast), ("dominance", dominance)):
+        if not (np.isfinite(v) and v >= 0):
+            raise CPIError(f"the depth map's {name} must be a finite number >= 0, got {v}")
     inside = fov_masks(vol, extents)
     f = focus_measure(vol, window, inside)
     k = np.argmax(f, axis=0)
     best = np.take_along_axis(f, k[None], axis=0)[0]
-    ref = float(np.percentile(best, 99)) if best.size else 0.0
-    ok = best > threshold * ref if ref > 0 else np.zeros(best.shape, dtype=bool)
+    ok = focus_evidence(f, k, threshold=threshold, contrast=contrast, dominance=dominance,
+                        reach=3 * window if reach is None else int(reach))
     depth = np.where(ok, _parabola_vertex(vol.z, f, k), np.nan)
     aif = np.take_along_axis(vol.data, k[None], axis=0)[0]
     return DepthMap(depth.astype(np.float32), np.where(ok, k, -1), aif.astype(np.float32),
