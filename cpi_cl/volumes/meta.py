@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from cpi_cl.errors import CPIError
 from cpi_cl.units import imagej_unit, ngff_unit, ome_unit, parse_unit
@@ -66,3 +70,77 @@ def meta_text(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     return str(value)
+
+
+#: the correlation-dataset attributes that ``cpi-cl info`` reports (file root attrs / npz keys)
+CORRELATION_KEYS = ("quantity", "kappa", "differential", "n_frames", "definition")
+#: the scalar bucket diagnostics of a differential Gamma
+BUCKET_SCALARS = ("mean_bucket_a", "mean_bucket_b", "cov_buckets")
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, bytes):
+        return v.decode()
+    if hasattr(v, "item") and getattr(v, "ndim", 1) == 0:
+        return v.item()
+    return v
+
+
+def correlation_provenance(path: str | os.PathLike) -> dict:
+    """What ``cpi-cl correlate`` recorded about a dataset file (``.h5``/``.hdf5``/``.cpi`` or
+    ``.npz``, layout of :mod:`cpi_cl.correlation.h5file`): ``quantity``, ``kappa``,
+    ``differential``, ``n_frames``, ``definition`` and, for a differential Gamma, ``buckets``
+    (``mean_bucket_a``, ``mean_bucket_b``, ``cov_buckets``: per-frame sums S_A, S_B in counts).
+    ``{}`` for a dataset without that record (``cpi-cl simulate``'s, a hand-made npz)."""
+    p = Path(path)
+    out: dict = {}
+    if p.suffix.lower() == ".npz":
+        with np.load(p, allow_pickle=False) as z:
+            if "metadata" not in z.files:
+                return {}
+            meta = loads(str(z["metadata"]), str(p))
+            if not isinstance(meta, dict):
+                return {}
+            for key in CORRELATION_KEYS:
+                if key in z.files and z[key].ndim == 0:
+                    out[key] = _plain(z[key])
+                elif key in meta:
+                    out[key] = meta[key]
+            buckets = meta.get("buckets")
+    else:
+        import h5py
+
+        with h5py.File(p, "r") as f:
+            if "cpi_cl_format_version" not in f.attrs:
+                return {}
+            out = {k: _plain(f.attrs[k]) for k in CORRELATION_KEYS if k in f.attrs}
+            d = f.get("diagnostics")
+            buckets = ({k: _plain(d.attrs[k]) for k in BUCKET_SCALARS if k in d.attrs}
+                       if d is not None else None)
+    if "differential" in out:
+        out["differential"] = bool(out["differential"])
+    for key in ("kappa", "n_frames"):
+        if key in out:
+            out[key] = int(out[key])
+    if out.get("differential") and buckets:
+        out["buckets"] = {k: float(buckets[k]) for k in BUCKET_SCALARS if k in buckets}
+    return out
+
+
+def correlation_line(prov: dict) -> str | None:
+    """One text line of :func:`correlation_provenance` for ``cpi-cl info`` (None if empty)."""
+    if not prov:
+        return None
+    parts = [str(prov.get("quantity", "gamma"))]
+    if "kappa" in prov:
+        parts.append(f"kappa {prov['kappa']}")
+    if "n_frames" in prov:
+        parts.append(f"{prov['n_frames']} frames")
+    if prov.get("differential"):
+        b = prov.get("buckets", {})
+        mean = (f" (buckets <S_A> = {b['mean_bucket_a']:.6g}, <S_B> = {b['mean_bucket_b']:.6g}"
+                f", Cov(S_A, S_B) = {b['cov_buckets']:.6g})" if len(b) == 3 else "")
+        parts.append("differential" + mean)
+    else:
+        parts.append("not differential")
+    return "  correlation: " + ", ".join(parts)
