@@ -19,7 +19,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from cpi_cl import __version__
-from server import jobs, logs, ops, routes_datasets, tus
+from server import jobs, live, logs, ops, routes_datasets, tus
 from server.config import Settings
 from server.executor import LocalPoolExecutor
 from server.guard import Guard
@@ -105,6 +105,7 @@ def create_app(settings: Settings) -> FastAPI:
     async def lifespan(app: FastAPI):
         logs.setup()
         await anyio.to_thread.run_sync(tus.recover, app)
+        await anyio.to_thread.run_sync(live.start, app)
         if settings.workers != 0:
             app.state.executor = LocalPoolExecutor(settings)
             app.state.executor.start()
@@ -115,6 +116,7 @@ def create_app(settings: Settings) -> FastAPI:
             yield
         finally:
             reaper.cancel()
+            await anyio.to_thread.run_sync(live.stop, app)
             if app.state.executor is not None:
                 await anyio.to_thread.run_sync(app.state.executor.stop)
 
@@ -132,7 +134,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.hashers = {}
     app.state.upload_locks = {}
     app.state.executor = None
-    app.guard = Guard(app._inner, settings, on_answer=lambda method, status:
+    app.guard = live.LiveGuard(app._inner, settings, on_answer=lambda method, status:
                       app.state.metrics.requests.labels(method, str(status)).inc())
     _problem_handlers(app)
 
@@ -149,7 +151,7 @@ def create_app(settings: Settings) -> FastAPI:
             "ms": round(1000 * (time.perf_counter() - t0), 2)})
         return response
 
-    for r in (ops.router, tus.router, routes_datasets.router, jobs.router):
+    for r in (ops.router, tus.router, routes_datasets.router, jobs.router, live.router):
         app.include_router(r)
 
     @app.get("/", tags=["processes"], summary="Landing page (JSON; the web page for ?f=html "

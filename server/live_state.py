@@ -1,0 +1,217 @@
+"""The moments of one live acquisition: two interleaved halves, their checkpoint, the final Gamma.
+
+Frames are numbered from 0 in the order they were acknowledged. Frame ``k`` belongs to block
+``k // noise_block``; blocks of even index go to the *even* half, odd ones to the *odd* half.
+Each half accumulates exactly what ``cpi-cl correlate`` accumulates (a
+:class:`~cpi_cl.correlation.Correlator`: float32 centred co-moment ``M [P_A, P_B]``, float64
+means, Chan et al. merging), so
+
+* Gamma of all frames is the two halves merged (:func:`~cpi_cl.correlation.moments.merge_states`,
+  exact up to float32 rounding of ``M``) and finished as ``correlate`` finishes it;
+* the difference of the two halves' Gamma estimates the noise: with ``Gamma ~ (Gamma_e +
+  Gamma_o) / 2`` the noise of Gamma is ``~ |Gamma_e - Gamma_o| / 2`` (interleaved blocks keep
+  slow drifts out of the difference).
+
+A half is the moments restored from the last checkpoint (``base``, a
+:class:`~cpi_cl.correlation.partial.PartialMoments`) plus a live ``Correlator`` of the frames
+added since this process started; a snapshot merges the two. The checkpoint
+(``moments.npz`` in the acquisition's folder, written atomically with :mod:`cpi_cl.atomic`)
+holds both halves, the frame count and the per-frame sums, and is written before a block of
+frames is acknowledged: an acknowledged frame survives a killed server.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cpi_cl.atomic import atomic_path
+from cpi_cl.correlation import Correlator, DetectorLayout
+from cpi_cl.correlation.moments import MomentState, finalize_inplace, merge_states
+from cpi_cl.correlation.partial import PartialMoments, finalize_partial
+from cpi_cl.errors import CPIError
+
+CHECKPOINT = "moments.npz"
+FORMAT = "cpi-cl-live-moments/1"
+
+
+class _Half:
+    """One half's moments: restored ``base`` (or None) plus a live Correlator (lazily made)."""
+
+    def __init__(self, la: DetectorLayout, lb: DetectorLayout, dtype: np.dtype, path: str,
+                 base: tuple[np.ndarray, MomentState] | None = None) -> None:
+        self.la, self.lb, self.dtype, self.path = la, lb, dtype, path
+        self.base = base
+        self.corr: Correlator | None = None
+
+    @property
+    def n(self) -> int:
+        return (0 if self.base is None else self.base[1].n) + \
+            (0 if self.corr is None else self.corr.state.n)
+
+    def add(self, a: np.ndarray, b: np.ndarray) -> None:
+        if a.shape[0] == 0:
+            return
+        if self.corr is None:
+            self.corr = Correlator(self.la, self.lb, self.dtype, self.dtype, path=self.path)
+        self.corr.update(a, b)
+
+    def snapshot(self) -> tuple[np.ndarray, MomentState]:
+        """A copy of the co-moment ``M`` (float32) and the state of this half's frames."""
+        pa, pb = self.la.n_pix, self.lb.n_pix
+        if self.base is None:
+            m, s = np.zeros((pa, pb), dtype=np.float32), MomentState(pa, pb)
+        else:
+            m, s = self.base[0].copy(), copy.deepcopy(self.base[1])
+        if self.corr is not None and self.corr.state.n:
+            merge_states(m, s, self.corr.acc.comoment(copy=True), copy.deepcopy(self.corr.state))
+        return m, s
+
+    def close(self) -> None:
+        if self.corr is not None:
+            self.corr.close()
+            self.corr = None
+
+
+@dataclass
+class Snapshot:
+    """Copies of both halves' moments at ``n`` frames, and the per-frame sums so far."""
+
+    n: int
+    even: tuple[np.ndarray, MomentState]
+    odd: tuple[np.ndarray, MomentState]
+    frame_sums_a: np.ndarray
+    frame_sums_b: np.ndarray
+
+    def merged(self) -> tuple[np.ndarray, MomentState]:
+        """``M`` and the state of all frames (the halves merged; consumes ``even``)."""
+        m, s = self.even
+        merge_states(m, s, *self.odd)
+        return m, s
+
+
+class Moments:
+    """The running moments of one acquisition (see the module docstring). Not thread-safe:
+    the owner serialises :meth:`add`, :meth:`snapshot` and :meth:`checkpoint`."""
+
+    def __init__(self, la: DetectorLayout, lb: DetectorLayout, dtype, noise_block: int,
+                 path: str = "auto") -> None:
+        self.la, self.lb = la, lb
+        self.dtype = np.dtype(dtype)
+        self.noise_block = int(noise_block)
+        self.path = path
+        self.halves = (_Half(la, lb, self.dtype, path), _Half(la, lb, self.dtype, path))
+        self.n = 0
+        self._sums_a: list[np.ndarray] = []
+        self._sums_b: list[np.ndarray] = []
+
+    def add(self, a: np.ndarray, b: np.ndarray) -> None:
+        """Frames ``[n, n + len(a))``: storage dtype, full sensors ``[N, (h,) w]``."""
+        k = self.n + np.arange(a.shape[0])
+        odd = (k // self.noise_block) % 2 == 1
+        _, sums_a = self.la.sums(self.la.pixels(a))
+        _, sums_b = self.lb.sums(self.lb.pixels(b))
+        for half, sel in zip(self.halves, (~odd, odd), strict=True):
+            if sel.all():
+                half.add(a, b)
+            elif sel.any():
+                idx = np.flatnonzero(sel)
+                half.add(np.take(a, idx, axis=0), np.take(b, idx, axis=0))
+        self._sums_a.append(sums_a)
+        self._sums_b.append(sums_b)
+        self.n += a.shape[0]
+
+    def frame_sums(self) -> tuple[np.ndarray, np.ndarray]:
+        if len(self._sums_a) > 1:
+            self._sums_a = [np.concatenate(self._sums_a)]
+            self._sums_b = [np.concatenate(self._sums_b)]
+        if not self._sums_a:
+            return np.zeros(0), np.zeros(0)
+        return self._sums_a[0].copy(), self._sums_b[0].copy()
+
+    def snapshot(self) -> Snapshot:
+        sa, sb = self.frame_sums()
+        return Snapshot(self.n, self.halves[0].snapshot(), self.halves[1].snapshot(), sa, sb)
+
+    # -- checkpoint --------------------------------------------------------------------------
+    def checkpoint(self, folder: Path) -> None:
+        """Write both halves and the frame sums to ``folder/moments.npz`` atomically."""
+        snap = self.snapshot()
+        header = {"format": FORMAT, "n": snap.n, "noise_block": self.noise_block,
+                  "n_even": snap.even[1].n, "n_odd": snap.odd[1].n}
+        arrays = {}
+        for name, (m, s) in (("even", snap.even), ("odd", snap.odd)):
+            arrays.update({f"{name}_m": m, f"{name}_mean_a": s.mean_a,
+                           f"{name}_mean_b": s.mean_b})
+        with atomic_path(folder / CHECKPOINT, overwrite=True) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, header=np.array(json.dumps(header)), frame_sums_a=snap.frame_sums_a,
+                         frame_sums_b=snap.frame_sums_b, **arrays)
+
+    @classmethod
+    def restore(cls, folder: Path, la: DetectorLayout, lb: DetectorLayout, dtype,
+                noise_block: int, path: str = "auto") -> Moments:
+        """The moments of ``folder/moments.npz`` (empty moments when there is none)."""
+        out = cls(la, lb, dtype, noise_block, path)
+        file = folder / CHECKPOINT
+        if not file.exists():
+            return out
+        pa, pb = la.n_pix, lb.n_pix
+        try:
+            with np.load(file, allow_pickle=False) as f:
+                header = json.loads(str(f["header"]))
+                if header.get("format") != FORMAT or header["noise_block"] != noise_block:
+                    raise CPIError(f"{file} is not a {FORMAT} checkpoint of this acquisition")
+                halves = []
+                for name in ("even", "odd"):
+                    m = np.ascontiguousarray(f[f"{name}_m"], dtype=np.float32)
+                    if m.shape != (pa, pb):
+                        raise CPIError(f"{file}: moments of shape {m.shape}, not {(pa, pb)}")
+                    s = MomentState(pa, pb)
+                    s.n = int(header[f"n_{name}"])
+                    s.mean_a[:] = f[f"{name}_mean_a"]
+                    s.mean_b[:] = f[f"{name}_mean_b"]
+                    halves.append((m, s))
+                sums_a = np.asarray(f["frame_sums_a"], dtype=np.float64)
+                sums_b = np.asarray(f["frame_sums_b"], dtype=np.float64)
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise CPIError(f"unreadable live checkpoint {file}: {exc}") from exc
+        n = int(header["n"])
+        if halves[0][1].n + halves[1][1].n != n or sums_a.size != n or sums_b.size != n:
+            raise CPIError(f"{file}: inconsistent frame counts")
+        out.halves = tuple(_Half(la, lb, out.dtype, path, base=h) for h in halves)
+        out.n = n
+        if n:
+            out._sums_a, out._sums_b = [sums_a], [sums_b]
+        return out
+
+    def close(self) -> None:
+        for h in self.halves:
+            h.close()
+
+
+def finish_gamma(m: np.ndarray, state: MomentState, kappa: int) -> np.ndarray:
+    """Gamma ``[P_A, P_B]`` (float32, in place of ``m``) as ``correlate`` finishes it."""
+    finalize_inplace(m, state, kappa, "gamma")
+    return m
+
+
+def result_of(snap: Snapshot, la: DetectorLayout, lb: DetectorLayout, *, kappa: int,
+              offset_a, offset_b, meta: dict):
+    """The :class:`~cpi_cl.correlation.CorrelationResult` of all frames of ``snap``."""
+    m, s = snap.merged()
+    p = PartialMoments(0, snap.n, s, m, snap.frame_sums_a, snap.frame_sums_b, meta)
+    return finalize_partial(p, la, lb, kappa=kappa, offset_a=offset_a, offset_b=offset_b)
+
+
+def remove_checkpoint(folder: Path) -> None:
+    try:
+        os.unlink(folder / CHECKPOINT)
+    except FileNotFoundError:
+        pass
