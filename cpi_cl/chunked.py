@@ -221,11 +221,17 @@ class H5Backend(_Backend):
             ds = h5_dataset(self._f, name)
             if ds is None:
                 raise DatasetError(f"{self.path.name}: no {name!r} dataset in the HDF5 file")
+            dcpl = ds.id.get_create_plist()
+            if dcpl.get_layout() == h5d.CHUNKED:  # before anything else looks at the chunks
+                cb = math.prod(int(c) for c in dcpl.get_chunk()) * ds.dtype.itemsize
+                if cb > MAX_CHUNK_BYTES:
+                    raise DatasetError(f"{name} has {cb}-byte chunks {dcpl.get_chunk()}: a "
+                                       "lazy read decodes whole chunks (at most "
+                                       f"{MAX_CHUNK_BYTES} bytes)")
             h5_check_storage(ds, name, os.stat(self.path).st_size, max_bytes=max_bytes,
                              inflate_check=inflate_check)
             self.shape = tuple(int(s) for s in ds.shape)
             self.dtype = np.dtype(ds.dtype)
-            dcpl = ds.id.get_create_plist()
             if dcpl.get_layout() == h5d.CHUNKED:
                 self.chunks = tuple(int(c) for c in ds.chunks)
                 self.storage = "hdf5-chunked"
@@ -235,10 +241,6 @@ class H5Backend(_Backend):
                 self.chunks = (1, *self.shape[1:]) if self.shape else ()
                 self.storage = "hdf5-contiguous"
                 self.compression = []
-            cb = math.prod(self.chunks) * self.dtype.itemsize
-            if self.storage == "hdf5-chunked" and cb > MAX_CHUNK_BYTES:
-                raise DatasetError(f"{name} has {cb}-byte chunks {self.chunks}: a lazy read "
-                                   f"decodes whole chunks (at most {MAX_CHUNK_BYTES} bytes)")
             self._ds = ds
         except BaseException:
             self._f.close()
@@ -275,6 +277,7 @@ class ZarrBackend(_Backend):
                                       max_chunk_bytes=MAX_CHUNK_BYTES)
             if meta is None:
                 raise DatasetError(f"{self.path.name}: no {name!r} array in the Zarr group")
+            self.stored_bytes = zr.check_chunks(self._store, meta)
         except BaseException:
             if self._own:
                 self._store.close()

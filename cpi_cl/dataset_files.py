@@ -1,7 +1,9 @@
 """Dataset files: which formats are accepted, header validation, and loading in a worker.
 
-A dataset is a correlation function Gamma (``kind = "gamma"``: ``.npz``, ``.h5``/``.hdf5``, or a
-bare ``.npy`` array with the detector pitches given in the upload metadata) or a stack of camera
+A dataset is a correlation function Gamma (``kind = "gamma"``: ``.npz``, ``.h5``/``.hdf5``
+(contiguous or chunked), a Zarr v3 group packed as a zip (``.zip``, e.g. ``gamma.zarr.zip``:
+:mod:`cpi_cl.zarr_reader` has its rules), or a bare ``.npy`` array with the detector pitches
+given in the upload metadata) or a stack of camera
 frames (``kind = "frames"``: ``.tif``/``.tiff`` or ``.npy`` ``[t, y, x]``, with ROI and binning
 metadata) for the ``reconstruct`` process.
 
@@ -36,7 +38,7 @@ from cpi_cl.safeio import (
 )
 from cpi_cl.units import UNKNOWN, parse_unit
 
-GAMMA_FORMATS = (".npz", ".h5", ".hdf5", ".npy")
+GAMMA_FORMATS = (".npz", ".h5", ".hdf5", ".npy", ".zip")
 FRAME_FORMATS = (".tif", ".tiff", ".npy")
 FORMATS = tuple(sorted(set(GAMMA_FORMATS + FRAME_FORMATS)))
 
@@ -165,6 +167,8 @@ def _inspect(path: Path, ext: str, max_bytes: int | None) -> dict:
         return _inspect_h5(path, max_bytes)
     if ext in (".tif", ".tiff"):
         return _inspect_tif(path, max_bytes)
+    if ext == ".zip":
+        return _inspect_zarr(path, max_bytes)
     raise DatasetError(f"unsupported dataset format {ext!r}")
 
 
@@ -223,6 +227,44 @@ def _inspect_h5(path: Path, max_bytes: int | None) -> dict:
     for key in ("pitch_a", "pitch_b"):
         if key not in info:
             raise DatasetError(f"the HDF5 file has no {key} (dataset or attribute)")
+    return info
+
+
+def _inspect_zarr(path: Path, max_bytes: int | None) -> dict:
+    """A Zarr v3 group in a zip: metadata checked, every chunk present with a plausible size
+    (nothing decoded: each chunk is decoded later into a buffer of exactly one chunk)."""
+    from cpi_cl.chunked import ZarrBackend
+    from cpi_cl.dataset import _zarr_small
+    from cpi_cl.dataset_version import check_version
+    from cpi_cl.zarr_reader import ZipStore, read_group, read_small
+
+    store = ZipStore(path)
+    try:
+        attrs = read_group(store)
+        if attrs.get("cpi_cl_format_version") is not None:
+            check_version(attrs["cpi_cl_format_version"], "the Zarr group")
+        g = ZarrBackend(path, "gamma", max_bytes, store=store)
+        info: dict = {"shape": list(g.shape), "dtype": str(g.dtype.newbyteorder("=")),
+                      "data_bytes": nbytes(g.shape, g.dtype.itemsize),
+                      "chunks": list(g.chunks)}
+        for key in SMALL_KEYS:
+            v = read_small(store, key)
+            if v is None:
+                v = _zarr_small(attrs, key)
+            if v is None:
+                v = _zarr_small(g.meta.attributes, key)
+            if v is not None:
+                info[key] = [float(x) for x in v.ravel()]
+        unit = attrs.get("unit", g.meta.attributes.get("unit"))
+        if unit is not None:
+            if not isinstance(unit, str) or len(unit) > 64:
+                raise DatasetError("the Zarr group's unit must be a short string")
+            _set_unit(info, unit)
+    finally:
+        store.close()
+    for key in ("pitch_a", "pitch_b"):
+        if key not in info:
+            raise DatasetError(f"the Zarr group has no {key} (array or attribute)")
     return info
 
 
@@ -308,8 +350,9 @@ def _registered_npy(path: Path, limit: int, info: dict) -> np.ndarray:
     return np.load(path, mmap_mode="r", allow_pickle=False)
 
 
-def load_gamma(path: str | os.PathLike, info: dict) -> Dataset:
-    """The full dataset, in a worker.
+def load_gamma(path: str | os.PathLike, info: dict, *, lazy: bool = False) -> Dataset:
+    """The full dataset, in a worker (``lazy``: an HDF5 or Zarr Gamma stays on disk as a
+    :class:`~cpi_cl.chunked.ChunkedGamma`, with the same checks).
 
     The file is read again as untrusted (defence in depth: a record validated by older code, or
     a file changed since): no external storage or links, and no more than the validated
@@ -321,7 +364,10 @@ def load_gamma(path: str | os.PathLike, info: dict) -> Dataset:
             arr = _registered_npy(p, limit, info)
             return Dataset.create(arr, info["pitch_a"], info["pitch_b"], info.get("offset_a"),
                                   info.get("offset_b"), unit=info.get("unit"))
-        ds = load_dataset(p, max_bytes=limit)
+        ds = load_dataset(p, max_bytes=limit, lazy=lazy)
+        if list(ds.gamma.shape) != list(info["shape"]):
+            raise DatasetError(f"gamma is {list(ds.gamma.shape)}, registered as "
+                               f"{info['shape']}")
         if ds.unit == UNKNOWN and info.get("unit"):  # given at upload for a file that lacks it
             ds = ds.with_unit(info["unit"])
         return ds

@@ -71,6 +71,10 @@ class _Store:
         """The bytes under ``key`` (None if absent); DatasetError if more than ``limit``."""
         raise NotImplementedError
 
+    def size(self, key: str) -> int | None:
+        """The stored size of ``key`` (None if absent), without reading it."""
+        raise NotImplementedError
+
     def close(self) -> None:
         pass
 
@@ -89,7 +93,13 @@ class DirectoryStore(_Store):
         if stat.S_ISLNK(st.st_mode) or not stat.S_ISDIR(st.st_mode):
             raise DatasetError(f"{self.name}: a Zarr store must be a directory (not a link)")
 
+    def size(self, key: str) -> int | None:
+        return self._walk(key, None)
+
     def get(self, key: str, limit: int) -> bytes | None:
+        return self._walk(key, limit)
+
+    def _walk(self, key: str, limit: int | None):
         parts = key.split("/")
         if any(p in ("", ".", "..") or "\\" in p or "\0" in p for p in parts):
             raise DatasetError(f"Zarr key {key!r} leaves the store")
@@ -111,6 +121,8 @@ class DirectoryStore(_Store):
                 if last:
                     if not stat.S_ISREG(st.st_mode):
                         raise DatasetError(f"{key!r} in the Zarr store is not a regular file")
+                    if limit is None:
+                        return int(st.st_size)
                     if st.st_size > limit:
                         raise DatasetError(f"{key!r} in the Zarr store has {st.st_size} bytes "
                                            f"(at most {limit})")
@@ -171,6 +183,10 @@ class ZipStore(_Store):
         except BaseException:
             self._zip.close()
             raise
+
+    def size(self, key: str) -> int | None:
+        zi = self._members.get(key)
+        return None if zi is None else int(zi.file_size)
 
     def get(self, key: str, limit: int) -> bytes | None:
         zi = self._members.get(key)
@@ -346,15 +362,39 @@ def read_array_meta(store: _Store, name: str, *, max_bytes: int | None = None,
     return meta
 
 
+def stored_limit(meta: ZarrArrayMeta) -> int:
+    """The most bytes a stored chunk of ``meta`` may have (codec overhead included)."""
+    limit = meta.chunk_bytes + (4 if meta.crc32c else 0)
+    if meta.compressor is not None:
+        limit += CODEC_OVERHEAD + meta.chunk_bytes // 100
+    return limit
+
+
+def check_chunks(store: _Store, meta: ZarrArrayMeta) -> int:
+    """Every chunk of ``meta`` is present with a plausible stored size (nothing is read);
+    returns the stored bytes in all. DatasetError for a missing chunk (Zarr would read the fill
+    value: an incomplete store) or one larger than :func:`stored_limit`."""
+    limit = stored_limit(meta)
+    total = 0
+    for index in np.ndindex(*meta.grid):
+        key = meta.key(index)
+        n = store.size(key)
+        if n is None:
+            raise DatasetError(f"chunk {key!r} of the Zarr store is missing (it would read as "
+                               "the fill value): incomplete store (write it with "
+                               "write_empty_chunks)")
+        if n > limit:
+            raise DatasetError(f"chunk {key!r} stores {n} bytes for {meta.chunk_bytes} of data")
+        total += n
+    return total
+
+
 def read_chunk(store: _Store, meta: ZarrArrayMeta, index: tuple[int, ...]) -> np.ndarray:
     """Chunk ``index`` (grid coordinates) decoded into a new array of exactly ``meta.chunks``
     (edge chunks are stored whole in Zarr v3), native byte order."""
     raw_bytes = meta.chunk_bytes
-    stored_limit = raw_bytes + (4 if meta.crc32c else 0)
-    if meta.compressor is not None:
-        stored_limit += CODEC_OVERHEAD + raw_bytes // 100
     key = meta.key(index)
-    data = store.get(key, stored_limit)
+    data = store.get(key, stored_limit(meta))
     if data is None:
         raise DatasetError(f"chunk {key!r} of the Zarr store is missing (it would read as the "
                            "fill value): incomplete store (write it with write_empty_chunks)")
