@@ -70,14 +70,14 @@ def test_web_page_upload_submit_watch_slide_download(tmp_path):
         page.wait_for_selector("#viewer:not([hidden])")
         page.wait_for_function("() => document.querySelector('#preview img').naturalWidth > 0")
         first = (page.get_attribute("#preview img", "src"), page.text_content("#zlabel"))
-        assert first[1] == f"z = {zs[0]:g}"
+        assert first[1] == f"z = {zs[0]:g} mm"  # the demo dataset's lengths are in mm
         page.focus("#zslider")
         for _ in range(16):
             page.keyboard.press("ArrowRight")
         page.wait_for_function(
             "() => document.querySelector('#preview img').dataset.index === '16'")
         page.wait_for_function("() => document.querySelector('#preview img').naturalWidth > 0")
-        assert page.text_content("#zlabel") == f"z = {zs[16]:g}"
+        assert page.text_content("#zlabel") == f"z = {zs[16]:g} mm"
         assert page.get_attribute("#preview img", "src") != first[0]
         page.wait_for_function("() => document.querySelector('#depth img').naturalWidth > 0")
         buttons = page.eval_on_selector_all("#downloads button",
@@ -121,4 +121,119 @@ def test_web_page_upload_submit_watch_slide_download(tmp_path):
     img = np.asarray(Image.open(shot).convert("L"), dtype=np.float64)
     assert img.shape[0] > 500 and img.shape[1] >= 1280
     assert img.std() > 10 and len(np.unique(img)) > 50, "the screenshot looks blank"
+    print(f"screenshot: {shot}")
+
+
+#: the length fields of the refocus form (input ids): each shows its unit next to it
+LENGTH_FIELDS = ("f", "za", "zb", "zstart", "zstop", "zstep", "aperture")
+
+
+def unit_labels(page) -> dict[str, str]:
+    """``{input id: text of its unit label}`` for every length field of the form."""
+    return page.evaluate("""ids => Object.fromEntries(ids.map(id => [id,
+        document.querySelector(`.unit[data-for=${id}]`).textContent]))""", list(LENGTH_FIELDS))
+
+
+def test_page_shows_the_dataset_unit_on_every_length_and_offers_stack_h5(tmp_path):
+    """A µm dataset: every length field says µm, a dataset without a unit says "unknown unit"
+    plainly, an override is shown as chosen, an upload can give the unit of a file that lacks
+    one; the viewer labels z in µm, and stack.h5 downloads from the page (h5py reads µm)."""
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium; .ci/system-deps.sh "
+                    "installs it as root)")
+    sync_api = pytest.importorskip("playwright.sync_api",
+                                   reason="playwright is not installed (pip install '.[test]')")
+    import h5py
+
+    from cpi_cl.client import Client
+    from cpi_cl.dataset import save_dataset_npz
+    from cpi_cl.demo import demo_dataset
+    from cpi_cl.volumes.read import read_stack
+
+    data = tmp_path / "data"
+    tok = make_token(data, "units")
+    um = demo_dataset(16).with_unit("um")
+    um_path = save_dataset_npz(tmp_path / "scene-um.npz", um)
+    bare_path = save_dataset_npz(tmp_path / "scene-bare.npz", demo_dataset(12).with_unit(None))
+    late_path = save_dataset_npz(tmp_path / "scene-late.npz", demo_dataset(8).with_unit(None))
+    zs = np.arange(189.0, 193.0 + 1e-9, 1.0)
+    with Server(data, workers=1) as srv, sync_api.sync_playwright() as pw:
+        c = Client(srv.url, tok, url_store=tmp_path / "tus-urls.json")
+        um_id, bare_id = c.upload(um_path), c.upload(bare_path)
+        assert (c.dataset(um_id)["unit"], c.dataset(bare_id)["unit"]) == ("um", "unknown")
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
+                                     args=["--no-sandbox", "--disable-gpu"])
+        page = browser.new_page(viewport={"width": 1280, "height": 1000}, accept_downloads=True)
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(srv.url + "/")
+        # signed out, no dataset: the fields say their unit is the dataset's, not a guess
+        assert all("dataset's unit" in t for t in unit_labels(page).values()), unit_labels(page)
+        # every number field of the form is a length with its unit, or a ratio that says so
+        unlabelled = page.evaluate("""() => [...document.querySelectorAll(
+            '#submit-form input[type=number]')].filter(i => !i.parentElement.querySelector(
+            '.unit')).map(i => [i.id, i.parentElement.textContent])""")
+        assert sorted(i for i, _ in unlabelled) == ["ma", "mb"], unlabelled
+        assert all("no unit" in text for _, text in unlabelled), unlabelled
+        page.fill("#token", tok)
+        page.click("#signin")
+        page.wait_for_function(
+            "() => document.querySelector('#whoami').textContent === 'signed in'")
+
+        page.select_option("#dataset", um_id)
+        assert unit_labels(page) == dict.fromkeys(LENGTH_FIELDS, "(µm)")
+        assert "µm" in page.text_content(f"#dataset option[value='{um_id}']")
+        assert page.text_content("#dataset-unit") == "lengths in µm"
+        page.select_option("#dataset", bare_id)
+        assert unit_labels(page) == dict.fromkeys(LENGTH_FIELDS, "(unknown unit)")
+        assert "unknown" in page.text_content("#dataset-unit")
+        page.select_option("#unit", "mm")  # the job's override of an unknown unit
+        assert unit_labels(page) == dict.fromkeys(LENGTH_FIELDS, "(mm)")
+        page.select_option("#unit", "")
+
+        # an upload of a file that has no unit can say it (the pitch field shows it)
+        assert "unknown" in page.text_content(".unit[data-for=pitch]")
+        page.select_option("#upload-unit", "nm")
+        assert page.text_content(".unit[data-for=pitch]") == "(nm)"
+        page.set_input_files("#file", str(late_path))
+        page.click("#upload")
+        page.wait_for_selector("#upload-status[data-id]", timeout=60_000)
+        late_id = page.get_attribute("#upload-status", "data-id")
+        assert c.dataset(late_id)["unit"] == "nm"
+        assert unit_labels(page) == dict.fromkeys(LENGTH_FIELDS, "(nm)")  # it is selected now
+
+        page.select_option("#dataset", um_id)
+        page.fill("#zstart", "189")
+        page.fill("#zstop", "193")
+        page.fill("#zstep", "1")
+        page.click("#submit")
+        page.wait_for_selector("#job-section:not([hidden])")
+        page.wait_for_function(
+            "() => document.querySelector('#job-section').dataset.status === 'successful'",
+            timeout=180_000)
+        page.wait_for_selector("#viewer:not([hidden])")
+        page.wait_for_function("() => document.querySelector('#preview img').naturalWidth > 0")
+        assert page.text_content("#zlabel") == f"z = {zs[0]:g} µm"
+        assert "µm" in page.text_content("#depth-unit")
+        page.focus("#zslider")
+        page.keyboard.press("ArrowRight")
+        page.wait_for_function(
+            "() => document.querySelector('#preview img').dataset.index === '1'")
+        assert page.text_content("#zlabel") == f"z = {zs[1]:g} µm"
+        button = "#downloads button[data-format=hdf5]"
+        assert "stack.h5" in page.text_content(button)
+        assert page.get_attribute(button, "title") == "application/x-hdf5"
+        with page.expect_download() as dl:
+            page.click(button)
+        got = tmp_path / "from-browser.h5"
+        dl.value.save_as(got)
+        shot = tmp_path / "units.png"
+        page.screenshot(path=str(shot), full_page=True)
+        browser.close()
+        assert not errors, errors
+    with h5py.File(got, "r") as f:
+        assert f.attrs["unit"] == "um" and f["planes/z0000/x"].attrs["units"] == "um"
+    stack = read_stack(got)
+    assert stack.unit == "um"
+    assert_same_stack(stack, refocus_stack(um, expected_plan(zs), "opencl"))
     print(f"screenshot: {shot}")

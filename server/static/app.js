@@ -59,17 +59,56 @@ async function signIn(ev) {
   }
 }
 
+// Length units: the datasets listing gives each dataset's canonical unit id (cpi_cl.units):
+// m, cm, mm, um, nm, or "unknown" when the file does not say. Nothing is assumed.
+const UNIT_SYMBOLS = { m: "m", cm: "cm", mm: "mm", um: "µm", "µm": "µm", nm: "nm" };
+
+function unitSymbol(unit) {
+  return UNIT_SYMBOLS[unit] || "unknown unit";
+}
+
+// the unit every length of the form is in: the override if one is chosen, else the chosen
+// dataset's; null when no dataset is chosen
+function formUnit() {
+  if ($("#unit").value) return $("#unit").value;
+  const d = (state.datasets || {})[$("#dataset").value];
+  return d ? (d.unit || "unknown") : null;
+}
+
+// label every length field with its unit (the dataset's, or "unknown unit" said plainly)
+function showUnits() {
+  const unit = formUnit();
+  const text = unit === null ? "(in the dataset's unit: choose a dataset)" : `(${unitSymbol(unit)})`;
+  for (const el of document.querySelectorAll("#submit-form .unit")) {
+    el.textContent = text;
+    el.dataset.unit = unit === null ? "" : unit;
+  }
+  const d = (state.datasets || {})[$("#dataset").value];
+  $("#dataset-unit").textContent = d
+    ? `lengths in ${d.unit && d.unit !== "unknown" ? unitSymbol(d.unit) : "an unknown unit (the file does not say)"}`
+    : "";
+  const up = $("#upload-unit").value;
+  const pitch = document.querySelector(".unit[data-for=pitch]");
+  pitch.textContent = up ? `(${unitSymbol(up)})` : "(the file's unit; unknown if it has none)";
+  pitch.dataset.unit = up;
+}
+
 async function refreshDatasets(select) {
   const r = await (await api("/datasets")).json();
   const sel = $("#dataset");
+  const keep = select || sel.value;
   sel.innerHTML = "";
+  state.datasets = {};
   for (const d of r.datasets.filter((d) => d.kind === "gamma")) {
+    state.datasets[d.id] = d;
     const o = document.createElement("option");
     o.value = d.id;
-    o.textContent = `${d.filename} ${JSON.stringify(d.shape)} (${d.id.slice(0, 8)})`;
+    o.dataset.unit = d.unit || "unknown";
+    o.textContent = `${d.filename} ${JSON.stringify(d.shape)} (${d.id.slice(0, 8)}, ${unitSymbol(d.unit)})`;
     sel.appendChild(o);
   }
-  if (select) sel.value = select;
+  if (keep && state.datasets[keep]) sel.value = keep;
+  showUnits();
 }
 
 async function doUpload() {
@@ -80,7 +119,10 @@ async function doUpload() {
   try {
     const url = await Tus.upload(file, {
       endpoint: new URL("/uploads", location.href).href, headers: headers(),
-      metadata: pitch ? { pitch_a: pitch, pitch_b: pitch } : {},
+      metadata: {
+        ...(pitch ? { pitch_a: pitch, pitch_b: pitch } : {}),
+        ...($("#upload-unit").value ? { unit: $("#upload-unit").value } : {}),
+      },
       chunkSize: 256 * 1024,
       onProgress: (done, total) => { $("#upload-progress").value = (100 * done) / total; },
     });
@@ -109,6 +151,7 @@ async function submit(ev) {
     correction: $("#correction").checked,
   };
   if ($("#aperture").value !== "") inputs.aperture = number("#aperture");
+  if ($("#unit").value) inputs.unit = $("#unit").value;
   try {
     const r = await api("/processes/refocus/execution", {
       method: "POST", body: JSON.stringify({ inputs }),
@@ -176,6 +219,10 @@ async function showJob() {
 async function showResults(id, st) {
   const res = await (await api(`/jobs/${id}/results`)).json();
   state.results = res;
+  // the stack's lengths (z of each plane, the depth map) are in its unit (meta.unit)
+  state.resultUnit = (st.manifest.meta || {}).unit || "unknown";
+  $("#zlabel").dataset.unit = state.resultUnit;
+  $("#depth-unit").textContent = `(z of best focus, ${unitSymbol(state.resultUnit)})`;
   const slider = $("#zslider");
   slider.max = String(Math.max(res.previews.length - 1, 0));
   slider.value = "0";
@@ -187,7 +234,8 @@ async function showResults(id, st) {
     const b = document.createElement("button");
     b.type = "button";
     b.dataset.format = fmt;
-    b.textContent = `download ${fmt} (${(link.length / 1024).toFixed(0)} KiB)`;
+    b.textContent = `download ${fmt}: ${link.href.split("/").pop()} (${(link.length / 1024).toFixed(0)} KiB)`;
+    b.title = link.type;
     b.addEventListener("click", () => download(link.href));
     dl.appendChild(b);
   }
@@ -209,7 +257,8 @@ async function showPlane() {
   if (!res || !res.previews.length) return;
   const k = parseInt($("#zslider").value, 10);
   const p = res.previews[k];
-  $("#zlabel").textContent = `z = ${p.z}`;
+  const u = state.resultUnit || "unknown";
+  $("#zlabel").textContent = UNIT_SYMBOLS[u] ? `z = ${p.z} ${UNIT_SYMBOLS[u]}` : `z = ${p.z} (unknown unit)`;
   const ticket = (state.planeTicket = (state.planeTicket || 0) + 1);
   const url = await blobUrl(p.href);
   if (ticket !== state.planeTicket) return;  // the slider moved on while this one loaded
@@ -241,6 +290,9 @@ $("#signin-form").addEventListener("submit", signIn);
 $("#upload").addEventListener("click", doUpload);
 $("#submit-form").addEventListener("submit", submit);
 $("#zslider").addEventListener("input", showPlane);
+$("#dataset").addEventListener("change", showUnits);
+$("#unit").addEventListener("change", showUnits);
+$("#upload-unit").addEventListener("change", showUnits);
 $("#cancel").addEventListener("click", cancel);
 $("#model").addEventListener("change", () => {
   const clm = $("#model").value === "clm";
@@ -255,6 +307,7 @@ function openLinkedJob() {
 window.addEventListener("hashchange", () => { if (state.signedIn) openLinkedJob(); });
 
 $("#token").value = state.token;
+showUnits();
 if (state.token) {
   signIn();
 } else {
