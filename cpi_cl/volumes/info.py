@@ -4,11 +4,15 @@
 ``dataset`` | ``depth`` (a ``depth.tif``), planes, z range and step, pitches, value range,
 ``unit`` (canonical, :mod:`cpi_cl.units`; ``unknown`` when the file does not say),
 provenance); :func:`summary_lines` turns it into text for people, and says so when the unit is
-unknown.
+unknown. A dataset (``.npz``, HDF5, or a Zarr v3 group ``x.zarr`` / ``x.zarr.zip``) also reports
+how Gamma is stored (``chunking``) and the estimated peak memory of a refocus of it
+(``refocus_memory``: in-core vs streamed); HDF5 and Zarr Gammas are read slab by slab for this.
 """
 
 from __future__ import annotations
 
+import hashlib
+import math
 import os
 from pathlib import Path
 
@@ -75,15 +79,56 @@ def describe_volume(vol: Volume) -> dict:
             **_values([vol.data]), "meta": jsonable(vol.meta)}
 
 
+#: in-core refocus peak / Gamma's float32 bytes: Gamma in RAM plus its padded device-layout copy
+#: and the stage-1 intermediate (the CLM dataset: Gamma 0.87 GB, peak 2.1 GB)
+IN_CORE_FACTOR = 2.4
+
+
+def refocus_memory(shape, chunks, file_itemsize: int = 4) -> dict:
+    """Estimated peak memory (bytes) of refocusing a Gamma of ``shape`` stored in ``chunks``:
+    ``in_core`` (all of Gamma in one process and on the device: about
+    :data:`IN_CORE_FACTOR` x its float32 bytes) and ``streamed_min`` (the smallest useful
+    ``--memory-budget``: three slabs of one chunk's rows along axis 0 - one on the device, one
+    read ahead, one being decoded - plus one decoded chunk). A streamed refocus stays within
+    the budget it is given; the engine's ``MemoryPlan`` (``refocus -v``) has the exact figure
+    for a given plan."""
+    gamma = math.prod(int(s) for s in shape) * 4
+    row = math.prod(int(s) for s in shape[1:]) * 4
+    chunk_rows = int(chunks[0]) if chunks else 1
+    chunk = math.prod(int(c) for c in chunks) * file_itemsize if chunks else row
+    return {"gamma_bytes": gamma, "in_core": int(IN_CORE_FACTOR * gamma),
+            "streamed_min": 3 * chunk_rows * row + chunk,
+            "basis": f"in-core ~{IN_CORE_FACTOR} x Gamma; streamed: 3 slabs of one chunk's "
+                     "rows + one chunk, or the --memory-budget given"}
+
+
 def describe_dataset(path: Path) -> dict:
     from cpi_cl.dataset import gamma_sha256, load_dataset
 
-    ds = load_dataset(path)
+    ds = load_dataset(path, lazy=True)
     g = ds.gamma
-    return {"kind": "dataset", "gamma_shape": list(g.shape), "four_d": ds.four_d,
+    if getattr(g, "is_lazy", False):
+        chunking = {"storage": g.storage, "chunks": list(g.chunks),
+                    "chunk_bytes": g.chunk_bytes, "compression": g.compression,
+                    "file_dtype": str(g.file_dtype.newbyteorder("="))}
+        mem = refocus_memory(g.shape, g.chunks, g.file_dtype.itemsize)
+        lo, hi, h = math.inf, -math.inf, hashlib.sha256()
+        for _, slab in g.iter_slabs():  # each slab checked finite as it is read
+            lo, hi = min(lo, float(slab.min())), max(hi, float(slab.max()))
+            h.update(slab)
+        g.close()
+        values = {"value_min": lo, "value_max": hi, "finite": True}
+        digest = h.hexdigest()
+    else:
+        chunking = {"storage": "in-memory (npz)", "chunks": None, "chunk_bytes": None,
+                    "compression": [], "file_dtype": "float32"}
+        mem = refocus_memory(g.shape, None)
+        values, digest = _values([g]), gamma_sha256(g)
+    fmt = {"format": "zarr"} if chunking["storage"] == "zarr" else {}
+    return {**fmt, "kind": "dataset", "gamma_shape": list(g.shape), "four_d": ds.four_d,
             "pitch_a": list(ds.pitch_a), "pitch_b": list(ds.pitch_b),
             "offset_a": list(ds.offset_a), "offset_b": list(ds.offset_b), "unit": ds.unit,
-            "gamma_sha256": gamma_sha256(g), **_values([g])}
+            "gamma_sha256": digest, **values, "chunking": chunking, "refocus_memory": mem}
 
 
 def _is_dataset(path: Path, fmt: str) -> bool:
@@ -93,6 +138,17 @@ def _is_dataset(path: Path, fmt: str) -> bool:
                 return "gamma" in f.files
         except (OSError, ValueError, EOFError) as exc:
             raise CPIError(f"{path} is not a readable .npz file: {exc}") from exc
+    if fmt == "ome-zarr":  # a Zarr v3 group holding a Gamma array is a dataset
+        from cpi_cl.zarr_reader import open_store
+
+        try:
+            store = open_store(path)
+        except CPIError:
+            return False
+        try:
+            return store.size("gamma/zarr.json") is not None
+        finally:
+            store.close()
     if fmt == "hdf5":
         import h5py
 
@@ -175,6 +231,15 @@ def summary_lines(d: dict) -> list[str]:
                   + (f" {symbol(unit)}" if is_known(unit) else ""),
                   f"  values {d['value_min']:.6g} ... {d['value_max']:.6g}",
                   f"  gamma sha256 {d['gamma_sha256']}"]
+        ch, mem = d.get("chunking"), d.get("refocus_memory")
+        if ch:
+            chunks = f", chunks {tuple(ch['chunks'])}" if ch.get("chunks") else ""
+            comp = f", {'+'.join(ch['compression'])}" if ch.get("compression") else ""
+            lines.append(f"  storage {ch['storage']}{chunks}{comp}")
+        if mem:
+            lines.append(f"  refocus peak memory: in-core ~{mem['in_core'] / 1e6:.4g} MB, "
+                         f"streamed from ~{mem['streamed_min'] / 1e6:.4g} MB "
+                         "(--memory-budget)")
         return lines
     if d["kind"] == "depth":
         from cpi_cl.volumes.depthfile import depth_summary_lines
