@@ -9,25 +9,12 @@ import numpy as np
 
 from cpi_cl import __version__
 from cpi_cl.dataset import Dataset
-from cpi_cl.errors import CPIError
+from cpi_cl.engines import ENGINES, make_engine
 from cpi_cl.optics import RefocusPlan
 from cpi_cl.planes import plan_layouts
 from cpi_cl.stack import Plane, Stack
 
-ENGINES = ("opencl", "reference")
-
-
-def make_engine(name: str = "opencl", **kwargs):
-    """An engine by name: ``opencl`` (default) or ``reference`` (NumPy float64)."""
-    if name == "opencl":
-        from cpi_cl.engines.opencl import OpenCLEngine
-
-        return OpenCLEngine(**kwargs)
-    if name == "reference":
-        from cpi_cl.engines.reference import ReferenceEngine
-
-        return ReferenceEngine()
-    raise CPIError(f"unknown engine {name!r}; choose one of {', '.join(ENGINES)}")
+__all__ = ["ENGINES", "make_engine", "refocus_stack"]  # the factory: cpi_cl.engines
 
 
 def refocus_stack(

@@ -134,9 +134,13 @@ _CACHE: OrderedDict[tuple, AxisWeights] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 
 
-def _grid_key(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis, method: str) -> tuple:
+def grid_key(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis, method: str) -> tuple:
+    """A value key of one axis operator's geometry (hashable; equal keys give equal weights)."""
     return (grid.coefficients, da, db, method, grid.n_x, float(grid.x[0]), grid.dx, grid.n_t,
             float(grid.t[0]), grid.dt)
+
+
+_grid_key = grid_key  # the name older callers use
 
 
 def _code_fingerprint() -> str:
@@ -194,7 +198,7 @@ def cached_axis_weights(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis,
     imaging: new gamma, same optics), reuse the operator instead of rebuilding it; so does
     another process (the next CLI run, a service worker, a batch task).
     """
-    key = _grid_key(grid, da, db, method)
+    key = grid_key(grid, da, db, method)
     with _CACHE_LOCK:
         hit = _CACHE.get(key)
         if hit is not None:

@@ -28,7 +28,19 @@
  * MASK_FROM_RANKS, which makes stage 1 contract the aperture mask instead of gamma: the value at
  * (slab k, column c) is 1 when rank_k < threshold[c] (ranks and thresholds built on the host in
  * float64 so that the disk test is exact), and gamma is not read.
+ * INDEX_T (default int; long when a gamma buffer has 2^31 elements or more): the type of the
+ * stage-1 gamma offsets base[k] and of the stage-2 columns col[k]. Every other product that can
+ * pass 2^31 (xa * stride_xa, r * row length, output offsets) is computed in size_t.
+ * ACCUMULATE: the kernels add to out instead of storing (stage 1 summed over slabs of gamma
+ * along axis 0, stage 2 summed over slabs; the host zeroes out first).
+ * GAMMA_OFFSET (tests only): the host added this many floats to every stage-1 offset, the
+ * kernel takes them off the gamma pointer again, so offsets past 2^31 are exercised on a small
+ * buffer (tests/test_engine_operator.py).
  */
+
+#ifndef INDEX_T
+#define INDEX_T int
+#endif
 
 #ifndef NV
 #define NV 2
@@ -60,11 +72,19 @@
 #ifdef UNALIGNED_BUFFERS /* a device whose buffers are not 64-byte aligned: use vloadn */
 #define LOAD_G(v) vload16(v, (__global const float *)g)
 #define LOAD_THR(v) vload16(v, threshold + c0)
+#ifdef ACCUMULATE
+#define STORE(v) vstore16(vload16(v, (__global float *)o) + acc##v, v, (__global float *)o);
+#else
 #define STORE(v) vstore16(acc##v, v, (__global float *)o);
+#endif
 #else
 #define LOAD_G(v) g[v]
 #define LOAD_THR(v) ((__global const int16 *)(threshold + c0))[v]
+#ifdef ACCUMULATE
+#define STORE(v) o[v] += acc##v;
+#else
 #define STORE(v) o[v] = acc##v;
+#endif
 #endif
 #define DECLARE(v) float16 acc##v = (float16)(0.0f);
 #define DECLARE_THR(v) const int16 thr##v = LOAD_THR(v);
@@ -74,7 +94,7 @@
 __kernel void contract_pairs(const int n_rows, const int row0, const int xb_pitch,
                              const int stride_xa, __global const int *row_order,
                              __global const int *row_ptr,
-                             __global const int *base, __global const float *weight,
+                             __global const INDEX_T *base, __global const float *weight,
                              __global const float *gamma, __global const int *threshold,
                              __global float *out)
 {
@@ -99,6 +119,9 @@ __kernel void contract_pairs(const int n_rows, const int row0, const int xb_pitc
     }
 #else
     __global const float *g0 = gamma + (size_t)xa * (size_t)stride_xa + xb0;
+#ifdef GAMMA_OFFSET
+    g0 -= (size_t)GAMMA_OFFSET;
+#endif
     for (int k = k0; k < k1; ++k) {
         const float16 w = (float16)(weight[k]);
         __global const float16 *g = (__global const float16 *)(g0 + base[k]);
@@ -115,7 +138,7 @@ __kernel void contract_pairs(const int n_rows, const int row0, const int xb_pitc
 __kernel void contract_pairs_lanes(const int n_rows, const int row0, const int xb_pitch,
                                    const int stride_xa, const int n_cols,
                                    __global const int *row_order, __global const int *row_ptr,
-                                   __global const int *base, __global const float *weight,
+                                   __global const INDEX_T *base, __global const float *weight,
                                    __global const float *gamma, __global const int *threshold,
                                    __global float *out)
 {
@@ -133,10 +156,17 @@ __kernel void contract_pairs_lanes(const int n_rows, const int row0, const int x
         acc += (base[k] < thr) ? weight[k] : 0.0f;
 #else
     __global const float *g0 = gamma + (size_t)xa * (size_t)stride_xa + (c - xa * xb_pitch);
+#ifdef GAMMA_OFFSET
+    g0 -= (size_t)GAMMA_OFFSET;
+#endif
     for (int k = k0; k < k1; ++k)
         acc += weight[k] * g0[base[k]];
 #endif
+#ifdef ACCUMULATE
+    out[(size_t)r * (size_t)n_cols + c] += acc;
+#else
     out[(size_t)r * (size_t)n_cols + c] = acc;
+#endif
 }
 
 /* Stage 2: each work-item computes output column x for GATHER_ROWS consecutive rows y, so every
@@ -148,7 +178,7 @@ __kernel void contract_pairs_lanes(const int n_rows, const int row0, const int x
 #endif
 
 __kernel void gather_rows(const int n_x, const int n_y, const int row0,
-                          __global const int *row_ptr, __global const int *col,
+                          __global const int *row_ptr, __global const INDEX_T *col,
                           __global const float *weight, __global const float *h,
                           const int h_row0, const int h_stride, __global float *out,
                           const int out0)
@@ -167,10 +197,15 @@ __kernel void gather_rows(const int n_x, const int n_y, const int row0,
     const int k1 = row_ptr[row0 + x + 1];
     for (int k = k0; k < k1; ++k) {
         const float w = weight[k];
-        const int c = col[k];
+        const INDEX_T c = col[k];
         for (int j = 0; j < GATHER_ROWS; ++j)
             acc[j] += w * hr[j][c];
     }
+    __global float *o = out + (size_t)out0 + (size_t)y0 * (size_t)n_x + x;
     for (int j = 0; j < GATHER_ROWS && y0 + j < n_y; ++j)
-        out[out0 + (y0 + j) * n_x + x] = acc[j];
+#ifdef ACCUMULATE
+        o[(size_t)j * (size_t)n_x] += acc[j];
+#else
+        o[(size_t)j * (size_t)n_x] = acc[j];
+#endif
 }

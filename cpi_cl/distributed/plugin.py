@@ -77,14 +77,14 @@ class OpenCLPlugin(WorkerPlugin):
         return None
 
     def _open(self):
-        if self.engine_name == "reference":
-            from cpi_cl.engines.reference import ReferenceEngine
+        from cpi_cl.engines import make_engine
 
-            return ReferenceEngine()
-        from cpi_cl.engines.opencl import OpenCLEngine
+        if self.engine_name == "reference":
+            return make_engine("reference")
         from cpi_cl.opencl_runtime import create_runtime
 
-        return OpenCLEngine(create_runtime(self.spec), h_budget_bytes=self.h_budget_bytes)
+        return make_engine("opencl", create_runtime(self.spec),
+                           h_budget_bytes=self.h_budget_bytes)
 
     # -- what tasks use ----------------------------------------------------------------------
     def get_engine(self):

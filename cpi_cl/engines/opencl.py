@@ -18,11 +18,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cpi_cl.dataset import Dataset, release_pages
-from cpi_cl.errors import DeviceError, ResourceLimitError
+from cpi_cl.engines.budget import MemoryPlan, default_memory_budget
+from cpi_cl.engines.kernel_args import ContractPairsArgs, ContractPairsLanesArgs, GatherRowsArgs
+from cpi_cl.engines.partial import Stage1Partial
+from cpi_cl.errors import CPIError, DeviceError, ResourceLimitError
+from cpi_cl.geometry import DetectorAxis
 from cpi_cl.opencl_runtime import Runtime, default_runtime
 from cpi_cl.optics import RefocusPlan
-from cpi_cl.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask
-from cpi_cl.sampling import AxisWeights, cached_axis_weights
+from cpi_cl.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask, plan_layouts
+from cpi_cl.sampling import AxisWeights, cached_axis_weights, grid_key
 
 KERNELS = "refocus.cl"
 GATHER_ROWS = 8  # rows per stage-2 work-item, the kernel's default
@@ -31,14 +35,18 @@ INT32_MAX = 2**31 - 1
 
 @dataclass
 class Profile:
-    """Seconds spent per phase of the last refocus (device times from OpenCL events)."""
+    """Seconds spent per phase of the last refocus. Device times per kernel (from OpenCL
+    events) only when the engine was made with ``profile=True`` (its queue then profiles)."""
 
     host_weights: float = 0.0
     upload: float = 0.0
     kernels: dict[str, float] = field(default_factory=dict)
     total: float = 0.0
+    enabled: bool = False
 
     def add(self, name: str, event) -> None:
+        if not self.enabled:
+            return
         self.kernels.setdefault(name, 0.0)
         self._pending = getattr(self, "_pending", [])
         self._pending.append((name, event))
@@ -106,10 +114,12 @@ def _concat(ops: list[AxisWeights], index_of: Callable[[AxisWeights], np.ndarray
         rows += op.n_rows
     if offset > INT32_MAX:
         raise ResourceLimitError(f"{offset} sparse weights exceed the 32-bit index range")
-    idx = [index_of(op) for op in ops]
+    idx = np.concatenate([index_of(op) for op in ops]) if ops else np.zeros(0, np.int64)
+    # int32 offsets where they fit (half the index bandwidth), int64 past 2^31 (issue 14)
+    small = idx.size == 0 or int(idx.max()) <= INT32_MAX
     return _Csr(
         np.concatenate(row_ptr).astype(np.int32),
-        np.concatenate(idx).astype(np.int32) if idx else np.zeros(0, np.int32),
+        idx.astype(np.int32 if small else np.int64),
         np.concatenate([op.weight for op in ops]).astype(np.float32),
         row0,
     )
@@ -162,7 +172,8 @@ def _checked_host_operators(z: dict, wy, wx, shape, pitch: int, batches):
             return None
         row_ptr, index, weight = (z[n] for n in names)
         n_rows, nnz = sum(op.n_rows for op in ops), sum(op.nnz for op in ops)
-        if not (row_ptr.dtype == index.dtype == np.int32 and weight.dtype == np.float32
+        if not (row_ptr.dtype == np.int32 and index.dtype in (np.int32, np.int64)
+                and weight.dtype == np.float32
                 and row_ptr.shape == (n_rows + 1,) and index.shape == weight.shape == (nnz,)):
             return None
         if not (row_ptr[0] == 0 and row_ptr[-1] == nnz and np.all(np.diff(row_ptr) >= 0)
@@ -209,8 +220,61 @@ def _fingerprint() -> str:
     return _FINGERPRINT
 
 
+class _Geometry:
+    """What an operator keeps of a dataset: its detector axes (never Gamma)."""
+
+    def __init__(self, ds: Dataset) -> None:
+        self.four_d = ds.four_d
+        self.shape = tuple(int(n) for n in ds.gamma.shape)
+        axes = ("x", "y") if ds.four_d else ("x",)
+        self._a = {ax: ds.axis_a(ax) for ax in axes}
+        self._b = {ax: ds.axis_b(ax) for ax in axes}
+
+    def axis_a(self, axis: str) -> DetectorAxis:
+        return self._a[axis]
+
+    def axis_b(self, axis: str) -> DetectorAxis:
+        return self._b[axis]
+
+    def key(self) -> tuple:
+        return (self.shape, tuple(sorted(self._a.items())), tuple(sorted(self._b.items())))
+
+
+def slab_bounds(n0: int, slab_rows: int) -> list[tuple[int, int]]:
+    """``[(a0, a1), ...]``: axis 0 cut into slabs of ``slab_rows`` rows (the last may be
+    shorter)."""
+    return [(a, min(a + slab_rows, n0)) for a in range(0, n0, max(1, slab_rows))]
+
+
+def slab_csr(row_ptr: np.ndarray, index: np.ndarray, weight: np.ndarray, stride: int,
+             a0: int, a1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The part of a CSR operator over Gamma (offsets ``index = a * stride + rest`` with ``a``
+    the axis-0 index) that reads rows ``a0 <= a < a1``, with offsets into that slab
+    (``index - a0 * stride``, int64); same rows, so ``row_ptr`` keeps its length."""
+    index = np.asarray(index, dtype=np.int64)
+    a = index // stride
+    keep = (a >= a0) & (a < a1)
+    n_rows = row_ptr.size - 1
+    rows = np.repeat(np.arange(n_rows), np.diff(row_ptr))
+    counts = np.bincount(rows[keep], minlength=n_rows)
+    ptr = np.zeros(n_rows + 1, np.int64)
+    np.cumsum(counts, out=ptr[1:])
+    return ptr.astype(np.int32), index[keep] - a0 * stride, weight[keep]
+
+
+def _index_array(index: np.ndarray, long: bool) -> np.ndarray:
+    return np.ascontiguousarray(index, dtype=np.int64 if long else np.int32)
+
+
 class OpenCLEngine:
-    """Refocus on an OpenCL device. ``h_budget_bytes`` bounds the stage-1 intermediate."""
+    """Refocus on an OpenCL device.
+
+    ``h_budget_bytes`` bounds the stage-1 intermediate of one batch of planes;
+    ``memory_budget`` (bytes, default :func:`cpi_cl.engines.budget.default_memory_budget`)
+    bounds everything the refocus allocates, and decides in-core or slabs; ``slab_rows`` forces
+    slabs of that many rows of Gamma along axis 0 (tests, benchmarks); ``profile=True`` times
+    every kernel with OpenCL events (its own profiling queue); ``index_base_offset`` is a test
+    aid (see ``GAMMA_OFFSET`` in ``kernels/refocus.cl``)."""
 
     name = "opencl"
 
@@ -222,7 +286,13 @@ class OpenCLEngine:
         local_rows: int | None = None,
         vectors: int | None = None,
         stage1: str | None = None,
+        memory_budget: int | None = None,
+        slab_rows: int | None = None,
+        profile: bool = False,
+        index_base_offset: int = 0,
     ) -> None:
+        import pyopencl as cl
+
         self.rt = runtime or default_runtime()
         self.h_budget_bytes = int(h_budget_bytes)
         self.local_rows = local_rows or (8 if self.rt.is_cpu else 32)
@@ -231,9 +301,21 @@ class OpenCLEngine:
         self.stage1 = stage1 or ("blocks" if self.rt.is_cpu else "lanes")
         if self.stage1 not in ("blocks", "lanes"):
             raise ValueError(f"stage1 must be 'blocks' or 'lanes', got {self.stage1!r}")
-        self.profile = Profile()
+        self.memory_budget = None if memory_budget is None else int(memory_budget)
+        self.slab_rows = None if slab_rows is None else max(1, int(slab_rows))
+        self.profiling = bool(profile)
+        self.index_base_offset = int(index_base_offset)
+        if self.index_base_offset % 64:
+            raise ValueError("index_base_offset must be a multiple of 64 floats (alignment)")
+        # profiling only when asked: the runtime's shared queue may profile, this one not
+        props = cl.command_queue_properties.PROFILING_ENABLE if self.profiling else 0
+        try:
+            self.queue = cl.CommandQueue(self.rt.context, self.rt.device, properties=props)
+        except cl.Error as exc:
+            raise DeviceError(f"cannot open a queue on {self.rt.describe()}: {exc}") from exc
+        self.profile = Profile(enabled=self.profiling)
         self._pool: dict[str, object] = {}
-        self._prepared: tuple | None = None
+        self._last: tuple[tuple, OpenCLOperator] | None = None
 
     def device_description(self) -> str:
         return self.rt.describe()
@@ -260,7 +342,43 @@ class OpenCLEngine:
         self._gather_local(self.rt.kernel(KERNELS, "gather_rows"))
         return {k: v for k, v in self.rt.work_sizes.items() if k in (name, "gather_rows")}
 
+    def memory_budget_choice(self, memory_budget: int | None = None) -> tuple[int, str]:
+        """``(bytes, why)`` of the budget a prepare would use."""
+        if memory_budget is not None:
+            return int(memory_budget), "given"
+        if self.memory_budget is not None:
+            return self.memory_budget, "given"
+        return default_memory_budget(self.rt)
+
     # ----------------------------------------------------------------------------------------
+    def prepare(self, ds: Dataset, plan: RefocusPlan, layouts: list[PlaneLayout] | None = None,
+                *, memory_budget: int | None = None) -> OpenCLOperator:
+        """The operator for this geometry (never reads Gamma). The last one is kept and handed
+        back for an equal geometry (a value key: shape, detector axes, every plane's grids,
+        interpolation, aperture, correction, budget), so a live-imaging loop builds it once."""
+        if layouts is None:
+            layouts = plan_layouts(ds, plan)
+        geom = _Geometry(ds)
+        key = self._geometry_key(geom, plan, layouts, memory_budget)
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        self._last = None  # free the old operator's buffers before building the next
+        budget, source = self.memory_budget_choice(memory_budget)
+        with _device_errors(self.rt):
+            op = OpenCLOperator(self, geom, plan, layouts, budget, source)
+        self._last = (key, op)
+        return op
+
+    def _geometry_key(self, geom: _Geometry, plan: RefocusPlan, layouts, memory_budget) -> tuple:
+        m = plan.interpolation
+        lays = tuple(
+            (grid_key(lay.gx, geom.axis_a("x"), geom.axis_b("x"), m),
+             None if lay.gy is None else grid_key(lay.gy, geom.axis_a("y"), geom.axis_b("y"), m))
+            for lay in layouts)
+        return (geom.key(), m, plan.correction, repr(plan.aperture), lays,
+                memory_budget if memory_budget is not None else self.memory_budget,
+                self.h_budget_bytes, self.slab_rows)
+
     def refocus(
         self,
         ds: Dataset,
@@ -269,19 +387,10 @@ class OpenCLEngine:
         progress: Callable[[int], None] | None = None,
     ) -> list[np.ndarray]:
         """Refocus every layout; returns float32 images. ``progress(k)`` after plane k."""
-        import pyopencl as cl
-
         t0 = time.perf_counter()
-        self.profile = Profile()
-        try:
-            if ds.four_d:
-                images = self._refocus_4d(ds, plan, layouts, progress)
-            else:
-                images = self._refocus_2d(ds, plan, layouts, progress)
-        except cl.MemoryError as exc:
-            raise ResourceLimitError(f"the OpenCL device ran out of memory: {exc}") from exc
-        except cl.Error as exc:
-            raise DeviceError(f"OpenCL failure on {self.rt.describe()}: {exc}") from exc
+        self.profile = Profile(enabled=self.profiling)
+        op = self.prepare(ds, plan, layouts)
+        images = op.apply(ds.gamma, progress)
         self.profile.total = time.perf_counter() - t0
         return images
 
@@ -300,13 +409,15 @@ class OpenCLEngine:
     def release(self) -> None:
         """Free the device buffers and operators kept between calls."""
         self._pool.clear()
-        self._prepared = None
+        self._last = None
 
     def _buffer(self, host: np.ndarray | None = None, nbytes: int = 0):
         import pyopencl as cl
 
         mf = cl.mem_flags
         if host is not None:
+            if host.nbytes == 0:
+                host = np.zeros(1, host.dtype)
             return cl.Buffer(self.rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=host)
         return cl.Buffer(self.rt.context, mf.READ_WRITE, size=max(int(nbytes), 4))
 
@@ -318,252 +429,12 @@ class OpenCLEngine:
                 f"{limit / 2**20:.0f} MiB ({self.rt.describe()})"
             )
 
-    def _weights(self, ds: Dataset, layouts: list[PlaneLayout], axis: str, method: str):
-        da, db = ds.axis_a(axis), ds.axis_b(axis)
-        return [
-            cached_axis_weights(lay.gx if axis == "x" else lay.gy, da, db, method)
-            for lay in layouts
-        ]
-
-    def _gather_all(
-        self, layouts, csr_x: _Csr, bufs_x, h_buf, h_rows, h_stride, out_buf, out_offsets, planes
-    ) -> None:
-        """Stage 2 for ``planes`` (indices), reading H rows starting at ``h_rows[p]``."""
-        knl = self.rt.kernel(KERNELS, "gather_rows")
-        for p in planes:
-            lay = layouts[p]
-            n_x = lay.gx.n_x
-            n_y = 1 if lay.gy is None else lay.gy.n_x
-            lx = self._gather_local(knl)
-            gsize = (-(-n_x // lx) * lx, -(-n_y // GATHER_ROWS))
-            ev = knl(
-                self.rt.queue,
-                gsize,
-                (lx, 1),
-                np.int32(n_x),
-                np.int32(n_y),
-                np.int32(csr_x.row0[p]),
-                *bufs_x,
-                h_buf,
-                np.int32(h_rows[p]),
-                np.int32(h_stride),
-                out_buf,
-                np.int32(out_offsets[p]),
-            )
-            self.profile.add("gather_rows", ev)
-
-    def _read_images(self, out_buf, layouts, out_offsets, total) -> list[np.ndarray]:
-        import pyopencl as cl
-
-        host = np.empty(total, dtype=np.float32)
-        cl.enqueue_copy(self.rt.queue, host, out_buf)
-        return [
-            host[o : o + int(np.prod(lay.shape))].reshape(lay.shape).copy()
-            for lay, o in zip(layouts, out_offsets, strict=True)
-        ]
-
-    def _csr_buffers(self, csr: _Csr):
-        return (self._buffer(csr.row_ptr), self._buffer(csr.index), self._buffer(csr.weight))
-
-    @staticmethod
-    def _offsets(layouts) -> tuple[list[int], int]:
-        sizes = [int(np.prod(lay.shape)) for lay in layouts]
-        offs = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        if offs[-1] > INT32_MAX:
-            raise ResourceLimitError("stack output exceeds 2^31 pixels; refocus fewer planes")
-        return [int(o) for o in offs[:-1]], int(offs[-1])
-
-    # ----------------------------------------------------------------------------------------
-    def _refocus_2d(self, ds, plan, layouts, progress):
-        t = time.perf_counter()
-        wx = self._weights(ds, layouts, "x", plan.interpolation)
-        nxb = ds.gamma.shape[1]
-        csr_x = _concat(wx, lambda op: op.ia * nxb + op.ib)
-        self.profile.host_weights = time.perf_counter() - t
-        g = ds.gamma
-        mask = None
-        if plan.aperture is not None:
-            mask = aperture_mask(ds, plan.aperture)
-            g = np.where(mask, g, np.float32(0))
-        t = time.perf_counter()
-        g_buf = self._buffer(np.ascontiguousarray(g, dtype=np.float32))
-        bufs_x = self._csr_buffers(csr_x)
-        out_offsets, total = self._offsets(layouts)
-        out_buf = self._buffer(nbytes=4 * total)
-        self.profile.upload = time.perf_counter() - t
-        for p in range(len(layouts)):
-            self._gather_all(layouts, csr_x, bufs_x, g_buf, [0] * len(layouts), 0, out_buf,
-                             out_offsets, [p])
-            if progress is not None:
-                self.rt.queue.finish()
-                progress(p + 1)  # a cancel raised here stops after this plane
-        images = self._read_images(out_buf, layouts, out_offsets, total)
-        self.profile.settle()
-        if plan.correction:
-            for k, op in enumerate(wx):
-                div = op.row_sums() if mask is None else op.apply(mask.astype(np.float64))
-                images[k] = (images[k] / np.maximum(div, 1.0)).astype(np.float32)
-        return images
-
-    # ----------------------------------------------------------------------------------------
-    def _upload_gamma_4d(self, ds: Dataset, plan: RefocusPlan, pitch: int):
-        """Gamma in a device buffer as ``[ya, xa, yb, pitch]``: xb rows zero-padded to ``pitch``,
-        the aperture cut applied slab by slab (no full-size masked copy on the host)."""
-        import pyopencl as cl
-
-        g = ds.gamma
-        nya, nxa, nyb, nxb = g.shape
-        nbytes = 4 * nya * nxa * nyb * pitch
-        self._check_alloc(nbytes, "gamma")
-        buf = self._scratch("gamma", nbytes)
-        # Filled through a write-invalidate map: zero-copy on CPU devices (no second host copy
-        # of gamma), one staging copy on discrete GPUs.
-        mapped, _ = cl.enqueue_map_buffer(
-            self.rt.queue,
-            buf,
-            cl.map_flags.WRITE_INVALIDATE_REGION,
-            0,
-            (nya, nxa, nyb, pitch),
-            np.float32,
-            is_blocking=True,
-        )
-        try:
-            mapped[..., nxb:] = 0.0
-            if plan.aperture is not None:
-                r2 = plan.aperture.radius**2
-                ux = aperture_coordinate_sq(ds, plan.aperture, "x")  # [xa, xb]
-                vy = aperture_coordinate_sq(ds, plan.aperture, "y")  # [ya, yb]
-            # slab by slab, so that a file-mapped gamma keeps one slab resident
-            for ya in range(nya):
-                if plan.aperture is None:
-                    mapped[ya, ..., :nxb] = g[ya]
-                else:
-                    keep = vy[ya][None, :, None] <= (r2 - ux)[:, None, :]
-                    np.multiply(g[ya], keep, out=mapped[ya, ..., :nxb])
-                release_pages(g[ya])
-        finally:
-            mapped.base.release()
-        return buf
-
-    def _mask_ranks(self, ds: Dataset, plan: RefocusPlan, pitch: int):
-        """Ranks of the y aperture coordinates and per-(xa, xb) thresholds (exact disk test);
-        thresholds are ``[xa, pitch]`` with 0 (nothing inside) in the padding."""
-        r2 = plan.aperture.radius**2
-        vy = aperture_coordinate_sq(ds, plan.aperture, "y")
-        ux = aperture_coordinate_sq(ds, plan.aperture, "x")
-        levels = np.unique(vy)
-        rank = np.searchsorted(levels, vy).astype(np.int32)  # [ya, yb]
-        thr = np.zeros((ux.shape[0], pitch), np.int32)
-        thr[:, : ux.shape[1]] = np.searchsorted(levels, r2 - ux, side="right")
-        return rank, thr.reshape(-1)
-
-    def _refocus_4d(self, ds, plan, layouts, progress):
-        g = ds.gamma
-        nya, nxa, nyb, nxb = g.shape
-        nv = self.vectors or (choose_vector_count(nxb) if self.stage1 == "blocks" else 1)
-        pitch = -(-nxb // (16 * nv)) * 16 * nv
-        stride_ya = nxa * nyb * pitch
-        if nya * stride_ya > INT32_MAX:
-            raise ResourceLimitError(f"gamma has {g.size} elements; at most 2^31 are supported")
-        t = time.perf_counter()
-        wy = self._weights(ds, layouts, "y", plan.interpolation)
-        wx = self._weights(ds, layouts, "x", plan.interpolation)
-        n_cols = nxa * pitch
-        prep = self._prepare_operators(wy, wx, layouts, (nya, nxa, nyb, nxb), pitch)
-        csr_y, csr_x, bufs_y, bufs_x, batches, orders = prep
-        self.profile.host_weights = time.perf_counter() - t
-
-        opts = (f"-DNV={nv}", *self.rt.alignment_options())
-        t = time.perf_counter()
-        g_buf = self._upload_gamma_4d(ds, plan, pitch)
-        out_offsets, total = self._offsets(layouts)
-        out_buf = self._scratch("out", 4 * total)
-        self.profile.upload = time.perf_counter() - t
-
-        max_rows = max(sum(layouts[p].gy.n_x for p in b) for b in batches)
-        self._check_alloc(4 * max_rows * n_cols, "the stage-1 intermediate")
-        h_buf = self._scratch("h", 4 * max_rows * n_cols)
-        dummy = self._buffer(nbytes=4)
-
-        mask_pass = plan.correction and plan.aperture is not None
-        if mask_pass:
-            rank, thr = self._mask_ranks(ds, plan, pitch)
-            rank_of_entry = np.concatenate([rank[op.ia, op.ib] for op in wy]).astype(np.int32)
-            rank_bufs = (bufs_y[0], self._buffer(rank_of_entry), bufs_y[2])
-            thr_buf = self._buffer(thr)
-            div_buf = self._scratch("divisor", 4 * total)
-        lanes = self.stage1 == "lanes"
-        name = "contract_pairs_lanes" if lanes else "contract_pairs"
-
-        def stage1(options, y_bufs, data_buf, threshold_buf, batch, order) -> None:
-            knl = self.rt.kernel(KERNELS, name, options)
-            n_rows = sum(layouts[p].gy.n_x for p in batch)
-            common = (np.int32(n_rows), np.int32(csr_y.row0[batch[0]]), np.int32(pitch),
-                      np.int32(nyb * pitch))
-            if lanes:
-                ln = self._stage1_local(name, knl)
-                ev = knl(self.rt.queue, (-(-n_cols // ln) * ln, n_rows), (ln, 1), *common,
-                         np.int32(n_cols), order, *y_bufs, data_buf, threshold_buf, h_buf)
-            else:
-                lr = self._stage1_local(name, knl)
-                gsize = (-(-n_rows // lr) * lr, nxa, pitch // (16 * nv))
-                ev = knl(self.rt.queue, gsize, (lr, 1, 1), *common, order, *y_bufs, data_buf,
-                         threshold_buf, h_buf)
-            self.profile.add(name, ev)
-
-        def stage2(batch, out, report: bool) -> None:
-            rows = np.cumsum([0] + [layouts[p].gy.n_x for p in batch[:-1]]).tolist()
-            h_rows = dict(zip(batch, rows, strict=True))
-            for p in batch:
-                self._gather_all(layouts, csr_x, bufs_x, h_buf, h_rows, n_cols, out,
-                                 out_offsets, [p])
-                if report and progress is not None:
-                    # per plane, so that a cancel raised from progress stops within one plane
-                    self.rt.queue.finish()
-                    progress(p + 1)
-
-        # Batches are consecutive planes. Each batch makes one pass over gamma for all its
-        # planes (and, with the aperture correction, one over the mask); progress is reported
-        # per plane after its last gather.
-        for batch, order in zip(batches, orders, strict=True):
-            stage1(opts, bufs_y, g_buf, dummy, batch, order)
-            stage2(batch, out_buf, report=not mask_pass)
-            if mask_pass:
-                stage1(opts + ("-DMASK_FROM_RANKS",), rank_bufs, dummy, thr_buf, batch, order)
-                stage2(batch, div_buf, report=True)
-            self.rt.queue.finish()
-        images = self._read_images(out_buf, layouts, out_offsets, total)
-        if plan.correction:
-            if mask_pass:
-                divisors = self._read_images(div_buf, layouts, out_offsets, total)
-            else:
-                divisors = [np.outer(oy.row_sums(), ox.row_sums())
-                            for oy, ox in zip(wy, wx, strict=True)]
-            for k, div in enumerate(divisors):
-                images[k] = (images[k] / np.maximum(div, 1.0)).astype(np.float32)
-        self.profile.settle()
-        return images
-
-    def _prepare_operators(self, wy, wx, layouts, shape, pitch: int):
-        """Device CSR operators, batches and stage-1 visiting orders for these planes; kept for
-        the next call when the operators are the same (a repeated geometry: the operator cache
-        hands back the same objects), so a live-imaging loop skips this host work."""
-        nya, nxa, nyb, nxb = shape
-        key = (tuple(map(id, wy)), tuple(map(id, wx)), shape, pitch, self.h_budget_bytes)
-        if self._prepared is not None and self._prepared[0] == key:
-            return self._prepared[2]
-        batches = self._batches([lay.gy.n_x for lay in layouts], nxa * pitch)
-        host = _host_operators_cached(wy, wx, shape, pitch, batches)
-        csr_y, csr_x, order_arrays = host
-        orders = [self._buffer(o) for o in order_arrays]
-        prep = (csr_y, csr_x, self._csr_buffers(csr_y), self._csr_buffers(csr_x), batches, orders)
-        # the operators are held too, so their ids cannot be reused while the key is alive
-        self._prepared = (key, (wy, wx), prep)
-        return prep
-
-    def _batches(self, rows_per_plane: list[int], n_cols: int) -> list[list[int]]:
-        """Group consecutive planes so that each batch's H fits ``h_budget_bytes``."""
-        limit = max(1, self.h_budget_bytes // (4 * n_cols))
+    def _batches(self, rows_per_plane: list[int], n_cols: int,
+                 h_bytes: int | None = None) -> list[list[int]]:
+        """Group consecutive planes so that each batch's H fits ``h_bytes`` (default
+        ``h_budget_bytes``)."""
+        budget = self.h_budget_bytes if h_bytes is None else int(h_bytes)
+        limit = max(1, budget // (4 * n_cols))
         batches, current, used = [], [], 0
         for p, r in enumerate(rows_per_plane):
             if current and used + r > limit:
@@ -573,3 +444,693 @@ class OpenCLEngine:
             used += r
         batches.append(current)
         return batches
+
+
+class _device_errors:
+    """OpenCL errors as the package's typed errors."""
+
+    def __init__(self, rt: Runtime) -> None:
+        self.rt = rt
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, et, exc, tb):
+        import pyopencl as cl
+
+        if exc is None or not isinstance(exc, cl.Error):
+            return False
+        if isinstance(exc, cl.MemoryError):
+            raise ResourceLimitError(f"the OpenCL device ran out of memory: {exc}") from exc
+        raise DeviceError(f"OpenCL failure on {self.rt.describe()}: {exc}") from exc
+
+
+class _Reader:
+    """Reads slabs of Gamma in a thread, one ahead of the consumer: ``next()`` hands back the
+    slab asked for last and starts reading the following one (``np.asarray(g[a0:a1])`` for a
+    lazy Gamma; a copy for an ndarray, so that the file pages of a mapped one are read here)."""
+
+    def __init__(self, gamma, slabs: list[tuple[int, int]]) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.gamma, self.slabs, self.k = gamma, slabs, 0
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cpi-cl-slab")
+        self.future = self.pool.submit(self._read, *slabs[0]) if slabs else None
+
+    def _read(self, a0: int, a1: int) -> np.ndarray:
+        g = self.gamma
+        if isinstance(g, np.ndarray):
+            view = g[a0:a1]
+            out = np.array(view, dtype=np.float32, order="C", copy=True)
+            release_pages(view)
+            return out
+        return np.ascontiguousarray(g[a0:a1], dtype=np.float32)
+
+    def next(self) -> np.ndarray:
+        raw = self.future.result()
+        self.k += 1
+        self.future = (self.pool.submit(self._read, *self.slabs[self.k])
+                       if self.k < len(self.slabs) else None)
+        return raw
+
+    def close(self) -> None:
+        if self.future is not None:
+            self.future.cancel()
+        self.pool.shutdown(wait=True)
+
+
+class OpenCLOperator:
+    """A refocus built once from geometry (:meth:`OpenCLEngine.prepare`), applied to any Gamma
+    of its shape (:meth:`apply`), or slab by slab (:meth:`partial`, :meth:`finish`).
+
+    Named device buffers (:attr:`buffers`): ``y_row_ptr``, ``y_index``, ``y_weight`` (stage 1,
+    the whole of axis 0), ``x_row_ptr``, ``x_col``, ``x_weight`` (stage 2), ``order<b>`` (the
+    visiting order of batch b), per slab ``y<s>_row_ptr``... when streaming, and the mask
+    pass's ``rank`` and ``threshold``; Gamma, H and the stack live in the engine's pool
+    (``gamma``, ``h``, ``out``, ``divisor``). :attr:`memory` is the memory plan."""
+
+    def __init__(self, engine: OpenCLEngine, geom: _Geometry, plan: RefocusPlan,
+                 layouts: list[PlaneLayout], budget: int, budget_source: str) -> None:
+        self.engine, self.rt, self.geom, self.plan = engine, engine.rt, geom, plan
+        self.layouts = list(layouts)
+        self.shape = geom.shape
+        self.four_d = geom.four_d
+        self.mask_pass = plan.correction and plan.aperture is not None and geom.four_d
+        self.buffers: dict[str, object] = {}
+        self._divisors: list[np.ndarray] | None = None
+        sizes = [int(np.prod(lay.shape)) for lay in self.layouts]
+        offs = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        if offs[-1] > INT32_MAX:
+            raise ResourceLimitError("stack output exceeds 2^31 pixels; refocus fewer planes")
+        self.out_offsets, self.total = [int(o) for o in offs[:-1]], int(offs[-1])
+        t = time.perf_counter()
+        if self.four_d:
+            self._prepare_4d(budget, budget_source)
+        else:
+            self._prepare_2d(budget, budget_source)
+        engine.profile.host_weights = time.perf_counter() - t
+
+    # -- geometry ------------------------------------------------------------------------------
+    def _weights(self, axis: str) -> list[AxisWeights]:
+        da, db = self.geom.axis_a(axis), self.geom.axis_b(axis)
+        m = self.plan.interpolation
+        return [cached_axis_weights(lay.gx if axis == "x" else lay.gy, da, db, m)
+                for lay in self.layouts]
+
+    def _plan_slabs(self, budget: int, source: str, fixed: int, per_row: int, h_bytes: int,
+                    row_raw: int, in_core_extra: int, touched: Callable[[int], np.ndarray],
+                    n_batches: int) -> MemoryPlan:
+        """In-core when everything fits ``budget`` (and no slab size is forced), else the
+        largest slabs that fit, and the loop order that reads Gamma the fewest times."""
+        n0 = self.shape[0]
+        gamma_bytes = n0 * row_raw
+        forced = self.engine.slab_rows
+        if (forced is None or forced >= n0) and fixed + in_core_extra <= budget:
+            return MemoryPlan(budget, source, True, n0, n0, 1, n_batches, "batch-outer", fixed,
+                              per_row, h_bytes, gamma_bytes, gamma_bytes,
+                              fixed + in_core_extra)
+        rows = forced if forced is not None else (budget - fixed) // per_row
+        if rows < 1:
+            raise ResourceLimitError(
+                f"a memory budget of {budget / 2**20:.1f} MiB is too small for this refocus: "
+                f"it needs {(fixed + per_row) / 2**20:.1f} MiB with slabs of one row of gamma "
+                f"({fixed / 2**20:.1f} MiB for operators, H and the stack)")
+        rows = min(int(rows), n0)
+        slabs = slab_bounds(n0, rows)
+        # touched[b]: bool per slab, whether batch b reads it
+        t = np.array([touched(b) for b in range(n_batches)]).reshape(n_batches, len(slabs))
+        nbytes = np.array([(a1 - a0) * row_raw for a0, a1 in slabs], np.int64)
+        batch_outer = int((t * nbytes).sum())
+        slab_outer = int((t.any(axis=0) * nbytes).sum())
+        order = "slab-outer" if slab_outer < batch_outer else "batch-outer"
+        return MemoryPlan(budget, source, False, n0, rows, len(slabs), n_batches, order, fixed,
+                          per_row, h_bytes, gamma_bytes, min(batch_outer, slab_outer),
+                          fixed + rows * per_row)
+
+    def _touched(self, ops: list[AxisWeights], batches: list[list[int]], slab_rows: int,
+                 n_slabs: int) -> Callable[[int], np.ndarray]:
+        def touched(b: int) -> np.ndarray:
+            hit = np.zeros(n_slabs, bool)
+            for p in batches[b]:
+                if ops[p].nnz:
+                    hit[np.unique(ops[p].ia) // slab_rows] = True
+            return hit
+        return touched
+
+    # -- 4D ------------------------------------------------------------------------------------
+    def _prepare_4d(self, budget: int, source: str) -> None:
+        eng = self.engine
+        nya, nxa, nyb, nxb = self.shape
+        self.nv = eng.vectors or (choose_vector_count(nxb) if eng.stage1 == "blocks" else 1)
+        self.pitch = pitch = -(-nxb // (16 * self.nv)) * 16 * self.nv
+        self.stride_ya = nxa * nyb * pitch
+        self.n_cols = n_cols = nxa * pitch
+        wy, wx = self._weights("y"), self._weights("x")
+        self.wy, self.wx = wy, wx
+        rows_per_plane = [lay.gy.n_x for lay in self.layouts]
+        nnz_y, nnz_x = sum(op.nnz for op in wy), sum(op.nnz for op in wx)
+        n_rows = sum(rows_per_plane)
+        # bytes of the operators (device + the host copy while uploading) and of the stack
+        # (device out [+ divisor], host copy and the images)
+        ops_bytes = 2 * (4 * (n_rows + 1) + 12 * nnz_y + 4 * (sum(lay.gx.n_x for lay in
+                                                                   self.layouts) + 1)
+                         + 8 * nnz_x + 4 * n_rows)
+        out_bytes = 4 * self.total * (3 + (1 if self.mask_pass else 0))
+        row_dev = 4 * nxa * nyb * pitch
+        row_raw = 4 * nxa * nyb * nxb
+        # one slab on the device, the next one and the current one (raw) on the host; a device
+        # with its own memory also stages the mapped slab on the host
+        per_row = row_dev + 2 * row_raw + (0 if self.rt.is_cpu else row_dev)
+        h_limit = eng.h_budget_bytes
+
+        def fixed_for(h_lim: int):
+            batches = eng._batches(rows_per_plane, n_cols, h_lim)
+            h = 4 * n_cols * max(sum(rows_per_plane[p] for p in b) for b in batches)
+            return batches, h, ops_bytes + out_bytes + h
+
+        batches, h, fixed = fixed_for(h_limit)
+        in_core_extra = nya * row_dev + min(nya, 8) * row_raw
+        if fixed + in_core_extra > budget or eng.slab_rows is not None:
+            # streaming: H may take at most a quarter of what is left beyond operators and stack
+            room = (budget - ops_bytes - out_bytes) // 4
+            one_plane = 4 * n_cols * max(rows_per_plane)
+            if room < h:
+                batches, h, fixed = fixed_for(max(one_plane, room))
+        n_slabs_guess = None
+        plan = None
+        for _ in range(2):  # the slab size decides the touched table; compute it for that size
+            rows_guess = (eng.slab_rows if eng.slab_rows is not None
+                          else max(1, (budget - fixed) // per_row))
+            n_slabs_guess = len(slab_bounds(nya, min(rows_guess, nya)))
+            plan = self._plan_slabs(budget, source, fixed, per_row, h, row_raw, in_core_extra,
+                                    self._touched(wy, batches, min(rows_guess, nya),
+                                                  n_slabs_guess), len(batches))
+            if plan.in_core or plan.n_slabs == n_slabs_guess:
+                break
+        self.memory = plan
+        self.batches = batches
+        host = _host_operators_cached(wy, wx, (nya, nxa, nyb, nxb), pitch, batches)
+        self.csr_y, self.csr_x, order_arrays = host
+        self.batch_rows = [sum(rows_per_plane[p] for p in b) for b in batches]
+        self.slabs = slab_bounds(nya, plan.slab_rows)
+        off = eng.index_base_offset
+        slab_elems = plan.slab_rows * self.stride_ya
+        self.long_index = slab_elems + off > INT32_MAX
+        b = self.buffers
+        b["x_row_ptr"] = eng._buffer(self.csr_x.row_ptr)
+        b["x_col"] = eng._buffer(self.csr_x.index.astype(np.int32))
+        b["x_weight"] = eng._buffer(self.csr_x.weight)
+        for k, o in enumerate(order_arrays):
+            b[f"order{k}"] = eng._buffer(o)
+        if plan.in_core:
+            b["y_row_ptr"] = eng._buffer(self.csr_y.row_ptr)
+            b["y_index"] = eng._buffer(_index_array(self.csr_y.index.astype(np.int64) + off,
+                                                    self.long_index))
+            b["y_weight"] = eng._buffer(self.csr_y.weight)
+            self.slab_touch = [[0] for _ in batches]
+        else:
+            tbl = self._touched(wy, batches, plan.slab_rows, len(self.slabs))
+            self.slab_touch = [list(np.flatnonzero(tbl(k))) for k in range(len(batches))]
+            for s in sorted({s for t in self.slab_touch for s in t}):
+                a0, a1 = self.slabs[s]
+                ptr, idx, w = slab_csr(self.csr_y.row_ptr, self.csr_y.index, self.csr_y.weight,
+                                       self.stride_ya, a0, a1)
+                b[f"y{s}_row_ptr"] = eng._buffer(ptr)
+                b[f"y{s}_index"] = eng._buffer(_index_array(idx + off, self.long_index))
+                b[f"y{s}_weight"] = eng._buffer(w)
+        self.stage1_name = "contract_pairs_lanes" if eng.stage1 == "lanes" else "contract_pairs"
+        self.options = (f"-DNV={self.nv}", *self.rt.alignment_options())
+        # work sizes asked from the compiled kernels
+        self.stage1_local = eng._stage1_local(
+            self.stage1_name, self.rt.kernel(KERNELS, self.stage1_name, self._opts()))
+        self.gather_local = eng._gather_local(self.rt.kernel(KERNELS, "gather_rows"))
+
+    def _opts(self, *, accumulate: bool = False, mask: bool = False) -> tuple[str, ...]:
+        opts = self.options
+        if mask:
+            return (*opts, "-DMASK_FROM_RANKS")
+        if self.long_index:
+            opts = (*opts, "-DINDEX_T=long")
+        if self.engine.index_base_offset:
+            opts = (*opts, f"-DGAMMA_OFFSET={self.engine.index_base_offset}")
+        if accumulate:
+            opts = (*opts, "-DACCUMULATE")
+        return opts
+
+    def _stage1(self, batch_index: int, y_bufs: tuple, data_buf, threshold_buf, h_buf,
+                options: tuple[str, ...]) -> None:
+        eng, name = self.engine, self.stage1_name
+        batch = self.batches[batch_index]
+        knl = self.rt.kernel(KERNELS, name, options)
+        n_rows = self.batch_rows[batch_index]
+        order = self.buffers[f"order{batch_index}"]
+        row0 = self.csr_y.row0[batch[0]]
+        row_ptr, base, weight = y_bufs
+        if name == "contract_pairs_lanes":
+            ln, n_cols = self.stage1_local, self.n_cols
+            args = ContractPairsLanesArgs(n_rows, row0, self.pitch, self.shape[2] * self.pitch,
+                                          n_cols, order, row_ptr, base, weight, data_buf,
+                                          threshold_buf, h_buf)
+            ev = knl(eng.queue, (-(-n_cols // ln) * ln, n_rows), (ln, 1), *args.positional())
+        else:
+            lr = self.stage1_local
+            gsize = (-(-n_rows // lr) * lr, self.shape[1], self.pitch // (16 * self.nv))
+            args = ContractPairsArgs(n_rows, row0, self.pitch, self.shape[2] * self.pitch,
+                                     order, row_ptr, base, weight, data_buf, threshold_buf,
+                                     h_buf)
+            ev = knl(eng.queue, gsize, (lr, 1, 1), *args.positional())
+        eng.profile.add(name, ev)
+
+    def _gather(self, planes, h_buf, h_rows, h_stride: int, out_buf, *, col=None,
+                accumulate: bool = False, options: tuple[str, ...] = (),
+                progress: Callable[[int], None] | None = None) -> None:
+        """Stage 2 for ``planes``, plane p reading H rows from ``h_rows[p]``."""
+        eng = self.engine
+        opts = (*options, "-DACCUMULATE") if accumulate else tuple(options)
+        knl = self.rt.kernel(KERNELS, "gather_rows", opts)
+        row_ptr, col_buf, weight = col or (self.buffers["x_row_ptr"], self.buffers["x_col"],
+                                           self.buffers["x_weight"])
+        lx = self.gather_local
+        for p in planes:
+            lay = self.layouts[p]
+            n_x, n_y = lay.gx.n_x, 1 if lay.gy is None else lay.gy.n_x
+            args = GatherRowsArgs(n_x, n_y, self.csr_x.row0[p], row_ptr, col_buf, weight, h_buf,
+                                  h_rows[p], h_stride, out_buf, self.out_offsets[p])
+            ev = knl(eng.queue, (-(-n_x // lx) * lx, -(-n_y // GATHER_ROWS)), (lx, 1),
+                     *args.positional())
+            eng.profile.add("gather_rows", ev)
+            if progress is not None:
+                # per plane, so that a cancel raised from progress stops within one plane
+                eng.queue.finish()
+                progress(p + 1)
+
+    def _h_rows(self, batch: list[int]) -> dict[int, int]:
+        rows = np.cumsum([0] + [self.layouts[p].gy.n_x for p in batch[:-1]]).tolist()
+        return dict(zip(batch, rows, strict=True))
+
+    def _fill(self, buf, nbytes: int) -> None:
+        import pyopencl as cl
+
+        cl.enqueue_fill_buffer(self.engine.queue, buf, np.float32(0), 0, int(nbytes))
+
+    def _read_out(self, out_buf) -> list[np.ndarray]:
+        import pyopencl as cl
+
+        host = np.empty(self.total, dtype=np.float32)
+        cl.enqueue_copy(self.engine.queue, host, out_buf)
+        return [host[o : o + int(np.prod(lay.shape))].reshape(lay.shape).copy()
+                for lay, o in zip(self.layouts, self.out_offsets, strict=True)]
+
+    def _pack(self, mapped: np.ndarray, raw: np.ndarray, a0: int) -> None:
+        """Rows ``a0...`` of Gamma (``raw``) into a mapped ``[rows, xa, yb, pitch]`` slab:
+        xb padded with zeros, the aperture cut applied row by row."""
+        nxb = self.shape[3]
+        mapped[..., nxb:] = 0.0
+        ap = self.plan.aperture
+        if ap is None:
+            mapped[..., :nxb] = raw
+            return
+        r2 = ap.radius**2
+        ux = self._ux if hasattr(self, "_ux") else aperture_coordinate_sq(self.geom, ap, "x")
+        vy = self._vy if hasattr(self, "_vy") else aperture_coordinate_sq(self.geom, ap, "y")
+        self._ux, self._vy = ux, vy
+        for i in range(raw.shape[0]):
+            keep = vy[a0 + i][None, :, None] <= (r2 - ux)[:, None, :]
+            np.multiply(raw[i], keep, out=mapped[i, ..., :nxb])
+
+    def _map_slab(self, buf, rows: int):
+        import pyopencl as cl
+
+        _, nxa, nyb, _ = self.shape
+        mapped, _ = cl.enqueue_map_buffer(self.engine.queue, buf,
+                                          cl.map_flags.WRITE_INVALIDATE_REGION, 0,
+                                          (rows, nxa, nyb, self.pitch), np.float32,
+                                          is_blocking=True)
+        return mapped
+
+    def _upload_in_core(self, gamma):
+        """All of Gamma into the device buffer ``gamma`` as ``[ya, xa, yb, pitch]``, through a
+        write-invalidate map (zero-copy on CPU devices, one staging copy on GPUs), read in
+        pieces of a few rows (one slab of a file-mapped or lazy Gamma resident at a time)."""
+        eng = self.engine
+        nya, nxa, nyb, nxb = self.shape
+        nbytes = 4 * nya * self.stride_ya
+        eng._check_alloc(nbytes, "gamma")
+        buf = eng._scratch("gamma", nbytes)
+        mapped = self._map_slab(buf, nya)
+        try:
+            step = max(1, (64 << 20) // (4 * nxa * nyb * nxb))
+            for a0 in range(0, nya, step):
+                a1 = min(a0 + step, nya)
+                raw = gamma[a0:a1]
+                self._pack(mapped[a0:a1], raw, a0)
+                if isinstance(raw, np.ndarray):
+                    release_pages(raw)
+        finally:
+            mapped.base.release()
+        return buf
+
+    # -- divisors (geometry only: computed once per operator) ----------------------------------
+    def divisors(self) -> list[np.ndarray] | None:
+        """The correction's divisor per plane (None without correction): from the axis row
+        sums when there is no aperture, else the aperture mask refocused on the device (one
+        pass, kept for the operator's life)."""
+        if not self.plan.correction:
+            return None
+        if self._divisors is None:
+            with _device_errors(self.rt):
+                self._divisors = self._compute_divisors()
+        return self._divisors
+
+    def _compute_divisors(self) -> list[np.ndarray]:
+        if not self.four_d:
+            if self.plan.aperture is None:
+                return [op.row_sums() for op in self.wx]
+            mask = aperture_mask(self.geom, self.plan.aperture).astype(np.float64)
+            return [op.apply(mask) for op in self.wx]
+        if not self.mask_pass:
+            return [np.outer(oy.row_sums(), ox.row_sums())
+                    for oy, ox in zip(self.wy, self.wx, strict=True)]
+        eng = self.engine
+        ap = self.plan.aperture
+        r2 = ap.radius**2
+        vy = aperture_coordinate_sq(self.geom, ap, "y")
+        ux = aperture_coordinate_sq(self.geom, ap, "x")
+        levels = np.unique(vy)
+        rank = np.searchsorted(levels, vy).astype(np.int32)  # [ya, yb]
+        thr = np.zeros((ux.shape[0], self.pitch), np.int32)
+        thr[:, : ux.shape[1]] = np.searchsorted(levels, r2 - ux, side="right")
+        rank_of_entry = np.concatenate([rank[op.ia, op.ib] for op in self.wy]).astype(np.int32)
+        b = self.buffers
+        row_ptr = b["y_row_ptr"] if "y_row_ptr" in b else eng._buffer(self.csr_y.row_ptr)
+        weight = b["y_weight"] if "y_weight" in b else eng._buffer(self.csr_y.weight)
+        bufs = (row_ptr, eng._buffer(rank_of_entry), weight)
+        thr_buf = eng._buffer(thr.reshape(-1))
+        h_buf = self._h_buffer()
+        div_buf = eng._scratch("divisor", 4 * self.total)
+        dummy = eng._buffer(nbytes=4)
+        for k, batch in enumerate(self.batches):
+            self._stage1(k, bufs, dummy, thr_buf, h_buf, self._opts(mask=True))
+            self._gather(batch, h_buf, self._h_rows(batch), self.n_cols, div_buf)
+        eng.queue.finish()
+        return self._read_out(div_buf)
+
+    def _h_buffer(self):
+        nbytes = 4 * max(self.batch_rows) * self.n_cols
+        self.engine._check_alloc(nbytes, "the stage-1 intermediate")
+        return self.engine._scratch("h", nbytes)
+
+    def _correct(self, images: list[np.ndarray]) -> list[np.ndarray]:
+        divs = self.divisors()
+        if divs is None:
+            return images
+        return [(img / np.maximum(div, 1.0)).astype(np.float32)
+                for img, div in zip(images, divs, strict=True)]
+
+    # -- apply -----------------------------------------------------------------------------------
+    def _check_gamma(self, gamma) -> None:
+        shape = tuple(int(n) for n in getattr(gamma, "shape", ()))
+        if shape != self.shape:
+            raise CPIError(f"this operator was prepared for gamma of shape {self.shape}, "
+                           f"got {shape}")
+
+    def apply(self, gamma, progress: Callable[[int], None] | None = None) -> list[np.ndarray]:
+        """Refocus ``gamma`` (the prepared shape; an ndarray or a lazy array sliced along axis
+        0); float32 images, ``progress(k)`` after plane k (an exception raised from it stops
+        the run)."""
+        self._check_gamma(gamma)
+        with _device_errors(self.rt):
+            if not self.four_d:
+                return self._apply_2d(gamma, progress)
+            if self.memory.in_core:
+                return self._apply_4d_in_core(gamma, progress)
+            return self._apply_4d_slabs(gamma, progress)
+
+    def _apply_4d_in_core(self, gamma, progress) -> list[np.ndarray]:
+        eng = self.engine
+        self.divisors()  # before the pass over gamma: the mask pass shares H
+        t = time.perf_counter()
+        g_buf = self._upload_in_core(gamma)
+        out_buf = eng._scratch("out", 4 * self.total)
+        eng.profile.upload = time.perf_counter() - t
+        h_buf = self._h_buffer()
+        dummy = eng._buffer(nbytes=4)
+        bufs = (self.buffers["y_row_ptr"], self.buffers["y_index"], self.buffers["y_weight"])
+        # Batches are consecutive planes. Each batch makes one pass over gamma for all its
+        # planes; progress is reported per plane after its gather.
+        for k, batch in enumerate(self.batches):
+            self._stage1(k, bufs, g_buf, dummy, h_buf, self._opts())
+            self._gather(batch, h_buf, self._h_rows(batch), self.n_cols, out_buf,
+                         progress=progress)
+        eng.queue.finish()
+        images = self._read_out(out_buf)
+        eng.profile.settle()
+        return self._correct(images)
+
+    def _slab_bufs(self, s: int) -> tuple:
+        b = self.buffers
+        return (b[f"y{s}_row_ptr"], b[f"y{s}_index"], b[f"y{s}_weight"])
+
+    def _apply_4d_slabs(self, gamma, progress) -> list[np.ndarray]:
+        """Gamma streamed in slabs (see :class:`cpi_cl.engines.budget.MemoryPlan`):
+        ``batch-outer``: per batch, every slab it touches adds its stage 1 into H, then stage
+        2; ``slab-outer``: per slab, every batch's stage 1 and stage 2, added to the stack."""
+        eng = self.engine
+        self.divisors()
+        h_buf = self._h_buffer()
+        out_buf = eng._scratch("out", 4 * self.total)
+        slab_bytes = 4 * self.memory.slab_rows * self.stride_ya
+        eng._check_alloc(slab_bytes, "a slab of gamma")
+        g_buf = eng._scratch("gamma", slab_bytes)
+        dummy = eng._buffer(nbytes=4)
+        h_bytes = 4 * max(self.batch_rows) * self.n_cols
+        if self.memory.loop_order == "batch-outer":
+            sequence = [(k, s) for k, t in enumerate(self.slab_touch) for s in t]
+        else:
+            sequence = [(k, s) for s in sorted({s for t in self.slab_touch for s in t})
+                        for k, t in enumerate(self.slab_touch) if s in t]
+        reads, last = [], None
+        for _, s in sequence:  # consecutive pairs of one slab read it once
+            if s != last:
+                reads.append(s)
+            last = s
+        reader = _Reader(gamma, [self.slabs[s] for s in reads])
+        t_read = 0.0
+        try:
+            batch_done = [not t for t in self.slab_touch]
+            reported = 0
+            if self.memory.loop_order == "slab-outer":
+                self._fill(out_buf, 4 * self.total)
+            current, last_of = None, {}
+            for i, (k, _) in enumerate(sequence):
+                last_of[k] = i
+            for i, (k, s) in enumerate(sequence):
+                if s != current:
+                    t = time.perf_counter()
+                    raw = reader.next()
+                    t_read += time.perf_counter() - t
+                    a0, a1 = self.slabs[s]
+                    mapped = self._map_slab(g_buf, a1 - a0)  # waits for the previous kernels
+                    try:
+                        self._pack(mapped, raw, a0)
+                    finally:
+                        mapped.base.release()
+                    del raw
+                    current = s
+                batch = self.batches[k]
+                if self.memory.loop_order == "batch-outer":
+                    if i == 0 or sequence[i - 1][0] != k:
+                        self._fill(h_buf, h_bytes)
+                    self._stage1(k, self._slab_bufs(s), g_buf, dummy, h_buf,
+                                 self._opts(accumulate=True))
+                    if last_of[k] == i:
+                        self._gather(batch, h_buf, self._h_rows(batch), self.n_cols, out_buf)
+                        batch_done[k] = True
+                else:
+                    self._stage1(k, self._slab_bufs(s), g_buf, dummy, h_buf, self._opts())
+                    self._gather(batch, h_buf, self._h_rows(batch), self.n_cols, out_buf,
+                                 accumulate=True)
+                    if last_of[k] == i:
+                        batch_done[k] = True
+                reported = self._report(batch_done, reported, progress)
+            # batches no slab touches (batch-outer): H zero, stage 2 gives zeros
+            for k, t in enumerate(self.slab_touch):
+                if not t and self.memory.loop_order == "batch-outer":
+                    self._fill(h_buf, h_bytes)
+                    self._gather(self.batches[k], h_buf, self._h_rows(self.batches[k]),
+                                 self.n_cols, out_buf)
+            self._report([True] * len(self.batches), reported, progress)
+        finally:
+            reader.close()
+        eng.queue.finish()
+        eng.profile.upload = t_read
+        images = self._read_out(out_buf)
+        eng.profile.settle()
+        return self._correct(images)
+
+    def _report(self, batch_done: list[bool], reported: int, progress) -> int:
+        """Report planes of the finished leading batches (in order); returns planes reported."""
+        if progress is None:
+            return reported
+        k = 0
+        while k < len(self.batches) and batch_done[k]:
+            k += 1
+        upto = self.batches[k - 1][-1] + 1 if k else 0
+        if upto > reported:
+            self.engine.queue.finish()
+            for p in range(reported, upto):
+                progress(p + 1)
+        return max(reported, upto)
+
+    # -- 2D --------------------------------------------------------------------------------------
+    def _prepare_2d(self, budget: int, source: str) -> None:
+        eng = self.engine
+        nxa, nxb = self.shape
+        self.wx = wx = self._weights("x")
+        self.wy = []
+        self.csr_x = _concat(wx, lambda op: op.ia * nxb + op.ib)
+        self.batches = [list(range(len(self.layouts)))]
+        nnz = sum(op.nnz for op in wx)
+        row_raw = 4 * nxb
+        fixed = 2 * (4 * (self.total + len(self.layouts)) + 12 * nnz) + 3 * 4 * self.total
+        per_row = 3 * row_raw
+        n_slabs_rows = (eng.slab_rows if eng.slab_rows is not None
+                        else max(1, (budget - fixed) // per_row))
+        rows_guess = min(n_slabs_rows, nxa)
+        n_guess = len(slab_bounds(nxa, rows_guess))
+        self.memory = self._plan_slabs(budget, source, fixed, per_row, 0, row_raw,
+                                       2 * nxa * row_raw,
+                                       self._touched(wx, self.batches, rows_guess, n_guess), 1)
+        self.slabs = slab_bounds(nxa, self.memory.slab_rows)
+        off = 0
+        self.long_index = self.memory.slab_rows * nxb > INT32_MAX
+        self.options = ()
+        b = self.buffers
+        b["x_row_ptr"] = eng._buffer(self.csr_x.row_ptr)
+        b["x_weight"] = eng._buffer(self.csr_x.weight)
+        if self.memory.in_core:
+            b["x_col"] = eng._buffer(_index_array(self.csr_x.index, self.long_index))
+            self.slab_touch = [[0]]
+        else:
+            tbl = self._touched(wx, self.batches, self.memory.slab_rows, len(self.slabs))
+            self.slab_touch = [list(np.flatnonzero(tbl(0)))]
+            for s in self.slab_touch[0]:
+                a0, a1 = self.slabs[s]
+                ptr, idx, w = slab_csr(self.csr_x.row_ptr, self.csr_x.index, self.csr_x.weight,
+                                       nxb, a0, a1)
+                b[f"x{s}_row_ptr"] = eng._buffer(ptr)
+                b[f"x{s}_col"] = eng._buffer(_index_array(idx + off, self.long_index))
+                b[f"x{s}_weight"] = eng._buffer(w)
+        self.gather_local = eng._gather_local(self.rt.kernel(KERNELS, "gather_rows",
+                                                             self._opts_2d()))
+
+    def _opts_2d(self) -> tuple[str, ...]:
+        return ("-DINDEX_T=long",) if self.long_index else ()
+
+    def _masked_2d(self, raw: np.ndarray, a0: int) -> np.ndarray:
+        ap = self.plan.aperture
+        if ap is None:
+            return np.ascontiguousarray(raw, dtype=np.float32)
+        ux = aperture_coordinate_sq(self.geom, ap, "x")[a0 : a0 + raw.shape[0]]
+        return np.where(ux <= ap.radius**2, raw, np.float32(0)).astype(np.float32)
+
+    def _apply_2d(self, gamma, progress) -> list[np.ndarray]:
+        eng = self.engine
+        zeros = [0] * len(self.layouts)
+        out_buf = eng._buffer(nbytes=4 * self.total)
+        opts = self._opts_2d()
+        if self.memory.in_core:
+            t = time.perf_counter()
+            g_buf = eng._buffer(self._masked_2d(np.asarray(gamma[0 : self.shape[0]]), 0))
+            eng.profile.upload = time.perf_counter() - t
+            self._gather(range(len(self.layouts)), g_buf, zeros, 0, out_buf, options=opts,
+                         progress=progress)
+        else:
+            self._fill(out_buf, 4 * self.total)
+            reads = self.slab_touch[0]
+            reader = _Reader(gamma, [self.slabs[s] for s in reads])
+            try:
+                for s in reads:
+                    a0, _ = self.slabs[s]
+                    g_buf = eng._buffer(self._masked_2d(reader.next(), a0))
+                    b = self.buffers
+                    self._gather(range(len(self.layouts)), g_buf, zeros, 0, out_buf,
+                                 col=(b[f"x{s}_row_ptr"], b[f"x{s}_col"], b[f"x{s}_weight"]),
+                                 accumulate=True, options=opts)
+            finally:
+                reader.close()
+            self._report([True], 0, progress)
+        eng.queue.finish()
+        images = self._read_out(out_buf)
+        eng.profile.settle()
+        return self._correct(images)
+
+    # -- partials ----------------------------------------------------------------------------------
+    def partial(self, gamma_slab: np.ndarray, start: int) -> Stage1Partial:
+        """The uncorrected images of rows ``start ... start + len(gamma_slab) - 1`` of Gamma
+        along axis 0 alone (float64): add the partials of disjoint slabs covering axis 0, then
+        :meth:`finish`."""
+        g = np.ascontiguousarray(gamma_slab, dtype=np.float32)
+        a0, n = int(start), int(g.shape[0]) if g.ndim else 0
+        if g.shape[1:] != self.shape[1:] or a0 < 0 or a0 + n > self.shape[0] or n < 1:
+            raise CPIError(f"a slab of shape {g.shape} at row {a0} is not part of gamma of "
+                           f"shape {self.shape}")
+        rows = np.zeros(self.shape[0], np.int64)
+        rows[a0 : a0 + n] = 1
+        with _device_errors(self.rt):
+            images = self._partial_4d(g, a0) if self.four_d else self._partial_2d(g, a0)
+        return Stage1Partial([img.astype(np.float64) for img in images], rows)
+
+    def _partial_4d(self, g: np.ndarray, a0: int) -> list[np.ndarray]:
+        eng = self.engine
+        n = g.shape[0]
+        off = eng.index_base_offset
+        ptr, idx, w = slab_csr(self.csr_y.row_ptr, self.csr_y.index, self.csr_y.weight,
+                               self.stride_ya, a0, a0 + n)
+        long_index = n * self.stride_ya + off > INT32_MAX
+        saved, self.long_index = self.long_index, long_index
+        try:
+            bufs = (eng._buffer(ptr), eng._buffer(_index_array(idx + off, long_index)),
+                    eng._buffer(w))
+            nbytes = 4 * n * self.stride_ya
+            eng._check_alloc(nbytes, "a slab of gamma")
+            g_buf = eng._scratch("gamma", nbytes)
+            mapped = self._map_slab(g_buf, n)
+            try:
+                self._pack(mapped, g, a0)
+            finally:
+                mapped.base.release()
+            h_buf = self._h_buffer()
+            out_buf = eng._scratch("out", 4 * self.total)
+            dummy = eng._buffer(nbytes=4)
+            for k, batch in enumerate(self.batches):
+                self._stage1(k, bufs, g_buf, dummy, h_buf, self._opts())
+                self._gather(batch, h_buf, self._h_rows(batch), self.n_cols, out_buf)
+            eng.queue.finish()
+        finally:
+            self.long_index = saved
+        return self._read_out(out_buf)
+
+    def _partial_2d(self, g: np.ndarray, a0: int) -> list[np.ndarray]:
+        eng = self.engine
+        n, nxb = g.shape
+        ptr, idx, w = slab_csr(self.csr_x.row_ptr, self.csr_x.index, self.csr_x.weight, nxb,
+                               a0, a0 + n)
+        long_index = n * nxb > INT32_MAX
+        opts = ("-DINDEX_T=long",) if long_index else ()
+        col = (eng._buffer(ptr), eng._buffer(_index_array(idx, long_index)), eng._buffer(w))
+        out_buf = eng._buffer(nbytes=4 * self.total)
+        g_buf = eng._buffer(self._masked_2d(g, a0))
+        self._gather(range(len(self.layouts)), g_buf, [0] * len(self.layouts), 0, out_buf,
+                     col=col, options=opts)
+        eng.queue.finish()
+        return self._read_out(out_buf)
+
+    def finish(self, partial: Stage1Partial) -> list[np.ndarray]:
+        """Float32 images from the sum of the partials of every row of Gamma (the correction
+        applied here)."""
+        if partial.rows.shape != (self.shape[0],) or len(partial.images) != len(self.layouts):
+            raise CPIError("this partial belongs to another refocus operator")
+        partial.check_complete()
+        images = [np.asarray(img, dtype=np.float32) for img in partial.images]
+        return self._correct(images)

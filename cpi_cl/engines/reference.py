@@ -11,10 +11,12 @@ from collections.abc import Callable
 import numpy as np
 
 from cpi_cl.dataset import Dataset
+from cpi_cl.engines.partial import Stage1Partial
+from cpi_cl.errors import CPIError
 from cpi_cl.geometry import AxisGrid
 from cpi_cl.interpolation import stencil as _stencil
 from cpi_cl.optics import RefocusPlan
-from cpi_cl.planes import PlaneLayout, aperture_mask
+from cpi_cl.planes import PlaneLayout, aperture_mask, plan_layouts
 
 
 def _refocus_2d(g: np.ndarray, ds: Dataset, gx: AxisGrid, method: str) -> np.ndarray:
@@ -54,6 +56,68 @@ def _refocus_4d(g: np.ndarray, ds: Dataset, gx: AxisGrid, gy: AxisGrid, method: 
     return image
 
 
+class ReferenceOperator:
+    """The reference refocus of one geometry (:meth:`ReferenceEngine.prepare`): float64, Gamma
+    read whole (``np.asarray(gamma[0:n])``); slabs and partials as the OpenCL operator's."""
+
+    def __init__(self, ds: Dataset, plan: RefocusPlan, layouts: list[PlaneLayout]) -> None:
+        self.ds, self.plan, self.layouts = ds, plan, list(layouts)
+        self.shape = tuple(int(n) for n in ds.gamma.shape)
+        self._char: np.ndarray | None = None
+
+    def _characteristic(self) -> np.ndarray:
+        if self._char is None:
+            ap = self.plan.aperture
+            self._char = (np.ones(self.shape) if ap is None
+                          else aperture_mask(self.ds, ap).astype(np.float64))
+        return self._char
+
+    def _masked(self, g: np.ndarray) -> np.ndarray:
+        g = np.asarray(g, dtype=np.float64)
+        return g if self.plan.aperture is None else g * self._characteristic()
+
+    def _raw(self, g: np.ndarray, lay: PlaneLayout) -> np.ndarray:
+        return ReferenceEngine._one(g, self.ds, lay, self.plan.interpolation)
+
+    def _corrected(self, image: np.ndarray, lay: PlaneLayout) -> np.ndarray:
+        if not self.plan.correction:
+            return image
+        divisor = ReferenceEngine._one(self._characteristic(), self.ds, lay,
+                                       self.plan.interpolation)
+        return image / np.maximum(divisor, 1.0)
+
+    def apply(self, gamma, progress: Callable[[int], None] | None = None) -> list[np.ndarray]:
+        """Float64 images of ``gamma`` (the prepared shape)."""
+        if tuple(gamma.shape) != self.shape:
+            raise CPIError(f"prepared for gamma of shape {self.shape}, got {tuple(gamma.shape)}")
+        g = self._masked(gamma[0 : self.shape[0]])
+        images = []
+        for k, lay in enumerate(self.layouts):
+            images.append(self._corrected(self._raw(g, lay), lay))
+            if progress is not None:
+                progress(k + 1)
+        return images
+
+    def partial(self, gamma_slab: np.ndarray, start: int) -> Stage1Partial:
+        """Uncorrected images of rows ``start...`` of Gamma alone (the rest taken as zero)."""
+        slab = np.asarray(gamma_slab, dtype=np.float64)
+        n = slab.shape[0]
+        if slab.shape[1:] != self.shape[1:] or start < 0 or start + n > self.shape[0]:
+            raise CPIError(f"a slab of shape {slab.shape} at row {start} is not part of gamma "
+                           f"of shape {self.shape}")
+        g = np.zeros(self.shape)
+        g[start : start + n] = slab
+        rows = np.zeros(self.shape[0], np.int64)
+        rows[start : start + n] = 1
+        g = self._masked(g)
+        return Stage1Partial([self._raw(g, lay) for lay in self.layouts], rows)
+
+    def finish(self, partial: Stage1Partial) -> list[np.ndarray]:
+        partial.check_complete()
+        return [self._corrected(img, lay)
+                for img, lay in zip(partial.images, self.layouts, strict=True)]
+
+
 class ReferenceEngine:
     """NumPy float64 engine (eq. 17 on the rectangular grid); returns float64 images."""
 
@@ -62,6 +126,12 @@ class ReferenceEngine:
     def device_description(self) -> str:
         return "NumPy float64 (host)"
 
+    def prepare(self, ds: Dataset, plan: RefocusPlan, layouts: list[PlaneLayout] | None = None,
+                *, memory_budget: int | None = None) -> ReferenceOperator:
+        """The reference operator (Gamma must fit in RAM: ``memory_budget`` is not used)."""
+        return ReferenceOperator(ds, plan, plan_layouts(ds, plan) if layouts is None
+                                 else layouts)
+
     def refocus(
         self,
         ds: Dataset,
@@ -69,21 +139,7 @@ class ReferenceEngine:
         layouts: list[PlaneLayout],
         progress: Callable[[int], None] | None = None,
     ) -> list[np.ndarray]:
-        g = ds.gamma.astype(np.float64)
-        char = np.ones_like(g)
-        if plan.aperture is not None:
-            char = aperture_mask(ds, plan.aperture).astype(np.float64)
-            g = g * char
-        images = []
-        for k, lay in enumerate(layouts):
-            image = self._one(g, ds, lay, plan.interpolation)
-            if plan.correction:
-                divisor = self._one(char, ds, lay, plan.interpolation)
-                image = image / np.maximum(divisor, 1.0)
-            images.append(image)
-            if progress is not None:
-                progress(k + 1)
-        return images
+        return self.prepare(ds, plan, layouts).apply(ds.gamma, progress)
 
     @staticmethod
     def _one(g: np.ndarray, ds: Dataset, lay: PlaneLayout, method: str) -> np.ndarray:

@@ -1,0 +1,95 @@
+"""Refocus engines: the :class:`Engine` protocol and :func:`make_engine`, the one factory.
+
+An engine turns a dataset's Gamma and a :class:`~cpi_cl.optics.RefocusPlan` into images. It
+does so in two steps that callers may also take apart:
+
+``op = engine.prepare(ds, plan, layouts, memory_budget=...)``
+    everything that depends on the geometry only (pitches, offsets, Gamma's shape, the planes):
+    sparse weights, visiting orders, batches of planes, device buffers, work sizes and the
+    memory plan (in-core or slabs of Gamma along axis 0). Gamma is never read.
+``op.apply(gamma, progress)``
+    refocus any Gamma of the prepared shape (an ndarray or a lazy chunked array with ``shape``,
+    ``dtype`` and ``g[a0:a1]`` slicing along axis 0, contract C1); the images are float32
+    (opencl) or float64 (reference), ``[y, x]`` in 4D and ``[x]`` in 2D.
+
+``op.partial(slab, start)`` / ``op.finish(sum_of_partials)`` split ``apply`` over slabs of
+Gamma along axis 0 (``ya`` in 4D ``gamma[ya, xa, yb, xb]``, ``xa`` in 2D ``gamma[xa, xb]``):
+each partial is a :class:`Stage1Partial` (additive, picklable), so slabs can be refocused where
+they are read and summed by a tree reduction.
+
+``engine.refocus(ds, plan, layouts, progress)`` is ``prepare`` then ``apply(ds.gamma)``.
+
+A new engine goes in a module of this package: a class with ``name``,
+``device_description()``, ``prepare()`` returning an object with ``layouts``, ``apply()``,
+``partial()`` and ``finish()``, and ``refocus()``; add its name to :data:`ENGINES` and a branch
+to :func:`make_engine`; test it against :class:`~cpi_cl.engines.reference.ReferenceEngine`
+(tests/test_engines.py's random geometry).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+from cpi_cl.engines.partial import Stage1Partial
+from cpi_cl.errors import CPIError
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    import numpy as np
+
+    from cpi_cl.dataset import Dataset
+    from cpi_cl.optics import RefocusPlan
+    from cpi_cl.planes import PlaneLayout
+
+#: engine names accepted by :func:`make_engine` (and ``cpi-cl refocus --engine``)
+ENGINES = ("opencl", "reference")
+
+__all__ = ["ENGINES", "Engine", "PreparedRefocus", "Stage1Partial", "make_engine"]
+
+
+@runtime_checkable
+class PreparedRefocus(Protocol):
+    """A refocus operator built once from geometry, applied to any Gamma of its shape."""
+
+    layouts: list[PlaneLayout]
+
+    def apply(self, gamma: Any, progress: Callable[[int], None] | None = None
+              ) -> list[np.ndarray]: ...
+
+    def partial(self, gamma_slab: np.ndarray, start: int) -> Stage1Partial: ...
+
+    def finish(self, partial: Stage1Partial) -> list[np.ndarray]: ...
+
+
+@runtime_checkable
+class Engine(Protocol):
+    """What :func:`cpi_cl.refocus.refocus_stack`, the service and the Dask tasks use."""
+
+    name: str
+
+    def device_description(self) -> str: ...
+
+    def prepare(self, ds: Dataset, plan: RefocusPlan, layouts: list[PlaneLayout] | None = None,
+                *, memory_budget: int | None = None) -> PreparedRefocus: ...
+
+    def refocus(self, ds: Dataset, plan: RefocusPlan, layouts: list[PlaneLayout],
+                progress: Callable[[int], None] | None = None) -> list[np.ndarray]: ...
+
+
+def make_engine(name: str = "opencl", runtime=None, **options) -> Engine:
+    """The engine called ``name``: ``opencl`` (default; ``runtime`` = a
+    :class:`cpi_cl.opencl_runtime.Runtime`, default the process-wide one; ``options`` as
+    :class:`~cpi_cl.engines.opencl.OpenCLEngine`: ``memory_budget``, ``h_budget_bytes``,
+    ``profile``...) or ``reference`` (NumPy float64 on the host, no options)."""
+    if name == "opencl":
+        from cpi_cl.engines.opencl import OpenCLEngine
+
+        return OpenCLEngine(runtime, **options)
+    if name == "reference":
+        from cpi_cl.engines.reference import ReferenceEngine
+
+        unknown = sorted(set(options) - {"memory_budget"})
+        if unknown or runtime is not None:
+            raise CPIError(f"the reference engine takes no options (got {unknown or 'runtime'})")
+        return ReferenceEngine()
+    raise CPIError(f"unknown engine {name!r}; choose one of {', '.join(ENGINES)}")

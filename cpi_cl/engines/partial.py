@@ -1,0 +1,48 @@
+"""Stage-1 partial results: the additive piece of a refocus that one slab of Gamma gives."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cpi_cl.errors import CPIError
+
+
+@dataclass
+class Stage1Partial:
+    """The refocused images of the rows of Gamma seen so far, before the correction.
+
+    Refocusing is linear in Gamma, and a slab ``gamma[a0:a1]`` (axis 0: ``ya`` in 4D, ``xa`` in
+    2D) contributes exactly the weights whose axis-0 pixel lies in it; so the images of disjoint
+    slabs add up to the images of their union. ``images`` are float64, one per plane (``[y, x]``
+    in 4D, ``[x]`` in 2D); ``rows[a]`` counts how often axis-0 index ``a`` has been added
+    (:meth:`PreparedRefocus.finish` wants every row exactly once). Picklable: numpy arrays only.
+    """
+
+    images: list[np.ndarray]
+    rows: np.ndarray  # int64 [n0]
+
+    def __add__(self, other: Stage1Partial) -> Stage1Partial:
+        if not isinstance(other, Stage1Partial):
+            return NotImplemented
+        if self.rows.shape != other.rows.shape or len(self.images) != len(other.images):
+            raise CPIError("partials of different refocus operators cannot be added")
+        for a, b in zip(self.images, other.images, strict=True):
+            if a.shape != b.shape:
+                raise CPIError("partials of different refocus operators cannot be added")
+        return Stage1Partial([a + b for a, b in zip(self.images, other.images, strict=True)],
+                             self.rows + other.rows)
+
+    def __radd__(self, other):  # sum(partials) starts from 0
+        if isinstance(other, int) and other == 0:
+            return self
+        return NotImplemented
+
+    def check_complete(self) -> None:
+        """Raise :class:`CPIError` unless every axis-0 row was added exactly once."""
+        bad = np.flatnonzero(self.rows != 1)
+        if bad.size:
+            raise CPIError(
+                f"the partials cover {bad.size} of {self.rows.size} rows of gamma not exactly "
+                f"once (first: row {int(bad[0])} added {int(self.rows[bad[0]])} times)")
