@@ -363,6 +363,13 @@ class RefocusRequest:
             unit=getattr(args, "unit", None),
             dataset=getattr(args, "dataset", None), style="args")
 
+    def parameters(self) -> dict:
+        """The request as the schema's complete, canonical inputs (every field, defaults
+        filled in) less ``dataset``: what a batch sidecar records and hashes."""
+        d = self._schema().model_validate({**self.to_json(), "dataset": "-"}).model_dump()
+        d.pop("dataset")
+        return d
+
     def to_json(self) -> dict:
         """The service's ``inputs`` for this request (``dataset`` included when known); what
         :meth:`from_json` reads back to an equal request."""

@@ -34,7 +34,7 @@ from pathlib import Path
 from cpi_cl.errors import CPIError
 from server import logs
 from server.config import Settings
-from server.store import Store
+from server.store import Store, job_plan
 
 log = logs.get("dask-executor")
 
@@ -188,7 +188,6 @@ class DaskExecutor:
             refocus_chunk,
             write_service_results,
         )
-        from cpi_cl.request_models import build_plan
 
         jid, attempt = job["id"], job["attempt"]
         row = store.dataset(job["dataset"])
@@ -196,7 +195,7 @@ class DaskExecutor:
             raise CPIError(f"dataset {job['dataset']} no longer exists")
         info, inputs = row["info"], json.loads(job["inputs"])
         four_d = True if job["process"] == "reconstruct" else len(info["shape"]) == 4
-        plan = build_plan(inputs, four_d=four_d)
+        plan = job_plan(job, four_d)  # built once at submission, stored with the job
         folder = self.settings.data_dir / "jobs" / jid / f"attempt-{attempt}"
         chunks = folder / "chunks"
         chunks.mkdir(parents=True, exist_ok=True)
@@ -223,7 +222,7 @@ class DaskExecutor:
         futures = []
         for start, stop in chunk_ranges(run.total, self.chunk_planes):
             spec = ChunkSpec(row["path"], plan, start, stop, str(chunks / chunk_name(start, stop)),
-                             self.roots, run.cancel, ds_info)
+                             self.roots, run.cancel, ds_info, unit=inputs.get("unit"))
             fut = submit(refocus_chunk, spec, dataset, key=f"cpi-chunk-{tag}-{start}",
                          retries=self.retries, resources=self.resources, pure=False)
             futures.append(fut)

@@ -12,7 +12,9 @@ from urllib.parse import urlencode
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, JSONResponse
 
-from cpi_cl.request_models import InputError, check_plan
+from cpi_cl.dataset_files import header_dataset
+from cpi_cl.optics import plan_to_json
+from cpi_cl.request import PROCESS_REQUESTS, InputError
 from cpi_cl.results import FORMATS, available_formats
 from server import logs
 from server.artifacts import digest_header
@@ -194,14 +196,18 @@ def _submit(request: Request, who: Principal, pid: str, body: RefocusRequest | R
                       "reconstruct needs the frame-correlation module (cpi_cl.correlation), which "
                       "this server does not have yet")
     try:
-        plan = check_plan(inputs, ds["info"])
+        # the one request and the one plan of this job: planned here against the dataset's
+        # header (every plane must have a grid), stored with the job, read by the executors
+        request_obj = PROCESS_REQUESTS[pid].from_json(body.inputs)
+        geometry = header_dataset(ds["info"]) if ds["info"]["kind"] == "gamma" else True
+        plan = request_obj.to_plan(geometry)
     except InputError as exc:
         raise Problem(400, exc.kind, str(exc)) from exc
     request_hash = hashlib.sha256(json.dumps([pid, inputs], sort_keys=True).encode()).hexdigest()
     job = {"id": new_id(), "user": who.user, "process": pid, "dataset": ds["id"],
            "inputs": json.dumps(inputs), "max_attempts": s.max_attempts,
            "idem_key": idempotency_key, "request_hash": request_hash,
-           "planes_total": len(plan.planes)}
+           "planes_total": len(plan.planes), "plan": plan_to_json(plan)}
     try:
         row, created = store.create_job(job, s.max_active_jobs)
     except QuotaExceeded as exc:

@@ -41,7 +41,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     planes_total INTEGER, created REAL NOT NULL, started REAL, finished REAL, updated REAL NOT NULL,
     attempt INTEGER NOT NULL DEFAULT 0, lost INTEGER NOT NULL DEFAULT 0,
     max_attempts INTEGER NOT NULL, lease_owner TEXT, lease_expires REAL,
-    idem_key TEXT, request_hash TEXT, results TEXT, UNIQUE (user, idem_key));
+    idem_key TEXT, request_hash TEXT, results TEXT, plan TEXT, UNIQUE (user, idem_key));
 CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, created);
 CREATE INDEX IF NOT EXISTS jobs_by_user ON jobs (user, created);
 CREATE TABLE IF NOT EXISTS events (
@@ -56,6 +56,9 @@ CREATE TABLE IF NOT EXISTS workers (
 BUSY_TIMEOUT_MS = 30000  #: how long a write waits for the lock by default
 #: tokens columns added after the first release: name -> declaration (ALTER TABLE ADD COLUMN)
 TOKEN_COLUMNS = {"expires": "REAL", "scope": "TEXT NOT NULL DEFAULT 'all'"}
+#: jobs columns added after the first release: ``plan``, the job's refocus plan as built once
+#: at submission (:func:`cpi_cl.optics.plan_to_json`; NULL for jobs queued before it was kept)
+JOB_COLUMNS = {"plan": "TEXT"}
 
 ACTIVE = ("accepted", "running")
 FINISHED = ("successful", "failed", "dismissed")
@@ -70,6 +73,21 @@ def new_id() -> str:
     return uuid.uuid4().hex
 
 
+def job_plan(job: dict, geometry=None):
+    """The refocus plan of ``job`` (a jobs row): the one built and stored at submission
+    (:func:`cpi_cl.optics.plan_from_json` of its ``plan``). A job queued by a server from before
+    plans were stored has none: its plan is built from its inputs here, once per read
+    (``geometry``: the loaded dataset, or ``four_d`` as a bool; a ``reconstruct`` job is 4D)."""
+    from cpi_cl.optics import plan_from_json
+
+    if job.get("plan"):
+        return plan_from_json(job["plan"])
+    from cpi_cl.request import PROCESS_REQUESTS
+
+    request = PROCESS_REQUESTS[job["process"]].from_json(json.loads(job["inputs"]))
+    return request.to_plan(bool(geometry.four_d) if hasattr(geometry, "four_d") else geometry)
+
+
 class Store:
     """One SQLite file; a connection per thread (each process opens its own)."""
 
@@ -79,7 +97,8 @@ class Store:
         c = self.conn()
         c.execute("PRAGMA journal_mode=WAL")
         c.executescript(SCHEMA)
-        self._migrate_tokens()
+        self._migrate("tokens", TOKEN_COLUMNS)
+        self._migrate("jobs", JOB_COLUMNS)
 
     # -- connections and transactions ------------------------------------------------------
     def conn(self) -> sqlite3.Connection:
@@ -147,19 +166,20 @@ class Store:
                   "ON CONFLICT(name) DO UPDATE SET admin = max(admin, excluded.admin)",
                   (name, int(admin), now()))
 
-    def _migrate_tokens(self) -> None:
-        """Add the token columns newer versions need to a store made before them (idempotent;
-        the check runs under the write lock, so concurrent openers add each column once)."""
+    def _migrate(self, table: str, wanted: dict[str, str]) -> None:
+        """Add the ``table`` columns newer versions need to a store made before them
+        (idempotent; the check runs under the write lock, so concurrent openers add each column
+        once). ``table`` and ``wanted`` are this module's constants, never user input."""
         def columns(c: sqlite3.Connection) -> set[str]:
-            return {r["name"] for r in c.execute("PRAGMA table_info(tokens)")}
+            return {r["name"] for r in c.execute(f"PRAGMA table_info({table})")}
 
-        if columns(self.conn()) >= TOKEN_COLUMNS.keys():
+        if columns(self.conn()) >= wanted.keys():
             return  # the usual case: no write lock taken
         with self.tx() as c:
             have = columns(c)
-            for column, decl in TOKEN_COLUMNS.items():
+            for column, decl in wanted.items():
                 if column not in have:
-                    c.execute(f"ALTER TABLE tokens ADD COLUMN {column} {decl}")
+                    c.execute(f"ALTER TABLE {table} ADD COLUMN {column} {decl}")
 
     def add_token(self, user: str, token_id: str, secret_hash: str, admin: bool, *,
                   expires: float | None = None, scope: str = "all") -> None:
@@ -342,11 +362,12 @@ class Store:
                 raise QuotaExceeded(active)
             self.ensure_user(c, job["user"])
             t = now()
-            row = {"status": "accepted", "created": t, "updated": t, "progress": 0, **job}
+            row = {"status": "accepted", "created": t, "updated": t, "progress": 0, "plan": None,
+                   **job}
             c.execute("INSERT INTO jobs (id, user, process, dataset, inputs, status, created, "
-                      "updated, max_attempts, idem_key, request_hash, planes_total) VALUES (:id, "
-                      ":user, :process, :dataset, :inputs, :status, :created, :updated, "
-                      ":max_attempts, :idem_key, :request_hash, :planes_total)", row)
+                      "updated, max_attempts, idem_key, request_hash, planes_total, plan) VALUES "
+                      "(:id, :user, :process, :dataset, :inputs, :status, :created, :updated, "
+                      ":max_attempts, :idem_key, :request_hash, :planes_total, :plan)", row)
             self._event(c, job["id"], 0, "accepted", None)
         return self.job(job["id"]), True
 

@@ -25,11 +25,11 @@ import numpy as np
 
 from cpi_cl.dataset_files import frame_parameters, load_frames, load_gamma
 from cpi_cl.errors import CPIError
-from cpi_cl.request_models import build_plan
+from cpi_cl.refocus import make_engine
 from cpi_cl.results import write_results
 from server import logs
 from server.config import Settings
-from server.store import Store
+from server.store import Store, job_plan
 
 log = logs.get("worker")
 
@@ -86,18 +86,6 @@ def _die_with_parent() -> None:
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
-def make_engine(name: str):
-    """The worker's engine. The OpenCL engine reports progress after every plane (and a cancel
-    raised from that report stops it there) while it still reads gamma once per batch of planes."""
-    if name == "opencl":
-        from cpi_cl.engines.opencl import OpenCLEngine
-
-        return OpenCLEngine()
-    from cpi_cl.refocus import make_engine as make
-
-    return make(name)
-
-
 class Heartbeat(threading.Thread):
     """Extends the lease every lease/3 seconds; flags ``lost`` once the attempt is fenced."""
 
@@ -126,6 +114,8 @@ class Worker:
         self.store = Store(settings.db_path)
         self.id = f"w{index}-{os.getpid()}"
         self.stop = threading.Event()
+        # the one engine factory; the OpenCL engine reports progress after every plane (and a
+        # cancel raised from that report stops it there) while it reads gamma once per batch
         self.engine = make_engine(settings.engine)
 
     def serve(self) -> None:
@@ -253,11 +243,38 @@ class Worker:
         if job["process"] == "reconstruct":
             ds = correlate(load_frames(row["path"], info), info, inputs)
         else:
-            ds = load_gamma(row["path"], info)
+            ds = load_mapped_gamma(row["path"], info)
         if inputs.get("unit"):  # the job's override of the dataset's length unit
             ds = ds.with_unit(inputs["unit"])
-        plan = build_plan(inputs, four_d=ds.four_d)
+        # the plan built once when the job was submitted (an older job's: built now)
+        plan = job_plan(job, ds)
         return refocus_stack(ds, plan, self.engine, progress=progress)
+
+
+def load_mapped_gamma(path: str | os.PathLike, info: dict):
+    """The job's dataset as :func:`cpi_cl.dataset_files.load_gamma` reads it (the file read
+    again as untrusted: no external storage or links, at most the validated uncompressed size,
+    errors without the server's folders), but an HDF5 Gamma stored contiguously is *mapped*
+    (``load_dataset(..., mmap=True)``, as ``cpi-cl refocus`` does): no copy of Gamma in the
+    worker, finiteness checked and the provenance hash taken in one pass over the file's pages
+    (issue 13). The service never rewrites a registered dataset's file in place, so the mapping
+    cannot be truncated under the worker (an unlinked file stays mapped)."""
+    from cpi_cl.dataset import load_dataset
+    from cpi_cl.dataset_files import validated_bytes
+    from cpi_cl.errors import DatasetError
+    from cpi_cl.safeio import strip_path
+    from cpi_cl.units import UNKNOWN
+
+    if info.get("format") not in (".h5", ".hdf5"):
+        return load_gamma(path, info)
+    p = Path(path)
+    try:
+        ds = load_dataset(p, max_bytes=validated_bytes(info), mmap=True)
+    except (OSError, ValueError, KeyError, EOFError, RuntimeError) as exc:  # DatasetError too
+        raise DatasetError(strip_path(str(exc), p)) from exc
+    if ds.unit == UNKNOWN and info.get("unit"):  # given at upload for a file that lacks it
+        ds = ds.with_unit(info["unit"])
+    return ds
 
 
 def correlate(frames, info: dict, inputs: dict):

@@ -74,6 +74,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="plan and print what would run or be skipped; start nothing")
     p.add_argument("--connect-timeout", type=float, default=30.0,
                    help="seconds to wait for the scheduler")
+    from cpi_cl.cli.options import add_unit_option
+
+    add_unit_option(p, "length unit of the datasets' pitches and of the manifest's lengths, "
+                       "written into every output: overrides the unit each dataset carries "
+                       "(nothing is rescaled), for every job that names no 'unit' of its own "
+                       "(a job naming another unit is an error). Default: each dataset's, or "
+                       "unknown")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     s = p.add_argument_group("SLURM (with --slurm; override the manifest's [slurm] table)")
@@ -240,6 +247,25 @@ def _short(text: str, n: int = 90) -> str:
     return text if len(text) <= n else text[: n - 3] + "..."
 
 
+def _apply_unit(manifest, unit: str | None) -> None:
+    """``--unit``: the unit of every job that names none; a job naming another is an error."""
+    if unit is None:
+        return
+    from cpi_cl.units import parse_unit
+
+    for k, job in enumerate(manifest.jobs):
+        own = job.get("unit")
+        if own is None:
+            job["unit"] = unit
+            continue
+        try:
+            same = parse_unit(own) == unit
+        except CPIError:
+            same = False  # the request's validation names the bad unit
+        if not same:
+            raise CPIError(f"job {k + 1}: its unit {own!r} contradicts --unit {unit}")
+
+
 def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt()
 
@@ -248,6 +274,7 @@ def run(args: argparse.Namespace) -> int:
     from cpi_cl.distributed.manifest import read_manifest
 
     manifest = read_manifest(args.manifest)
+    _apply_unit(manifest, getattr(args, "unit", None))
     if getattr(args, "slurm_dry_run", False):
         if args.dask:
             raise CPIError("--slurm-dry-run is for --slurm, not --dask")

@@ -90,7 +90,7 @@ class BatchRunner:
             for start, stop in ranges:
                 spec = ChunkSpec(str(job.dataset), job.plan, start, stop,
                                  str(folder / chunk_name(start, stop)), self.roots,
-                                 self.cancel_name)
+                                 self.cancel_name, unit=job.unit)
                 key = f"cpi-chunk-{self.run_id}-{job.index}-{start}"
                 fut = self.client.submit(refocus_chunk, spec, key=key, retries=self.retries,
                                          resources=self.resources, pure=False)

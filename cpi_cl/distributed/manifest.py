@@ -2,12 +2,14 @@
 already complete.
 
 A manifest is a list of jobs (``[[job]]`` in TOML, ``jobs:`` in YAML), each with ``dataset``,
-``output`` (its extension picks the format) and the refocus inputs of the service
-(:class:`cpi_cl.request_models.RefocusInputs`: ``optics``, ``z`` or ``z_range``, ``transform``,
-``aperture``, ``p``, ``flip_a``, ``flip_b``, ``correction``, ``interpolation``), which mean what the
-``cpi-cl refocus`` flags mean. An optional ``[defaults]`` table is merged into every job and an
-optional ``[slurm]`` table configures ``--slurm`` (:mod:`cpi_cl.distributed.slurm`). Relative
-paths are relative to the manifest's folder.
+``output`` (its extension picks the format) and the refocus inputs of the service (one
+:class:`cpi_cl.request.RefocusRequest`, :meth:`~cpi_cl.request.RefocusRequest.from_manifest`:
+``optics``, ``z`` or ``z_range``, ``transform``, ``aperture``, ``p``, ``flip_a``, ``flip_b``,
+``correction``, ``interpolation``, ``grid_origin``, ``unit``), which mean what the ``cpi-cl
+refocus`` flags mean; ``unit`` overrides the dataset's length unit in the output (``cpi-cl
+batch --unit`` gives it to every job that names none). An optional ``[defaults]`` table is
+merged into every job and an optional ``[slurm]`` table configures ``--slurm``
+(:mod:`cpi_cl.distributed.slurm`). Relative paths are relative to the manifest's folder.
 
 An output is *complete* when its sidecar ``OUTPUT.cpi-done.json`` records the sha256 of the
 output as it is now and the sha256 of the inputs (dataset file bytes + parameters) as they are now.
@@ -26,13 +28,14 @@ from cpi_cl.distributed.tasks import DONE_FORMAT, done_path
 from cpi_cl.errors import CPIError
 from cpi_cl.optics import RefocusPlan
 from cpi_cl.outputs import output_format
+from cpi_cl.request import MANIFEST_FIELDS, RefocusRequest
 
 try:
     import tomllib
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-JOB_FIELDS = ("dataset", "output", "name")
+JOB_FIELDS = MANIFEST_FIELDS
 #: formats that resample the stack onto one regular cube (need equally spaced z)
 CUBE_FORMATS = (".ome.tif", ".ome.tiff", ".tif", ".tiff", ".ome.zarr")
 TOP_LEVEL = ("job", "jobs", "defaults", "slurm", "batch")
@@ -110,6 +113,8 @@ class BatchJob:
     inputs_sha256: str
     status: str = "pending"
     note: str = ""
+    #: the request's override of the dataset's length unit (None: the dataset's own)
+    unit: str | None = None
 
     @property
     def planes(self) -> int:
@@ -145,26 +150,6 @@ def is_complete(output: Path, expected_inputs_sha256: str) -> tuple[bool, str]:
     if tree_sha256(output) != doc.get("output_sha256"):
         return False, "output changed since it was written"
     return True, "complete"
-
-
-def _validate(job: dict, where: str) -> dict:
-    from pydantic import ValidationError
-
-    from cpi_cl.request_models import RefocusInputs
-
-    for key in ("dataset", "output"):
-        if not isinstance(job.get(key), str) or not job.get(key):
-            raise CPIError(f"{where}: '{key}' (a path) is required")
-    fields = {k: v for k, v in job.items() if k not in JOB_FIELDS}
-    try:
-        model = RefocusInputs.model_validate({**fields, "dataset": "manifest"})
-    except ValidationError as exc:
-        msgs = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}"
-                         for e in exc.errors()[:5])
-        raise CPIError(f"{where}: {msgs}") from None
-    inputs = model.model_dump()
-    inputs.pop("dataset")
-    return inputs
 
 
 def _check_cube(plan: RefocusPlan, out: Path) -> None:
@@ -207,10 +192,10 @@ def plan_batch(manifest: Manifest, roots=None, *, overwrite: bool = False,
 
 def _plan_job(k: int, raw: dict, where: str, manifest: Manifest, rs: tuple[Path, ...],
               seen: dict[Path, int], verify: bool) -> BatchJob:
-    from cpi_cl.dataset_files import extension, inspect, kind_of
-    from cpi_cl.request_models import check_plan
+    from cpi_cl.dataset_files import extension, header_dataset, inspect, kind_of
 
-    inputs = _validate(raw, where)
+    request = RefocusRequest.from_manifest(raw, where)
+    inputs = request.parameters()
     ds_path = inside(raw["dataset"], rs, base=manifest.folder)
     out = inside(raw["output"], rs, base=manifest.folder)
     fmt = output_format(out)
@@ -225,12 +210,12 @@ def _plan_job(k: int, raw: dict, where: str, manifest: Manifest, rs: tuple[Path,
     info = inspect(ds_path, ext, kind_of(ext, {}), {})
     if info["kind"] != "gamma":
         raise CPIError("batch refocuses correlation datasets (gamma), not frames")
-    plan = check_plan(inputs, info)
+    plan = request.to_plan(header_dataset(info))  # built once: the chunks get this plan
     if fmt in CUBE_FORMATS:
         _check_cube(plan, out)
     ds_sha = file_sha256(ds_path) if verify else ""
     job = BatchJob(k, raw.get("name") or ds_path.stem, ds_path, out, inputs, plan, ds_sha,
-                   inputs_sha256(ds_sha, inputs))
+                   inputs_sha256(ds_sha, inputs), unit=request.unit)
     if verify:
         done, why = is_complete(out, job.inputs_sha256)
         if done:

@@ -50,7 +50,9 @@ class ChunkSpec:
 
     ``roots``: the shared-storage roots every path must lie in; ``cancel``: name of a
     ``distributed.Event`` that cancels the job; ``info``: a service dataset description (its
-    loader is used), None for a plain ``.npz``/``.h5`` dataset.
+    loader is used), None for a plain ``.npz``/``.h5`` dataset; ``unit``: the request's
+    override of the dataset's length unit (a canonical id, :mod:`cpi_cl.units`), None to keep
+    the dataset's. ``plan`` is the job's plan as built once (never rebuilt by a task).
     """
 
     dataset: str
@@ -61,6 +63,7 @@ class ChunkSpec:
     roots: tuple[str, ...]
     cancel: str | None = None
     info: dict | None = None
+    unit: str | None = None
 
     @property
     def planes(self) -> int:
@@ -160,6 +163,8 @@ def refocus_chunk(spec: ChunkSpec, dataset: str | None = None) -> dict:
     path = inside(dataset if dataset is not None else spec.dataset, spec.roots)
     plugin = current_plugin()
     ds = plugin.dataset(path, spec.info)
+    if spec.unit is not None:  # the request's override of the dataset's length unit
+        ds = ds.with_unit(spec.unit)
     sub = replace(spec.plan, planes=spec.plan.planes[spec.start:spec.stop])
     from cpi_cl.refocus import refocus_stack
 
