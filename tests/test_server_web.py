@@ -183,7 +183,9 @@ def test_page_shows_the_dataset_unit_on_every_length_and_offers_stack_h5(tmp_pat
         page.select_option("#dataset", um_id)
         assert unit_labels(page) == dict.fromkeys(LENGTH_FIELDS, "(µm)")
         assert "µm" in page.text_content(f"#dataset option[value='{um_id}']")
-        assert page.text_content("#dataset-unit") == "lengths in µm"
+        # the dataset's pitches and offsets, in its unit
+        assert page.text_content("#dataset-unit") == \
+            "lengths in µm; pitch a 0.2 µm, pitch b 0.2 µm, offset a 0 µm, offset b 0 µm"
         page.select_option("#dataset", bare_id)
         assert unit_labels(page) == dict.fromkeys(LENGTH_FIELDS, "(unknown unit)")
         assert "unknown" in page.text_content("#dataset-unit")

@@ -84,9 +84,17 @@ function showUnits() {
     el.dataset.unit = unit === null ? "" : unit;
   }
   const d = (state.datasets || {})[$("#dataset").value];
-  $("#dataset-unit").textContent = d
-    ? `lengths in ${d.unit && d.unit !== "unknown" ? unitSymbol(d.unit) : "an unknown unit (the file does not say)"}`
-    : "";
+  if (d) {
+    const known = d.unit && d.unit !== "unknown";
+    const sym = known ? unitSymbol(d.unit) : "unknown unit";
+    const pair = (v) => (Array.isArray(v) ? (v[0] === v[1] ? `${v[0]}` : `(${v.join(", ")})`) : `${v}`);
+    const geo = ["pitch_a", "pitch_b", "offset_a", "offset_b"].filter((k) => d[k] !== undefined)
+      .map((k) => `${k.replace("_", " ")} ${pair(d[k])} ${sym}`).join(", ");
+    $("#dataset-unit").textContent =
+      `lengths in ${known ? sym : "an unknown unit (the file does not say)"}${geo ? "; " + geo : ""}`;
+  } else {
+    $("#dataset-unit").textContent = "";
+  }
   const up = $("#upload-unit").value;
   const pitch = document.querySelector(".unit[data-for=pitch]");
   pitch.textContent = up ? `(${unitSymbol(up)})` : "(the file's unit; unknown if it has none)";
