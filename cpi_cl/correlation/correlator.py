@@ -148,13 +148,17 @@ class Correlator:
     process may use at its peak (default: 75 % of the memory available); ``chunk_frames``: frames
     per product (default: as many as the budget allows, at most 1024); ``differential``: also
     stream the bucket moments and finish into the differential Gamma (needs ``kappa=1``).
+    ``bucket_layouts``: ``(layout, layout)`` of the whole detectors when ``layout_a``/``_b``
+    are tiles of them (out-of-core correlation, :mod:`~cpi_cl.correlation.tiled`): the
+    per-frame sums (``frame_sums_*``, the buckets ``S_A``, ``S_B``) are then of the whole ROIs.
     """
 
     def __init__(self, layout_a: DetectorLayout, layout_b: DetectorLayout, dtype_a, dtype_b, *,
                  kappa: int = 1, quantity: str = "gamma", path: str = "auto",
                  memory_budget: int | None = None, chunk_frames: int | None = None,
                  device: str | None = None, runtime=None, band_bytes: int = DEFAULT_BAND_BYTES,
-                 extra_frame_bytes: int = 0, differential: bool = False) -> None:
+                 extra_frame_bytes: int = 0, differential: bool = False,
+                 bucket_layouts: tuple[DetectorLayout, DetectorLayout] | None = None) -> None:
         if kappa not in (0, 1):
             raise CPIError(f"kappa must be 0 or 1, got {kappa}")
         check_differential(differential, kappa)
@@ -168,6 +172,7 @@ class Correlator:
         if chunk_frames is not None and chunk_frames < 1:
             raise CPIError(f"chunk frames must be >= 1, got {chunk_frames}")
         self.la, self.lb = layout_a, layout_b
+        self.bucket_layouts = bucket_layouts
         self.dtype_a, self.dtype_b = np.dtype(dtype_a), np.dtype(dtype_b)
         self.kappa, self.quantity = int(kappa), quantity
         self.differential = bool(differential)
@@ -233,30 +238,9 @@ class Correlator:
                     ) -> dict:
         """Bytes: ``baseline`` (resident now), ``fixed`` (accumulator, final pass) and
         ``per_frame`` (chunk buffers per frame of a chunk, host + device-on-host)."""
-        la, lb = self.la, self.lb
-        pa, pb = la.n_pix, lb.n_pix
-        final_tmp = 3 * 8 * FINALIZE_ROWS * pb
-        if self.differential:  # bucket moments: a float64 weighted ROI sum and its binned copy
-            final_tmp += max(2 * 8 * lay.roi.h * lay.roi.w for lay in (la, lb))
-        per_frame = extra_frame_bytes
-        for lay, dt in ((la, self.dtype_a), (lb, self.dtype_b)):
-            crop = lay.roi.h * (packed_row_bytes(lay.roi.w + 7) if lay.packed else lay.roi.w)
-            per_frame += 2 * crop * dt.itemsize  # a contiguous or reshaped copy of the ROI
-            if lay.packed:
-                per_frame += lay.roi.h * lay.roi.w  # unpacked 0/1 bytes for the host sums
-        if self.path == "opencl":
-            acc_dev, fixed_dev, frame_dev = OpenCLAccumulator.device_bytes(
-                la, lb, self.dtype_a.itemsize, self.dtype_b.itemsize)
-            if self.runtime.is_cpu:  # device memory is host memory (PoCL)
-                # during the run: the device accumulator; at the end its bands move one by one
-                # into the host array, so at most one band is held twice
-                fixed = acc_dev + min(band_bytes, acc_dev) + fixed_dev + final_tmp
-                per_frame += frame_dev
-            else:
-                fixed = 4 * pa * pb + final_tmp
-        else:
-            fixed = 4 * pa * pb + final_tmp
-            per_frame += 4 * (pa + pb)
+        fixed, per_frame = memory_needs(self.la, self.lb, self.dtype_a, self.dtype_b, self.path,
+                                        self.runtime, self.differential, band_bytes,
+                                        extra_frame_bytes, self.bucket_layouts)
         return {"baseline": current_rss(), "fixed": int(fixed), "per_frame": int(per_frame)}
 
     # --------------------------------------------------------------------------------------------
@@ -293,6 +277,10 @@ class Correlator:
         pa_vals, pb_vals = self.la.pixels(chunk_a), self.lb.pixels(chunk_b)
         sum_a, fs_a = self.la.sums(pa_vals)
         sum_b, fs_b = self.lb.sums(pb_vals)
+        if self.bucket_layouts is not None:  # a tile: per-frame sums of the whole ROIs
+            full_a, full_b = self.bucket_layouts
+            fs_a = full_a.sums(full_a.pixels(chunk_a))[1]
+            fs_b = full_b.sums(full_b.pixels(chunk_b))[1]
         for who, fs in (("D_A", fs_a), ("D_B", fs_b)):
             bad = ~np.isfinite(fs)
             if bad.any():
@@ -374,6 +362,43 @@ class Correlator:
         """Free the accumulator (device buffers included)."""
         self.acc.release()
         self._closed = True
+
+
+def memory_needs(la: DetectorLayout, lb: DetectorLayout, dtype_a, dtype_b, path: str, runtime,
+                 differential: bool, band_bytes: int = DEFAULT_BAND_BYTES,
+                 extra_frame_bytes: int = 0,
+                 bucket_layouts: tuple[DetectorLayout, DetectorLayout] | None = None
+                 ) -> tuple[int, int]:
+    """``(fixed, per_frame)`` host bytes of a correlation of ``la`` x ``lb`` on ``path``
+    (``"numpy"`` or ``"opencl"`` with ``runtime``): the accumulator and final pass, and the
+    chunk buffers per frame of a chunk (see :meth:`Correlator.memory_plan`)."""
+    dtype_a, dtype_b = np.dtype(dtype_a), np.dtype(dtype_b)
+    pa, pb = la.n_pix, lb.n_pix
+    final_tmp = 3 * 8 * FINALIZE_ROWS * pb
+    if differential:  # bucket moments: a float64 weighted ROI sum and its binned copy
+        final_tmp += max(2 * 8 * lay.roi.h * lay.roi.w for lay in (la, lb))
+    if bucket_layouts is not None:  # per-frame sums of the whole ROIs (int64/float64 images)
+        final_tmp += sum(16 * lay.roi.h * lay.roi.w for lay in bucket_layouts)
+    per_frame = extra_frame_bytes
+    for lay, dt in ((la, dtype_a), (lb, dtype_b)):
+        crop = lay.roi.h * (packed_row_bytes(lay.roi.w + 7) if lay.packed else lay.roi.w)
+        per_frame += 2 * crop * dt.itemsize  # a contiguous or reshaped copy of the ROI
+        if lay.packed:
+            per_frame += lay.roi.h * lay.roi.w  # unpacked 0/1 bytes for the host sums
+    if path == "opencl":
+        acc_dev, fixed_dev, frame_dev = OpenCLAccumulator.device_bytes(
+            la, lb, dtype_a.itemsize, dtype_b.itemsize)
+        if runtime.is_cpu:  # device memory is host memory (PoCL)
+            # during the run: the device accumulator; at the end its bands move one by one
+            # into the host array, so at most one band is held twice
+            fixed = acc_dev + min(band_bytes, acc_dev) + fixed_dev + final_tmp
+            per_frame += frame_dev
+        else:
+            fixed = 4 * pa * pb + final_tmp
+    else:
+        fixed = 4 * pa * pb + final_tmp
+        per_frame += 4 * (pa + pb)
+    return int(fixed), int(per_frame)
 
 
 def check_differential(differential: bool, kappa: int) -> None:

@@ -7,7 +7,8 @@ Layout version 1 (``docs/dataset-format.md`` has the full description and an h5p
                                  definition (the formula, text), n_frames, axes, created,
                                  software, unit (length unit of the pitches and offsets:
                                  "um", "mm"...; absent when unknown)
-    /gamma                float32 [xa, xb] or [ya, xa, yb, xb]; attrs axes, quantity, kappa,
+    /gamma                float32 [xa, xb] or [ya, xa, yb, xb], chunked for slabs along the
+                          first axis (:func:`gamma_chunks`); attrs axes, quantity, kappa,
                           differential, definition
     /pitch_a, /pitch_b    float64 (y, x) pitch of the binned pixels, detector length units
     /offset_a, /offset_b  float64 (y, x) detector-centre offsets
@@ -37,6 +38,7 @@ with ``allow_pickle=False``.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -56,6 +58,28 @@ DIAGNOSTICS = ("mean_a", "mean_b", "pseudo_ghost_a", "pseudo_ghost_b", "frame_su
 #: diagnostics of a differential Gamma: arrays, then scalars (written only when differential)
 BUCKET_ARRAYS = ("k_a", "k_b", "cov_a_bucket", "cov_b_bucket")
 BUCKET_SCALARS = ("mean_bucket_a", "mean_bucket_b", "cov_buckets")
+#: target bytes of one stored chunk of Gamma (what one read of a slab decodes at a time)
+GAMMA_CHUNK_BYTES = 4 << 20
+
+
+def gamma_chunks(shape: tuple[int, ...], target: int = GAMMA_CHUNK_BYTES,
+                 itemsize: int = 4) -> tuple[int, ...]:
+    """The chunk shape of a stored Gamma, for the refocus access pattern: slabs of whole rows
+    along axis 0 (``ya`` of ``[ya, xa, yb, xb]``, ``xa`` of ``[xa, xb]``).
+
+    A chunk is ``(k, *shape[1:])`` - ``k`` whole rows of axis 0, as many as fit ``target``
+    bytes (at least 1) - so a slab ``gamma[a0:a1]`` decodes only chunks it needs, each once.
+    When one row is larger than ``target``, the chunk is one row split along the next axis,
+    ``(1, c, ...)``, and so on: a slab still reads whole chunks, ``ceil(xa / c)`` per row."""
+    shape = tuple(int(s) for s in shape)
+    chunks = list(shape)
+    for axis in range(len(shape)):
+        inner = math.prod(shape[axis + 1:]) * itemsize  # bytes of one step along this axis
+        if inner <= target:
+            chunks[axis] = max(1, min(shape[axis], target // inner))
+            break
+        chunks[axis] = 1
+    return tuple(chunks)
 
 
 def definition(res: CorrelationResult) -> str:
@@ -107,46 +131,52 @@ def _write_h5(tmp: Path, res: CorrelationResult) -> None:
     import h5py
 
     with h5py.File(tmp, "w") as f:
-        f.attrs["cpi_cl_format"] = FORMAT_NAME
-        f.attrs["cpi_cl_format_version"] = FORMAT_VERSION
-        f.attrs["quantity"] = res.quantity
-        f.attrs["kappa"] = res.kappa
-        f.attrs["differential"] = bool(res.differential)
-        f.attrs["definition"] = definition(res)
-        f.attrs["n_frames"] = res.n_frames
-        f.attrs["axes"] = axes_of(res.gamma)
-        f.attrs["created"] = res.created
-        f.attrs["software"] = res.software
-        if is_known(res.unit):
-            f.attrs["unit"] = res.unit
-        g = f.create_dataset("gamma", data=res.gamma)
-        g.attrs["axes"] = axes_of(res.gamma)
-        g.attrs["quantity"] = res.quantity
-        g.attrs["kappa"] = res.kappa
-        g.attrs["differential"] = bool(res.differential)
-        g.attrs["definition"] = definition(res)
-        for name in ("pitch_a", "pitch_b", "offset_a", "offset_b"):
-            f.create_dataset(name, data=np.asarray(getattr(res, name), dtype=np.float64))
-        det = f.create_group("detectors")
-        _layout_attrs(det.create_group("a"), res.layout_a)
-        _layout_attrs(det.create_group("b"), res.layout_b)
-        d = f.create_group("diagnostics")
-        for name in DIAGNOSTICS:
-            d.create_dataset(name, data=getattr(res, name))
-        d.attrs["compute_path"] = res.compute_path
-        d.attrs["path_reason"] = res.path_reason
-        d.attrs["device"] = res.device
-        d.attrs["g2_undefined"] = res.g2_undefined
-        d.attrs["calibration"] = json.dumps(res.calibration)
-        d.attrs["stats"] = json.dumps(res.stats)
-        if res.differential:
-            for name in BUCKET_ARRAYS:
-                d.create_dataset(name, data=np.asarray(res.buckets[name], dtype=np.float64))
-            for name in BUCKET_SCALARS:
-                d.attrs[name] = float(res.buckets[name])
-        prov = f.create_group("provenance")
-        prov.attrs["inputs"] = json.dumps(res.inputs)
-        prov.attrs["input_sha256"] = [e.get("sha256") or "" for e in res.inputs]
+        g = f.create_dataset("gamma", data=res.gamma, chunks=gamma_chunks(res.gamma.shape))
+        write_h5_metadata(f, g, res)
+
+
+def write_h5_metadata(f, g, res: CorrelationResult) -> None:
+    """Everything of the layout but Gamma's values into the open file ``f`` (``g``: its Gamma
+    dataset, already created; ``res.gamma`` is only asked for its ``ndim``)."""
+    f.attrs["cpi_cl_format"] = FORMAT_NAME
+    f.attrs["cpi_cl_format_version"] = FORMAT_VERSION
+    f.attrs["quantity"] = res.quantity
+    f.attrs["kappa"] = res.kappa
+    f.attrs["differential"] = bool(res.differential)
+    f.attrs["definition"] = definition(res)
+    f.attrs["n_frames"] = res.n_frames
+    f.attrs["axes"] = axes_of(res.gamma)
+    f.attrs["created"] = res.created
+    f.attrs["software"] = res.software
+    if is_known(res.unit):
+        f.attrs["unit"] = res.unit
+    g.attrs["axes"] = axes_of(res.gamma)
+    g.attrs["quantity"] = res.quantity
+    g.attrs["kappa"] = res.kappa
+    g.attrs["differential"] = bool(res.differential)
+    g.attrs["definition"] = definition(res)
+    for name in ("pitch_a", "pitch_b", "offset_a", "offset_b"):
+        f.create_dataset(name, data=np.asarray(getattr(res, name), dtype=np.float64))
+    det = f.create_group("detectors")
+    _layout_attrs(det.create_group("a"), res.layout_a)
+    _layout_attrs(det.create_group("b"), res.layout_b)
+    d = f.create_group("diagnostics")
+    for name in DIAGNOSTICS:
+        d.create_dataset(name, data=getattr(res, name))
+    d.attrs["compute_path"] = res.compute_path
+    d.attrs["path_reason"] = res.path_reason
+    d.attrs["device"] = res.device
+    d.attrs["g2_undefined"] = res.g2_undefined
+    d.attrs["calibration"] = json.dumps(res.calibration)
+    d.attrs["stats"] = json.dumps(res.stats)
+    if res.differential:
+        for name in BUCKET_ARRAYS:
+            d.create_dataset(name, data=np.asarray(res.buckets[name], dtype=np.float64))
+        for name in BUCKET_SCALARS:
+            d.attrs[name] = float(res.buckets[name])
+    prov = f.create_group("provenance")
+    prov.attrs["inputs"] = json.dumps(res.inputs)
+    prov.attrs["input_sha256"] = [e.get("sha256") or "" for e in res.inputs]
 
 
 def _metadata(res: CorrelationResult) -> dict:
