@@ -198,3 +198,41 @@ def test_local_cluster_by_default_with_a_yaml_manifest(tmp_path, runtime) -> Non
                       rtol=1e-4)
     again = run_cli("batch", str(data / "batch.yaml"), "--json", timeout=60)
     assert [j["status"] for j in summary_of(again.stdout)["jobs"]] == ["skipped"]
+
+
+def test_the_manifest_unit_and_batch_unit_reach_the_outputs(tmp_path, cluster) -> None:
+    """A job's ``unit`` (and ``cpi-cl batch --unit`` for the jobs naming none) overrides the
+    dataset's length unit in the output, as ``cpi-cl refocus --unit`` does; a job naming another
+    unit than ``--unit`` is refused before anything runs."""
+    data = tmp_path / "data"
+    data.mkdir()
+    write_datasets(data, [16])
+    z = [191.0, 195.0]
+    manifest = toml_manifest(data / "batch.toml", [
+        {"dataset": "scan0.npz", "output": "own.npz", "unit": "nm"},
+        {"dataset": "scan0.npz", "output": "flag.exr"},
+    ], {**DEFAULTS, "z": z})
+    r = run_cli("batch", str(manifest), "--dask", cluster.address, "--unit", "µm", "--json",
+                timeout=120)
+    assert r.returncode == 2 and "contradicts --unit um" in r.stderr, r.stderr[-3000:]
+    assert not (data / "own.npz").exists()
+    toml_manifest(data / "batch.toml", [
+        {"dataset": "scan0.npz", "output": "own.npz", "unit": "nm"},
+        {"dataset": "scan0.npz", "output": "flag.exr", "unit": "um"},
+    ], {**DEFAULTS, "z": z})
+    r = run_cli("batch", str(manifest), "--dask", cluster.address, "--json", timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert read_stack(data / "own.npz").meta["unit"] == "nm"
+    assert read_stack(data / "flag.exr").meta["unit"] == "um"
+    side = json.loads(done_path(data / "own.npz").read_text())
+    assert side["parameters"]["unit"] == "nm"
+    # --unit for a job that names none; the same unit as the job's own is no contradiction
+    manifest = toml_manifest(data / "flag.toml", [
+        {"dataset": "scan0.npz", "output": "cli.exr"},
+        {"dataset": "scan0.npz", "output": "same.npz", "unit": "um"},
+    ], {**DEFAULTS, "z": z})
+    r = run_cli("batch", str(manifest), "--dask", cluster.address, "--unit", "micron", "--json",
+                timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert read_stack(data / "cli.exr").meta["unit"] == "um"
+    assert read_stack(data / "same.npz").meta["unit"] == "um"
