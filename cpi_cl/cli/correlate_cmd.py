@@ -3,7 +3,12 @@
 Two stacks (one per detector), or one stack and two ROIs (``--roi-a``, ``--roi-b``). Stacks are
 ``[frame, y, x]`` (or ``[frame, x]`` for 1D detectors). Output ``.h5`` (versioned dataset file
 with every diagnostic) or ``.npz`` (``gamma``, ``pitch_a``, ``pitch_b``, ... as ``cpi-cl refocus``
-reads); the output is written under a temporary name and renamed when complete.
+reads); the output is written under a temporary name and renamed when complete. In ``.h5``
+Gamma is stored in chunks of whole rows of its first axis (slabs along ``ya``/``xa``: what a
+streamed refocus reads; ``cpi_cl.correlation.h5file.gamma_chunks``). When Gamma does not fit
+``--memory-budget`` (or ``--tile-size`` asks for it), an ``.h5`` output is computed out of core,
+tile by tile straight into the file, reading the frames once per tile
+(:mod:`cpi_cl.correlation.tiled`).
 """
 
 from __future__ import annotations
@@ -102,6 +107,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--memory-budget", metavar="SIZE",
                    help="peak memory of the process, e.g. 2G (default: 75%% of available)")
     g.add_argument("--chunk-frames", type=int, help="frames per chunk (default: from the budget)")
+    g.add_argument("--tile-size", metavar="SIZE",
+                   help="out-of-core correlation (.h5 output): at most SIZE bytes of Gamma per "
+                        "tile, e.g. 512M; each tile is one pass over the frames. Default: "
+                        "in core when Gamma fits --memory-budget, else the largest tiles that "
+                        "fit it")
     g.add_argument("--no-hash", action="store_true", help="skip the sha256 of the inputs")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
@@ -117,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
     from cpi_cl.correlation.layout import Binning, Roi, resolve_layout
     from cpi_cl.correlation.memory import parse_size
     from cpi_cl.correlation.sources import RawSpec, open_frames
+    from cpi_cl.correlation.tiled import correlate_tiled
+    from cpi_cl.errors import ResourceLimitError
 
     out = Path(args.output)
     output_kind(out)  # a bad extension fails before any work
@@ -134,6 +146,9 @@ def run(args: argparse.Namespace) -> int:
             raise CPIError("raw input needs both --raw-dtype and --raw-shape")
         raw = RawSpec(args.raw_dtype, args.raw_shape, args.raw_offset)
     budget = parse_size(args.memory_budget) if args.memory_budget else None
+    tile = parse_size(args.tile_size) if args.tile_size else None
+    if tile is not None and output_kind(out) != "h5":
+        raise CPIError("--tile-size (out-of-core correlation) writes an .h5 dataset file")
 
     sources = []
     try:
@@ -161,21 +176,33 @@ def run(args: argparse.Namespace) -> int:
             if bar is not None:
                 bar.update(done - bar.n)
 
+        options = dict(
+            kappa=args.kappa, quantity="g2-1" if args.g2 else "gamma",
+            differential=args.differential, path=args.path, memory_budget=budget,
+            chunk_frames=args.chunk_frames, max_frames=args.max_frames,
+            offset_a=args.offset_a, offset_b=args.offset_b, hash_inputs=not args.no_hash,
+            progress=progress, unit=args.unit)
+        res = None
         try:
-            res = correlate_sources(
-                sa, sb, la, lb, kappa=args.kappa, quantity="g2-1" if args.g2 else "gamma",
-                differential=args.differential, path=args.path, memory_budget=budget,
-                chunk_frames=args.chunk_frames,
-                max_frames=args.max_frames, offset_a=args.offset_a, offset_b=args.offset_b,
-                hash_inputs=not args.no_hash, progress=progress, unit=args.unit,
-            )
+            if tile is None:
+                try:
+                    res = correlate_sources(sa, sb, la, lb, **options)
+                except ResourceLimitError:
+                    if output_kind(out) != "h5":
+                        raise
+            if res is None:  # Gamma does not fit the budget (or tiles were asked for)
+                if bar is not None:
+                    bar.reset(total=None)
+                res = correlate_tiled(sa, sb, la, lb, out, max_tile_bytes=tile,
+                                      overwrite=args.overwrite, **options)
         finally:
             if bar is not None:
                 bar.close()
     finally:
         for s in sources:
             s.close()
-    path = write_result(out, res, overwrite=args.overwrite)
+    ooc = res.stats.get("out_of_core")
+    path = out if ooc else write_result(out, res, overwrite=args.overwrite)
     summary = {"output": str(path), **res.summary()}
     if args.json:
         print(json.dumps(summary))
@@ -186,6 +213,11 @@ def run(args: argparse.Namespace) -> int:
               f"{' (differential)' if res.differential else ''} {tuple(res.gamma.shape)} "
               f"in {st['seconds']:.2f} s ({st['frames_per_s']} frames/s, {st['gflops']} GFLOP/s)")
         print(f"compute path: {res.compute_path} -- {res.path_reason}")
+        if ooc:
+            print(f"out of core: Gamma {ooc['gamma_bytes'] / 2**20:.1f} MiB in "
+                  f"{ooc['tiles'][0]} x {ooc['tiles'][1]} tiles of {ooc['tile_rows'][0]} x "
+                  f"{ooc['tile_rows'][1]} binned rows; each frame file read "
+                  f"{ooc['frame_passes']} times")
         print(f"peak memory {st['peak_rss'] / 2**20:.0f} MiB of a "
               f"{st['memory_budget'] / 2**20:.0f} MiB budget; chunks of {st['chunk_frames']} "
               "frames")

@@ -317,7 +317,7 @@ def correlate_tiled(
                     "gflops": float(f"{gflop / wall:.4g}") if wall > 0 else None,
                     "product_gflops": (float(f"{gflop / product_s:.4g}") if product_s > 0
                                        else None),
-                    "frames_per_s": round(n * plan.passes / wall, 2) if wall > 0 else None,
+                    "frames_per_s": round(n / wall, 2) if wall > 0 else None,
                     "chunk_frames": plan.chunk_frames,
                     "memory_budget": budget,
                     "peak_rss": peak_rss(),

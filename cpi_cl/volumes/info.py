@@ -97,7 +97,7 @@ def refocus_memory(shape, chunks, file_itemsize: int = 4) -> dict:
     chunk_rows = int(chunks[0]) if chunks else 1
     chunk = math.prod(int(c) for c in chunks) * file_itemsize if chunks else row
     return {"gamma_bytes": gamma, "in_core": int(IN_CORE_FACTOR * gamma),
-            "streamed_min": 3 * chunk_rows * row + chunk,
+            "streamed_min": min(3 * chunk_rows * row + chunk, int(IN_CORE_FACTOR * gamma)),
             "basis": f"in-core ~{IN_CORE_FACTOR} x Gamma; streamed: 3 slabs of one chunk's "
                      "rows + one chunk, or the --memory-budget given"}
 
