@@ -129,18 +129,17 @@ class RefocusRequest:
             self._checked(check_plane_count, len(a))
         elif self.z is None and self.z_range is None:
             raise InputError(INVALID_PARAMETER, self._no_planes_message())
+        # numbers of the optics (aperture radius, p1, p2, c, d) are the optics' to check
+        # (cpi_cl.optics.Aperture, second_row): to_plan names what they refuse
         if self.transform is not None:
             put("transform", self._transform_checked(self.transform))
         if self.aperture is not None:
-            r = self._number("aperture", self.aperture)
-            if not r > 0:
-                raise InputError(INVALID_PARAMETER, f"{n('aperture')} must be positive, got {r}")
-            put("aperture", r)
+            put("aperture", float(self.aperture))
         if self.p is not None:
-            p = tuple(self.p)
+            p = tuple(float(v) for v in self.p)
             if len(p) != 2:
                 raise InputError(INVALID_PARAMETER, f"p is a (p1, p2) pair, got {list(p)}")
-            put("p", (self._number("p1", p[0]), self._number("p2", p[1])))
+            put("p", p)
         for side in ("flip_a", "flip_b"):
             axes = tuple(getattr(self, side) or ())
             if any(a not in ("x", "y") for a in axes) or len(set(axes)) != len(axes):
@@ -205,10 +204,10 @@ class RefocusRequest:
                 raise InputError(INVALID_PARAMETER, f"unknown {self._name('transform')} {t!r}; "
                                  f"choose one of {', '.join(TRANSFORMS)}")
             return t
-        t = tuple(t)
+        t = tuple(float(v) for v in t)
         if len(t) != 2:
             raise InputError(INVALID_PARAMETER, f"a transform pair is (c, d), got {list(t)}")
-        return self._number("c", t[0]), self._number("d", t[1])
+        return t
 
     # -- what it asks for ------------------------------------------------------------------
     def z_values(self) -> list[float] | None:

@@ -262,27 +262,30 @@ def test_the_rules_are_the_same_from_every_entry_point(tmp_path):
         (["--z", "1", "--z-range", "1", "2", "1"], {"z": [1.0], "z_range": [1.0, 2.0, 1.0]},
          "invalid-parameter", "not both"),
         ([], {}, "invalid-parameter", "give the planes"),
-        (["--z", "1", "--aperture", "-2"], {"z": [1.0], "aperture": -2.0}, "invalid-parameter",
-         "aperture"),
+        (["--z", "1", "--c", "1", "--d", "inf"], {"z": [1.0], "transform": [1.0, 1e309]},
+         "invalid-parameter", "finite"),
     ]
     for flags, inputs, kind, says in bad:
+        # at construction, or (numbers of the optics) when planned: InputError either way
         with pytest.raises(InputError, match=says) as e1:
-            RefocusRequest.from_args(_args("refocus", [*base, *flags]))
+            RefocusRequest.from_args(_args("refocus", [*base, *flags])).to_plan()
         entry = {"dataset": "d.npz", "output": "o.exr", "optics": MODEL, **inputs}
         errors = [e1.value]
         if not any(isinstance(v, float) and v != v for v in inputs.get("z", [])):
             # NaN is refused by the JSON schema already (no JSON number is NaN)
             with pytest.raises(InputError, match=says) as e2:
-                RefocusRequest.from_json({"dataset": "d", "optics": MODEL, **inputs})
+                RefocusRequest.from_json({"dataset": "d", "optics": MODEL, **inputs}).to_plan()
             with pytest.raises(InputError, match=says) as e3:
-                RefocusRequest.from_manifest(entry, "job 1")
+                RefocusRequest.from_manifest(entry, "job 1").to_plan()
             errors += [e2.value, e3.value]
-            assert str(e3.value).startswith("job 1: ")
         else:
             with pytest.raises(InputError, match="finite"):
                 RefocusRequest.from_json({"dataset": "d", "optics": MODEL, **inputs})
         assert {e.kind for e in errors} == {kind}, (flags, [e.kind for e in errors])
         assert kind in ERROR_KINDS
+    with pytest.raises(InputError, match=r"^job 2 \(x\): give either z or z_range"):
+        RefocusRequest.from_manifest({"dataset": "d", "output": "o", "optics": MODEL,
+                                      "z": [1.0], "z_range": [1, 2, 1]}, "job 2 (x)")
     # the CLI names its flags, JSON its fields
     with pytest.raises(InputError, match="--z-range"):
         RefocusRequest.from_args(_args("refocus", [*base, "--z-range", "5", "1", "1"]))
