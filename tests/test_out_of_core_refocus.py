@@ -1,0 +1,174 @@
+"""Out-of-core refocusing: Gamma streamed through the device in slabs along axis 0, stage 1
+summed over slabs (issue 14), against the in-core engine and the float64 reference on fresh
+random geometry, 2D and 4D, with aperture and correction; slab boundaries (slabs of one row, an
+uneven last slab), both loop orders, a lazy (HDF5) Gamma, and the additive partials."""
+
+from __future__ import annotations
+
+import pickle
+
+import h5py
+import numpy as np
+import pytest
+
+from cpi_cl.engines import Stage1Partial, make_engine
+from cpi_cl.engines.opencl import OpenCLEngine
+from cpi_cl.errors import CPIError, ResourceLimitError
+from cpi_cl.planes import plan_layouts
+from cpi_cl.refocus import refocus_stack
+from tests.helpers import rel_err
+from tests.test_engines import random_dataset, random_plan
+
+#: out-of-core vs in-core (both float32, sums in another order)
+TOL_IN_CORE = 1e-6
+#: either vs the float64 reference (the bound of tests/test_engines.py)
+TOL_REFERENCE = 1e-5
+
+
+def _compare(got, want, tol, what):
+    assert len(got) == len(want)
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == w.shape
+        assert rel_err(g, w) <= tol, what
+
+
+@pytest.mark.parametrize("four_d", [False, True], ids=["2d", "4d"])
+@pytest.mark.parametrize("h_budget", [256 << 20, 1], ids=["one-batch", "many-batches"])
+def test_slabs_match_in_core_and_reference(rng, runtime, four_d, h_budget):
+    """Slabs of 1 row, of a random size (uneven last slab); aperture and correction on."""
+    for _ in range(3):
+        ds = random_dataset(rng, four_d)
+        plan = random_plan(rng, ds, n_planes=4, with_aperture=True, correction=True)
+        layouts = plan_layouts(ds, plan)
+        ref = make_engine("reference").refocus(ds, plan, layouts)
+        whole = OpenCLEngine(runtime, h_budget_bytes=h_budget).refocus(ds, plan, layouts)
+        n0 = ds.gamma.shape[0]
+        for rows in (1, int(rng.integers(2, max(3, n0)))):
+            eng = OpenCLEngine(runtime, h_budget_bytes=h_budget, slab_rows=rows)
+            op = eng.prepare(ds, plan, layouts)
+            assert not op.memory.in_core and op.memory.slab_rows == min(rows, n0)
+            got = op.apply(ds.gamma)
+            what = f"rows={rows} shape={ds.gamma.shape} {op.memory}"
+            _compare(got, whole, TOL_IN_CORE, what)
+            _compare(got, ref, TOL_REFERENCE, what)
+
+
+@pytest.mark.parametrize("aperture", [False, True], ids=["full", "aperture"])
+@pytest.mark.parametrize("correction", [False, True], ids=["raw", "corrected"])
+def test_each_option_4d_under_a_tiny_budget(rng, runtime, aperture, correction):
+    """A memory budget a few slab rows above the fixed part forces many slabs."""
+    ds = random_dataset(rng, True)
+    plan = random_plan(rng, ds, n_planes=3, with_aperture=aperture, correction=correction)
+    layouts = plan_layouts(ds, plan)
+    eng = OpenCLEngine(runtime)
+    whole = eng.refocus(ds, plan, layouts)
+    m = eng.prepare(ds, plan, layouts).memory
+    assert m.in_core
+    ref = make_engine("reference").refocus(ds, plan, layouts)
+    streamed = 0
+    for fraction in (0.9, 0.75, 0.6, 0.5, 0.4, 0.3):
+        budget = int(fraction * m.peak_bytes)
+        try:
+            op = OpenCLEngine(runtime, memory_budget=budget).prepare(ds, plan, layouts)
+        except ResourceLimitError:
+            break  # below the least this refocus can run in
+        assert op.memory.peak_bytes <= budget
+        streamed += not op.memory.in_core
+        got = op.apply(ds.gamma)
+        _compare(got, whole, TOL_IN_CORE, str(op.memory))
+        _compare(got, ref, TOL_REFERENCE, str(op.memory))
+    assert streamed, "no budget made the engine stream gamma"
+
+
+def test_loop_order_reads_gamma_the_fewest_times(rng, runtime):
+    """One batch: batch-outer, Gamma read once, H summed over slabs. Many batches: slab-outer
+    (Gamma read once) rather than once per batch; the plan says how many bytes it reads."""
+    ds = random_dataset(rng, True)
+    plan = random_plan(rng, ds, n_planes=4, with_aperture=False)
+    layouts = plan_layouts(ds, plan)
+    one = OpenCLEngine(runtime, slab_rows=1).prepare(ds, plan, layouts).memory
+    assert one.n_batches == 1 and one.loop_order == "batch-outer"
+    assert one.gamma_bytes_read <= one.gamma_bytes
+    many = OpenCLEngine(runtime, slab_rows=1, h_budget_bytes=1).prepare(ds, plan, layouts)
+    m = many.memory
+    assert m.n_batches == 4
+    assert m.gamma_bytes_read <= m.gamma_bytes
+    if m.loop_order == "batch-outer":  # only when the batches read disjoint slabs
+        assert m.gamma_bytes_read <= m.gamma_bytes
+    else:
+        assert m.loop_order == "slab-outer"
+
+
+def test_lazy_gamma_from_hdf5(rng, runtime, tmp_path):
+    """Any Gamma with shape/dtype and slicing along axis 0 (an h5py Dataset here, as a lazy
+    chunked Gamma of contract C1) streams slab by slab."""
+    ds = random_dataset(rng, True)
+    plan = random_plan(rng, ds, n_planes=3, with_aperture=True, correction=True)
+    layouts = plan_layouts(ds, plan)
+    whole = OpenCLEngine(runtime).refocus(ds, plan, layouts)
+    with h5py.File(tmp_path / "g.h5", "w") as f:
+        f.create_dataset("gamma", data=ds.gamma, chunks=(1, *ds.gamma.shape[1:]))
+    with h5py.File(tmp_path / "g.h5", "r") as f:
+        lazy = f["gamma"]
+        for rows in (1, 3):
+            op = OpenCLEngine(runtime, slab_rows=rows).prepare(ds, plan, layouts)
+            _compare(op.apply(lazy), whole, TOL_IN_CORE, str(op.memory))
+        # in-core from the lazy object too
+        _compare(OpenCLEngine(runtime).prepare(ds, plan, layouts).apply(lazy), whole,
+                 TOL_IN_CORE, "in-core, lazy")
+
+
+def test_progress_in_order_when_streaming(rng, runtime):
+    ds = random_dataset(rng, True)
+    plan = random_plan(rng, ds, n_planes=5, with_aperture=True, correction=True)
+    for h in (1, 256 << 20):
+        seen = []
+        refocus_stack(ds, plan, OpenCLEngine(runtime, slab_rows=2, h_budget_bytes=h),
+                      progress=lambda d, t: seen.append((d, t)))
+        assert seen == [(k, 5) for k in range(1, 6)]
+
+
+def test_budget_too_small_is_a_clear_error(rng, runtime):
+    ds = random_dataset(rng, True)
+    plan = random_plan(rng, ds, n_planes=2)
+    with pytest.raises(ResourceLimitError, match="too small"):
+        OpenCLEngine(runtime, memory_budget=1024).prepare(ds, plan)
+
+
+def test_apply_refuses_another_shape(rng, runtime):
+    ds = random_dataset(rng, True)
+    op = OpenCLEngine(runtime).prepare(ds, random_plan(rng, ds, n_planes=1))
+    with pytest.raises(CPIError, match="shape"):
+        op.apply(np.zeros((2, 2, 2, 2), np.float32))
+
+
+def _random_split(rng, n: int) -> list[tuple[int, int]]:
+    cuts = np.sort(rng.choice(np.arange(1, n), size=min(n - 1, int(rng.integers(1, 4))),
+                              replace=False)) if n > 1 else []
+    edges = [0, *map(int, cuts), n]
+    return list(zip(edges[:-1], edges[1:], strict=True))
+
+
+@pytest.mark.parametrize("four_d", [False, True], ids=["2d", "4d"])
+@pytest.mark.parametrize("engine_name", ["opencl", "reference"])
+def test_sum_of_partials_equals_apply(rng, runtime, four_d, engine_name):
+    """Partials of a random split of axis 0, pickled (as Dask would ship them) and summed in a
+    random order, give apply's images; a missing or doubled slab is refused."""
+    ds = random_dataset(rng, four_d)
+    plan = random_plan(rng, ds, n_planes=3, with_aperture=True, correction=True)
+    eng = (make_engine("opencl", runtime, h_budget_bytes=int(rng.choice([1, 256 << 20])))
+           if engine_name == "opencl" else make_engine("reference"))
+    op = eng.prepare(ds, plan)
+    want = op.apply(ds.gamma)
+    split = _random_split(rng, ds.gamma.shape[0])
+    parts = [pickle.loads(pickle.dumps(op.partial(ds.gamma[a0:a1], a0))) for a0, a1 in split]
+    assert all(isinstance(p, Stage1Partial) for p in parts)
+    rng.shuffle(parts)
+    got = op.finish(sum(parts))
+    tol = TOL_IN_CORE if engine_name == "opencl" else 1e-12
+    _compare(got, want, tol, f"split={split}")
+    if len(parts) > 1:
+        with pytest.raises(CPIError, match="not exactly"):
+            op.finish(sum(parts[1:]))
+    with pytest.raises(CPIError, match="not exactly"):
+        op.finish(sum(parts) + parts[0])
