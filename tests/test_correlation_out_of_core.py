@@ -1,0 +1,217 @@
+"""Out-of-core correlation (tiles of D_A rows x D_B rows straight into a chunked HDF5 file) gives
+the in-core Gamma and diagnostics on random frames, 1D and 2D, plain, g2 and differential, with
+tiles that split D_A only and D_A and D_B; the frames are read once per tile; `cpi-cl correlate`
+writes Gamma chunked for slabs along axis 0 and goes out of core with --tile-size or a budget
+Gamma does not fit; `cpi-cl rechunk` round-trips npz / HDF5 / Zarr with the same sha256."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from cpi_cl.cli.main import main
+from cpi_cl.correlation import (
+    ArraySource,
+    Binning,
+    correlate_arrays,
+    read_result,
+    resolve_layout,
+)
+from cpi_cl.correlation.h5file import gamma_chunks
+from cpi_cl.correlation.tiled import correlate_tiled, plan_tiles, sub_layout
+from cpi_cl.dataset import load_dataset, save_dataset_npz
+from cpi_cl.errors import ResourceLimitError
+from cpi_cl.hashing import array_sha256
+from tests.helpers import rel_err
+
+BOUND = 1e-6
+
+
+class CountingSource(ArraySource):
+    """An in-memory stack that counts how often each frame is read (passes over the file)."""
+
+    def __init__(self, frames, **kw) -> None:
+        super().__init__(frames, **kw)
+        self.reads = np.zeros(self.n_frames, dtype=int)
+
+    def read(self, k0, k1):
+        self.reads[k0:k1] += 1
+        return super().read(k0, k1)
+
+
+def frames(rng, n, shape, scale=60.0):
+    """Poisson frames with a common-mode source fluctuation (so Gamma is not ~0)."""
+    s = 1.0 + 0.05 * rng.standard_normal((n,) + (1,) * len(shape))
+    return rng.poisson(scale * s * (1 + 0.2 * rng.random(shape))).astype(np.uint16)
+
+
+@pytest.mark.parametrize("case", [
+    # (frames A shape, frames B shape, bin A, max tile bytes: splits)
+    ((7, 8), (5, 4), (1, 2), 4 * 8 * 20 * 3),     # 2D: D_A blocks of rows, all of D_B
+    ((7, 8), (5, 4), (1, 2), 4 * 4 * 8),          # 2D: one D_A row x two D_B rows
+    ((12,), (9,), (1, 1), 4 * 5 * 9),             # 1D: blocks of xa
+    ((12,), (9,), (1, 3), 4 * 1 * 4),             # 1D: D_A and D_B split
+])
+@pytest.mark.parametrize("mode", ["gamma", "g2", "differential"])
+def test_out_of_core_equals_in_core(tmp_path, rng, case, mode):
+    sa_shape, sb_shape, bin_a, tile = case
+    n = 160
+    a, b = frames(rng, n, sa_shape), frames(rng, n, sb_shape)
+    opts = {"quantity": "g2-1" if mode == "g2" else "gamma",
+            "differential": mode == "differential", "path": "numpy"}
+    by, bx = bin_a if len(sa_shape) == 2 else (1, bin_a[1])
+    ref = correlate_arrays(a, b, bin_a=Binning(by, bx), chunk_frames=48, **opts)
+    sa, sb = CountingSource(a, name="a"), CountingSource(b, name="b")
+    la = resolve_layout("a", sa, None, Binning(by, bx))
+    lb = resolve_layout("b", sb, None, Binning())
+    out = tmp_path / "ooc.h5"
+    res = correlate_tiled(sa, sb, la, lb, out, max_tile_bytes=tile, chunk_frames=48,
+                          hash_inputs=False, **opts)
+    ooc = res.stats["out_of_core"]
+    assert ooc["frame_passes"] > 1 and ooc["tile_bytes"] <= tile
+    assert ooc["frame_passes"] == ooc["tiles"][0] * ooc["tiles"][1]
+    # every frame of both files read exactly once per tile
+    assert (sa.reads == ooc["frame_passes"]).all() and (sb.reads == ooc["frame_passes"]).all()
+    g = np.asarray(res.gamma)
+    res.gamma.close()
+    err = rel_err(g, ref.gamma)
+    print(f"{case} {mode}: tiles {ooc['tiles']} rel err {err:.2e}")
+    assert err <= BOUND
+    back = read_result(out)
+    np.testing.assert_array_equal(back.gamma, g)
+    for name in ("mean_a", "mean_b", "frame_sums_a", "frame_sums_b"):
+        np.testing.assert_allclose(getattr(back, name), getattr(ref, name), rtol=1e-12)
+    for name in ("pseudo_ghost_a", "pseudo_ghost_b"):
+        assert rel_err(getattr(back, name), getattr(ref, name)) <= BOUND
+    assert back.g2_undefined == ref.g2_undefined and back.n_frames == n
+    with h5py.File(out) as f:  # (read_result restoring it is issue 15's patch)
+        assert bool(f.attrs["differential"]) == ref.differential
+    if mode == "differential":
+        for name, value in ref.buckets.items():
+            np.testing.assert_allclose(res.buckets[name], value, rtol=1e-9)
+    with h5py.File(out) as f:
+        assert f["gamma"].chunks == gamma_chunks(g.shape)
+
+
+def test_tile_plan_fills_the_budget_and_counts_passes(rng):
+    a = ArraySource(np.zeros((4, 64, 32), np.uint16))
+    b = ArraySource(np.zeros((4, 16, 16), np.uint16))
+    la, lb = (resolve_layout(n, s, None, Binning()) for n, s in (("a", a), ("b", b)))
+    gamma = 4 * la.n_pix * lb.n_pix
+    big = plan_tiles(la, lb, np.uint16, np.uint16, path="numpy", runtime=None,
+                     memory_budget=1 << 40, n_frames=4)
+    assert big.passes == 1 and big.rows_a == 64 and big.rows_b == 16
+    for tile in (gamma // 3, gamma // 8, gamma // 64, 4 * 32 * 256 // 2):
+        p = plan_tiles(la, lb, np.uint16, np.uint16, path="numpy", runtime=None,
+                       memory_budget=1 << 40, n_frames=4, max_tile_bytes=tile)
+        assert p.tile_bytes <= tile
+        covered = sorted((a0, a1, b0, b1) for a0, a1, b0, b1 in p.tiles())
+        assert sum((a1 - a0) * (b1 - b0) for a0, a1, b0, b1 in covered) == 64 * 16
+        assert p.passes == -(-64 // p.rows_a) * -(-16 // p.rows_b)
+        # the fewest passes tiles of at most `tile` bytes allow, up to whole rows
+        if p.rows_b == 16:
+            assert p.passes == -(-64 // (tile // (4 * 32 * lb.n_pix)))
+    with pytest.raises(ResourceLimitError, match="one row"):
+        plan_tiles(la, lb, np.uint16, np.uint16, path="numpy", runtime=None,
+                   memory_budget=1 << 20, n_frames=4)
+
+
+def test_sub_layout_is_the_block_of_binned_rows(rng):
+    src = ArraySource(frames(rng, 5, (12, 10)))
+    lay = resolve_layout("a", src, None, Binning(2, 5))
+    sub = sub_layout(lay, 2, 5)
+    assert sub.shape == (3, 2) and sub.pitch == lay.pitch
+    x = src.read(0, 5)
+    np.testing.assert_array_equal(sub.pixels(x), lay.pixels(x)[:, 4:10])
+
+
+def test_cli_correlate_writes_chunked_gamma_and_goes_out_of_core(tmp_path, rng, capsys):
+    a, b = frames(rng, 120, (6, 8)), frames(rng, 120, (4, 4))
+    np.save(tmp_path / "a.npy", a)
+    np.save(tmp_path / "b.npy", b)
+    base = ["correlate", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "--path", "numpy",
+            "--quiet", "--json"]
+    assert main([*base, "-o", str(tmp_path / "in.h5")]) == 0
+    inc = json.loads(capsys.readouterr().out)
+    assert "out_of_core" not in inc
+    assert main([*base, "-o", str(tmp_path / "ooc.h5"), "--tile-size", "600"]) == 0
+    ooc = json.loads(capsys.readouterr().out)["out_of_core"]
+    assert ooc["frame_passes"] == ooc["tiles"][0] * ooc["tiles"][1] > 1
+    with h5py.File(tmp_path / "in.h5") as f, h5py.File(tmp_path / "ooc.h5") as g:
+        assert f["gamma"].chunks == gamma_chunks((6, 8, 4, 4))
+        assert rel_err(g["gamma"][()], f["gamma"][()]) <= BOUND
+    assert main([*base, "-o", str(tmp_path / "x.npz"), "--tile-size", "600"]) != 0
+    assert ".h5" in capsys.readouterr().err
+
+
+def test_gamma_chunks_are_slabs_of_whole_rows():
+    assert gamma_chunks((160, 160, 160, 160)) == (1, 40, 160, 160)
+    assert gamma_chunks((8, 8, 8, 8)) == (8, 8, 8, 8)
+    assert gamma_chunks((64, 32, 32, 32)) == (32, 32, 32, 32)
+    assert gamma_chunks((100000, 100000)) == (10, 100000)
+    for shape in [(3, 5, 7, 9), (1000, 1000), (2, 2048, 2048, 2048)]:
+        c = gamma_chunks(shape)
+        assert np.prod(c) * 4 <= 4 << 20 or c[:-1] == (1,) * (len(c) - 1)
+        split = [i for i, (x, n) in enumerate(zip(c, shape, strict=True)) if x < n]
+        if split:  # ones before the last split axis, whole extents after it
+            last = split[-1]
+            assert c[last + 1:] == shape[last + 1:] and set(c[:last]) <= {1}
+
+
+# --- rechunk -------------------------------------------------------------------------------------
+def test_rechunk_round_trip_keeps_gamma_sha256_and_metadata(tmp_path, rng):
+    from cpi_cl.dataset import Dataset
+
+    g = rng.standard_normal((9, 4, 3, 5)).astype(np.float32)
+    digest = array_sha256(g)
+    src = save_dataset_npz(tmp_path / "g.npz",
+                           Dataset.create(g, 0.5, [0.25, 0.75], [1, 2], 3.0, unit="um"))
+    chain = [("g.npz", "a.h5", ["--chunks", "2,4,3,5"]),
+             ("a.h5", "b.zarr", ["--compression", "zstd", "--memory-budget", "200"]),
+             ("b.zarr", "c.zarr.zip", ["--compression", "gzip", "--chunks", "4,2,3,5"]),
+             ("c.zarr.zip", "d.h5", ["--compression", "gzip"])]
+    for a, b, extra in chain:
+        assert main(["rechunk", str(tmp_path / a), str(tmp_path / b), "--json", *extra]) == 0
+        ds = load_dataset(tmp_path / b, lazy=True)
+        assert ds.sha256 == digest, b
+        np.testing.assert_array_equal(np.asarray(ds.gamma), g)
+        assert (ds.pitch_a, ds.pitch_b, ds.offset_a, ds.offset_b, ds.unit) == (
+            (0.5, 0.5), (0.25, 0.75), (1.0, 2.0), (3.0, 3.0), "um")
+        ds.gamma.close()
+    assert load_dataset(tmp_path / "a.h5", lazy=True).gamma.chunks == (2, 4, 3, 5)
+    assert load_dataset(tmp_path / "c.zarr.zip", lazy=True).gamma.chunks == (4, 2, 3, 5)
+    assert src.exists()
+    assert main(["rechunk", str(src), str(tmp_path / "a.h5")]) != 0  # exists: no overwrite
+
+
+def test_rechunk_of_a_correlate_file_copies_its_metadata(tmp_path, rng):
+    a, b = frames(rng, 60, (4, 6)), frames(rng, 60, (3, 3))
+    np.save(tmp_path / "a.npy", a)
+    np.save(tmp_path / "b.npy", b)
+    assert main(["correlate", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "--path",
+                 "numpy", "--quiet", "--differential", "-o", str(tmp_path / "c.h5")]) == 0
+    assert main(["rechunk", str(tmp_path / "c.h5"), str(tmp_path / "r.h5"), "--chunks",
+                 "1,6,3,3", "--compression", "gzip"]) == 0
+    x, y = read_result(tmp_path / "c.h5"), read_result(tmp_path / "r.h5")
+    np.testing.assert_array_equal(x.gamma, y.gamma)
+    assert x.summary() == y.summary()
+    np.testing.assert_array_equal(x.pseudo_ghost_a, y.pseudo_ghost_a)
+    with h5py.File(tmp_path / "r.h5") as f:
+        assert f["gamma"].chunks == (1, 6, 3, 3) and f["gamma"].compression == "gzip"
+
+
+def test_out_of_core_on_the_opencl_path(tmp_path, rng, runtime):
+    a, b = frames(rng, 96, (6, 8)), frames(rng, 96, (4, 4))
+    ref = correlate_arrays(a, b, path="opencl", runtime=runtime, chunk_frames=32)
+    sa, sb = ArraySource(a), ArraySource(b)
+    la, lb = resolve_layout("a", sa, None, Binning()), resolve_layout("b", sb, None, Binning())
+    res = correlate_tiled(sa, sb, la, lb, tmp_path / "o.h5", path="opencl", runtime=runtime,
+                          chunk_frames=32, max_tile_bytes=4 * 16 * 16, hash_inputs=False)
+    assert res.compute_path == "opencl" and res.stats["out_of_core"]["frame_passes"] == 3
+    err = rel_err(np.asarray(res.gamma), ref.gamma)
+    res.gamma.close()
+    print(f"opencl out of core vs in core: {err:.2e}")
+    assert err <= BOUND
