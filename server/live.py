@@ -88,7 +88,7 @@ MAX_SENSOR_SIDE = 16384
 MAX_PER_USER = 4  #: acquisitions receiving frames, per user
 MAX_TOTAL = 32  #: acquisitions held by the server
 READ_CHUNK_TIMEOUT = 60.0
-DTYPES = ("uint8", "uint16", "uint32", "int16", "int32", "float32", "float64")
+DTYPES = ("uint8", "uint16", "float32")  #: what the correlation reads (cpi_cl.correlation)
 STATE_FILE = "acquisition.json"
 FRAMES_PATH = "/frames"
 
@@ -156,10 +156,10 @@ def _layouts(req: LiveRequest) -> tuple[DetectorLayout, DetectorLayout]:
     b = req.binning or 1
     for name, shape, roi, pitch in (("a", req.shape_a, req.roi_a, req.pitch_a),
                                     ("b", req.shape_b, req.roi_b, req.pitch_b)):
-        probe = ArraySource(np.broadcast_to(np.zeros((), req.dtype), (1, *shape)),
-                            name=f"D_{name.upper()}")
-        binning = Binning(1 if len(shape) == 1 else b, b)
         try:
+            probe = ArraySource(np.broadcast_to(np.zeros((), req.dtype), (1, *shape)),
+                                name=f"D_{name.upper()}")
+            binning = Binning(1 if len(shape) == 1 else b, b)
             r = None if roi is None else (Roi(*roi) if len(shape) == 2 else
                                           Roi(roi[0], 0, roi[2], 1))
             out.append(resolve_layout(name, probe, r, binning, _pair(pitch)))
