@@ -106,7 +106,7 @@ class CorrelationLightFieldMicroscope:
 #: service's ``optics.model``): a frozen dataclass of float parameters (its fields are the
 #: parameters' names in every entry point: ``--f``, ``"f"``...) with ``coefficients(z)`` and
 #: ``aperture_coefficients()``. A new model goes here (and, for the service's JSON schema, as
-#: a pydantic model of the same name and fields in :mod:`cpi_cl.request_models`;
+#: a pydantic model of the same name and fields in :mod:`cpi_cl.request_schema`;
 #: tests/test_request_model.py checks that the two agree).
 MODELS: dict[str, type] = {m.name: m for m in (ArbitraryPlanes, CorrelationLightFieldMicroscope)}
 

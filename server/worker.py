@@ -245,7 +245,7 @@ class Worker:
         else:
             ds = load_mapped_gamma(row["path"], info)
         if inputs.get("unit"):  # the job's override of the dataset's length unit
-            ds = ds.with_unit(inputs["unit"])
+            ds = with_unit(ds, inputs["unit"])
         # the plan built once when the job was submitted (an older job's: built now)
         plan = job_plan(job, ds)
         return refocus_stack(ds, plan, self.engine, progress=progress)
@@ -273,8 +273,17 @@ def load_mapped_gamma(path: str | os.PathLike, info: dict):
     except (OSError, ValueError, KeyError, EOFError, RuntimeError) as exc:  # DatasetError too
         raise DatasetError(strip_path(str(exc), p)) from exc
     if ds.unit == UNKNOWN and info.get("unit"):  # given at upload for a file that lacks it
-        ds = ds.with_unit(info["unit"])
+        ds = with_unit(ds, info["unit"])
     return ds
+
+
+def with_unit(ds, unit: str):
+    """``ds.with_unit(unit)`` keeping the provenance hash that the mapped load took in its pass
+    over Gamma (a new Dataset would hash Gamma again)."""
+    out = ds.with_unit(unit)
+    if "sha256" in ds.__dict__ and out.gamma is ds.gamma:
+        out.__dict__["sha256"] = ds.__dict__["sha256"]  # the cached_property's slot
+    return out
 
 
 def correlate(frames, info: dict, inputs: dict):
