@@ -124,7 +124,7 @@ def test_progress_in_order_when_streaming(rng, runtime):
     for h in (1, 256 << 20):
         seen = []
         refocus_stack(ds, plan, OpenCLEngine(runtime, slab_rows=2, h_budget_bytes=h),
-                      progress=lambda d, t: seen.append((d, t)))
+                      progress=lambda d, t, seen=seen: seen.append((d, t)))
         assert seen == [(k, 5) for k in range(1, 6)]
 
 
@@ -172,3 +172,47 @@ def test_sum_of_partials_equals_apply(rng, runtime, four_d, engine_name):
             op.finish(sum(parts[1:]))
     with pytest.raises(CPIError, match="not exactly"):
         op.finish(sum(parts) + parts[0])
+
+
+def test_cli_memory_budget_streams_and_reports_the_plan(rng, tmp_path):
+    """``cpi-cl refocus --memory-budget`` on a chunked HDF5 file: the plan is printed with
+    --json and -v, the stack equals the in-core run's."""
+    import json
+    import subprocess
+    import sys
+
+    from cpi_cl.stack import load_stack_npz
+
+    g = rng.normal(size=(9, 8, 7, 10)).astype(np.float32) + 1
+    path = tmp_path / "d.h5"
+    with h5py.File(path, "w") as f:
+        f.create_dataset("gamma", data=g, chunks=(2, 8, 7, 10))
+        f.create_dataset("pitch_a", data=[0.2, 0.2])
+        f.create_dataset("pitch_b", data=[0.2, 0.2])
+    flags = ["--optics", "arbitrary-planes", "--f", "100", "--za", "210", "--zb", "190",
+             "--z", "193,195,197", "--aperture", "1.0"]
+
+    def run(*extra):
+        out = tmp_path / f"s{len(extra)}.npz"
+        proc = subprocess.run([sys.executable, "-m", "cpi_cl.cli.main", "refocus", str(path),
+                               "-o", str(out), *flags, *extra], capture_output=True, text=True,
+                              timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout, load_stack_npz(out)
+
+    out, whole = run("--json")
+    plan = json.loads(out)["memory"]
+    assert plan["in_core"] is True and plan["budget_source"] != "given"
+    budget = str(int(0.6 * plan["peak_bytes"]))
+    out, streamed = run("--json", "--memory-budget", budget)
+    memory = json.loads(out)["memory"]
+    assert memory["budget"] == int(budget) and memory["budget_source"] == "given"
+    assert memory["in_core"] is False and memory["n_slabs"] > 1
+    for a, b in zip(streamed.planes, whole.planes, strict=True):
+        assert rel_err(a.image, b.image) <= TOL_IN_CORE
+    out, _ = run("-v", "--memory-budget", budget, "--quiet")
+    assert "(given)" in out and "slabs of" in out
+    proc = subprocess.run([sys.executable, "-m", "cpi_cl.cli.main", "refocus", str(path),
+                           "-o", str(tmp_path / "x.npz"), *flags, "--memory-budget", "lots"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "cannot read memory size" in proc.stderr

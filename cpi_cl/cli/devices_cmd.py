@@ -32,7 +32,7 @@ def _public(entry: dict) -> dict:
 def report() -> dict:
     """What ``cpi-cl devices --json`` prints (see the module docstring)."""
     from cpi_cl.correlation.opencl_path import work_sizes as correlation_sizes
-    from cpi_cl.engines.opencl import OpenCLEngine
+    from cpi_cl.engines import make_engine
 
     devices = enumerate_devices()
     rt = create_runtime()
@@ -44,7 +44,7 @@ def report() -> dict:
                      "host_path": rt.host_path()},
     }
     try:
-        sizes = {**OpenCLEngine(rt).work_sizes(), **correlation_sizes(rt)}
+        sizes = {**make_engine("opencl", rt).work_sizes(), **correlation_sizes(rt)}
         out["work_sizes"] = dict(sorted(sizes.items()))
     except DeviceError as exc:
         out["work_sizes"] = {}

@@ -39,6 +39,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="opencl (default): float32 on the OpenCL device (PYOPENCL_CTX or the "
                         "best found); reference: NumPy float64, slow, the ground truth "
                         "of the tests")
+    p.add_argument("--memory-budget", metavar="SIZE",
+                   help="bytes the refocus may allocate, host and device together, e.g. 512M, "
+                        "4G (as correlate's flag); a Gamma larger than fits is streamed through "
+                        "the device in slabs. Default: half the available host memory (at most "
+                        "80%% of a GPU's memory); -v/--json print the choice")
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="print the memory plan (budget, in-core or slabs, Gamma reads)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -46,14 +53,28 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import os
+
+    from cpi_cl.correlation.memory import parse_size
+
     output_format(args.output)  # fail on a bad extension before any work
+    budget = parse_size(args.memory_budget) if args.memory_budget else None
+    options = {} if args.engine == "reference" else {"memory_budget": budget}
+    engine = make_engine(args.engine, **options)
     # mapped, not read: the engine copies Gamma from the file's pages straight into its device
-    # layout, so the process never holds a second full copy (issue 13)
-    ds = load_dataset(args.dataset, mmap=True)
+    # layout, so the process never holds a second full copy (issue 13). A file larger than
+    # the budget (or any file when a budget is given) is opened lazily: HDF5/Zarr chunks are
+    # read slab by slab (contract C1)
+    chosen = (budget if budget is not None else
+              engine.memory_budget_choice()[0] if hasattr(engine, "memory_budget_choice")
+              else None)
+    size = os.stat(args.dataset).st_size if os.path.isfile(args.dataset) else 0
+    lazy = args.engine != "reference" and (budget is not None or
+                                           (chosen is not None and size > chosen))
+    ds = load_dataset(args.dataset, mmap=True, lazy=lazy)
     if args.unit is not None:
         ds = ds.with_unit(args.unit)
     plan = plan_from_args(args, four_d=ds.four_d)
-    engine = make_engine(args.engine)
     update, close = plane_progress(len(plan.planes), enabled=not (args.quiet or args.json))
     t0 = time.perf_counter()
     try:
@@ -71,9 +92,19 @@ def run(args: argparse.Namespace) -> int:
         "seconds": round(elapsed, 4),
         "shapes": [list(p.image.shape) for p in stack.planes],
     }
+    memory = getattr(engine, "last_memory_plan", None)
+    if memory is not None:
+        summary["memory"] = memory.as_dict()
     if args.json:
         print(json.dumps(summary))
     else:
+        if args.verbose and memory is not None:
+            how = ("in core" if memory.in_core else
+                   f"{memory.n_slabs} slabs of {memory.slab_rows} rows, {memory.loop_order}")
+            print(f"memory budget {memory.budget / 2**20:.0f} MiB ({memory.budget_source}): "
+                  f"{how}, {memory.n_batches} batch(es) of planes, gamma read "
+                  f"{memory.gamma_reads:.2f} times, planned peak "
+                  f"{memory.peak_bytes / 2**20:.0f} MiB")
         print(f"refocused {len(stack)} planes in {elapsed:.2f} s on {summary['device']}")
         print(f"wrote {path} (lengths in {symbol(ds.unit)})")
     return 0

@@ -220,6 +220,14 @@ def _fingerprint() -> str:
     return _FINGERPRINT
 
 
+def _size(nbytes: int) -> str:
+    """``nbytes`` in KiB, MiB or GiB for messages."""
+    for unit, shift in (("GiB", 30), ("MiB", 20), ("KiB", 10)):
+        if nbytes >= 1 << shift:
+            return f"{nbytes / (1 << shift):.1f} {unit}"
+    return f"{nbytes} bytes"
+
+
 class _Geometry:
     """What an operator keeps of a dataset: its detector axes (never Gamma)."""
 
@@ -349,6 +357,11 @@ class OpenCLEngine:
         if self.memory_budget is not None:
             return self.memory_budget, "given"
         return default_memory_budget(self.rt)
+
+    @property
+    def last_memory_plan(self) -> MemoryPlan | None:
+        """The memory plan of the operator prepared last (None before any)."""
+        return None if self._last is None else self._last[1].memory
 
     # ----------------------------------------------------------------------------------------
     def prepare(self, ds: Dataset, plan: RefocusPlan, layouts: list[PlaneLayout] | None = None,
@@ -552,9 +565,9 @@ class OpenCLOperator:
         rows = forced if forced is not None else (budget - fixed) // per_row
         if rows < 1:
             raise ResourceLimitError(
-                f"a memory budget of {budget / 2**20:.1f} MiB is too small for this refocus: "
-                f"it needs {(fixed + per_row) / 2**20:.1f} MiB with slabs of one row of gamma "
-                f"({fixed / 2**20:.1f} MiB for operators, H and the stack)")
+                f"a memory budget of {_size(budget)} is too small for this refocus: it needs "
+                f"{_size(fixed + per_row)} with slabs of one row of gamma ({_size(fixed)} for "
+                "operators, H and the stack)")
         rows = min(int(rows), n0)
         slabs = slab_bounds(n0, rows)
         # touched[b]: bool per slab, whether batch b reads it
