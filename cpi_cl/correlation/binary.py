@@ -143,10 +143,13 @@ class CooccurrenceCounter:
     ``variant``: ``"vec"`` (CPU devices) or ``"tiled"`` (GPUs); default by the device type
     (:attr:`cpi_cl.opencl_runtime.Runtime.is_cpu`). ``word_bits`` 32 or 64 (the tiled kernel;
     the CPU kernel always reads 64-bit words). ``band_bytes``: bytes of ``C`` per device
-    buffer (bands of rows of ``C``, also within the device's allocation limit)."""
+    buffer (bands of rows of ``C``, also within the device's allocation limit).
+    ``vec_options``: overrides of :data:`VEC_OPTIONS` (e.g. ``{"SWAR": 0, "CSA_LEVELS": 0}``:
+    the builtin popcount; the benchmark compares them)."""
 
     def __init__(self, rt, p_a: int, p_b: int, *, variant: str | None = None,
-                 word_bits: int = 64, band_bytes: int = DEFAULT_BAND_BYTES) -> None:
+                 word_bits: int = 64, band_bytes: int = DEFAULT_BAND_BYTES,
+                 vec_options: dict | None = None) -> None:
         import pyopencl as cl
 
         if variant is None:
@@ -171,10 +174,16 @@ class CooccurrenceCounter:
         self._events: list = []
         ctx = rt.context
         if variant == "vec":
-            self.options = tuple(f"-D{k}={v}" for k, v in VEC_OPTIONS.items())
+            vo = {**VEC_OPTIONS, **(vec_options or {})}
+            if int(vo["CSA_LEVELS"]) and not int(vo["SWAR"]):
+                raise CPIError("carry-save levels need the written-out bit count (SWAR=1)")
+            if not 1 <= int(vo["FLUSH"]) <= 31:
+                raise CPIError("FLUSH must be 1..31 steps (byte partial sums stay below 256)")
+            self.vw = int(vo["VW"])
+            self.options = tuple(f"-D{k}={int(v)}" for k, v in vo.items())
             self.kernel = rt.kernel(KERNELS, "cooc_vec", self.options)
-            self.ta, self.tb = VEC_OPTIONS["TA"], VEC_OPTIONS["TB"]
-            self.word_multiple = VEC_OPTIONS["VW"] << VEC_OPTIONS["CSA_LEVELS"]
+            self.ta, self.tb = int(vo["TA"]), int(vo["TB"])
+            self.word_multiple = self.vw << int(vo["CSA_LEVELS"])
             self.lda, self.ldb = self.p_a, self.p_b
             row_tile = self.ta
             self.local = (1, 1)
@@ -272,7 +281,7 @@ class CooccurrenceCounter:
                     if real <= 0:
                         continue
                     gs = (-(-self.p_b // self.tb), -(-real // self.ta))
-                    ev = self.kernel(q, gs, self.local, np.int32(ka // VEC_OPTIONS["VW"]),
+                    ev = self.kernel(q, gs, self.local, np.int32(ka // self.vw),
                                      np.int32(ka), ba, np.int32(r0), np.int32(real), bb,
                                      np.int32(self.p_b), np.int32(0), buf, np.int32(self.ldb))
                 else:
