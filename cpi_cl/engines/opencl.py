@@ -685,7 +685,7 @@ class OpenCLOperator:
         if self.long_index:
             opts = (*opts, "-DINDEX_T=long")
         if self.engine.index_base_offset:
-            opts = (*opts, f"-DGAMMA_OFFSET={self.engine.index_base_offset}")
+            opts = (*opts, f"-DGAMMA_OFFSET={self.engine.index_base_offset}L")
         if accumulate:
             opts = (*opts, "-DACCUMULATE")
         return opts
