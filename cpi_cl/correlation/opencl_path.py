@@ -55,6 +55,38 @@ _RAW_TYPES = {
 _CALIBRATION: dict[tuple, dict] = {}
 
 
+INT32_MAX = (1 << 31) - 1
+
+
+def i32(value: int, what: str) -> np.int32:
+    """``value`` as a kernel's ``int`` argument; ResourceLimitError past 2**31 - 1 (never a
+    silent wrap). The kernels' ``int`` arguments are pixel counts, frame counts, strides and
+    offsets within one detector; every index into a buffer is formed in ``size_t`` from them
+    (``kernels/correlate.cl``), so Gamma and its bands may exceed 2**31 elements."""
+    v = int(value)
+    if not 0 <= v <= INT32_MAX:
+        raise ResourceLimitError(f"{what} = {v} does not fit the correlation kernels' 32-bit "
+                                 "int argument (at most 2**31 - 1): bin or use a smaller ROI")
+    return np.int32(v)
+
+
+def prepare_args(layout: DetectorLayout, n: int, frame_elems: int, row_elems: int, bit0: int,
+                 ld: int) -> tuple[np.int32, ...]:
+    """The integer arguments of ``prepare_frames`` in kernel order (n, frame_stride,
+    row_stride, bit0, bw, by, bx), then (n_extra, n_pix, ld), each checked by :func:`i32`."""
+    return (i32(n, "frames per chunk"), i32(frame_elems, "frame stride"),
+            i32(row_elems, "row stride"), i32(bit0, "bit offset"),
+            i32(layout.shape[-1], "binned width"), i32(layout.by, "bin y"),
+            i32(layout.bx, "bin x"), i32(N_EXTRA, "extra rows"),
+            i32(layout.n_pix, "pixels"), i32(ld, "padded pixels"))
+
+
+def product_args(k_pad: int, lda: int, a_col0: int, ldb: int) -> tuple[np.int32, ...]:
+    """The integer arguments of the product kernels (k_pad, lda, a_col0, ldb, ldm = ldb)."""
+    return (i32(k_pad, "padded frames"), i32(lda, "padded D_A pixels"),
+            i32(a_col0, "band offset"), i32(ldb, "padded D_B pixels"))
+
+
 def _round_up(n: int, m: int) -> int:
     return -(-int(n) // m) * m
 
@@ -106,13 +138,12 @@ class _Detector:
         cl.enqueue_copy(q, self.shift, np.ascontiguousarray(shift, np.float32), is_blocking=True)
         cl.enqueue_copy(q, self.extra, np.ascontiguousarray(extra, np.float32), is_blocking=True)
         lay = self.layout
-        bw = lay.shape[-1]
+        n_, fs, rs, b0, bw, by, bx, n_extra, n_pix, ld = prepare_args(
+            lay, n, self.frame_elems, self.row_elems, bit0, self.ld)
         return self.kernel(
             q, (self.ld, k_pad), (self.local, 1),
-            self.raw, np.int32(n), np.int32(self.frame_elems), np.int32(self.row_elems),
-            np.int32(bit0), np.int32(bw), np.int32(lay.by), np.int32(lay.bx),
-            np.float32(lay.scale), self.shift, self.extra, np.int32(N_EXTRA),
-            np.int32(lay.n_pix), np.int32(self.ld), self.x,
+            self.raw, n_, fs, rs, b0, bw, by, bx,
+            np.float32(lay.scale), self.shift, self.extra, n_extra, n_pix, ld, self.x,
         )
 
 
@@ -241,8 +272,8 @@ class ProductKernel:
 
     def __call__(self, k_pad: int, xa, lda: int, a_col0: int, rows: int, xb, ldb: int, m):
         """Enqueue on ``rows`` (multiple of 64) rows; ``lda``, ``ldb`` multiples of 64."""
-        args = (np.int32(k_pad), np.int32(lda), np.int32(a_col0), xa, np.int32(ldb), xb,
-                np.int32(ldb), m)
+        k, la_, a0, lb_ = product_args(k_pad, lda, a_col0, ldb)
+        args = (k, la_, a0, xa, lb_, xb, lb_, m)
         if self.variant == "tiled":
             return self.kernel(self.rt.queue, (ldb // 4, rows // 4), self.shape, *args)
         g0 = ldb // 16
