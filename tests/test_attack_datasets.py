@@ -589,3 +589,72 @@ def test_a_refocus_job_never_returns_another_files_bytes(service):
                        timeout=30)
     assert res.status_code >= 400
     assert SECRET.tobytes()[:64] not in res.content
+
+
+def _zarr_zip(path: Path, gamma: np.ndarray, chunks, codecs=None, extra=None) -> Path:
+    """A Zarr v3 group in a zip built member by member (as an attacker would), pitches as
+    group attributes; ``codecs`` replaces the array's codec list, ``extra`` adds members."""
+    meta = {"zarr_format": 3, "node_type": "array", "shape": list(gamma.shape),
+            "data_type": "float32", "fill_value": 0.0,
+            "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": list(chunks)}},
+            "chunk_key_encoding": {"name": "default", "configuration": {"separator": "/"}},
+            "codecs": codecs or [{"name": "bytes", "configuration": {"endian": "little"}}]}
+    group = {"zarr_format": 3, "node_type": "group", "attributes": {"pitch_a": 0.2,
+                                                                    "pitch_b": 0.2}}
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("zarr.json", json.dumps(group))
+        z.writestr("gamma/zarr.json", json.dumps(meta))
+        grid = [-(-s // c) for s, c in zip(gamma.shape, chunks, strict=True)]
+        for idx in np.ndindex(*grid):
+            block = np.zeros(chunks, np.float32)
+            sl = tuple(slice(i * c, min((i + 1) * c, s))
+                       for i, c, s in zip(idx, chunks, gamma.shape, strict=True))
+            part = gamma[sl]
+            block[tuple(slice(0, p) for p in part.shape)] = part
+            z.writestr("gamma/c/" + "/".join(map(str, idx)), block.tobytes())
+        for name, data in (extra or {}).items():
+            z.writestr(name, data)
+    return path
+
+
+def test_zarr_zip_uploads_are_validated_and_refocused(service):
+    """A Zarr v3 group as a zip is a dataset the service accepts and refocuses (lazily read by
+    the worker); hostile ones (unsafe codec, huge declared chunk, a missing chunk, two members
+    of one name) are 422 problems."""
+    srv, tok, base = service["srv"], service["tok"], service["base"]
+    g = np.ones((8, 8), np.float32)
+    ok = _zarr_zip(base / "ok.zarr.zip", g, (4, 8))
+    uid, r = _upload(srv.url, tok, "gamma.zarr.zip", ok.read_bytes())
+    assert r.status_code == 204, r.text
+    st_ = _explicit_job(srv.url, tok, uid, "linear")
+    assert st_["status"] == "successful", st_
+    blosc = [{"name": "bytes", "configuration": {"endian": "little"}},
+             {"name": "blosc", "configuration": {"cname": "lz4"}}]
+    hostile = {
+        "codec": _zarr_zip(base / "codec.zip", g, (8, 8), codecs=blosc),
+        "duplicate": _zarr_zip(base / "dup.zip", g, (8, 8)),
+        "missing": _zarr_zip(base / "missing.zip", g, (4, 8)),
+        "chunk": base / "chunk.zip",
+    }
+    huge = {"zarr_format": 3, "node_type": "array", "shape": [8, 8], "data_type": "float32",
+            "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [1 << 15,
+                                                                                1 << 15]}},
+            "chunk_key_encoding": {"name": "default"}, "fill_value": 0.0,
+            "codecs": [{"name": "bytes"}]}  # one 4 GiB chunk declared in a few bytes
+    with zipfile.ZipFile(hostile["chunk"], "w") as z:
+        z.writestr("zarr.json", json.dumps({"zarr_format": 3, "node_type": "group",
+                                            "attributes": {"pitch_a": 1, "pitch_b": 1}}))
+        z.writestr("gamma/zarr.json", json.dumps(huge))
+        z.writestr("gamma/c/0/0", b"")
+    with zipfile.ZipFile(hostile["duplicate"], "a") as z, pytest.warns(UserWarning):
+        z.writestr("gamma/zarr.json", json.dumps(huge))  # a second declaration
+    with zipfile.ZipFile(hostile["missing"]) as z:
+        members = {i.filename: z.read(i) for i in z.infolist() if i.filename != "gamma/c/1/0"}
+    with zipfile.ZipFile(hostile["missing"], "w") as z:
+        for k, v in members.items():
+            z.writestr(k, v)
+    for name, path in hostile.items():
+        uid, r = _upload(srv.url, tok, f"{name}.zarr.zip", path.read_bytes())
+        assert r.status_code == 422, (name, r.status_code, r.text)
+        assert r.json()["type"].endswith("invalid-dataset"), r.json()
+        assert str(srv.data_dir) not in r.json()["detail"]
