@@ -35,6 +35,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
+from concurrent.futures import CancelledError
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -58,8 +59,9 @@ class SlabsCancelled(CPIError):
     """The distributed refocus was cancelled (:meth:`SlabRefocus.cancel`, or an exception from
     the progress callback); ``done`` of ``total`` slabs had finished."""
 
-    def __init__(self, done: int = 0, total: int = 0) -> None:
-        super().__init__(f"distributed refocus cancelled after {done} of {total} slabs")
+    def __init__(self, done: int = 0, total: int = 0, message: str | None = None) -> None:
+        super().__init__(message or f"distributed refocus cancelled after {done} of {total} "
+                         "slabs")
         self.done, self.total = done, total
 
 
@@ -154,7 +156,7 @@ def _where() -> str:
     return where()
 
 
-def _check_cancel(job: SlabJob, a0: int, n0: int) -> None:
+def _check_cancel(job: SlabJob, a0: int, a1: int) -> None:
     if job.cancel is None:
         return
     from distributed import Event
@@ -164,7 +166,8 @@ def _check_cancel(job: SlabJob, a0: int, n0: int) -> None:
     except ValueError:  # not inside a worker (a direct call): nothing to check
         return
     if is_set:
-        raise SlabsCancelled(a0, n0)
+        raise SlabsCancelled(message=f"distributed refocus cancelled: slab {a0}:{a1} not "
+                             "refocused")
 
 
 def describe_dataset(job: SlabJob) -> dict:
@@ -184,9 +187,9 @@ def slab_partial(job: SlabJob, a0: int, a1: int) -> Stage1Partial:
     n0 = int(ds.gamma.shape[0])
     if not 0 <= a0 < a1 <= n0:
         raise CPIError(f"slab rows {a0}:{a1} outside axis 0 of size {n0}")
-    _check_cancel(job, a0, n0)
+    _check_cancel(job, a0, a1)
     slab = np.asarray(ds.gamma[a0:a1], dtype=np.float32)  # only these rows are read
-    _check_cancel(job, a0, n0)
+    _check_cancel(job, a0, a1)
     engine, lock = _engine(job)
     with lock:  # one task per device at a time
         op = _operator(engine, ds, job)
@@ -284,9 +287,10 @@ def choose_slab_rows(shape: Sequence[int], chunks: Sequence[int], workers: int, 
 
 
 def tree_reduce(client, futures: list, fan_in: int = DEFAULT_FAN_IN, *, prefix: str = "cpi-sum",
-                retries: int = 2):
+                retries: int = 2, created: list | None = None):
     """One future of the sum of ``futures`` (Stage1Partial), ``fan_in`` inputs per task;
-    Dask runs each sum where most of its inputs are."""
+    Dask runs each sum where most of its inputs are. ``created`` collects every sum's future,
+    leaves first (keep them: a cancel must name them, see :meth:`SlabRefocus.cancel`)."""
     fan_in = int(fan_in)
     if not 2 <= fan_in <= 64:
         raise CPIError(f"fan_in must be between 2 and 64, got {fan_in}")
@@ -297,8 +301,14 @@ def tree_reduce(client, futures: list, fan_in: int = DEFAULT_FAN_IN, *, prefix: 
         nxt = []
         for i in range(0, len(nodes), fan_in):
             group = nodes[i : i + fan_in]
-            nxt.append(group[0] if len(group) == 1 else client.submit(
-                add_partials, *group, key=f"{prefix}-{level}-{i}", retries=retries, pure=False))
+            if len(group) == 1:
+                nxt.append(group[0])
+                continue
+            fut = client.submit(add_partials, *group, key=f"{prefix}-{level}-{i}",
+                                retries=retries, pure=False)
+            nxt.append(fut)
+            if created is not None:
+                created.append(fut)
         nodes, level = nxt, level + 1
     return nodes[0]
 
@@ -322,8 +332,9 @@ class SlabRefocus:
             submit(slab_partial, job, a0, a1, key=f"cpi-slab-{run_id}-{a0:09d}-{a1:09d}",
                    retries=retries, pure=False, resources=resources)
             for a0, a1 in slabs]
+        self.sums: list = []  # every reduction task, leaves first
         self.total = tree_reduce(client, self.slab_futures, fan_in, prefix=f"cpi-sum-{run_id}",
-                                 retries=retries)
+                                 retries=retries, created=self.sums)
         if gamma_sha256 is True:
             digest = submit(gamma_digest, job, key=f"cpi-sha-{run_id}",
                             retries=retries, pure=False)
@@ -334,7 +345,7 @@ class SlabRefocus:
                 "distributed_fan_in": self.fan_in}
         self.final = submit(finish_stack, job, self.total, digest, info,
                             key=f"cpi-finish-{run_id}", retries=retries, pure=False)
-        self.futures = [*self.slab_futures, self.final]
+        self.futures = [*self.slab_futures, *self.sums, self.final]
         if not isinstance(digest, (str, type(None))):
             self.futures.append(digest)
         self._done: set[str] = set()
@@ -352,9 +363,13 @@ class SlabRefocus:
         self.cancelled = True
         if self.job.cancel is not None:
             Event(self.job.cancel, client=self.client).set()
-        pending = [f for f in self.futures if not f.done()]
-        if pending:
-            self.client.cancel(pending)
+        # from the root down, one call each: the scheduler (distributed 2026.11) cancels a
+        # key's dependents with it and fails an assertion when one call names a key whose
+        # dependent went in the same call
+        digest = [] if isinstance(self.digest, (str, type(None))) else [self.digest]
+        for f in [self.final, *digest, *reversed(self.sums), *self.slab_futures]:
+            if not f.done():
+                self.client.cancel(f)
 
     def result(self, timeout: float | None = None,
                progress: Callable[[int, int], None] | None = None):
@@ -375,6 +390,9 @@ class SlabRefocus:
                 done, not_done = wait(pending, timeout=left, return_when="FIRST_COMPLETED")
             except TimeoutError:
                 continue
+            except CancelledError:  # FuturesCancelledError: a slab was cancelled
+                self.cancel()
+                raise SlabsCancelled(len(self._done), n) from None
             for f in done:
                 if f.status == "error":
                     self.cancel()
@@ -395,7 +413,7 @@ class SlabRefocus:
             raise SlabsCancelled(len(self._done), n)
         try:
             return self.final.result(timeout=left)
-        except Exception:
+        except (CancelledError, Exception):
             if self.cancelled or self.final.status == "cancelled":
                 raise SlabsCancelled(len(self._done), n) from None
             raise
@@ -418,10 +436,13 @@ def start_refocus_distributed(
     retries: int = 2,
     resources: dict | None = None,
     slab_bytes: int = DEFAULT_SLAB_BYTES,
+    header: dict | None = None,
 ) -> SlabRefocus:
     """Submit the slab tasks, the tree reduction and the finish task; returns at once.
 
-    See :func:`refocus_dataset_distributed` for the arguments."""
+    See :func:`refocus_dataset_distributed` for the arguments; ``header``: Gamma's ``shape``
+    (and stored ``chunks``, default one row) when the caller knows them (a service dataset's
+    description), else :func:`describe_dataset` runs on a worker first."""
     if slab_rows is not None and int(slab_rows) < 1:
         raise CPIError(f"slab_rows must be at least 1, got {slab_rows}")
     run_id = uuid.uuid4().hex[:12]
@@ -430,9 +451,13 @@ def start_refocus_distributed(
                   f"cpi-cl-slabs-cancel-{run_id}", None if output is None else str(output),
                   bool(overwrite))
     # the header is read on a worker: the client needs no access to the shared storage
-    head = client.submit(describe_dataset, replace(job, cancel=None),
-                         key=f"cpi-describe-{run_id}", pure=False).result()
-    shape, chunks = tuple(head["shape"]), tuple(head["chunks"])
+    if header is None:
+        header = client.submit(describe_dataset, replace(job, cancel=None),
+                               key=f"cpi-describe-{run_id}", pure=False).result()
+    shape = tuple(int(n) for n in header["shape"])
+    chunks = tuple(int(c) for c in header.get("chunks") or (1, *shape[1:]))
+    if len(shape) not in (2, 4) or min(shape) < 1:
+        raise CPIError(f"gamma of shape {shape} cannot be refocused (2D or 4D, no empty axis)")
     if slab_rows is None:
         workers = max(1, len(client.scheduler_info(n_workers=-1)["workers"]))
         rows = choose_slab_rows(shape, chunks, workers, slab_bytes=slab_bytes)
@@ -484,6 +509,6 @@ def refocus_dataset_distributed(
         slab_bytes=slab_bytes)
     try:
         return run.result(timeout=timeout, progress=progress)
-    except TimeoutError:
+    except BaseException:  # a timeout, a failed slab, an interrupt: stop what is left
         run.cancel()
         raise

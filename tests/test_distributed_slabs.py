@@ -1,0 +1,294 @@
+"""One dataset across a real Dask cluster (issue 14, part 4): Gamma in slabs along axis 0, each
+slab read from the shared file by the worker that refocuses it, partials summed by a tree
+reduction, stage 2 on one worker. Against the single-process OpenCL engine on fresh random
+geometry (2D and 4D, aperture and correction), the tasks' inputs (a path and two row numbers,
+never Gamma), cancellation, and a worker killed mid-run.
+
+The cluster is a ``dask scheduler`` and two ``dask worker --nthreads 1`` processes on 127.0.0.1
+(tests/distributed_fixtures.py), one per module; each worker has its own PoCL context."""
+
+from __future__ import annotations
+
+import pickle
+
+import h5py
+import numpy as np
+import pytest
+
+from cpi_cl.dataset import Dataset
+from cpi_cl.distributed.plugin import OpenCLPlugin
+from cpi_cl.distributed.slabs import (
+    SlabJob,
+    SlabsCancelled,
+    choose_slab_rows,
+    describe_dataset,
+    refocus_dataset_distributed,
+    slab_bounds,
+    slab_partial,
+    start_refocus_distributed,
+)
+from cpi_cl.engines.opencl import OpenCLEngine
+from cpi_cl.errors import CPIError
+from cpi_cl.outputs import write_stack
+from cpi_cl.planes import plan_layouts
+from cpi_cl.refocus import refocus_stack
+from cpi_cl.volumes.read import read_stack
+from tests.distributed_fixtures import DaskCluster
+from tests.helpers import rel_err, wait_until
+from tests.test_engines import random_plan
+
+#: distributed vs single process (both float32 on the device; partial sums added in float64)
+TOL = 1e-6
+#: generous bound on any wait for the cluster (a loaded 2-core machine)
+WAIT = 120.0
+
+
+@pytest.fixture(scope="module")
+def slab_cluster(tmp_path_factory):
+    """Two workers with the cpi-cl plugin registered (each opens its PoCL device)."""
+    c = DaskCluster(tmp_path_factory.mktemp("slab-cluster"), workers=2)
+    try:
+        c.start()
+        c.client.register_plugin(OpenCLPlugin())
+    except BaseException:
+        c.stop()
+        raise
+    yield c
+    c.stop()
+
+
+def _dataset(rng, four_d: bool, big: bool = False) -> Dataset:
+    """Random geometry; ``big`` gives a Gamma of at least 20 rows of axis 0."""
+    if four_d:
+        shape = tuple(int(n) for n in rng.integers(5, 10, size=4))
+        if big:
+            shape = (int(rng.integers(20, 26)), *shape[1:])
+    else:
+        shape = tuple(int(n) for n in rng.integers(20 if big else 5, 60, size=2))
+    gamma = rng.normal(size=shape).astype(np.float32) + np.float32(rng.uniform(-0.5, 1.0))
+    return Dataset.create(gamma, pitch_a=tuple(rng.uniform(0.05, 0.4, size=2)),
+                          pitch_b=tuple(rng.uniform(0.05, 0.4, size=2)),
+                          offset_a=tuple(rng.normal(0, 0.2, size=2)),
+                          offset_b=tuple(rng.normal(0, 0.2, size=2)), unit="um")
+
+
+def _write_h5(path, ds: Dataset, chunk_rows: int):
+    """``ds`` as the HDF5 dataset layout, Gamma chunked along axis 0 (``chunk_rows`` rows)."""
+    g = ds.gamma
+    with h5py.File(path, "w") as f:
+        f.create_dataset("gamma", data=g, chunks=(min(chunk_rows, g.shape[0]), *g.shape[1:]))
+        for k in ("pitch_a", "pitch_b", "offset_a", "offset_b"):
+            f.attrs[k] = getattr(ds, k)
+        f.attrs["unit"] = ds.unit
+    return path
+
+
+def _compare(stack, want, what: str) -> None:
+    assert len(stack) == len(want), what
+    for pl, w in zip(stack.planes, want, strict=True):
+        assert pl.image.shape == w.shape, what
+        assert rel_err(pl.image, w) <= TOL, f"{what}: {rel_err(pl.image, w):.3g}"
+
+
+@pytest.mark.parametrize("four_d", [True, False], ids=["4d", "2d"])
+def test_slabs_equal_single_process(slab_cluster, runtime, rng, tmp_path, four_d) -> None:
+    """Slabs of one row, of a random size (uneven last slab) and the default; fan-in 2 and 3;
+    aperture and correction on; the stack's grids and provenance as refocus_stack's."""
+    ds = _dataset(rng, four_d)
+    plan = random_plan(rng, ds, n_planes=4, with_aperture=True, correction=True)
+    path = _write_h5(tmp_path / "gamma.h5", ds, int(rng.integers(1, 4)))
+    want_stack = refocus_stack(ds, plan, OpenCLEngine(runtime))
+    want = [p.image for p in want_stack.planes]
+    n0 = ds.gamma.shape[0]
+    for rows, fan_in in ((1, 2), (int(rng.integers(2, n0)), 3), (None, 4)):
+        seen: list[tuple[int, int]] = []
+        stack = refocus_dataset_distributed(slab_cluster.client, path, plan, slab_rows=rows,
+                                            fan_in=fan_in, timeout=WAIT,
+                                            progress=lambda d, n, s=seen: s.append((d, n)))
+        what = f"shape={ds.gamma.shape} rows={rows} fan_in={fan_in}"
+        _compare(stack, want, what)
+        slabs = stack.meta["distributed_slabs"]
+        assert seen == [(k, slabs) for k in range(1, slabs + 1)], what
+        if rows is not None:
+            assert slabs == -(-n0 // rows), what
+        for got, w in zip(stack.planes, want_stack.planes, strict=True):
+            assert got.z == w.z and got.alpha == w.alpha and got.beta == w.beta
+            np.testing.assert_array_equal(got.x, w.x)
+            if w.y is not None:
+                np.testing.assert_array_equal(got.y, w.y)
+        for k in ("dataset_sha256", "unit", "engine", "correction", "aperture_radius"):
+            assert stack.meta[k] == want_stack.meta[k], k
+
+
+def test_output_written_by_a_worker_and_reference_engine(slab_cluster, runtime, rng,
+                                                         tmp_path) -> None:
+    """``output=``: the finishing worker writes the stack, equal to what refocus would write;
+    ``engine="reference"`` (float64 on the workers) agrees with the float64 reference."""
+    from cpi_cl.engines import make_engine
+
+    ds = _dataset(rng, True)
+    plan = random_plan(rng, ds, n_planes=3, with_aperture=True, correction=True)
+    path = _write_h5(tmp_path / "gamma.h5", ds, 2)
+    out = tmp_path / "stack.h5"
+    stack = refocus_dataset_distributed(slab_cluster.client, path, plan, slab_rows=3,
+                                        output=out, gamma_sha256=None, timeout=WAIT)
+    assert stack.meta["dataset_sha256"] is None
+    back = read_stack(out)
+    want = read_stack(write_stack(tmp_path / "want.h5",
+                                  refocus_stack(ds, plan, OpenCLEngine(runtime))))
+    _compare(back, [p.image for p in want.planes], "written")
+    with pytest.raises(FileExistsError):  # never replaced unless asked
+        refocus_dataset_distributed(slab_cluster.client, path, plan, slab_rows=3, output=out,
+                                    timeout=WAIT)
+    ref = make_engine("reference").refocus(ds, plan, plan_layouts(ds, plan))
+    got = refocus_dataset_distributed(slab_cluster.client, path, plan, slab_rows=2,
+                                      engine="reference", timeout=WAIT)
+    for pl, w in zip(got.planes, ref, strict=True):
+        assert rel_err(pl.image, w) <= 1e-12
+
+
+def _gate(client, name: str) -> list:
+    """One task per worker that waits for the Event ``name``: the workers (1 thread each) are
+    busy, so tasks submitted next stay queued until the Event is set."""
+    from distributed import Event
+
+    addrs = sorted(client.scheduler_info(n_workers=-1)["workers"])
+    futs = [client.submit(Event.wait, Event(name, client=client), WAIT, workers=[a],
+                          pure=False, key=f"gate-{name}-{k}") for k, a in enumerate(addrs)]
+    wait_until(lambda: sum(len(v) for v in client.processing().values()) >= len(addrs),
+               WAIT, what="both workers busy with the gate")
+    return futs
+
+
+def test_tasks_get_a_path_and_rows_never_gamma(slab_cluster, runtime, rng, tmp_path) -> None:
+    """What the scheduler holds for every slab task (its pickled run spec) is a path, a plan
+    and two row numbers: a few kB, far below one slab of Gamma, and none of Gamma's bytes."""
+    from distributed import Event
+
+    ds = _dataset(rng, True, big=True)
+    ds = Dataset.create(np.repeat(ds.gamma, 2, axis=3), ds.pitch_a, ds.pitch_b, ds.offset_a,
+                        ds.offset_b)  # wider rows: one row of Gamma > any task's spec
+    plan = random_plan(rng, ds, n_planes=3, with_aperture=True, correction=True)
+    path = _write_h5(tmp_path / "gamma.h5", ds, 2)
+    client = slab_cluster.client
+    header = describe_dataset(SlabJob(str(path), plan))
+    gate = f"gate-{rng.integers(1 << 30)}"
+    blockers = _gate(client, gate)
+    try:
+        run = start_refocus_distributed(client, path, plan, slab_rows=2, header=header)
+
+        prefix = f"cpi-slab-{run.run_id}-"
+
+        def specs(dask_scheduler, prefix=prefix):
+            return {str(k): pickle.dumps(ts.run_spec, protocol=5)
+                    for k, ts in dask_scheduler.tasks.items() if str(k).startswith(prefix)}
+
+        # the graph reaches the scheduler on the client's batched stream: wait for all of it
+        held = wait_until(lambda: (h := client.run_on_scheduler(specs)) and
+                          len(h) == len(run.slabs) and h, WAIT, what="the slab tasks")
+    finally:
+        Event(gate, client=client).set()
+    assert len(held) == len(run.slabs) == -(-ds.gamma.shape[0] // 2)
+    row_bytes = ds.gamma[0].nbytes
+    probe = ds.gamma[1].tobytes()[:64]  # 16 values of one row of Gamma
+    for key, spec in held.items():
+        assert len(spec) < min(row_bytes, 16 << 10), (key, len(spec), row_bytes)
+        assert probe not in spec, key
+    for job, a0, a1 in run.task_args:
+        assert isinstance(job, SlabJob) and isinstance(job.dataset, str)
+        assert isinstance(a0, int) and isinstance(a1, int)
+    want = OpenCLEngine(runtime).refocus(ds, plan, plan_layouts(ds, plan))
+    _compare(run.result(timeout=WAIT), want, "after the gate")
+    client.gather(blockers)
+
+
+def test_cancel_releases_queued_slabs_and_writes_nothing(slab_cluster, rng, tmp_path) -> None:
+    """Cancelled while every slab is still queued: SlabsCancelled, no slab ran, no output; a
+    slab task whose cancel Event is set stops before reading; a progress callback that raises
+    cancels the run and its exception comes out."""
+    from distributed import Event
+
+    ds = _dataset(rng, False, big=True)
+    plan = random_plan(rng, ds, n_planes=3, with_aperture=True, correction=True)
+    path = _write_h5(tmp_path / "gamma.h5", ds, 4)
+    out = tmp_path / "stack.exr"
+    client = slab_cluster.client
+    gate = f"gate-{rng.integers(1 << 30)}"
+    blockers = _gate(client, gate)
+    try:
+        run = start_refocus_distributed(client, path, plan, slab_rows=1, output=out,
+                                        header=describe_dataset(SlabJob(str(path), plan)))
+        run.cancel()
+    finally:
+        Event(gate, client=client).set()
+    with pytest.raises(SlabsCancelled) as info:
+        run.result(timeout=WAIT)
+    assert info.value.done == 0 and info.value.total == ds.gamma.shape[0]
+    client.gather(blockers)
+    wait_until(lambda: all(f.status == "cancelled" for f in run.futures), WAIT,
+               what="every task cancelled")
+    assert run.slabs_done == 0
+    assert not out.exists()
+
+    # the Event a running slab task checks
+    job = SlabJob(str(path), plan, cancel=f"cpi-test-cancel-{rng.integers(1 << 30)}")
+    Event(job.cancel, client=client).set()
+    fut = client.submit(slab_partial, job, 0, 1, pure=False)
+    with pytest.raises(SlabsCancelled):
+        fut.result(timeout=WAIT)
+
+    class Stop(Exception):
+        pass
+
+    def stop(done: int, total: int) -> None:
+        raise Stop(f"{done}/{total}")
+
+    run = start_refocus_distributed(client, path, plan, slab_rows=1)
+    with pytest.raises(Stop):
+        run.result(timeout=WAIT, progress=stop)
+    assert run.cancelled
+
+
+def test_killed_worker_mid_run(slab_cluster, runtime, rng, tmp_path) -> None:
+    """A worker SIGKILLed after the first slabs: its slabs and partials are computed again
+    from their small inputs on the other one; the result is unchanged."""
+    ds = _dataset(rng, True, big=True)
+    plan = random_plan(rng, ds, n_planes=4, with_aperture=True, correction=True)
+    path = _write_h5(tmp_path / "gamma.h5", ds, 1)
+    want = OpenCLEngine(runtime).refocus(ds, plan, plan_layouts(ds, plan))
+    client = slab_cluster.client
+    killed: list[int] = []
+
+    def kill_w1(done: int, total: int) -> None:
+        if done == 2 and not killed:
+            slab_cluster.kill("w1")
+            killed.append(done)
+
+    stack = refocus_dataset_distributed(client, path, plan, slab_rows=1, fan_in=2,
+                                        progress=kill_w1, timeout=WAIT)
+    assert killed
+    _compare(stack, want, "after killing w1")
+    slab_cluster.add_worker("w1")  # leave the module's cluster as it was
+    client.wait_for_workers(2, timeout=WAIT)
+
+
+def test_slab_sizes_and_bad_arguments(slab_cluster, rng, tmp_path) -> None:
+    assert slab_bounds(7, 3) == [(0, 3), (3, 6), (6, 7)]
+    assert slab_bounds(4, 10) == [(0, 4)]
+    # whole chunks of axis 0, ~4 slabs per worker, none over the byte bound
+    assert choose_slab_rows((64, 8, 8, 8), (4, 8, 8, 8), 2) == 8
+    assert choose_slab_rows((64, 8, 8, 8), (4, 8, 8, 8), 2, slab_bytes=3 * 2048) == 3
+    assert choose_slab_rows((5, 10), (1, 10), 8) == 1
+    ds = _dataset(rng, False)
+    plan = random_plan(rng, ds, n_planes=2)
+    path = _write_h5(tmp_path / "gamma.h5", ds, 2)
+    client = slab_cluster.client
+    with pytest.raises(CPIError, match="fan_in"):
+        refocus_dataset_distributed(client, path, plan, fan_in=1, timeout=WAIT)
+    with pytest.raises(CPIError, match="slab_rows"):
+        refocus_dataset_distributed(client, path, plan, slab_rows=0, timeout=WAIT)
+    with pytest.raises(CPIError, match="not readable|not found"):
+        refocus_dataset_distributed(client, tmp_path / "missing.h5", plan, timeout=WAIT)
+    with pytest.raises(CPIError, match="outside"):  # roots: the path must resolve inside
+        refocus_dataset_distributed(client, path, plan, roots=[tmp_path / "elsewhere"],
+                                    timeout=WAIT)
