@@ -358,3 +358,24 @@ def test_zarr_zip_tricks_are_refused(tmp_path, rng):
     r.write_bytes(b"PK\x03\x04 not really")
     with pytest.raises(DatasetError):
         inspect(r, ".zip", "gamma", {})
+
+
+def test_info_reports_chunking_and_refocus_memory(tmp_path, rng):
+    from cpi_cl.volumes.info import describe, summary_lines
+
+    g = _gamma(rng, (6, 4, 3, 6))
+    for path, storage in ((_h5(tmp_path / "i.h5", g, chunks=(2, 4, 3, 6), compression="gzip"),
+                           "hdf5-chunked"),
+                          (_zarr(tmp_path / "i.zarr", g, chunks=(3, 4, 3, 6)), "zarr"),
+                          (_zarr(tmp_path / "i.zarr.zip", g, chunks=(1, 4, 3, 6), zip_=True),
+                           "zarr")):
+        d = describe(path)
+        assert d["kind"] == "dataset" and d["gamma_sha256"] == array_sha256(g)
+        assert d["chunking"]["storage"] == storage
+        assert tuple(d["chunking"]["chunks"]) == open_gamma(path).chunks
+        mem = d["refocus_memory"]
+        assert mem["gamma_bytes"] == g.nbytes and mem["in_core"] > g.nbytes
+        assert 0 < mem["streamed_min"] <= mem["in_core"]
+        assert (d["value_min"], d["value_max"]) == (float(g.min()), float(g.max()))
+        text = "\n".join(summary_lines(d))
+        assert f"storage {storage}" in text and "refocus peak memory" in text
