@@ -119,7 +119,7 @@ def test_counts_equal_numpy_exactly(rng, runtime, variant, word_bits):
         res = correlate_binary(a, b, runtime=runtime, variant=variant, word_bits=word_bits,
                                block_frames=block)
         c, s_a, s_b = reference_counts(a, b)
-        assert res.counts.dtype == np.int64
+        assert res.counts.dtype == np.uint32  # exact below 2^32 frames
         np.testing.assert_array_equal(res.counts, c)
         np.testing.assert_array_equal(res.sum_a, s_a)
         np.testing.assert_array_equal(res.sum_b, s_b)
@@ -158,6 +158,7 @@ def test_device_counts_merge_into_int64_before_their_bound(rng, runtime, monkeyp
     b = rng.random((n, 5)) < 0.7
     res = correlate_binary(a, b, runtime=runtime, block_frames=64)
     c, s_a, _ = reference_counts(a, b)
+    assert res.counts.dtype == np.int64  # merged on the host
     np.testing.assert_array_equal(res.counts, c)
     np.testing.assert_array_equal(res.sum_a, s_a)
     with pytest.raises(CPIError, match="exact range"):

@@ -440,7 +440,8 @@ def bin_sums(s: np.ndarray, shape_full, by: int, bx: int) -> np.ndarray:
 @dataclass
 class BinaryCorrelation:
     """Result of :func:`correlate_binary`: ``gamma`` in the float path's axis order, the exact
-    ``counts`` ``C [P_A, P_B]`` (int64, pixels row-major), per-pixel counts ``sum_a [P_A]``,
+    ``counts`` ``C [P_A, P_B]`` (pixels row-major; uint32 below 2^32 frames, where they are exact,
+    else int64: half the memory of int64 for the common case), per-pixel counts ``sum_a [P_A]``,
     ``sum_b [P_B]`` (int64), ``n_frames``, ``kappa``, and the timing of the device work."""
 
     gamma: np.ndarray
@@ -529,8 +530,8 @@ def correlate_binary(frames_a, frames_b=None, *, kappa: int = 1, runtime=None, r
     finally:
         counter.release()
     gamma = gamma_from_counts(c, sa, sb, n, kappa, dtype=dtype)
-    return BinaryCorrelation(gamma.reshape((*a.shape[1:], *b.shape[1:])), c.astype(np.int64),
-                             sa, sb, n, int(kappa), counter.variant, seconds, word_ops)
+    return BinaryCorrelation(gamma.reshape((*a.shape[1:], *b.shape[1:])), c, sa, sb, n,
+                             int(kappa), counter.variant, seconds, word_ops)
 
 
 def _unpacked(frames, packed_width: int | None, name: str) -> np.ndarray:
@@ -773,9 +774,11 @@ class BinaryCorrelator:
         # the centred co-moment M = C - S_A S_B^T / N, exact numerator, scaled by the bins
         scale = la.scale * lb.scale
         m = np.empty(c.shape, dtype=np.float32)
+        # C <= N per sensor pixel pair, so N C and S_A S_B are below N^2 times the bin sizes
+        exact_int = float(n) ** 2 * la.by * la.bx * lb.by * lb.bx < 2.0**62
         for r0 in range(0, c.shape[0], FINALIZE_ROWS):
             r1 = min(r0 + FINALIZE_ROWS, c.shape[0])
-            if float(n) * float(c.max(initial=0)) < 2.0**62:
+            if exact_int:
                 num = c[r0:r1].astype(np.int64) * n - np.multiply.outer(sa[r0:r1], sb)
                 m[r0:r1] = num * (scale / n)
             else:
