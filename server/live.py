@@ -12,13 +12,14 @@ every other route. Frames are pushed in blocks::
 Each detector's frames are C-order ``[N, h, w]`` (``[N, w]`` for 1D detectors) of the declared
 dtype, little-endian, full sensor (the ROI and binning are applied by the server), so the body
 has ``N * (frame_bytes_a + frame_bytes_b)`` bytes (``GET /live/{id}`` gives both sizes and the
-largest block, ``max_block_frames``). A block is merged into the running moments exactly as
-``cpi-cl correlate`` merges a chunk (:mod:`server.live_state`), checkpointed to the data folder
-(atomically) and only then acknowledged: an acknowledged frame survives a killed server, which
-resumes every acquisition from its checkpoint at start-up. With ``Live-Frame-Offset`` a retried
-block is never counted twice: an offset equal to the frame count appends, a block that lies
-wholly below it is acknowledged again without being added (``duplicate: true``), anything
-else is 409 with the count.
+largest block, ``max_block_frames``). A block is appended to the acquisition's journal in the
+data folder (fsynced), merged into the running moments exactly as ``cpi-cl correlate`` merges a
+chunk (:mod:`server.live_state`), and only then acknowledged; every ``checkpoint_seconds`` the
+moments are checkpointed atomically and the journal emptied. An acknowledged frame survives a
+killed server, which resumes every acquisition from its checkpoint and journal at start-up.
+With ``Live-Frame-Offset`` a retried block is never counted twice: an offset equal to the
+frame count appends, a block that lies wholly below it is acknowledged again without being
+added (``duplicate: true``), anything else is 409 with the count.
 
 Every ``preview_every`` frames the current Gamma is refocused at the planes with one prepared
 operator per acquisition (:mod:`server.live_preview`), with a per-plane noise estimate from the
@@ -83,6 +84,7 @@ router = APIRouter(tags=["live"])
 log = logs.get("live")
 
 MAX_BODY_BYTES = 64 << 20  #: bytes of one frames block (also bounded by --max-upload-bytes)
+MAX_JOURNAL_BYTES = 256 << 20  #: a checkpoint is written once the journal holds this much
 MAX_GAMMA_BYTES = 256 << 20  #: float32 Gamma of one acquisition (it is held ~5 times)
 MAX_SENSOR_SIDE = 16384
 MAX_PER_USER = 4  #: acquisitions receiving frames, per user
@@ -125,6 +127,10 @@ class LiveRequest(RefocusInputs):
                                       "even/odd half-sums")] = 32
     expire_seconds: Annotated[float, Field(gt=0, le=30 * 86400)] = 600.0
     max_block_frames: Annotated[int | None, Field(ge=1, le=10**7)] = None
+    checkpoint_seconds: Annotated[float, Field(ge=0, le=86400, description="seconds between "
+                                  "checkpoints of the moments (0: after every block); blocks "
+                                  "in between are journalled before they are acknowledged")
+                                  ] = 30.0
 
 
 class FinishRequest(BaseModel):
@@ -203,8 +209,8 @@ class Acquisition:
         self.busy = False  #: a push is being received or merged
         self.moments: Moments | None = None
         if self.state != "finished":
-            self.moments = Moments.restore(self.folder, self.la, self.lb, self.dtype,
-                                           r.noise_block)
+            self.moments = self._restore()
+        self.checkpointed = time.monotonic()
         self.frames = row.get("frames", 0) if self.moments is None else self.moments.n
         self.preview: Preview | None = None
         self.preview_error: str | None = None
@@ -255,8 +261,31 @@ class Acquisition:
             a, b = a.astype(self.dtype), b.astype(self.dtype)
         return a, b
 
+    def _restore(self) -> Moments:
+        return Moments.restore(self.folder, self.la, self.lb, self.dtype,
+                               self.request.noise_block, self.frames_of)
+
+    def checkpoint(self, force: bool = False) -> None:
+        """Checkpoint the moments when due (``checkpoint_seconds``, or a journal of
+        :data:`MAX_JOURNAL_BYTES`), or now with ``force`` if the journal holds anything; call
+        with the lock held. A failure is logged: the journal still holds every block."""
+        m = self.moments
+        if m is None:
+            return
+        journal = m.journal_bytes(self.folder)
+        due = journal > 0 and (force or journal >= MAX_JOURNAL_BYTES or time.monotonic()
+                               - self.checkpointed >= self.request.checkpoint_seconds)
+        if not due:
+            return
+        try:
+            m.checkpoint(self.folder)
+            self.checkpointed = time.monotonic()
+        except Exception:
+            log.warning("live checkpoint failed; the journal keeps the frames", exc_info=True,
+                        extra={"live": self.id})
+
     def push(self, data: bytearray, offset: int | None) -> dict:
-        """Merge one block (under the lock), checkpoint it, then acknowledge it."""
+        """Merge one block (under the lock), journal it, then acknowledge it."""
         n_new = len(data) // self.pair_bytes()
         with self.lock:
             if self.state != "receiving":
@@ -272,15 +301,16 @@ class Acquisition:
             if self.dtype.kind == "f" and not (np.isfinite(a).all() and np.isfinite(b).all()):
                 raise Problem(422, "invalid-frames", "the block has NaN or Inf values; none of "
                               "its frames were kept", frames=have)
+            before = self.moments.journal(self.folder, data, n_new)
             try:
                 self.moments.add(a, b)
-                self.moments.checkpoint(self.folder)
             except BaseException:
-                # nothing of a refused block is kept: back to the last checkpoint
+                # nothing of a refused block is kept: back to the checkpoint and journal
+                self.moments.unjournal(self.folder, before)
                 self.moments.close()
-                self.moments = Moments.restore(self.folder, self.la, self.lb, self.dtype,
-                                               self.request.noise_block)
+                self.moments = self._restore()
                 raise
+            self.checkpoint()
             self.frames = self.moments.n
             t = now()
             self.last_push = t
@@ -438,6 +468,7 @@ class LiveManager:
         for acq in self.acqs.values():
             if acq.moments is not None:
                 with acq.lock:
+                    acq.checkpoint(force=True)  # a quicker start next time
                     acq.moments.close()
 
     # -- lookup ------------------------------------------------------------------------------

@@ -16,8 +16,12 @@ A half is the moments restored from the last checkpoint (``base``, a
 :class:`~cpi_cl.correlation.partial.PartialMoments`) plus a live ``Correlator`` of the frames
 added since this process started; a snapshot merges the two. The checkpoint
 (``moments.npz`` in the acquisition's folder, written atomically with :mod:`cpi_cl.atomic`)
-holds both halves, the frame count and the per-frame sums, and is written before a block of
-frames is acknowledged: an acknowledged frame survives a killed server.
+holds both halves, the frame count and the per-frame sums. It is written every so often (it is
+two Gamma-sized arrays); in between, every block is appended to the journal ``frames.log``
+(its raw bytes, frame offset and CRC-32) and fsynced before it is acknowledged. A restart
+loads the checkpoint and replays the journal's blocks after it (a torn last record, from a
+crash in the middle of an append, is cut off: that block was never acknowledged), so an
+acknowledged frame survives a killed server and none is counted twice.
 """
 
 from __future__ import annotations
@@ -25,7 +29,10 @@ from __future__ import annotations
 import copy
 import json
 import os
+import struct
 import zipfile
+import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,7 +45,12 @@ from cpi_cl.correlation.partial import PartialMoments, finalize_partial
 from cpi_cl.errors import CPIError
 
 CHECKPOINT = "moments.npz"
+JOURNAL = "frames.log"
 FORMAT = "cpi-cl-live-moments/1"
+#: a journal record: magic, offset of its first frame, frames, CRC-32 and bytes of the body
+RECORD = struct.Struct("<8sQQIQ")
+MAGIC = b"CPILIVE1"
+Decode = Callable[[bytes], tuple[np.ndarray, np.ndarray]]
 
 
 class _Half:
@@ -139,9 +151,73 @@ class Moments:
         sa, sb = self.frame_sums()
         return Snapshot(self.n, self.halves[0].snapshot(), self.halves[1].snapshot(), sa, sb)
 
+    # -- journal -----------------------------------------------------------------------------
+    @staticmethod
+    def journal_bytes(folder: Path) -> int:
+        try:
+            return os.path.getsize(folder / JOURNAL)
+        except FileNotFoundError:
+            return 0
+
+    def journal(self, folder: Path, body: bytes | bytearray, n_frames: int) -> int:
+        """Append the block of frames ``[n, n + n_frames)`` to the journal and fsync it;
+        returns the journal's size before (:meth:`unjournal` cuts it back there)."""
+        path = folder / JOURNAL
+        before = self.journal_bytes(folder)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+        try:
+            head = RECORD.pack(MAGIC, self.n, n_frames, zlib.crc32(body), len(body))
+            for part in (memoryview(head), memoryview(body)):
+                while part:
+                    part = part[os.write(fd, part):]
+            os.fsync(fd)
+        except BaseException:
+            os.ftruncate(fd, before)
+            raise
+        finally:
+            os.close(fd)
+        return before
+
+    @staticmethod
+    def unjournal(folder: Path, size: int) -> None:
+        """Cut the journal back to ``size`` bytes (a block that was not acknowledged)."""
+        try:
+            os.truncate(folder / JOURNAL, size)
+        except FileNotFoundError:
+            pass
+
+    def replay(self, folder: Path, decode: Decode) -> int:
+        """Add the journal's blocks after the checkpoint; a torn or corrupt tail is cut off.
+        Returns the frames replayed."""
+        path = folder / JOURNAL
+        if not path.exists():
+            return 0
+        replayed, good = 0, 0
+        with open(path, "rb") as fh:
+            while True:
+                head = fh.read(RECORD.size)
+                if len(head) < RECORD.size:
+                    break
+                magic, offset, n, crc, size = RECORD.unpack(head)
+                body = fh.read(size) if magic == MAGIC else b""
+                if magic != MAGIC or len(body) != size or zlib.crc32(body) != crc:
+                    break
+                if offset > self.n:
+                    break  # a gap: nothing after it can be used
+                if offset + n > self.n:
+                    a, b = decode(body)
+                    skip = self.n - offset
+                    self.add(a[skip:], b[skip:])
+                    replayed += n - skip
+                good = fh.tell()
+        if good != os.path.getsize(path):
+            os.truncate(path, good)
+        return replayed
+
     # -- checkpoint --------------------------------------------------------------------------
     def checkpoint(self, folder: Path) -> None:
-        """Write both halves and the frame sums to ``folder/moments.npz`` atomically."""
+        """Write both halves and the frame sums to ``folder/moments.npz`` atomically, then
+        empty the journal (a crash in between leaves records the restart skips)."""
         snap = self.snapshot()
         header = {"format": FORMAT, "n": snap.n, "noise_block": self.noise_block,
                   "n_even": snap.even[1].n, "n_odd": snap.odd[1].n}
@@ -153,11 +229,21 @@ class Moments:
             with open(tmp, "wb") as fh:
                 np.savez(fh, header=np.array(json.dumps(header)), frame_sums_a=snap.frame_sums_a,
                          frame_sums_b=snap.frame_sums_b, **arrays)
+        del snap, arrays
+        self.unjournal(folder, 0)
 
     @classmethod
     def restore(cls, folder: Path, la: DetectorLayout, lb: DetectorLayout, dtype,
-                noise_block: int, path: str = "auto") -> Moments:
-        """The moments of ``folder/moments.npz`` (empty moments when there is none)."""
+                noise_block: int, decode: Decode, path: str = "auto") -> Moments:
+        """The moments of ``folder/moments.npz`` (empty when there is none) and the journal's
+        blocks after it (``decode(body) -> (frames_a, frames_b)``)."""
+        out = cls._checkpointed(folder, la, lb, dtype, noise_block, path)
+        out.replay(folder, decode)
+        return out
+
+    @classmethod
+    def _checkpointed(cls, folder: Path, la: DetectorLayout, lb: DetectorLayout, dtype,
+                      noise_block: int, path: str) -> Moments:
         out = cls(la, lb, dtype, noise_block, path)
         file = folder / CHECKPOINT
         if not file.exists():
@@ -211,7 +297,9 @@ def result_of(snap: Snapshot, la: DetectorLayout, lb: DetectorLayout, *, kappa: 
 
 
 def remove_checkpoint(folder: Path) -> None:
-    try:
-        os.unlink(folder / CHECKPOINT)
-    except FileNotFoundError:
-        pass
+    """Remove the checkpoint and the journal (the acquisition became a dataset)."""
+    for name in (CHECKPOINT, JOURNAL):
+        try:
+            os.unlink(folder / name)
+        except FileNotFoundError:
+            pass

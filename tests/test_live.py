@@ -296,9 +296,11 @@ def test_live_python_client(service, rng):
     assert again.status()["frames"] == 70
 
 
-def test_live_restart_resumes_from_checkpoint(tmp_path, rng):
-    """SIGKILL between blocks: every acknowledged frame is kept, none is counted twice, and
-    the result equals one uninterrupted run."""
+@pytest.mark.parametrize("checkpoint_seconds", [0.0, 600.0])
+def test_live_restart_resumes_from_checkpoint(tmp_path, rng, checkpoint_seconds):
+    """SIGKILL between blocks (the moments checkpointed after every block, or only journalled,
+    a torn journal record after them): every acknowledged frame is kept, none is counted
+    twice, and the result equals one uninterrupted run."""
     data = tmp_path / "data"
     tok = make_token(data, "carol")
     h = auth(tok)
@@ -307,12 +309,17 @@ def test_live_restart_resumes_from_checkpoint(tmp_path, rng):
     srv = Server(data, workers=0)
     srv.start()
     try:
-        lid = requests.post(srv.url + "/live", json=geometry(), headers=h, timeout=60).json()["id"]
+        lid = requests.post(srv.url + "/live", json=geometry(checkpoint_seconds=checkpoint_seconds),
+                            headers=h, timeout=60).json()["id"]
         for k0, k1 in blocks[:2]:
             r = requests.post(f"{srv.url}/live/{lid}/frames", data=body(a[k0:k1], b[k0:k1]),
                               headers={**h, **OCTET, "Live-Frame-Offset": str(k0)}, timeout=60)
             assert r.status_code == 200, r.text
         srv.kill()
+        folder = data / "live" / lid
+        assert (folder / "moments.npz").exists() == (checkpoint_seconds == 0)
+        with open(folder / "frames.log", "ab") as fh:  # a crash in the middle of an append
+            fh.write(b"CPILIVE1" + bytes(20))
         srv.start()
         st = requests.get(f"{srv.url}/live/{lid}", headers=h, timeout=60).json()
         assert st["frames"] == 40 and st["state"] == "receiving"

@@ -1,0 +1,96 @@
+"""Live acquisition throughput and preview latency on loopback (issue 16).
+
+    .venv/bin/python benchmarks/bench_live.py [--side 64] [--frames 4096] [--block 256]
+                                             [--planes 50] [--preview-every 1024]
+
+Starts ``cpi-cl serve --no-auth`` (no workers), creates an acquisition of two ``side x side``
+uint16 detectors (0.2 mm pitch, the demo's optics, ``--planes`` planes 189-203 mm), and pushes
+``--frames`` random frames in blocks of ``--block`` through :class:`cpi_cl.live_client.
+LiveSession` while an event-stream reader runs. Reported: frames/s ingested (pushes' wall time,
+previews running meanwhile in the server), the time per block (merge + checkpoint + answer), and
+per preview the server's ``latency_s`` (first frame of the preview acknowledged -> preview
+ready) and the reader's (the block that completed the preview acknowledged -> its SSE event
+read).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from cpi_cl.cli.service_demo import embedded_server  # noqa: E402
+from cpi_cl.live_client import LiveSession  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--side", type=int, default=64)
+    ap.add_argument("--frames", type=int, default=4096)
+    ap.add_argument("--block", type=int, default=256)
+    ap.add_argument("--planes", type=int, default=50)
+    ap.add_argument("--preview-every", type=int, default=1024)
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(0)
+    n, side = args.frames, args.side
+    a = rng.integers(900, 1100, (n, side, side), dtype=np.uint16)
+    b = rng.integers(900, 1100, (n, side, side), dtype=np.uint16)
+    geometry = {"shape_a": [side, side], "shape_b": [side, side], "dtype": "uint16",
+                "pitch_a": 0.2, "pitch_b": 0.2, "unit": "mm",
+                "optics": {"model": "arbitrary-planes", "f": 100.0, "za": 210.0, "zb": 190.0},
+                "z": [float(z) for z in np.linspace(189.0, 203.0, args.planes)],
+                "aperture": 50.0, "flip_b": "y", "preview_every": args.preview_every,
+                "max_block_frames": args.block}
+    with tempfile.TemporaryDirectory() as tmp, embedded_server(Path(tmp), workers=0) as url:
+        s = LiveSession(url, "", geometry, finish_on_exit=False).open()
+        acked: dict[int, float] = {}
+        seen: list[tuple[float, dict]] = []
+        want = (n // args.preview_every) * args.preview_every
+
+        def read() -> None:
+            for kind, doc in s.events(timeout=600):
+                if kind == "preview":
+                    seen.append((time.perf_counter(), doc))
+                    if doc["frames"] >= want:
+                        return
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        time.sleep(0.5)
+        per_block = []
+        t0 = time.perf_counter()
+        for k0 in range(0, n, args.block):
+            t = time.perf_counter()
+            s.push(a[k0:k0 + args.block], b[k0:k0 + args.block])
+            acked[s.frames] = time.perf_counter()
+            per_block.append(time.perf_counter() - t)
+        wall = time.perf_counter() - t0
+        reader.join(600)
+        s.close()
+    client_lat = [t - acked[d["frames"]] for t, d in seen if d["frames"] in acked]
+    out = {
+        "side": side, "gamma_mib": 4 * side**4 / 2**20, "planes": args.planes,
+        "frames": n, "block": args.block, "preview_every": args.preview_every,
+        "ingest_frames_per_s": round(n / wall, 1),
+        "block_seconds_median": round(statistics.median(per_block), 4),
+        "previews": len(seen),
+        "preview_refocus_s_median": round(statistics.median(d["seconds"] for _, d in seen), 3)
+        if seen else None,
+        "server_latency_s": [d["latency_s"] for _, d in seen],
+        "client_latency_s": [round(x, 3) for x in client_lat],
+    }
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
