@@ -390,8 +390,9 @@ def check_chunks(store: _Store, meta: ZarrArrayMeta) -> int:
 
 
 def read_chunk(store: _Store, meta: ZarrArrayMeta, index: tuple[int, ...]) -> np.ndarray:
-    """Chunk ``index`` (grid coordinates) decoded into a new array of exactly ``meta.chunks``
-    (edge chunks are stored whole in Zarr v3), native byte order."""
+    """Chunk ``index`` (grid coordinates) decoded into an array of exactly ``meta.chunks``
+    (edge chunks are stored whole in Zarr v3), native byte order; read-only when stored
+    uncompressed (a view of the bytes read)."""
     raw_bytes = meta.chunk_bytes
     key = meta.key(index)
     data = store.get(key, stored_limit(meta))
@@ -402,13 +403,14 @@ def read_chunk(store: _Store, meta: ZarrArrayMeta, index: tuple[int, ...]) -> np
         data, tail = data[:-4], data[-4:]
         if len(tail) != 4 or struct.unpack("<I", tail)[0] != _crc32c(data):
             raise DatasetError(f"chunk {key!r} of the Zarr store fails its crc32c check")
-    out = np.empty(meta.chunks, dtype=meta.dtype)
-    view = memoryview(out.reshape(-1).view(np.uint8))
     if meta.compressor is None:
         if len(data) != raw_bytes:
             raise DatasetError(f"chunk {key!r} holds {len(data)} bytes, {raw_bytes} expected")
-        view[:] = data
-    elif meta.compressor == "gzip":
+        out = np.frombuffer(data, dtype=meta.dtype).reshape(meta.chunks)  # read-only, no copy
+        return out if out.dtype.isnative else out.astype(out.dtype.newbyteorder("="))
+    out = np.empty(meta.chunks, dtype=meta.dtype)
+    view = memoryview(out.reshape(-1).view(np.uint8))
+    if meta.compressor == "gzip":
         d = zlib.decompressobj(wbits=47)  # gzip or zlib header
         try:
             raw = d.decompress(data, raw_bytes)

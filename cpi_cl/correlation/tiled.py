@@ -110,7 +110,8 @@ def plan_tiles(la: DetectorLayout, lb: DetectorLayout, dtype_a, dtype_b, *, path
     """The largest tiles that fit ``memory_budget`` (bytes of the whole process, as for the
     in-core path) with room for ``chunk_frames`` (default: up to ``MIN_TILE_FRAMES``) frames
     per chunk; ``max_tile_bytes`` caps a tile's float32 Gamma; ``chunk_rows``: rows of D_A per
-    output chunk (tiles are rounded down to whole chunks). ``path`` is ``"numpy"`` or
+    output chunk (tiles are evened out and aligned to whole chunks when that costs no extra
+    pass). ``path`` is ``"numpy"`` or
     ``"opencl"`` (with ``runtime``). ResourceLimitError when not even one row pair fits."""
     room = int(memory_budget) - current_rss() - MARGIN_BYTES
     frames = chunk_frames or min(n_frames, MIN_TILE_FRAMES)
@@ -157,8 +158,12 @@ def plan_tiles(la: DetectorLayout, lb: DetectorLayout, dtype_a, dtype_b, *, path
             f"{current_rss() / 2**20:.0f} MiB: more than the memory budget of "
             f"{memory_budget / 2**20:.0f} MiB (raise --memory-budget or bin more)")
     ra = largest(na, lambda r: fits(r, rb)) if rb == nb else 1
-    if chunk_rows > 1 and ra >= chunk_rows:
-        ra -= ra % chunk_rows
+    # the same number of passes with even tiles, aligned to whole output chunks when that
+    # costs no pass (a tile across chunk boundaries is still correct: HDF5 merges the chunk)
+    passes_a = -(-na // ra)
+    even = -(-na // passes_a)
+    aligned = -(-even // chunk_rows) * chunk_rows if chunk_rows > 1 else even
+    ra = aligned if aligned <= ra else even
     left, tile = slack(ra, rb)
     cf = chunk_frames or int(min(left, DEFAULT_MAX_CHUNK, n_frames))
     return TilePlan(na, nb, ra, rb, max(1, cf), tile, 4 * la.n_pix * lb.n_pix)
