@@ -292,3 +292,63 @@ def test_slab_sizes_and_bad_arguments(slab_cluster, rng, tmp_path) -> None:
     with pytest.raises(CPIError, match="outside"):  # roots: the path must resolve inside
         refocus_dataset_distributed(client, path, plan, roots=[tmp_path / "elsewhere"],
                                     timeout=WAIT)
+
+
+# --- correlation: tiles x frame ranges -----------------------------------------------------------
+#: tiles x ranges vs one process (the chunk-size-independence bound of the correlation tests)
+CORR_BOUND = 1e-5
+
+
+@pytest.mark.parametrize("quantity,kappa,path", [("gamma", 1, "opencl"), ("g2-1", 0, "numpy")])
+def test_correlation_tiles_by_frame_ranges(slab_cluster, rng, tmp_path, quantity, kappa,
+                                           path) -> None:
+    """Tiles of D_A rows x D_B rows (uneven), frame ranges (uneven), each task on a worker
+    reading the frame file itself: Gamma, means, pseudo-ghosts and frame sums equal the
+    single-process correlation; the file is a chunked dataset that refocusing reads lazily."""
+    from cpi_cl.correlation import ArraySource, Binning, Roi, correlate_arrays, resolve_layout
+    from cpi_cl.correlation.h5file import read_result
+    from cpi_cl.dataset import load_dataset
+    from cpi_cl.distributed.tiles import correlate_distributed
+
+    n = int(rng.integers(150, 300))
+    frames = rng.poisson(5.0, (n, 8, 18)).astype(np.uint16)
+    frames[n // 2:] += np.uint16(rng.integers(1, 20))  # drift halfway
+    np.save(tmp_path / "frames.npy", frames)
+    roi_a, roi_b = Roi(0, 0, 9, 8), Roi(9, 0, 9, 8)
+    ref = correlate_arrays(frames, roi_a=roi_a, roi_b=roi_b, bin_a=Binning(1, 1),
+                           bin_b=Binning(1, 1), pitch_a=0.2, pitch_b=0.3, kappa=kappa,
+                           quantity=quantity, path=path)
+    src = ArraySource(frames)
+    la = resolve_layout("a", src, roi_a, Binning(1, 1), (0.2, 0.2))
+    lb = resolve_layout("b", src, roi_b, Binning(1, 1), (0.3, 0.3))
+    rows = (int(rng.integers(2, 6)), int(rng.integers(3, 8)))
+    per = int(rng.integers(40, n // 2))
+    seen: list[tuple[int, int]] = []
+    out = tmp_path / "gamma.h5"
+    summary = correlate_distributed(
+        slab_cluster.client, tmp_path / "frames.npy", la, lb, out, tile_rows=rows,
+        frames_per_task=per, kappa=kappa, quantity=quantity, path=path, unit="mm",
+        timeout=WAIT, progress=lambda d, t: seen.append((d, t)))
+    tiles = -(-8 // rows[0]) * -(-8 // rows[1])
+    ranges = -(-n // per)
+    assert summary["tiles"] == tiles and seen[-1] == (tiles * ranges, tiles * ranges)
+    got = read_result(out)
+    err = rel_err(np.asarray(got.gamma[0:8]), ref.gamma)
+    print(f"{tiles} tiles x {ranges} frame ranges, {path}: rel err {err:.2e}")
+    assert err <= CORR_BOUND
+    np.testing.assert_allclose(got.mean_a, ref.mean_a, rtol=1e-12)
+    np.testing.assert_allclose(got.mean_b, ref.mean_b, rtol=1e-12)
+    np.testing.assert_allclose(got.frame_sums_a, ref.frame_sums_a, rtol=1e-12)
+    np.testing.assert_allclose(got.frame_sums_b, ref.frame_sums_b, rtol=1e-12)
+    assert rel_err(got.pseudo_ghost_a, ref.pseudo_ghost_a) <= CORR_BOUND
+    assert rel_err(got.pseudo_ghost_b, ref.pseudo_ghost_b) <= CORR_BOUND
+    assert got.n_frames == n and got.quantity == quantity and got.kappa == kappa
+    lazy = load_dataset(out, lazy=True)
+    assert lazy.is_lazy and lazy.unit == "mm" and lazy.gamma.shape == ref.gamma.shape
+    assert not any(p.name.startswith(".gamma.h5.tiles") for p in tmp_path.iterdir())
+    with pytest.raises(FileExistsError):
+        correlate_distributed(slab_cluster.client, tmp_path / "frames.npy", la, lb, out,
+                              timeout=WAIT)
+    with pytest.raises(CPIError, match="differential"):
+        correlate_distributed(slab_cluster.client, tmp_path / "frames.npy", la, lb,
+                              tmp_path / "d.h5", differential=True, timeout=WAIT)

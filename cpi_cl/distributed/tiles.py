@@ -1,0 +1,326 @@
+"""Correlation of one large frame stack across Dask workers: Gamma's tiles x frame ranges.
+
+A *tile* is a block of binned rows of D_A times a block of binned rows of D_B
+(:func:`cpi_cl.correlation.tiled.sub_layout`: each block is a smaller ROI of the same sensor);
+every (tile, frame range) pair is one task, which opens the frame files itself from shared
+storage (:func:`cpi_cl.correlation.sources.open_frames`), computes the tile's partial co-moment
+of those frames (:func:`cpi_cl.correlation.partial.correlate_range`, on the worker plugin's
+OpenCL device) and saves it next to the output (a tile-sized file). One task per tile merges its
+frame ranges in frame order (exact, Chan et al.), finalises the tile's Gamma and saves it; the
+last task writes the chunked HDF5 dataset file (layout of :mod:`cpi_cl.correlation.h5file`,
+Gamma chunked by :func:`~cpi_cl.correlation.h5file.gamma_chunks`) from the tiles, with the
+diagnostics assembled as :func:`cpi_cl.correlation.tiled.correlate_tiled` assembles them (means
+of a detector from the tiles of the other's first block, pseudo-ghost images and per-frame sums
+summed over blocks). Nothing Gamma-sized goes through the scheduler or between workers: tasks
+get paths, layouts and bounds, and return file names and per-detector diagnostics.
+
+Gamma and g2 - 1 (``quantity``), ``kappa`` 0 or 1. Not the differential Gamma: its buckets are
+whole-ROI frame sums, which ``correlate_range`` does not take for a sub-ROI tile (the
+``Correlator``'s ``bucket_layouts``); refused with a clear error.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from cpi_cl.correlation.layout import DetectorLayout
+from cpi_cl.errors import CPIError
+
+
+@dataclass(frozen=True)
+class TileJob:
+    """What every task of one distributed correlation gets (small: paths and layouts).
+
+    ``frames_a``/``frames_b``: frame-file specs (:func:`~cpi_cl.correlation.sources.open_frames`;
+    ``frames_b`` None: two ROIs of one stack); ``scratch``: folder for the partial and tile files
+    (removed at the end); ``output``: the ``.h5`` dataset file; pitches/offsets in ``unit``."""
+
+    frames_a: str
+    frames_b: str | None
+    layout_a: DetectorLayout
+    layout_b: DetectorLayout
+    scratch: str
+    output: str
+    n_frames: int
+    kappa: int = 1
+    quantity: str = "gamma"
+    path: str = "auto"
+    chunk_frames: int | None = None
+    memory_budget: int | None = None
+    offset_a: tuple[float, float] = (0.0, 0.0)
+    offset_b: tuple[float, float] = (0.0, 0.0)
+    unit: str | None = None
+    roots: tuple[str, ...] = ()
+    overwrite: bool = False
+
+
+def _p(job: TileJob, path: str) -> Path:
+    if job.roots:
+        from cpi_cl.distributed.paths import inside
+
+        return inside(path, job.roots)
+    return Path(path)
+
+
+def _sources(job: TileJob):
+    from cpi_cl.correlation.sources import open_frames
+
+    sa = open_frames(str(_p(job, job.frames_a)))
+    sb = None if job.frames_b is None else open_frames(str(_p(job, job.frames_b)))
+    return sa, sb
+
+
+def count_frames(job: TileJob) -> int:
+    """Frames both detectors have (read on a worker)."""
+    sa, sb = _sources(job)
+    n = sa.n_frames
+    if sb is not None and sb.n_frames != n:
+        from cpi_cl.errors import FramesError
+
+        raise FramesError(f"D_A has {n} frames and D_B {sb.n_frames}: the detectors must have "
+                          "the same number of frames")
+    return n
+
+
+def tile_layouts(job: TileJob, tile: tuple[int, int, int, int]):
+    from cpi_cl.correlation.tiled import sub_layout
+
+    a0, a1, b0, b1 = tile
+    return sub_layout(job.layout_a, a0, a1), sub_layout(job.layout_b, b0, b1)
+
+
+def _tile_name(tile) -> str:
+    return "tile-" + "-".join(f"{v:06d}" for v in tile)
+
+
+def correlate_tile_range(job: TileJob, tile: tuple[int, int, int, int], f0: int,
+                         f1: int) -> dict:
+    """The partial co-moment of frames ``f0:f1`` for one tile, saved in the scratch folder;
+    returns ``{"partial": path, ...}`` (reused when already there: safe to rerun)."""
+    from cpi_cl.correlation.partial import correlate_range, read_partial_header, save_partial
+    from cpi_cl.distributed.plugin import current_plugin
+
+    out = _p(job, str(Path(job.scratch) / f"{_tile_name(tile)}-frames-{f0:09d}-{f1:09d}.npz"))
+    if out.is_file():
+        try:
+            h = read_partial_header(out)
+            if (h["start"], h["stop"]) == (f0, f1):
+                return {"partial": str(out), "start": f0, "stop": f1, "reused": True}
+        except CPIError:
+            pass
+    la, lb = tile_layouts(job, tile)
+    sa, sb = _sources(job)
+    plugin = current_plugin()
+    runtime = plugin.runtime() if job.path != "numpy" else None
+    t = time.time()
+    with plugin.lock:
+        part = correlate_range(sa, sb, la, lb, f0, f1, path=job.path, runtime=runtime,
+                               memory_budget=job.memory_budget, chunk_frames=job.chunk_frames)
+    save_partial(out, part)
+    return {"partial": str(out), "start": f0, "stop": f1, "reused": False,
+            "seconds": round(time.time() - t, 4), "device": part.meta.get("device")}
+
+
+def finish_tile(job: TileJob, tile: tuple[int, int, int, int], parts: Sequence[dict]) -> dict:
+    """Merge a tile's frame ranges in frame order, finalise its Gamma (saved as ``.npy`` in the
+    scratch folder); returns the tile's diagnostics (per-detector arrays, not Gamma)."""
+    from cpi_cl.correlation.partial import finalize_partial, merge_partial_files
+
+    la, lb = tile_layouts(job, tile)
+    merged = merge_partial_files([_p(job, p["partial"]) for p in parts])
+    if (merged.start, merged.stop) != (0, job.n_frames):
+        raise CPIError(f"the partials of {_tile_name(tile)} cover frames "
+                       f"{merged.start}:{merged.stop}, expected 0:{job.n_frames}")
+    res = finalize_partial(merged, la, lb, kappa=job.kappa, quantity=job.quantity)
+    out = _p(job, str(Path(job.scratch) / f"{_tile_name(tile)}.npy"))
+    tmp = out.with_name(out.name + ".part")
+    with open(tmp, "wb") as fh:
+        np.save(fh, np.ascontiguousarray(res.gamma, dtype=np.float32))
+    os.replace(tmp, out)
+    return {"tile": tuple(tile), "gamma": str(out), "mean_a": res.mean_a, "mean_b": res.mean_b,
+            "ghost_a": res.pseudo_ghost_a, "ghost_b": res.pseudo_ghost_b,
+            "frame_sums_a": res.frame_sums_a, "frame_sums_b": res.frame_sums_b,
+            "g2_undefined": int(res.g2_undefined), "device": res.device,
+            "compute_path": res.compute_path, "path_reason": res.path_reason}
+
+
+def assemble_tiles(job: TileJob, tiles: Sequence[dict], stats: dict) -> dict:
+    """Write the HDF5 dataset file from the finished tiles (atomically), remove the scratch
+    folder; returns a summary."""
+    import h5py
+
+    from cpi_cl.atomic import atomic_path
+    from cpi_cl.correlation.correlator import CorrelationResult
+    from cpi_cl.correlation.h5file import gamma_chunks, write_h5_metadata
+    from cpi_cl.units import parse_unit
+
+    la, lb = job.layout_a, job.layout_b
+    shape = (*la.shape, *lb.shape)
+    mean_a, mean_b = np.zeros(la.shape), np.zeros(lb.shape)
+    ghost_a, ghost_b = np.zeros(la.shape), np.zeros(lb.shape)
+    sums_a = np.zeros(job.n_frames)
+    sums_b = np.zeros(job.n_frames)
+    out = _p(job, job.output)
+    t = time.time()
+    with atomic_path(out, overwrite=job.overwrite) as tmp:
+        with h5py.File(tmp, "w") as f:
+            g = f.create_dataset("gamma", shape=shape, dtype=np.float32,
+                                 chunks=gamma_chunks(shape))
+            for r in tiles:
+                a0, a1, b0, b1 = r["tile"]
+                tile = np.load(_p(job, r["gamma"]), mmap_mode="r")
+                if la.ndim == 2:
+                    g[a0:a1, :, b0:b1, :] = tile
+                else:
+                    g[a0:a1, b0:b1] = tile
+                ghost_a[a0:a1] += r["ghost_a"]
+                ghost_b[b0:b1] += r["ghost_b"]
+                if b0 == 0:
+                    mean_a[a0:a1] = r["mean_a"]
+                    sums_a += r["frame_sums_a"]
+                if a0 == 0:
+                    mean_b[b0:b1] = r["mean_b"]
+                    sums_b += r["frame_sums_b"]
+            devices = sorted({str(r["device"]) for r in tiles})
+            res = CorrelationResult(
+                gamma=np.broadcast_to(np.float32(0), shape), quantity=job.quantity,
+                kappa=int(job.kappa), n_frames=job.n_frames, mean_a=mean_a, mean_b=mean_b,
+                pseudo_ghost_a=ghost_a, pseudo_ghost_b=ghost_b, frame_sums_a=sums_a,
+                frame_sums_b=sums_b, layout_a=la.describe(), layout_b=lb.describe(),
+                pitch_a=la.pitch, pitch_b=lb.pitch,
+                offset_a=(float(job.offset_a[0]), float(job.offset_a[1])),
+                offset_b=(float(job.offset_b[0]), float(job.offset_b[1])),
+                compute_path=str(tiles[0]["compute_path"]),
+                path_reason=str(tiles[0]["path_reason"]), device="; ".join(devices),
+                stats=stats, g2_undefined=sum(int(r["g2_undefined"]) for r in tiles),
+                created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                unit=parse_unit(job.unit))
+            write_h5_metadata(f, g, res)
+    shutil.rmtree(_p(job, job.scratch), ignore_errors=True)
+    return {"output": str(out), "shape": list(shape), "tiles": len(tiles),
+            "devices": devices, "seconds": round(time.time() - t, 4)}
+
+
+def tile_bounds(n_a: int, n_b: int, rows_a: int, rows_b: int) -> list[tuple[int, int, int, int]]:
+    """``(a0, a1, b0, b1)`` of every tile, D_A blocks outer."""
+    ra, rb = max(1, int(rows_a)), max(1, int(rows_b))
+    return [(a, min(n_a, a + ra), b, min(n_b, b + rb))
+            for a in range(0, n_a, ra) for b in range(0, n_b, rb)]
+
+
+def correlate_distributed(
+    client,
+    frames_a: str | os.PathLike,
+    layout_a: DetectorLayout,
+    layout_b: DetectorLayout,
+    output: str | os.PathLike,
+    *,
+    frames_b: str | os.PathLike | None = None,
+    tile_rows: tuple[int, int] | None = None,
+    frames_per_task: int | None = None,
+    kappa: int = 1,
+    quantity: str = "gamma",
+    differential: bool = False,
+    path: str = "auto",
+    chunk_frames: int | None = None,
+    memory_budget: int | None = None,
+    offset_a=(0.0, 0.0),
+    offset_b=(0.0, 0.0),
+    unit: str | None = None,
+    roots: Sequence[str | os.PathLike] = (),
+    scratch: str | os.PathLike | None = None,
+    overwrite: bool = False,
+    retries: int = 2,
+    timeout: float | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Correlate one frame stack (or two) into the chunked HDF5 dataset file ``output`` across
+    the workers of ``client``, tiles x frame ranges (module docstring); returns the assembling
+    task's summary (``output``, ``shape``, ``tiles``, ``devices``) plus ``tasks``.
+
+    ``tile_rows``: binned rows of D_A and of D_B per tile (default: whole detectors, one tile);
+    ``frames_per_task``: frames of one task (default: 4 ranges); ``progress(done, total)`` per
+    finished (tile, frame range) task, in this thread (raise to cancel: the tasks are
+    cancelled). Layouts as :func:`~cpi_cl.correlation.layout.resolve_layout` gives them."""
+    from distributed import wait
+
+    from cpi_cl.distributed.tasks import chunk_ranges
+
+    if differential:
+        raise CPIError("a differential Gamma cannot be correlated tile by tile across workers "
+                       "yet (its buckets need whole-ROI frame sums per tile); correlate it in "
+                       "one process (cpi-cl correlate --differential)")
+    if layout_a.ndim != layout_b.ndim:
+        raise CPIError("both detectors must be 1D or both image sensors")
+    run = uuid.uuid4().hex[:12]
+    out = Path(output)
+    folder = Path(scratch) if scratch is not None else out.with_name(f".{out.name}.tiles-{run}")
+    job = TileJob(str(frames_a), None if frames_b is None else str(frames_b), layout_a,
+                  layout_b, str(folder), str(out), 0, int(kappa), quantity, path, chunk_frames,
+                  memory_budget, tuple(offset_a), tuple(offset_b), unit,
+                  tuple(str(r) for r in roots), bool(overwrite))
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists (use --overwrite to replace it)")
+    n = client.submit(count_frames, job, key=f"cpi-corr-count-{run}", pure=False).result()
+    job = TileJob(**{**job.__dict__, "n_frames": int(n)})
+    _p(job, str(folder)).mkdir(parents=True, exist_ok=True)
+    n_a, n_b = layout_a.shape[0], layout_b.shape[0]
+    ra, rb = tile_rows if tile_rows is not None else (n_a, n_b)
+    tiles = tile_bounds(n_a, n_b, ra, rb)
+    per = frames_per_task or max(1, math.ceil(n / 4))
+    ranges = chunk_ranges(n, per)
+    submit = client.submit
+    t0 = time.time()
+    parts, finals = [], []
+    for tile in tiles:
+        futs = [submit(correlate_tile_range, job, tile, f0, f1, retries=retries, pure=False,
+                       key=f"cpi-corr-{run}-{_tile_name(tile)}-{f0:09d}")
+                for f0, f1 in ranges]
+        parts.extend(futs)
+        finals.append(submit(finish_tile, job, tile, futs, retries=retries, pure=False,
+                             key=f"cpi-corr-tile-{run}-{_tile_name(tile)}"))
+    stats = {"distributed_tiles": len(tiles), "distributed_frame_ranges": len(ranges),
+             "tile_rows": [int(ra), int(rb)]}
+    last = submit(assemble_tiles, job, finals, stats, retries=retries, pure=False,
+                  key=f"cpi-corr-assemble-{run}")
+    everything = [last, *reversed(finals), *reversed(parts)]
+    try:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        pending, seen = list(parts), 0
+        while pending:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                raise TimeoutError(f"{seen} of {len(parts)} correlation tasks done after "
+                                   f"{timeout} s")
+            try:
+                done, rest = wait(pending, timeout=left, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                continue
+            for f in done:
+                if f.status == "error":
+                    f.result()
+                seen += 1
+                if progress is not None:
+                    progress(seen, len(parts))
+            pending = list(rest)
+        left = None if deadline is None else max(0.0, deadline - time.monotonic())
+        summary = last.result(timeout=left)
+    except BaseException:
+        for f in everything:  # root first (see SlabRefocus.cancel)
+            if not f.done():
+                client.cancel(f)
+        shutil.rmtree(_p(job, str(folder)), ignore_errors=True)
+        raise
+    summary["tasks"] = len(parts) + len(finals) + 1
+    summary["wall_seconds"] = round(time.time() - t0, 4)
+    return summary
