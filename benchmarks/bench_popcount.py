@@ -6,7 +6,9 @@ Side by side in one run, on the same random 1-bit frames (two S x S ROIs, densit
                         variant and options), device time of the count kernels for all frames,
                         frames already packed 64 per word;
 * ``popcount builtin``  the same CPU kernel with the builtin ``popcount`` (``SWAR=0``), the
-                        variant the prototype of issue 16 found slow on PoCL;
+                        variant the prototype of issue 16 found slow on PoCL; beside it the
+                        written-out count without carry-save adders (``CSA_LEVELS=0``) and
+                        the default kernel in one launch over all columns (no column bands);
 * ``correlate_binary``  the whole array-level call (packing, uploads, counts, Gamma in float64);
 * ``NumPy SGEMM``       ``sgemm`` of the frames as float32 0/1 (``[N, P_A]^T [N, P_B]``: what the
                         host float path does per chunk), on ``--float-frames`` frames;
@@ -87,11 +89,12 @@ def main(argv=None) -> int:
 
     counters = {}
 
-    def popcount_case(name: str, vec_options: dict | None):
+    def popcount_case(name: str, vec_options: dict | None, **kw):
         def run() -> float:
             c = counters.get(name)
             if c is None:
-                c = counters[name] = CooccurrenceCounter(rt, p, p, vec_options=vec_options)
+                c = counters[name] = CooccurrenceCounter(rt, p, p, vec_options=vec_options,
+                                                         **kw)
             before = c.product_seconds
             c.add(words_a, words_b, n)
             c.counts()
@@ -120,12 +123,14 @@ def main(argv=None) -> int:
         ("popcount (default kernel)", n, popcount_case("swar", None)),
         ("popcount, builtin popcount", n, popcount_case("builtin",
                                                         {"SWAR": 0, "CSA_LEVELS": 0})),
+        ("popcount, no carry-save adders", n, popcount_case("nocsa", {"CSA_LEVELS": 0})),
+        ("popcount, no column bands", n, popcount_case("noband", None, col_band_bytes=0)),
         ("correlate_binary (whole call)", n, binary_case),
         ("NumPy SGEMM (float32 0/1)", nf, sgemm_case),
         ("float OpenCL path (correlate)", nf, float_opencl_case),
     ]
     if not rt.is_cpu:
-        cases.pop(1)  # the builtin is the GPU kernel's own choice
+        del cases[1:4]  # CPU-kernel variants (the GPU kernel uses the builtin)
     first = {name: None for name, _, _ in cases}
     best = {name: float("inf") for name, _, _ in cases}
     for rnd in range(args.repeats + 1):

@@ -142,6 +142,25 @@ def test_counts_past_the_flush_of_the_byte_sums(runtime, variant, word_bits):
     assert int(res.counts.max()) == n
 
 
+def test_cpu_kernel_column_bands_and_row_bands(rng, runtime):
+    """The CPU kernel over columns of C in bands of TB (the smallest band) and over rows of C in
+    several device buffers gives the same exact counts."""
+    n = int(rng.integers(65, 400))
+    pa, pb = int(rng.integers(9, 40)), int(rng.integers(9, 40))
+    a = rng.random((n, pa)) < 0.5
+    b = rng.random((n, pb)) < 0.5
+    counter = CooccurrenceCounter(runtime, pa, pb, variant="vec", col_band_bytes=1,
+                                  band_bytes=4 * 8 * pb)
+    try:
+        assert len(counter.bands) > 1
+        half = n // 2
+        counter.add(pack_frames(a[:half]), pack_frames(b[:half]), half)
+        counter.add(pack_frames(a[half:]), pack_frames(b[half:]), n - half)
+        np.testing.assert_array_equal(counter.counts(), reference_counts(a, b)[0])
+    finally:
+        counter.release()
+
+
 def test_all_zero_frames_give_zero_counts_and_gamma(runtime):
     a = np.zeros((130, 4, 5), dtype=bool)
     res = correlate_binary(a, a[:, :2], runtime=runtime, block_frames=64)

@@ -69,6 +69,8 @@ DEVICE_COUNT_LIMIT = 2**32 - 1
 #: default frames per block (a multiple of 64 and of the CPU kernel's 4 x 8 words)
 DEFAULT_BLOCK_FRAMES = 16384
 DEFAULT_BAND_BYTES = 256 << 20
+#: CPU kernel: bytes of B's words per launch (columns of C in bands that stay in a core's L2)
+DEFAULT_COL_BAND_BYTES = 512 << 10
 VARIANTS = ("vec", "tiled")
 #: CPU kernel: vector width (words), register tile, carry-save levels
 VEC_OPTIONS = {"VW": 8, "TA": 4, "TB": 4, "CSA_LEVELS": 2, "SWAR": 1, "FLUSH": 31}
@@ -145,11 +147,14 @@ class CooccurrenceCounter:
     the CPU kernel always reads 64-bit words). ``band_bytes``: bytes of ``C`` per device
     buffer (bands of rows of ``C``, also within the device's allocation limit).
     ``vec_options``: overrides of :data:`VEC_OPTIONS` (e.g. ``{"SWAR": 0, "CSA_LEVELS": 0}``:
-    the builtin popcount; the benchmark compares them)."""
+    the builtin popcount; the benchmark compares them); ``col_band_bytes``: the CPU kernel runs
+    over columns of ``C`` in bands whose words of B take at most this many bytes (0: one launch
+    over all columns)."""
 
     def __init__(self, rt, p_a: int, p_b: int, *, variant: str | None = None,
                  word_bits: int = 64, band_bytes: int = DEFAULT_BAND_BYTES,
-                 vec_options: dict | None = None) -> None:
+                 vec_options: dict | None = None,
+                 col_band_bytes: int = DEFAULT_COL_BAND_BYTES) -> None:
         import pyopencl as cl
 
         if variant is None:
@@ -161,6 +166,7 @@ class CooccurrenceCounter:
         if variant == "vec" and word_bits != 64:
             raise CPIError("the CPU popcount kernel reads 64-bit words (word_bits=64)")
         self.rt, self.variant, self.word_bits = rt, variant, int(word_bits)
+        self.col_band_bytes = int(col_band_bytes)
         self.p_a, self.p_b = int(p_a), int(p_b)
         if self.p_a < 1 or self.p_b < 1:
             raise CPIError(f"pixel counts must be positive, got {p_a} x {p_b}")
@@ -280,10 +286,17 @@ class CooccurrenceCounter:
                     real = min(rows, self.p_a - r0)
                     if real <= 0:
                         continue
-                    gs = (-(-self.p_b // self.tb), -(-real // self.ta))
-                    ev = self.kernel(q, gs, self.local, np.int32(ka // self.vw),
-                                     np.int32(ka), ba, np.int32(r0), np.int32(real), bb,
-                                     np.int32(self.p_b), np.int32(0), buf, np.int32(self.ldb))
+                    # columns of B in bands of col_band_bytes words: a band stays in the
+                    # core's cache while every tile of A rows passes over it
+                    nb = self._col_band(kb)
+                    for b0 in range(0, self.p_b, nb):
+                        gs = (-(-min(nb, self.p_b - b0) // self.tb), -(-real // self.ta))
+                        ev = self.kernel(q, gs, self.local, np.int32(ka // self.vw),
+                                         np.int32(ka), ba, np.int32(r0), np.int32(real), bb,
+                                         np.int32(self.p_b), np.int32(b0), buf,
+                                         np.int32(self.ldb))
+                        self._events.append(ev)
+                    continue
                 else:
                     ev = self.kernel(q, (self.ldb // self.tb, rows // self.ta), self.local,
                                      np.int32(ka), np.int32(self.lda), np.int32(r0), ba,
@@ -294,7 +307,14 @@ class CooccurrenceCounter:
         self.n += n
         self._since_merge += n
         self.word_ops += self.p_a * self.p_b * wa.shape[1]
-        self._settle(keep=len(self.bands))
+        self._settle(keep=64)
+
+    def _col_band(self, k: int) -> int:
+        """Columns of B per launch of the CPU kernel (a multiple of TB; all when 0 bytes)."""
+        if self.col_band_bytes <= 0:
+            return self.p_b
+        cols = max(self.tb, int(self.col_band_bytes) // (8 * k) // self.tb * self.tb)
+        return min(cols, _round_up(self.p_b, self.tb))
 
     def _pixel_counts(self, buf, k: int, ld: int, p: int, key: str, out: np.ndarray) -> None:
         """``out += `` the per-pixel counts of one uploaded block (``k`` words per pixel, ``ld``
