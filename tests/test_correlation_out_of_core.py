@@ -82,6 +82,10 @@ def test_out_of_core_equals_in_core(tmp_path, rng, case, mode):
     assert err <= BOUND
     back = read_result(out)
     np.testing.assert_array_equal(back.gamma, g)
+    lazy = read_result(out, lazy=True)
+    assert lazy.gamma.is_lazy and lazy.gamma.shape == g.shape
+    np.testing.assert_array_equal(lazy.gamma[0:1], g[0:1])
+    lazy.gamma.close()
     for name in ("mean_a", "mean_b", "frame_sums_a", "frame_sums_b"):
         np.testing.assert_allclose(getattr(back, name), getattr(ref, name), rtol=1e-12)
     for name in ("pseudo_ghost_a", "pseudo_ghost_b"):

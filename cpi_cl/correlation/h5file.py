@@ -225,14 +225,15 @@ def _write_npz(tmp: Path, res: CorrelationResult) -> None:
 
 
 # ------------------------------------------------------------------------------------------------
-def read_result(path: str | os.PathLike) -> CorrelationResult:
-    """Read a file written by :func:`write_result` (all metadata)."""
+def read_result(path: str | os.PathLike, *, lazy: bool = False) -> CorrelationResult:
+    """Read a file written by :func:`write_result` (all metadata). ``lazy`` (``.h5``): Gamma
+    stays on disk as a :class:`~cpi_cl.chunked.ChunkedGamma` (an out-of-core result)."""
     p = Path(path)
     if not p.is_file():
         raise DatasetError(f"dataset file not found: {p}")
     kind = output_kind(p)
     try:
-        return _read_h5(p) if kind == "h5" else _read_npz(p)
+        return _read_h5(p, lazy) if kind == "h5" else _read_npz(p)
     except (KeyError, OSError, ValueError) as exc:
         if isinstance(exc, CPIError):
             raise
@@ -243,7 +244,7 @@ def _str(v) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
-def _read_h5(p: Path) -> CorrelationResult:
+def _read_h5(p: Path, lazy: bool = False) -> CorrelationResult:
     import h5py
 
     with h5py.File(p, "r") as f:
@@ -266,8 +267,14 @@ def _read_h5(p: Path) -> CorrelationResult:
             return out
 
         d = f["diagnostics"]
+        if lazy:
+            from cpi_cl.chunked import open_gamma
+
+            gamma = open_gamma(p, kind="hdf5")
+        else:
+            gamma = f["gamma"][()]
         return CorrelationResult(
-            gamma=f["gamma"][()],
+            gamma=gamma,
             quantity=_str(f.attrs["quantity"]),
             kappa=int(f.attrs["kappa"]),
             n_frames=int(f.attrs["n_frames"]),
