@@ -119,18 +119,33 @@ def pack_frames(frames, name: str = "frames") -> np.ndarray:
 
 
 def pack_pixels(px: np.ndarray) -> np.ndarray:
-    """:func:`pack_frames` of ``px [n, P]`` uint8 0/1 (not re-checked)."""
+    """:func:`pack_frames` of ``px [n, P]`` uint8 0/1 (not re-checked).
+
+    Bytes of 8 frames by 8 shifted ORs of whole frame rows (contiguous; ``np.packbits`` along
+    the frame axis is ~14x slower, a strided walk), then words of 8 bytes by shifted ORs of
+    ``[W, P]`` rows, and one uint64 transpose to pixel-major. The word values do not depend on
+    the host's byte order."""
     n, p = px.shape
     words = -(-n // WORD_FRAMES)
-    packed = np.packbits(px, axis=0, bitorder="little")  # [ceil(n / 8), P]
-    out = np.zeros((p, words * 8), dtype=np.uint8)
-    out[:, : packed.shape[0]] = packed.T
-    return out.view("<u8")
+    x = np.asarray(px, dtype=np.uint8)
+    if n % 8:
+        x = np.concatenate([x, np.zeros((8 - n % 8, p), dtype=np.uint8)])
+    x = x.reshape(-1, 8, p)
+    by = x[:, 0].copy()
+    for j in range(1, 8):
+        by |= x[:, j] << np.uint8(j)
+    if by.shape[0] % 8:
+        by = np.concatenate([by, np.zeros((8 - by.shape[0] % 8, p), dtype=np.uint8)])
+    y = by.reshape(words, 8, p)
+    wm = y[:, 0].astype(np.uint64)
+    for k in range(1, 8):
+        wm |= y[:, k].astype(np.uint64) << np.uint64(8 * k)
+    return np.ascontiguousarray(wm.T)
 
 
 def unpack_words(words: np.ndarray, n: int) -> np.ndarray:
     """Inverse of :func:`pack_pixels`: ``[n, P]`` uint8 0/1 from words ``[P, W]``."""
-    w = np.ascontiguousarray(words, dtype="<u8")
+    w = np.ascontiguousarray(words, dtype=np.uint64).astype("<u8")
     bits = np.unpackbits(w.view(np.uint8), axis=1, bitorder="little", count=n)
     return np.ascontiguousarray(bits.T)
 
