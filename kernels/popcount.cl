@@ -11,11 +11,14 @@
  *              a work-item owns a TA x TB tile of pixel pairs and walks the words in VW-wide
  *              vectors (ulongVW: 8 x 64 bits = one AVX-512 register), so each step is TA + TB
  *              vector loads for TA * TB vector AND + bit counts: the count of the tile stays in
- *              registers, no local memory, no barriers (a CPU's caches do the staging). The bit
- *              count is the SWAR one written out (SWAR=1: shifts, masks, adds on whole vectors)
- *              with byte-wide partial sums that are widened only every FLUSH steps; the builtin
- *              popcount (SWAR=0) is what PoCL 3.0 lowers lane by lane (1.6 G word-ops/s against
- *              5.9 G for the SWAR form in the prototype of issue 16).
+ *              registers, no local memory, no barriers (a CPU's caches do the staging; the
+ *              host launches it over bands of B's columns that fit a core's L2). The bit count
+ *              is the SWAR one written out (SWAR=1: shifts, masks, adds on whole vectors) with
+ *              byte-wide partial sums widened only every FLUSH steps, and CSA_LEVELS (default 2)
+ *              levels of Harley-Seal carry-save adders fold 2^CSA_LEVELS ANDs into one word of
+ *              that weight before it is counted (about 8 instead of 12 vector operations per
+ *              word). The builtin popcount (SWAR=0) is what PoCL 3.0 lowers to a nibble table
+ *              plus a horizontal add per word, on 256-bit halves: about half the rate.
  *
  *  cooc_tiled  GPUs. Word-major words A[w][lda], B[w][ldb] (consecutive pixels adjacent: the
  *              loads of a work-group are coalesced): an LX x LY work-group owns a (TA LY) x
@@ -27,9 +30,10 @@
  *
  * Accumulators are uint32 on the device: exact while the counts are below 2^32, i.e. for fewer
  * than 4 294 967 296 frames between two host merges (the host adds the device counts into int64,
- * exact to 2^63 frames). Inside cooc_vec the byte partial sums hold at most 8 per step, so FLUSH
- * <= 31 steps (31 * 8 = 248 < 256) keeps them exact; the 16-bit widening holds 2 * 248 = 496 and
- * the four fields of a lane at most 1984 < 2^16.
+ * exact to 2^63 frames). Inside cooc_vec each step adds at most 8 to a byte of the partial sums
+ * (the bit count of one word of weight 2^CSA_LEVELS), so FLUSH <= 31 steps (31 * 8 = 248 < 256)
+ * keeps them exact; the 16-bit widening holds 2 * 248 = 496 and the four fields of a lane at
+ * most 1984 < 2^16; the lane totals are ulong (the weights are applied after the widening).
  */
 
 #ifndef TA
