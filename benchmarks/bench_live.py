@@ -39,6 +39,11 @@ def main(argv=None) -> int:
     ap.add_argument("--block", type=int, default=256)
     ap.add_argument("--planes", type=int, default=50)
     ap.add_argument("--preview-every", type=int, default=1024)
+    ap.add_argument("--checkpoint-seconds", type=float, default=30.0,
+                    help="the acquisition's checkpoint_seconds (0: checkpoint every block)")
+    ap.add_argument("--quiet-previews", type=int, default=2,
+                    help="then this many blocks of --preview-every frames, each pushed alone "
+                         "after the previous preview: latency without ingest running")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     n, side = args.frames, args.side
@@ -49,7 +54,7 @@ def main(argv=None) -> int:
                 "optics": {"model": "arbitrary-planes", "f": 100.0, "za": 210.0, "zb": 190.0},
                 "z": [float(z) for z in np.linspace(189.0, 203.0, args.planes)],
                 "aperture": 50.0, "flip_b": "y", "preview_every": args.preview_every,
-                "max_block_frames": args.block}
+                "max_block_frames": args.block, "checkpoint_seconds": args.checkpoint_seconds}
     with tempfile.TemporaryDirectory() as tmp, embedded_server(Path(tmp), workers=0) as url:
         s = LiveSession(url, "", geometry, finish_on_exit=False).open()
         acked: dict[int, float] = {}
@@ -75,6 +80,16 @@ def main(argv=None) -> int:
             per_block.append(time.perf_counter() - t)
         wall = time.perf_counter() - t0
         reader.join(600)
+        quiet = []
+        for _ in range(args.quiet_previews):
+            k = rng.integers(0, n - args.preview_every + 1)
+            s.push(a[k:k + args.preview_every], b[k:k + args.preview_every])
+            t_ack = time.perf_counter()
+            for kind, doc in s.events(timeout=600):
+                if kind == "preview" and doc["frames"] == s.frames:
+                    quiet.append({"client_s": round(time.perf_counter() - t_ack, 3),
+                                  "refocus_s": doc["seconds"]})
+                    break
         s.close()
     client_lat = [t - acked[d["frames"]] for t, d in seen if d["frames"] in acked]
     out = {
@@ -87,6 +102,8 @@ def main(argv=None) -> int:
         if seen else None,
         "server_latency_s": [d["latency_s"] for _, d in seen],
         "client_latency_s": [round(x, 3) for x in client_lat],
+        "quiet_latency": quiet,
+        "checkpoint_seconds": args.checkpoint_seconds,
     }
     print(json.dumps(out, indent=1))
     return 0

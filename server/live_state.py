@@ -12,8 +12,8 @@ means, Chan et al. merging), so
   Gamma_o) / 2`` the noise of Gamma is ``~ |Gamma_e - Gamma_o| / 2`` (interleaved blocks keep
   slow drifts out of the difference).
 
-A half is the moments restored from the last checkpoint (``base``, a
-:class:`~cpi_cl.correlation.partial.PartialMoments`) plus a live ``Correlator`` of the frames
+A half is the moments restored from the last checkpoint (``base``: ``M`` and its
+:class:`~cpi_cl.correlation.moments.MomentState`) plus a live ``Correlator`` of the frames
 added since this process started; a snapshot merges the two. The checkpoint
 (``moments.npz`` in the acquisition's folder, written atomically with :mod:`cpi_cl.atomic`)
 holds both halves, the frame count and the per-frame sums. It is written every so often (it is
