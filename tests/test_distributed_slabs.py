@@ -147,6 +147,52 @@ def test_output_written_by_a_worker_and_reference_engine(slab_cluster, runtime, 
         assert rel_err(pl.image, w) <= 1e-12
 
 
+def test_finishers_for_batch_and_service(slab_cluster, runtime, rng, tmp_path) -> None:
+    """``finish="output"`` writes the output and the sidecar ``cpi-cl batch`` checks (a rerun
+    skips it); ``finish="results"`` writes a service job's result files; a service dataset
+    description (``info``) opens the file with the service's checked loader, whose size limit
+    holds; a caller's cancel Event is not set by the run's own cancel."""
+    from distributed import Event
+
+    from cpi_cl.distributed.manifest import is_complete
+    from cpi_cl.distributed.tasks import done_path
+
+    ds = _dataset(rng, True)
+    plan = random_plan(rng, ds, n_planes=3, with_aperture=True, correction=True)
+    path = _write_h5(tmp_path / "gamma.h5", ds, 2)
+    client = slab_cluster.client
+    want = OpenCLEngine(runtime).refocus(ds, plan, plan_layouts(ds, plan))
+    out = tmp_path / "scan.npz.stack.npz"
+    inputs = "ab" * 32
+    run = start_refocus_distributed(client, path, plan, slab_rows=2, output=out,
+                                    finish="output", record={"inputs_sha256": inputs},
+                                    roots=[tmp_path])
+    summary = run.final.result(timeout=WAIT)
+    assert summary["planes"] == 3 and summary["output"] == str(out)
+    assert is_complete(out, inputs) == (True, "complete")
+    assert done_path(out).is_file()
+    from cpi_cl.stack import load_stack_npz
+
+    _compare(load_stack_npz(out), want, "finish=output")
+
+    info = {"format": ".h5", "shape": list(ds.gamma.shape), "dtype": "float32",
+            "data_bytes": ds.gamma.nbytes, "pitch_a": list(ds.pitch_a),
+            "pitch_b": list(ds.pitch_b)}
+    folder = tmp_path / "attempt-1"
+    cancel = f"cpi-test-caller-{rng.integers(1 << 30)}"
+    run = start_refocus_distributed(client, path, plan, slab_rows=3, info=info,
+                                    header={"shape": info["shape"]}, finish="results",
+                                    results_folder=folder, cancel=cancel)
+    manifest = run.final.result(timeout=WAIT)
+    assert manifest and (folder / "stack.npz").is_file()
+    _compare(load_stack_npz(folder / "stack.npz"), want, "finish=results")
+    run.cancel()  # nothing left to cancel; the caller's Event stays unset
+    assert not Event(cancel, client=client).is_set()
+    with pytest.raises(CPIError):  # the registered size is a limit
+        refocus_dataset_distributed(client, path, plan, info={**info, "data_bytes": 64},
+                                    timeout=WAIT)
+
+
 def _gate(client, name: str) -> list:
     """One task per worker that waits for the Event ``name``: the workers (1 thread each) are
     busy, so tasks submitted next stay queued until the Event is set."""

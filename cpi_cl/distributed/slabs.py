@@ -75,7 +75,8 @@ class SlabJob:
     name for :func:`cpi_cl.engines.make_engine` (``reference``); ``memory_budget``: bytes, given
     to ``engine.prepare``; ``unit``: override of the dataset's length unit; ``cancel``: name of
     the ``distributed.Event`` that cancels the run; ``output``: where the finish task writes the
-    stack (None: not written); ``overwrite``: may replace it."""
+    stack (None: not written); ``overwrite``: may replace it; ``info``: a service dataset
+    description (its checked loader, :func:`cpi_cl.dataset_files.load_gamma`, opens the file)."""
 
     dataset: str
     plan: RefocusPlan
@@ -86,6 +87,7 @@ class SlabJob:
     cancel: str | None = None
     output: str | None = None
     overwrite: bool = False
+    info: dict | None = None
 
 
 # --- worker side ------------------------------------------------------------------------------
@@ -114,11 +116,16 @@ def open_dataset(job: SlabJob) -> Dataset:
         st = p.stat()
     except OSError as exc:
         raise CPIError(f"dataset not readable on worker {_where()}: {p} ({exc})") from exc
-    key = (str(p), st.st_mtime_ns, st.st_size)
+    key = (str(p), st.st_mtime_ns, st.st_size, repr(sorted((job.info or {}).items())))
     with _DATASETS_LOCK:
         ds = _DATASETS.pop(key, None)
         if ds is None:
-            ds = load_dataset(p, lazy=True)
+            if job.info is None:
+                ds = load_dataset(p, lazy=True)
+            else:
+                from cpi_cl.dataset_files import load_gamma
+
+                ds = load_gamma(p, job.info, lazy=True)
         _DATASETS[key] = ds  # most recent last
         while len(_DATASETS) > MAX_OPEN_DATASETS:  # the oldest is closed when collected
             _DATASETS.pop(next(iter(_DATASETS)))
@@ -212,22 +219,72 @@ def gamma_digest(job: SlabJob) -> str:
     return open_dataset(job).sha256
 
 
-def finish_stack(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | None = None,
-                 info: dict | None = None):
-    """Stage 2 of the summed partial (the correction), as a :class:`~cpi_cl.stack.Stack` with
-    the provenance of :func:`cpi_cl.refocus.refocus_stack`; written to ``job.output`` when set."""
+def _finished(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | None,
+              extra: dict | None):
     ds = open_dataset(job)
     engine, lock = _engine(job)
     with lock:
         op = _operator(engine, ds, job)
         images = op.finish(partial)
         layouts = list(op.layouts)
-    stack = _stack(ds, job.plan, layouts, images, engine, dataset_sha256, info or {})
+    return _stack(ds, job.plan, layouts, images, engine, dataset_sha256, extra or {})
+
+
+def finish_stack(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | None = None,
+                 extra: dict | None = None):
+    """Stage 2 of the summed partial (the correction), as a :class:`~cpi_cl.stack.Stack` with
+    the provenance of :func:`cpi_cl.refocus.refocus_stack` (plus ``extra``); written to
+    ``job.output`` when set."""
+    stack = _finished(job, partial, dataset_sha256, extra)
     if job.output is not None:
         from cpi_cl.outputs import write_stack
 
         write_stack(_path(job, job.output), stack, overwrite=job.overwrite)
     return stack
+
+
+def finish_output(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | None = None,
+                  extra: dict | None = None, record: dict | None = None) -> dict:
+    """Stage 2, the stack written to ``job.output`` and its sidecar ``OUTPUT.cpi-done.json``
+    exactly as :func:`cpi_cl.distributed.tasks.write_output` writes them (what ``cpi-cl
+    batch`` checks to skip a complete output); returns write_output's summary."""
+    import json
+
+    from cpi_cl.atomic import atomic_path
+    from cpi_cl.distributed.paths import tree_sha256
+    from cpi_cl.distributed.tasks import DONE_FORMAT, done_path
+    from cpi_cl.outputs import write_stack
+
+    if job.output is None:
+        raise CPIError("finish_output needs the job's output path")
+    t0 = time.time()
+    stack = _finished(job, partial, dataset_sha256, extra)
+    out = _path(job, job.output)
+    write_stack(out, stack, overwrite=job.overwrite)
+    digest = tree_sha256(out)
+    doc = {"format": DONE_FORMAT, "output": out.name, "output_sha256": digest,
+           "planes": len(stack), "software": f"cpi-cl {__version__}",
+           "device": stack.meta.get("device"), "finished": time.time(), **(record or {})}
+    with atomic_path(done_path(out)) as tmp:
+        tmp.write_text(json.dumps(doc, indent=1, sort_keys=True))
+    return {"output": str(out), "output_sha256": digest, "planes": len(stack),
+            "seconds": round(time.time() - t0, 4), "worker": _where()}
+
+
+def finish_results(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | None = None,
+                   extra: dict | None = None, folder: str | None = None) -> dict:
+    """Stage 2 and a service job's result files in the attempt ``folder``
+    (:func:`cpi_cl.results.write_results`); returns the results manifest."""
+    from cpi_cl.results import write_results
+
+    if folder is None:
+        raise CPIError("finish_results needs the attempt folder")
+    stack = _finished(job, partial, dataset_sha256, extra)
+    return write_results(stack, _path(job, folder))
+
+
+#: the final task of a run, by :func:`start_refocus_distributed`'s ``finish``
+FINISHERS = {"stack": finish_stack, "output": finish_output, "results": finish_results}
 
 
 def _stack(ds: Dataset, plan: RefocusPlan, layouts, images, engine, dataset_sha256,
@@ -316,13 +373,20 @@ def tree_reduce(client, futures: list, fan_in: int = DEFAULT_FAN_IN, *, prefix: 
 class SlabRefocus:
     """A running distributed refocus of one dataset (:func:`start_refocus_distributed`).
 
-    ``slabs``: ``[(a0, a1), ...]``; ``slab_futures``: one per slab; ``final``: the future of
-    the stack; :meth:`result` waits (progress per slab), :meth:`cancel` stops it."""
+    ``slabs``: ``[(a0, a1), ...]``; ``slab_futures``: one per slab (their results are
+    Stage1Partial: leave them on the workers); ``final``: the future of the finish task (a
+    Stack, or a summary dict, see ``finish``); ``futures``: every future of the run;
+    :meth:`result` waits (progress per slab), :meth:`cancel` stops it."""
 
     def __init__(self, client, job: SlabJob, shape: tuple[int, ...], chunks: tuple[int, ...],
                  slabs: list[tuple[int, int]], *, fan_in: int, retries: int,
-                 gamma_sha256: bool | str | None, run_id: str, resources: dict | None) -> None:
+                 gamma_sha256: bool | str | None, run_id: str, resources: dict | None,
+                 finish: str = "stack", finish_args: tuple = (), own_cancel: bool = True
+                 ) -> None:
+        if finish not in FINISHERS:
+            raise CPIError(f"finish must be one of {', '.join(FINISHERS)}, got {finish!r}")
         self.client, self.job, self.shape, self.chunks = client, job, shape, chunks
+        self.own_cancel = own_cancel
         self.slabs, self.run_id = slabs, run_id
         self.fan_in = int(fan_in)
         self.cancelled = False
@@ -341,9 +405,10 @@ class SlabRefocus:
         else:
             digest = gamma_sha256 or None
         self.digest = digest
-        info = {"distributed_slabs": len(slabs), "distributed_slab_rows": slabs[0][1] - slabs[0][0],
-                "distributed_fan_in": self.fan_in}
-        self.final = submit(finish_stack, job, self.total, digest, info,
+        extra = {"distributed_slabs": len(slabs),
+                 "distributed_slab_rows": slabs[0][1] - slabs[0][0],
+                 "distributed_fan_in": self.fan_in}
+        self.final = submit(FINISHERS[finish], job, self.total, digest, extra, *finish_args,
                             key=f"cpi-finish-{run_id}", retries=retries, pure=False)
         self.futures = [*self.slab_futures, *self.sums, self.final]
         if not isinstance(digest, (str, type(None))):
@@ -361,7 +426,7 @@ class SlabRefocus:
         from distributed import Event
 
         self.cancelled = True
-        if self.job.cancel is not None:
+        if self.job.cancel is not None and self.own_cancel:  # a caller's Event is its own
             Event(self.job.cancel, client=self.client).set()
         # from the root down, one call each: the scheduler (distributed 2026.11) cancels a
         # key's dependents with it and fails an assertion when one call names a key whose
@@ -437,19 +502,35 @@ def start_refocus_distributed(
     resources: dict | None = None,
     slab_bytes: int = DEFAULT_SLAB_BYTES,
     header: dict | None = None,
+    cancel: str | None = None,
+    info: dict | None = None,
+    finish: str = "stack",
+    record: dict | None = None,
+    results_folder: str | os.PathLike | None = None,
 ) -> SlabRefocus:
     """Submit the slab tasks, the tree reduction and the finish task; returns at once.
 
-    See :func:`refocus_dataset_distributed` for the arguments; ``header``: Gamma's ``shape``
-    (and stored ``chunks``, default one row) when the caller knows them (a service dataset's
-    description), else :func:`describe_dataset` runs on a worker first."""
+    See :func:`refocus_dataset_distributed` for the arguments; and: ``header``: Gamma's
+    ``shape`` (and stored ``chunks``, default one row) when the caller knows them (a service
+    dataset's description), else :func:`describe_dataset` runs on a worker first; ``cancel``:
+    the name of a caller's ``distributed.Event`` the slab tasks check (a batch's; default one of
+    the run's own, set by :meth:`SlabRefocus.cancel`); ``info``: a service dataset description
+    (the dataset is opened by its checked loader); ``finish``: the final task, ``"stack"``
+    (returns the Stack, writes ``output`` if given), ``"output"`` (writes ``output`` and its
+    ``.cpi-done.json`` sidecar with ``record``, returns the summary of
+    :func:`cpi_cl.distributed.tasks.write_output`) or ``"results"`` (a service job's result
+    files in ``results_folder``, returns their manifest)."""
     if slab_rows is not None and int(slab_rows) < 1:
         raise CPIError(f"slab_rows must be at least 1, got {slab_rows}")
     run_id = uuid.uuid4().hex[:12]
+    if finish == "output" and output is None:
+        raise CPIError("finish='output' needs an output path")
+    if finish == "results" and results_folder is None:
+        raise CPIError("finish='results' needs results_folder")
     job = SlabJob(str(dataset_path), plan, tuple(str(r) for r in roots), engine,
                   None if memory_budget is None else int(memory_budget), unit,
-                  f"cpi-cl-slabs-cancel-{run_id}", None if output is None else str(output),
-                  bool(overwrite))
+                  cancel or f"cpi-cl-slabs-cancel-{run_id}",
+                  None if output is None else str(output), bool(overwrite), info)
     # the header is read on a worker: the client needs no access to the shared storage
     if header is None:
         header = client.submit(describe_dataset, replace(job, cancel=None),
@@ -463,9 +544,13 @@ def start_refocus_distributed(
         rows = choose_slab_rows(shape, chunks, workers, slab_bytes=slab_bytes)
     else:
         rows = min(int(slab_rows), shape[0])
+    finish_args: tuple = {"stack": (), "output": (record,),
+                          "results": (None if results_folder is None else str(results_folder),)
+                          }.get(finish, ())
     return SlabRefocus(client, job, shape, chunks, slab_bounds(shape[0], rows), fan_in=fan_in,
                        retries=retries, gamma_sha256=gamma_sha256, run_id=run_id,
-                       resources=resources)
+                       resources=resources, finish=finish, finish_args=finish_args,
+                       own_cancel=cancel is None)
 
 
 def refocus_dataset_distributed(
@@ -487,6 +572,8 @@ def refocus_dataset_distributed(
     retries: int = 2,
     resources: dict | None = None,
     slab_bytes: int = DEFAULT_SLAB_BYTES,
+    info: dict | None = None,
+    header: dict | None = None,
 ):
     """Refocus one (large) dataset across the workers of ``client``; returns the
     :class:`~cpi_cl.stack.Stack` (the images equal ``engine.refocus`` in one process to float32
@@ -501,12 +588,13 @@ def refocus_dataset_distributed(
     stack there from the finishing worker (format by suffix, :func:`cpi_cl.outputs.write_stack`);
     ``gamma_sha256``: True = hash Gamma in one more task for the provenance (reads the file once
     more), a known digest, or None; ``progress(done, total)`` per finished slab (raise to
-    cancel); ``timeout``: seconds to wait (TimeoutError; the run is cancelled)."""
+    cancel); ``timeout``: seconds to wait (TimeoutError; the run is cancelled); ``info``,
+    ``header``: as :func:`start_refocus_distributed`."""
     run = start_refocus_distributed(
         client, dataset_path, plan, slab_rows=slab_rows, fan_in=fan_in, engine=engine,
         memory_budget=memory_budget, unit=unit, roots=roots, output=output,
         overwrite=overwrite, gamma_sha256=gamma_sha256, retries=retries, resources=resources,
-        slab_bytes=slab_bytes)
+        slab_bytes=slab_bytes, info=info, header=header)
     try:
         return run.result(timeout=timeout, progress=progress)
     except BaseException:  # a timeout, a failed slab, an interrupt: stop what is left
