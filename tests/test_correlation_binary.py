@@ -298,6 +298,21 @@ def test_binary_correlator_streams_exactly_whatever_the_split(rng, runtime):
     many.close()
 
 
+def test_results_of_disjoint_frames_add_exactly(rng, runtime):
+    n = int(rng.integers(100, 300))
+    a, b = speckle_frames(rng, n, (4, 5), 0.3, 0.3)
+    cut = int(rng.integers(1, n))
+    whole = correlate_binary(a, b, runtime=runtime, dtype=np.float64)
+    parts = (correlate_binary(a[:cut], b[:cut], runtime=runtime, dtype=np.float64)
+             + correlate_binary(a[cut:], b[cut:], runtime=runtime, dtype=np.float64))
+    np.testing.assert_array_equal(parts.counts, whole.counts)
+    np.testing.assert_array_equal(parts.sum_b, whole.sum_b)
+    assert parts.n_frames == n
+    np.testing.assert_array_equal(parts.gamma, whole.gamma)
+    with pytest.raises(FramesError, match="different detectors"):
+        _ = whole + correlate_binary(a[:, :2], b, runtime=runtime, dtype=np.float64)
+
+
 def test_use_popcount_rule():
     packed = ArraySource(np.zeros((3, 4, 2), np.uint8), packed_width=10)
     flags = ArraySource(np.zeros((3, 4, 10), bool))

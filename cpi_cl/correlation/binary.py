@@ -489,6 +489,25 @@ class BinaryCorrelation:
     product_seconds: float
     word_ops: int
 
+    def __add__(self, other: BinaryCorrelation) -> BinaryCorrelation:
+        """The result of both (disjoint) sets of frames: counts added exactly (int64), Gamma
+        recomputed from them (same ``kappa`` and dtype), e.g. to merge partial acquisitions
+        or interleaved half-sums."""
+        if not isinstance(other, BinaryCorrelation):
+            return NotImplemented
+        if other.counts.shape != self.counts.shape or other.gamma.shape != self.gamma.shape:
+            raise FramesError(f"cannot merge counts of {self.gamma.shape} and "
+                              f"{other.gamma.shape}: different detectors")
+        if other.kappa != self.kappa:
+            raise CPIError("cannot merge results of different kappa")
+        c = self.counts.astype(np.int64) + other.counts
+        sa, sb = self.sum_a + other.sum_a, self.sum_b + other.sum_b
+        n = self.n_frames + other.n_frames
+        g = gamma_from_counts(c, sa, sb, n, self.kappa, dtype=self.gamma.dtype)
+        return BinaryCorrelation(g.reshape(self.gamma.shape), c, sa, sb, n, self.kappa,
+                                 self.variant, self.product_seconds + other.product_seconds,
+                                 self.word_ops + other.word_ops)
+
     @property
     def mean_a(self) -> np.ndarray:
         return self.sum_a / self.n_frames
