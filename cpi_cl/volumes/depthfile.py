@@ -110,7 +110,7 @@ def depth_summary_lines(info: dict) -> list[str]:
 
 
 def render_depth_image(d: DepthImage):
-    """The depth map in colour (the measured z range; grey = not measured), a scale bar and a
+    """The depth map in colour (the measured z range; grey = no depth), a scale bar and a
     colour bar in ``d.unit``: the same rendering as the stack preview's ``depth.png``."""
     from cpi_cl.volumes import render
 

@@ -4,9 +4,10 @@ an all-in-focus image with its depth map (plus the depth map as a float32 TIFF).
 4D stacks (``image[y, x]``) give ``planes/z0000.png`` ... (each on its own grid, its own robust
 stretch), ``contact_sheet.png`` (the common grid, one stretch for all planes so that they compare),
 ``mip.png``, ``all_in_focus.png``, ``depth.png`` (colour = z, colour bar in the stack's unit) and
-``depth.tif`` (z per pixel, NaN where there is no texture to focus on). 2D stacks (``image[x]``)
-give ``xz.png`` (rows = planes, smallest z at the top) and ``xz_depth.png`` (the same with the
-z of best focus marked per column). Every image has a scale bar in physical units.
+``depth.tif`` (z per pixel, NaN where nothing is in focus: :mod:`cpi_cl.volumes.depth`).
+2D stacks (``image[x]``) give ``xz.png`` (rows = planes, smallest z at the top) and
+``xz_depth.png`` (the same with the z of best focus marked per column). Every image has a
+scale bar in physical units.
 """
 
 from __future__ import annotations
@@ -181,7 +182,8 @@ def render_all_in_focus(vol: Volume, dm: DepthMap):
 
 
 def render_depth(vol: Volume, dm: DepthMap):
-    """Depth map in colour (z of best focus; grey = no texture) with a colour bar."""
+    """Depth map in colour (z of best focus; grey = no depth, nothing in focus there) with a
+    colour bar."""
     lo, hi = float(vol.z.min()), float(vol.z.max())
     zoom = render.upscale_factor(dm.depth.shape)
     pil = render.to_pil(render.colormap(dm.depth, lo, hi), zoom)
