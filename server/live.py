@@ -41,6 +41,7 @@ finish.
 from __future__ import annotations
 
 import asyncio
+import copy
 import json
 import math
 import shutil
@@ -58,6 +59,7 @@ from starlette.requests import ClientDisconnect
 
 from cpi_cl.atomic import atomic_path
 from cpi_cl.correlation import ArraySource, Binning, DetectorLayout, Roi, resolve_layout
+from cpi_cl.correlation.moments import merge_states
 from cpi_cl.dataset_files import header_dataset, inspect, validated_bytes
 from cpi_cl.errors import CPIError
 from cpi_cl.hashing import sha256_file
@@ -74,7 +76,13 @@ from server.live_preview import (
     npy_bytes,
     plane_png,
 )
-from server.live_state import Moments, finish_gamma, remove_checkpoint, result_of
+from server.live_state import (
+    Moments,
+    finish_gamma,
+    half_difference,
+    remove_checkpoint,
+    result_of,
+)
 from server.problems import Problem, not_found
 from server.store import new_id, now
 from server.times import rfc3339
@@ -335,14 +343,18 @@ class Acquisition:
             asked, self.asked = self.asked, None
         kappa = self.request.kappa
         (me, se), (mo, so) = snap.even, snap.odd
-        diff = None
-        if se.n and so.n:
-            diff = finish_gamma(me.copy(), se, kappa)
-            diff -= finish_gamma(mo.copy(), so, kappa)
-        m, s = snap.merged()
+        both = se.n > 0 and so.n > 0
+        if both:  # keep the halves for their difference: merge into a copy
+            m, s = me.copy(), copy.deepcopy(se)
+            merge_states(m, s, mo, so)
+        else:
+            m, s = snap.merged()
         gamma = finish_gamma(m, s, kappa).reshape(self.gamma_shape)
         images = self.previewer.apply(gamma)
         del m, gamma
+        diff = half_difference(me, se, mo, so, kappa) if both else None
+        frames = snap.n
+        del snap, mo
         diff_images = None if diff is None else self.previewer.apply(
             diff.reshape(self.gamma_shape))
         stack = self.previewer.stack(images)
@@ -353,7 +365,7 @@ class Acquisition:
         noise = noise_of(diff_images, len(images))
         signal = [float(np.std(img, dtype=np.float64)) for img in images]
         self.seq += 1
-        self.preview = Preview(self.seq, snap.n, images, noise, signal, stack, dm, vol,
+        self.preview = Preview(self.seq, frames, images, noise, signal, stack, dm, vol,
                                seconds=time.perf_counter() - t0, done=now(), pushed=asked)
         self.preview_error = None
         self.version += 1

@@ -200,12 +200,15 @@ class Moments:
                     break
                 magic, offset, n, crc, size = RECORD.unpack(head)
                 body = fh.read(size) if magic == MAGIC else b""
-                if magic != MAGIC or len(body) != size or zlib.crc32(body) != crc:
+                if magic != MAGIC or n < 1 or len(body) != size or size < 1 or \
+                        zlib.crc32(body) != crc:
                     break
                 if offset > self.n:
                     break  # a gap: nothing after it can be used
                 if offset + n > self.n:
                     a, b = decode(body)
+                    if a.shape[0] != n or b.shape[0] != n:
+                        break
                     skip = self.n - offset
                     self.add(a[skip:], b[skip:])
                     replayed += n - skip
@@ -286,6 +289,22 @@ def finish_gamma(m: np.ndarray, state: MomentState, kappa: int) -> np.ndarray:
     """Gamma ``[P_A, P_B]`` (float32, in place of ``m``) as ``correlate`` finishes it."""
     finalize_inplace(m, state, kappa, "gamma")
     return m
+
+
+def half_difference(me: np.ndarray, se: MomentState, mo: np.ndarray, so: MomentState,
+                    kappa: int, block_rows: int = 256) -> np.ndarray:
+    """``Gamma_even - Gamma_odd`` [P_A, P_B] in place of ``me`` (``mo`` is scaled in place):
+    ``Gamma_h = M_h / n_h + (1 - kappa) mean_a,h mean_b,h^T`` (what ``finalize_inplace`` gives
+    for ``quantity="gamma"``), in float32: it only feeds the noise estimate."""
+    me *= np.float32(1.0 / se.n)
+    mo *= np.float32(1.0 / so.n)
+    me -= mo
+    if kappa == 0:
+        for r0 in range(0, me.shape[0], block_rows):
+            r1 = min(r0 + block_rows, me.shape[0])
+            me[r0:r1] += (np.multiply.outer(se.mean_a[r0:r1], se.mean_b)
+                          - np.multiply.outer(so.mean_a[r0:r1], so.mean_b)).astype(np.float32)
+    return me
 
 
 def result_of(snap: Snapshot, la: DetectorLayout, lb: DetectorLayout, *, kappa: int,
