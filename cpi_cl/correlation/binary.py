@@ -16,7 +16,7 @@ Packing (:func:`pack_frames`): frames along bits. Pixel ``p`` of a block of ``n`
 one AND of two words is 64 frame products and one bit count sums them. The frames past ``n`` are
 zero bits and add nothing, so blocks of any length (a multiple of 64 wastes no bits) are
 counted independently and merged by integer addition: streaming is exact whatever the split.
-Packing along pixels (the file format of bit-packed frames, :mod:`cpi_cl.correlation.frames`)
+Packing along pixels (the file format of bit-packed frames, :mod:`cpi_cl.correlation.sources`)
 would need a shift per pixel pair; along frames each pair is a plain dot product of bit vectors.
 
 Tiling (the kernels' header has the details):
@@ -541,7 +541,7 @@ def correlate_binary(frames_a, frames_b=None, *, kappa: int = 1, runtime=None, r
     ``roi_b`` of one stack) by exact popcount counts, streamed in blocks of ``block_frames``.
 
     ``packed_width_*``: the frames are bit-packed rows (uint8, ``ceil(w / 8)`` bytes, MSB first,
-    :mod:`cpi_cl.correlation.frames`) of that many pixels. ``kappa`` 0 or 1. Returns
+    :mod:`cpi_cl.correlation.sources`) of that many pixels. ``kappa`` 0 or 1. Returns
     ``gamma[ya, xa, yb, xb]`` (``gamma[xa, xb]`` for 1D frames) as ``dtype`` and the counts."""
     if kappa not in (0, 1):
         raise CPIError(f"kappa must be 0 or 1, got {kappa}")
@@ -604,7 +604,7 @@ def _unpacked(frames, packed_width: int | None, name: str) -> np.ndarray:
 # the Correlator-compatible driver
 # ------------------------------------------------------------------------------------------------
 def is_one_bit(source) -> bool:
-    """Whether a :class:`~cpi_cl.correlation.frames.FrameSource` declares 1-bit frames
+    """Whether a :class:`~cpi_cl.correlation.sources.FrameSource` declares 1-bit frames
     (bit-packed, or stored as bool)."""
     return source.packed_width is not None or np.dtype(source.file_dtype) == np.bool_
 
