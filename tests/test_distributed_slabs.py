@@ -26,6 +26,7 @@ from cpi_cl.distributed.slabs import (
     slab_bounds,
     slab_partial,
     start_refocus_distributed,
+    use_slabs,
 )
 from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.errors import CPIError
@@ -325,9 +326,15 @@ def test_slab_sizes_and_bad_arguments(slab_cluster, rng, tmp_path) -> None:
     assert choose_slab_rows((64, 8, 8, 8), (4, 8, 8, 8), 2) == 8
     assert choose_slab_rows((64, 8, 8, 8), (4, 8, 8, 8), 2, slab_bytes=3 * 2048) == 3
     assert choose_slab_rows((5, 10), (1, 10), 8) == 1
+    assert use_slabs(info={"format": ".h5", "shape": [64, 64, 64, 64]}, threshold_bytes=1 << 20)
+    assert not use_slabs(info={"format": ".npy", "shape": [64, 64, 64, 64]}, threshold_bytes=0)
+    assert not use_slabs(info={"format": ".h5", "shape": [8, 8]}, threshold_bytes=1 << 20)
     ds = _dataset(rng, False)
     plan = random_plan(rng, ds, n_planes=2)
     path = _write_h5(tmp_path / "gamma.h5", ds, 2)
+    assert use_slabs(path, threshold_bytes=ds.gamma.nbytes - 1)
+    assert not use_slabs(path, threshold_bytes=ds.gamma.nbytes)
+    assert not use_slabs(path, threshold_bytes=None)
     client = slab_cluster.client
     with pytest.raises(CPIError, match="fan_in"):
         refocus_dataset_distributed(client, path, plan, fan_in=1, timeout=WAIT)

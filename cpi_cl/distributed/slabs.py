@@ -318,6 +318,41 @@ def _stack(ds: Dataset, plan: RefocusPlan, layouts, images, engine, dataset_sha2
 
 
 # --- client side ------------------------------------------------------------------------------
+#: Gamma above this many float32 bytes is refocused in slabs by the batch and service hooks
+#: (:func:`use_slabs`) unless they are told otherwise
+DEFAULT_SLAB_THRESHOLD = 2 << 30
+#: dataset formats read lazily by slabs (service descriptions' ``format``)
+LAZY_FORMATS = (".h5", ".hdf5", ".cpi", ".zarr", ".zip")  # .zip: a Zarr v3 group upload
+
+
+def use_slabs(dataset: str | os.PathLike | None = None, *, info: dict | None = None,
+              threshold_bytes: int | None = DEFAULT_SLAB_THRESHOLD) -> bool:
+    """Whether a dataset should be refocused in slabs across workers: its Gamma is stored so
+    that slabs can be read alone (HDF5, Zarr v3) and is larger than ``threshold_bytes``
+    (float32; None: never; 0: always when it can). From a service description ``info``
+    (``format``, ``shape``) or else the file's header (read here, Gamma untouched)."""
+    if threshold_bytes is None:
+        return False
+    if info is not None:
+        fmt = str(info.get("format", "")).lower()
+        if info.get("kind", "gamma") != "gamma" or not any(fmt.endswith(f)
+                                                           for f in LAZY_FORMATS):
+            return False
+        shape = [int(n) for n in info.get("shape", ())]
+        return len(shape) in (2, 4) and 4 * math.prod(shape) > int(threshold_bytes)
+    if dataset is None:
+        raise CPIError("use_slabs needs a dataset path or a description")
+    p = Path(dataset)
+    if p.suffix.lower() == ".npz":
+        return False
+    ds = load_dataset(p, lazy=True)
+    g = ds.gamma
+    lazy = bool(getattr(g, "is_lazy", False))
+    if lazy:
+        g.close()
+    return lazy and 4 * math.prod(g.shape) > int(threshold_bytes)
+
+
 def slab_bounds(n0: int, rows: int) -> list[tuple[int, int]]:
     """``[(a0, a1), ...]`` covering ``range(n0)`` in slabs of ``rows`` (the last may be
     shorter)."""
