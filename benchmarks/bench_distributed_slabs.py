@@ -6,10 +6,11 @@ warm-up run each):
 
 * one process, Gamma in RAM: ``OpenCLEngine.refocus`` (``engine.prepare(...).apply(gamma)``);
 * one process, Gamma lazy from the same file (``load_dataset(lazy=True)``, ``apply`` streams it);
-* :func:`cpi_cl.distributed.slabs.refocus_dataset_distributed` on a real ``dask scheduler`` with
-  1 and 2 ``dask worker --nthreads 1`` processes on 127.0.0.1: slab tasks read their rows from
-  the file, partials summed by a tree reduction, stage 2 on one worker (no Gamma hash, as the
-  single-process rows).
+* :func:`cpi_cl.distributed.slabs.refocus_dataset_distributed` on a real Dask
+  ``LocalCluster(processes=True)`` of 1 and 2 worker processes with 1 thread each (and with 2
+  threads: a slab is read while the previous one is refocused, the device lock keeps one
+  refocus at a time): slab tasks read their rows from the file, partials summed by a tree
+  reduction, stage 2 on one worker (no Gamma hash, as the single-process rows).
 
 Reported: wall seconds, the ratio to the in-RAM single-process run, the largest relative L2
 difference of any plane from it, and each worker's peak RSS (``ru_maxrss``) next to Gamma's size.
@@ -35,7 +36,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.bench_dask import cluster  # noqa: E402 (the same real-cluster helper)
 from cpi_cl.dataset import load_dataset  # noqa: E402
 from cpi_cl.demo import demo_dataset, demo_plan  # noqa: E402
 from cpi_cl.distributed.plugin import OpenCLPlugin  # noqa: E402
@@ -83,7 +83,8 @@ def main() -> int:
     ap.add_argument("--slab-rows", type=int, default=None, help="rows per slab task")
     ap.add_argument("--fan-in", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=2)
-    ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--runs", default="1x1,2x1,2x2",
+                    help="clusters to time: WORKERSxTHREADS, comma separated")
     args = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="cpi-bench-slabs-"))
     try:
@@ -99,8 +100,13 @@ def main() -> int:
         rows = [("one process, Gamma in RAM (`engine.refocus`)", t_ram, 0.0, "-"),
                 ("one process, lazy HDF5 (`prepare(...).apply`)", t_lazy,
                  max(rel(g, w) for g, w in zip(got, want, strict=True)), "-")]
-        for w in (int(x) for x in args.workers.split(",")):
-            with cluster(root, w) as client:
+        from distributed import Client, LocalCluster
+
+        for spec in args.runs.split(","):
+            w, threads = (int(x) for x in spec.split("x"))
+            with LocalCluster(n_workers=w, threads_per_worker=threads, processes=True,
+                              dashboard_address=None, local_directory=str(root / spec)
+                              ) as lc, Client(lc) as client:
                 client.register_plugin(OpenCLPlugin())
 
                 def run(client=client):
@@ -111,7 +117,8 @@ def main() -> int:
                 t, stack = best(run, args.repeat)
                 rss = client.run(peak_rss_mib)
             err = max(rel(p.image, x) for p, x in zip(stack.planes, want, strict=True))
-            rows.append((f"Dask, {w} worker{'s' if w > 1 else ''}, "
+            rows.append((f"Dask, {w} worker{'s' if w > 1 else ''} x {threads} thread"
+                         f"{'s' if threads > 1 else ''}, "
                          f"{stack.meta['distributed_slabs']} slabs of "
                          f"{stack.meta['distributed_slab_rows']} rows, fan-in {args.fan_in}",
                          t, err, " / ".join(f"{v:.0f}" for v in rss.values())))

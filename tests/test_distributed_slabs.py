@@ -322,8 +322,10 @@ def test_killed_worker_mid_run(slab_cluster, runtime, rng, tmp_path) -> None:
 def test_slab_sizes_and_bad_arguments(slab_cluster, rng, tmp_path) -> None:
     assert slab_bounds(7, 3) == [(0, 3), (3, 6), (6, 7)]
     assert slab_bounds(4, 10) == [(0, 4)]
-    # whole chunks of axis 0, ~4 slabs per worker, none over the byte bound
-    assert choose_slab_rows((64, 8, 8, 8), (4, 8, 8, 8), 2) == 8
+    # whole chunks of axis 0, ~2 slabs per worker (or as asked), none over the byte bound
+    assert choose_slab_rows((64, 8, 8, 8), (4, 8, 8, 8), 2) == 16
+    assert choose_slab_rows((64, 8, 8, 8), (4, 8, 8, 8), 2, slabs_per_worker=4) == 8
+    assert choose_slab_rows((64, 8, 8, 8), (5, 8, 8, 8), 3) == 10
     assert choose_slab_rows((64, 8, 8, 8), (4, 8, 8, 8), 2, slab_bytes=3 * 2048) == 3
     assert choose_slab_rows((5, 10), (1, 10), 8) == 1
     assert use_slabs(info={"format": ".h5", "shape": [64, 64, 64, 64]}, threshold_bytes=1 << 20)

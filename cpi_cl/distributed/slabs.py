@@ -49,8 +49,11 @@ from cpi_cl.optics import RefocusPlan
 
 #: partials summed per reduction task unless told otherwise
 DEFAULT_FAN_IN = 4
-#: slabs per worker aimed at when ``slab_rows`` is not given (load balance vs. per-task cost)
-SLABS_PER_WORKER = 4
+#: slabs per worker aimed at when ``slab_rows`` is not given: load balance and a lost worker's
+#: share vs. the per-slab cost of ``op.partial`` (stage 1 visits every row of a batch and stage
+#: 2 runs once per slab: 4 slabs cost 1.3-1.6x one in-core pass, 8 slabs 1.9-2.1x, 96^4 Gamma,
+#: 50 planes, PoCL)
+SLABS_PER_WORKER = 2
 #: largest slab read by one task when ``slab_rows`` is not given (float32 bytes)
 DEFAULT_SLAB_BYTES = 256 << 20
 
@@ -616,7 +619,7 @@ def refocus_dataset_distributed(
 
     ``dataset_path``: HDF5 / Zarr v3 Gamma on storage every worker mounts at the same path
     (resolved inside ``roots`` when given); ``slab_rows``: rows of axis 0 per task (default:
-    :func:`choose_slab_rows`, about 4 slabs per worker, at most ``slab_bytes``, whole stored
+    :func:`choose_slab_rows`, about 2 slabs per worker, at most ``slab_bytes``, whole stored
     chunks); ``fan_in``: partials per reduction task (2-8 sensible); ``engine``: None = each
     worker plugin's engine (its OpenCL device), or ``"reference"``; ``memory_budget``: bytes per
     worker's operator (``engine.prepare``); ``unit``: length-unit override; ``output``: write the
