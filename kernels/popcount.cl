@@ -1,7 +1,7 @@
 /* Exact co-occurrence counts of 1-bit frames: C[pa, pb] += sum_w popcount(A[pa, w] & B[pb, w]).
  *
  * Packing (cpi_cl/correlation/binary.py packs on the host): frames along bits. Word w of pixel p
- * holds frames 64 w .. 64 w + 63 (bit j = frame 64 w + j, little-endian), so one AND of two words
+ * holds frames 64 w .. 64 w + 63 (bit j, of value 2^j, = frame 64 w + j), so one AND of two words
  * is 64 frame products a_t b_t and one popcount sums them. Frames past the end of a block are
  * zero bits, which add nothing to any count: blocks of any length merge exactly.
  *

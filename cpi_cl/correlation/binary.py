@@ -12,7 +12,7 @@ cancellation. Axis order as the float path: ``gamma[ya, xa, yb, xb]`` for image 
 ``[frame, y, x]``), ``gamma[xa, xb]`` for 1D detectors (frames ``[frame, x]``).
 
 Packing (:func:`pack_frames`): frames along bits. Pixel ``p`` of a block of ``n`` frames becomes
-``ceil(n / 64)`` little-endian ``uint64`` words, bit ``j`` of word ``w`` = frame ``64 w + j``:
+``ceil(n / 64)`` ``uint64`` words, bit ``j`` (value ``2^j``) of word ``w`` = frame ``64 w + j``:
 one AND of two words is 64 frame products and one bit count sums them. The frames past ``n`` are
 zero bits and add nothing, so blocks of any length (a multiple of 64 wastes no bits) are
 counted independently and merged by integer addition: streaming is exact whatever the split.
@@ -28,10 +28,14 @@ Tiling (the kernels' header has the details):
   shift-and-mask sequence, and two levels of Harley-Seal carry-save adders fold four ANDs into
   one word of weight 4 before it is counted, with byte-wide partial sums widened every 31
   steps; nothing leaves registers until the tile is done (no local memory, no barriers: the
-  cache is the staging area). PoCL 3.0 lowers the builtin ``popcount`` to a per-lane nibble
-  table with a horizontal add per word; the written-out form ran 1.6-2.5x faster here
-  (``benchmarks/bench_popcount.py``). Work-groups of one work-item (PoCL runs one work-group per
-  thread; larger groups only add its work-item loop).
+  cache is the staging area). The host launches the kernel over bands of columns of ``C`` whose
+  words of B fit a core's L2 (512 KiB), so each tile of A rows passes over a cached band
+  instead of streaming all of B from L3 (2.4x at 64 x 64 ROIs x 16384 frames, measured side by
+  side in ``benchmarks/bench_popcount.py``). PoCL 3.0 lowers the builtin ``popcount`` to a
+  nibble table plus a horizontal add per word on 256-bit halves: 0.55-0.7x the written-out
+  form there. Work-groups of one work-item (PoCL runs a work-group per thread; a larger group
+  only adds its work-item loop, and 4 x 4 tiles of ``ulong8`` in large groups crashed PoCL's
+  work-group stack).
 * GPUs (``variant="tiled"``): word-major words ``[word][pixel]`` so that consecutive work-items
   load consecutive pixels (coalesced); an ``LX x LY`` work-group stages ``KW`` = 16 words of its
   ``4 LY`` rows and ``4 LX`` columns in local memory per step and every work-item keeps a 4 x 4
