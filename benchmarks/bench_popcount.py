@@ -23,6 +23,7 @@ load from other processes hits them alike. The host's popcount floor is ``np.bit
 an L2-sized block of words, one thread, times the cores.
 
     .venv/bin/python benchmarks/bench_popcount.py --size 64 --frames 16384
+    .venv/bin/python benchmarks/bench_popcount.py --size 128 --frames 4096 --quick
 """
 
 from __future__ import annotations
@@ -61,6 +62,9 @@ def main(argv=None) -> int:
     ap.add_argument("--float-frames", type=int, default=4096,
                     help="frames for the float paths (rates scale linearly in N)")
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--quick", action="store_true",
+                    help="only the default popcount kernel, correlate_binary and SGEMM (large "
+                         "ROIs: the float OpenCL path on PoCL takes minutes there)")
     ap.add_argument("--json", action="store_true", help="print the results as JSON too")
     args = ap.parse_args(argv)
 
@@ -129,8 +133,10 @@ def main(argv=None) -> int:
         ("NumPy SGEMM (float32 0/1)", nf, sgemm_case),
         ("float OpenCL path (correlate)", nf, float_opencl_case),
     ]
-    if not rt.is_cpu:
+    if not rt.is_cpu or args.quick:
         del cases[1:4]  # CPU-kernel variants (the GPU kernel uses the builtin)
+    if args.quick:
+        del cases[-1]
     first = {name: None for name, _, _ in cases}
     best = {name: float("inf") for name, _, _ in cases}
     for rnd in range(args.repeats + 1):
