@@ -113,3 +113,18 @@ def test_depth_tif_and_png_mask_the_halo(tmp_path):
     # the label and the scale bar are drawn over the image; the rest of the ring is NaN grey
     grey = np.all(sample == NAN_RGB, axis=-1)
     assert grey.mean() > 0.9
+
+
+def test_no_depth_where_a_plane_does_not_see_the_pixel():
+    """The planes' fields of view change with z; a pixel outside some of them has an incomplete
+    focus curve, whose argmax is no best focus (before: the z of a plane whose edge passed it)."""
+    cube, r = disc_cube()
+    c = (N - 1) / 2 * DX
+    x = -c + DX * np.arange(N)
+    extents = [(-c, c, -c, c) if k >= 3 else (0.0, c, -c, c) for k in range(Z.size)]
+    cube[:3, :, x < 0] = 0.0  # the common grid is 0 outside a plane's field of view
+    dm = depth_map(volume(cube), WINDOW, extents=extents)
+    left = np.broadcast_to(x < 0, r.shape)
+    assert not np.isfinite(dm.depth[left]).any()
+    right = (r <= RADIUS - 1) & np.broadcast_to(x > (WINDOW // 2 + 0.5) * DX, r.shape)
+    assert right.sum() > 20 and np.isfinite(dm.depth[right]).mean() > 0.95

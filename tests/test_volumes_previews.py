@@ -49,6 +49,25 @@ def test_depth_map_finds_each_object_within_one_z_step(scene):
     assert dm.all_in_focus[on].mean() > 3 * dm.all_in_focus[~on].mean()
 
 
+def test_depth_map_has_no_rims_of_other_depths(scene):
+    """Issue 15's yellow/purple rims: before, a third of the measured pixels (the background
+    around each object, reached by its defocus blur, and the edges of the smaller fields of
+    view) got a z up to 4 steps from both objects' (189 or 203: the ends of the stack). Left
+    now: a 1-2 pixel seam along the slit layer's own field of view, which is sharp in every
+    plane (z within 2 steps of the slits')."""
+    _, stack, objects = scene
+    vol = volume_from_stack(stack)
+    dz = vol.spacing[0]
+    dm = depth_map(vol, extents=plane_extents(stack))
+    d = dm.depth[np.isfinite(dm.depth)]
+    off = np.min([np.abs(d - z) for z, _ in objects], axis=0)
+    print(f"{d.size} measured, {np.mean(off > dz + 1e-6):.1%} more than one z step off, "
+          f"max {off.max():.2f}")
+    assert off.max() <= 2.5 * dz
+    assert np.mean(off > dz + 1e-6) < 0.15
+    assert d.min() > vol.z[0] and d.max() < vol.z[-1]  # no end-of-stack depths
+
+
 def _look(path) -> np.ndarray:
     img = np.asarray(Image.open(path).convert("L"), dtype=np.float64)
     assert img.std() > 10, f"{path.name} is blank"

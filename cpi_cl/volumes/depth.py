@@ -1,8 +1,12 @@
 """Depth from focus: per pixel, the z of maximal local contrast, and the all-in-focus image.
 
 Focus measure: the local variance of the intensity in a ``window`` x ``window`` pixel box of the
-common-grid cube (an x window for a 2D gamma). A pixel is "measured" only where the whole box is
-inside the plane's field of view (the cube is 0 outside it, and that edge is not contrast).
+common-grid cube (an x window for a 2D gamma). A pixel is "measured" in a plane only where the
+whole box is inside that plane's field of view (the cube is 0 outside it, and that edge is not
+contrast), and it can get a depth only where it is measured in every plane: the planes' fields
+of view change with z, and the argmax of a focus curve with planes missing is no best focus
+(before, pixels near the edge of the smaller fields of view took the z of a plane whose own
+edge passed them: the rims along the edges of the demo's depth map).
 The depth of a pixel is the z of the plane with the largest focus measure, refined by the vertex
 of the parabola through that plane and its two neighbours.
 
@@ -75,9 +79,15 @@ def focus_measure(vol: Volume, window: int = 5, inside: np.ndarray | None = None
     mean = uniform_filter(data, size=size, mode="nearest")
     var = np.maximum(uniform_filter(data * data, size=size, mode="nearest") - mean * mean, 0.0)
     if inside is not None:
-        full = uniform_filter(inside.astype(np.float64), size=size, mode="constant") > 1 - 1e-9
-        var = np.where(full, var, 0.0)
+        var = np.where(box_inside(inside, window), var, 0.0)
     return var
+
+
+def box_inside(inside: np.ndarray, window: int) -> np.ndarray:
+    """Boolean ``[z, (y,) x]``: the whole ``window`` box around the pixel is inside the plane's
+    field of view (``inside``, :func:`fov_masks`)."""
+    size = (1,) + (window,) * (inside.ndim - 1)
+    return uniform_filter(inside.astype(np.float64), size=size, mode="constant") > 1 - 1e-9
 
 
 def _parabola_vertex(z: np.ndarray, f: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -139,6 +149,7 @@ def depth_map(vol: Volume, window: int = 5, threshold: float = 0.02,
     best = np.take_along_axis(f, k[None], axis=0)[0]
     ok = focus_evidence(f, k, threshold=threshold, contrast=contrast, dominance=dominance,
                         reach=3 * window if reach is None else int(reach))
+    ok &= box_inside(inside, window).all(axis=0)  # a whole focus curve, every plane measured
     depth = np.where(ok, _parabola_vertex(vol.z, f, k), np.nan)
     aif = np.take_along_axis(vol.data, k[None], axis=0)[0]
     return DepthMap(depth.astype(np.float32), np.where(ok, k, -1), aif.astype(np.float32),
