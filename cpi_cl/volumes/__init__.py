@@ -1,6 +1,6 @@
 """Volumetric outputs of a refocused stack, and what reads them back.
 
-Formats (the file name picks one, see :data:`cpi_cl.outputs.WRITERS`):
+Formats (the file name picks one, the one registry :data:`cpi_cl.formats.FORMATS`):
 
 * ``.exr``   OpenEXR multi-part, one part per plane on its own grid (:mod:`.exr`);
 * ``.ome.tif`` / ``.ome.tiff``  OME-TIFF (BigTIFF) of the common-grid cube (:mod:`.ometiff`);
