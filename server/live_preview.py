@@ -120,10 +120,16 @@ def depth_of(stack: Stack):
 
 
 def plane_png(p: Preview, k: int) -> bytes:
-    """PNG of plane ``k`` (own grid, robust stretch, z label, scale bar)."""
+    """PNG of plane ``k`` (own grid, robust stretch, z label, scale bar; a 2D Gamma's
+    ``[x]`` profile drawn as a band of rows)."""
+    from dataclasses import replace
+
     from cpi_cl.volumes.previews import render_plane
 
-    return _png(render_plane(p.stack.planes[k], k, p.stack.meta.get("unit", "unknown")))
+    plane = p.stack.planes[k]
+    if np.ndim(plane.image) == 1:  # a 2D Gamma's plane is a profile: drawn as a band
+        plane = replace(plane, image=np.tile(plane.image, (max(8, plane.image.size // 4), 1)))
+    return _png(render_plane(plane, k, p.stack.meta.get("unit", "unknown")))
 
 
 def depth_png(p: Preview) -> bytes | None:

@@ -353,3 +353,25 @@ def test_live_restart_resumes_from_checkpoint(tmp_path, rng, checkpoint_seconds)
         json.dumps(listed)
     finally:
         srv.stop()
+
+
+def test_live_1d_detectors_with_roi_and_binning(service, rng):
+    """``[N, w]`` frames, a D_A ROI and 2-pixel binning: Gamma [xa, xb] of the binned ROIs,
+    plane previews as PNG bands, no depth map."""
+    srv, tokens = service
+    g = geometry(shape_a=[16], shape_b=[12], dtype="uint8", roi_a=[2, 0, 12, 1], binning=2,
+                 preview_every=16, z=[195.0, 200.0])
+    g.pop("flip_b")
+    a = rng.integers(0, 200, (40, 16), dtype=np.uint8)
+    b = rng.integers(0, 200, (40, 12), dtype=np.uint8)
+    with LiveSession(srv.url, tokens["alice"], g) as s:
+        assert s.info["gamma_shape"] == [6, 6]
+        s.push(a, b)
+        p = s.wait_preview(40, timeout=180)
+        assert p["depth"] is None and [x["shape"] for x in p["planes"]][0][0] > 0
+        png = requests.get(p["planes"][0]["png"], headers=auth(tokens["alice"]), timeout=60)
+        assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+        ba = a[:, 2:14].reshape(40, 6, 2).sum(-1)
+        bb = b.reshape(40, 6, 2).sum(-1)
+        assert rel_err(s.gamma(), reference_gamma(ba, bb)) <= 1e-6
+    assert s.info["state"] == "finished"
