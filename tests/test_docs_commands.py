@@ -18,6 +18,8 @@ it stands. Per document, in one fresh folder and in document order:
 * **Python blocks** (```` ```python ````) run as a script in the folder; they must exit 0.
 * **File blocks**: a ``toml``/``yaml``/``json``/``ini`` block whose first line is a comment
   naming a file (``# campaign.toml; ...``) is written to that file, for the commands after it.
+* ``make ...`` runs with the repository's Makefile and ``.venv`` linked into the folder; it is
+  skipped (with the reason) when ``make -n`` shows that it would reinstall ``.venv``.
 * ``cpi-cl serve ...`` is started in the background as written and waited for (``/livez`` on its
   ``--host``/``--port``); it is stopped at the end of the document. ``cpi-cl token create``
   prints the token on its last line: it is put into ``$TOKEN`` and ``$CPI_CL_TOKEN``.
@@ -471,6 +473,14 @@ def run_shell(s: Session, cmd: str, where: str) -> None:
     if program(cmd) == "cpi-cl" and "serve" in w[:3]:
         start_server(s, cmd, where)
         return
+    if program(cmd) == "make":
+        # the Makefile (re)installs .venv when pyproject.toml is newer than its stamp: never
+        # from a test (that would point the shared editable install at this temporary folder)
+        dry = run_bounded(["bash", "-c", cmd.split("#")[0].replace("make", "make -n", 1)], s)
+        if dry is not None and re.search(r"pip install|-m venv", dry.stdout):
+            s.log(f"SKIP  {where}: {cmd}  -- .venv is older than pyproject.toml: make would "
+                  "reinstall it (run it by hand)")
+            return
     t0 = time.monotonic()
     res = run_bounded(["bash", "-c", cmd], s)
     if res is None:
@@ -623,3 +633,22 @@ def test_a_broken_command_fails_the_document(tmp_path):
     assert "python block exited with 3" in s.failures[2]
     assert sum(line.startswith("SKIP") for line in s.report) == 2
     assert (s.folder / "made").is_dir()
+
+
+def test_make_that_would_reinstall_is_skipped(tmp_path):
+    doc = tmp_path / "make.md"
+    doc.write_text("```sh\nmake demo\nmake other\n```\n")
+    (tmp_path / "run").mkdir()
+    s = make_session(tmp_path / "run")
+    for name in ("Makefile", "pyproject.toml", ".venv"):
+        (s.folder / name).unlink(missing_ok=True)
+    (s.folder / "Makefile").write_text(
+        "demo: stamp\n\techo demo ran\nstamp: dep\n\tpython -m pip install nothing\n"
+        "other:\n\ttouch other-ran\n")
+    (s.folder / "stamp").touch()
+    time.sleep(0.05)
+    (s.folder / "dep").touch()  # newer than the stamp: make would "reinstall"
+    run_document(doc, s)
+    assert not s.failures, s.failures
+    assert any(line.startswith("SKIP") and "reinstall" in line for line in s.report)
+    assert (s.folder / "other-ran").exists()
