@@ -35,10 +35,8 @@ from dataclasses import dataclass, field
 from typing import Any, Union
 
 from cpi_cl.errors import CPIError
-from cpi_cl.geometry import GRID_ORIGINS
 from cpi_cl.optics import (
     MODELS,
-    TRANSFORMS,
     ExplicitCoefficients,
     Orientation,
     RefocusPlan,
@@ -53,7 +51,6 @@ from cpi_cl.optics import (
 INVALID_PARAMETER = "invalid-parameter"
 NO_VALID_PLANE = "no-valid-plane"
 ERROR_KINDS = (INVALID_PARAMETER, NO_VALID_PLANE)
-INTERPOLATIONS = ("linear", "nearest")
 #: keys of a batch manifest's job that are not refocus inputs
 MANIFEST_FIELDS = ("dataset", "output", "name")
 
@@ -129,8 +126,10 @@ class RefocusRequest:
             self._checked(check_plane_count, len(a))
         elif self.z is None and self.z_range is None:
             raise InputError(INVALID_PARAMETER, self._no_planes_message())
-        # numbers of the optics (aperture radius, p1, p2, c, d) are the optics' to check
-        # (cpi_cl.optics.Aperture, second_row): to_plan names what they refuse
+        # what the optics check themselves is theirs to check, reported when planned (the
+        # same InputError): the aperture radius, p1, p2, c, d (cpi_cl.optics.Aperture,
+        # second_row), transform names, flip axes (Orientation), interpolation and grid origin
+        # (RefocusPlan)
         if self.transform is not None:
             put("transform", self._transform_checked(self.transform))
         if self.aperture is not None:
@@ -140,18 +139,8 @@ class RefocusRequest:
             if len(p) != 2:
                 raise InputError(INVALID_PARAMETER, f"p is a (p1, p2) pair, got {list(p)}")
             put("p", p)
-        for side in ("flip_a", "flip_b"):
-            axes = tuple(getattr(self, side) or ())
-            if any(a not in ("x", "y") for a in axes) or len(set(axes)) != len(axes):
-                raise InputError(INVALID_PARAMETER,
-                                 f"{n(side)} takes the axes x, y or xy, got {''.join(axes)!r}")
-            put(side, axes)
-        if self.interpolation not in INTERPOLATIONS:
-            raise InputError(INVALID_PARAMETER, f"{n('interpolation')} must be one of "
-                             f"{', '.join(INTERPOLATIONS)}, got {self.interpolation!r}")
-        if self.grid_origin not in GRID_ORIGINS:
-            raise InputError(INVALID_PARAMETER, f"{n('grid_origin')} must be one of "
-                             f"{', '.join(GRID_ORIGINS)}, got {self.grid_origin!r}")
+        put("flip_a", tuple(self.flip_a or ()))
+        put("flip_b", tuple(self.flip_b or ()))
         put("correction", bool(self.correction))
         if self.unit is not None:
             from cpi_cl.units import UNKNOWN, parse_unit
@@ -200,9 +189,6 @@ class RefocusRequest:
 
     def _transform_checked(self, t) -> str | tuple[float, float]:
         if isinstance(t, str):
-            if t not in TRANSFORMS:
-                raise InputError(INVALID_PARAMETER, f"unknown {self._name('transform')} {t!r}; "
-                                 f"choose one of {', '.join(TRANSFORMS)}")
             return t
         t = tuple(float(v) for v in t)
         if len(t) != 2:
@@ -235,11 +221,10 @@ class RefocusRequest:
         without the check."""
         four_d = True if geometry is None else (
             bool(geometry) if isinstance(geometry, bool) else bool(geometry.four_d))
-        orientation = Orientation(self.flip_a, self.flip_b)
-        common = dict(aperture_radius=self.aperture, p=self.p, orientation=orientation,
-                      four_d=four_d, interpolation=self.interpolation,
-                      correction=self.correction)
         try:
+            common = dict(aperture_radius=self.aperture, p=self.p,
+                          orientation=Orientation(self.flip_a, self.flip_b), four_d=four_d,
+                          interpolation=self.interpolation, correction=self.correction)
             if isinstance(self.optics, ExplicitCoefficients):
                 transform = self.transform or ("aperture" if self.p is not None else "shear-a")
                 plan = plan_from_coefficients(self.optics.alpha, self.optics.beta,
@@ -247,10 +232,10 @@ class RefocusRequest:
             else:
                 plan = plan_from_model(self.optics, self.z_values(),
                                        transform=self.transform or "aperture", **common)
+            if plan.grid_origin != self.grid_origin:
+                plan = dataclasses.replace(plan, grid_origin=self.grid_origin)
         except CPIError as exc:
             raise InputError(INVALID_PARAMETER, str(exc)) from exc
-        if plan.grid_origin != self.grid_origin:
-            plan = dataclasses.replace(plan, grid_origin=self.grid_origin)
         if geometry is not None and not isinstance(geometry, bool):
             from cpi_cl.planes import plan_layouts
 
