@@ -219,3 +219,31 @@ def test_out_of_core_on_the_opencl_path(tmp_path, rng, runtime):
     res.gamma.close()
     print(f"opencl out of core vs in core: {err:.2e}")
     assert err <= BOUND
+
+
+def test_cli_goes_out_of_core_when_gamma_exceeds_the_budget(tmp_path, rng, capsys):
+    """No --tile-size: the in-core correlation does not fit --memory-budget (Gamma 39 MB, a
+    budget 16 MB above what the process uses besides Gamma), so tiles are used."""
+    from cpi_cl.correlation.correlator import MARGIN_BYTES
+    from cpi_cl.correlation.memory import current_rss
+
+    a, b = frames(rng, 64, (56, 56)), frames(rng, 64, (56, 56))
+    np.save(tmp_path / "a.npy", a)
+    np.save(tmp_path / "b.npy", b)
+    ref = correlate_arrays(a, b, path="numpy")
+    budget = current_rss() + MARGIN_BYTES + (16 << 20)
+    assert main(["correlate", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "--path",
+                 "numpy", "--quiet", "--json", "--memory-budget", str(budget), "-o",
+                 str(tmp_path / "g.h5")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    ooc = out["out_of_core"]
+    assert ooc["gamma_bytes"] == 4 * 56 ** 4 and ooc["tile_bytes"] < 16 << 20
+    assert ooc["frame_passes"] >= 2
+    ds = load_dataset(tmp_path / "g.h5", lazy=True)
+    assert rel_err(np.asarray(ds.gamma), ref.gamma) <= BOUND
+    ds.gamma.close()
+    # an .npz output cannot be written out of core: the budget error stands
+    assert main(["correlate", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "--path",
+                 "numpy", "--quiet", "--memory-budget", str(budget), "-o",
+                 str(tmp_path / "g.npz")]) != 0
+    assert "memory budget" in capsys.readouterr().err

@@ -374,7 +374,7 @@ def memory_needs(la: DetectorLayout, lb: DetectorLayout, dtype_a, dtype_b, path:
     chunk buffers per frame of a chunk (see :meth:`Correlator.memory_plan`)."""
     dtype_a, dtype_b = np.dtype(dtype_a), np.dtype(dtype_b)
     pa, pb = la.n_pix, lb.n_pix
-    final_tmp = 3 * 8 * FINALIZE_ROWS * pb
+    final_tmp = 3 * 8 * min(FINALIZE_ROWS, pa) * pb  # float64 row blocks of the final pass
     if differential:  # bucket moments: a float64 weighted ROI sum and its binned copy
         final_tmp += max(2 * 8 * lay.roi.h * lay.roi.w for lay in (la, lb))
     if bucket_layouts is not None:  # per-frame sums of the whole ROIs (int64/float64 images)

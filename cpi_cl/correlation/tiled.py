@@ -48,6 +48,10 @@ from cpi_cl.units import parse_unit
 
 #: frames per chunk a tile must leave room for (fewer would make each pass slow)
 MIN_TILE_FRAMES = 32
+#: fraction of the free budget a tile plans to use
+TILE_ROOM = 0.95
+#: bytes a tile plan leaves free besides (allocator growth over the passes)
+TILE_SLACK = 4 << 20
 
 
 def sub_layout(layout: DetectorLayout, r0: int, r1: int) -> DetectorLayout:
@@ -113,7 +117,9 @@ def plan_tiles(la: DetectorLayout, lb: DetectorLayout, dtype_a, dtype_b, *, path
     output chunk (tiles are evened out and aligned to whole chunks when that costs no extra
     pass). ``path`` is ``"numpy"`` or
     ``"opencl"`` (with ``runtime``). ResourceLimitError when not even one row pair fits."""
-    room = int(memory_budget) - current_rss() - MARGIN_BYTES
+    # some of the room is left free: the process grows a little between this plan and each
+    # tile's own budget check (the output file, the input hasher, allocator arenas)
+    room = int(TILE_ROOM * (int(memory_budget) - current_rss() - MARGIN_BYTES)) - TILE_SLACK
     frames = chunk_frames or min(n_frames, MIN_TILE_FRAMES)
     na, nb = la.shape[0], lb.shape[0]
     device_cap = None
@@ -165,7 +171,7 @@ def plan_tiles(la: DetectorLayout, lb: DetectorLayout, dtype_a, dtype_b, *, path
     aligned = -(-even // chunk_rows) * chunk_rows if chunk_rows > 1 else even
     ra = aligned if aligned <= ra else even
     left, tile = slack(ra, rb)
-    cf = chunk_frames or int(min(left, DEFAULT_MAX_CHUNK, n_frames))
+    cf = chunk_frames or int(min(max(frames, left // 2), DEFAULT_MAX_CHUNK, n_frames))
     return TilePlan(na, nb, ra, rb, max(1, cf), tile, 4 * la.n_pix * lb.n_pix)
 
 
@@ -248,13 +254,33 @@ def correlate_tiled(
     tile_path = "opencl" if chosen == "opencl" else "numpy"
     shape = (*layout_a.shape, *layout_b.shape)
     chunks = gamma_chunks(shape)
-    plan = plan_tiles(layout_a, layout_b, source_a.dtype, sb.dtype, path=tile_path, runtime=rt,
-                      memory_budget=budget, n_frames=n, differential=differential,
-                      extra_frame_bytes=2 * raw_bytes, chunk_frames=chunk_frames,
-                      max_tile_bytes=max_tile_bytes, chunk_rows=chunks[0])
+    la, lb = layout_a, layout_b
+
+    def make(a0: int, a1: int, b0: int, b1: int, plan: TilePlan) -> Correlator:
+        return Correlator(
+            sub_layout(la, a0, a1), sub_layout(lb, b0, b1), source_a.dtype, sb.dtype,
+            kappa=kappa, quantity=quantity, path=tile_path, memory_budget=budget,
+            chunk_frames=plan.chunk_frames, runtime=rt, extra_frame_bytes=2 * raw_bytes,
+            differential=differential, bucket_layouts=(la, lb))
+
+    if tile_path == "numpy":  # load the BLAS before the plan measures the process's memory
+        from scipy.linalg import blas  # noqa: F401
+    # the first tile's own budget check (on the process's memory now) is the authority: when
+    # the process grew since the plan, plan again from what it uses now (nothing written yet)
+    for attempt in range(4):
+        plan = plan_tiles(la, lb, source_a.dtype, sb.dtype, path=tile_path, runtime=rt,
+                          memory_budget=budget, n_frames=n, differential=differential,
+                          extra_frame_bytes=2 * raw_bytes, chunk_frames=chunk_frames,
+                          max_tile_bytes=max_tile_bytes, chunk_rows=chunks[0])
+        try:
+            first_corr: Correlator | None = make(*next(plan.tiles()), plan)
+            break
+        except ResourceLimitError:
+            if attempt == 3 or chunk_frames is not None:
+                raise
+            max_tile_bytes = max(4, plan.tile_bytes // 2)
     files = [s.file for s in (source_a, sb) if s.file is not None]
     hasher = _FileHasher(files).start() if hash_inputs else None
-    la, lb = layout_a, layout_b
     mean_a, mean_b = np.zeros(la.shape), np.zeros(lb.shape)
     ghost_a, ghost_b = np.zeros(la.shape), np.zeros(lb.shape)
     bucket_arrays = {"k_a": np.zeros(la.shape), "cov_a_bucket": np.zeros(la.shape),
@@ -269,12 +295,8 @@ def correlate_tiled(
             with h5py.File(tmp, "w") as f:
                 g = f.create_dataset("gamma", shape=shape, dtype=np.float32, chunks=chunks)
                 for i, (a0, a1, b0, b1) in enumerate(plan.tiles()):
-                    corr = Correlator(
-                        sub_layout(la, a0, a1), sub_layout(lb, b0, b1), source_a.dtype,
-                        sb.dtype, kappa=kappa, quantity=quantity, path=tile_path,
-                        memory_budget=budget, chunk_frames=plan.chunk_frames, runtime=rt,
-                        extra_frame_bytes=2 * raw_bytes, differential=differential,
-                        bucket_layouts=(la, lb))
+                    corr = first_corr if i == 0 else make(a0, a1, b0, b1, plan)
+                    first_corr = None
 
                     def tile_progress(done: int, _total: int, base=i * n) -> None:
                         if progress is not None:
@@ -304,6 +326,7 @@ def correlate_tiled(
                     undefined += res.g2_undefined
                     seconds += res.stats["seconds"]
                     product_s += res.stats["product_seconds"]
+                    res.gamma = None  # the tile is written: keep only its diagnostics
                     if first is None:
                         first = res
                     del res
