@@ -2,10 +2,10 @@
 
 One :class:`Previewer` per acquisition holds the refocus operator, prepared once for the
 acquisition's geometry (the weights depend only on pitches, offsets, Gamma's shape and the plan,
-never on Gamma's values). :func:`make_operator` is the one place that picks the engine API: the
-prepared operator of ``cpi_cl.engines`` (``make_engine(...).prepare(ds, plan, layouts)``) when the
-engine has one, else today's ``cpi_cl.refocus.make_engine(...).refocus(ds, plan, layouts)``,
-whose engines cache the weights per geometry (so they are built once there too).
+never on Gamma's values): :func:`make_operator` is the one place that makes it,
+``cpi_cl.engines.make_engine(name).prepare(template, plan, layouts)``, and every preview calls
+its ``apply(gamma)``. (An engine without ``prepare`` falls back to ``engine.refocus`` per
+preview.)
 
 Noise: refocusing is linear in Gamma, so the image of the half difference ``D = Gamma_even -
 Gamma_odd`` is the difference of the halves' images; a plane's ``noise`` is ``rms(R(D)) / 2``
@@ -36,7 +36,7 @@ def make_operator(engine_name: str, template: Dataset, plan: RefocusPlan,
     """``(apply, device)``: ``apply(gamma)`` refocuses a Gamma of the template's shape at every
     plane of ``plan`` with weights built once for ``template``'s geometry (see the module
     docstring for the engine API chosen)."""
-    from cpi_cl.refocus import make_engine
+    from cpi_cl.engines import make_engine
 
     engine = make_engine(engine_name)
     prepare = getattr(engine, "prepare", None)
