@@ -35,15 +35,21 @@ def refocus_stack(
     total = len(layouts)
     # provenance hash (once per Dataset) in a side thread: hashlib releases the GIL, so it
     # overlaps the device work; a cancelled run does not wait for it
-    pool = ThreadPoolExecutor(max_workers=1)
-    try:
-        sha = pool.submit(lambda: ds.sha256)
-        images = eng.refocus(
-            ds, plan, layouts, None if progress is None else lambda k: progress(k, total)
-        )
-        dataset_sha256 = sha.result()
-    finally:
-        pool.shutdown(wait=False)
+    report = None if progress is None else lambda k: progress(k, total)
+    if ds.is_lazy and hasattr(eng, "prepare"):
+        # a Gamma on disk: hashed from the slabs the refocus reads (one read of the file for
+        # both) when that pass reads every row once, in order; else one more pass
+        op = eng.prepare(ds, plan, layouts)
+        images = op.apply(ds.gamma, report, sha256=True)
+        dataset_sha256 = getattr(op, "last_sha256", None) or ds.sha256
+    else:
+        pool = ThreadPoolExecutor(max_workers=1)
+        try:
+            sha = pool.submit(lambda: ds.sha256)
+            images = eng.refocus(ds, plan, layouts, report)
+            dataset_sha256 = sha.result()
+        finally:
+            pool.shutdown(wait=False)
     planes = []
     for lay, img in zip(layouts, images, strict=True):
         coeffs = {"x": vars(lay.spec.x).copy()}

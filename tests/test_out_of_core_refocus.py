@@ -216,3 +216,45 @@ def test_cli_memory_budget_streams_and_reports_the_plan(rng, tmp_path):
                            "-o", str(tmp_path / "x.npz"), *flags, "--memory-budget", "lots"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "cannot read memory size" in proc.stderr
+
+
+class _CountingLazyGamma:
+    """A lazy Gamma (contract C1) over an array that counts the rows read."""
+
+    is_lazy = True
+
+    def __init__(self, g: np.ndarray, chunk0: int) -> None:
+        self.g, self.rows_read = g, 0
+        self.shape, self.ndim, self.dtype = g.shape, g.ndim, g.dtype
+        self.size, self.nbytes, self.chunks = g.size, g.nbytes, (chunk0, *g.shape[1:])
+
+    def __getitem__(self, key):
+        out = np.ascontiguousarray(self.g[key])
+        self.rows_read += out.shape[0] if isinstance(key, slice) else 1
+        return out
+
+    def sha256(self) -> str:
+        from cpi_cl.hashing import array_sha256
+
+        return array_sha256(np.ascontiguousarray(self[0 : self.shape[0]]))
+
+
+@pytest.mark.parametrize("four_d", [False, True], ids=["2d", "4d"])
+def test_a_lazy_gamma_is_read_once_for_refocus_and_hash(rng, runtime, four_d):
+    """refocus_stack on a lazy Gamma: the provenance digest comes from the refocus's own read
+    (each row once), in-core and in slabs aligned to the stored chunks; equal to the digest of
+    the array; results equal in-core."""
+    from cpi_cl.dataset import Dataset
+    from cpi_cl.hashing import array_sha256
+
+    ds = random_dataset(rng, four_d)
+    plan = random_plan(rng, ds, n_planes=3, with_aperture=False)
+    want = refocus_stack(ds, plan, OpenCLEngine(runtime))
+    for rows in (None, 2):
+        lazy = _CountingLazyGamma(ds.gamma, chunk0=2)
+        lds = Dataset.create(lazy, ds.pitch_a, ds.pitch_b, ds.offset_a, ds.offset_b)
+        got = refocus_stack(lds, plan, OpenCLEngine(runtime, slab_rows=rows))
+        assert got.meta["dataset_sha256"] == array_sha256(ds.gamma)
+        assert lazy.rows_read == ds.gamma.shape[0], rows
+        for a, b in zip(got.planes, want.planes, strict=True):
+            assert rel_err(a.image, b.image) <= TOL_IN_CORE

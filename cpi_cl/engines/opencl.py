@@ -234,6 +234,8 @@ class _Geometry:
     def __init__(self, ds: Dataset) -> None:
         self.four_d = ds.four_d
         self.shape = tuple(int(n) for n in ds.gamma.shape)
+        chunks = getattr(ds.gamma, "chunks", None)  # a lazy Gamma's stored chunks (C1)
+        self.chunk0 = int(chunks[0]) if chunks else 1
         axes = ("x", "y") if ds.four_d else ("x",)
         self._a = {ax: ds.axis_a(ax) for ax in axes}
         self._b = {ax: ds.axis_b(ax) for ax in axes}
@@ -479,32 +481,49 @@ class _device_errors:
 
 
 class _Reader:
-    """Reads slabs of Gamma in a thread, one ahead of the consumer: ``next()`` hands back the
-    slab asked for last and starts reading the following one (``np.asarray(g[a0:a1])`` for a
-    lazy Gamma; a copy for an ndarray, so that the file pages of a mapped one are read here)."""
+    """Reads slabs of Gamma in a thread, one ahead of the consumer: :meth:`get` hands back
+    slab ``s`` (reading and dropping any listed before it, e.g. slabs no plane needs that are
+    read only to be hashed) and starts reading the next one (``np.asarray(g[a0:a1])`` of a
+    lazy Gamma; a copy of an ndarray's, so that a mapped file's pages are read here).
+    ``hasher``: updated with every slab in the listed order."""
 
-    def __init__(self, gamma, slabs: list[tuple[int, int]]) -> None:
+    def __init__(self, gamma, order: list[int], bounds: list[tuple[int, int]],
+                 hasher=None) -> None:
         from concurrent.futures import ThreadPoolExecutor
 
-        self.gamma, self.slabs, self.k = gamma, slabs, 0
+        self.gamma, self.order, self.bounds, self.hasher = gamma, order, bounds, hasher
+        self.k = 0
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cpi-cl-slab")
-        self.future = self.pool.submit(self._read, *slabs[0]) if slabs else None
+        self.future = self.pool.submit(self._read, order[0]) if order else None
 
-    def _read(self, a0: int, a1: int) -> np.ndarray:
+    def _read(self, s: int) -> np.ndarray:
         g = self.gamma
+        a0, a1 = self.bounds[s]
         if isinstance(g, np.ndarray):
             view = g[a0:a1]
             out = np.array(view, dtype=np.float32, order="C", copy=True)
             release_pages(view)
-            return out
-        return np.ascontiguousarray(g[a0:a1], dtype=np.float32)
+        else:
+            out = np.ascontiguousarray(g[a0:a1], dtype=np.float32)
+        if self.hasher is not None:  # slabs in order: the digest of all of Gamma's bytes
+            self.hasher.update(out)
+        return out
 
-    def next(self) -> np.ndarray:
-        raw = self.future.result()
-        self.k += 1
-        self.future = (self.pool.submit(self._read, *self.slabs[self.k])
-                       if self.k < len(self.slabs) else None)
-        return raw
+    def get(self, s: int) -> np.ndarray:
+        while True:
+            if self.future is None:
+                raise RuntimeError(f"slab {s} was not listed for reading")
+            raw, here = self.future.result(), self.order[self.k]
+            self.k += 1
+            self.future = (self.pool.submit(self._read, self.order[self.k])
+                           if self.k < len(self.order) else None)
+            if here == s:
+                return raw
+
+    def drain(self) -> None:
+        """Read (and hash) the listed slabs not asked for yet."""
+        while self.future is not None:
+            self.get(self.order[-1])
 
     def close(self) -> None:
         if self.future is not None:
@@ -531,6 +550,9 @@ class OpenCLOperator:
         self.mask_pass = plan.correction and plan.aperture is not None and geom.four_d
         self.buffers: dict[str, object] = {}
         self._divisors: list[np.ndarray] | None = None
+        #: SHA-256 of the Gamma the last ``apply(..., sha256=True)`` read, when it read every
+        #: row once in order (else None)
+        self.last_sha256: str | None = None
         sizes = [int(np.prod(lay.shape)) for lay in self.layouts]
         offs = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         if offs[-1] > INT32_MAX:
@@ -551,16 +573,17 @@ class OpenCLOperator:
                 for lay in self.layouts]
 
     def _plan_slabs(self, budget: int, source: str, fixed: int, per_row: int, h_bytes: int,
-                    row_raw: int, in_core_extra: int, touched: Callable[[int], np.ndarray],
-                    n_batches: int) -> MemoryPlan:
+                    row_raw: int, in_core_extra: int, ops: list[AxisWeights],
+                    batches: list[list[int]]) -> MemoryPlan:
         """In-core when everything fits ``budget`` (and no slab size is forced), else the
-        largest slabs that fit, and the loop order that reads Gamma the fewest times."""
+        largest slabs that fit (whole stored chunks of a lazy Gamma when a chunk fits), and the
+        loop order that reads Gamma the fewest times."""
         n0 = self.shape[0]
         gamma_bytes = n0 * row_raw
         forced = self.engine.slab_rows
         if (forced is None or forced >= n0) and fixed + in_core_extra <= budget:
-            return MemoryPlan(budget, source, True, n0, n0, 1, n_batches, "batch-outer", fixed,
-                              per_row, h_bytes, gamma_bytes, gamma_bytes,
+            return MemoryPlan(budget, source, True, n0, n0, 1, len(batches), "batch-outer",
+                              fixed, per_row, h_bytes, gamma_bytes, gamma_bytes,
                               fixed + in_core_extra)
         rows = forced if forced is not None else (budget - fixed) // per_row
         if rows < 1:
@@ -569,15 +592,18 @@ class OpenCLOperator:
                 f"{_size(fixed + per_row)} with slabs of one row of gamma ({_size(fixed)} for "
                 "operators, H and the stack)")
         rows = min(int(rows), n0)
+        c0 = self.geom.chunk0
+        if forced is None and c0 > 1 and rows >= c0:
+            rows -= rows % c0  # each stored chunk decoded once
         slabs = slab_bounds(n0, rows)
-        # touched[b]: bool per slab, whether batch b reads it
-        t = np.array([touched(b) for b in range(n_batches)]).reshape(n_batches, len(slabs))
+        touched = self._touched(ops, batches, rows, len(slabs))
+        t = np.array([touched(b) for b in range(len(batches))]).reshape(len(batches), -1)
         nbytes = np.array([(a1 - a0) * row_raw for a0, a1 in slabs], np.int64)
         batch_outer = int((t * nbytes).sum())
         slab_outer = int((t.any(axis=0) * nbytes).sum())
         order = "slab-outer" if slab_outer < batch_outer else "batch-outer"
-        return MemoryPlan(budget, source, False, n0, rows, len(slabs), n_batches, order, fixed,
-                          per_row, h_bytes, gamma_bytes, min(batch_outer, slab_outer),
+        return MemoryPlan(budget, source, False, n0, rows, len(slabs), len(batches), order,
+                          fixed, per_row, h_bytes, gamma_bytes, min(batch_outer, slab_outer),
                           fixed + rows * per_row)
 
     def _touched(self, ops: list[AxisWeights], batches: list[list[int]], slab_rows: int,
@@ -624,22 +650,15 @@ class OpenCLOperator:
         batches, h, fixed = fixed_for(h_limit)
         in_core_extra = nya * row_dev + min(nya, 8) * row_raw
         if fixed + in_core_extra > budget or eng.slab_rows is not None:
-            # streaming: H may take at most a quarter of what is left beyond operators and stack
-            room = (budget - ops_bytes - out_bytes) // 4
+            # streaming: H may take at most half of what is left beyond operators and stack,
+            # and must leave room for a slab of one row
+            room = budget - ops_bytes - out_bytes
             one_plane = 4 * n_cols * max(rows_per_plane)
-            if room < h:
-                batches, h, fixed = fixed_for(max(one_plane, room))
-        n_slabs_guess = None
-        plan = None
-        for _ in range(2):  # the slab size decides the touched table; compute it for that size
-            rows_guess = (eng.slab_rows if eng.slab_rows is not None
-                          else max(1, (budget - fixed) // per_row))
-            n_slabs_guess = len(slab_bounds(nya, min(rows_guess, nya)))
-            plan = self._plan_slabs(budget, source, fixed, per_row, h, row_raw, in_core_extra,
-                                    self._touched(wy, batches, min(rows_guess, nya),
-                                                  n_slabs_guess), len(batches))
-            if plan.in_core or plan.n_slabs == n_slabs_guess:
-                break
+            cap = max(one_plane, min(room // 2, room - per_row))
+            if h > cap:
+                batches, h, fixed = fixed_for(cap)
+        plan = self._plan_slabs(budget, source, fixed, per_row, h, row_raw, in_core_extra, wy,
+                                batches)
         self.memory = plan
         self.batches = batches
         host = _host_operators_cached(wy, wx, (nya, nxa, nyb, nxb), pitch, batches)
@@ -664,6 +683,9 @@ class OpenCLOperator:
         else:
             tbl = self._touched(wy, batches, plan.slab_rows, len(self.slabs))
             self.slab_touch = [list(np.flatnonzero(tbl(k))) for k in range(len(batches))]
+            # per slab: its part of the y operator, and per batch the rows it touches (in the
+            # batch's visiting order): stage 1 of a slab computes and writes only those rows
+            self.sub_rows: dict[tuple[int, int], int] = {}
             for s in sorted({s for t in self.slab_touch for s in t}):
                 a0, a1 = self.slabs[s]
                 ptr, idx, w = slab_csr(self.csr_y.row_ptr, self.csr_y.index, self.csr_y.weight,
@@ -671,6 +693,15 @@ class OpenCLOperator:
                 b[f"y{s}_row_ptr"] = eng._buffer(ptr)
                 b[f"y{s}_index"] = eng._buffer(_index_array(idx + off, self.long_index))
                 b[f"y{s}_weight"] = eng._buffer(w)
+                rows_hit = np.diff(ptr) > 0
+                for k, batch in enumerate(batches):
+                    if s in self.slab_touch[k]:
+                        o = order_arrays[k]
+                        sub = o[rows_hit[self.csr_y.row0[batch[0]] + o]]
+                        b[f"order{k}_{s}"] = eng._buffer(np.ascontiguousarray(sub, np.int32))
+                        self.sub_rows[(k, s)] = int(sub.size)
+            # every row empty: stage 1 with it writes zeros (clears the rows it visits)
+            b["zero_row_ptr"] = eng._buffer(np.zeros(self.csr_y.row_ptr.size, np.int32))
         self.stage1_name = "contract_pairs_lanes" if eng.stage1 == "lanes" else "contract_pairs"
         self.options = (f"-DNV={self.nv}", *self.rt.alignment_options())
         # work sizes asked from the compiled kernels
@@ -691,12 +722,18 @@ class OpenCLOperator:
         return opts
 
     def _stage1(self, batch_index: int, y_bufs: tuple, data_buf, threshold_buf, h_buf,
-                options: tuple[str, ...]) -> None:
+                options: tuple[str, ...], slab: int | None = None) -> None:
+        """Stage 1 of one batch: every row, or (``slab``) the rows slab ``slab`` touches."""
         eng, name = self.engine, self.stage1_name
         batch = self.batches[batch_index]
         knl = self.rt.kernel(KERNELS, name, options)
-        n_rows = self.batch_rows[batch_index]
-        order = self.buffers[f"order{batch_index}"]
+        if slab is None:
+            n_rows, order = self.batch_rows[batch_index], self.buffers[f"order{batch_index}"]
+        else:
+            n_rows = self.sub_rows[(batch_index, slab)]
+            order = self.buffers[f"order{batch_index}_{slab}"]
+        if n_rows == 0:
+            return
         row0 = self.csr_y.row0[batch[0]]
         row_ptr, base, weight = y_bufs
         if name == "contract_pairs_lanes":
@@ -781,7 +818,7 @@ class OpenCLOperator:
                                           is_blocking=True)
         return mapped
 
-    def _upload_in_core(self, gamma):
+    def _upload_in_core(self, gamma, hasher=None):
         """All of Gamma into the device buffer ``gamma`` as ``[ya, xa, yb, pitch]``, through a
         write-invalidate map (zero-copy on CPU devices, one staging copy on GPUs), read in
         pieces of a few rows (one slab of a file-mapped or lazy Gamma resident at a time)."""
@@ -797,6 +834,8 @@ class OpenCLOperator:
                 a1 = min(a0 + step, nya)
                 raw = gamma[a0:a1]
                 self._pack(mapped[a0:a1], raw, a0)
+                if hasher is not None:
+                    hasher.update(np.ascontiguousarray(raw, dtype=np.float32))
                 if isinstance(raw, np.ndarray):
                     release_pages(raw)
         finally:
@@ -867,23 +906,55 @@ class OpenCLOperator:
             raise CPIError(f"this operator was prepared for gamma of shape {self.shape}, "
                            f"got {shape}")
 
-    def apply(self, gamma, progress: Callable[[int], None] | None = None) -> list[np.ndarray]:
+    def apply(self, gamma, progress: Callable[[int], None] | None = None, *,
+              sha256: bool = False) -> list[np.ndarray]:
         """Refocus ``gamma`` (the prepared shape; an ndarray or a lazy array sliced along axis
         0); float32 images, ``progress(k)`` after plane k (an exception raised from it stops
-        the run)."""
+        the run). ``sha256``: also hash Gamma's float32 C-order bytes while reading them (the
+        digest of :func:`cpi_cl.hashing.array_sha256`), into :attr:`last_sha256`, when this
+        pass reads every row once in order (else it is None): a lazy Gamma is then read once
+        for both."""
+        import hashlib
+
         self._check_gamma(gamma)
+        self.last_sha256 = None
+        hasher = hashlib.sha256() if sha256 and self._hashable_reads() else None
         with _device_errors(self.rt):
             if not self.four_d:
-                return self._apply_2d(gamma, progress)
-            if self.memory.in_core:
-                return self._apply_4d_in_core(gamma, progress)
-            return self._apply_4d_slabs(gamma, progress)
+                images = self._apply_2d(gamma, progress, hasher)
+            elif self.memory.in_core:
+                images = self._apply_4d_in_core(gamma, progress, hasher)
+            else:
+                images = self._apply_4d_slabs(gamma, progress, hasher)
+        if hasher is not None:
+            self.last_sha256 = hasher.hexdigest()
+        return images
 
-    def _apply_4d_in_core(self, gamma, progress) -> list[np.ndarray]:
+    def _read_sequence(self) -> list[int]:
+        """The slabs one apply reads, in order (a slab used by consecutive steps read once)."""
+        if self.memory.in_core:
+            return [0]
+        if self.memory.loop_order == "batch-outer":
+            seq = [s for t in self.slab_touch for s in t]
+        else:
+            seq = sorted({s for t in self.slab_touch for s in t})
+        return [s for i, s in enumerate(seq) if i == 0 or seq[i - 1] != s]
+
+    def _hashable_reads(self) -> bool:
+        """Whether one pass reads each slab at most once, in order: then hashing all of
+        Gamma costs only the slabs no plane needs."""
+        seq = self._read_sequence()
+        return all(a < b for a, b in zip(seq, seq[1:], strict=False))
+
+    def _reader(self, gamma, hasher) -> _Reader:
+        order = list(range(len(self.slabs))) if hasher is not None else self._read_sequence()
+        return _Reader(gamma, order, self.slabs, hasher)
+
+    def _apply_4d_in_core(self, gamma, progress, hasher=None) -> list[np.ndarray]:
         eng = self.engine
         self.divisors()  # before the pass over gamma: the mask pass shares H
         t = time.perf_counter()
-        g_buf = self._upload_in_core(gamma)
+        g_buf = self._upload_in_core(gamma, hasher)
         out_buf = eng._scratch("out", 4 * self.total)
         eng.profile.upload = time.perf_counter() - t
         h_buf = self._h_buffer()
@@ -904,7 +975,7 @@ class OpenCLOperator:
         b = self.buffers
         return (b[f"y{s}_row_ptr"], b[f"y{s}_index"], b[f"y{s}_weight"])
 
-    def _apply_4d_slabs(self, gamma, progress) -> list[np.ndarray]:
+    def _apply_4d_slabs(self, gamma, progress, hasher=None) -> list[np.ndarray]:
         """Gamma streamed in slabs (see :class:`cpi_cl.engines.budget.MemoryPlan`):
         ``batch-outer``: per batch, every slab it touches adds its stage 1 into H, then stage
         2; ``slab-outer``: per slab, every batch's stage 1 and stage 2, added to the stack."""
@@ -922,25 +993,21 @@ class OpenCLOperator:
         else:
             sequence = [(k, s) for s in sorted({s for t in self.slab_touch for s in t})
                         for k, t in enumerate(self.slab_touch) if s in t]
-        reads, last = [], None
-        for _, s in sequence:  # consecutive pairs of one slab read it once
-            if s != last:
-                reads.append(s)
-            last = s
-        reader = _Reader(gamma, [self.slabs[s] for s in reads])
+        reader = self._reader(gamma, hasher)
         t_read = 0.0
         try:
             batch_done = [not t for t in self.slab_touch]
             reported = 0
             if self.memory.loop_order == "slab-outer":
                 self._fill(out_buf, 4 * self.total)
+                self._fill(h_buf, h_bytes)
             current, last_of = None, {}
             for i, (k, _) in enumerate(sequence):
                 last_of[k] = i
             for i, (k, s) in enumerate(sequence):
                 if s != current:
                     t = time.perf_counter()
-                    raw = reader.next()
+                    raw = reader.get(s)
                     t_read += time.perf_counter() - t
                     a0, a1 = self.slabs[s]
                     mapped = self._map_slab(g_buf, a1 - a0)  # waits for the previous kernels
@@ -955,14 +1022,19 @@ class OpenCLOperator:
                     if i == 0 or sequence[i - 1][0] != k:
                         self._fill(h_buf, h_bytes)
                     self._stage1(k, self._slab_bufs(s), g_buf, dummy, h_buf,
-                                 self._opts(accumulate=True))
+                                 self._opts(accumulate=True), slab=s)
                     if last_of[k] == i:
                         self._gather(batch, h_buf, self._h_rows(batch), self.n_cols, out_buf)
                         batch_done[k] = True
                 else:
-                    self._stage1(k, self._slab_bufs(s), g_buf, dummy, h_buf, self._opts())
+                    # H is zero outside the rows this slab touches: write those, add the
+                    # images, clear them again
+                    y_bufs = self._slab_bufs(s)
+                    self._stage1(k, y_bufs, g_buf, dummy, h_buf, self._opts(), slab=s)
                     self._gather(batch, h_buf, self._h_rows(batch), self.n_cols, out_buf,
                                  accumulate=True)
+                    self._stage1(k, (self.buffers["zero_row_ptr"], *y_bufs[1:]), g_buf, dummy,
+                                 h_buf, self._opts(), slab=s)
                     if last_of[k] == i:
                         batch_done[k] = True
                 reported = self._report(batch_done, reported, progress)
@@ -972,6 +1044,7 @@ class OpenCLOperator:
                     self._fill(h_buf, h_bytes)
                     self._gather(self.batches[k], h_buf, self._h_rows(self.batches[k]),
                                  self.n_cols, out_buf)
+            reader.drain()
             self._report([True] * len(self.batches), reported, progress)
         finally:
             reader.close()
@@ -1007,13 +1080,8 @@ class OpenCLOperator:
         row_raw = 4 * nxb
         fixed = 2 * (4 * (self.total + len(self.layouts)) + 12 * nnz) + 3 * 4 * self.total
         per_row = 3 * row_raw
-        n_slabs_rows = (eng.slab_rows if eng.slab_rows is not None
-                        else max(1, (budget - fixed) // per_row))
-        rows_guess = min(n_slabs_rows, nxa)
-        n_guess = len(slab_bounds(nxa, rows_guess))
         self.memory = self._plan_slabs(budget, source, fixed, per_row, 0, row_raw,
-                                       2 * nxa * row_raw,
-                                       self._touched(wx, self.batches, rows_guess, n_guess), 1)
+                                       2 * nxa * row_raw, wx, self.batches)
         self.slabs = slab_bounds(nxa, self.memory.slab_rows)
         off = 0
         self.long_index = self.memory.slab_rows * nxb > INT32_MAX
@@ -1047,29 +1115,33 @@ class OpenCLOperator:
         ux = aperture_coordinate_sq(self.geom, ap, "x")[a0 : a0 + raw.shape[0]]
         return np.where(ux <= ap.radius**2, raw, np.float32(0)).astype(np.float32)
 
-    def _apply_2d(self, gamma, progress) -> list[np.ndarray]:
+    def _apply_2d(self, gamma, progress, hasher=None) -> list[np.ndarray]:
         eng = self.engine
         zeros = [0] * len(self.layouts)
         out_buf = eng._buffer(nbytes=4 * self.total)
         opts = self._opts_2d()
         if self.memory.in_core:
             t = time.perf_counter()
-            g_buf = eng._buffer(self._masked_2d(np.asarray(gamma[0 : self.shape[0]]), 0))
+            whole = np.ascontiguousarray(gamma[0 : self.shape[0]], dtype=np.float32)
+            if hasher is not None:
+                hasher.update(whole)
+            g_buf = eng._buffer(self._masked_2d(whole, 0))
             eng.profile.upload = time.perf_counter() - t
             self._gather(range(len(self.layouts)), g_buf, zeros, 0, out_buf, options=opts,
                          progress=progress)
         else:
             self._fill(out_buf, 4 * self.total)
             reads = self.slab_touch[0]
-            reader = _Reader(gamma, [self.slabs[s] for s in reads])
+            reader = self._reader(gamma, hasher)
             try:
                 for s in reads:
                     a0, _ = self.slabs[s]
-                    g_buf = eng._buffer(self._masked_2d(reader.next(), a0))
+                    g_buf = eng._buffer(self._masked_2d(reader.get(s), a0))
                     b = self.buffers
                     self._gather(range(len(self.layouts)), g_buf, zeros, 0, out_buf,
                                  col=(b[f"x{s}_row_ptr"], b[f"x{s}_col"], b[f"x{s}_weight"]),
                                  accumulate=True, options=opts)
+                reader.drain()
             finally:
                 reader.close()
             self._report([True], 0, progress)

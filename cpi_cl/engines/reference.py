@@ -14,6 +14,7 @@ from cpi_cl.dataset import Dataset
 from cpi_cl.engines.partial import Stage1Partial
 from cpi_cl.errors import CPIError
 from cpi_cl.geometry import AxisGrid
+from cpi_cl.hashing import array_sha256
 from cpi_cl.interpolation import stencil as _stencil
 from cpi_cl.optics import RefocusPlan
 from cpi_cl.planes import PlaneLayout, aperture_mask, plan_layouts
@@ -64,6 +65,7 @@ class ReferenceOperator:
         self.ds, self.plan, self.layouts = ds, plan, list(layouts)
         self.shape = tuple(int(n) for n in ds.gamma.shape)
         self._char: np.ndarray | None = None
+        self.last_sha256: str | None = None
 
     def _characteristic(self) -> np.ndarray:
         if self._char is None:
@@ -86,11 +88,15 @@ class ReferenceOperator:
                                        self.plan.interpolation)
         return image / np.maximum(divisor, 1.0)
 
-    def apply(self, gamma, progress: Callable[[int], None] | None = None) -> list[np.ndarray]:
-        """Float64 images of ``gamma`` (the prepared shape)."""
+    def apply(self, gamma, progress: Callable[[int], None] | None = None, *,
+              sha256: bool = False) -> list[np.ndarray]:
+        """Float64 images of ``gamma`` (the prepared shape); ``sha256``: its digest into
+        :attr:`last_sha256` from the same read."""
         if tuple(gamma.shape) != self.shape:
             raise CPIError(f"prepared for gamma of shape {self.shape}, got {tuple(gamma.shape)}")
-        g = self._masked(gamma[0 : self.shape[0]])
+        whole = np.ascontiguousarray(gamma[0 : self.shape[0]], dtype=np.float32)
+        self.last_sha256 = array_sha256(whole) if sha256 else None
+        g = self._masked(whole)
         images = []
         for k, lay in enumerate(self.layouts):
             images.append(self._corrected(self._raw(g, lay), lay))
