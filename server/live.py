@@ -414,6 +414,8 @@ class Acquisition:
 
 
 def _not_receiving(acq: Acquisition) -> Problem:
+    if acq.state == "deleted":
+        return not_found("live-acquisition", acq.id)
     if acq.state == "expired":
         return Problem(410, "live-expired", f"acquisition {acq.id} expired after "
                        f"{acq.request.expire_seconds:g} s without frames; it kept its "
