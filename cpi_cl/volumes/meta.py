@@ -91,10 +91,14 @@ def correlation_provenance(path: str | os.PathLike) -> dict:
     ``.npz``, layout of :mod:`cpi_cl.correlation.h5file`): ``quantity``, ``kappa``,
     ``differential``, ``n_frames``, ``definition`` and, for a differential Gamma, ``buckets``
     (``mean_bucket_a``, ``mean_bucket_b``, ``cov_buckets``: per-frame sums S_A, S_B in counts).
-    ``{}`` for a dataset without that record (``cpi-cl simulate``'s, a hand-made npz)."""
+    ``{}`` for a dataset without that record (``cpi-cl simulate``'s, a hand-made npz, a
+    Zarr Gamma)."""
     p = Path(path)
     out: dict = {}
-    if p.suffix.lower() == ".npz":
+    suffix = p.suffix.lower()
+    if suffix not in (".npz", ".h5", ".hdf5", ".cpi") or not p.is_file():
+        return {}  # a Zarr Gamma (rechunk's) carries no correlate record
+    if suffix == ".npz":
         with np.load(p, allow_pickle=False) as z:
             if "metadata" not in z.files:
                 return {}
