@@ -9,7 +9,8 @@ it stands. Per document, in one fresh folder and in document order:
   ``cpi-cl``, ``make``, ``python``/``python3`` or ``mkdir`` is ours and runs in ``bash`` as
   written, with the test's virtual environment first on PATH and ``HOME`` in the folder; it
   must exit 0 within :data:`COMMAND_TIMEOUT` seconds (small inputs: a documented command that
-  needs longer is too heavy to be an example). Other lines (``dask scheduler``, ``apt-get``,
+  needs longer is too heavy to be an example), writing no file over :data:`MAX_FILE_BYTES`.
+  Other lines (``dask scheduler``, ``apt-get``,
   ``sinfo``...) are printed as not ours and not run.
 * **Synopses**: a line with placeholders (an upper-case word such as ``DATASET`` or ``FILE``,
   ``[optional]`` parts, ``{a,b}`` or ``a|b`` alternatives, ``…``) is not run; the test checks
@@ -62,6 +63,8 @@ OURS = {"cpi-cl", "make", "python", "python3", "mkdir"}
 #: seconds one command may take before it counts as hanging (generous: a loaded 2-core VM)
 COMMAND_TIMEOUT = 120
 SERVER_WAIT = 120
+#: no file a documented command writes may pass this (a runaway example fills no disk)
+MAX_FILE_BYTES = 4 << 30
 
 MARKER = re.compile(r"<!--\s*not-run(?:\s+\"(?P<prefix>[^\"]+)\")?\s*:\s*(?P<reason>.*?)\s*-->")
 FENCE = re.compile(r"^\s*(?P<fence>`{3,}|~{3,})\s*(?P<lang>[\w+-]*)")
@@ -434,7 +437,8 @@ def start_server(s: Session, cmd: str, where: str) -> None:
         return
     log = open(s.folder / f"server-{port}.log", "wb")  # noqa: SIM115 - lives with the server
     proc = subprocess.Popen(["bash", "-c", f"exec {cmd}"], cwd=s.folder, env=s.env,
-                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                            preexec_fn=_limit_files)
     s.servers.append(proc)
     deadline = time.monotonic() + SERVER_WAIT
     while time.monotonic() < deadline:
@@ -449,12 +453,18 @@ def start_server(s: Session, cmd: str, where: str) -> None:
     s.fail(where, f"{cmd!r} did not answer {url} within {SERVER_WAIT} s")
 
 
+def _limit_files() -> None:
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_FSIZE, (MAX_FILE_BYTES, MAX_FILE_BYTES))
+
+
 def run_bounded(argv: list[str], s: Session) -> subprocess.CompletedProcess | None:
     """Run ``argv`` in the session's folder, in its own process group; None (and the group
     killed) past :data:`COMMAND_TIMEOUT`."""
     proc = subprocess.Popen(argv, cwd=s.folder, env=s.env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_limit_files)
     try:
         out, err = proc.communicate(timeout=COMMAND_TIMEOUT)
     except subprocess.TimeoutExpired:
