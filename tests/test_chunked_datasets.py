@@ -89,6 +89,8 @@ def test_lazy_reads_equal_the_eager_gamma_and_its_sha256(tmp_path, rng, shape):
             assert s.flags.c_contiguous and s.dtype == np.float32
             np.testing.assert_array_equal(s, g[a0:a1])
         np.testing.assert_array_equal(gl[1], g[1])
+        np.testing.assert_array_equal(gl[1:3, 0], g[1:3, 0])  # rows read, then indexed
+        np.testing.assert_array_equal(gl[2, 1:], g[2, 1:])
         np.testing.assert_array_equal(gl[-1], g[-1])
         np.testing.assert_array_equal(np.asarray(gl), g)
         assert lazy.sha256 == eager.sha256 == digest, name

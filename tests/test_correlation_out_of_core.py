@@ -149,6 +149,12 @@ def test_cli_correlate_writes_chunked_gamma_and_goes_out_of_core(tmp_path, rng, 
         assert rel_err(g["gamma"][()], f["gamma"][()]) <= BOUND
     assert main([*base, "-o", str(tmp_path / "x.npz"), "--tile-size", "600"]) != 0
     assert ".h5" in capsys.readouterr().err
+    assert main([*base, "-o", str(tmp_path / "flat.h5"), "--contiguous"]) == 0
+    capsys.readouterr()
+    with h5py.File(tmp_path / "flat.h5") as f:
+        assert f["gamma"].chunks is None
+    mapped = load_dataset(tmp_path / "flat.h5", mmap=True)
+    assert not mapped.gamma.flags.owndata  # a map of the file, as before chunking
 
 
 def test_gamma_chunks_are_slabs_of_whole_rows():

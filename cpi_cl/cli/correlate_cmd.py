@@ -113,6 +113,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "in core when Gamma fits --memory-budget, else the largest tiles that "
                         "fit it")
     g.add_argument("--no-hash", action="store_true", help="skip the sha256 of the inputs")
+    p.add_argument("--contiguous", action="store_true",
+                   help=".h5 output: store Gamma contiguously (a file that can be memory-mapped) "
+                        "instead of in chunks of whole rows along its first axis (default; what "
+                        "a streamed refocus reads); not with out-of-core correlation")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -149,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
     tile = parse_size(args.tile_size) if args.tile_size else None
     if tile is not None and output_kind(out) != "h5":
         raise CPIError("--tile-size (out-of-core correlation) writes an .h5 dataset file")
+    if tile is not None and args.contiguous:
+        raise CPIError("--tile-size writes Gamma in chunks, tile by tile: drop --contiguous")
 
     sources = []
     try:
@@ -202,7 +208,8 @@ def run(args: argparse.Namespace) -> int:
         for s in sources:
             s.close()
     ooc = res.stats.get("out_of_core")
-    path = out if ooc else write_result(out, res, overwrite=args.overwrite)
+    path = out if ooc else write_result(out, res, overwrite=args.overwrite,
+                                        chunked=not args.contiguous)
     summary = {"output": str(path), **res.summary()}
     if args.json:
         print(json.dumps(summary))

@@ -5,7 +5,8 @@ Modules: :mod:`~cpi_cl.correlation.sources` (frame readers),
 :mod:`~cpi_cl.correlation.moments` (centred co-moments, Chan et al. merging),
 :mod:`~cpi_cl.correlation.host_path` (NumPy BLAS), :mod:`~cpi_cl.correlation.opencl_path`
 (``kernels/correlate.cl`` and the per-device path choice),
-:mod:`~cpi_cl.correlation.correlator` (the streaming driver) and
+:mod:`~cpi_cl.correlation.correlator` (the streaming driver),
+:mod:`~cpi_cl.correlation.tiled` (out-of-core: Gamma tile by tile into a chunked file) and
 :mod:`~cpi_cl.correlation.h5file` (the versioned dataset file).
 """
 

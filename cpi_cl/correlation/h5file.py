@@ -110,13 +110,15 @@ def axes_of(gamma: np.ndarray) -> str:
 
 
 def write_result(path: str | os.PathLike, res: CorrelationResult, *,
-                 overwrite: bool = False) -> Path:
-    """Write ``res`` atomically (temporary name, then rename) as ``.h5`` or ``.npz``."""
+                 overwrite: bool = False, chunked: bool = True) -> Path:
+    """Write ``res`` atomically (temporary name, then rename) as ``.h5`` or ``.npz``.
+    ``chunked`` (``.h5``): Gamma in :func:`gamma_chunks` (default), else contiguous (a file
+    ``load_dataset(..., mmap=True)`` can map)."""
     p = Path(path)
     kind = output_kind(p)
     with atomic_path(p, overwrite=overwrite) as tmp:
         if kind == "h5":
-            _write_h5(tmp, res)
+            _write_h5(tmp, res, chunked)
         else:
             _write_npz(tmp, res)
     return p
@@ -127,11 +129,12 @@ def _layout_attrs(group, layout: dict) -> None:
         group.attrs[key] = "none" if value is None else value
 
 
-def _write_h5(tmp: Path, res: CorrelationResult) -> None:
+def _write_h5(tmp: Path, res: CorrelationResult, chunked: bool = True) -> None:
     import h5py
 
     with h5py.File(tmp, "w") as f:
-        g = f.create_dataset("gamma", data=res.gamma, chunks=gamma_chunks(res.gamma.shape))
+        g = f.create_dataset("gamma", data=res.gamma,
+                             chunks=gamma_chunks(res.gamma.shape) if chunked else None)
         write_h5_metadata(f, g, res)
 
 
