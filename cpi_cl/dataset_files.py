@@ -2,7 +2,8 @@
 
 A dataset is a correlation function Gamma (``kind = "gamma"``: ``.npz``, ``.h5``/``.hdf5``
 (contiguous or chunked), a Zarr v3 group packed as a zip (``.zip``, e.g. ``gamma.zarr.zip``:
-:mod:`cpi_cl.zarr_reader` has its rules), or a bare ``.npy`` array with the detector pitches
+:mod:`cpi_cl.zarr_reader` has its rules; a ``.zarr`` directory for batch manifests, never an
+upload), or a bare ``.npy`` array with the detector pitches
 given in the upload metadata) or a stack of camera
 frames (``kind = "frames"``: ``.tif``/``.tiff`` or ``.npy`` ``[t, y, x]``, with ROI and binning
 metadata) for the ``reconstruct`` process.
@@ -38,7 +39,7 @@ from cpi_cl.safeio import (
 )
 from cpi_cl.units import UNKNOWN, parse_unit
 
-GAMMA_FORMATS = (".npz", ".h5", ".hdf5", ".npy", ".zip")
+GAMMA_FORMATS = (".npz", ".h5", ".hdf5", ".npy", ".zip", ".zarr")
 FRAME_FORMATS = (".tif", ".tiff", ".npy")
 FORMATS = tuple(sorted(set(GAMMA_FORMATS + FRAME_FORMATS)))
 
@@ -167,7 +168,7 @@ def _inspect(path: Path, ext: str, max_bytes: int | None) -> dict:
         return _inspect_h5(path, max_bytes)
     if ext in (".tif", ".tiff"):
         return _inspect_tif(path, max_bytes)
-    if ext == ".zip":
+    if ext in (".zip", ".zarr"):
         return _inspect_zarr(path, max_bytes)
     raise DatasetError(f"unsupported dataset format {ext!r}")
 
@@ -231,14 +232,15 @@ def _inspect_h5(path: Path, max_bytes: int | None) -> dict:
 
 
 def _inspect_zarr(path: Path, max_bytes: int | None) -> dict:
-    """A Zarr v3 group in a zip: metadata checked, every chunk present with a plausible size
-    (nothing decoded: each chunk is decoded later into a buffer of exactly one chunk)."""
+    """A Zarr v3 group in a zip (an upload) or a directory (a batch manifest's dataset):
+    metadata checked, every chunk present with a plausible size (nothing decoded: each chunk is
+    decoded later into a buffer of exactly one chunk)."""
     from cpi_cl.chunked import ZarrBackend
     from cpi_cl.dataset import _zarr_small
     from cpi_cl.dataset_version import check_version
-    from cpi_cl.zarr_reader import ZipStore, read_group, read_small
+    from cpi_cl.zarr_reader import open_store, read_group, read_small
 
-    store = ZipStore(path)
+    store = open_store(path)
     try:
         attrs = read_group(store)
         if attrs.get("cpi_cl_format_version") is not None:

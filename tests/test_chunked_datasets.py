@@ -135,6 +135,12 @@ def test_load_gamma_of_a_zarr_zip_upload(tmp_path, rng):
         np.testing.assert_array_equal(np.asarray(ds.gamma), g)
     with pytest.raises(DatasetError, match="allowed"):
         inspect(p, ".zip", "gamma", {}, max_data_bytes=g.nbytes - 1)
+    # a Zarr directory (batch manifests) is inspected the same way; a file named .zarr is not
+    d = _zarr(tmp_path / "dir.zarr", g, chunks=(2, 4, 3, 6))
+    assert inspect(d, ".zarr", "gamma", {})["chunks"] == [2, 4, 3, 6]
+    (tmp_path / "upload.zarr").write_bytes(p.read_bytes())
+    with pytest.raises(DatasetError, match="not a Zarr store"):
+        inspect(tmp_path / "upload.zarr", ".zarr", "gamma", {})
 
 
 # --- hostile HDF5, through the lazy path ---------------------------------------------------------
