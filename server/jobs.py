@@ -13,6 +13,7 @@ from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, JSONResponse
 
 from cpi_cl.dataset_files import header_dataset
+from cpi_cl.formats import SERVICE_FORMATS
 from cpi_cl.optics import plan_to_json
 from cpi_cl.request import PROCESS_REQUESTS, InputError
 from cpi_cl.results import FORMATS, available_formats
@@ -34,7 +35,7 @@ from server.urls import base_url
 router = APIRouter()
 log = logs.get("jobs")
 Status = Literal["accepted", "running", "successful", "failed", "dismissed"]
-FormatName = Literal["exr", "ome-tiff", "ome-zarr", "npz"]
+FormatName = Literal[SERVICE_FORMATS]
 REL = "http://www.opengis.net/def/rel/ogc/1.0/"
 
 

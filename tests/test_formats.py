@@ -133,9 +133,7 @@ def test_the_batch_manifest_checks_the_registry_cube_suffixes():
 
     if set(manifest.CUBE_FORMATS) != set(formats.CUBE_SUFFIXES):
         pytest.fail("cpi_cl/distributed/manifest.py CUBE_FORMATS differs from the registry")
-    if manifest.CUBE_FORMATS is not formats.CUBE_SUFFIXES:
-        pytest.xfail("cpi_cl/distributed/manifest.py keeps its own copy of the cube suffixes "
-                     "(one-line change: CUBE_FORMATS = formats.CUBE_SUFFIXES)")
+    assert manifest.CUBE_FORMATS is formats.CUBE_SUFFIXES
 
 
 def test_the_service_takes_every_service_format_as_f():
@@ -145,9 +143,6 @@ def test_the_service_takes_every_service_format_as_f():
     offered = set(typing.get_args(FormatName))
     missing = set(formats.SERVICE_FORMATS) - offered
     assert offered <= set(formats.SERVICE_FORMATS)
-    if missing == {"hdf5"}:
-        pytest.xfail("server/jobs.py FormatName lists the formats by hand and lacks hdf5 "
-                     "(change: derive it from cpi_cl.formats.SERVICE_FORMATS)")
     assert not missing
 
 

@@ -74,8 +74,6 @@ def test_the_client_downloads_stack_h5_by_its_suffix(job, tmp_path):
     """``Client.download(job, "x.h5")`` (and so ``cpi-cl submit -o x.h5``) asks ``?f=hdf5``."""
     from server.jobs import FormatName  # the ``?f=`` values the service takes
 
-    if "hdf5" not in typing.get_args(FormatName):
-        pytest.xfail("server/jobs.py FormatName lacks hdf5, so ?f=hdf5 is refused with 422: "
-                     "derive FormatName from cpi_cl.formats.SERVICE_FORMATS")
+    assert "hdf5" in typing.get_args(FormatName)
     got = job["client"].download(job["id"], tmp_path / "client.h5")
     assert_same_stack(read_stack(got), job["expected"])

@@ -26,6 +26,7 @@ from pathlib import Path
 from cpi_cl.distributed.paths import PathOutsideRoot, as_roots, file_sha256, inside, tree_sha256
 from cpi_cl.distributed.tasks import DONE_FORMAT, done_path
 from cpi_cl.errors import CPIError
+from cpi_cl.formats import CUBE_SUFFIXES
 from cpi_cl.optics import RefocusPlan
 from cpi_cl.outputs import output_format
 from cpi_cl.request import MANIFEST_FIELDS, RefocusRequest
@@ -37,7 +38,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 JOB_FIELDS = MANIFEST_FIELDS
 #: formats that resample the stack onto one regular cube (need equally spaced z)
-CUBE_FORMATS = (".ome.tif", ".ome.tiff", ".tif", ".tiff", ".ome.zarr")
+CUBE_FORMATS = CUBE_SUFFIXES
 TOP_LEVEL = ("job", "jobs", "defaults", "slurm", "batch")
 
 
