@@ -12,18 +12,20 @@ warm-up run each):
   refocus at a time): slab tasks read their rows from the file, partials summed by a tree
   reduction, stage 2 on one worker (no Gamma hash, as the single-process rows).
 
-Reported: wall seconds, the ratio to the in-RAM single-process run, the largest relative L2
-difference of any plane from it, and each worker's peak RSS (``ru_maxrss``) next to Gamma's size.
+All runs are timed in interleaved rounds (every cluster stays up). Reported: wall seconds, the
+ratio to the in-RAM single-process run, the largest relative L2 difference of any plane from
+it, and each worker's peak RSS (``VmHWM``) next to Gamma's size.
 On the 2-core development machine the workers share the cores that PoCL already uses for one
 process, so the ratios measure the overhead of the split (scheduling, per-slab uploads, the
 reduction), not scaling; run it on machines with a device per worker for that.
 
-    .venv/bin/python benchmarks/bench_distributed_slabs.py [--n 64] [--planes 50] [--repeat 2]
+    .venv/bin/python benchmarks/bench_distributed_slabs.py [--n 64] [--planes 50] [--repeat 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import sys
@@ -58,21 +60,13 @@ def rel(a, b) -> float:
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-300))
 
 
-def best(call, repeat: int):
-    """``(best seconds, last result)`` of ``repeat`` calls after one warm-up call."""
-    out = call()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = call()
-        times.append(time.perf_counter() - t)
-    return min(times), out
-
-
 def peak_rss_mib(dask_worker=None) -> float:
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    """This process's peak resident memory (``VmHWM``: of its own address space, unlike
+    ``ru_maxrss``, which a spawned worker inherits from the parent that started it)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
 
 
 def main() -> int:
@@ -82,55 +76,70 @@ def main() -> int:
     ap.add_argument("--chunk-rows", type=int, default=1, help="rows of axis 0 per HDF5 chunk")
     ap.add_argument("--slab-rows", type=int, default=None, help="rows per slab task")
     ap.add_argument("--fan-in", type=int, default=4)
-    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3, help="interleaved rounds after a warm-up")
     ap.add_argument("--runs", default="1x1,2x1,2x2",
                     help="clusters to time: WORKERSxTHREADS, comma separated")
     args = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="cpi-bench-slabs-"))
+    stack_ = contextlib.ExitStack()
     try:
+        from distributed import Client, LocalCluster
+
         ds = demo_dataset(args.n)
         path = write_chunked(root / "gamma.h5", ds, args.chunk_rows)
         plan = demo_plan(np.linspace(189.0, 203.0, args.planes))
         layouts = plan_layouts(ds, plan)
-        engine = OpenCLEngine(h_budget_bytes=256 << 20)  # the worker plugin's default
-        t_ram, want = best(lambda: engine.refocus(ds, plan, layouts), args.repeat)
-        lazy = load_dataset(path, lazy=True)
-        t_lazy, got = best(lambda: engine.prepare(lazy, plan, layouts).apply(lazy.gamma),
-                           args.repeat)
-        rows = [("one process, Gamma in RAM (`engine.refocus`)", t_ram, 0.0, "-"),
-                ("one process, lazy HDF5 (`prepare(...).apply`)", t_lazy,
-                 max(rel(g, w) for g, w in zip(got, want, strict=True)), "-")]
-        from distributed import Client, LocalCluster
-
+        # every cluster up at once (idle ones cost nothing): the rounds interleave all runs,
+        # so a change of load on a shared machine hits every row alike
+        clusters = {}
         for spec in args.runs.split(","):
             w, threads = (int(x) for x in spec.split("x"))
-            with LocalCluster(n_workers=w, threads_per_worker=threads, processes=True,
-                              dashboard_address=None, local_directory=str(root / spec)
-                              ) as lc, Client(lc) as client:
-                client.register_plugin(OpenCLPlugin())
-
-                def run(client=client):
-                    return refocus_dataset_distributed(
-                        client, path, plan, slab_rows=args.slab_rows, fan_in=args.fan_in,
-                        gamma_sha256=None, timeout=600)
-
-                t, stack = best(run, args.repeat)
-                rss = client.run(peak_rss_mib)
+            lc = stack_.enter_context(LocalCluster(
+                n_workers=w, threads_per_worker=threads, processes=True,
+                dashboard_address=None, local_directory=str(root / spec)))
+            client = stack_.enter_context(Client(lc))
+            client.register_plugin(OpenCLPlugin())
+            clusters[spec] = (w, threads, client)
+        engine = OpenCLEngine(h_budget_bytes=256 << 20)  # the worker plugin's default
+        lazy = load_dataset(path, lazy=True)
+        calls = {"ram": lambda: engine.refocus(ds, plan, layouts),
+                 "lazy": lambda: engine.prepare(lazy, plan, layouts).apply(lazy.gamma)}
+        for spec, (_w, _t, client) in clusters.items():
+            calls[spec] = (lambda c=client: refocus_dataset_distributed(
+                c, path, plan, slab_rows=args.slab_rows, fan_in=args.fan_in,
+                gamma_sha256=None, timeout=600))
+        times: dict[str, list[float]] = {k: [] for k in calls}
+        out = {k: call() for k, call in calls.items()}  # warm-up: kernels, operators
+        for _ in range(args.repeat):
+            for k, call in calls.items():
+                t = time.perf_counter()
+                out[k] = call()
+                times[k].append(time.perf_counter() - t)
+        t_ram = min(times["ram"])
+        want = out["ram"]
+        rows = [("one process, Gamma in RAM (`engine.refocus`)", t_ram, 0.0, "-"),
+                ("one process, lazy HDF5 (`prepare(...).apply`)", min(times["lazy"]),
+                 max(rel(g, w) for g, w in zip(out["lazy"], want, strict=True)), "-")]
+        for spec, (w, threads, client) in clusters.items():
+            stack = out[spec]
+            rss = client.run(peak_rss_mib)
             err = max(rel(p.image, x) for p, x in zip(stack.planes, want, strict=True))
             rows.append((f"Dask, {w} worker{'s' if w > 1 else ''} x {threads} thread"
                          f"{'s' if threads > 1 else ''}, "
                          f"{stack.meta['distributed_slabs']} slabs of "
                          f"{stack.meta['distributed_slab_rows']} rows, fan-in {args.fan_in}",
-                         t, err, " / ".join(f"{v:.0f}" for v in rss.values())))
+                         min(times[spec]), err, " / ".join(f"{v:.0f}" for v in rss.values())))
         print(f"\ngamma {ds.gamma.shape} float32 ({ds.gamma.nbytes / 2**20:.0f} MiB), chunked "
               f"HDF5 ({args.chunk_rows} row(s) of axis 0 per chunk), {args.planes} planes; best "
-              f"of {args.repeat} after a warm-up; device: {engine.device_description()}; "
+              f"of {args.repeat} interleaved rounds after a warm-up; device: "
+              f"{engine.device_description()}; "
               f"{os.cpu_count()} CPU cores\n")
         print("| run | wall (s) | vs in RAM | max rel. L2 vs in RAM | worker peak RSS (MiB) |")
         print("| --- | ---: | ---: | ---: | ---: |")
         for name, t, err, rss in rows:
             print(f"| {name} | {t:.3f} | {t / t_ram:.2f}x | {err:.1e} | {rss} |")
     finally:
+        stack_.close()
         shutil.rmtree(root, ignore_errors=True)
     return 0
 

@@ -20,7 +20,8 @@ job may ask for the ``reference`` engine instead (float64 on the host, for tests
 Progress counts finished slabs (``progress(done, total)`` in the caller's thread; an exception
 raised from it cancels the run, as :func:`cpi_cl.refocus.refocus_stack`'s does). Cancelling
 (:meth:`SlabRefocus.cancel`) sets a ``distributed.Event`` that every slab task checks before it
-reads its slab and before it computes, and releases every queued task. A lost worker's slabs are
+reads its slab (and again before it computes when the read took long), and releases every
+queued task. A lost worker's slabs are
 recomputed by Dask from their small inputs (``retries`` reruns failed ones).
 
 Units: the images are in the dataset's intensity units; lengths (``x``, ``y``, ``z``) in the
@@ -54,6 +55,8 @@ DEFAULT_FAN_IN = 4
 #: 2 runs once per slab: 4 slabs cost 1.3-1.6x one in-core pass, 8 slabs 1.9-2.1x, 96^4 Gamma,
 #: 50 planes, PoCL)
 SLABS_PER_WORKER = 2
+#: a slab task whose read took longer than this (seconds) checks the cancel Event again
+RECHECK_AFTER_READ_S = 0.5
 #: largest slab read by one task when ``slab_rows`` is not given (float32 bytes)
 DEFAULT_SLAB_BYTES = 256 << 20
 
@@ -166,13 +169,23 @@ def _where() -> str:
     return where()
 
 
+_EVENTS: dict[str, object] = {}
+
+
 def _check_cancel(job: SlabJob, a0: int, a1: int) -> None:
+    """SlabsCancelled when the job's Event is set (one scheduler round trip; the Event object
+    is kept per process)."""
     if job.cancel is None:
         return
     from distributed import Event
 
     try:
-        is_set = Event(job.cancel).is_set()
+        ev = _EVENTS.get(job.cancel)
+        if ev is None:
+            if len(_EVENTS) > 64:
+                _EVENTS.clear()
+            ev = _EVENTS[job.cancel] = Event(job.cancel)
+        is_set = ev.is_set()
     except ValueError:  # not inside a worker (a direct call): nothing to check
         return
     if is_set:
@@ -198,8 +211,10 @@ def slab_partial(job: SlabJob, a0: int, a1: int) -> Stage1Partial:
     if not 0 <= a0 < a1 <= n0:
         raise CPIError(f"slab rows {a0}:{a1} outside axis 0 of size {n0}")
     _check_cancel(job, a0, a1)
+    t = time.monotonic()
     slab = np.asarray(ds.gamma[a0:a1], dtype=np.float32)  # only these rows are read
-    _check_cancel(job, a0, a1)
+    if time.monotonic() - t > RECHECK_AFTER_READ_S:  # a long read: asked again before computing
+        _check_cancel(job, a0, a1)
     engine, lock = _engine(job)
     with lock:  # one task per device at a time
         op = _operator(engine, ds, job)
