@@ -275,6 +275,13 @@ class Client:
     def cancel(self, job_id: str) -> dict:
         return self.request("DELETE", f"/jobs/{job_id}").json()
 
+    def live(self, geometry: dict | None = None, **kw):
+        """A live acquisition on this server (:class:`cpi_cl.live_client.LiveSession`):
+        ``with client.live(geometry) as s: s.push(frames_a, frames_b)``."""
+        from cpi_cl.live_client import live_session
+
+        return live_session(self, geometry, **kw)
+
 
 class _Fingerprint:
     """tuspy fingerprint of a file: its sha256 (tuspy's own uses only the first 64 KiB)."""

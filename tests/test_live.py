@@ -17,7 +17,7 @@ import requests
 from cpi_cl.correlation import correlate_arrays
 from cpi_cl.correlation.h5file import read_result
 from cpi_cl.dataset import Dataset
-from cpi_cl.live_client import LiveSession, live_session, parse_sse
+from cpi_cl.live_client import LiveSession, parse_sse
 from cpi_cl.refocus import refocus_stack
 from cpi_cl.request_models import build_plan
 from tests.helpers import rel_err, wait_until
@@ -278,11 +278,10 @@ def test_live_expires_keeping_its_frames(service, rng):
 def test_live_python_client(service, rng):
     srv, tokens = service
 
-    class _Client:  # what cpi_cl.client.Client gives live_session: url, token, timeout
-        url, token, timeout = srv.url, tokens["alice"], 60.0
+    from cpi_cl.client import Client
 
     a, b = frames(rng, 70)
-    with live_session(_Client(), geometry(kappa=0, preview_every=64)) as s:
+    with Client(srv.url, tokens["alice"]).live(geometry(kappa=0, preview_every=64)) as s:
         s.push(a[:30], b[:30])
         s.push(a[30:], b[30:])
         assert s.frames == 70
