@@ -169,7 +169,7 @@ def _inspect(path: Path, ext: str, max_bytes: int | None) -> dict:
     if ext in (".tif", ".tiff"):
         return _inspect_tif(path, max_bytes)
     if ext in (".zip", ".zarr"):
-        return _inspect_zarr(path, max_bytes)
+        return _inspect_zarr(path, max_bytes, zipped=ext == ".zip")
     raise DatasetError(f"unsupported dataset format {ext!r}")
 
 
@@ -231,16 +231,21 @@ def _inspect_h5(path: Path, max_bytes: int | None) -> dict:
     return info
 
 
-def _inspect_zarr(path: Path, max_bytes: int | None) -> dict:
+def _inspect_zarr(path: Path, max_bytes: int | None, *, zipped: bool = True) -> dict:
     """A Zarr v3 group in a zip (an upload) or a directory (a batch manifest's dataset):
     metadata checked, every chunk present with a plausible size (nothing decoded: each chunk is
     decoded later into a buffer of exactly one chunk)."""
     from cpi_cl.chunked import ZarrBackend
     from cpi_cl.dataset import _zarr_small
     from cpi_cl.dataset_version import check_version
-    from cpi_cl.zarr_reader import open_store, read_group, read_small
+    from cpi_cl.zarr_reader import DirectoryStore, ZipStore, read_group, read_small
 
-    store = open_store(path)
+    if zipped:  # the file's format is ``ext`` (an upload is inspected under a temporary name)
+        store = ZipStore(path)
+    elif path.is_dir():
+        store = DirectoryStore(path)
+    else:
+        raise DatasetError(f"{path.name}: not a Zarr store (a .zarr directory)")
     try:
         attrs = read_group(store)
         if attrs.get("cpi_cl_format_version") is not None:
