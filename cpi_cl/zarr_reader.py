@@ -126,8 +126,11 @@ class DirectoryStore(_Store):
                     if st.st_size > limit:
                         raise DatasetError(f"{key!r} in the Zarr store has {st.st_size} bytes "
                                            f"(at most {limit})")
-                    fd = os.open(part, flags, dir_fd=fd)
+                    # O_NONBLOCK: a FIFO swapped in after the stat must not block the open
+                    fd = os.open(part, flags | getattr(os, "O_NONBLOCK", 0), dir_fd=fd)
                     fds.append(fd)
+                    if not stat.S_ISREG(os.fstat(fd).st_mode):
+                        raise DatasetError(f"{key!r} in the Zarr store is not a regular file")
                     with os.fdopen(os.dup(fd), "rb") as fh:
                         data = fh.read(limit + 1)
                     if len(data) > limit:

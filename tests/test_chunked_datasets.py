@@ -198,6 +198,11 @@ def test_hdf5_chunked_hostile_layouts_are_refused_lazily(tmp_path):
         f.create_dataset("gamma", shape=(8, 8192, 8192), dtype=np.float32,
                          chunks=(8, 8192, 8192))
 
+    p = _hostile_h5(tmp_path / "limit.h5", lambda f: f.create_dataset(
+        "gamma", data=np.ones((8, 8), np.float32), chunks=(4, 8)))
+    with pytest.raises(DatasetError, match="allowed"):  # the service's limit, lazily too
+        load_dataset(p, lazy=True, max_bytes=255)
+    assert load_dataset(p, lazy=True, max_bytes=256).gamma.shape == (8, 8)
     for word, build in {"chunks": sparse, "filter": lzf}.items():
         p = _hostile_h5(tmp_path / f"{word}.h5", build)
         with pytest.raises(DatasetError, match=word):
@@ -254,6 +259,9 @@ def test_zarr_keys_cannot_leave_the_store(tmp_path, rng):
     for key in ("../secret", "gamma/../../x", "/etc/passwd", "gamma//c"):
         with pytest.raises(DatasetError, match="leaves"):
             store.get(key, 100)
+    os.mkfifo(p / "gamma" / "fifo")  # a special file is refused, never opened for reading
+    with pytest.raises(DatasetError, match="regular file"):
+        store.get("gamma/fifo", 100)
     # a zip member named like a path outside is only a name: nothing is extracted or opened
     z = tmp_path / "trav.zip"
     _zarr(z, g, chunks=(8, 8), zip_=True, compressors=None)
