@@ -430,31 +430,44 @@ def _tiled_kernel(rt, word_bits: int):
 # Gamma from counts
 # ------------------------------------------------------------------------------------------------
 def gamma_from_counts(counts: np.ndarray, sum_a: np.ndarray, sum_b: np.ndarray, n: int,
-                      kappa: int = 1, *, dtype=np.float32, block_rows: int = 256
+                      kappa: int = 1, *, dtype=np.float32, out: np.ndarray | None = None
                       ) -> np.ndarray:
     """``Gamma [P_A, P_B] = (N C - kappa S_A S_B^T) / N^2``: the numerator exact in int64 (while
-    ``N^2 < 2^62``), divided once in float64, stored as ``dtype``; by row blocks."""
+    ``N^2 < 2^62``; float64 beyond), then one float64 division, stored as ``dtype`` (or into
+    ``out``). Row blocks of about 1 MiB of int64, each pass over a block while it is in cache
+    (4 passes over ``[P_A, P_B]`` int64 temporaries cost 3x more at 128 x 128 ROIs)."""
     if kappa not in (0, 1):
         raise CPIError(f"kappa must be 0 or 1, got {kappa}")
     n = int(n)
     if n < 1:
         raise FramesError("no frames have been counted")
     sa, sb = np.asarray(sum_a, np.int64), np.asarray(sum_b, np.int64)
-    exact = float(n) * float(n) < 2.0**62
-    out = np.empty(counts.shape, dtype=dtype)
-    inv = 1.0 / (float(n) * float(n))
-    for r0 in range(0, counts.shape[0], block_rows):
-        r1 = min(r0 + block_rows, counts.shape[0])
-        if exact:
-            num = counts[r0:r1].astype(np.int64) * n
+    p_a, p_b = counts.shape
+    if out is None:
+        out = np.empty((p_a, p_b), dtype=dtype)
+    rows = max(1, min(p_a, (1 << 17) // max(1, p_b)))
+    nn = float(n) * float(n)
+    if nn < 2.0**62:
+        num = np.empty((rows, p_b), dtype=np.int64)
+        prod = np.empty((rows, p_b), dtype=np.int64)
+        for r0 in range(0, p_a, rows):
+            r1 = min(r0 + rows, p_a)
+            k = r1 - r0
+            np.multiply(counts[r0:r1], n, out=num[:k], dtype=np.int64)
             if kappa:
-                num -= np.multiply.outer(sa[r0:r1], sb)
-            out[r0:r1] = num * inv
-        else:
-            blk = counts[r0:r1].astype(np.float64) / n
+                np.multiply.outer(sa[r0:r1], sb, out=prod[:k])
+                num[:k] -= prod[:k]
+            np.divide(num[:k], nn, out=out[r0:r1], casting="unsafe")
+    else:
+        blk = np.empty((rows, p_b), dtype=np.float64)
+        ma, mb = sa / n, sb / n
+        for r0 in range(0, p_a, rows):
+            r1 = min(r0 + rows, p_a)
+            k = r1 - r0
+            np.divide(counts[r0:r1], n, out=blk[:k], dtype=np.float64)
             if kappa:
-                blk -= np.multiply.outer(sa[r0:r1] / n, sb / n)
-            out[r0:r1] = blk
+                blk[:k] -= np.multiply.outer(ma[r0:r1], mb)
+            out[r0:r1] = blk[:k]
     return out
 
 
