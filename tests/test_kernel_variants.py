@@ -69,3 +69,18 @@ def test_gpu_kernels_hold_no_wide_vector_accumulators():
             n = int(np.prod([int(d) if d.isdigit() else sizes[d]
                              for d in re.findall(r"\[(\w+)\]", dims)]))
             assert n <= 16, (file, name, dims)
+
+
+def test_unaligned_accumulating_variants_match_the_reference(rng, runtime):
+    """The vload16/vstore16 variant of stage 1's ACCUMULATE store (Gamma streamed in slabs)."""
+    rt = _unaligned(runtime)
+    for h_budget in (256 << 20, 1):  # batch-outer (H summed over slabs) and slab-outer
+        ds = random_dataset(rng, True)
+        plan = random_plan(rng, ds, n_planes=3)
+        ref = refocus_stack(ds, plan, "reference")
+        out = refocus_stack(ds, plan, OpenCLEngine(rt, stage1="blocks", slab_rows=2,
+                                                   h_budget_bytes=h_budget))
+        for r, o in zip(ref.planes, out.planes, strict=True):
+            assert rel_err(o.image, r.image) <= 1e-5
+    assert any(k[1] == "contract_pairs" and "-DUNALIGNED_BUFFERS" in k[2]
+               and "-DACCUMULATE" in k[2] for k in rt.kernels)
