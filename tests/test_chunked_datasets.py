@@ -395,3 +395,30 @@ def test_info_reports_chunking_and_refocus_memory(tmp_path, rng):
         assert (d["value_min"], d["value_max"]) == (float(g.min()), float(g.max()))
         text = "\n".join(summary_lines(d))
         assert f"storage {storage}" in text and "refocus peak memory" in text
+
+
+def test_refocus_reads_chunked_hdf5_and_zarr_like_npz(tmp_path):
+    """`cpi-cl refocus` on the same dataset as .npz, chunked .h5, Zarr directory and zip
+    (converted by `cpi-cl rechunk`) gives the same planes."""
+    from cpi_cl.cli.main import main
+
+    sim = tmp_path / "s.npz"
+    assert main(["simulate", "-o", str(sim), "--optics", "arbitrary-planes", "--f", "100",
+                 "--za", "210", "--zb", "190", "--layer", "195:slits", "--shape-a", "16,16",
+                 "--shape-b", "16,16", "--pitch-a", "0.2", "--pitch-b", "0.2"]) == 0
+    stacks = {}
+    for name, extra in (("s.npz", None), ("c.h5", ["--chunks", "1,16,16,16"]),
+                        ("c.zarr", ["--compression", "zstd"]), ("c.zarr.zip", [])):
+        src = tmp_path / name
+        if extra is not None:
+            assert main(["rechunk", str(sim), str(src), *extra]) == 0
+        out = tmp_path / f"r-{name}.npz"
+        assert main(["refocus", str(src), "-o", str(out), "--optics", "arbitrary-planes",
+                     "--f", "100", "--za", "210", "--zb", "190", "--z", "192,195"]) == 0
+        with np.load(out) as z:
+            stacks[name] = {k: z[k] for k in z.files if k.startswith("image_")}
+    ref = stacks.pop("s.npz")
+    assert ref
+    for name, st in stacks.items():
+        for k, v in ref.items():
+            np.testing.assert_array_equal(st[k], v, err_msg=name)
