@@ -275,6 +275,7 @@ def test_binary_correlator_equals_the_float_correlator(rng, runtime, options):
     assert got.compute_path == "opencl-popcount" and got.g2_undefined == ref.g2_undefined
     assert set(got.buckets) == set(ref.buckets)
     assert got.stats["word_ops"] > 0
+    assert {"seconds", "frames_per_s", "gflops"} <= set(got.stats)  # what the CLI prints
     ds = got.to_dataset()
     assert ds.gamma.shape == got.gamma.shape
 
@@ -295,6 +296,12 @@ def test_binary_correlator_streams_exactly_whatever_the_split(rng, runtime):
     for x, y in zip(c1, c2, strict=True):
         np.testing.assert_array_equal(x, y)
     np.testing.assert_array_equal(one.result().gamma, many.result().gamma)
+    # the float accumulator's interface (the live service merges co-moments with the state)
+    m = many.acc.comoment(copy=True)
+    truth = gamma64(frames[:, :, 0:3], frames[:, :, 3:7], 1).reshape(m.shape) * n
+    assert m.dtype == np.float32 and rel_err(m, truth) <= 2e-7
+    np.testing.assert_allclose(many.state.mean_a, frames[:, :, 0:3].reshape(n, -1).mean(axis=0),
+                               rtol=1e-12)
     one.close()
     many.close()
 

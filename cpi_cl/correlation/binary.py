@@ -430,12 +430,14 @@ def _tiled_kernel(rt, word_bits: int):
 # Gamma from counts
 # ------------------------------------------------------------------------------------------------
 def gamma_from_counts(counts: np.ndarray, sum_a: np.ndarray, sum_b: np.ndarray, n: int,
-                      kappa: int = 1, *, dtype=np.float32, out: np.ndarray | None = None
-                      ) -> np.ndarray:
+                      kappa: int = 1, *, dtype=np.float32, out: np.ndarray | None = None,
+                      divisor: float | None = None, bins: int = 1) -> np.ndarray:
     """``Gamma [P_A, P_B] = (N C - kappa S_A S_B^T) / N^2``: the numerator exact in int64 (while
-    ``N^2 < 2^62``; float64 beyond), then one float64 division, stored as ``dtype`` (or into
-    ``out``). Row blocks of about 1 MiB of int64, each pass over a block while it is in cache
-    (4 passes over ``[P_A, P_B]`` int64 temporaries cost 3x more at 128 x 128 ROIs)."""
+    ``bins N^2 < 2^62``; float64 beyond), then one float64 division, stored as ``dtype`` (or
+    into ``out``). ``divisor`` replaces ``N^2`` (``N / scale``: the centred co-moment ``M`` of
+    :mod:`~cpi_cl.correlation.moments`); ``bins``: how many sensor pixel pairs one count sums
+    (binned counts). Row blocks of about 1 MiB of int64, each pass over a block while it is in
+    cache (4 passes over ``[P_A, P_B]`` int64 temporaries cost 2x more at 8192^2 pairs)."""
     if kappa not in (0, 1):
         raise CPIError(f"kappa must be 0 or 1, got {kappa}")
     n = int(n)
@@ -446,8 +448,8 @@ def gamma_from_counts(counts: np.ndarray, sum_a: np.ndarray, sum_b: np.ndarray, 
     if out is None:
         out = np.empty((p_a, p_b), dtype=dtype)
     rows = max(1, min(p_a, (1 << 17) // max(1, p_b)))
-    nn = float(n) * float(n)
-    if nn < 2.0**62:
+    nn = float(n) * float(n) if divisor is None else float(divisor)
+    if float(n) * float(n) * max(1, int(bins)) < 2.0**62:
         num = np.empty((rows, p_b), dtype=np.int64)
         prod = np.empty((rows, p_b), dtype=np.int64)
         for r0 in range(0, p_a, rows):
@@ -460,14 +462,13 @@ def gamma_from_counts(counts: np.ndarray, sum_a: np.ndarray, sum_b: np.ndarray, 
             np.divide(num[:k], nn, out=out[r0:r1], casting="unsafe")
     else:
         blk = np.empty((rows, p_b), dtype=np.float64)
-        ma, mb = sa / n, sb / n
         for r0 in range(0, p_a, rows):
             r1 = min(r0 + rows, p_a)
             k = r1 - r0
-            np.divide(counts[r0:r1], n, out=blk[:k], dtype=np.float64)
+            np.multiply(counts[r0:r1], float(n), out=blk[:k], dtype=np.float64)
             if kappa:
-                blk[:k] -= np.multiply.outer(ma[r0:r1], mb)
-            out[r0:r1] = blk[:k]
+                blk[:k] -= np.multiply.outer(sa[r0:r1].astype(np.float64), sb)
+            np.divide(blk[:k], nn, out=out[r0:r1], casting="unsafe")
     return out
 
 
@@ -805,6 +806,31 @@ class BinaryCorrelator:
         self._sums_b.append(fs_b)
         self.seconds += time.perf_counter() - t0
 
+    def _comoment(self, c: np.ndarray, sa: np.ndarray, sb: np.ndarray) -> np.ndarray:
+        """The centred co-moment ``M = (C - S_A S_B^T / N) scale_A scale_B`` [P_A, P_B] float32
+        of binned counts: exact int64 numerator, one division."""
+        la, lb = self.la, self.lb
+        n = self.state.n
+        return gamma_from_counts(c, sa, sb, n, 1, dtype=np.float32,
+                                 divisor=n / (la.scale * lb.scale),
+                                 bins=la.by * la.bx * lb.by * lb.bx)
+
+    @property
+    def acc(self) -> BinaryCorrelator:
+        """The float correlator's accumulator interface (``acc.comoment(copy=True)``,
+        ``acc.product_seconds``), for code that merges co-moments (the live service)."""
+        return self
+
+    def comoment(self, *, copy: bool = True) -> np.ndarray:
+        """``M`` [P_A, P_B] float32 of the frames so far, consistent with :attr:`state` (as the
+        float accumulator's ``comoment``; ``copy=False`` also frees the device counts)."""
+        if self.state.n == 0:
+            raise FramesError("no frames have been correlated (empty stack)")
+        c, sa, sb = self.counts()
+        if not copy:
+            self.close()
+        return self._comoment(c, sa, sb)
+
     @staticmethod
     def _binned(s: np.ndarray, lay, full) -> np.ndarray:
         """Float64 binned pixel sums (``scale`` applied) of sensor-resolution counts."""
@@ -842,18 +868,7 @@ class BinaryCorrelator:
         if not copy:
             self.close()
         n = self.state.n
-        # the centred co-moment M = C - S_A S_B^T / N, exact numerator, scaled by the bins
-        scale = la.scale * lb.scale
-        m = np.empty(c.shape, dtype=np.float32)
-        # C <= N per sensor pixel pair, so N C and S_A S_B are below N^2 times the bin sizes
-        exact_int = float(n) ** 2 * la.by * la.bx * lb.by * lb.bx < 2.0**62
-        for r0 in range(0, c.shape[0], FINALIZE_ROWS):
-            r1 = min(r0 + FINALIZE_ROWS, c.shape[0])
-            if exact_int:
-                num = c[r0:r1].astype(np.int64) * n - np.multiply.outer(sa[r0:r1], sb)
-                m[r0:r1] = num * (scale / n)
-            else:
-                m[r0:r1] = (c[r0:r1] - np.multiply.outer(sa[r0:r1] / n, sb)) * scale
+        m = self._comoment(c, sa, sb)
         exact = MomentState(la.n_pix, lb.n_pix)
         exact.n = n
         exact.mean_a = sa * (la.scale / n)
@@ -864,9 +879,14 @@ class BinaryCorrelator:
         seconds = self.seconds + (time.perf_counter() - t0)
         product_s = self.counter.product_seconds
         word_ops = self.counter.word_ops
+        # the float path's figure of merit for the same Gamma (2 P_A P_B N), for the CLI's line
+        gflop = 2.0 * la.n_pix * lb.n_pix * n * 1e-9
         stats = {
             "seconds": round(seconds, 4),
             "product_seconds": round(product_s, 4),
+            "gflop": float(f"{gflop:.4g}"),
+            "gflops": float(f"{gflop / seconds:.4g}") if seconds > 0 else None,
+            "product_gflops": float(f"{gflop / product_s:.4g}") if product_s > 0 else None,
             "word_ops": word_ops,
             "word_ops_per_s": float(f"{word_ops / product_s:.4g}") if product_s > 0 else None,
             "frames_per_s": round(n / seconds, 2) if seconds > 0 else None,
