@@ -4,7 +4,8 @@ The commands are parsed from the Markdown, not listed here, so an edited documen
 it stands. Per document, in one fresh folder and in document order:
 
 * **Shell blocks** (```` ```sh ````, ```` ```bash ````, ```` ```console ````, ```` ```shell ````,
-  and unlabelled blocks whose first command is one of ours): lines joined at a trailing ``\\``,
+  and unlabelled blocks whose first command is one of ours; in ``console`` blocks only the
+  ``$ `` lines): lines joined at a trailing ``\\``,
   a leading ``$ `` prompt dropped. A line whose command (after ``VAR=value`` assignments) is
   ``cpi-cl``, ``make``, ``python``/``python3`` or ``mkdir`` is ours and runs in ``bash`` as
   written, with the test's virtual environment first on PATH and ``HOME`` in the folder; it
@@ -114,10 +115,16 @@ def parse_blocks(text: str) -> list[Block]:
 
 
 def shell_commands(block: Block) -> list[str]:
-    """The command lines of a shell block: continuations joined, prompts dropped."""
+    """The command lines of a shell block: continuations joined, prompts dropped. In a
+    ``console`` block, or an unlabelled one with ``$ `` prompts, only the prompted lines are
+    commands (the rest is their output)."""
     out: list[str] = []
     pending = ""
+    prompted = block.lang in ("console", "shell-session") or (block.lang == "" and any(
+        ln.lstrip().startswith("$ ") for ln in block.lines))
     for raw in block.lines:
+        if prompted and not pending and not raw.lstrip().startswith("$ "):
+            continue
         line = raw.rstrip()
         if pending:
             line = pending + " " + line.lstrip()
@@ -603,6 +610,9 @@ def test_the_extraction_rules():
     assert [b.lang for b in blocks] == ["sh", "bash", "sh", "toml"]
     assert shell_commands(Block("", ["cpi-cl refocus D -o O", "    [--json]"], 1)) == [
         "cpi-cl refocus D -o O [--json]"]
+    assert shell_commands(Block("console", ["$ cpi-cl devices \\", "  --json", "{\"a\": 1}",
+                                            "$ cpi-cl demo"], 1)) == [
+        "cpi-cl devices --json", "cpi-cl demo"]
     assert shell_commands(blocks[0]) == ["cpi-cl demo --size 8   # a comment",
                                          "cpi-cl devices --json", "dask scheduler"]
     assert [is_ours(c) for c in shell_commands(blocks[0])] == [True, True, False]
