@@ -96,7 +96,7 @@ def main() -> int:
             w, threads = (int(x) for x in spec.split("x"))
             lc = stack_.enter_context(LocalCluster(
                 n_workers=w, threads_per_worker=threads, processes=True,
-                dashboard_address=None, local_directory=str(root / spec)))
+                dashboard_address=":0", local_directory=str(root / spec)))
             client = stack_.enter_context(Client(lc))
             client.register_plugin(OpenCLPlugin())
             clusters[spec] = (w, threads, client)
