@@ -150,7 +150,9 @@ class Correlator:
     stream the bucket moments and finish into the differential Gamma (needs ``kappa=1``).
     ``bucket_layouts``: ``(layout, layout)`` of the whole detectors when ``layout_a``/``_b``
     are tiles of them (out-of-core correlation, :mod:`~cpi_cl.correlation.tiled`): the
-    per-frame sums (``frame_sums_*``, the buckets ``S_A``, ``S_B``) are then of the whole ROIs.
+    per-frame sums (``frame_sums_*``, the buckets ``S_A``, ``S_B``) are then of the whole ROIs;
+    ``bucket_sums``: those per-frame sums already known (``[N]`` float64 each, frames counted
+    from the first added), so that a tile does not read the rest of the ROIs again.
     """
 
     def __init__(self, layout_a: DetectorLayout, layout_b: DetectorLayout, dtype_a, dtype_b, *,
@@ -158,7 +160,8 @@ class Correlator:
                  memory_budget: int | None = None, chunk_frames: int | None = None,
                  device: str | None = None, runtime=None, band_bytes: int = DEFAULT_BAND_BYTES,
                  extra_frame_bytes: int = 0, differential: bool = False,
-                 bucket_layouts: tuple[DetectorLayout, DetectorLayout] | None = None) -> None:
+                 bucket_layouts: tuple[DetectorLayout, DetectorLayout] | None = None,
+                 bucket_sums: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         if kappa not in (0, 1):
             raise CPIError(f"kappa must be 0 or 1, got {kappa}")
         check_differential(differential, kappa)
@@ -173,6 +176,7 @@ class Correlator:
             raise CPIError(f"chunk frames must be >= 1, got {chunk_frames}")
         self.la, self.lb = layout_a, layout_b
         self.bucket_layouts = bucket_layouts
+        self.bucket_sums = bucket_sums
         self.dtype_a, self.dtype_b = np.dtype(dtype_a), np.dtype(dtype_b)
         self.kappa, self.quantity = int(kappa), quantity
         self.differential = bool(differential)
@@ -277,7 +281,12 @@ class Correlator:
         pa_vals, pb_vals = self.la.pixels(chunk_a), self.lb.pixels(chunk_b)
         sum_a, fs_a = self.la.sums(pa_vals)
         sum_b, fs_b = self.lb.sums(pb_vals)
-        if self.bucket_layouts is not None:  # a tile: per-frame sums of the whole ROIs
+        if self.bucket_sums is not None:  # a tile: the whole ROIs' per-frame sums, known
+            k = self.state.n
+            fs_a, fs_b = (s[k : k + n] for s in self.bucket_sums)
+            if fs_a.size != n or fs_b.size != n:
+                raise CPIError(f"bucket sums end before frame {k + n}")
+        elif self.bucket_layouts is not None:  # a tile: per-frame sums of the whole ROIs
             full_a, full_b = self.bucket_layouts
             fs_a = full_a.sums(full_a.pixels(chunk_a))[1]
             fs_b = full_b.sums(full_b.pixels(chunk_b))[1]

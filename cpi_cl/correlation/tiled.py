@@ -7,7 +7,9 @@ detector layout (a smaller ROI of the same sensor, same binning), so a tile is a
 streaming :class:`~cpi_cl.correlation.correlator.Correlator` - same centred co-moments, exact
 Chan et al. merging across chunks, same finalisation - whose per-frame sums (the diagnostics and
 the buckets ``S_A``, ``S_B`` of a differential Gamma) are taken over the *whole* ROIs. One tile
-is computed per pass over the frames and written into ``/gamma`` at its place; the diagnostics
+is computed per pass over the frames and written into ``/gamma`` at its place (after the first
+pass the per-frame sums are known, so a pass over a memory-mapped stack - ``.npy``, raw, stored
+``.npz`` - reads only the tile's rows of D_A); the diagnostics
 are assembled from the tiles (means and bucket images of a detector from the tiles of its first
 block of the other detector, pseudo-ghost images summed over the other detector's blocks).
 
@@ -256,12 +258,13 @@ def correlate_tiled(
     chunks = gamma_chunks(shape)
     la, lb = layout_a, layout_b
 
-    def make(a0: int, a1: int, b0: int, b1: int, plan: TilePlan) -> Correlator:
+    def make(a0: int, a1: int, b0: int, b1: int, plan: TilePlan, sums=None) -> Correlator:
         return Correlator(
             sub_layout(la, a0, a1), sub_layout(lb, b0, b1), source_a.dtype, sb.dtype,
             kappa=kappa, quantity=quantity, path=tile_path, memory_budget=budget,
             chunk_frames=plan.chunk_frames, runtime=rt, extra_frame_bytes=2 * raw_bytes,
-            differential=differential, bucket_layouts=(la, lb))
+            differential=differential, bucket_layouts=None if sums else (la, lb),
+            bucket_sums=sums)
 
     if tile_path == "numpy":  # load the BLAS before the plan measures the process's memory
         from scipy.linalg import blas  # noqa: F401
@@ -295,7 +298,10 @@ def correlate_tiled(
             with h5py.File(tmp, "w") as f:
                 g = f.create_dataset("gamma", shape=shape, dtype=np.float32, chunks=chunks)
                 for i, (a0, a1, b0, b1) in enumerate(plan.tiles()):
-                    corr = first_corr if i == 0 else make(a0, a1, b0, b1, plan)
+                    # after the first tile the whole ROIs' per-frame sums are known: later
+                    # passes touch only their tile's rows (a mapped file reads only those)
+                    corr = first_corr if i == 0 else make(
+                        a0, a1, b0, b1, plan, (first.frame_sums_a, first.frame_sums_b))
                     first_corr = None
 
                     def tile_progress(done: int, _total: int, base=i * n) -> None:
