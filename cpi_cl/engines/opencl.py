@@ -379,7 +379,7 @@ class OpenCLEngine:
             return self._last[1]
         self._last = None  # free the old operator's buffers before building the next
         budget, source = self.memory_budget_choice(memory_budget)
-        with _device_errors(self.rt):
+        with _DeviceErrors(self.rt):
             op = OpenCLOperator(self, geom, plan, layouts, budget, source)
         self._last = (key, op)
         return op
@@ -461,7 +461,7 @@ class OpenCLEngine:
         return batches
 
 
-class _device_errors:
+class _DeviceErrors:
     """OpenCL errors as the package's typed errors."""
 
     def __init__(self, rt: Runtime) -> None:
@@ -550,6 +550,7 @@ class OpenCLOperator:
         self.mask_pass = plan.correction and plan.aperture is not None and geom.four_d
         self.buffers: dict[str, object] = {}
         self._divisors: list[np.ndarray] | None = None
+        self._aperture_sq: tuple[np.ndarray, np.ndarray] | None = None
         #: SHA-256 of the Gamma the last ``apply(..., sha256=True)`` read, when it read every
         #: row once in order (else None)
         self.last_sha256: str | None = None
@@ -801,9 +802,10 @@ class OpenCLOperator:
             mapped[..., :nxb] = raw
             return
         r2 = ap.radius**2
-        ux = self._ux if hasattr(self, "_ux") else aperture_coordinate_sq(self.geom, ap, "x")
-        vy = self._vy if hasattr(self, "_vy") else aperture_coordinate_sq(self.geom, ap, "y")
-        self._ux, self._vy = ux, vy
+        if self._aperture_sq is None:  # [xa, xb] and [ya, yb], computed once
+            self._aperture_sq = (aperture_coordinate_sq(self.geom, ap, "x"),
+                                 aperture_coordinate_sq(self.geom, ap, "y"))
+        ux, vy = self._aperture_sq
         for i in range(raw.shape[0]):
             keep = vy[a0 + i][None, :, None] <= (r2 - ux)[:, None, :]
             np.multiply(raw[i], keep, out=mapped[i, ..., :nxb])
@@ -850,7 +852,7 @@ class OpenCLOperator:
         if not self.plan.correction:
             return None
         if self._divisors is None:
-            with _device_errors(self.rt):
+            with _DeviceErrors(self.rt):
                 self._divisors = self._compute_divisors()
         return self._divisors
 
@@ -919,7 +921,7 @@ class OpenCLOperator:
         self._check_gamma(gamma)
         self.last_sha256 = None
         hasher = hashlib.sha256() if sha256 and self._hashable_reads() else None
-        with _device_errors(self.rt):
+        with _DeviceErrors(self.rt):
             if not self.four_d:
                 images = self._apply_2d(gamma, progress, hasher)
             elif self.memory.in_core:
@@ -1162,7 +1164,7 @@ class OpenCLOperator:
                            f"shape {self.shape}")
         rows = np.zeros(self.shape[0], np.int64)
         rows[a0 : a0 + n] = 1
-        with _device_errors(self.rt):
+        with _DeviceErrors(self.rt):
             images = self._partial_4d(g, a0) if self.four_d else self._partial_2d(g, a0)
         return Stage1Partial([img.astype(np.float64) for img in images], rows)
 
