@@ -120,8 +120,10 @@ def open_dataset(job: SlabJob) -> Dataset:
     p = _path(job)
     try:
         st = p.stat()
-    except OSError as exc:
-        raise CPIError(f"dataset not readable on worker {_where()}: {p} ({exc})") from exc
+    except OSError as exc:  # a service's dataset is named without the server's folders
+        shown = p.name if job.info is not None else str(p)
+        raise CPIError(f"dataset not readable on worker {_where()}: {shown} "
+                       f"({exc.strerror or type(exc).__name__})") from exc
     key = (str(p), st.st_mtime_ns, st.st_size, repr(sorted((job.info or {}).items())))
     with _DATASETS_LOCK:
         ds = _DATASETS.pop(key, None)
@@ -481,9 +483,9 @@ class SlabRefocus:
         self.cancelled = True
         if self.job.cancel is not None and self.own_cancel:  # a caller's Event is its own
             Event(self.job.cancel, client=self.client).set()
-        # from the root down, one call each: the scheduler (distributed 2026.11) cancels a
-        # key's dependents with it and fails an assertion when one call names a key whose
-        # dependent went in the same call
+        # every node of the tree is held (self.sums) and cancelled alone, root first: the
+        # scheduler (distributed 2026.11) cancels a key's dependents with it and fails an
+        # assertion (the client loses its connection) when one of them is held by no client
         digest = [] if isinstance(self.digest, (str, type(None))) else [self.digest]
         for f in [self.final, *digest, *reversed(self.sums), *self.slab_futures]:
             if not f.done():
