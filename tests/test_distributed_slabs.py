@@ -407,3 +407,45 @@ def test_correlation_tiles_by_frame_ranges(slab_cluster, rng, tmp_path, quantity
     with pytest.raises(CPIError, match="differential"):
         correlate_distributed(slab_cluster.client, tmp_path / "frames.npy", la, lb,
                               tmp_path / "d.h5", differential=True, timeout=WAIT)
+
+
+def test_correlation_cancelled_while_queued(slab_cluster, rng, tmp_path) -> None:
+    """Cancelled with every task queued: nothing written, the scratch folder removed; a
+    progress callback that raises cancels the run and its exception comes out."""
+    from distributed import Event
+
+    from cpi_cl.correlation import ArraySource, Binning, Roi, resolve_layout
+    from cpi_cl.distributed.tiles import correlate_distributed, start_correlate_distributed
+
+    frames = rng.poisson(3.0, (120, 6, 12)).astype(np.uint16)
+    np.save(tmp_path / "frames.npy", frames)
+    src = ArraySource(frames)
+    la = resolve_layout("a", src, Roi(0, 0, 6, 6), Binning(1, 1), (0.2, 0.2))
+    lb = resolve_layout("b", src, Roi(6, 0, 6, 6), Binning(1, 1), (0.2, 0.2))
+    out = tmp_path / "gamma.h5"
+    client = slab_cluster.client
+    gate = f"gate-{rng.integers(1 << 30)}"
+    blockers = _gate(client, gate)
+    try:
+        run = start_correlate_distributed(client, tmp_path / "frames.npy", la, lb, out,
+                                          tile_rows=(3, 3), frames_per_task=30, n_frames=120,
+                                          path="numpy")
+        assert len(run.parts) == 16 and len(run.tiles) == 4
+        assert run.scratch.is_dir()
+        run.cancel()
+    finally:
+        Event(gate, client=client).set()
+    client.gather(blockers)
+    wait_until(lambda: all(f.status == "cancelled" for f in run.futures), WAIT,
+               what="every correlation task cancelled")
+    assert not out.exists() and not run.scratch.exists()
+
+    class Stop(Exception):
+        pass
+
+    def stop(done: int, total: int) -> None:
+        raise Stop
+
+    with pytest.raises(Stop):
+        correlate_distributed(client, tmp_path / "frames.npy", la, lb, out, tile_rows=(3, 6),
+                              path="numpy", timeout=WAIT, progress=stop)

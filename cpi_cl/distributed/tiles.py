@@ -27,7 +27,7 @@ import shutil
 import time
 import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -62,6 +62,9 @@ class TileJob:
     unit: str | None = None
     roots: tuple[str, ...] = ()
     overwrite: bool = False
+    #: a service frame-stack description: frames read by its loader
+    #: (:func:`cpi_cl.dataset_files.load_frames`, two ROIs of one stack), not open_frames
+    frames_info: dict | None = None
 
 
 def _p(job: TileJob, path: str) -> Path:
@@ -75,6 +78,12 @@ def _p(job: TileJob, path: str) -> Path:
 def _sources(job: TileJob):
     from cpi_cl.correlation.sources import open_frames
 
+    if job.frames_info is not None:
+        from cpi_cl.correlation.sources import ArraySource
+        from cpi_cl.dataset_files import load_frames
+
+        frames = load_frames(_p(job, job.frames_a), job.frames_info)
+        return ArraySource(np.asarray(frames), name="frames_a"), None
     sa = open_frames(str(_p(job, job.frames_a)))
     sb = None if job.frames_b is None else open_frames(str(_p(job, job.frames_b)))
     return sa, sb
@@ -218,7 +227,63 @@ def tile_bounds(n_a: int, n_b: int, rows_a: int, rows_b: int) -> list[tuple[int,
             for a in range(0, n_a, ra) for b in range(0, n_b, rb)]
 
 
-def correlate_distributed(
+class TileCorrelation:
+    """A running distributed correlation (:func:`start_correlate_distributed`): ``parts`` (one
+    future per tile x frame range), ``tiles`` (one per tile), ``final`` (the assembling task's
+    summary), ``futures`` (all, root first); :meth:`result` waits, :meth:`cancel` stops it."""
+
+    def __init__(self, client, job: TileJob, parts: list, tiles: list, final,
+                 scratch: Path) -> None:
+        self.client, self.job, self.parts, self.tiles, self.final = client, job, parts, tiles, final
+        self.scratch = scratch
+        self.futures = [final, *reversed(tiles), *reversed(parts)]
+        self.cancelled = False
+
+    def cancel(self) -> None:
+        """Release every task (root first, one call each, as SlabRefocus.cancel), remove the
+        scratch folder."""
+        self.cancelled = True
+        for f in self.futures:
+            if not f.done():
+                self.client.cancel(f)
+        shutil.rmtree(_p(self.job, str(self.scratch)), ignore_errors=True)
+
+    def result(self, timeout: float | None = None,
+               progress: Callable[[int, int], None] | None = None) -> dict:
+        """Wait for the output; ``progress(done, total)`` per finished (tile, frame range)
+        task, in this thread. Any error (a task's, a timeout, one raised by ``progress``)
+        cancels the run and is raised."""
+        from distributed import wait
+
+        try:
+            deadline = None if timeout is None else time.monotonic() + timeout
+            pending, seen = list(self.parts), 0
+            while pending:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    raise TimeoutError(f"{seen} of {len(self.parts)} correlation tasks done "
+                                       f"after {timeout} s")
+                try:
+                    done, rest = wait(pending, timeout=left, return_when="FIRST_COMPLETED")
+                except TimeoutError:
+                    continue
+                for f in done:
+                    if f.status == "error":
+                        f.result()
+                    seen += 1
+                    if progress is not None:
+                        progress(seen, len(self.parts))
+                pending = list(rest)
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            summary = self.final.result(timeout=left)
+        except BaseException:
+            self.cancel()
+            raise
+        summary["tasks"] = len(self.parts) + len(self.tiles) + 1
+        return summary
+
+
+def start_correlate_distributed(
     client,
     frames_a: str | os.PathLike,
     layout_a: DetectorLayout,
@@ -228,6 +293,7 @@ def correlate_distributed(
     frames_b: str | os.PathLike | None = None,
     tile_rows: tuple[int, int] | None = None,
     frames_per_task: int | None = None,
+    n_frames: int | None = None,
     kappa: int = 1,
     quantity: str = "gamma",
     differential: bool = False,
@@ -241,19 +307,12 @@ def correlate_distributed(
     scratch: str | os.PathLike | None = None,
     overwrite: bool = False,
     retries: int = 2,
-    timeout: float | None = None,
-    progress: Callable[[int, int], None] | None = None,
-) -> dict:
-    """Correlate one frame stack (or two) into the chunked HDF5 dataset file ``output`` across
-    the workers of ``client``, tiles x frame ranges (module docstring); returns the assembling
-    task's summary (``output``, ``shape``, ``tiles``, ``devices``) plus ``tasks``.
-
-    ``tile_rows``: binned rows of D_A and of D_B per tile (default: whole detectors, one tile);
-    ``frames_per_task``: frames of one task (default: 4 ranges); ``progress(done, total)`` per
-    finished (tile, frame range) task, in this thread (raise to cancel: the tasks are
-    cancelled). Layouts as :func:`~cpi_cl.correlation.layout.resolve_layout` gives them."""
-    from distributed import wait
-
+    resources: dict | None = None,
+    frames_info: dict | None = None,
+) -> TileCorrelation:
+    """Submit every task of :func:`correlate_distributed` and return at once (arguments as
+    there; ``n_frames``: the stack's frames when the caller knows them, else counted on a
+    worker; ``frames_info``: a service frame-stack description, see :class:`TileJob`)."""
     from cpi_cl.distributed.tasks import chunk_ranges
 
     if differential:
@@ -268,23 +327,28 @@ def correlate_distributed(
     job = TileJob(str(frames_a), None if frames_b is None else str(frames_b), layout_a,
                   layout_b, str(folder), str(out), 0, int(kappa), quantity, path, chunk_frames,
                   memory_budget, tuple(offset_a), tuple(offset_b), unit,
-                  tuple(str(r) for r in roots), bool(overwrite))
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out} exists (use --overwrite to replace it)")
-    n = client.submit(count_frames, job, key=f"cpi-corr-count-{run}", pure=False).result()
-    job = TileJob(**{**job.__dict__, "n_frames": int(n)})
+                  tuple(str(r) for r in roots), bool(overwrite), frames_info)
+    if _p(job, str(out)).exists() and not overwrite:
+        raise FileExistsError(f"{out.name} exists (use --overwrite to replace it)")
+    if n_frames is None:
+        n_frames = client.submit(count_frames, job, key=f"cpi-corr-count-{run}",
+                                 pure=False).result()
+    n = int(n_frames)
+    if n < 1:
+        raise CPIError("no frames to correlate")
+    job = replace(job, n_frames=n)
     _p(job, str(folder)).mkdir(parents=True, exist_ok=True)
     n_a, n_b = layout_a.shape[0], layout_b.shape[0]
     ra, rb = tile_rows if tile_rows is not None else (n_a, n_b)
+    if int(ra) < 1 or int(rb) < 1:
+        raise CPIError(f"tile rows must be at least 1, got {tile_rows}")
     tiles = tile_bounds(n_a, n_b, ra, rb)
-    per = frames_per_task or max(1, math.ceil(n / 4))
-    ranges = chunk_ranges(n, per)
+    ranges = chunk_ranges(n, frames_per_task or max(1, math.ceil(n / 4)))
     submit = client.submit
-    t0 = time.time()
     parts, finals = [], []
     for tile in tiles:
         futs = [submit(correlate_tile_range, job, tile, f0, f1, retries=retries, pure=False,
-                       key=f"cpi-corr-{run}-{_tile_name(tile)}-{f0:09d}")
+                       resources=resources, key=f"cpi-corr-{run}-{_tile_name(tile)}-{f0:09d}")
                 for f0, f1 in ranges]
         parts.extend(futs)
         finals.append(submit(finish_tile, job, tile, futs, retries=retries, pure=False,
@@ -293,34 +357,30 @@ def correlate_distributed(
              "tile_rows": [int(ra), int(rb)]}
     last = submit(assemble_tiles, job, finals, stats, retries=retries, pure=False,
                   key=f"cpi-corr-assemble-{run}")
-    everything = [last, *reversed(finals), *reversed(parts)]
-    try:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        pending, seen = list(parts), 0
-        while pending:
-            left = None if deadline is None else deadline - time.monotonic()
-            if left is not None and left <= 0:
-                raise TimeoutError(f"{seen} of {len(parts)} correlation tasks done after "
-                                   f"{timeout} s")
-            try:
-                done, rest = wait(pending, timeout=left, return_when="FIRST_COMPLETED")
-            except TimeoutError:
-                continue
-            for f in done:
-                if f.status == "error":
-                    f.result()
-                seen += 1
-                if progress is not None:
-                    progress(seen, len(parts))
-            pending = list(rest)
-        left = None if deadline is None else max(0.0, deadline - time.monotonic())
-        summary = last.result(timeout=left)
-    except BaseException:
-        for f in everything:  # root first (see SlabRefocus.cancel)
-            if not f.done():
-                client.cancel(f)
-        shutil.rmtree(_p(job, str(folder)), ignore_errors=True)
-        raise
-    summary["tasks"] = len(parts) + len(finals) + 1
-    summary["wall_seconds"] = round(time.time() - t0, 4)
-    return summary
+    return TileCorrelation(client, job, parts, finals, last, folder)
+
+
+def correlate_distributed(
+    client,
+    frames_a: str | os.PathLike,
+    layout_a: DetectorLayout,
+    layout_b: DetectorLayout,
+    output: str | os.PathLike,
+    *,
+    timeout: float | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    **options,
+) -> dict:
+    """Correlate one frame stack (or two) into the chunked HDF5 dataset file ``output`` across
+    the workers of ``client``, tiles x frame ranges (module docstring); returns the assembling
+    task's summary (``output``, ``shape``, ``tiles``, ``devices``) plus ``tasks``.
+
+    ``options`` (:func:`start_correlate_distributed`): ``frames_b`` (None: two ROIs of one
+    stack), ``tile_rows`` (binned rows of D_A and of D_B per tile; default whole detectors, one
+    tile), ``frames_per_task`` (default: 4 ranges), ``kappa``, ``quantity``, ``path``,
+    ``chunk_frames``, ``memory_budget``, pitches' ``offset_a``/``offset_b`` and ``unit``,
+    ``roots``, ``scratch``, ``overwrite``, ``retries``. ``progress(done, total)`` per finished
+    (tile, frame range) task (raise to cancel). Layouts as
+    :func:`~cpi_cl.correlation.layout.resolve_layout` gives them."""
+    run = start_correlate_distributed(client, frames_a, layout_a, layout_b, output, **options)
+    return run.result(timeout=timeout, progress=progress)
