@@ -17,7 +17,6 @@ from cpi_cl.volumes.meta import BUCKET_SCALARS, correlation_provenance
 BUCKET_ARRAYS = ("k_a", "k_b", "cov_a_bucket", "cov_b_bucket")
 #: until the read_result / info patch of issue 15 (helper G's report) lands in
 #: cpi_cl/correlation/h5file.py and cpi_cl/volumes/info.py; strict: remove this with the patch
-NEEDS_PATCH = pytest.mark.xfail(strict=True, reason="read_result/info patch not applied yet")
 
 
 def frames(rng: np.random.Generator, n: int = 120):
@@ -34,7 +33,6 @@ def results(rng):
             correlate_arrays(a, b, path="numpy", chunk_frames=50))
 
 
-@NEEDS_PATCH
 @pytest.mark.parametrize("suffix", [".h5", ".npz"])
 def test_read_result_restores_differential_and_buckets(results, tmp_path, suffix):
     diff, plain = results
@@ -71,7 +69,6 @@ def test_provenance_of_a_simulated_dataset_is_empty(tmp_path):
     assert correlation_provenance(save_dataset_npz(tmp_path / "s.npz", demo_dataset(8))) == {}
 
 
-@NEEDS_PATCH
 def test_cli_info_says_differential(results, tmp_path):
     diff, plain = results
     for name, res in (("d.h5", diff), ("d.npz", diff), ("p.h5", plain)):

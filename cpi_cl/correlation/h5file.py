@@ -270,6 +270,9 @@ def _read_h5(p: Path, lazy: bool = False) -> CorrelationResult:
             return out
 
         d = f["diagnostics"]
+        differential = bool(f.attrs.get("differential", False))
+        buckets = ({**{n: d[n][()] for n in BUCKET_ARRAYS},
+                    **{n: float(d.attrs[n]) for n in BUCKET_SCALARS}} if differential else {})
         if lazy:
             from cpi_cl.chunked import open_gamma
 
@@ -298,6 +301,8 @@ def _read_h5(p: Path, lazy: bool = False) -> CorrelationResult:
             created=_str(f.attrs["created"]),
             software=_str(f.attrs["software"]),
             unit=parse_unit(_str(f.attrs["unit"]) if "unit" in f.attrs else None),
+            differential=differential,
+            buckets=buckets,
         )
 
 
@@ -307,6 +312,10 @@ def _read_npz(p: Path) -> CorrelationResult:
             raise DatasetError(f"{p}: no metadata array (not written by cpi-cl correlate)")
         meta = json.loads(str(z["metadata"]))
         check_version(meta.get("cpi_cl_format_version"), p)
+        differential = bool(meta.get("differential", False))
+        buckets = ({**{n: z[n] for n in BUCKET_ARRAYS},
+                    **{n: float(meta["buckets"][n]) for n in BUCKET_SCALARS}}
+                   if differential else {})
         return CorrelationResult(
             gamma=z["gamma"],
             quantity=str(z["quantity"]),
@@ -329,4 +338,6 @@ def _read_npz(p: Path) -> CorrelationResult:
             created=meta["created"],
             software=meta["software"],
             unit=parse_unit(str(z["unit"]) if "unit" in z.files else meta.get("unit")),
+            differential=differential,
+            buckets=buckets,
         )

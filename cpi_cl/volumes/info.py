@@ -22,7 +22,7 @@ from cpi_cl.errors import CPIError
 from cpi_cl.stack import Stack
 from cpi_cl.units import is_known, symbol
 from cpi_cl.volumes.grid import Volume
-from cpi_cl.volumes.meta import jsonable, stack_unit
+from cpi_cl.volumes.meta import correlation_line, correlation_provenance, jsonable, stack_unit
 from cpi_cl.volumes.read import (
     CUBE_FORMATS,
     content_format,
@@ -128,7 +128,8 @@ def describe_dataset(path: Path) -> dict:
     return {**fmt, "kind": "dataset", "gamma_shape": list(g.shape), "four_d": ds.four_d,
             "pitch_a": list(ds.pitch_a), "pitch_b": list(ds.pitch_b),
             "offset_a": list(ds.offset_a), "offset_b": list(ds.offset_b), "unit": ds.unit,
-            "gamma_sha256": digest, **values, "chunking": chunking, "refocus_memory": mem}
+            "gamma_sha256": digest, **values, "chunking": chunking, "refocus_memory": mem,
+            "correlation": correlation_provenance(path)}
 
 
 def _is_dataset(path: Path, fmt: str) -> bool:
@@ -240,7 +241,8 @@ def summary_lines(d: dict) -> list[str]:
             lines.append(f"  refocus peak memory: in-core ~{mem['in_core'] / 1e6:.4g} MB, "
                          f"streamed from ~{mem['streamed_min'] / 1e6:.4g} MB "
                          "(--memory-budget)")
-        return lines
+        corr = correlation_line(d.get("correlation", {}))
+        return lines + ([corr] if corr else [])
     if d["kind"] == "depth":
         from cpi_cl.volumes.depthfile import depth_summary_lines
 
