@@ -138,7 +138,7 @@ def test_reconstruct_and_bad_input_on_dask(tmp_path, cluster, rng) -> None:
     if not reconstruct_available():
         pytest.skip("cpi_cl.correlation is not installed: no reconstruct process")
     from cpi_cl.correlation.correlator import correlate_arrays
-    from cpi_cl.correlation.frames import Binning, Roi
+    from cpi_cl.correlation.layout import Binning, Roi
     from cpi_cl.dataset import Dataset, save_dataset_npz
 
     shared = tmp_path / "shared"

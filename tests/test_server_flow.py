@@ -218,7 +218,7 @@ def test_reconstruct_correlates_frames_then_refocuses(env, tmp_path, rng):
     if not reconstruct_available():
         pytest.skip("cpi_cl.correlation is not installed: no reconstruct process")
     from cpi_cl.correlation.correlator import correlate_arrays
-    from cpi_cl.correlation.frames import Binning, Roi
+    from cpi_cl.correlation.layout import Binning, Roi
 
     frames = rng.poisson(5.0, (300, 8, 16)).astype(np.uint16)
     path = tmp_path / "frames.npy"

@@ -241,7 +241,8 @@ def _frame_setup(frames: str, info: dict, inputs: dict, roots: Sequence[str]):
     ROIs, binning and pitch read as :func:`server.worker.correlate` reads them."""
     import numpy as np
 
-    from cpi_cl.correlation.frames import ArraySource, resolve_layout
+    from cpi_cl.correlation.layout import resolve_layout
+    from cpi_cl.correlation.sources import ArraySource
     from cpi_cl.dataset_files import frame_parameters, load_frames
 
     roi_a, roi_b, binning, pitch = frame_parameters(info, inputs)

@@ -51,9 +51,9 @@ def _refocus(rng, rt) -> dict[str, float]:
 
 def _correlation(rng, rt) -> dict[str, float]:
     from cpi_cl.correlation import Binning, Roi, correlate_arrays, resolve_layout
-    from cpi_cl.correlation.frames import ArraySource
     from cpi_cl.correlation.moments import MomentState
     from cpi_cl.correlation.opencl_path import OpenCLAccumulator
+    from cpi_cl.correlation.sources import ArraySource
     from tests.test_correlation_numerics import cpi_frames, flat, reference
 
     out = {}
