@@ -30,12 +30,13 @@ Tiling (the kernels' header has the details):
   steps; nothing leaves registers until the tile is done (no local memory, no barriers: the
   cache is the staging area). The host launches the kernel over bands of columns of ``C`` whose
   words of B fit a core's L2 (512 KiB), so each tile of A rows passes over a cached band
-  instead of streaming all of B from L3 (2.4x at 64 x 64 ROIs x 16384 frames, measured side by
-  side in ``benchmarks/bench_popcount.py``). PoCL 3.0 lowers the builtin ``popcount`` to a
-  nibble table plus a horizontal add per word on 256-bit halves: 0.55-0.7x the written-out
-  form there. Work-groups of one work-item (PoCL runs a work-group per thread; a larger group
-  only adds its work-item loop, and 4 x 4 tiles of ``ulong8`` in large groups crashed PoCL's
-  work-group stack).
+  instead of streaming all of B from L3 (1.24x at 64 x 64 ROIs x 16384 frames and 1.26x at
+  96 x 96 x 4096 on PoCL here, interleaved A/B runs; neutral on Intel's runtime). PoCL 3.0
+  lowers the builtin ``popcount`` to a nibble table plus a horizontal add per word on 256-bit
+  halves: 0.4-0.7x the written-out form there (``benchmarks/bench_popcount.py``).
+  Work-groups of one work-item (PoCL runs a work-group per thread; a larger group only adds its
+  work-item loop, and 4 x 4 tiles of ``ulong8`` in large groups crashed PoCL's work-group
+  stack).
 * GPUs (``variant="tiled"``): word-major words ``[word][pixel]`` so that consecutive work-items
   load consecutive pixels (coalesced); an ``LX x LY`` work-group stages ``KW`` = 16 words of its
   ``4 LY`` rows and ``4 LX`` columns in local memory per step and every work-item keeps a 4 x 4
