@@ -53,6 +53,22 @@ def test_slabs_match_in_core_and_reference(rng, runtime, four_d, h_budget):
             _compare(got, ref, TOL_REFERENCE, what)
 
 
+@pytest.mark.parametrize("order", ["batch-outer", "slab-outer"])
+def test_both_loop_orders_with_many_batches(rng, runtime, order):
+    """Either loop order forced, one plane per batch, slabs of random size."""
+    for _ in range(3):
+        ds = random_dataset(rng, True)
+        plan = random_plan(rng, ds, n_planes=4, with_aperture=bool(rng.random() < 0.5),
+                           correction=True)
+        layouts = plan_layouts(ds, plan)
+        whole = OpenCLEngine(runtime).refocus(ds, plan, layouts)
+        rows = int(rng.integers(1, ds.gamma.shape[0]))
+        op = OpenCLEngine(runtime, slab_rows=rows, h_budget_bytes=1,
+                          loop_order=order).prepare(ds, plan, layouts)
+        assert op.memory.loop_order == order and op.memory.n_batches == 4
+        _compare(op.apply(ds.gamma), whole, TOL_IN_CORE, str(op.memory))
+
+
 @pytest.mark.parametrize("aperture", [False, True], ids=["full", "aperture"])
 @pytest.mark.parametrize("correction", [False, True], ids=["raw", "corrected"])
 def test_each_option_4d_under_a_tiny_budget(rng, runtime, aperture, correction):

@@ -284,7 +284,9 @@ class OpenCLEngine:
     bounds everything the refocus allocates, and decides in-core or slabs; ``slab_rows`` forces
     slabs of that many rows of Gamma along axis 0 (tests, benchmarks); ``profile=True`` times
     every kernel with OpenCL events (its own profiling queue); ``index_base_offset`` is a test
-    aid (see ``GAMMA_OFFSET`` in ``kernels/refocus.cl``)."""
+    aid (see ``GAMMA_OFFSET`` in ``kernels/refocus.cl``); ``loop_order`` forces
+    ``batch-outer`` or ``slab-outer`` when streaming (default: the one that reads Gamma the
+    fewest times, :class:`~cpi_cl.engines.budget.MemoryPlan`)."""
 
     name = "opencl"
 
@@ -300,6 +302,7 @@ class OpenCLEngine:
         slab_rows: int | None = None,
         profile: bool = False,
         index_base_offset: int = 0,
+        loop_order: str | None = None,
     ) -> None:
         import pyopencl as cl
 
@@ -315,6 +318,9 @@ class OpenCLEngine:
         self.slab_rows = None if slab_rows is None else max(1, int(slab_rows))
         self.profiling = bool(profile)
         self.index_base_offset = int(index_base_offset)
+        if loop_order not in (None, "batch-outer", "slab-outer"):
+            raise ValueError(f"loop_order must be batch-outer or slab-outer, got {loop_order!r}")
+        self.loop_order = loop_order
         if self.index_base_offset % 64:
             raise ValueError("index_base_offset must be a multiple of 64 floats (alignment)")
         # profiling only when asked: the runtime's shared queue may profile, this one not
@@ -392,7 +398,7 @@ class OpenCLEngine:
             for lay in layouts)
         return (geom.key(), m, plan.correction, repr(plan.aperture), lays,
                 memory_budget if memory_budget is not None else self.memory_budget,
-                self.h_budget_bytes, self.slab_rows)
+                self.h_budget_bytes, self.slab_rows, self.loop_order)
 
     def refocus(
         self,
@@ -602,9 +608,11 @@ class OpenCLOperator:
         nbytes = np.array([(a1 - a0) * row_raw for a0, a1 in slabs], np.int64)
         batch_outer = int((t * nbytes).sum())
         slab_outer = int((t.any(axis=0) * nbytes).sum())
-        order = "slab-outer" if slab_outer < batch_outer else "batch-outer"
+        order = self.engine.loop_order or ("slab-outer" if slab_outer < batch_outer
+                                           else "batch-outer")
         return MemoryPlan(budget, source, False, n0, rows, len(slabs), len(batches), order,
-                          fixed, per_row, h_bytes, gamma_bytes, min(batch_outer, slab_outer),
+                          fixed, per_row, h_bytes, gamma_bytes,
+                          slab_outer if order == "slab-outer" else batch_outer,
                           fixed + rows * per_row)
 
     def _touched(self, ops: list[AxisWeights], batches: list[list[int]], slab_rows: int,
