@@ -52,6 +52,7 @@ class _Run:
     chunks: list = field(default_factory=list)  # (future, planes)
     frame_chunks: list = field(default_factory=list)  # correlation futures, one unit each
     others: list = field(default_factory=list)  # correlation + results futures
+    slabs: list = field(default_factory=list)  # slab futures of one dataset split into slabs
     final: object = None
     done: int = -1
     beat: float = 0.0
@@ -70,7 +71,7 @@ class _Run:
         return len(self.frame_chunks) + self.total
 
     def futures(self) -> list:
-        return [f for f, _ in self.chunks] + self.frame_chunks + self.others
+        return [f for f, _ in self.chunks] + self.frame_chunks + self.slabs + self.others
 
 
 class DaskExecutor:
@@ -86,12 +87,16 @@ class DaskExecutor:
                  chunk_planes: int = DEFAULT_CHUNK_PLANES, retries: int = 2,
                  resource: str | None = None, max_jobs: int | None = None,
                  connect_timeout: float = 30.0, device: str | None = None,
-                 chunk_frames: int | None = None) -> None:
+                 chunk_frames: int | None = None,
+                 slab_threshold: int | None = None) -> None:
         self.settings = settings
         self.address = address
         self.chunk_planes = max(1, int(chunk_planes))
         self.chunk_frames = None if chunk_frames is None else max(1, int(chunk_frames))
         self.retries = int(retries)
+        # a refocus of an HDF5/Zarr Gamma above this many bytes is split into slabs of Gamma
+        # across the workers (cpi_cl.distributed.slabs; None: never)
+        self.slab_threshold = slab_threshold
         self.resources = {resource: 1} if resource else None
         self.max_jobs = max_jobs
         self.connect_timeout = connect_timeout
@@ -219,6 +224,22 @@ class DaskExecutor:
             dataset, ds_info = gamma, None
         else:
             dataset, ds_info = row["path"], info
+            from cpi_cl.distributed.slabs import start_refocus_distributed, use_slabs
+
+            if use_slabs(info=info, threshold_bytes=self.slab_threshold):
+                srun = start_refocus_distributed(
+                    self.client, row["path"], plan, unit=inputs.get("unit"), roots=self.roots,
+                    info=info, header={"shape": info["shape"]}, cancel=run.cancel,
+                    finish="results", results_folder=str(folder), gamma_sha256=True,
+                    retries=self.retries, resources=self.resources)
+                run.slabs = list(srun.slab_futures)
+                run.others.extend(srun.futures[len(srun.slab_futures):])  # sums, final
+                run.final = srun.final
+                self.runs[jid] = run
+                log.info("job submitted to dask in slabs of gamma",
+                         extra={"job_id": jid, "attempt": attempt, "planes": run.total,
+                                "slabs": len(run.slabs)})
+                return
         futures = []
         for start, stop in chunk_ranges(run.total, self.chunk_planes):
             spec = ChunkSpec(row["path"], plan, start, stop, str(chunks / chunk_name(start, stop)),
@@ -263,7 +284,9 @@ class DaskExecutor:
             shutil.rmtree(run.folder, ignore_errors=True)
             return
         done = (sum(1 for f in run.frame_chunks if f.status == "finished")
-                + sum(n for f, n in run.chunks if f.status == "finished"))
+                + sum(n for f, n in run.chunks if f.status == "finished")
+                + (run.total * sum(1 for f in run.slabs if f.status == "finished")
+                   // max(1, len(run.slabs))))  # slabs: each a share of every plane
         now = time.monotonic()
         if done != run.done or now - run.beat > self.settings.lease_seconds / 3:
             ok = store.heartbeat(run.id, run.attempt, self.id, self.settings.lease_seconds,

@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+from cpi_cl.cli import options
 from cpi_cl.errors import CPIError
 
 EXIT_FAILED, EXIT_CANCELLED = 1, 130
@@ -65,6 +66,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="chunk files (default SHARED_ROOT/.cpi-cl-chunks)")
     p.add_argument("--retries", type=int, default=None,
                    help="reruns of a failed task (default 2); lost workers are rerun by Dask")
+    p.add_argument("--slab-threshold", type=options.slab_threshold, default="2G", metavar="SIZE",
+                   help="refocus one dataset whose Gamma (chunked HDF5 or Zarr) exceeds SIZE in "
+                   "slabs across the workers, each reading its own rows (default 2G; 0: always; "
+                   "off: never)")
+    p.add_argument("--slab-rows", type=int, default=None, metavar="N",
+                   help="rows of Gamma's first axis per slab task (default: about 2 slabs per "
+                   "worker, at most 256 MiB each)")
     p.add_argument("--resource", default=None, metavar="NAME",
                    help="run chunks only on workers with this resource, e.g. GPU or OPENCL "
                    "(dask worker --resources GPU=1)")
@@ -313,7 +321,9 @@ def run(args: argparse.Namespace) -> int:
                 client.register_plugin(OpenCLPlugin(device=args.device, devices=devices))
                 runner = BatchRunner(client, jobs, roots=roots, scratch=scratch,
                                      chunk_planes=chunk_planes, retries=retries,
-                                     resource=args.resource or opts.get("resource"))
+                                     resource=args.resource or opts.get("resource"),
+                                     slab_threshold=args.slab_threshold,
+                                     slab_rows=args.slab_rows)
                 outcomes = runner.outcomes
                 if not (args.quiet or args.json):
                     print(f"cpi-cl batch: {len(pending)} to run, {len(jobs) - len(pending)} "

@@ -164,3 +164,19 @@ def add_plane_options(p: argparse.ArgumentParser) -> None:
         "view) or edge (the paper's x_j = x0 + j dx with x0 = -FOV/2, for comparison with "
         "published results)",
     )
+
+
+def slab_threshold(text: str) -> int | None:
+    """``--slab-threshold``: ``off`` -> None (never split one dataset into slabs), ``0`` ->
+    always (when its Gamma is chunked HDF5 or Zarr), else a size such as ``2G`` (bytes)."""
+    if text.strip().lower() == "off":
+        return None
+    if text.strip() == "0":
+        return 0
+    from cpi_cl.correlation.memory import parse_size
+    from cpi_cl.errors import CPIError
+
+    try:
+        return parse_size(text)
+    except CPIError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc

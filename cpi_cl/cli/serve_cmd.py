@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cpi_cl.cli import options
 from cpi_cl.errors import CPIError
 
 GiB = 1 << 30
@@ -82,6 +83,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dask-chunk-planes", type=int, default=8, help="planes per Dask task")
     p.add_argument("--dask-chunk-frames", type=int, default=None,
                    help="frames per correlation task of reconstruct jobs (default: a few tasks)")
+    p.add_argument("--dask-slab-threshold", type=options.slab_threshold, default="2G",
+                   metavar="SIZE",
+                   help="refocus one dataset whose Gamma (chunked HDF5 or Zarr) exceeds SIZE in "
+                   "slabs across the Dask workers (default 2G; 0: always; off: never)")
     p.set_defaults(func=run)
 
 
@@ -151,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         from server.dask_executor import attach
 
         attach(app, args.dask, chunk_planes=args.dask_chunk_planes,
-               chunk_frames=args.dask_chunk_frames)
+               chunk_frames=args.dask_chunk_frames, slab_threshold=args.dask_slab_threshold)
     print(f"cpi-cl service on http://{settings.host}:{settings.port}/ "
           f"(data in {settings.data_dir}{', no auth' if settings.no_auth else ''})", flush=True)
     serve(app, settings, args.log_level)

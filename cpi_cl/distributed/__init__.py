@@ -4,7 +4,9 @@ worker, chunk tasks that read and write shared storage, batch manifests, SLURM (
 See ``docs/cluster.md``. Modules: :mod:`~cpi_cl.distributed.plugin` (the worker plugin),
 :mod:`~cpi_cl.distributed.tasks` (the tasks), :mod:`~cpi_cl.distributed.chunks` (chunk files),
 :mod:`~cpi_cl.distributed.manifest` (manifests, resumption), :mod:`~cpi_cl.distributed.batch`
-(running a batch), :mod:`~cpi_cl.distributed.slurm` (``SLURMCluster`` configuration).
+(running a batch), :mod:`~cpi_cl.distributed.slabs` (one dataset in slabs across workers),
+:mod:`~cpi_cl.distributed.tiles` (one correlation in tiles x frame ranges),
+:mod:`~cpi_cl.distributed.slurm` (``SLURMCluster`` configuration).
 """
 
 from cpi_cl.extras import require

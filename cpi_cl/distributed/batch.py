@@ -58,7 +58,8 @@ class BatchRunner:
 
     def __init__(self, client, jobs: Sequence[BatchJob], *, roots: Sequence[str | Path],
                  scratch: str | Path, chunk_planes: int = DEFAULT_CHUNK_PLANES,
-                 retries: int = 2, resource: str | None = None) -> None:
+                 retries: int = 2, resource: str | None = None,
+                 slab_threshold: int | None = None, slab_rows: int | None = None) -> None:
         self.client = client
         self.jobs = list(jobs)
         self.roots = tuple(str(r) for r in roots)
@@ -71,6 +72,10 @@ class BatchRunner:
         self.outcomes: list[Outcome] = []
         self._by_key: dict[str, tuple[str, Outcome]] = {}
         self.futures: list = []
+        # one dataset across the workers (cpi_cl.distributed.slabs): Gamma above this many
+        # bytes, stored in HDF5/Zarr, is refocused in slabs (None: never)
+        self.slab_threshold, self.slab_rows = slab_threshold, slab_rows
+        self.slab_runs: list = []  # kept: their futures (reduction nodes too) stay wanted
 
     def scratch_of(self, job: BatchJob) -> Path:
         return self.scratch / f"{job.inputs_sha256[:24]}-{job.output.name}"
@@ -80,6 +85,22 @@ class BatchRunner:
         for job in self.jobs:
             if job.status == "skipped":
                 self.outcomes.append(Outcome(job, "skipped"))
+                continue
+            from cpi_cl.distributed.slabs import start_refocus_distributed, use_slabs
+
+            if use_slabs(job.dataset, threshold_bytes=self.slab_threshold):
+                run = start_refocus_distributed(
+                    self.client, str(job.dataset), job.plan, slab_rows=self.slab_rows,
+                    unit=job.unit, roots=self.roots, output=str(job.output), overwrite=True,
+                    finish="output", record=job.record(), cancel=self.cancel_name,
+                    retries=self.retries, resources=self.resources)
+                oc = Outcome(job, "pending", chunks=len(run.slabs))
+                self.outcomes.append(oc)
+                self.slab_runs.append(run)
+                for f in run.slab_futures:
+                    self._by_key[f.key] = ("slab", oc)
+                self._by_key[run.final.key] = ("output", oc)
+                self.futures.extend([*run.slab_futures, run.final])
                 continue
             folder = inside(self.scratch_of(job), self.roots)
             folder.mkdir(parents=True, exist_ok=True)
@@ -114,6 +135,9 @@ class BatchRunner:
             kind, oc = self._by_key[fut.key]
             if oc.status in ("failed", "cancelled"):
                 continue
+            if kind == "slab" and fut.status == "finished":  # a Stage1Partial: leave it there
+                oc.chunks_done += 1
+                continue
             res = None
             if fut.status == "finished":
                 try:
@@ -139,6 +163,10 @@ class BatchRunner:
                         on_planes(res["planes"])
                 else:
                     oc.status = "done"
+                    if oc.planes_done == 0:  # a slab job: its planes all come at the end
+                        oc.planes_done = oc.job.planes
+                        if on_planes is not None:
+                            on_planes(oc.job.planes)
                     oc.compute_seconds += res["seconds"]
                     oc.output_sha256 = res["output_sha256"]
                     if on_job is not None:
@@ -165,6 +193,8 @@ class BatchRunner:
         from distributed import Event
 
         Event(self.cancel_name, client=self.client).set()
+        for run in self.slab_runs:  # root first (distributed's cancel of shared dependents)
+            run.cancel()
         pending = [f for f in self.futures if not f.done()]
         if pending:
             self.client.cancel(pending)
