@@ -659,13 +659,28 @@ class OpenCLOperator:
         batches, h, fixed = fixed_for(h_limit)
         in_core_extra = nya * row_dev + min(nya, 8) * row_raw
         if fixed + in_core_extra > budget or eng.slab_rows is not None:
-            # streaming: H may take at most half of what is left beyond operators and stack,
-            # and must leave room for a slab of one row
+            # streaming: the batch size trades two device-memory streams. Each batch reads
+            # every slab (B x Gamma); each slab rewrites the H rows it touches, about all of
+            # them (S x H of all planes, read and written). Bigger batches mean fewer batches
+            # but less room for slabs; and with several batches (slab-outer) stage 2 reads H
+            # once per slab. Take the H cap with the least B * G + 3 * S * H_all (all planes
+            # in one batch when that is least)
             room = budget - ops_bytes - out_bytes
             one_plane = 4 * n_cols * max(rows_per_plane)
-            cap = max(one_plane, min(room // 2, room - per_row))
-            if h > cap:
-                batches, h, fixed = fixed_for(cap)
+            h_all = 4 * n_cols * n_rows
+            best = None
+            for cap in (h_limit, room // 2, int(room * 0.3), room // 6, one_plane):
+                cand = fixed_for(max(one_plane, min(cap, h_limit)))
+                rows = eng.slab_rows or (budget - cand[2]) // per_row
+                if rows < 1:
+                    continue
+                n_slabs = -(-nya // min(rows, nya))
+                cost = len(cand[0]) * nya * row_dev + (
+                    2 if len(cand[0]) == 1 else 3) * n_slabs * h_all
+                if best is None or cost < best[0]:
+                    best = (cost, cand)
+            if best is not None:
+                batches, h, fixed = best[1]
         plan = self._plan_slabs(budget, source, fixed, per_row, h, row_raw, in_core_extra, wy,
                                 batches)
         self.memory = plan
