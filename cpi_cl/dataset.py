@@ -104,10 +104,14 @@ class Dataset:
                    u)
 
     def with_unit(self, unit: object) -> Dataset:
-        """This dataset with its length unit set to ``unit`` (an override: nothing rescaled)."""
+        """This dataset with its length unit set to ``unit`` (an override: nothing rescaled). The
+        same Gamma: a digest already taken (e.g. by a mapped load's single pass) is kept."""
         from dataclasses import replace
 
-        return replace(self, unit=parse_unit(unit, "length unit"))
+        out = replace(self, unit=parse_unit(unit, "length unit"))
+        if "sha256" in self.__dict__:  # the cached_property's slot
+            out.__dict__["sha256"] = self.__dict__["sha256"]
+        return out
 
     @property
     def four_d(self) -> bool:

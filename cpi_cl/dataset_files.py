@@ -357,9 +357,12 @@ def _registered_npy(path: Path, limit: int, info: dict) -> np.ndarray:
     return np.load(path, mmap_mode="r", allow_pickle=False)
 
 
-def load_gamma(path: str | os.PathLike, info: dict, *, lazy: bool = False) -> Dataset:
+def load_gamma(path: str | os.PathLike, info: dict, *, lazy: bool = False,
+               mmap: bool = False) -> Dataset:
     """The full dataset, in a worker (``lazy``: an HDF5 or Zarr Gamma stays on disk as a
-    :class:`~cpi_cl.chunked.ChunkedGamma`, with the same checks).
+    :class:`~cpi_cl.chunked.ChunkedGamma`, with the same checks; ``mmap``: an HDF5 Gamma stored
+    contiguously is mapped read-only instead of copied, finiteness and the digest taken in one
+    pass — the service never rewrites a registered file in place, so the map stays valid).
 
     The file is read again as untrusted (defence in depth: a record validated by older code, or
     a file changed since): no external storage or links, and no more than the validated
@@ -371,7 +374,8 @@ def load_gamma(path: str | os.PathLike, info: dict, *, lazy: bool = False) -> Da
             arr = _registered_npy(p, limit, info)
             return Dataset.create(arr, info["pitch_a"], info["pitch_b"], info.get("offset_a"),
                                   info.get("offset_b"), unit=info.get("unit"))
-        ds = load_dataset(p, max_bytes=limit, lazy=lazy)
+        ds = load_dataset(p, max_bytes=limit, lazy=lazy,
+                          mmap=mmap and info["format"] in (".h5", ".hdf5"))
         if list(ds.gamma.shape) != list(info["shape"]):
             raise DatasetError(f"gamma is {list(ds.gamma.shape)}, registered as "
                                f"{info['shape']}")

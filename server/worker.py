@@ -245,7 +245,7 @@ class Worker:
         else:
             ds = load_mapped_gamma(row["path"], info)
         if inputs.get("unit"):  # the job's override of the dataset's length unit
-            ds = with_unit(ds, inputs["unit"])
+            ds = ds.with_unit(inputs["unit"])
         # the plan built once when the job was submitted (an older job's: built now)
         plan = job_plan(job, ds)
         return refocus_stack(ds, plan, self.engine, progress=progress)
@@ -253,37 +253,10 @@ class Worker:
 
 def load_mapped_gamma(path: str | os.PathLike, info: dict):
     """The job's dataset as :func:`cpi_cl.dataset_files.load_gamma` reads it (the file read
-    again as untrusted: no external storage or links, at most the validated uncompressed size,
-    errors without the server's folders), but an HDF5 Gamma stored contiguously is *mapped*
-    (``load_dataset(..., mmap=True)``, as ``cpi-cl refocus`` does): no copy of Gamma in the
-    worker, finiteness checked and the provenance hash taken in one pass over the file's pages
-    (issue 13). The service never rewrites a registered dataset's file in place, so the mapping
-    cannot be truncated under the worker (an unlinked file stays mapped)."""
-    from cpi_cl.dataset import load_dataset
-    from cpi_cl.dataset_files import validated_bytes
-    from cpi_cl.errors import DatasetError
-    from cpi_cl.safeio import strip_path
-    from cpi_cl.units import UNKNOWN
-
-    if info.get("format") not in (".h5", ".hdf5"):
-        return load_gamma(path, info)
-    p = Path(path)
-    try:
-        ds = load_dataset(p, max_bytes=validated_bytes(info), mmap=True)
-    except (OSError, ValueError, KeyError, EOFError, RuntimeError) as exc:  # DatasetError too
-        raise DatasetError(strip_path(str(exc), p)) from exc
-    if ds.unit == UNKNOWN and info.get("unit"):  # given at upload for a file that lacks it
-        ds = with_unit(ds, info["unit"])
-    return ds
-
-
-def with_unit(ds, unit: str):
-    """``ds.with_unit(unit)`` keeping the provenance hash that the mapped load took in its pass
-    over Gamma (a new Dataset would hash Gamma again)."""
-    out = ds.with_unit(unit)
-    if "sha256" in ds.__dict__ and out.gamma is ds.gamma:
-        out.__dict__["sha256"] = ds.__dict__["sha256"]  # the cached_property's slot
-    return out
+    again as untrusted), with an HDF5 Gamma stored contiguously *mapped* as ``cpi-cl refocus``
+    does: no copy of Gamma in the worker, finiteness and the provenance hash in one pass over the
+    file's pages (issue 13)."""
+    return load_gamma(path, info, mmap=True)
 
 
 def correlate(frames, info: dict, inputs: dict):
