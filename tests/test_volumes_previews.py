@@ -130,3 +130,23 @@ def test_cli_refocus_info_preview(scene, tmp_path):
     res = cli("info", str(junk))
     assert res.returncode == 2 and "not an OpenEXR" in res.stderr
     assert cli("info", str(tmp_path / "x.unknown")).returncode == 2
+
+
+def test_preview_labels_never_draw_a_missing_glyph_box():
+    """Pillow's bundled font has no ``µ``: labels spell it so that "z (µm)" is not drawn as
+    "z (▯m)" (every character drawn must have a glyph of its own)."""
+    import numpy as np
+
+    from cpi_cl.volumes.render import _font, drawable
+
+    font = _font(14)
+
+    def mask(ch: str):
+        m = font.getmask(ch)
+        return m.size, bytes(np.asarray(m, dtype=np.uint8).ravel())
+
+    box = mask("\uffff")
+    for label in ("z (µm)", "5 µm", "190 μm", "z (mm)"):
+        drawn = drawable(label, font)
+        assert all(mask(ch) != box for ch in drawn if not ch.isspace()), (label, drawn)
+        assert drawn in (label, label.replace("µ", "u").replace("μ", "u")), (label, drawn)

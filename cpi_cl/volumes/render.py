@@ -91,6 +91,22 @@ def _font(size: int):
     return ImageFont.load_default(size=size)
 
 
+def drawable(text: str, font) -> str:
+    """``text`` with characters the font has no glyph for spelled in ASCII (Pillow's bundled
+    font lacks ``µ``: ``"5 µm"`` would be drawn as ``"5 ▯m"``, so it becomes ``"5 um"``)."""
+    import numpy as np
+
+    def mask(ch: str):
+        m = font.getmask(ch)
+        return m.size, bytes(np.asarray(m, dtype=np.uint8).ravel())
+
+    missing = mask("\uffff")  # a code point no font has: its mask is the "no glyph" box
+    for ch, ascii_form in (("µ", "u"), ("μ", "u")):
+        if ch in text and mask(ch) == missing:
+            text = text.replace(ch, ascii_form)
+    return text
+
+
 def to_pil(pixels: np.ndarray, zoom: int):
     """Greyscale ``[h, w]`` or RGB ``[h, w, 3]`` uint8 as an RGB PIL image zoomed ``zoom``x."""
     from PIL import Image
@@ -129,8 +145,9 @@ def label_text(img, text: str, xy: tuple[int, int], size: int | None = None) -> 
 
     size = size or max(10, min(img.size) // 22)
     d = ImageDraw.Draw(img)
-    d.text(xy, text, fill=(255, 255, 255), font=_font(size), stroke_width=max(1, size // 8),
-           stroke_fill=(0, 0, 0))
+    font = _font(size)
+    d.text(xy, drawable(text, font), fill=(255, 255, 255), font=font,
+           stroke_width=max(1, size // 8), stroke_fill=(0, 0, 0))
 
 
 def colorbar(height: int, lo: float, hi: float, unit: str, width: int = 90):
@@ -150,7 +167,8 @@ def colorbar(height: int, lo: float, hi: float, unit: str, width: int = 90):
         v = hi + frac * (lo - hi)
         d.line([(22, y), (28, y)], fill=(255, 255, 255))
         d.text((30, y - size // 2), f"{v:.4g}", fill=(255, 255, 255), font=_font(size))
-    d.text((6, 2), f"z ({symbol(unit)})", fill=(255, 255, 255), font=_font(size))
+    d.text((6, 2), drawable(f"z ({symbol(unit)})", _font(size)), fill=(255, 255, 255),
+           font=_font(size))
     return img
 
 
