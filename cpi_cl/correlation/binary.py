@@ -37,6 +37,9 @@ Tiling (the kernels' header has the details):
   Work-groups of one work-item (PoCL runs a work-group per thread; a larger group only adds its
   work-item loop, and 4 x 4 tiles of ``ulong8`` in large groups crashed PoCL's work-group
   stack).
+  Each launch's tile setup and final reduction are amortised over the block's words: blocks
+  of 16384 frames (256 words per pixel, :data:`DEFAULT_BLOCK_FRAMES`) ran 128 x 128 ROIs at
+  5.0 G word-ops/s where blocks of 4096 frames gave 1.7-2.2 G.
 * GPUs (``variant="tiled"``): word-major words ``[word][pixel]`` so that consecutive work-items
   load consecutive pixels (coalesced); an ``LX x LY`` work-group stages ``KW`` = 16 words of its
   ``4 LY`` rows and ``4 LX`` columns in local memory per step and every work-item keeps a 4 x 4
