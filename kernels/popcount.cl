@@ -119,9 +119,10 @@ inline VT widen_bytes(VT b)
 #endif
 #define STEP (1 << CSA_LEVELS) /* vectors per inner step */
 
-/* global size (ceil((rows_b - b0) / TB), ceil(rows_a / TA)); A, B pixel-major with ldw words per
- * pixel (ldw a multiple of VW * STEP), n_vec = words used / VW (a multiple of STEP); rows
- * a0 .. a0 + rows_a of A against columns b0 .. rows_b - 1 of B are added into C[rows_a][ldc]. CSA_LEVELS 0: the byte counts of each AND are summed; 1 or 2: Harley-Seal carry-save
+/* global size (ceil((rows_b - b0) / TB), ceil(rows_a / TA)) or more; A, B pixel-major with ldw
+ * words per pixel (ldw a multiple of VW * STEP), n_vec = words used / VW (a multiple of STEP);
+ * rows a0 .. a0 + rows_a of A against columns b0 .. rows_b - 1 of B (rows_b: the end of the
+ * band) are added into C[rows_a][ldc]. CSA_LEVELS 0: the byte counts of each AND are summed; 1 or 2: Harley-Seal carry-save
  * adders fold 2 or 4 ANDs into one word of weight 2 or 4 before it is counted (the carries of
  * lower weight stay in registers until the end). */
 __kernel void cooc_vec(const int n_vec, const int ldw,

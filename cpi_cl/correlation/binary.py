@@ -313,10 +313,11 @@ class CooccurrenceCounter:
                     # core's cache while every tile of A rows passes over it
                     nb = self._col_band(kb)
                     for b0 in range(0, self.p_b, nb):
-                        gs = (-(-min(nb, self.p_b - b0) // self.tb), -(-real // self.ta))
+                        b1 = min(b0 + nb, self.p_b)  # the kernel stops at the band's end
+                        gs = (-(-(b1 - b0) // self.tb), -(-real // self.ta))
                         ev = self.kernel(q, gs, self.local, np.int32(ka // self.vw),
                                          np.int32(ka), ba, np.int32(r0), np.int32(real), bb,
-                                         np.int32(self.p_b), np.int32(b0), buf,
+                                         np.int32(b1), np.int32(b0), buf,
                                          np.int32(self.ldb))
                         self._events.append(ev)
                     continue
