@@ -11,10 +11,11 @@
  *              a work-item owns a TA x TB tile of pixel pairs and walks the words in VW-wide
  *              vectors (ulongVW: 8 x 64 bits = one AVX-512 register), so each step is TA + TB
  *              vector loads for TA * TB vector AND + bit counts: the count of the tile stays in
- *              registers, no local memory, no barriers (a CPU's caches do the staging; the
- *              host launches it over bands of B's columns that fit a core's L2). The bit count
- *              is the SWAR one written out (SWAR=1: shifts, masks, adds on whole vectors) with
- *              byte-wide partial sums widened only every FLUSH steps, and CSA_LEVELS (default 2)
+ *              registers, no local memory, no barriers (a CPU's caches do the staging; on
+ *              PoCL the host launches it over bands of B's columns that fit a core's L2). The
+ *              bit count is the SWAR one written out (SWAR=1: shifts, masks, adds on whole
+ *              vectors) with byte-wide partial sums widened only every FLUSH steps, and
+ *              CSA_LEVELS (default 2)
  *              levels of Harley-Seal carry-save adders fold 2^CSA_LEVELS ANDs into one word of
  *              that weight before it is counted (about 8 instead of 12 vector operations per
  *              word). The builtin popcount (SWAR=0) is what PoCL 3.0 lowers to a nibble table
@@ -102,7 +103,8 @@ inline VT count_bytes(VT x)
     return (x + (x >> (VT)4)) & (VT)M4;
 }
 
-/* the sum of the byte fields of each lane (bytes <= 248): two widening steps, then the low 16 bits */
+/* the sum of the byte fields of each lane (bytes <= 248): two widening steps, then the low
+ * 16 bits */
 inline VT widen_bytes(VT b)
 {
     VT y = (b & (VT)M8) + ((b >> (VT)8) & (VT)M8);
@@ -122,9 +124,9 @@ inline VT widen_bytes(VT b)
 /* global size (ceil((rows_b - b0) / TB), ceil(rows_a / TA)) or more; A, B pixel-major with ldw
  * words per pixel (ldw a multiple of VW * STEP), n_vec = words used / VW (a multiple of STEP);
  * rows a0 .. a0 + rows_a of A against columns b0 .. rows_b - 1 of B (rows_b: the end of the
- * band) are added into C[rows_a][ldc]. CSA_LEVELS 0: the byte counts of each AND are summed; 1 or 2: Harley-Seal carry-save
- * adders fold 2 or 4 ANDs into one word of weight 2 or 4 before it is counted (the carries of
- * lower weight stay in registers until the end). */
+ * band) are added into C[rows_a][ldc]. CSA_LEVELS 0: the byte counts of each AND are summed;
+ * 1 or 2: Harley-Seal carry-save adders fold 2 or 4 ANDs into one word of weight 2 or 4
+ * before it is counted (the carries of lower weight stay in registers until the end). */
 __kernel void cooc_vec(const int n_vec, const int ldw,
                        __global const ulong *A, const int a0, const int rows_a,
                        __global const ulong *B, const int rows_b, const int b0,

@@ -30,8 +30,9 @@ Tiling (the kernels' header has the details):
   steps; nothing leaves registers until the tile is done (no local memory, no barriers: the
   cache is the staging area). The host launches the kernel over bands of columns of ``C`` whose
   words of B fit a core's L2 (512 KiB), so each tile of A rows passes over a cached band
-  instead of streaming all of B from L3 (1.24x at 64 x 64 ROIs x 16384 frames and 1.26x at
-  96 x 96 x 4096 on PoCL here, interleaved A/B runs; neutral on Intel's runtime). PoCL 3.0
+  instead of streaming all of B from L3 (PoCL: 1.24x at 64 x 64 ROIs x 16384 frames and 1.26x
+  at 96 x 96 x 4096 in interleaved A/B runs, 1.5x in the benchmark; Intel's CPU runtime ran
+  0.54x with them, its launches cost more, so only PoCL gets bands by default). PoCL 3.0
   lowers the builtin ``popcount`` to a nibble table plus a horizontal add per word on 256-bit
   halves: 0.4-0.7x the written-out form there (``benchmarks/bench_popcount.py``).
   Work-groups of one work-item (PoCL runs a work-group per thread; a larger group only adds its
@@ -172,12 +173,12 @@ class CooccurrenceCounter:
     ``vec_options``: overrides of :data:`VEC_OPTIONS` (e.g. ``{"SWAR": 0, "CSA_LEVELS": 0}``:
     the builtin popcount; the benchmark compares them); ``col_band_bytes``: the CPU kernel runs
     over columns of ``C`` in bands whose words of B take at most this many bytes (0: one launch
-    over all columns)."""
+    over all columns; default :data:`DEFAULT_COL_BAND_BYTES` on PoCL, 0 elsewhere)."""
 
     def __init__(self, rt, p_a: int, p_b: int, *, variant: str | None = None,
                  word_bits: int = 64, band_bytes: int = DEFAULT_BAND_BYTES,
                  vec_options: dict | None = None,
-                 col_band_bytes: int = DEFAULT_COL_BAND_BYTES) -> None:
+                 col_band_bytes: int | None = None) -> None:
         import pyopencl as cl
 
         if variant is None:
@@ -189,6 +190,9 @@ class CooccurrenceCounter:
         if variant == "vec" and word_bits != 64:
             raise CPIError("the CPU popcount kernel reads 64-bit words (word_bits=64)")
         self.rt, self.variant, self.word_bits = rt, variant, int(word_bits)
+        if col_band_bytes is None:  # PoCL: 1.24-1.5x with bands; Intel's runtime: 0.5x
+            pocl = "portable computing language" in rt.device.platform.name.lower()
+            col_band_bytes = DEFAULT_COL_BAND_BYTES if pocl else 0
         self.col_band_bytes = int(col_band_bytes)
         self.p_a, self.p_b = int(p_a), int(p_b)
         if self.p_a < 1 or self.p_b < 1:
