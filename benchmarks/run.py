@@ -110,7 +110,7 @@ def worker_opencl(case: str, repeats: int) -> dict:
     from cpi_cl.refocus import refocus_stack
 
     ds, plan, c = make_case(case)
-    engine = OpenCLEngine()
+    engine = OpenCLEngine(profile=True)  # the table's per-kernel rows come from its events
     t0 = time.perf_counter()
     refocus_stack(ds, plan, engine)  # warm-up: kernel build (or PoCL cache hit), first touch
     first = time.perf_counter() - t0

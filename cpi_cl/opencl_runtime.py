@@ -69,7 +69,8 @@ def _force_gpu_path() -> bool:
 
 @dataclass
 class Runtime:
-    """A context with one in-order queue (profiling enabled) on one device.
+    """A context with one in-order queue (profiling unless ``create_runtime(profile=False)``)
+    on one device.
 
     ``choice`` says why this device was chosen; ``force_gpu_path`` (from ``CPI_CL_FORCE_GPU_PATH``
     at creation) makes :attr:`is_cpu` false on any device."""
@@ -327,8 +328,11 @@ def _device_from_spec(platforms, spec: str):
 _DEFAULT: Runtime | None = None
 
 
-def create_runtime(device: str | None = None) -> Runtime:
-    """A new runtime; ``device`` uses ``PYOPENCL_CTX`` syntax and overrides the environment."""
+def create_runtime(device: str | None = None, *, profile: bool = True) -> Runtime:
+    """A new runtime; ``device`` uses ``PYOPENCL_CTX`` syntax and overrides the environment.
+    ``profile``: its queue records event times — on by default because the correlation's
+    diagnostics report the product kernels' device seconds from them; the refocus engine opens
+    its own queue and profiles only when asked (``OpenCLEngine(profile=True)``)."""
     try:
         import pyopencl as cl
     except ImportError as exc:  # pragma: no cover - dependency of the package
@@ -353,7 +357,8 @@ def create_runtime(device: str | None = None) -> Runtime:
         else:
             dev, why = _default_device(platforms)
         ctx = cl.Context([dev])
-        queue = cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
+        props = cl.command_queue_properties.PROFILING_ENABLE if profile else 0
+        queue = cl.CommandQueue(ctx, properties=props)
     except cl.Error as exc:
         raise DeviceError(f"cannot open OpenCL device ({spec or 'default'}): {exc}") from exc
     rt = Runtime(ctx, queue, dev, choice=why)
