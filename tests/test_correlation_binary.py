@@ -391,3 +391,29 @@ def test_hostile_inputs_raise_typed_errors(rng, runtime):
             BinaryCorrelator(lay, lay, runtime=runtime, kappa=0, differential=True)
     finally:
         corr.close()
+
+
+def test_cpi_cl_correlate_takes_the_popcount_path_for_one_bit_frames(tmp_path, rng):
+    """``cpi-cl correlate`` on bit-packed frames runs the exact popcount path by itself (``auto``),
+    ``--path popcount`` forces it for uint8 0/1 frames; both equal the float64 definition."""
+    from cpi_cl.cli.main import main
+    from cpi_cl.correlation import read_result
+
+    n, (h, w) = int(rng.integers(70, 200)), (4, 9)
+    a = (rng.random((n, h, w)) < 0.3).astype(np.uint8)
+    b = (rng.random((n, h, w)) < 0.4).astype(np.uint8)
+    fa, fb = a.reshape(n, -1).astype(np.float64), b.reshape(n, -1).astype(np.float64)
+    want = (fa.T @ fb / n - np.outer(fa.mean(0), fb.mean(0))).reshape(h, w, h, w)
+    np.save(tmp_path / "a.npy", a)
+    np.save(tmp_path / "b.npy", b)
+    np.save(tmp_path / "pa.npy", np.packbits(a, axis=-1))
+    np.save(tmp_path / "pb.npy", np.packbits(b, axis=-1))
+    runs = {"packed": [str(tmp_path / "pa.npy"), str(tmp_path / "pb.npy"), "--bit-packed", str(w)],
+            "forced": [str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "--path", "popcount"]}
+    for name, args in runs.items():
+        out = tmp_path / f"{name}.h5"
+        assert main(["correlate", *args, "-o", str(out), "--pitch-a", "1", "--pitch-b", "1",
+                     "--quiet"]) == 0
+        res = read_result(out)
+        assert res.compute_path == "opencl-popcount", (name, res.compute_path)
+        assert np.linalg.norm(res.gamma - want) <= 2e-7 * np.linalg.norm(want), name

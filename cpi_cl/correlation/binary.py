@@ -668,9 +668,9 @@ class BinaryCorrelator:
                  device: str | None = None, runtime=None, band_bytes: int = DEFAULT_BAND_BYTES,
                  extra_frame_bytes: int = 0, differential: bool = False,
                  variant: str | None = None) -> None:
-        from cpi_cl.correlation.correlator import QUANTITIES, check_differential
         from cpi_cl.correlation.memory import default_budget
         from cpi_cl.correlation.moments import MomentState
+        from cpi_cl.correlation.result import QUANTITIES, check_differential
 
         if kappa not in (0, 1):
             raise CPIError(f"kappa must be 0 or 1, got {kappa}")
@@ -757,7 +757,7 @@ class BinaryCorrelator:
     def update(self, frames_a, frames_b=None) -> None:
         """Add frames (storage layout, full sensor); ``frames_b=None``: both detectors are ROIs
         of ``frames_a``."""
-        from cpi_cl.correlation.correlator import _frame_format_ok
+        from cpi_cl.correlation.result import _frame_format_ok
 
         if self._closed:
             raise CPIError("this correlator has been finished; start a new one")
@@ -860,13 +860,13 @@ class BinaryCorrelator:
         """The :class:`~cpi_cl.correlation.CorrelationResult` of the frames so far (``copy``
         is accepted for the float correlator's signature; ``copy=False`` also frees the
         device counts)."""
-        from cpi_cl.correlation.correlator import (
+        from cpi_cl.correlation.memory import peak_rss
+        from cpi_cl.correlation.moments import MomentState, finalize_inplace
+        from cpi_cl.correlation.result import (
             FINALIZE_ROWS,
             CorrelationResult,
             bucket_images,
         )
-        from cpi_cl.correlation.memory import peak_rss
-        from cpi_cl.correlation.moments import MomentState, finalize_inplace
 
         if self.state.n == 0:
             raise FramesError("no frames have been correlated (empty stack)")

@@ -335,7 +335,7 @@ def band_rows(lda: int, ldb: int, band_bytes: int, rt: Runtime) -> int:
 # ------------------------------------------------------------------------------------------------
 # choosing the path
 # ------------------------------------------------------------------------------------------------
-PATHS = ("auto", "numpy", "opencl", "measure")
+PATHS = ("auto", "numpy", "opencl", "measure", "popcount")
 
 
 def _gemm_opencl_seconds(rt: Runtime, pa: int, pb: int, k: int, repeats: int = 2) -> float:
@@ -433,6 +433,9 @@ def choose_path(requested: str, p_a: int, p_b: int, runtime_factory) -> tuple[st
     docstring; ``measure`` calibrates on any device."""
     if requested not in PATHS:
         raise CPIError(f"unknown compute path {requested!r} (use {', '.join(PATHS)})")
+    if requested == "popcount":  # chosen before a float correlator exists (binary.use_popcount)
+        raise CPIError("--path popcount (exact 1-bit correlation) runs in one process, in core; "
+                       "this run (tiles out of core) uses the float paths: use --path auto")
     if requested == "numpy":
         return "numpy-blas", "requested (--path numpy)", {}, None
     try:

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl.atomic import atomic_path
+from cpi_cl.correlation.binary import BinaryCorrelator, use_popcount
 from cpi_cl.correlation.correlator import (
     FINALIZE_ROWS,
     QUANTITIES,
@@ -88,7 +89,8 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
     if not 0 <= start < stop <= n:
         raise CPIError(f"frame range {start}:{stop} is empty or outside the {n} frames")
     raw_bytes = source_a.frame_bytes + (0 if same else sb.frame_bytes)
-    corr = Correlator(layout_a, layout_b, source_a.dtype, sb.dtype, path=path,
+    cls = BinaryCorrelator if use_popcount(path, source_a, sb) else Correlator
+    corr = cls(layout_a, layout_b, source_a.dtype, sb.dtype, path=path,
                       memory_budget=memory_budget, chunk_frames=chunk_frames, device=device,
                       runtime=runtime, extra_frame_bytes=2 * raw_bytes,
                       differential=differential)

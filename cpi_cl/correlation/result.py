@@ -1,0 +1,131 @@
+"""The record of one correlation (:class:`CorrelationResult`) and the checks both correlators
+share (the float :class:`~cpi_cl.correlation.correlator.Correlator` and the popcount
+:class:`~cpi_cl.correlation.binary.BinaryCorrelator`): a module below both, so neither imports
+the other's module to build its result."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cpi_cl import __version__
+from cpi_cl.correlation.layout import DetectorLayout
+from cpi_cl.correlation.moments import MomentState
+from cpi_cl.correlation.sources import packed_row_bytes, storage_dtype
+from cpi_cl.errors import CPIError, FramesError
+from cpi_cl.units import UNKNOWN
+
+QUANTITIES = ("gamma", "g2-1")
+FINALIZE_ROWS = 256
+
+
+@dataclass
+class CorrelationResult:
+    """Gamma (or g2 - 1) with everything needed to use and audit it.
+
+    ``gamma`` float32 in the module's axis order; ``mean_*`` and ``pseudo_ghost_*`` float64
+    binned images of each detector (``pseudo_ghost_a[r_a] = sum_rb Gamma(r_a, r_b)`` of Gamma
+    with ``kappa``, also when g2 - 1 is stored); ``frame_sums_*`` float64 per-frame sums of the
+    binned ROI (drift; the buckets ``S_A``, ``S_B`` of a differential Gamma); pitches ``(y, x)``
+    of the binned pixels in detector length units, ``unit`` (:mod:`cpi_cl.units`: ``um``, ``mm``...
+    or ``unknown``). ``differential``: Gamma is Gamma_diff, with
+    ``buckets`` its diagnostics (:func:`~cpi_cl.correlation.moments.bucket_diagnostics`: ``k_a``
+    and ``cov_a_bucket`` images of D_A's shape, ``k_b``, ``cov_b_bucket`` of D_B's, scalars).
+    """
+
+    gamma: np.ndarray
+    quantity: str
+    kappa: int
+    n_frames: int
+    mean_a: np.ndarray
+    mean_b: np.ndarray
+    pseudo_ghost_a: np.ndarray
+    pseudo_ghost_b: np.ndarray
+    frame_sums_a: np.ndarray
+    frame_sums_b: np.ndarray
+    layout_a: dict
+    layout_b: dict
+    pitch_a: tuple[float, float]
+    pitch_b: tuple[float, float]
+    offset_a: tuple[float, float] = (0.0, 0.0)
+    offset_b: tuple[float, float] = (0.0, 0.0)
+    compute_path: str = ""
+    path_reason: str = ""
+    device: str = ""
+    calibration: dict = field(default_factory=dict)
+    inputs: list[dict] = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+    g2_undefined: int = 0
+    created: str = ""
+    software: str = f"cpi-cl {__version__}"
+    differential: bool = False
+    buckets: dict = field(default_factory=dict)
+    unit: str = UNKNOWN
+
+    def to_dataset(self):
+        """The :class:`cpi_cl.dataset.Dataset` that refocusing reads."""
+        from cpi_cl.dataset import Dataset
+
+        return Dataset.create(self.gamma, self.pitch_a, self.pitch_b, self.offset_a,
+                              self.offset_b, unit=self.unit)
+
+    def summary(self) -> dict:
+        """A JSON-friendly summary (no arrays)."""
+        return {
+            "quantity": self.quantity,
+            "kappa": self.kappa,
+            "differential": self.differential,
+            "frames": self.n_frames,
+            "gamma_shape": list(self.gamma.shape),
+            "shape_a": self.layout_a["shape"],
+            "shape_b": self.layout_b["shape"],
+            "pitch_a": list(self.pitch_a),
+            "pitch_b": list(self.pitch_b),
+            "unit": self.unit,
+            "compute_path": self.compute_path,
+            "path_reason": self.path_reason,
+            "device": self.device,
+            "calibration": self.calibration,
+            "g2_undefined": self.g2_undefined,
+            "inputs": self.inputs,
+            **self.stats,
+        }
+
+
+def _frame_format_ok(layout: DetectorLayout, dtype: np.dtype, frames: np.ndarray, who: str):
+    if frames.ndim != layout.ndim + 1:
+        raise FramesError(f"{who}: expected frames [frame, {'y, ' if layout.ndim == 2 else ''}x]"
+                          f", got shape {frames.shape}")
+    h, w = layout.sensor
+    want = ((w,) if layout.ndim == 1 else (h, w))
+    if layout.packed:
+        want = (*want[:-1], packed_row_bytes(w))
+    if tuple(frames.shape[1:]) != want:
+        raise FramesError(f"{who}: frames of shape {tuple(frames.shape[1:])}, the layout expects "
+                          f"{want}")
+    if storage_dtype(frames.dtype, who) != dtype:
+        raise FramesError(f"{who}: dtype {frames.dtype} differs from the declared {dtype}")
+
+
+def check_differential(differential: bool, kappa: int) -> None:
+    """Refuse ``differential`` with ``kappa=0``: the mean products cancel in Gamma_diff, so it is
+    the kappa = 1 form only."""
+    if differential and int(kappa) != 1:
+        raise CPIError("--differential is the kappa = 1 form (the <I_A><I_B> terms cancel in "
+                       "it); kappa 0 is not defined for it")
+
+
+def bucket_images(state: MomentState, la: DetectorLayout, lb: DetectorLayout) -> dict:
+    """:func:`~cpi_cl.correlation.moments.bucket_diagnostics` with the per-pixel vectors shaped
+    as each detector's binned image; zero mean buckets raise :class:`FramesError`."""
+    from cpi_cl.correlation.moments import bucket_diagnostics
+
+    try:
+        diag = bucket_diagnostics(state)
+    except FramesError as exc:
+        raise FramesError(f"differential correlation: {exc}") from exc
+    for key, shape in (("k_a", la.shape), ("cov_a_bucket", la.shape), ("k_b", lb.shape),
+                       ("cov_b_bucket", lb.shape)):
+        diag[key] = diag[key].reshape(shape)
+    return diag
