@@ -30,6 +30,9 @@ class Settings:
     workers: int | None = None  #: None: one per OpenCL device
     no_auth: bool = False
     engine: str = "opencl"
+    #: bytes one job's refocus may hold, host and device (None: the engine's default, half the
+    #: available memory); a chunked HDF5/Zarr Gamma above it is streamed in slabs
+    memory_budget: int | None = None
     shared_root: Path | None = None
     max_upload_bytes: int = 64 * GiB
     max_dataset_bytes: int = 64 * GiB  #: uncompressed bytes of one dataset's primary array

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import re
 import shutil
@@ -116,7 +117,9 @@ class Worker:
         self.stop = threading.Event()
         # the one engine factory; the OpenCL engine reports progress after every plane (and a
         # cancel raised from that report stops it there) while it reads gamma once per batch
-        self.engine = make_engine(settings.engine)
+        options = {} if settings.engine == "reference" else \
+            {"memory_budget": settings.memory_budget}
+        self.engine = make_engine(settings.engine, **options)
 
     def serve(self) -> None:
         device = self.engine.device_description()
@@ -232,6 +235,14 @@ class Worker:
             for p in job_dir.glob(pattern):
                 shutil.rmtree(p, ignore_errors=True)
 
+    def _streamed(self, info: dict) -> bool:
+        """Whether the job's Gamma is opened lazily and refocused in slabs: stored chunked (HDF5
+        or Zarr) and larger than the engine's memory budget (``serve --memory-budget``)."""
+        choice = getattr(self.engine, "memory_budget_choice", None)
+        if choice is None or info.get("format") not in (".h5", ".hdf5", ".zip"):
+            return False
+        return _gamma_bytes(info) > choice()[0]
+
     def compute(self, job: dict, progress):
         from cpi_cl.refocus import refocus_stack
 
@@ -242,13 +253,26 @@ class Worker:
         info = row["info"]
         if job["process"] == "reconstruct":
             ds = correlate(load_frames(row["path"], info), info, inputs)
+        elif self._streamed(info):
+            ds = load_gamma(row["path"], info, lazy=True)  # read slab by slab, never whole
         else:
             ds = load_mapped_gamma(row["path"], info)
         if inputs.get("unit"):  # the job's override of the dataset's length unit
             ds = ds.with_unit(inputs["unit"])
         # the plan built once when the job was submitted (an older job's: built now)
         plan = job_plan(job, ds)
-        return refocus_stack(ds, plan, self.engine, progress=progress)
+        stack = refocus_stack(ds, plan, self.engine, progress=progress)
+        memory = getattr(self.engine, "last_memory_plan", None)
+        if memory is not None:
+            log.info("refocus memory plan", extra={
+                "job": job["id"], "in_core": memory.in_core, "slabs": memory.n_slabs,
+                "gamma_lazy": bool(getattr(ds.gamma, "is_lazy", False)),
+                "budget": memory.budget, "peak_bytes": memory.peak_bytes})
+        return stack
+
+
+def _gamma_bytes(info: dict) -> int:
+    return 4 * math.prod(int(n) for n in info.get("shape", ()))
 
 
 def load_mapped_gamma(path: str | os.PathLike, info: dict):

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from cpi_cl.cli import options
+from cpi_cl.correlation.memory import parse_size
 from cpi_cl.errors import CPIError
 
 GiB = 1 << 30
@@ -31,6 +32,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="folder whose files may be registered as datasets without upload")
     p.add_argument("--max-upload-gib", type=float, default=d.max_upload_bytes / GiB,
                    help="largest file one upload may declare, in GiB (default %(default)g)")
+    p.add_argument("--memory-budget", default=None, metavar="SIZE",
+                   help="bytes one job's refocus may hold, host and device together (512M, 4G; "
+                   "default: half the available memory): a chunked HDF5 or Zarr Gamma larger "
+                   "than fits is read and refocused slab by slab")
     p.add_argument("--max-dataset-bytes", type=int, default=d.max_dataset_bytes,
                    help="uncompressed bytes of one dataset's Gamma or frame stack (a small "
                    "compressed upload can declare a huge array; default %(default)s)")
@@ -115,6 +120,7 @@ def settings_from_args(args: argparse.Namespace):
         data_dir=(args.data_dir or default_data_dir()).resolve(),
         host=args.host, port=args.port, workers=args.workers, no_auth=args.no_auth,
         engine=args.engine,
+        memory_budget=None if args.memory_budget is None else parse_size(args.memory_budget),
         shared_root=None if args.shared_root is None else args.shared_root.resolve(),
         max_upload_bytes=int(args.max_upload_gib * GiB),
         max_dataset_bytes=args.max_dataset_bytes,
