@@ -17,8 +17,10 @@ already has its sha256 (``GET /datasets?sha256=``).
 from __future__ import annotations
 
 import base64
+import contextlib
 import hashlib
 import os
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -35,25 +37,55 @@ from cpi_cl.hashing import sha256_file
 SUFFIX_FORMATS: tuple[tuple[str, str], ...] = tuple(DOWNLOAD_SUFFIXES.items())
 
 
-#: dataset names the service cannot take: a Zarr store is a folder (or a zip of one), and the
-#: service's datasets are single .npz, .h5/.hdf5 or .npy files (.tif/.npy frames)
-UNSUPPORTED_DATASETS = (".zarr", ".zarr.zip")
+#: a Zarr v3 group given as a folder is zipped (stored, deterministic) before the upload; a
+#: ``.zarr.zip`` goes as is (the service reads Zarr v3 zips, checked chunk by chunk)
+ZARR_FOLDER, ZARR_ZIP = ".zarr", ".zarr.zip"
 
 
 def check_uploadable(path: str | os.PathLike) -> Path:
-    """``path`` as a Path if it is a single file the service may take; CPIError (with what to
-    do instead) for a folder or a Zarr store, FileNotFoundError if it does not exist."""
+    """``path`` as a Path if the service may take it: one dataset file, or a Zarr v3 group
+    folder ``NAME.zarr`` (zipped for the upload, :func:`zipped_zarr`); CPIError (with what to do
+    instead) for another folder, FileNotFoundError if it does not exist."""
     p = Path(path)
-    name = p.name.lower().rstrip("/")
-    if name.endswith(UNSUPPORTED_DATASETS):
-        raise CPIError(f"{p.name}: the service does not accept Zarr datasets; upload the "
-                       "dataset as one .npz or .h5 file (cpi-cl correlate -o NAME.h5 writes one)")
     if p.is_dir():
+        if p.name.lower().endswith(ZARR_FOLDER) and (p / "zarr.json").is_file():
+            return p
         raise CPIError(f"{p} is a folder; the service takes one dataset file (.npz, .h5, "
-                       ".hdf5 or .npy; .tif or .npy frames)")
+                       ".hdf5, .npy or a Zarr v3 .zarr.zip; .tif or .npy frames) or a Zarr v3 "
+                       "group folder NAME.zarr (with its zarr.json)")
     if not p.is_file():
         raise FileNotFoundError(f"no such dataset file: {p}")
     return p
+
+
+@contextlib.contextmanager
+def zipped_zarr(folder: Path):
+    """A Zarr v3 group folder as one zip (members at the zip root, stored, sorted, fixed
+    times: the same folder gives the same bytes, so its sha256 finds an earlier upload) in a
+    temporary folder removed afterwards."""
+    import tempfile
+    import zipfile
+
+    with tempfile.TemporaryDirectory(prefix="cpi-cl-zarr-") as tmp:
+        out = Path(tmp) / (folder.name + ".zip")
+        with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_STORED) as zf:
+            for f in sorted(q for q in folder.rglob("*") if q.is_file() and not q.is_symlink()):
+                info = zipfile.ZipInfo(f.relative_to(folder).as_posix(), (1980, 1, 1, 0, 0, 0))
+                info.external_attr = 0o644 << 16
+                with open(f, "rb") as src, zf.open(info, "w") as dst:
+                    shutil.copyfileobj(src, dst, 1 << 20)
+        yield out
+
+
+@contextlib.contextmanager
+def upload_file(path: str | os.PathLike):
+    """The file to send for ``path``: itself, or a Zarr folder's zip (:func:`zipped_zarr`)."""
+    p = check_uploadable(path)
+    if p.is_dir():
+        with zipped_zarr(p) as z:
+            yield z
+    else:
+        yield p
 
 
 class ServiceError(CPIError):
@@ -120,14 +152,22 @@ class Client:
     def upload(self, path: str | os.PathLike, *, chunk_size: int = 8 << 20,
                metadata: dict[str, str] | None = None, resume: bool = True,
                stop_at: int | None = None, sha256: str | None = None) -> str:
-        """Upload a dataset file through tus; returns the dataset id. ``stop_at`` stops after
+        """Upload a dataset file (or a Zarr v3 group folder, zipped on the way) through tus;
+        returns the dataset id. ``stop_at`` stops after
         that many bytes (the upload stays resumable; returns the upload id then). ``sha256``:
         the file's digest if already computed (hex)."""
+
+        with upload_file(path) as p:
+            return self._upload(p, chunk_size=chunk_size, metadata=metadata, resume=resume,
+                                stop_at=stop_at, sha256=sha256 if p == Path(path) else None)
+
+    def _upload(self, p: Path, *, chunk_size: int = 8 << 20,
+                metadata: dict[str, str] | None = None, resume: bool = True,
+                stop_at: int | None = None, sha256: str | None = None) -> str:
         from tusclient import client as tus_client
         from tusclient.exceptions import TusCommunicationError
         from tusclient.storage import filestorage
 
-        p = check_uploadable(path)
         digest = sha256 or file_sha256(p)
         meta = {"filename": p.name, "sha256": digest, **(metadata or {})}
         tc = tus_client.TusClient(f"{self.url}/uploads", headers=dict(self.http.headers))
@@ -181,13 +221,13 @@ class Client:
         (same sha256, same kind and suffix), else a fresh upload (``reuse=False``: always).
         ``upload_options`` go to :meth:`upload`; with ``metadata`` (which changes how the
         server reads the file) nothing is reused."""
-        p = check_uploadable(path)
-        digest = file_sha256(p)
-        if reuse and not upload_options.get("metadata"):
-            found = self.find_dataset(digest, kind=kind, suffix=p.suffix)
-            if found is not None:
-                return found["id"], True
-        return self.upload(p, sha256=digest, **upload_options), False
+        with upload_file(path) as p:
+            digest = file_sha256(p)
+            if reuse and not upload_options.get("metadata"):
+                found = self.find_dataset(digest, kind=kind, suffix=p.suffix)
+                if found is not None:
+                    return found["id"], True
+            return self._upload(p, sha256=digest, **upload_options), False
 
     def register_shared(self, path: str, **metadata) -> str:
         """Register a file under the server's shared root; returns the dataset id."""

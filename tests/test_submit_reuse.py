@@ -1,7 +1,7 @@
 """``cpi-cl submit`` against a real server (issue 15, part 4): a file already uploaded is found by
 its sha256 (``GET /datasets?sha256=``) and not sent again; only the caller's own datasets count;
-``.h5`` datasets go through; a Zarr store is refused before any request; the zipped OME-Zarr
-download opens with ``cpi-cl info``."""
+``.h5`` and Zarr v3 datasets (folder or zip) go through; another folder is refused before any
+request; the zipped OME-Zarr download opens with ``cpi-cl info``."""
 
 from __future__ import annotations
 
@@ -115,16 +115,33 @@ def test_submit_takes_an_h5_dataset(env, tmp_path):
     assert_same_stack(load_stack_npz(tmp_path / "h5.npz"), expected)
 
 
-@pytest.mark.parametrize("name", ["gamma.zarr", "gamma.ome.zarr", "gamma.zarr.zip"])
-def test_submit_refuses_a_zarr_dataset_before_any_request(env, tmp_path, name):
+@pytest.mark.parametrize("name", ["gamma.zarr", "gamma.ome.zarr", "scans"])
+def test_submit_refuses_a_folder_that_is_no_zarr_v3_group_before_any_request(env, tmp_path,
+                                                                             name):
     store = tmp_path / name
-    if name.endswith(".zip"):
-        store.write_bytes(b"PK\x05\x06" + bytes(18))  # an empty zip
-    else:
-        store.mkdir()
-        (store / ".zgroup").write_text('{"zarr_format": 2}')
+    store.mkdir()
+    (store / ".zgroup").write_text('{"zarr_format": 2}')  # Zarr v2 (or any other folder)
     count = len(datasets(env, "alice"))
     r = cli("submit", str(store), *FLAGS, "-o", str(tmp_path / "z.npz"), "--server",
             "http://127.0.0.1:9", "--token", env["tokens"]["alice"], timeout=60)
-    assert r.returncode == 2 and "does not accept Zarr" in r.stderr, r.stderr
+    assert r.returncode == 2 and "is a folder" in r.stderr and "zarr.json" in r.stderr, r.stderr
     assert len(datasets(env, "alice")) == count
+
+
+def test_submit_takes_a_zarr_v3_group_folder_or_zip(env, tmp_path):
+    """A ``NAME.zarr`` folder is zipped on the way (the same bytes every time, so a second
+    submit reuses the dataset); a ``NAME.zarr.zip`` goes as is; both refocus as the npz does."""
+    folder, zipped = tmp_path / "gamma.zarr", tmp_path / "gamma.zarr.zip"
+    for out in (folder, zipped):
+        r = cli("rechunk", str(env["path"]), str(out), timeout=120)
+        assert r.returncode == 0, r.stderr
+    expected = refocus_stack(env["ds"], expected_plan(Z), "opencl")
+    first = submit(env, folder, tmp_path / "folder.npz")
+    assert first.returncode == 0, first.stderr
+    assert json.loads(first.stdout)["reused"] is False
+    assert_same_stack(load_stack_npz(tmp_path / "folder.npz"), expected)
+    again = submit(env, folder, tmp_path / "again.npz")
+    assert again.returncode == 0 and json.loads(again.stdout)["reused"] is True, again.stderr
+    r = submit(env, zipped, tmp_path / "zip.npz")
+    assert r.returncode == 0, r.stderr
+    assert_same_stack(load_stack_npz(tmp_path / "zip.npz"), expected)

@@ -18,11 +18,11 @@ from cpi_cl.cli.options import add_model_options, add_plane_options, add_unit_op
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("submit", help="refocus a dataset on a cpi-cl service and download it")
-    p.add_argument("dataset", help="dataset file to upload (.npz, .h5 or .hdf5; not .zarr, "
-                                   "which the service does not take), or a dataset id with "
-                                   "--dataset-id")
+    p.add_argument("dataset", help="dataset to upload: .npz, .h5/.hdf5, a Zarr v3 group "
+                                   "(NAME.zarr folder, zipped on the way, or NAME.zarr.zip), or "
+                                   "a dataset id with --dataset-id")
     p.add_argument("-o", "--output", required=True,
-                   help="result file: .exr, .ome.tif, .ome.zarr.zip or .npz")
+                   help="result file: .exr, .ome.tif, .ome.zarr.zip, .h5 or .npz")
     p.add_argument("--server", default=os.environ.get("CPI_CL_SERVER", "http://127.0.0.1:8765"),
                    help="service URL (default $CPI_CL_SERVER or http://127.0.0.1:8765)")
     p.add_argument("--token", default=None, help="bearer token (default $CPI_CL_TOKEN)")
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise FileExistsError(f"{args.output} exists (use --overwrite to replace it)")
     inputs = inputs_from_args(args)
     if not args.dataset_id:
-        check_uploadable(args.dataset)  # a folder or a Zarr store: refused before any request
+        check_uploadable(args.dataset)  # a folder that is no Zarr group: refused before any request
     client = Client(args.server, args.token)
     reused = False
     if args.dataset_id:
