@@ -16,6 +16,7 @@ from cpi_cl.cli.main import main
 from cpi_cl.correlation import (
     ArraySource,
     Binning,
+    Roi,
     correlate_arrays,
     read_result,
     resolve_layout,
@@ -253,3 +254,52 @@ def test_cli_goes_out_of_core_when_gamma_exceeds_the_budget(tmp_path, rng, capsy
                  "numpy", "--quiet", "--memory-budget", str(budget), "-o",
                  str(tmp_path / "g.npz")]) != 0
     assert "memory budget" in capsys.readouterr().err
+
+
+def test_tile_partials_with_whole_roi_buckets_merge_exactly(tmp_path, rng):
+    """``correlate_range(..., bucket_layouts=)``: a tile's partials of uneven frame ranges,
+    saved, loaded and merged, finish into the tile's block of the whole differential Gamma
+    and its bucket images; partials of other bucket ROIs do not merge; no popcount tiles."""
+    from cpi_cl.correlation.partial import (
+        correlate_range,
+        finalize_partial,
+        load_partial,
+        merge_partials,
+        save_partial,
+    )
+    from cpi_cl.errors import CPIError
+    from tests.test_correlation_differential import frames
+
+    n = int(rng.integers(90, 160))
+    a, b = frames(rng, n, (6, 7), (6, 7))
+    stack = np.concatenate([a, b], axis=2)
+    src = ArraySource(stack)
+    la = resolve_layout("a", src, Roi(0, 0, 7, 6), Binning(1, 1))
+    lb = resolve_layout("b", src, Roi(7, 0, 7, 6), Binning(1, 1))
+    whole = correlate_arrays(stack, roi_a=Roi(0, 0, 7, 6), roi_b=Roi(7, 0, 7, 6),
+                             differential=True, path="numpy")
+    a0, a1, b0, b1 = 1, 4, 2, 5
+    ta, tb = sub_layout(la, a0, a1), sub_layout(lb, b0, b1)
+    cuts = sorted(rng.choice(np.arange(1, n), size=2, replace=False).tolist())
+    parts = []
+    for k, (f0, f1) in enumerate(zip([0, *cuts], [*cuts, n], strict=True)):
+        p = correlate_range(src, None, ta, tb, f0, f1, path="numpy", differential=True,
+                            bucket_layouts=(la, lb))
+        parts.append(load_partial(save_partial(tmp_path / f"p{k}.npz", p)))
+    res = finalize_partial(merge_partials(parts), ta, tb, differential=True)
+    err = rel_err(res.gamma, whole.gamma[a0:a1, :, b0:b1, :])
+    print(f"tile {ta.shape} x {tb.shape}, ranges {cuts}: rel err {err:.2e}")
+    assert err <= BOUND
+    np.testing.assert_allclose(res.frame_sums_a, whole.frame_sums_a, rtol=1e-12)
+    np.testing.assert_allclose(res.buckets["k_a"], whole.buckets["k_a"][a0:a1], rtol=1e-9)
+    np.testing.assert_allclose(res.buckets["cov_b_bucket"], whole.buckets["cov_b_bucket"][b0:b1],
+                               rtol=1e-9)
+    assert res.buckets["cov_buckets"] == pytest.approx(whole.buckets["cov_buckets"], rel=1e-9)
+    plain = correlate_range(src, None, ta, tb, cuts[-1], n, path="numpy", differential=True)
+    with pytest.raises(CPIError, match="bucket layouts"):
+        merge_partials([correlate_range(src, None, ta, tb, 0, cuts[-1], path="numpy",
+                                        differential=True, bucket_layouts=(la, lb)), plain])
+    bits = ArraySource((stack > 1000).astype(np.uint8))
+    with pytest.raises(CPIError, match="popcount"):
+        correlate_range(bits, None, ta, tb, 0, n, path="popcount", differential=True,
+                        bucket_layouts=(la, lb))

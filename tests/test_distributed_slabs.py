@@ -404,9 +404,69 @@ def test_correlation_tiles_by_frame_ranges(slab_cluster, rng, tmp_path, quantity
     with pytest.raises(FileExistsError):
         correlate_distributed(slab_cluster.client, tmp_path / "frames.npy", la, lb, out,
                               timeout=WAIT)
-    with pytest.raises(CPIError, match="differential"):
+    with pytest.raises(CPIError, match="kappa = 1"):
         correlate_distributed(slab_cluster.client, tmp_path / "frames.npy", la, lb,
-                              tmp_path / "d.h5", differential=True, timeout=WAIT)
+                              tmp_path / "d.h5", differential=True, kappa=0, timeout=WAIT)
+
+
+@pytest.mark.parametrize("one_d,path", [(False, "opencl"), (True, "numpy")], ids=["2d", "1d"])
+def test_differential_tiles_equal_single_process(slab_cluster, rng, tmp_path, one_d,
+                                                 path) -> None:
+    """A differential Gamma over uneven tiles x uneven frame ranges (each task computing its
+    buckets over the whole ROIs) equals ``cpi-cl correlate --differential`` in one process and
+    the float64 definition; the bucket diagnostics and per-frame sums are the whole ROIs'."""
+    from cpi_cl.correlation import ArraySource, Binning, Roi, resolve_layout
+    from cpi_cl.correlation.h5file import read_result
+    from cpi_cl.distributed.tiles import correlate_distributed
+    from tests.distributed_fixtures import run_cli
+    from tests.test_correlation_differential import differential_error, frames
+
+    n = int(rng.integers(150, 260))
+    if one_d:  # two detector files, [frame, x]
+        a, b = frames(rng, n, (int(rng.integers(9, 14)),), (int(rng.integers(8, 13)),))
+        np.save(tmp_path / "a.npy", a)
+        np.save(tmp_path / "b.npy", b)
+        fa, fb, cli_roi = tmp_path / "a.npy", tmp_path / "b.npy", []
+        la = resolve_layout("a", ArraySource(a), None, Binning(1, 1), (0.2, 0.2))
+        lb = resolve_layout("b", ArraySource(b), None, Binning(1, 1), (0.3, 0.3))
+        ia, ib = a, b
+    else:  # two ROIs of one stack, 2x2 binning of D_B
+        a, b = frames(rng, n, (8, 9), (8, 9))
+        stack = np.concatenate([a, b], axis=2)
+        np.save(tmp_path / "frames.npy", stack)
+        fa, fb = tmp_path / "frames.npy", None
+        roi_a, roi_b = Roi(0, 0, 9, 8), Roi(9, 0, 8, 8)
+        cli_roi = ["--roi-a", "0,0,9,8", "--roi-b", "9,0,8,8", "--bin-b", "2"]
+        src = ArraySource(stack)
+        la = resolve_layout("a", src, roi_a, Binning(1, 1), (0.2, 0.2))
+        lb = resolve_layout("b", src, roi_b, Binning(2, 2), (0.3, 0.3))
+        ia = a
+        ib = stack[:, :, 9:17].reshape(n, 4, 2, 4, 2).sum(axis=(2, 4))
+    cli = run_cli("correlate", str(fa), *([] if fb is None else [str(fb)]), "-o",
+                  str(tmp_path / "one.h5"), "--differential", "--path", path, "--pitch-a",
+                  "0.2", "--pitch-b", "0.3", *cli_roi, "--no-hash", "--quiet", timeout=WAIT)
+    assert cli.returncode == 0, cli.stderr
+    ref = read_result(tmp_path / "one.h5")
+    rows = (int(rng.integers(2, 5)), int(rng.integers(1, 4)))
+    per = int(rng.integers(40, n // 2))
+    out = tmp_path / "tiles.h5"
+    summary = correlate_distributed(
+        slab_cluster.client, fa, la, lb, out, frames_b=fb, tile_rows=rows,
+        frames_per_task=per, differential=True, path=path, timeout=WAIT)
+    got = read_result(out)
+    assert got.differential and ref.differential
+    err = rel_err(np.asarray(got.gamma), np.asarray(ref.gamma))
+    formula = differential_error(np.asarray(got.gamma).reshape(la.n_pix, lb.n_pix), ia, ib)
+    print(f"differential, {summary['tiles']} tiles x {-(-n // per)} frame ranges, {path}: "
+          f"vs one process {err:.2e}, vs float64 definition {formula:.2e}")
+    assert summary["tiles"] > 1
+    assert err <= TOL and formula <= TOL
+    np.testing.assert_allclose(got.frame_sums_a, ref.frame_sums_a, rtol=1e-12)
+    np.testing.assert_allclose(got.frame_sums_b, ref.frame_sums_b, rtol=1e-12)
+    np.testing.assert_allclose(got.mean_a, ref.mean_a, rtol=1e-12)
+    assert set(got.buckets) == set(ref.buckets)
+    for k, v in ref.buckets.items():
+        np.testing.assert_allclose(got.buckets[k], v, rtol=1e-9, err_msg=k)
 
 
 def test_correlation_cancelled_while_queued(slab_cluster, rng, tmp_path) -> None:

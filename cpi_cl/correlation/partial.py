@@ -19,6 +19,14 @@ With ``differential=True`` a partial also carries the bucket moments of a differ
 ``bucket_scalars`` = ``[mean_sa, mean_sb, c_s]``, float64), merged with the same formula. Files
 without them (written before, or without ``differential``) load and merge as before; finishing
 them into a differential Gamma is refused.
+
+A partial may be of a *tile* (``layout_a``/``layout_b`` smaller ROIs of the whole detectors,
+:func:`~cpi_cl.correlation.tiled.sub_layout`): with ``bucket_layouts=(whole_a, whole_b)`` its
+per-frame sums - the diagnostics and the buckets ``S_A``, ``S_B`` of a differential Gamma - are
+those of the whole ROIs, so that the bucket moments of every (tile, frame range) partial are
+the whole-detector ones restricted to the tile's pixels and merge exactly across frame ranges
+(the distributed correlation, :mod:`cpi_cl.distributed.tiles`). The header's
+``meta["bucket_layouts"]`` then records the whole layouts.
 """
 
 from __future__ import annotations
@@ -76,10 +84,15 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
                     *, path: str = "auto", memory_budget: int | None = None,
                     chunk_frames: int | None = None, device: str | None = None, runtime=None,
                     progress: Callable[[int, int], None] | None = None,
-                    differential: bool = False) -> PartialMoments:
+                    differential: bool = False,
+                    bucket_layouts: tuple[DetectorLayout, DetectorLayout] | None = None
+                    ) -> PartialMoments:
     """The partial co-moment of frames ``[start, stop)`` (``source_b=None``: two ROIs of one
     stack). ``progress(done, total)`` after every chunk; it may raise to stop early.
-    ``differential``: also stream the bucket moments (for a differential Gamma)."""
+    ``differential``: also stream the bucket moments (for a differential Gamma).
+    ``bucket_layouts``: the whole detectors' layouts when ``layout_a``/``layout_b`` are a tile
+    of them: per-frame sums (and buckets) of the whole ROIs (module docstring). Not with the
+    popcount path (1-bit frames): pass ``path="opencl"`` or ``"numpy"`` for such a tile."""
     same = source_b is None or source_b is source_a
     sb = source_a if same else source_b
     n = source_a.n_frames
@@ -89,11 +102,22 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
     if not 0 <= start < stop <= n:
         raise CPIError(f"frame range {start}:{stop} is empty or outside the {n} frames")
     raw_bytes = source_a.frame_bytes + (0 if same else sb.frame_bytes)
-    cls = BinaryCorrelator if use_popcount(path, source_a, sb) else Correlator
+    options: dict = {}
+    if bucket_layouts is not None:
+        full_a, full_b = bucket_layouts
+        if (full_a.ndim, full_b.ndim) != (layout_a.ndim, layout_b.ndim):
+            raise CPIError("bucket layouts must have the dimensions of the tile's layouts")
+        if use_popcount(path, source_a, sb):
+            raise CPIError("a tile with whole-ROI buckets is not computed on the popcount path "
+                           "(1-bit frames): correlate it with path 'opencl' or 'numpy'")
+        options["bucket_layouts"] = (full_a, full_b)
+        cls = Correlator
+    else:
+        cls = BinaryCorrelator if use_popcount(path, source_a, sb) else Correlator
     corr = cls(layout_a, layout_b, source_a.dtype, sb.dtype, path=path,
-                      memory_budget=memory_budget, chunk_frames=chunk_frames, device=device,
-                      runtime=runtime, extra_frame_bytes=2 * raw_bytes,
-                      differential=differential)
+               memory_budget=memory_budget, chunk_frames=chunk_frames, device=device,
+               runtime=runtime, extra_frame_bytes=2 * raw_bytes,
+               differential=differential, **options)
     try:
         feed_frames(corr, source_a, None if same else sb, start, stop, progress)
         m = corr.acc.comoment(copy=False)
@@ -103,6 +127,8 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
             "compute_path": corr.path, "path_reason": corr.path_reason, "device": corr.device,
             "calibration": corr.calibration, "chunk_frames": corr.chunk_frames,
             "seconds": round(corr.seconds, 4)}
+    if bucket_layouts is not None:
+        meta["bucket_layouts"] = [lay.describe() for lay in bucket_layouts]
     return PartialMoments(start, stop, corr.state, m, np.concatenate(corr._sums_a),
                           np.concatenate(corr._sums_b), meta)
 
@@ -173,6 +199,9 @@ def merge_partials(parts: Iterable[PartialMoments]) -> PartialMoments:
                                f" after {acc.start}:{acc.stop}")
             if p.m.shape != acc.m.shape:
                 raise CPIError(f"partials of different shapes: {p.m.shape} and {acc.m.shape}")
+            if p.meta.get("bucket_layouts") != acc.meta.get("bucket_layouts"):
+                raise CPIError("partials with per-frame sums of different ROIs (bucket "
+                               "layouts) do not merge")
             merge_states(acc.m, acc.state, p.m, p.state)
             acc.stop = p.stop
             devices = acc.meta.get("devices") or [acc.meta.get("device")]

@@ -14,9 +14,17 @@ of a detector from the tiles of the other's first block, pseudo-ghost images and
 summed over blocks). Nothing Gamma-sized goes through the scheduler or between workers: tasks
 get paths, layouts and bounds, and return file names and per-detector diagnostics.
 
-Gamma and g2 - 1 (``quantity``), ``kappa`` 0 or 1. Not the differential Gamma: its buckets are
-whole-ROI frame sums, which ``correlate_range`` does not take for a sub-ROI tile (the
-``Correlator``'s ``bucket_layouts``); refused with a clear error.
+Gamma and g2 - 1 (``quantity``), ``kappa`` 0 or 1, and the differential Gamma
+(``differential=True``, ``kappa=1``): its buckets ``S_A``, ``S_B`` are per-frame sums of the
+*whole* ROIs, so every (tile, frame range) task computes them over the whole detectors
+(``correlate_range(..., bucket_layouts=(layout_a, layout_b))``, which reads the whole frames of
+its range, not only the tile's rows) and carries the bucket moments in its partial; they merge
+exactly across frame ranges with the co-moment, and the bucket images (``k_*``,
+``cov_*_bucket``) are assembled like the means, the scalars (``mean_bucket_*``,
+``cov_buckets``) taken from the first tile. The result equals the single-process
+``cpi-cl correlate --differential`` to float32 rounding. Differential tiles do not run on the
+popcount path (1-bit frames): ``path="auto"`` then takes ``"opencl"`` (``"popcount"`` is
+refused).
 """
 
 from __future__ import annotations
@@ -65,6 +73,8 @@ class TileJob:
     #: a service frame-stack description: frames read by its loader
     #: (:func:`cpi_cl.dataset_files.load_frames`, two ROIs of one stack), not open_frames
     frames_info: dict | None = None
+    #: a differential Gamma (buckets of the whole ROIs in every task; ``kappa`` must be 1)
+    differential: bool = False
 
 
 def _p(job: TileJob, path: str) -> Path:
@@ -131,10 +141,18 @@ def correlate_tile_range(job: TileJob, tile: tuple[int, int, int, int], f0: int,
     sa, sb = _sources(job)
     plugin = current_plugin()
     runtime = plugin.runtime() if job.path != "numpy" else None
+    path, options = job.path, {}
+    if job.differential:  # whole-ROI buckets (and frame sums) in every tile's partial
+        options = {"differential": True, "bucket_layouts": (job.layout_a, job.layout_b)}
+        from cpi_cl.correlation.binary import use_popcount
+
+        if path == "auto" and use_popcount(path, sa, sa if sb is None else sb):
+            path = "opencl"  # 1-bit frames: the float path takes whole-ROI buckets
     t = time.time()
     with plugin.lock:
-        part = correlate_range(sa, sb, la, lb, f0, f1, path=job.path, runtime=runtime,
-                               memory_budget=job.memory_budget, chunk_frames=job.chunk_frames)
+        part = correlate_range(sa, sb, la, lb, f0, f1, path=path, runtime=runtime,
+                               memory_budget=job.memory_budget, chunk_frames=job.chunk_frames,
+                               **options)
     save_partial(out, part)
     return {"partial": str(out), "start": f0, "stop": f1, "reused": False,
             "seconds": round(time.time() - t, 4), "device": part.meta.get("device")}
@@ -150,7 +168,8 @@ def finish_tile(job: TileJob, tile: tuple[int, int, int, int], parts: Sequence[d
     if (merged.start, merged.stop) != (0, job.n_frames):
         raise CPIError(f"the partials of {_tile_name(tile)} cover frames "
                        f"{merged.start}:{merged.stop}, expected 0:{job.n_frames}")
-    res = finalize_partial(merged, la, lb, kappa=job.kappa, quantity=job.quantity)
+    res = finalize_partial(merged, la, lb, kappa=job.kappa, quantity=job.quantity,
+                           differential=job.differential)
     out = _p(job, str(Path(job.scratch) / f"{_tile_name(tile)}.npy"))
     tmp = out.with_name(out.name + ".part")
     with open(tmp, "wb") as fh:
@@ -160,7 +179,8 @@ def finish_tile(job: TileJob, tile: tuple[int, int, int, int], parts: Sequence[d
             "ghost_a": res.pseudo_ghost_a, "ghost_b": res.pseudo_ghost_b,
             "frame_sums_a": res.frame_sums_a, "frame_sums_b": res.frame_sums_b,
             "g2_undefined": int(res.g2_undefined), "device": res.device,
-            "compute_path": res.compute_path, "path_reason": res.path_reason}
+            "compute_path": res.compute_path, "path_reason": res.path_reason,
+            "buckets": res.buckets}
 
 
 def assemble_tiles(job: TileJob, tiles: Sequence[dict], stats: dict) -> dict:
@@ -179,6 +199,10 @@ def assemble_tiles(job: TileJob, tiles: Sequence[dict], stats: dict) -> dict:
     ghost_a, ghost_b = np.zeros(la.shape), np.zeros(lb.shape)
     sums_a = np.zeros(job.n_frames)
     sums_b = np.zeros(job.n_frames)
+    buckets: dict[str, np.ndarray] = {}
+    if job.differential:
+        buckets = {"k_a": np.zeros(la.shape), "cov_a_bucket": np.zeros(la.shape),
+                   "k_b": np.zeros(lb.shape), "cov_b_bucket": np.zeros(lb.shape)}
     out = _p(job, job.output)
     t = time.time()
     with atomic_path(out, overwrite=job.overwrite) as tmp:
@@ -194,12 +218,24 @@ def assemble_tiles(job: TileJob, tiles: Sequence[dict], stats: dict) -> dict:
                     g[a0:a1, b0:b1] = tile
                 ghost_a[a0:a1] += r["ghost_a"]
                 ghost_b[b0:b1] += r["ghost_b"]
+                # differential: every tile's frame sums are the whole ROIs' (take one);
+                # otherwise each is its block's, summed over the blocks
                 if b0 == 0:
                     mean_a[a0:a1] = r["mean_a"]
-                    sums_a += r["frame_sums_a"]
+                    if not job.differential:
+                        sums_a += r["frame_sums_a"]
+                    for k in ("k_a", "cov_a_bucket") if job.differential else ():
+                        buckets[k][a0:a1] = r["buckets"][k]
                 if a0 == 0:
                     mean_b[b0:b1] = r["mean_b"]
-                    sums_b += r["frame_sums_b"]
+                    if not job.differential:
+                        sums_b += r["frame_sums_b"]
+                    for k in ("k_b", "cov_b_bucket") if job.differential else ():
+                        buckets[k][b0:b1] = r["buckets"][k]
+                if job.differential and a0 == 0 and b0 == 0:
+                    sums_a[:], sums_b[:] = r["frame_sums_a"], r["frame_sums_b"]
+                    for k in ("mean_bucket_a", "mean_bucket_b", "cov_buckets"):
+                        buckets[k] = r["buckets"][k]
             devices = sorted({str(r["device"]) for r in tiles})
             res = CorrelationResult(
                 gamma=np.broadcast_to(np.float32(0), shape), quantity=job.quantity,
@@ -213,7 +249,8 @@ def assemble_tiles(job: TileJob, tiles: Sequence[dict], stats: dict) -> dict:
                 path_reason=str(tiles[0]["path_reason"]), device="; ".join(devices),
                 stats=stats, g2_undefined=sum(int(r["g2_undefined"]) for r in tiles),
                 created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                unit=parse_unit(job.unit))
+                unit=parse_unit(job.unit), differential=bool(job.differential),
+                buckets=buckets)
             write_h5_metadata(f, g, res)
     shutil.rmtree(_p(job, job.scratch), ignore_errors=True)
     return {"output": str(out), "shape": list(shape), "tiles": len(tiles),
@@ -313,12 +350,12 @@ def start_correlate_distributed(
     """Submit every task of :func:`correlate_distributed` and return at once (arguments as
     there; ``n_frames``: the stack's frames when the caller knows them, else counted on a
     worker; ``frames_info``: a service frame-stack description, see :class:`TileJob`)."""
+    from cpi_cl.correlation.result import check_differential
     from cpi_cl.distributed.tasks import chunk_ranges
 
-    if differential:
-        raise CPIError("a differential Gamma cannot be correlated tile by tile across workers "
-                       "yet (its buckets need whole-ROI frame sums per tile); correlate it in "
-                       "one process (cpi-cl correlate --differential)")
+    if kappa not in (0, 1):
+        raise CPIError(f"kappa must be 0 or 1, got {kappa}")
+    check_differential(differential, kappa)
     if layout_a.ndim != layout_b.ndim:
         raise CPIError("both detectors must be 1D or both image sensors")
     run = uuid.uuid4().hex[:12]
@@ -327,7 +364,8 @@ def start_correlate_distributed(
     job = TileJob(str(frames_a), None if frames_b is None else str(frames_b), layout_a,
                   layout_b, str(folder), str(out), 0, int(kappa), quantity, path, chunk_frames,
                   memory_budget, tuple(offset_a), tuple(offset_b), unit,
-                  tuple(str(r) for r in roots), bool(overwrite), frames_info)
+                  tuple(str(r) for r in roots), bool(overwrite), frames_info,
+                  differential=bool(differential))
     if _p(job, str(out)).exists() and not overwrite:
         raise FileExistsError(f"{out.name} exists (use --overwrite to replace it)")
     if n_frames is None:
@@ -377,7 +415,8 @@ def correlate_distributed(
 
     ``options`` (:func:`start_correlate_distributed`): ``frames_b`` (None: two ROIs of one
     stack), ``tile_rows`` (binned rows of D_A and of D_B per tile; default whole detectors, one
-    tile), ``frames_per_task`` (default: 4 ranges), ``kappa``, ``quantity``, ``path``,
+    tile), ``frames_per_task`` (default: 4 ranges), ``kappa``, ``quantity``, ``differential``
+    (``kappa=1``; module docstring), ``path``,
     ``chunk_frames``, ``memory_budget``, pitches' ``offset_a``/``offset_b`` and ``unit``,
     ``roots``, ``scratch``, ``overwrite``, ``retries``. ``progress(done, total)`` per finished
     (tile, frame range) task (raise to cancel). Layouts as
