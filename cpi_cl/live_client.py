@@ -111,28 +111,30 @@ class LiveSession:
         return int(self.info.get("frames", 0))
 
     # -- frames ------------------------------------------------------------------------------
-    def push(self, frames_a, frames_b) -> int:
+    def push(self, frames_a, frames_b=None) -> int:
         """Send ``frames_a`` and ``frames_b`` (``[N, ...]`` each) in blocks of at most the
-        server's ``max_block_frames``; returns the acknowledged frame count."""
-        a, b = np.asarray(frames_a), np.asarray(frames_b)
+        server's ``max_block_frames``; returns the acknowledged frame count. An acquisition of
+        one sensor (``shape_b`` null: D_A and D_B are two ROIs of it) takes ``frames_a`` only.
+        ``dtype: "bit1"``: frames are 0/1 (bool or integer) ``[N, h, w]`` and are bit-packed
+        here, or already packed uint8 rows ``[N, h, ceil(w / 8)]`` (MSB first)."""
         info = self.info or self.status()
-        dtype = np.dtype(info["dtype"])
-        for who, x, shape in (("A", a, info["shape_a"]), ("B", b, info["shape_b"])):
-            if x.ndim != len(shape) + 1 or list(x.shape[1:]) != list(shape):
-                raise CPIError(f"frames_{who.lower()}: expected [N, {', '.join(map(str, shape))}]"
-                               f", got shape {list(x.shape)}")
-            if x.dtype != dtype:
-                raise CPIError(f"frames_{who.lower()}: dtype {x.dtype}, the acquisition takes "
-                               f"{dtype}")
-        if a.shape[0] != b.shape[0]:
-            raise CPIError(f"{a.shape[0]} frames of D_A and {b.shape[0]} of D_B")
-        wire = dtype.newbyteorder("<")
+        a = np.asarray(frames_a)
+        b = None if frames_b is None else np.asarray(frames_b)
+        if info.get("single_sensor"):
+            if b is not None:
+                raise CPIError("this acquisition takes one sensor's frames (D_A and D_B are two "
+                               "ROIs of it): push(frames) without frames_b")
+            parts = [wire_frames(info, "a", a)]
+        else:
+            if b is None:
+                raise CPIError("this acquisition has two sensors: push(frames_a, frames_b)")
+            parts = [wire_frames(info, "a", a), wire_frames(info, "b", b)]
+            if a.shape[0] != b.shape[0]:
+                raise CPIError(f"{a.shape[0]} frames of D_A and {b.shape[0]} of D_B")
         step = int(info["max_block_frames"])
         for k0 in range(0, a.shape[0], step):
             k1 = min(k0 + step, a.shape[0])
-            body = (np.ascontiguousarray(a[k0:k1], dtype=wire).tobytes()
-                    + np.ascontiguousarray(b[k0:k1], dtype=wire).tobytes())
-            self.push_block(body, self.frames)
+            self.push_block(b"".join(p[k0:k1].tobytes() for p in parts), self.frames)
         return self.frames
 
     def push_block(self, body: bytes, offset: int) -> dict:
@@ -228,6 +230,36 @@ class LiveSession:
                 self.finish()
         finally:
             self.close()
+
+
+def wire_frames(info: dict, det: str, frames) -> np.ndarray:
+    """``frames`` of detector ``det`` (``"a"``/``"b"``) as the acquisition's wire layout
+    (C-order, little-endian, ``[N, *storage_shape]``), checked against its status ``info``.
+    ``bit1``: 0/1 frames ``[N, (h,) w]`` are packed (``np.packbits`` along rows, MSB first);
+    packed uint8 rows pass as they are."""
+    x = np.asarray(frames)
+    shape = info[f"shape_{det}"] if not info.get("single_sensor") else info["shape_a"]
+    store = info.get(f"storage_shape_{det}") or info.get("storage_shape_a") or shape
+    name = f"frames_{det}"
+    if info["dtype"] == "bit1":
+        if x.ndim == len(shape) + 1 and list(x.shape[1:]) == list(shape):
+            if x.dtype != np.bool_ and x.dtype.kind not in "ui":
+                raise CPIError(f"{name}: 1-bit frames are bool or integer 0/1, got {x.dtype}")
+            if x.size and (x.dtype != np.bool_) and (int(x.min()) < 0 or int(x.max()) > 1):
+                raise CPIError(f"{name}: 1-bit frames hold only 0 and 1")
+            return np.packbits(np.asarray(x, dtype=bool), axis=-1)
+        if x.dtype == np.uint8 and x.ndim == len(store) + 1 and list(x.shape[1:]) == list(store):
+            return np.ascontiguousarray(x)
+        raise CPIError(f"{name}: expected 0/1 frames [N, {', '.join(map(str, shape))}] or "
+                       f"packed rows [N, {', '.join(map(str, store))}] uint8, got "
+                       f"{list(x.shape)} {x.dtype}")
+    dtype = np.dtype(info["dtype"])
+    if x.ndim != len(shape) + 1 or list(x.shape[1:]) != list(shape):
+        raise CPIError(f"{name}: expected [N, {', '.join(map(str, shape))}], got shape "
+                       f"{list(x.shape)}")
+    if x.dtype != dtype:
+        raise CPIError(f"{name}: dtype {x.dtype}, the acquisition takes {dtype}")
+    return np.ascontiguousarray(x, dtype=dtype.newbyteorder("<"))
 
 
 def parse_sse(lines) -> Iterator[tuple[str, dict]]:

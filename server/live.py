@@ -12,36 +12,46 @@ every other route. Frames are pushed in blocks::
 Each detector's frames are C-order ``[N, h, w]`` (``[N, w]`` for 1D detectors) of the declared
 dtype, little-endian, full sensor (the ROI and binning are applied by the server), so the body
 has ``N * (frame_bytes_a + frame_bytes_b)`` bytes (``GET /live/{id}`` gives both sizes and the
-largest block, ``max_block_frames``). A block is appended to the acquisition's journal in the
-data folder (fsynced), merged into the running moments exactly as ``cpi-cl correlate`` merges a
-chunk (:mod:`server.live_state`), and only then acknowledged; every ``checkpoint_seconds`` the
-moments are checkpointed atomically and the journal emptied. An acknowledged frame survives a
-killed server, which resumes every acquisition from its checkpoint and journal at start-up.
-With ``Live-Frame-Offset`` a retried block is never counted twice: an offset equal to the
-frame count appends, a block that lies wholly below it is acknowledged again without being
-added (``duplicate: true``), anything else is 409 with the count.
+largest block, ``max_block_frames``). ``dtype: "bit1"`` declares bit-packed 1-bit frames: each
+row of ``w`` pixels is ``ceil(w / 8)`` bytes, most significant bit first, padded to a whole byte
+(``np.packbits(frames, axis=-1)``, the layout ``cpi-cl correlate --bit-packed`` reads); they are
+counted exactly by AND + popcount (:class:`~cpi_cl.correlation.binary.BinaryCorrelator`) and
+Gamma is the float64 definition rounded once (:mod:`server.live_state`). With ``shape_b``
+omitted (null), D_A and D_B are ``roi_a`` and ``roi_b`` of the one sensor ``shape_a``: the body
+is N frames of that sensor, pushed once (``frame_bytes_b`` is 0).
 
-Every ``preview_every`` frames the current Gamma is refocused at the planes with one prepared
-operator per acquisition (:mod:`server.live_preview`), with a per-plane noise estimate from the
-two interleaved half-sums (even and odd blocks of ``noise_block`` frames) and a depth map;
-``GET /live/{id}/events`` (Server-Sent Events) announces each one (``event: preview``, JSON
-data) and every change of state (``event: state``). The images download as
-``/live/{id}/planes/{k}.png`` or ``.npy``, ``/live/{id}/depth.png`` / ``.npy``, the current
-Gamma as ``/live/{id}/gamma.npy``.
+A block is appended to the acquisition's journal in the data folder (fsynced), merged into the
+running moments exactly as ``cpi-cl correlate`` merges a chunk (:mod:`server.live_state`), and
+only then acknowledged; every ``checkpoint_seconds`` the moments are checkpointed atomically and
+the journal emptied. An acknowledged frame survives a killed server, which resumes every
+acquisition from its checkpoint and journal at start-up. With ``Live-Frame-Offset`` a retried
+block is never counted twice: an offset equal to the frame count appends, a block that lies
+wholly below it is acknowledged again without being added (``duplicate: true``), anything else
+is 409 with the count.
+
+Every ``preview_every`` frames (and, with ``preview_seconds``, also when that many seconds
+passed since the last preview and frames came in since) the current Gamma is refocused at the
+planes with one prepared operator per acquisition (:mod:`server.live_preview`), with a per-plane
+noise estimate from the two interleaved half-sums (even and odd blocks of ``noise_block``
+frames) and a depth map; ``GET /live/{id}/events`` (Server-Sent Events) announces each one
+(``event: preview``, JSON data) and every change of state (``event: state``). The images
+download as ``/live/{id}/planes/{k}.png`` or ``.npy``, ``/live/{id}/depth.png`` / ``.npy``, the
+current Gamma as ``/live/{id}/gamma.npy``.
 
 ``POST /live/{id}/finish`` writes the HDF5 dataset file (``cpi-cl correlate``'s layout, its
 diagnostics included) and registers it as a dataset with the acquisition's id, optionally
 submitting a refocus job at the acquisition's planes. An acquisition that gets no frames for
 ``expire_seconds`` expires: it takes no more frames but keeps its moments, and can still be
-finished. Auth as every route (another user's acquisition is a 404); quota and free space are
-checked when it is created (its dataset's size is known from the geometry) and again at
-finish.
-"""
+finished. An expired or finished acquisition is removed ``retention_seconds`` (default 7 days)
+after it expired or finished: its folder under ``data_dir/live`` (moments checkpoint, journal,
+state) is deleted and it leaves ``GET /live`` (a finished one's dataset stays). ``GET /live``
+lists the caller's acquisitions, newest first. Auth as every route (another user's acquisition
+is a 404); quota and free space are checked when it is created (its dataset's size is known from
+the geometry) and again at finish."""
 
 from __future__ import annotations
 
 import asyncio
-import copy
 import json
 import math
 import shutil
@@ -59,7 +69,6 @@ from starlette.requests import ClientDisconnect
 
 from cpi_cl.atomic import atomic_path
 from cpi_cl.correlation import ArraySource, Binning, DetectorLayout, Roi, resolve_layout
-from cpi_cl.correlation.moments import merge_states
 from cpi_cl.dataset_files import header_dataset, inspect, validated_bytes
 from cpi_cl.errors import CPIError
 from cpi_cl.hashing import sha256_file
@@ -98,7 +107,8 @@ MAX_SENSOR_SIDE = 16384
 MAX_PER_USER = 4  #: acquisitions receiving frames, per user
 MAX_TOTAL = 32  #: acquisitions held by the server
 READ_CHUNK_TIMEOUT = 60.0
-DTYPES = ("uint8", "uint16", "float32")  #: what the correlation reads (cpi_cl.correlation)
+#: what the correlation reads (cpi_cl.correlation); ``bit1``: bit-packed 1-bit frames
+DTYPES = ("uint8", "uint16", "float32", "bit1")
 STATE_FILE = "acquisition.json"
 FRAMES_PATH = "/frames"
 
@@ -114,8 +124,10 @@ class LiveRequest(RefocusInputs):
                                    "dataset")] = None
     shape_a: Annotated[list[Annotated[int, Field(ge=1, le=MAX_SENSOR_SIDE)]],
                        Field(min_length=1, max_length=2)]
-    shape_b: Annotated[list[Annotated[int, Field(ge=1, le=MAX_SENSOR_SIDE)]],
-                       Field(min_length=1, max_length=2)]
+    shape_b: Annotated[list[Annotated[int, Field(ge=1, le=MAX_SENSOR_SIDE)]] | None,
+                       Field(min_length=1, max_length=2, description="D_B's sensor; null: "
+                             "D_A and D_B are roi_a and roi_b of the one sensor shape_a, "
+                             "whose frames are pushed once")] = None
     dtype: Literal[DTYPES] = "uint16"  # type: ignore[valid-type]
     pitch_a: Annotated[float, Field(gt=0)] | Annotated[
         list[Annotated[float, Field(gt=0)]], Field(min_length=2, max_length=2)] = 1.0
@@ -131,6 +143,13 @@ class LiveRequest(RefocusInputs):
     kappa: Literal[0, 1] = 1
     preview_every: Annotated[int, Field(ge=1, le=10**9, description="frames between "
                                         "previews")] = 256
+    preview_seconds: Annotated[float | None, Field(gt=0, le=86400, description="also a "
+                               "preview when this many seconds passed since the last one and "
+                               "frames came in since")] = None
+    retention_seconds: Annotated[float, Field(ge=0, le=365 * 86400, description="an expired "
+                                 "or finished acquisition is removed this long after it "
+                                 "expired or finished (its files too; a finished one's "
+                                 "dataset stays)")] = 7 * 86400.0
     noise_block: Annotated[int, Field(ge=1, le=10**6, description="frames per block of the "
                                       "even/odd half-sums")] = 32
     expire_seconds: Annotated[float, Field(gt=0, le=30 * 86400)] = 600.0
@@ -162,17 +181,35 @@ def _pair(v) -> tuple[float, float]:
     return (float(v[0]), float(v[1])) if isinstance(v, list) else (float(v), float(v))
 
 
+def storage_shape(shape: list[int], dtype: str) -> tuple[int, ...]:
+    """One frame's storage shape: ``shape``, or for ``bit1`` the rows packed to
+    ``ceil(w / 8)`` bytes (MSB first, as :mod:`cpi_cl.correlation.sources` reads them)."""
+    if dtype != "bit1":
+        return tuple(shape)
+    from cpi_cl.correlation.sources import packed_row_bytes
+
+    return (*shape[:-1], packed_row_bytes(shape[-1]))
+
+
+def storage_dtype(dtype: str) -> np.dtype:
+    return np.dtype(np.uint8 if dtype == "bit1" else dtype)
+
+
 def _layouts(req: LiveRequest) -> tuple[DetectorLayout, DetectorLayout]:
-    if len(req.shape_a) != len(req.shape_b):
+    shape_b = req.shape_a if req.shape_b is None else req.shape_b
+    if len(req.shape_a) != len(shape_b):
         raise Problem(400, "invalid-geometry", "shape_a and shape_b must both be [h, w] or "
                       "both [w]")
     out = []
     b = req.binning or 1
+    dt = storage_dtype(req.dtype)
     for name, shape, roi, pitch in (("a", req.shape_a, req.roi_a, req.pitch_a),
-                                    ("b", req.shape_b, req.roi_b, req.pitch_b)):
+                                    ("b", shape_b, req.roi_b, req.pitch_b)):
         try:
-            probe = ArraySource(np.broadcast_to(np.zeros((), req.dtype), (1, *shape)),
-                                name=f"D_{name.upper()}")
+            probe = ArraySource(np.broadcast_to(np.zeros((), dt),
+                                                (1, *storage_shape(shape, req.dtype))),
+                                name=f"D_{name.upper()}",
+                                packed_width=shape[-1] if req.dtype == "bit1" else None)
             binning = Binning(1 if len(shape) == 1 else b, b)
             r = None if roi is None else (Roi(*roi) if len(shape) == 2 else
                                           Roi(roi[0], 0, roi[2], 1))
@@ -196,13 +233,19 @@ class Acquisition:
         self.last_push: float = row.get("last_push") or row["created"]
         self.dataset: str | None = row.get("dataset")
         self.job: str | None = row.get("job")
+        #: time it expired or finished (retention counts from it)
+        self.ended: float | None = row.get("ended")
         self.folder: Path = manager.root / self.id
         r = self.request
         self.la, self.lb = _layouts(r)
-        self.dtype = np.dtype(r.dtype)
+        self.dtype = storage_dtype(r.dtype)
         self.wire = self.dtype.newbyteorder("<")
-        self.frame_bytes_a = int(np.prod(r.shape_a)) * self.dtype.itemsize
-        self.frame_bytes_b = int(np.prod(r.shape_b)) * self.dtype.itemsize
+        self.single = r.shape_b is None  #: one sensor: D_B is roi_b of D_A's frames
+        self.store_a = storage_shape(r.shape_a, r.dtype)
+        self.store_b = None if self.single else storage_shape(r.shape_b, r.dtype)
+        self.frame_bytes_a = int(np.prod(self.store_a)) * self.dtype.itemsize
+        self.frame_bytes_b = 0 if self.single else int(np.prod(self.store_b)) * \
+            self.dtype.itemsize
         pair = self.frame_bytes_a + self.frame_bytes_b
         fit = max(1, manager.max_body // pair)
         self.max_block_frames = min(fit, r.max_block_frames or fit)
@@ -224,6 +267,7 @@ class Acquisition:
         self.preview_error: str | None = None
         self.seq = 0
         self.asked: float | None = None  #: push time of the first frame not yet previewed
+        self.preview_at = time.monotonic()  #: when the last preview was asked for
         self.version = 0  #: bumped on every change of state or frame count
 
     # -- persistence -------------------------------------------------------------------------
@@ -231,7 +275,7 @@ class Acquisition:
         return {"format": "cpi-cl-live/1", "id": self.id, "user": self.user,
                 "request": self.request.model_dump(mode="json"), "created": self.created,
                 "state": self.state, "last_push": self.last_push, "frames": self.frames,
-                "dataset": self.dataset, "job": self.job}
+                "dataset": self.dataset, "job": self.job, "ended": self.ended}
 
     def save(self) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -243,11 +287,28 @@ class Acquisition:
     def expires(self) -> float:
         return self.last_push + self.request.expire_seconds
 
+    @property
+    def removed_at(self) -> float | None:
+        """When an expired or finished acquisition is reaped (``retention_seconds`` after it
+        ended); None while it receives frames."""
+        if self.state == "expired":
+            return (self.ended or self.expires) + self.request.retention_seconds
+        if self.state == "finished":
+            return (self.ended or self.last_push) + self.request.retention_seconds
+        return None
+
+    def preview_due_by_time(self, t: float) -> bool:
+        """``preview_seconds`` passed since the last preview was asked for and frames came in
+        since (``t``: ``time.monotonic()``)."""
+        ps = self.request.preview_seconds
+        return ps is not None and self.asked is not None and t - self.preview_at >= ps
+
     def check_expiry(self, t: float | None = None) -> None:
         if self.state == "receiving" and (t or now()) > self.expires:
             with self.lock:
                 if self.state == "receiving":
                     self.state = "expired"
+                    self.ended = now()
                     self.version += 1
                     self.save()
                     log.info("live acquisition expired", extra={"live": self.id,
@@ -263,10 +324,14 @@ class Acquisition:
         n = len(data) // self.pair_bytes()
         flat = np.frombuffer(data, dtype=self.wire)
         split = n * self.frame_bytes_a // self.dtype.itemsize
-        a = flat[:split].reshape(n, *self.request.shape_a)
-        b = flat[split:].reshape(n, *self.request.shape_b)
+        a = flat[:split].reshape(n, *self.store_a)
         if not self.wire.isnative:
-            a, b = a.astype(self.dtype), b.astype(self.dtype)
+            a = a.astype(self.dtype)
+        if self.single:
+            return a, a
+        b = flat[split:].reshape(n, *self.store_b)
+        if not self.wire.isnative:
+            b = b.astype(self.dtype)
         return a, b
 
     def _restore(self) -> Moments:
@@ -325,9 +390,10 @@ class Acquisition:
             self.save()
             self.version += 1
             every = self.request.preview_every
-            due = self.frames // every > have // every
             if self.asked is None:
                 self.asked = t
+            due = self.frames // every > have // every or \
+                self.preview_due_by_time(time.monotonic())
         if due:
             self.manager.ask_preview(self)
         return {"frames": self.frames, "accepted": n_new, "duplicate": False}
@@ -344,11 +410,8 @@ class Acquisition:
         kappa = self.request.kappa
         (me, se), (mo, so) = snap.even, snap.odd
         both = se.n > 0 and so.n > 0
-        if both:  # keep the halves for their difference: merge into a copy
-            m, s = me.copy(), copy.deepcopy(se)
-            merge_states(m, s, mo, so)
-        else:
-            m, s = snap.merged()
+        # keep the halves for their difference: merge into a copy (binary: the exact counts)
+        m, s = snap.total() if both else snap.merged()
         gamma = finish_gamma(m, s, kappa).reshape(self.gamma_shape)
         images = self.previewer.apply(gamma)
         del m, gamma
@@ -404,6 +467,10 @@ class Acquisition:
             "gamma_shape": list(self.gamma_shape), "kappa": r.kappa, "unit": self.template.unit,
             "planes": [p.z for p in self.plan.planes], "preview_every": r.preview_every,
             "noise_block": r.noise_block, "expire_seconds": r.expire_seconds,
+            "preview_seconds": r.preview_seconds, "retention_seconds": r.retention_seconds,
+            "removed_at": None if self.removed_at is None else rfc3339(self.removed_at),
+            "single_sensor": self.single, "storage_shape_a": list(self.store_a),
+            "storage_shape_b": None if self.store_b is None else list(self.store_b),
             "dataset": self.dataset, "job": self.job, "preview_error": self.preview_error,
             "preview": self.preview_doc(base),
             "links": [{"href": href, "rel": "self"},
@@ -442,6 +509,7 @@ class LiveManager:
         self._queue: dict[str, None] = {}
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self.tick = 1.0  #: seconds between passes of the expiry thread
 
     # -- life --------------------------------------------------------------------------------
     def start(self) -> None:
@@ -552,6 +620,7 @@ class LiveManager:
 
     # -- previews ----------------------------------------------------------------------------
     def ask_preview(self, acq: Acquisition) -> None:
+        acq.preview_at = time.monotonic()
         with self._wake:
             self._queue[acq.id] = None
             self._wake.notify_all()
@@ -576,13 +645,35 @@ class LiveManager:
                 log.exception("live preview failed", extra={"live": acq_id})
 
     def _expiry_loop(self) -> None:
-        while not self._stop.wait(1.0):
+        """Once a second: expire idle acquisitions, ask for the previews ``preview_seconds``
+        made due, reap what outlived its retention."""
+        while not self._stop.wait(self.tick):
             t = now()
             for acq in list(self.acqs.values()):
                 try:
                     acq.check_expiry(t)
+                    if acq.state == "receiving" and acq.preview_due_by_time(time.monotonic()):
+                        self.ask_preview(acq)
+                    gone = acq.removed_at
+                    if gone is not None and t >= gone:
+                        self.reap(acq)
                 except Exception:
                     log.exception("live expiry failed", extra={"live": acq.id})
+
+    def reap(self, acq: Acquisition) -> None:
+        """Remove an acquisition past its retention: its folder (moments, journal, state) and
+        its entry; a finished acquisition's dataset is not touched."""
+        with acq.lock:
+            if acq.moments is not None:
+                acq.moments.close()
+                acq.moments = None
+            was = acq.state
+            acq.state = "finished" if acq.dataset else "deleted"
+            acq.version += 1
+            self.acqs.pop(acq.id, None)
+            shutil.rmtree(acq.folder, ignore_errors=True)
+        log.info("live acquisition removed after its retention",
+                 extra={"live": acq.id, "state": was, "frames": acq.frames})
 
     # -- finish ------------------------------------------------------------------------------
     def finish(self, acq: Acquisition) -> None:
@@ -608,7 +699,8 @@ class LiveManager:
                            "dtype": r.dtype, "frame_shape": r.shape_a},
                           {"detector": "b", "source": f"live:{acq.id}", "file": None,
                            "sha256": None, "frames_used": snap.n, "frames_in_file": snap.n,
-                           "dtype": r.dtype, "frame_shape": r.shape_b}]
+                           "dtype": r.dtype,
+                           "frame_shape": r.shape_a if acq.single else r.shape_b}]
             folder = s.data_dir / "datasets" / acq.id
             folder.mkdir(mode=0o700, parents=True, exist_ok=True)
             path = folder / "data.h5"
@@ -635,6 +727,7 @@ class LiveManager:
                 shutil.rmtree(folder, ignore_errors=True)
                 raise
             acq.state, acq.dataset = "finished", acq.id
+            acq.ended = now()
             acq.save()
             acq.moments.close()
             acq.moments = None

@@ -12,6 +12,14 @@ means, Chan et al. merging), so
   Gamma_o) / 2`` the noise of Gamma is ``~ |Gamma_e - Gamma_o| / 2`` (interleaved blocks keep
   slow drifts out of the difference).
 
+1-bit frames (``binary=True``: bit-packed rows, the layouts' ``packed``) are counted by a
+:class:`~cpi_cl.correlation.binary.BinaryCorrelator` per half instead: each half holds exact
+integer co-occurrence counts ``C``, per-pixel counts ``S_A``, ``S_B`` (int64, binned) and ``n``,
+the checkpoint stores those integers, and Gamma of all frames comes from the halves' counts
+added as integers and divided once (:func:`~cpi_cl.correlation.binary.gamma_from_counts`, what
+``cpi-cl correlate`` does for bit-packed input): no float32 merge, so the live Gamma is the
+float64 definition rounded once whatever the block sizes, checkpoints and restarts were.
+
 A half is the moments restored from the last checkpoint (``base``: ``M`` and its
 :class:`~cpi_cl.correlation.moments.MomentState`) plus a live ``Correlator`` of the frames
 added since this process started; a snapshot merges the two. The checkpoint
@@ -53,30 +61,60 @@ MAGIC = b"CPILIVE1"
 Decode = Callable[[bytes], tuple[np.ndarray, np.ndarray]]
 
 
+Counts = tuple[np.ndarray, np.ndarray, np.ndarray, int]  #: binary (C, S_A, S_B, n), int64
+
+
 class _Half:
-    """One half's moments: restored ``base`` (or None) plus a live Correlator (lazily made)."""
+    """One half's moments: restored ``base`` (or None) plus a live Correlator (lazily made).
+    ``binary``: ``base`` is :data:`Counts` and the correlator a ``BinaryCorrelator``."""
 
     def __init__(self, la: DetectorLayout, lb: DetectorLayout, dtype: np.dtype, path: str,
-                 base: tuple[np.ndarray, MomentState] | None = None) -> None:
+                 base=None, binary: bool = False) -> None:
         self.la, self.lb, self.dtype, self.path = la, lb, dtype, path
         self.base = base
-        self.corr: Correlator | None = None
+        self.binary = binary
+        self.corr = None
 
     @property
     def n(self) -> int:
-        return (0 if self.base is None else self.base[1].n) + \
-            (0 if self.corr is None else self.corr.state.n)
+        base = 0 if self.base is None else (self.base[3] if self.binary else self.base[1].n)
+        return base + (0 if self.corr is None else self.corr.state.n)
 
-    def add(self, a: np.ndarray, b: np.ndarray) -> None:
+    def add(self, a: np.ndarray, b: np.ndarray | None) -> None:
+        """Frames of both detectors (``b=None``: both are ROIs of ``a``'s sensor)."""
         if a.shape[0] == 0:
             return
         if self.corr is None:
-            self.corr = Correlator(self.la, self.lb, self.dtype, self.dtype, path=self.path)
+            if self.binary:
+                from cpi_cl.correlation.binary import BinaryCorrelator
+
+                self.corr = BinaryCorrelator(self.la, self.lb, np.uint8, np.uint8)
+            else:
+                self.corr = Correlator(self.la, self.lb, self.dtype, self.dtype, path=self.path)
         self.corr.update(a, b)
+
+    def counts(self) -> Counts:
+        """Binary halves: exact int64 ``(C [P_A, P_B], S_A [P_A], S_B [P_B], n)`` (copies)."""
+        pa, pb = self.la.n_pix, self.lb.n_pix
+        if self.base is None:
+            c, sa, sb, n = (np.zeros((pa, pb), np.int64), np.zeros(pa, np.int64),
+                            np.zeros(pb, np.int64), 0)
+        else:
+            c, sa, sb, n = (self.base[0].astype(np.int64), self.base[1].copy(),
+                            self.base[2].copy(), self.base[3])
+        if self.corr is not None and self.corr.state.n:
+            dc, dsa, dsb = self.corr.counts()
+            c += dc
+            sa += dsa
+            sb += dsb
+            n += self.corr.state.n
+        return c, sa, sb, n
 
     def snapshot(self) -> tuple[np.ndarray, MomentState]:
         """A copy of the co-moment ``M`` (float32) and the state of this half's frames."""
         pa, pb = self.la.n_pix, self.lb.n_pix
+        if self.binary:
+            return moments_of_counts(self.counts(), self.la, self.lb)
         if self.base is None:
             m, s = np.zeros((pa, pb), dtype=np.float32), MomentState(pa, pb)
         else:
@@ -91,19 +129,52 @@ class _Half:
             self.corr = None
 
 
+def moments_of_counts(counts: Counts, la: DetectorLayout, lb: DetectorLayout
+                      ) -> tuple[np.ndarray, MomentState]:
+    """``M`` (float32, the exact int64 numerator divided once) and the state (exact means) of
+    binary counts, as ``BinaryCorrelator.result`` forms them; zeros for no frames."""
+    from cpi_cl.correlation.binary import gamma_from_counts
+
+    c, sa, sb, n = counts
+    s = MomentState(la.n_pix, lb.n_pix)
+    if n == 0:
+        return np.zeros((la.n_pix, lb.n_pix), np.float32), s
+    s.n = n
+    s.mean_a = sa * (la.scale / n)
+    s.mean_b = sb * (lb.scale / n)
+    m = gamma_from_counts(c, sa, sb, n, 1, dtype=np.float32,
+                          divisor=n / (la.scale * lb.scale),
+                          bins=la.by * la.bx * lb.by * lb.bx)
+    return m, s
+
+
 @dataclass
 class Snapshot:
-    """Copies of both halves' moments at ``n`` frames, and the per-frame sums so far."""
+    """Copies of both halves' moments at ``n`` frames, and the per-frame sums so far.
+    ``counts``: binary acquisitions' exact counts of all frames (:data:`Counts`), else None."""
 
     n: int
     even: tuple[np.ndarray, MomentState]
     odd: tuple[np.ndarray, MomentState]
     frame_sums_a: np.ndarray
     frame_sums_b: np.ndarray
+    counts: Counts | None = None
+    layouts: tuple[DetectorLayout, DetectorLayout] | None = None
 
     def merged(self) -> tuple[np.ndarray, MomentState]:
-        """``M`` and the state of all frames (the halves merged; consumes ``even``)."""
+        """``M`` and the state of all frames (the halves merged; consumes ``even``). Binary:
+        from the exact total counts (the halves are left as they are)."""
+        if self.counts is not None:
+            return moments_of_counts(self.counts, *self.layouts)
         m, s = self.even
+        merge_states(m, s, *self.odd)
+        return m, s
+
+    def total(self) -> tuple[np.ndarray, MomentState]:
+        """As :meth:`merged`, leaving both halves intact."""
+        if self.counts is not None:
+            return self.merged()
+        m, s = self.even[0].copy(), copy.deepcopy(self.even[1])
         merge_states(m, s, *self.odd)
         return m, s
 
@@ -118,23 +189,27 @@ class Moments:
         self.dtype = np.dtype(dtype)
         self.noise_block = int(noise_block)
         self.path = path
-        self.halves = (_Half(la, lb, self.dtype, path), _Half(la, lb, self.dtype, path))
+        self.binary = la.packed and lb.packed
+        self.halves = (_Half(la, lb, self.dtype, path, binary=self.binary),
+                       _Half(la, lb, self.dtype, path, binary=self.binary))
         self.n = 0
         self._sums_a: list[np.ndarray] = []
         self._sums_b: list[np.ndarray] = []
 
     def add(self, a: np.ndarray, b: np.ndarray) -> None:
-        """Frames ``[n, n + len(a))``: storage dtype, full sensors ``[N, (h,) w]``."""
+        """Frames ``[n, n + len(a))``: storage dtype, full sensors ``[N, (h,) w]`` (bit-packed
+        rows for binary layouts); ``b is a``: both detectors are ROIs of one sensor's frames."""
         k = self.n + np.arange(a.shape[0])
         odd = (k // self.noise_block) % 2 == 1
         _, sums_a = self.la.sums(self.la.pixels(a))
         _, sums_b = self.lb.sums(self.lb.pixels(b))
+        one = b is a
         for half, sel in zip(self.halves, (~odd, odd), strict=True):
             if sel.all():
-                half.add(a, b)
+                half.add(a, None if one else b)
             elif sel.any():
                 idx = np.flatnonzero(sel)
-                half.add(np.take(a, idx, axis=0), np.take(b, idx, axis=0))
+                half.add(np.take(a, idx, axis=0), None if one else np.take(b, idx, axis=0))
         self._sums_a.append(sums_a)
         self._sums_b.append(sums_b)
         self.n += a.shape[0]
@@ -149,7 +224,17 @@ class Moments:
 
     def snapshot(self) -> Snapshot:
         sa, sb = self.frame_sums()
-        return Snapshot(self.n, self.halves[0].snapshot(), self.halves[1].snapshot(), sa, sb)
+        if not self.binary:
+            return Snapshot(self.n, self.halves[0].snapshot(), self.halves[1].snapshot(), sa, sb)
+        ce, co = self.halves[0].counts(), self.halves[1].counts()
+        total = (ce[0] + co[0], ce[1] + co[1], ce[2] + co[2], ce[3] + co[3])
+        return Snapshot(self.n, moments_of_counts(ce, self.la, self.lb),
+                        moments_of_counts(co, self.la, self.lb), sa, sb, counts=total,
+                        layouts=(self.la, self.lb), )
+
+    def half_counts(self) -> tuple[Counts, Counts]:
+        """Binary acquisitions: both halves' exact counts (even, odd)."""
+        return self.halves[0].counts(), self.halves[1].counts()
 
     # -- journal -----------------------------------------------------------------------------
     @staticmethod
@@ -221,13 +306,22 @@ class Moments:
     def checkpoint(self, folder: Path) -> None:
         """Write both halves and the frame sums to ``folder/moments.npz`` atomically, then
         empty the journal (a crash in between leaves records the restart skips)."""
-        snap = self.snapshot()
-        header = {"format": FORMAT, "n": snap.n, "noise_block": self.noise_block,
-                  "n_even": snap.even[1].n, "n_odd": snap.odd[1].n}
         arrays = {}
-        for name, (m, s) in (("even", snap.even), ("odd", snap.odd)):
-            arrays.update({f"{name}_m": m, f"{name}_mean_a": s.mean_a,
-                           f"{name}_mean_b": s.mean_b})
+        if self.binary:  # the exact integers, not M
+            sa_, sb_ = self.frame_sums()
+            halves = self.half_counts()
+            header = {"format": FORMAT, "n": self.n, "noise_block": self.noise_block,
+                      "n_even": halves[0][3], "n_odd": halves[1][3], "binary": True}
+            for name, (c, csa, csb, _n) in zip(("even", "odd"), halves, strict=True):
+                arrays.update({f"{name}_c": c, f"{name}_sa": csa, f"{name}_sb": csb})
+            snap = Snapshot(self.n, (None, None), (None, None), sa_, sb_)
+        else:
+            snap = self.snapshot()
+            header = {"format": FORMAT, "n": snap.n, "noise_block": self.noise_block,
+                      "n_even": snap.even[1].n, "n_odd": snap.odd[1].n}
+            for name, (m, s) in (("even", snap.even), ("odd", snap.odd)):
+                arrays.update({f"{name}_m": m, f"{name}_mean_a": s.mean_a,
+                               f"{name}_mean_b": s.mean_b})
         with atomic_path(folder / CHECKPOINT, overwrite=True) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, header=np.array(json.dumps(header)), frame_sums_a=snap.frame_sums_a,
@@ -255,10 +349,18 @@ class Moments:
         try:
             with np.load(file, allow_pickle=False) as f:
                 header = json.loads(str(f["header"]))
-                if header.get("format") != FORMAT or header["noise_block"] != noise_block:
+                if header.get("format") != FORMAT or header["noise_block"] != noise_block \
+                        or bool(header.get("binary")) != out.binary:
                     raise CPIError(f"{file} is not a {FORMAT} checkpoint of this acquisition")
                 halves = []
-                for name in ("even", "odd"):
+                for name in ("even", "odd") if out.binary else ():
+                    c = np.asarray(f[f"{name}_c"], dtype=np.int64)
+                    if c.shape != (pa, pb):
+                        raise CPIError(f"{file}: counts of shape {c.shape}, not {(pa, pb)}")
+                    halves.append((c, np.asarray(f[f"{name}_sa"], dtype=np.int64),
+                                   np.asarray(f[f"{name}_sb"], dtype=np.int64),
+                                   int(header[f"n_{name}"])))
+                for name in () if out.binary else ("even", "odd"):
                     m = np.ascontiguousarray(f[f"{name}_m"], dtype=np.float32)
                     if m.shape != (pa, pb):
                         raise CPIError(f"{file}: moments of shape {m.shape}, not {(pa, pb)}")
@@ -272,9 +374,11 @@ class Moments:
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             raise CPIError(f"unreadable live checkpoint {file}: {exc}") from exc
         n = int(header["n"])
-        if halves[0][1].n + halves[1][1].n != n or sums_a.size != n or sums_b.size != n:
+        n_halves = int(header["n_even"]) + int(header["n_odd"])
+        if n_halves != n or sums_a.size != n or sums_b.size != n:
             raise CPIError(f"{file}: inconsistent frame counts")
-        out.halves = tuple(_Half(la, lb, out.dtype, path, base=h) for h in halves)
+        out.halves = tuple(_Half(la, lb, out.dtype, path, base=h, binary=out.binary)
+                           for h in halves)
         out.n = n
         if n:
             out._sums_a, out._sums_b = [sums_a], [sums_b]

@@ -8,6 +8,12 @@ Naming: a block of frames is a *pair* of files ``NAME_A.npy`` + ``NAME_B.npy`` (
 was: a pair is *complete* when both files exist and hold all their frames (an ``.npy`` whose
 size matches its header; a TIFF that reads whole and kept its size for one poll).
 
+An acquisition of one sensor (``shape_b`` null: D_A and D_B are ``roi_a`` and ``roi_b`` of it)
+takes one file per block instead, ``NAME.npy`` (or ``.tif`` / ``.tiff``): the sensor's frames,
+pushed once. ``dtype: "bit1"`` acquisitions take 1-bit frames as 0/1 (bool or integer) ``[N, h,
+w]`` files, packed on the way, or already bit-packed uint8 rows ``[N, h, ceil(w / 8)]`` (most
+significant bit first, ``np.packbits(frames, axis=-1)``).
+
 The state file ``FOLDER/.cpi-cl-live.json`` (written atomically) names the server and the
 acquisition and records every pair pushed with the frame offset it got, and the pair being
 pushed. A restart (of this command, or of the server) goes on where it stopped: the pair that
@@ -31,6 +37,7 @@ from pathlib import Path
 STATE = ".cpi-cl-live.json"
 SUFFIXES = (".npy", ".tif", ".tiff")
 _PAIR = re.compile(r"^(?P<name>.+)_(?P<det>[AB])(?P<ext>\.npy|\.tiff?)$")
+_SINGLE = re.compile(r"^(?P<name>[^.].*)(?P<ext>\.npy|\.tiff?)$")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -74,6 +81,17 @@ def scan_pairs(folder: Path) -> list[tuple[str, Path | None, Path | None]]:
         if m and f.is_file():
             found.setdefault(m["name"], {})[m["det"]] = f
     return [(n, found[n].get("A"), found[n].get("B")) for n in sorted(found, key=natural_key)]
+
+
+def scan_single(folder: Path) -> list[tuple[str, Path, Path]]:
+    """``(NAME, file, file)`` for every ``NAME.npy``/``.tif``/``.tiff``, natural order (one
+    sensor: the file is both detectors' frames)."""
+    found = {}
+    for f in folder.iterdir():
+        m = _SINGLE.match(f.name)
+        if m and f.is_file():
+            found[m["name"]] = f
+    return [(n, found[n], found[n]) for n in sorted(found, key=natural_key)]
 
 
 def npy_complete(path: Path) -> bool:
@@ -134,33 +152,40 @@ class Follower:
         import numpy as np
 
         from cpi_cl.errors import CPIError
+        from cpi_cl.live_client import wire_frames
 
-        a, b = read_frames(a_path), read_frames(b_path)
-        if a.shape[0] != b.shape[0]:
-            raise CPIError(f"{name}: {a_path.name} has {a.shape[0]} frames and {b_path.name} "
-                           f"{b.shape[0]}")
         info = self.session.info
-        dtype = np.dtype(info["dtype"])
-        for path, x, shape in ((a_path, a, info["shape_a"]), (b_path, b, info["shape_b"])):
-            if list(x.shape[1:]) != list(shape) or x.dtype != dtype:
-                raise CPIError(f"{path.name}: frames {list(x.shape[1:])} {x.dtype}, the "
-                               f"acquisition takes {shape} {dtype}")
-        wire = dtype.newbyteorder("<")
+        single = bool(info.get("single_sensor"))
+        files = ((a_path, "a"),) if single else ((a_path, "a"), (b_path, "b"))
+        parts = []
+        for path, det in files:
+            try:
+                parts.append(wire_frames(info, det, read_frames(path)))
+            except CPIError as exc:
+                raise CPIError(f"{path.name}: {exc}") from None
+        if not single and parts[0].shape[0] != parts[1].shape[0]:
+            raise CPIError(f"{name}: {a_path.name} has {parts[0].shape[0]} frames and "
+                           f"{b_path.name} {parts[1].shape[0]}")
         step = int(info["max_block_frames"])
-        n = a.shape[0]
+        n = parts[0].shape[0]
         for k0 in range(0, n, step):
             k1 = min(k0 + step, n)
-            body = (np.ascontiguousarray(a[k0:k1], dtype=wire).tobytes()
-                    + np.ascontiguousarray(b[k0:k1], dtype=wire).tobytes())
-            self.session.push_block(body, offset + k0)
+            self.session.push_block(b"".join(np.ascontiguousarray(p[k0:k1]).tobytes()
+                                             for p in parts), offset + k0)
         return n
+
+    def scan(self) -> list[tuple[str, Path | None, Path | None]]:
+        """The blocks in the folder: pairs, or single files for a one-sensor acquisition."""
+        if self.session.info.get("single_sensor"):
+            return scan_single(self.folder)
+        return scan_pairs(self.folder)
 
     def step(self) -> int:
         """Push every complete pair not pushed yet, in order; returns how many were pushed."""
         done = self.state.setdefault("done", {})
         pushed = 0
         pending = self.state.get("pending")
-        for name, a, b in scan_pairs(self.folder):
+        for name, a, b in self.scan():
             if name in done:
                 continue
             if not self.complete(name, a, b):
@@ -230,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
             if args.once:
                 # a TIFF pair is complete once its size held for one poll: look once more
                 time.sleep(args.poll if any(
-                    f.suffix != ".npy" for _, a, b in scan_pairs(folder) for f in (a, b) if f)
+                    f.suffix != ".npy" for _, a, b in follower.scan() for f in (a, b) if f)
                     else 0)
                 follower.step()
                 break
