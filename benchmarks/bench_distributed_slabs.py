@@ -20,6 +20,13 @@ process, so the ratios measure the overhead of the split (scheduling, per-slab u
 reduction), not scaling; run it on machines with a device per worker for that.
 
     .venv/bin/python benchmarks/bench_distributed_slabs.py [--n 64] [--planes 50] [--repeat 3]
+
+``--gamma FILE``: an existing chunked HDF5 / Zarr Gamma instead of the demo scene (e.g. the
+file of ``bench_out_of_core.py``), refocused with that benchmark's planes (arbitrary planes
+f = 100, z_a = 210, z_b = 190 mm, ``--planes`` z in 185..205 mm, aperture transform); the
+in-RAM row is then left out unless ``--ram``, and the ratios are to the lazy single-process run
+(``--memory-budget`` bounds it, as ``cpi-cl refocus --memory-budget``). The largest absolute
+difference of any pixel to that run is reported too.
 """
 
 from __future__ import annotations
@@ -55,6 +62,21 @@ def write_chunked(path: Path, ds, chunk_rows: int) -> Path:
     return path
 
 
+def cli_plan(ds, planes: int):
+    """The plan ``cpi-cl refocus`` builds for bench_out_of_core.py's options."""
+    from cpi_cl.cli.options import add_model_options, add_plane_options
+    from cpi_cl.planning import plan_from_args
+
+    p = argparse.ArgumentParser()
+    add_model_options(p)
+    add_plane_options(p)
+    z = np.linspace(185.0, 205.0, planes)
+    args, _ = p.parse_known_args([
+        "--optics", "arbitrary-planes", "--f", "100", "--za", "210", "--zb", "190",
+        "--z", ",".join(f"{v:.6g}" for v in z), "--transform", "aperture"])
+    return plan_from_args(args, four_d=ds.four_d)
+
+
 def rel(a, b) -> float:
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-300))
@@ -79,16 +101,32 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3, help="interleaved rounds after a warm-up")
     ap.add_argument("--runs", default="1x1,2x1,2x2",
                     help="clusters to time: WORKERSxTHREADS, comma separated")
+    ap.add_argument("--gamma", type=Path, default=None,
+                    help="an existing chunked HDF5/Zarr Gamma (default: the demo scene)")
+    ap.add_argument("--ram", action="store_true",
+                    help="with --gamma: also the in-RAM single-process run")
+    ap.add_argument("--memory-budget", default=None,
+                    help="bytes for the lazy single-process run's operator (e.g. 1G)")
     args = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="cpi-bench-slabs-"))
     stack_ = contextlib.ExitStack()
     try:
         from distributed import Client, LocalCluster
 
-        ds = demo_dataset(args.n)
-        path = write_chunked(root / "gamma.h5", ds, args.chunk_rows)
-        plan = demo_plan(np.linspace(189.0, 203.0, args.planes))
-        layouts = plan_layouts(ds, plan)
+        from cpi_cl.correlation.memory import parse_size
+
+        budget = parse_size(args.memory_budget) if args.memory_budget else None
+        if args.gamma is not None:
+            path = args.gamma
+            lazy = load_dataset(path, lazy=True)
+            plan = cli_plan(lazy, args.planes)
+            ds = load_dataset(path) if args.ram else None
+        else:
+            ds = demo_dataset(args.n)
+            path = write_chunked(root / "gamma.h5", ds, args.chunk_rows)
+            plan = demo_plan(np.linspace(189.0, 203.0, args.planes))
+            lazy = load_dataset(path, lazy=True)
+        layouts = plan_layouts(lazy, plan)
         # every cluster up at once (idle ones cost nothing): the rounds interleave all runs,
         # so a change of load on a shared machine hits every row alike
         clusters = {}
@@ -101,9 +139,9 @@ def main() -> int:
             client.register_plugin(OpenCLPlugin())
             clusters[spec] = (w, threads, client)
         engine = OpenCLEngine(h_budget_bytes=256 << 20)  # the worker plugin's default
-        lazy = load_dataset(path, lazy=True)
-        calls = {"ram": lambda: engine.refocus(ds, plan, layouts),
-                 "lazy": lambda: engine.prepare(lazy, plan, layouts).apply(lazy.gamma)}
+        calls = {"ram": lambda: engine.refocus(ds, plan, layouts)} if ds is not None else {}
+        calls["lazy"] = lambda: engine.prepare(lazy, plan, layouts,
+                                               memory_budget=budget).apply(lazy.gamma)
         for spec, (_w, _t, client) in clusters.items():
             calls[spec] = (lambda c=client: refocus_dataset_distributed(
                 c, path, plan, slab_rows=args.slab_rows, fan_in=args.fan_in,
@@ -115,29 +153,43 @@ def main() -> int:
                 t = time.perf_counter()
                 out[k] = call()
                 times[k].append(time.perf_counter() - t)
-        t_ram = min(times["ram"])
-        want = out["ram"]
-        rows = [("one process, Gamma in RAM (`engine.refocus`)", t_ram, 0.0, "-"),
-                ("one process, lazy HDF5 (`prepare(...).apply`)", min(times["lazy"]),
-                 max(rel(g, w) for g, w in zip(out["lazy"], want, strict=True)), "-")]
+        first = "ram" if "ram" in calls else "lazy"
+        t_ref = min(times[first])
+        want = out[first]
+
+        def diffs(images) -> tuple[float, float]:
+            pairs = list(zip(images, want, strict=True))
+            return (max(rel(g, w) for g, w in pairs),
+                    max(float(np.abs(np.asarray(g, np.float64) - w).max()) for g, w in pairs))
+
+        rows = []
+        if "ram" in calls:
+            rows.append(("one process, Gamma in RAM (`engine.refocus`)", t_ref, (0.0, 0.0), "-"))
+        rows.append((f"one process, lazy {lazy.gamma.storage} (`prepare(...).apply`"
+                     + (f", budget {args.memory_budget}" if budget else "") + ")",
+                     min(times["lazy"]), diffs(out["lazy"]), "-"))
         for spec, (w, threads, client) in clusters.items():
             stack = out[spec]
             rss = client.run(peak_rss_mib)
-            err = max(rel(p.image, x) for p, x in zip(stack.planes, want, strict=True))
             rows.append((f"Dask, {w} worker{'s' if w > 1 else ''} x {threads} thread"
                          f"{'s' if threads > 1 else ''}, "
                          f"{stack.meta['distributed_slabs']} slabs of "
                          f"{stack.meta['distributed_slab_rows']} rows, fan-in {args.fan_in}",
-                         min(times[spec]), err, " / ".join(f"{v:.0f}" for v in rss.values())))
-        print(f"\ngamma {ds.gamma.shape} float32 ({ds.gamma.nbytes / 2**20:.0f} MiB), chunked "
-              f"HDF5 ({args.chunk_rows} row(s) of axis 0 per chunk), {args.planes} planes; best "
+                         min(times[spec]), diffs([p.image for p in stack.planes]),
+                         " / ".join(f"{v:.0f}" for v in rss.values())))
+        g = lazy.gamma
+        load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
+        print(f"\ngamma {g.shape} float32 ({g.nbytes / 2**20:.0f} MiB), {g.storage} "
+              f"({g.chunks[0]} row(s) of axis 0 per chunk), {args.planes} planes; best "
               f"of {args.repeat} interleaved rounds after a warm-up; device: "
               f"{engine.device_description()}; "
-              f"{os.cpu_count()} CPU cores\n")
-        print("| run | wall (s) | vs in RAM | max rel. L2 vs in RAM | worker peak RSS (MiB) |")
-        print("| --- | ---: | ---: | ---: | ---: |")
-        for name, t, err, rss in rows:
-            print(f"| {name} | {t:.3f} | {t / t_ram:.2f}x | {err:.1e} | {rss} |")
+              f"{os.cpu_count()} CPU cores, load average {load}\n")
+        name = "in RAM" if first == "ram" else "lazy"
+        print(f"| run | wall (s) | vs {name} | max rel. L2 vs {name} | max abs diff | "
+              "worker peak RSS (MiB) |")
+        print("| --- | ---: | ---: | ---: | ---: | ---: |")
+        for label, t, (err, absd), rss in rows:
+            print(f"| {label} | {t:.3f} | {t / t_ref:.2f}x | {err:.1e} | {absd:.1e} | {rss} |")
     finally:
         stack_.close()
         shutil.rmtree(root, ignore_errors=True)

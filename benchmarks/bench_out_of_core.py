@@ -2,7 +2,13 @@
 on one chunked HDF5 Gamma, side by side in one run.
 
     .venv/bin/python benchmarks/bench_out_of_core.py                      # 96^4 (340 MB)
-    .venv/bin/python benchmarks/bench_out_of_core.py --side 160 --budgets 1G,512M   # 6.6 GB
+    .venv/bin/python benchmarks/bench_out_of_core.py --side 160 --budgets 1G,512M --zarr
+                                        # 160^4: 2.6 GB (2.44 GiB); --side 200: 6.4 GB
+
+``--zarr``: also a Zarr v3 copy of the file (``cpi-cl rechunk``, same chunks) and the same
+modes on it; ``--no-in-core``: leave the in-core run out (it holds about 2.4x Gamma: skip it
+where that does not fit), ratios are then to the first budget; ``--cleanup``: remove the files
+this run wrote.
 
 Each run is its own ``cpi-cl refocus FILE -o o.npz --json`` process (wall time and its peak RSS
 from ``wait4``), median of ``--repeats``, modes alternating; the file (random Gamma, seed 1,
@@ -11,8 +17,10 @@ chunks of one ``ya`` row) is written once under ``$CPI_BENCH_DIR`` (default
 (f = 100, z_a = 210, z_b = 190 mm, 0.2 mm pixels), ``--planes`` z values in 185..205 mm, the
 aperture transform, correction on. Reported per mode: seconds, ratio to in-core, peak RSS, the
 memory plan (slabs, loop order, Gamma bytes read and their ratio to the file: 1.00 = the I/O
-floor of reading Gamma once) and the largest relative L2 difference to the in-core stack. The
-I/O floor itself (reading every slab once with h5py, in this process) is timed too.
+floor of reading Gamma once), the time over the I/O floor, peak RSS over the budget, and the
+largest relative L2 difference to the in-core stack. The I/O floor itself - reading every slab
+once, in this process, through the library's reader (finiteness check included; HDF5 also raw
+h5py) - is timed in the same run, as are the load average and the free memory.
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -76,19 +85,52 @@ def run_measured(data: Path, out: Path, planes: int, budget: str | None) -> dict
     return {"seconds": seconds, "rss_gb": usage.ru_maxrss / 2**20, "memory": summary["memory"]}
 
 
-def io_floor(data: Path) -> float:
-    """Seconds to read every slab of Gamma once (h5py, page cache)."""
-    import h5py
+def zarr_copy(data: Path) -> Path:
+    """A Zarr v3 copy of ``data`` next to it (``cpi-cl rechunk``, same chunks), reused."""
+    out = data.with_suffix(".zarr")
+    if not (out / "zarr.json").is_file():
+        import h5py
 
+        with h5py.File(data, "r") as f:
+            side = f["gamma"].shape[1]
+        subprocess.run([str(ROOT / ".venv" / "bin" / "cpi-cl"), "rechunk", str(data), str(out),
+                        "--chunks", f"1,{side},{side},{side}", "--overwrite"], check=True,
+                       stdout=subprocess.DEVNULL)
+    return out
+
+
+def io_floor(data: Path, raw: bool = False) -> float:
+    """Seconds to read every slab (one chunk row) of Gamma once, page cache: the library's
+    reader (:func:`cpi_cl.chunked.open_gamma`, finiteness check included), or raw h5py."""
     t0 = time.perf_counter()
-    with h5py.File(data, "r") as f:
-        g = f["gamma"]
+    if raw:
+        import h5py
+
+        with h5py.File(data, "r") as f:
+            g = f["gamma"]
+            for a in range(g.shape[0]):
+                g[a]
+    else:
+        from cpi_cl.chunked import open_gamma
+
+        g = open_gamma(data)
         for a in range(g.shape[0]):
-            g[a]
+            g[a : a + 1]
     return time.perf_counter() - t0
 
 
+def machine() -> str:
+    """Cores, load average, free memory (what the numbers ran beside)."""
+    avail = "?"
+    for line in Path("/proc/meminfo").read_text().splitlines():
+        if line.startswith("MemAvailable:"):
+            avail = f"{int(line.split()[1]) / 2**20:.1f} GiB"
+    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
+    return f"{os.cpu_count()} cores, load average {load}, {avail} available"
+
+
 def main() -> int:
+    from cpi_cl.correlation.memory import parse_size
     from cpi_cl.stack import load_stack_npz
     from tests.helpers import rel_err
 
@@ -98,35 +140,60 @@ def main() -> int:
     p.add_argument("--budgets", default="128M,64M,32M",
                    help="comma-separated --memory-budget values to run next to in-core")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--no-in-core", action="store_true", help="leave the in-core run out")
+    p.add_argument("--zarr", action="store_true", help="also on a Zarr v3 copy")
+    p.add_argument("--cleanup", action="store_true", help="remove the files written")
     args = p.parse_args()
+    print(f"before: {machine()}", flush=True)
     data = dataset(args.side)
+    files = {"HDF5": data}
+    if args.zarr:
+        files["Zarr"] = zarr_copy(data)
     gamma_gb = 4 * args.side**4 / 2**30
-    modes = [None, *args.budgets.split(",")]
-    runs: dict = {m: [] for m in modes}
-    with tempfile.TemporaryDirectory() as tmp:
-        outs = {m: Path(tmp) / f"o-{m or 'in-core'}.npz" for m in modes}
-        for m in modes:  # untimed: page cache, kernel builds, operator disk cache
-            run_measured(data, outs[m], args.planes, m)
-        for _ in range(args.repeats):
-            for m in modes:
-                runs[m].append(run_measured(data, outs[m], args.planes, m))
-        stacks = {m: load_stack_npz(outs[m]) for m in modes}
-    floor = min(io_floor(data) for _ in range(2))
-    base = float(np.median([r["seconds"] for r in runs[None]]))
-    print(f"Gamma {args.side}^4 float32 ({gamma_gb:.2f} GiB, chunked HDF5, page cache), "
-          f"{args.planes} planes; I/O floor (read once) {floor:.2f} s")
-    print("| mode | time s | / in-core | peak RSS GiB | slabs x rows | loop | batches | "
-          "Gamma read (x file) | max rel L2 vs in-core |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for m in modes:
-        t = float(np.median([r["seconds"] for r in runs[m]]))
-        rss = max(r["rss_gb"] for r in runs[m])
-        mem = runs[m][-1]["memory"]
+    modes = ([] if args.no_in_core else [None]) + args.budgets.split(",")
+    cases = [(kind, m) for kind in files for m in modes]
+    runs: dict = {c: [] for c in cases}
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            outs = {c: Path(tmp) / f"o-{c[0]}-{c[1] or 'in-core'}.npz" for c in cases}
+            for c in cases:  # untimed: page cache, kernel builds, operator disk cache
+                run_measured(files[c[0]], outs[c], args.planes, c[1])
+            for _ in range(args.repeats):
+                for c in cases:
+                    runs[c].append(run_measured(files[c[0]], outs[c], args.planes, c[1]))
+            stacks = {c: load_stack_npz(outs[c]) for c in cases}
+        floors = {kind: min(io_floor(f) for _ in range(2)) for kind, f in files.items()}
+        raw = min(io_floor(data, raw=True) for _ in range(2))
+    finally:
+        if args.cleanup:
+            for f in files.values():
+                shutil.rmtree(f) if f.is_dir() else f.unlink(missing_ok=True)
+    base_case = cases[0]
+    base = float(np.median([r["seconds"] for r in runs[base_case]]))
+    print(f"after: {machine()}")
+    print(f"Gamma {args.side}^4 float32 ({gamma_gb:.2f} GiB, chunks of one ya row, page "
+          f"cache), {args.planes} planes, median of {args.repeats} after a warm-up; I/O floor "
+          "(every slab read once through the library's reader): "
+          + ", ".join(f"{k} {v:.2f} s" for k, v in floors.items())
+          + f" (raw h5py {raw:.2f} s); ratios to {base_case[0]} "
+          f"{base_case[1] or 'in-core'}")
+    print("| file | mode | time s | / " + (base_case[1] or "in-core") + " | / I/O floor | "
+          "peak RSS GiB | RSS - budget MiB | slabs x rows | loop | batches | "
+          "Gamma read (x file) | max rel L2 vs first |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for c in cases:
+        kind, m = c
+        t = float(np.median([r["seconds"] for r in runs[c]]))
+        rss = max(r["rss_gb"] for r in runs[c])
+        over = f"{rss * 1024 - parse_size(m) / 2**20:.0f}" if m else "-"
+        mem = runs[c][-1]["memory"]
         err = max(rel_err(a.image, b.image) for a, b in
-                  zip(stacks[m].planes, stacks[None].planes, strict=True))
-        print(f"| {m or 'in-core (' + mem['budget_source'] + ')'} | {t:.2f} | {t / base:.2f} | "
-              f"{rss:.2f} | {mem['n_slabs']} x {mem['slab_rows']} | {mem['loop_order']} | "
-              f"{mem['n_batches']} | {mem['gamma_reads']:.2f} | {err:.1e} |")
+                  zip(stacks[c].planes, stacks[base_case].planes, strict=True))
+        label = m or "in-core (" + mem["budget_source"] + ")"
+        print(f"| {kind} | {label} | {t:.2f} | {t / base:.2f} | {t / floors[kind]:.1f} | "
+              f"{rss:.2f} | {over} | {mem['n_slabs']} x {mem['slab_rows']} | "
+              f"{mem['loop_order']} | {mem['n_batches']} | {mem['gamma_reads']:.2f} | "
+              f"{err:.1e} |")
     return 0
 
 
