@@ -5,10 +5,10 @@ on one chunked HDF5 Gamma, side by side in one run.
     .venv/bin/python benchmarks/bench_out_of_core.py --side 160 --budgets 1G,512M --zarr
                                         # 160^4: 2.6 GB (2.44 GiB); --side 200: 6.4 GB
 
-``--zarr``: also a Zarr v3 copy of the file (``cpi-cl rechunk``, same chunks) and the same
-modes on it; ``--no-in-core``: leave the in-core run out (it holds about 2.4x Gamma: skip it
-where that does not fit), ratios are then to the first budget; ``--cleanup``: remove the files
-this run wrote.
+``--zarr``: also a Zarr v3 copy of the file (``cpi-cl rechunk``, same chunks) and the budget
+modes on it (its in-core run only with ``--zarr-in-core``); ``--no-in-core``: leave the in-core
+run out (it holds about 2.4x Gamma: skip it where that does not fit), ratios are then to the
+first budget; ``--cleanup``: remove the files this run wrote.
 
 Each run is its own ``cpi-cl refocus FILE -o o.npz --json`` process (wall time and its peak RSS
 from ``wait4``), median of ``--repeats``, modes alternating; the file (random Gamma, seed 1,
@@ -141,7 +141,8 @@ def main() -> int:
                    help="comma-separated --memory-budget values to run next to in-core")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-in-core", action="store_true", help="leave the in-core run out")
-    p.add_argument("--zarr", action="store_true", help="also on a Zarr v3 copy")
+    p.add_argument("--zarr", action="store_true", help="also on a Zarr v3 copy (budgets)")
+    p.add_argument("--zarr-in-core", action="store_true", help="and in-core on the Zarr copy")
     p.add_argument("--cleanup", action="store_true", help="remove the files written")
     args = p.parse_args()
     print(f"before: {machine()}", flush=True)
@@ -151,7 +152,8 @@ def main() -> int:
         files["Zarr"] = zarr_copy(data)
     gamma_gb = 4 * args.side**4 / 2**30
     modes = ([] if args.no_in_core else [None]) + args.budgets.split(",")
-    cases = [(kind, m) for kind in files for m in modes]
+    cases = [(kind, m) for kind in files for m in modes
+             if m is not None or kind == "HDF5" or args.zarr_in_core]
     runs: dict = {c: [] for c in cases}
     try:
         with tempfile.TemporaryDirectory() as tmp:
