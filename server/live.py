@@ -103,6 +103,8 @@ log = logs.get("live")
 MAX_BODY_BYTES = 64 << 20  #: bytes of one frames block (also bounded by --max-upload-bytes)
 MAX_JOURNAL_BYTES = 256 << 20  #: a checkpoint is written once the journal holds this much
 MAX_GAMMA_BYTES = 256 << 20  #: float32 Gamma of one acquisition (it is held ~5 times)
+#: environment variable that raises (or lowers) MAX_GAMMA_BYTES for one server (bytes)
+MAX_GAMMA_ENV = "CPI_CL_LIVE_MAX_GAMMA_BYTES"
 MAX_SENSOR_SIDE = 16384
 MAX_PER_USER = 4  #: acquisitions receiving frames, per user
 MAX_TOTAL = 32  #: acquisitions held by the server
@@ -503,6 +505,7 @@ class LiveManager:
         self.root: Path = s.data_dir / "live"
         self.engine = s.engine
         self.max_body = min(MAX_BODY_BYTES, s.max_upload_bytes)
+        self.max_gamma = _max_gamma_bytes()
         self.acqs: dict[str, Acquisition] = {}
         self._mutex = threading.Lock()
         self._wake = threading.Condition()
@@ -565,11 +568,12 @@ class LiveManager:
         s, store = self.settings, self.app.state.store
         la, lb = _layouts(req)
         gamma_bytes = 4 * la.n_pix * lb.n_pix
-        limit = min(MAX_GAMMA_BYTES, s.max_dataset_bytes)
+        limit = min(self.max_gamma, s.max_dataset_bytes)
         if gamma_bytes > limit:
             raise Problem(413, "gamma-too-large",
                           f"Gamma {la.shape} x {lb.shape} would take {gamma_bytes} bytes; a live "
-                          f"acquisition holds at most {limit} (bin more or use smaller ROIs)",
+                          f"acquisition holds at most {limit} (bin more or use smaller ROIs; "
+                          f"the server's ${MAX_GAMMA_ENV} raises the limit)",
                           max_bytes=limit)
         try:
             plan = _plan(req)
@@ -734,6 +738,21 @@ class LiveManager:
             remove_checkpoint(acq.folder)
             acq.version += 1
         log.info("live acquisition finished", extra={"live": acq.id, "frames": acq.frames})
+
+
+def _max_gamma_bytes() -> int:
+    """The live Gamma limit: ``$CPI_CL_LIVE_MAX_GAMMA_BYTES`` (a positive integer of bytes)
+    when set, else :data:`MAX_GAMMA_BYTES`. A live acquisition holds about 5 Gamma-sized
+    float32 arrays while previews run (two halves, their snapshot, the merged copy, the half
+    difference), so the host needs about 5x this much memory per acquisition."""
+    import os
+
+    raw = os.environ.get(MAX_GAMMA_ENV)
+    if raw is None or raw.strip() == "":
+        return MAX_GAMMA_BYTES
+    if not (raw.strip().isascii() and raw.strip().isdigit()) or int(raw) < 1:
+        raise CPIError(f"${MAX_GAMMA_ENV} must be a positive number of bytes, got {raw!r}")
+    return int(raw)
 
 
 def _charge(la: DetectorLayout, lb: DetectorLayout) -> int:
