@@ -333,3 +333,129 @@ def open_gamma(path: str | os.PathLike, *, name: str = "gamma", max_bytes: int |
 def is_lazy(gamma) -> bool:
     """Whether ``gamma`` is a lazy Γ (C1) rather than an ndarray."""
     return bool(getattr(gamma, "is_lazy", False))
+
+
+# --- a contiguous HDF5 Γ mapped from the file ---------------------------------------------------
+DIGEST_NAMESPACE = "gamma-sha256"
+#: A file changed less than this many seconds before it was opened may still be changing within
+#: its timestamps' granularity: its digest is not remembered ("racy" entries, as git does).
+DIGEST_SETTLE_S = 2.0
+
+
+class MappedGamma(ChunkedGamma):
+    """A contiguous little-endian float32 HDF5 Γ mapped read-only from its file (what
+    ``load_dataset(path, mmap=True, lazy=True)`` opens for such a file): ``g[a0:a1]`` is a
+    read-only view of the file's pages (no copy), checked finite; :meth:`release` lets go of
+    a view's pages once used, so one pass keeps a piece resident at a time. Everything else
+    (checks, pickling as the file's name, ``chunks == (1, *shape[1:])``) is
+    :class:`ChunkedGamma`'s.
+
+    Its SHA-256 (:meth:`sha256`, or the digest a pass that read every row in order hands to
+    :meth:`record_sha256`) is remembered in :mod:`cpi_cl.diskcache` keyed by the file's identity
+    (path, device, inode, size, mtime and ctime in ns, Γ's offset and shape), so the next
+    process on the same unchanged file needs no hash pass (:meth:`known_sha256`). Only a file
+    whose timestamps are older than :data:`DIGEST_SETTLE_S` at opening and whose stat is the
+    same after the pass is remembered."""
+
+    def __init__(self, backend: H5Backend, mapped: np.ndarray, offset: int) -> None:
+        super().__init__(backend)
+        self._map = mapped
+        self._offset = int(offset)
+        self._opened = _now()
+        self._stat = _stat_key(self.path)
+
+    def read(self, a0: int, a1: int) -> np.ndarray:
+        """Rows ``[a0, a1)`` of axis 0: a read-only C-contiguous view of the map, checked
+        finite."""
+        if not 0 <= a0 <= a1 <= self.shape[0]:
+            raise IndexError(f"rows [{a0}, {a1}) outside axis 0 of size {self.shape[0]}")
+        view = self._map[a0:a1]
+        check_finite(view, a0)
+        return view
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        a = np.array(self._map, dtype=dtype or np.float32, copy=True)
+        check_finite(a)
+        return a
+
+    def release(self, view: np.ndarray) -> None:
+        """Drop the resident pages under ``view`` (a read of this Γ), keeping them in the page
+        cache (:func:`cpi_cl.dataset.release_pages`)."""
+        from cpi_cl.dataset import release_pages
+
+        release_pages(view)
+
+    # --- the digest, remembered per file -------------------------------------------------------
+    def _digest_key(self) -> str:
+        return f"{self._stat}\0{self._offset}\0{self.shape}"
+
+    def known_sha256(self) -> str | None:
+        """The remembered SHA-256 of this unchanged file's Γ, or None."""
+        from cpi_cl import diskcache
+
+        if self._stat is None or _stat_key(self.path) != self._stat:
+            return None
+        z = diskcache.load(DIGEST_NAMESPACE, self._digest_key())
+        d = None if z is None else z.get("sha256")
+        if d is None or d.dtype != np.uint8 or d.shape != (32,):
+            return None
+        return bytes(d).hex()
+
+    def record_sha256(self, digest: str) -> None:
+        """Remember ``digest`` (of all of Γ, read since this object was opened) for this file,
+        if it had settled before it was opened and has not changed since."""
+        from cpi_cl import diskcache
+
+        st = self._stat
+        if st is None or _stat_key(self.path) != st or len(digest) != 64:
+            return
+        if max(st[-2:]) * 1e-9 > self._opened - DIGEST_SETTLE_S:
+            return
+        diskcache.store(DIGEST_NAMESPACE, self._digest_key(),
+                        {"sha256": np.frombuffer(bytes.fromhex(digest), np.uint8)})
+
+    def sha256(self) -> str:
+        """SHA-256 of Γ's float32 C-order bytes: remembered, or one pass (pages released as
+        it goes; checks Γ finite), then remembered."""
+        known = self.known_sha256()
+        if known is not None:
+            return known
+        h = hashlib.sha256()
+        for _, slab in self.iter_slabs():
+            h.update(slab)
+            self.release(slab)
+        digest = h.hexdigest()
+        self.record_sha256(digest)
+        return digest
+
+    def __setstate__(self, state: dict) -> None:  # unpickled: a plain (read, not mapped) one
+        self.__class__ = ChunkedGamma
+        ChunkedGamma.__setstate__(self, state)
+
+
+def _now() -> float:
+    import time
+
+    return time.time()
+
+
+def _stat_key(path: Path) -> tuple | None:
+    """The file's identity for the digest cache: real path, device, inode, size, mtime and
+    ctime (ns); None if it cannot be read."""
+    try:
+        st = os.stat(path)
+        return (os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns,
+                st.st_ctime_ns)
+    except OSError:
+        return None
+
+
+def open_mapped(path: str | os.PathLike, mapped: np.ndarray, offset: int, *,
+                name: str = "gamma", max_bytes: int | None = None) -> MappedGamma:
+    """A :class:`MappedGamma` over ``mapped`` (the file's Γ, from
+    ``cpi_cl.dataset._map_contiguous``, ``offset`` its byte offset in the file)."""
+    p = Path(path)
+    try:
+        return MappedGamma(H5Backend(p, name, max_bytes), mapped, offset)
+    except OSError as exc:
+        raise DatasetError(f"{p.name}: not a readable HDF5 file ({exc})") from exc

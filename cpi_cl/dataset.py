@@ -207,7 +207,10 @@ def load_dataset(path: str | os.PathLike, *, max_bytes: int | None = None,
     ``mmap``: an HDF5 Gamma stored contiguously as little-endian float32 is mapped read-only
     from the file instead of read into memory (no copy of Gamma in the process; the passes over
     it release their pages as they go, :func:`release_pages`). For a process that owns the file
-    for its run (the CLI): a file truncated while mapped ends the process (SIGBUS).
+    for its run (the CLI): a file truncated while mapped ends the process (SIGBUS). With
+    ``lazy`` too, such a Gamma is a :class:`~cpi_cl.chunked.MappedGamma` (views of the map,
+    checked finite as they are read, its digest remembered per unchanged file): the load
+    makes no pass over it at all.
 
     The file is treated as untrusted (:mod:`cpi_cl.safeio`): only data stored in the file itself
     is read (no HDF5 external storage, virtual datasets, soft or external links), and every
@@ -279,17 +282,21 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = 
         if unit is None:
             unit = h5_text_attribute(g, "unit")
         gamma = None
-        if mapped and not lazy:
+        if mapped:
             size = h5_check_storage(g, "gamma", os.stat(p).st_size, max_bytes=max_bytes)
             gamma = _map_contiguous(p, g, size)
+            offset = g.id.get_offset()
         if gamma is None and not lazy:
             gamma = h5_read(g, "gamma", max_bytes=max_bytes)
             return Dataset.create(gamma, **items, unit=unit)
     if lazy:
-        from cpi_cl.chunked import open_gamma
+        from cpi_cl.chunked import open_gamma, open_mapped
 
-        return Dataset.create(open_gamma(p, max_bytes=max_bytes, kind="hdf5"), **items,
-                              unit=unit)
+        # mapped and lazy: no pass over Gamma here; the refocus's single pass checks it
+        # finite and hashes it (issue 13)
+        lazy_gamma = (open_gamma(p, max_bytes=max_bytes, kind="hdf5") if gamma is None else
+                      open_mapped(p, gamma, offset, max_bytes=max_bytes))
+        return Dataset.create(lazy_gamma, **items, unit=unit)
     # one pass over the file's pages checks finiteness and hashes (each piece cache-hot),
     # instead of a second pass for the provenance hash while the device works
     digest = _check_finite_and_hash(gamma)

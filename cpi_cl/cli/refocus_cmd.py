@@ -53,7 +53,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
 
     from cpi_cl.correlation.memory import parse_size
 
@@ -61,16 +60,12 @@ def run(args: argparse.Namespace) -> int:
     budget = parse_size(args.memory_budget) if args.memory_budget else None
     options = {} if args.engine == "reference" else {"memory_budget": budget}
     engine = make_engine(args.engine, **options)
-    # mapped, not read: the engine copies Gamma from the file's pages straight into its device
-    # layout, so the process never holds a second full copy (issue 13). A file larger than
-    # the budget (or any file when a budget is given) is opened lazily: HDF5/Zarr chunks are
-    # read slab by slab (contract C1)
-    chosen = (budget if budget is not None else
-              engine.memory_budget_choice()[0] if hasattr(engine, "memory_budget_choice")
-              else None)
-    size = os.stat(args.dataset).st_size if os.path.isfile(args.dataset) else 0
-    lazy = args.engine != "reference" and (budget is not None or
-                                           (chosen is not None and size > chosen))
+    # mapped or lazy, never read whole up front: the engine's one pass over Gamma copies it from
+    # the file's pages (or slab by slab from HDF5/Zarr chunks) into its device layout, checks
+    # it finite and hashes it (in a thread, beside the copy), so the process never holds a
+    # second copy (issue 13). A Gamma larger than the budget is streamed in slabs (C1); a
+    # digest remembered for the same unchanged file is not computed again
+    lazy = args.engine != "reference"
     ds = load_dataset(args.dataset, mmap=True, lazy=lazy)
     if args.unit is not None:
         ds = ds.with_unit(args.unit)

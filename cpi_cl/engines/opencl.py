@@ -31,6 +31,8 @@ from cpi_cl.sampling import AxisWeights, cached_axis_weights, grid_key
 KERNELS = "refocus.cl"
 GATHER_ROWS = 8  # rows per stage-2 work-item, the kernel's default
 INT32_MAX = 2**31 - 1
+#: Bytes of Gamma per piece of the in-core upload (small enough to be in cache for the hash)
+UPLOAD_PIECE_BYTES = 8 << 20
 
 
 @dataclass
@@ -270,6 +272,16 @@ def slab_csr(row_ptr: np.ndarray, index: np.ndarray, weight: np.ndarray, stride:
     ptr = np.zeros(n_rows + 1, np.int64)
     np.cumsum(counts, out=ptr[1:])
     return ptr.astype(np.int32), index[keep] - a0 * stride, weight[keep]
+
+
+def _releaser(gamma) -> Callable[[np.ndarray], None]:
+    """How to let go of a read's pages once used: a mapped lazy Gamma's ``release``
+    (:class:`cpi_cl.chunked.MappedGamma`), else :func:`cpi_cl.dataset.release_pages` (a no-op
+    unless the ndarray lies in a file map)."""
+    release = getattr(gamma, "release", None)
+    if callable(release):
+        return release
+    return lambda view: release_pages(view) if isinstance(view, np.ndarray) else None
 
 
 def _index_array(index: np.ndarray, long: bool) -> np.ndarray:
@@ -525,6 +537,7 @@ class _Reader:
                            if self.k < len(self.order) else None)
             if here == s:
                 return raw
+            _releaser(self.gamma)(raw)  # read only to be hashed: its pages go now
 
     def drain(self) -> None:
         """Read (and hash) the listed slabs not asked for yet."""
@@ -853,18 +866,39 @@ class OpenCLOperator:
         eng._check_alloc(nbytes, "gamma")
         buf = eng._scratch("gamma", nbytes)
         mapped = self._map_slab(buf, nya)
+        release = _releaser(gamma)
+        # pieces of ~8 MiB (still in cache for the hash after the pack); the hash runs in a
+        # thread one piece behind (hashlib releases the GIL), a piece's pages are released once
+        # both are done with it, at most a few pieces resident (issue 13)
+        step = max(1, UPLOAD_PIECE_BYTES // (4 * nxa * nyb * nxb))
+        pool = pending = None
+        if hasher is not None:
+            from collections import deque
+            from concurrent.futures import ThreadPoolExecutor
+
+            pool, pending = ThreadPoolExecutor(1, thread_name_prefix="cpi-cl-hash"), deque()
         try:
-            step = max(1, (64 << 20) // (4 * nxa * nyb * nxb))
             for a0 in range(0, nya, step):
                 a1 = min(a0 + step, nya)
                 raw = gamma[a0:a1]
                 self._pack(mapped[a0:a1], raw, a0)
-                if hasher is not None:
-                    hasher.update(np.ascontiguousarray(raw, dtype=np.float32))
-                if isinstance(raw, np.ndarray):
-                    release_pages(raw)
+                if pool is None:
+                    release(raw)
+                    continue
+                raw = np.ascontiguousarray(raw, dtype=np.float32)
+                pending.append((pool.submit(hasher.update, raw), raw))
+                while len(pending) > 3:
+                    done, piece = pending.popleft()
+                    done.result()
+                    release(piece)
+            while pending:
+                done, piece = pending.popleft()
+                done.result()
+                release(piece)
         finally:
             mapped.base.release()
+            if pool is not None:
+                pool.shutdown(wait=True)
         return buf
 
     # -- divisors (geometry only: computed once per operator) ----------------------------------
@@ -943,7 +977,11 @@ class OpenCLOperator:
 
         self._check_gamma(gamma)
         self.last_sha256 = None
-        hasher = hashlib.sha256() if sha256 and self._hashable_reads() else None
+        # a digest remembered for this unchanged file (cpi_cl.chunked.MappedGamma): no hashing
+        known = getattr(gamma, "known_sha256", None) if sha256 else None
+        known = known() if callable(known) else None
+        hasher = (hashlib.sha256() if sha256 and known is None and self._hashable_reads()
+                  else None)
         with _DeviceErrors(self.rt):
             if not self.four_d:
                 images = self._apply_2d(gamma, progress, hasher)
@@ -953,6 +991,11 @@ class OpenCLOperator:
                 images = self._apply_4d_slabs(gamma, progress, hasher)
         if hasher is not None:
             self.last_sha256 = hasher.hexdigest()
+            record = getattr(gamma, "record_sha256", None)
+            if callable(record):
+                record(self.last_sha256)
+        elif known is not None:
+            self.last_sha256 = known
         return images
 
     def _read_sequence(self) -> list[int]:
@@ -1019,6 +1062,7 @@ class OpenCLOperator:
             sequence = [(k, s) for s in sorted({s for t in self.slab_touch for s in t})
                         for k, t in enumerate(self.slab_touch) if s in t]
         reader = self._reader(gamma, hasher)
+        release = _releaser(gamma)
         t_read = 0.0
         try:
             batch_done = [not t for t in self.slab_touch]
@@ -1040,6 +1084,7 @@ class OpenCLOperator:
                         self._pack(mapped, raw, a0)
                     finally:
                         mapped.base.release()
+                    release(raw)
                     del raw
                     current = s
                 batch = self.batches[k]
