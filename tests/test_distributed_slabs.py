@@ -409,12 +409,14 @@ def test_correlation_tiles_by_frame_ranges(slab_cluster, rng, tmp_path, quantity
                               tmp_path / "d.h5", differential=True, kappa=0, timeout=WAIT)
 
 
-@pytest.mark.parametrize("one_d,path", [(False, "opencl"), (True, "numpy")], ids=["2d", "1d"])
-def test_differential_tiles_equal_single_process(slab_cluster, rng, tmp_path, one_d,
+@pytest.mark.parametrize("case,path", [("2d", "opencl"), ("1d", "numpy"), ("bits", "auto")])
+def test_differential_tiles_equal_single_process(slab_cluster, rng, tmp_path, case,
                                                  path) -> None:
     """A differential Gamma over uneven tiles x uneven frame ranges (each task computing its
     buckets over the whole ROIs) equals ``cpi-cl correlate --differential`` in one process and
-    the float64 definition; the bucket diagnostics and per-frame sums are the whole ROIs'."""
+    the float64 definition; the bucket diagnostics and per-frame sums are the whole ROIs'.
+    ``bits``: 0/1 frames, ``auto`` path: one process counts them exactly (popcount), the tiles
+    take the float path (whole-ROI buckets), and both agree."""
     from cpi_cl.correlation import ArraySource, Binning, Roi, resolve_layout
     from cpi_cl.correlation.h5file import read_result
     from cpi_cl.distributed.tiles import correlate_distributed
@@ -422,7 +424,7 @@ def test_differential_tiles_equal_single_process(slab_cluster, rng, tmp_path, on
     from tests.test_correlation_differential import differential_error, frames
 
     n = int(rng.integers(150, 260))
-    if one_d:  # two detector files, [frame, x]
+    if case == "1d":  # two detector files, [frame, x]
         a, b = frames(rng, n, (int(rng.integers(9, 14)),), (int(rng.integers(8, 13)),))
         np.save(tmp_path / "a.npy", a)
         np.save(tmp_path / "b.npy", b)
@@ -431,8 +433,13 @@ def test_differential_tiles_equal_single_process(slab_cluster, rng, tmp_path, on
         lb = resolve_layout("b", ArraySource(b), None, Binning(1, 1), (0.3, 0.3))
         ia, ib = a, b
     else:  # two ROIs of one stack, 2x2 binning of D_B
-        a, b = frames(rng, n, (8, 9), (8, 9))
-        stack = np.concatenate([a, b], axis=2)
+        if case == "bits":  # 0/1 frames with a common-mode fluctuation of the rate
+            rate = 0.3 * (1.0 + 0.3 * rng.standard_normal((n, 1, 1)))
+            stack = rng.random((n, 8, 17)) < rate
+            a, b = stack[:, :, :9].astype(np.uint8), stack[:, :, 9:].astype(np.uint8)
+        else:
+            a, b = frames(rng, n, (8, 9), (8, 9))
+            stack = np.concatenate([a, b], axis=2)
         np.save(tmp_path / "frames.npy", stack)
         fa, fb = tmp_path / "frames.npy", None
         roi_a, roi_b = Roi(0, 0, 9, 8), Roi(9, 0, 8, 8)
@@ -441,12 +448,13 @@ def test_differential_tiles_equal_single_process(slab_cluster, rng, tmp_path, on
         la = resolve_layout("a", src, roi_a, Binning(1, 1), (0.2, 0.2))
         lb = resolve_layout("b", src, roi_b, Binning(2, 2), (0.3, 0.3))
         ia = a
-        ib = stack[:, :, 9:17].reshape(n, 4, 2, 4, 2).sum(axis=(2, 4))
+        ib = stack[:, :, 9:17].astype(np.int64).reshape(n, 4, 2, 4, 2).sum(axis=(2, 4))
     cli = run_cli("correlate", str(fa), *([] if fb is None else [str(fb)]), "-o",
                   str(tmp_path / "one.h5"), "--differential", "--path", path, "--pitch-a",
                   "0.2", "--pitch-b", "0.3", *cli_roi, "--no-hash", "--quiet", timeout=WAIT)
     assert cli.returncode == 0, cli.stderr
     ref = read_result(tmp_path / "one.h5")
+    assert ("popcount" in ref.compute_path) == (case == "bits"), ref.compute_path
     rows = (int(rng.integers(2, 5)), int(rng.integers(1, 4)))
     per = int(rng.integers(40, n // 2))
     out = tmp_path / "tiles.h5"
@@ -454,7 +462,7 @@ def test_differential_tiles_equal_single_process(slab_cluster, rng, tmp_path, on
         slab_cluster.client, fa, la, lb, out, frames_b=fb, tile_rows=rows,
         frames_per_task=per, differential=True, path=path, timeout=WAIT)
     got = read_result(out)
-    assert got.differential and ref.differential
+    assert got.differential and ref.differential and "popcount" not in got.compute_path
     err = rel_err(np.asarray(got.gamma), np.asarray(ref.gamma))
     formula = differential_error(np.asarray(got.gamma).reshape(la.n_pix, lb.n_pix), ia, ib)
     print(f"differential, {summary['tiles']} tiles x {-(-n // per)} frame ranges, {path}: "
