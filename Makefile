@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test system-deps lint bench mutants
+.PHONY: demo demo-live test system-deps lint bench mutants
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,6 +16,10 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(VENV)/bin/cpi-cl demo --service
+
+# the live variant: a simulated acquisition, previews refreshed block by block (prints the page)
+demo-live: $(STAMP)
+	$(VENV)/bin/cpi-cl demo --live --hold 60
 
 system-deps:
 	@bash .ci/system-deps.sh

@@ -208,3 +208,19 @@ def _simulate_4d(layers, shape_a, shape_b, pa, pb, oa, ob, aperture, orientation
                         acc += g
         gamma[iy] = acc / n_sub
     return gamma
+
+
+def chaotic_frames(rng: np.random.Generator, gamma: np.ndarray, n: int, *, mean: float = 50.0,
+                   sigma: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` frames of Gaussian (chaotic-light) intensity fluctuations whose cross-covariance
+    between the detectors is ``gamma`` ``[P_A, P_B]`` (pixels flattened in C order):
+    ``a = mean + L_A x + e_a``, ``b = mean + L_B x + e_b`` with ``L_A L_B^T = gamma`` (SVD),
+    ``x`` a fresh speckle vector per frame and ``e`` independent detector noise of standard
+    deviation ``sigma`` (intensity units). Returns float32 ``(a [n, P_A], b [n, P_B])``; the
+    correlation of many such frames tends to ``gamma``."""
+    u, s, vt = np.linalg.svd(np.asarray(gamma, dtype=np.float64), full_matrices=False)
+    la, lb = u * np.sqrt(s), vt.T * np.sqrt(s)
+    x = rng.standard_normal((n, s.size))
+    a = mean + x @ la.T + rng.normal(0.0, sigma, (n, la.shape[0]))
+    b = mean + x @ lb.T + rng.normal(0.0, sigma, (n, lb.shape[0]))
+    return a.astype(np.float32), b.astype(np.float32)

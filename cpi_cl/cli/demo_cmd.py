@@ -10,6 +10,7 @@ from pathlib import Path
 from cpi_cl.cli.progress import plane_progress
 from cpi_cl.dataset import save_dataset_npz
 from cpi_cl.demo import demo_dataset, demo_plan
+from cpi_cl.errors import CPIError
 from cpi_cl.outputs import write_stack
 from cpi_cl.refocus import ENGINES, refocus_stack
 from cpi_cl.volumes.previews import write_previews
@@ -26,10 +27,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true")
     p.add_argument("--service", action="store_true",
                    help="run the job through an embedded cpi-cl service (upload, submit, EXR)")
+    p.add_argument("--live", action="store_true",
+                   help="a simulated live acquisition on an embedded service: frames pushed "
+                   "block by block, the page shows the planes sharpen (prints its address)")
+    p.add_argument("--blocks", type=int, default=8, help="--live: frame blocks (default 8)")
+    p.add_argument("--block", type=int, default=128, help="--live: frames per block "
+                   "(default 128)")
+    p.add_argument("--hold", type=float, default=0.0, metavar="SECONDS",
+                   help="--live: keep the server up this long after the acquisition, to look "
+                   "at the page (default 0)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "live", False):
+        from cpi_cl.cli.live_demo import run_live_demo
+
+        if args.blocks < 1 or args.block < 1:
+            raise CPIError("--blocks and --block must be >= 1")
+        size = args.size if args.size != 48 else 16  # the live default: 16² detectors
+        summary = run_live_demo(args.out, size, args.blocks, args.block, hold=args.hold,
+                                say=(lambda _line: None) if args.json else print)
+        print(json.dumps(summary) if args.json else
+              f"pushed {summary['frames']} frames in {summary['seconds']:.2f} s; wrote "
+              f"{summary['saved']} (the acquired Gamma: cpi-cl refocus or cpi-cl info it)")
+        return 0
     if getattr(args, "service", False):
         from cpi_cl.cli.service_demo import run_demo_via_service
 
