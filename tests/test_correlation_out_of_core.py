@@ -267,6 +267,7 @@ def test_tile_partials_with_whole_roi_buckets_merge_exactly(tmp_path, rng):
         merge_partials,
         save_partial,
     )
+    from cpi_cl.distributed.tiles import TileJob, frame_sums_range
     from cpi_cl.errors import CPIError
     from tests.test_correlation_differential import frames
 
@@ -295,6 +296,28 @@ def test_tile_partials_with_whole_roi_buckets_merge_exactly(tmp_path, rng):
     np.testing.assert_allclose(res.buckets["cov_b_bucket"], whole.buckets["cov_b_bucket"][b0:b1],
                                rtol=1e-9)
     assert res.buckets["cov_buckets"] == pytest.approx(whole.buckets["cov_buckets"], rel=1e-9)
+    # the distributed correlation's frame-sum task: the same sums; a tile given them reads
+    # only its pixels and gives the same partial
+    job = TileJob(str(tmp_path / "frames.npy"), None, la, lb, str(tmp_path), "", n)
+    np.save(tmp_path / "frames.npy", stack)
+    got = frame_sums_range(job, cuts[0], n)
+    known = np.load(got["sums"])
+    np.testing.assert_allclose(known[0], whole.frame_sums_a[cuts[0]:], rtol=1e-12)
+    np.testing.assert_allclose(known[1], whole.frame_sums_b[cuts[0]:], rtol=1e-12)
+    assert frame_sums_range(job, cuts[0], n)["reused"]
+    with_sums = correlate_range(src, None, ta, tb, cuts[0], n, path="numpy", differential=True,
+                                bucket_layouts=(la, lb), bucket_sums=(known[0], known[1]))
+    without = correlate_range(src, None, ta, tb, cuts[0], n, path="numpy", differential=True,
+                              bucket_layouts=(la, lb))
+    np.testing.assert_array_equal(with_sums.m, without.m)
+    np.testing.assert_allclose(with_sums.state.buckets.c_a, without.state.buckets.c_a,
+                               rtol=1e-12)
+    with pytest.raises(CPIError, match="bucket sums"):
+        correlate_range(src, None, ta, tb, 0, n, path="numpy", differential=True,
+                        bucket_layouts=(la, lb), bucket_sums=(known[0], known[1]))
+    with pytest.raises(CPIError, match="bucket_layouts"):
+        correlate_range(src, None, ta, tb, cuts[0], n, path="numpy", differential=True,
+                        bucket_sums=(known[0], known[1]))
     plain = correlate_range(src, None, ta, tb, cuts[-1], n, path="numpy", differential=True)
     with pytest.raises(CPIError, match="bucket layouts"):
         merge_partials([correlate_range(src, None, ta, tb, 0, cuts[-1], path="numpy",

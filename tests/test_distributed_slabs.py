@@ -465,9 +465,11 @@ def test_differential_tiles_equal_single_process(slab_cluster, rng, tmp_path, ca
     assert got.differential and ref.differential and "popcount" not in got.compute_path
     err = rel_err(np.asarray(got.gamma), np.asarray(ref.gamma))
     formula = differential_error(np.asarray(got.gamma).reshape(la.n_pix, lb.n_pix), ia, ib)
-    print(f"differential, {summary['tiles']} tiles x {-(-n // per)} frame ranges, {path}: "
+    ranges = -(-n // per)
+    print(f"differential, {summary['tiles']} tiles x {ranges} frame ranges, {path}: "
           f"vs one process {err:.2e}, vs float64 definition {formula:.2e}")
-    assert summary["tiles"] > 1
+    assert summary["tiles"] > 1  # one frame-sum task per range, then the tiles read them
+    assert summary["tasks"] == summary["tiles"] * (ranges + 1) + ranges + 1
     assert err <= TOL and formula <= TOL
     np.testing.assert_allclose(got.frame_sums_a, ref.frame_sums_a, rtol=1e-12)
     np.testing.assert_allclose(got.frame_sums_b, ref.frame_sums_b, rtol=1e-12)

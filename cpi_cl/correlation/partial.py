@@ -85,14 +85,18 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
                     chunk_frames: int | None = None, device: str | None = None, runtime=None,
                     progress: Callable[[int, int], None] | None = None,
                     differential: bool = False,
-                    bucket_layouts: tuple[DetectorLayout, DetectorLayout] | None = None
+                    bucket_layouts: tuple[DetectorLayout, DetectorLayout] | None = None,
+                    bucket_sums: tuple[np.ndarray, np.ndarray] | None = None
                     ) -> PartialMoments:
     """The partial co-moment of frames ``[start, stop)`` (``source_b=None``: two ROIs of one
     stack). ``progress(done, total)`` after every chunk; it may raise to stop early.
     ``differential``: also stream the bucket moments (for a differential Gamma).
     ``bucket_layouts``: the whole detectors' layouts when ``layout_a``/``layout_b`` are a tile
     of them: per-frame sums (and buckets) of the whole ROIs (module docstring). Not with the
-    popcount path (1-bit frames): pass ``path="opencl"`` or ``"numpy"`` for such a tile."""
+    popcount path (1-bit frames): pass ``path="opencl"`` or ``"numpy"`` for such a tile.
+    ``bucket_sums``: those whole-ROI per-frame sums of frames ``[start, stop)``, already known
+    (float64 ``[stop - start]`` each; needs ``bucket_layouts``): the tile then reads only its
+    own pixels of a memory-mapped stack."""
     same = source_b is None or source_b is source_a
     sb = source_a if same else source_b
     n = source_a.n_frames
@@ -103,6 +107,7 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
         raise CPIError(f"frame range {start}:{stop} is empty or outside the {n} frames")
     raw_bytes = source_a.frame_bytes + (0 if same else sb.frame_bytes)
     options: dict = {}
+    cls: type = Correlator
     if bucket_layouts is not None:
         full_a, full_b = bucket_layouts
         if (full_a.ndim, full_b.ndim) != (layout_a.ndim, layout_b.ndim):
@@ -111,9 +116,16 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
             raise CPIError("a tile with whole-ROI buckets is not computed on the popcount path "
                            "(1-bit frames): correlate it with path 'opencl' or 'numpy'")
         options["bucket_layouts"] = (full_a, full_b)
-        cls = Correlator
-    else:
-        cls = BinaryCorrelator if use_popcount(path, source_a, sb) else Correlator
+        if bucket_sums is not None:
+            sums = tuple(np.asarray(v, dtype=np.float64).reshape(-1) for v in bucket_sums)
+            if any(v.size != stop - start for v in sums):
+                raise CPIError(f"bucket sums of {[v.size for v in sums]} frames for the "
+                               f"{stop - start} frames {start}:{stop}")
+            options["bucket_sums"] = sums
+    elif bucket_sums is not None:
+        raise CPIError("bucket sums need the whole layouts they are of (bucket_layouts)")
+    elif use_popcount(path, source_a, sb):
+        cls = BinaryCorrelator
     corr = cls(layout_a, layout_b, source_a.dtype, sb.dtype, path=path,
                memory_budget=memory_budget, chunk_frames=chunk_frames, device=device,
                runtime=runtime, extra_frame_bytes=2 * raw_bytes,

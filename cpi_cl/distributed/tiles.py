@@ -16,11 +16,12 @@ get paths, layouts and bounds, and return file names and per-detector diagnostic
 
 Gamma and g2 - 1 (``quantity``), ``kappa`` 0 or 1, and the differential Gamma
 (``differential=True``, ``kappa=1``): its buckets ``S_A``, ``S_B`` are per-frame sums of the
-*whole* ROIs, so every (tile, frame range) task computes them over the whole detectors
-(``correlate_range(..., bucket_layouts=(layout_a, layout_b))``, which reads the whole frames of
-its range, not only the tile's rows) and carries the bucket moments in its partial; they merge
-exactly across frame ranges with the co-moment, and the bucket images (``k_*``,
-``cov_*_bucket``) are assembled like the means, the scalars (``mean_bucket_*``,
+*whole* ROIs: one task per frame range computes them (:func:`frame_sums_range`, the whole
+frames read once, saved in the scratch folder) and every (tile, frame range) task gets them
+(``correlate_range(..., bucket_layouts=(layout_a, layout_b), bucket_sums=...)``, so it reads
+only its tile's pixels of a memory-mapped stack) and carries the bucket moments in its
+partial; they merge exactly across frame ranges with the co-moment, and the bucket images
+(``k_*``, ``cov_*_bucket``) are assembled like the means, the scalars (``mean_bucket_*``,
 ``cov_buckets``) taken from the first tile. The result equals the single-process
 ``cpi-cl correlate --differential`` to float32 rounding. Differential tiles do not run on the
 popcount path (1-bit frames): ``path="auto"`` then takes ``"opencl"`` (``"popcount"`` is
@@ -122,10 +123,50 @@ def _tile_name(tile) -> str:
     return "tile-" + "-".join(f"{v:06d}" for v in tile)
 
 
+#: bytes of frames one read of :func:`frame_sums_range` takes at most
+SUMS_READ_BYTES = 64 << 20
+
+
+def frame_sums_range(job: TileJob, f0: int, f1: int) -> dict:
+    """The whole ROIs' per-frame sums of frames ``f0:f1`` (the buckets ``S_A``, ``S_B`` of a
+    differential Gamma, float64, binned as the layouts bin), saved as a ``[2, f1 - f0]`` ``.npy``
+    in the scratch folder; returns ``{"sums": path, "start": f0, "stop": f1}`` (reused when
+    already there: safe to rerun)."""
+    out = _p(job, str(Path(job.scratch) / f"sums-frames-{f0:09d}-{f1:09d}.npy"))
+    if out.is_file():
+        try:
+            if np.load(out, mmap_mode="r").shape == (2, f1 - f0):
+                return {"sums": str(out), "start": f0, "stop": f1, "reused": True}
+        except (OSError, ValueError):
+            pass
+    sa, sb = _sources(job)
+    same = sb is None
+    src_b = sa if same else sb
+    la, lb = job.layout_a, job.layout_b
+    step = max(1, SUMS_READ_BYTES // max(1, sa.frame_bytes + (0 if same else sb.frame_bytes)))
+    sums = np.empty((2, f1 - f0), dtype=np.float64)
+    for k0 in range(f0, f1, step):
+        k1 = min(f1, k0 + step)
+        ca = sa.read(k0, k1)
+        cb = ca if same else src_b.read(k0, k1)
+        sums[0, k0 - f0 : k1 - f0] = la.sums(la.pixels(ca))[1]
+        sums[1, k0 - f0 : k1 - f0] = lb.sums(lb.pixels(cb))[1]
+        del ca, cb
+        sa.release(k0, k1)
+        if not same:
+            sb.release(k0, k1)
+    tmp = out.with_name(out.name + ".part")
+    with open(tmp, "wb") as fh:
+        np.save(fh, sums)
+    os.replace(tmp, out)
+    return {"sums": str(out), "start": f0, "stop": f1, "reused": False}
+
+
 def correlate_tile_range(job: TileJob, tile: tuple[int, int, int, int], f0: int,
-                         f1: int) -> dict:
+                         f1: int, sums: dict | None = None) -> dict:
     """The partial co-moment of frames ``f0:f1`` for one tile, saved in the scratch folder;
-    returns ``{"partial": path, ...}`` (reused when already there: safe to rerun)."""
+    returns ``{"partial": path, ...}`` (reused when already there: safe to rerun). ``sums``:
+    :func:`frame_sums_range`'s answer for these frames (a differential Gamma)."""
     from cpi_cl.correlation.partial import correlate_range, read_partial_header, save_partial
     from cpi_cl.distributed.plugin import current_plugin
 
@@ -144,6 +185,12 @@ def correlate_tile_range(job: TileJob, tile: tuple[int, int, int, int], f0: int,
     path, options = job.path, {}
     if job.differential:  # whole-ROI buckets (and frame sums) in every tile's partial
         options = {"differential": True, "bucket_layouts": (job.layout_a, job.layout_b)}
+        if sums is not None:
+            if (sums["start"], sums["stop"]) != (f0, f1):
+                raise CPIError(f"frame sums of {sums['start']}:{sums['stop']} for a task of "
+                               f"frames {f0}:{f1}")
+            known = np.load(_p(job, sums["sums"]))
+            options["bucket_sums"] = (known[0], known[1])
         from cpi_cl.correlation.binary import use_popcount
 
         if path == "auto" and use_popcount(path, sa, sa if sb is None else sb):
@@ -274,6 +321,8 @@ class TileCorrelation:
         self.client, self.job, self.parts, self.tiles, self.final = client, job, parts, tiles, final
         self.scratch = scratch
         self.futures = [final, *reversed(tiles), *reversed(parts)]
+        #: the per-range frame-sum tasks of a differential Gamma (empty otherwise)
+        self.sums: list = []
         self.cancelled = False
 
     def cancel(self) -> None:
@@ -316,7 +365,7 @@ class TileCorrelation:
         except BaseException:
             self.cancel()
             raise
-        summary["tasks"] = len(self.parts) + len(self.tiles) + 1
+        summary["tasks"] = len(self.parts) + len(self.tiles) + len(self.sums) + 1
         return summary
 
 
@@ -384,10 +433,15 @@ def start_correlate_distributed(
     ranges = chunk_ranges(n, frames_per_task or max(1, math.ceil(n / 4)))
     submit = client.submit
     parts, finals = [], []
-    for tile in tiles:
-        futs = [submit(correlate_tile_range, job, tile, f0, f1, retries=retries, pure=False,
-                       resources=resources, key=f"cpi-corr-{run}-{_tile_name(tile)}-{f0:09d}")
+    sums: list = [None] * len(ranges)
+    if differential and len(tiles) > 1:  # whole-ROI buckets read once per range, not per tile
+        sums = [submit(frame_sums_range, job, f0, f1, retries=retries, pure=False,
+                       resources=resources, key=f"cpi-corr-sums-{run}-{f0:09d}")
                 for f0, f1 in ranges]
+    for tile in tiles:
+        futs = [submit(correlate_tile_range, job, tile, f0, f1, s, retries=retries, pure=False,
+                       resources=resources, key=f"cpi-corr-{run}-{_tile_name(tile)}-{f0:09d}")
+                for (f0, f1), s in zip(ranges, sums, strict=True)]
         parts.extend(futs)
         finals.append(submit(finish_tile, job, tile, futs, retries=retries, pure=False,
                              key=f"cpi-corr-tile-{run}-{_tile_name(tile)}"))
@@ -395,7 +449,10 @@ def start_correlate_distributed(
              "tile_rows": [int(ra), int(rb)]}
     last = submit(assemble_tiles, job, finals, stats, retries=retries, pure=False,
                   key=f"cpi-corr-assemble-{run}")
-    return TileCorrelation(client, job, parts, finals, last, folder)
+    run_ = TileCorrelation(client, job, parts, finals, last, folder)
+    run_.sums = [f for f in sums if f is not None]
+    run_.futures.extend(reversed(run_.sums))
+    return run_
 
 
 def correlate_distributed(
