@@ -2,13 +2,14 @@
 on one chunked HDF5 Gamma, side by side in one run.
 
     .venv/bin/python benchmarks/bench_out_of_core.py                      # 96^4 (340 MB)
-    .venv/bin/python benchmarks/bench_out_of_core.py --side 160 --budgets 1G,512M --zarr
+    .venv/bin/python benchmarks/bench_out_of_core.py --side 160 --budgets 1G,512M --kinds hdf5,zarr
                                         # 160^4: 2.6 GB (2.44 GiB); --side 200: 6.4 GB
 
-``--zarr``: also a Zarr v3 copy of the file (``cpi-cl rechunk``, same chunks) and the budget
-modes on it (its in-core run only with ``--zarr-in-core``); ``--no-in-core``: leave the in-core
-run out (it holds about 2.4x Gamma: skip it where that does not fit), ratios are then to the
-first budget; ``--cleanup``: remove the files this run wrote.
+``--kinds hdf5,zarr``: also (``zarr``: only) a Zarr v3 copy of the file (``cpi-cl rechunk``,
+same chunks) and the budget modes on it (its in-core run only with ``--zarr-in-core``);
+``--no-in-core``: leave the in-core run out (it holds about 2.4x Gamma: skip it where that
+does not fit), ratios are then to the first budget; ``--cleanup``: remove the files this run
+wrote.
 
 Each run is its own ``cpi-cl refocus FILE -o o.npz --json`` process (wall time and its peak RSS
 from ``wait4``), median of ``--repeats``, modes alternating; the file (random Gamma, seed 1,
@@ -141,19 +142,25 @@ def main() -> int:
                    help="comma-separated --memory-budget values to run next to in-core")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-in-core", action="store_true", help="leave the in-core run out")
-    p.add_argument("--zarr", action="store_true", help="also on a Zarr v3 copy (budgets)")
+    p.add_argument("--kinds", default="hdf5",
+                   help="hdf5, zarr or hdf5,zarr: the file(s) to run on (Zarr: a copy)")
     p.add_argument("--zarr-in-core", action="store_true", help="and in-core on the Zarr copy")
     p.add_argument("--cleanup", action="store_true", help="remove the files written")
     args = p.parse_args()
     print(f"before: {machine()}", flush=True)
     data = dataset(args.side)
-    files = {"HDF5": data}
-    if args.zarr:
+    kinds = [k.strip().lower() for k in args.kinds.split(",")]
+    files = {}
+    if "hdf5" in kinds:
+        files["HDF5"] = data
+    if "zarr" in kinds:
         files["Zarr"] = zarr_copy(data)
     gamma_gb = 4 * args.side**4 / 2**30
     modes = ([] if args.no_in_core else [None]) + args.budgets.split(",")
     cases = [(kind, m) for kind in files for m in modes
              if m is not None or kind == "HDF5" or args.zarr_in_core]
+    if not cases:
+        raise SystemExit("nothing to run: Zarr runs the budgets only unless --zarr-in-core")
     runs: dict = {c: [] for c in cases}
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -163,12 +170,14 @@ def main() -> int:
             for _ in range(args.repeats):
                 for c in cases:
                     runs[c].append(run_measured(files[c[0]], outs[c], args.planes, c[1]))
+                    print(f"  {c[0]} {c[1] or 'in-core'}: {runs[c][-1]['seconds']:.1f} s, "
+                          f"{runs[c][-1]['rss_gb']:.2f} GiB", file=sys.stderr, flush=True)
             stacks = {c: load_stack_npz(outs[c]) for c in cases}
         floors = {kind: min(io_floor(f) for _ in range(2)) for kind, f in files.items()}
-        raw = min(io_floor(data, raw=True) for _ in range(2))
+        raw = min(io_floor(data, raw=True) for _ in range(2)) if "HDF5" in files else None
     finally:
-        if args.cleanup:
-            for f in files.values():
+        if args.cleanup:  # the HDF5 file too (a Zarr-only run's source)
+            for f in {data, *files.values()}:
                 shutil.rmtree(f) if f.is_dir() else f.unlink(missing_ok=True)
     base_case = cases[0]
     base = float(np.median([r["seconds"] for r in runs[base_case]]))
@@ -177,7 +186,8 @@ def main() -> int:
           f"cache), {args.planes} planes, median of {args.repeats} after a warm-up; I/O floor "
           "(every slab read once through the library's reader): "
           + ", ".join(f"{k} {v:.2f} s" for k, v in floors.items())
-          + f" (raw h5py {raw:.2f} s); ratios to {base_case[0]} "
+          + (f" (raw h5py {raw:.2f} s)" if raw is not None else "")
+          + f"; ratios to {base_case[0]} "
           f"{base_case[1] or 'in-core'}")
     print("| file | mode | time s | / " + (base_case[1] or "in-core") + " | / I/O floor | "
           "peak RSS GiB | RSS - budget MiB | slabs x rows | loop | batches | "
