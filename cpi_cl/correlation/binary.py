@@ -65,7 +65,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from datetime import datetime, timezone
 
 import numpy as np
 
@@ -862,11 +861,7 @@ class BinaryCorrelator:
         device counts)."""
         from cpi_cl.correlation.memory import peak_rss
         from cpi_cl.correlation.moments import MomentState, finalize_inplace
-        from cpi_cl.correlation.result import (
-            FINALIZE_ROWS,
-            CorrelationResult,
-            bucket_images,
-        )
+        from cpi_cl.correlation.result import FINALIZE_ROWS, bucket_images, correlator_result
 
         if self.state.n == 0:
             raise FramesError("no frames have been correlated (empty stack)")
@@ -905,31 +900,8 @@ class BinaryCorrelator:
             "popcount_kernel": self.counter.variant,
             "popcount_options": list(self.counter.options),
         }
-        return CorrelationResult(
-            gamma=m.reshape((*la.shape, *lb.shape)),
-            quantity=self.quantity,
-            kappa=self.kappa,
-            n_frames=n,
-            mean_a=exact.mean_a.reshape(la.shape).copy(),
-            mean_b=exact.mean_b.reshape(lb.shape).copy(),
-            pseudo_ghost_a=fin.ghost_a.reshape(la.shape),
-            pseudo_ghost_b=fin.ghost_b.reshape(lb.shape),
-            frame_sums_a=np.concatenate(self._sums_a).astype(np.float64),
-            frame_sums_b=np.concatenate(self._sums_b).astype(np.float64),
-            layout_a=la.describe(),
-            layout_b=lb.describe(),
-            pitch_a=la.pitch,
-            pitch_b=lb.pitch,
-            compute_path=self.path,
-            path_reason=self.path_reason,
-            device=self.device,
-            calibration=self.calibration,
-            stats=stats,
-            g2_undefined=fin.undefined,
-            created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            differential=self.differential,
-            buckets=buckets,
-        )
+        return correlator_result(self, m.reshape((*la.shape, *lb.shape)), n, exact.mean_a,
+                                 exact.mean_b, fin, stats, buckets)
 
     def close(self) -> None:
         """Free the device buffers."""

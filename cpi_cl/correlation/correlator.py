@@ -21,7 +21,6 @@ import hashlib
 import threading
 import time
 from collections.abc import Callable
-from datetime import datetime, timezone
 
 import numpy as np
 
@@ -42,6 +41,7 @@ from cpi_cl.correlation.result import (  # noqa: F401 (re-exported: the public n
     _frame_format_ok,
     bucket_images,
     check_differential,
+    correlator_result,
 )
 from cpi_cl.correlation.sources import (
     ArraySource,
@@ -257,31 +257,8 @@ class Correlator:
         }
         if self.path == "opencl":
             stats["opencl_kernel"] = self.acc.product.variant
-        return CorrelationResult(
-            gamma=gamma,
-            quantity=self.quantity,
-            kappa=self.kappa,
-            n_frames=n,
-            mean_a=self.state.mean_a.reshape(la.shape).copy(),
-            mean_b=self.state.mean_b.reshape(lb.shape).copy(),
-            pseudo_ghost_a=fin.ghost_a.reshape(la.shape),
-            pseudo_ghost_b=fin.ghost_b.reshape(lb.shape),
-            frame_sums_a=np.concatenate(self._sums_a),
-            frame_sums_b=np.concatenate(self._sums_b),
-            layout_a=la.describe(),
-            layout_b=lb.describe(),
-            pitch_a=la.pitch,
-            pitch_b=lb.pitch,
-            compute_path=self.path,
-            path_reason=self.path_reason,
-            device=self.device,
-            calibration=self.calibration,
-            stats=stats,
-            g2_undefined=fin.undefined,
-            created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            differential=self.differential,
-            buckets=buckets,
-        )
+        return correlator_result(self, gamma, n, self.state.mean_a, self.state.mean_b, fin,
+                                 stats, buckets)
 
     def close(self) -> None:
         """Free the accumulator (device buffers included)."""

@@ -129,3 +129,40 @@ def bucket_images(state: MomentState, la: DetectorLayout, lb: DetectorLayout) ->
                        ("cov_b_bucket", lb.shape)):
         diag[key] = diag[key].reshape(shape)
     return diag
+
+
+def correlator_result(corr, gamma: np.ndarray, n: int, mean_a: np.ndarray, mean_b: np.ndarray,
+                      fin, stats: dict, buckets: dict) -> CorrelationResult:
+    """The :class:`CorrelationResult` of a finished correlator ``corr`` (float or popcount:
+    ``la``/``lb`` layouts, ``quantity``, ``kappa``, ``path``, ``path_reason``, ``device``,
+    ``calibration``, ``differential`` and its per-frame sums ``_sums_a``/``_sums_b``): ``gamma``
+    in the module's axis order, ``mean_*`` flat per-pixel means, ``fin`` the finalisation's
+    pseudo-ghost images and g2-undefined count."""
+    from datetime import datetime, timezone
+
+    la, lb = corr.la, corr.lb
+    return CorrelationResult(
+        gamma=gamma,
+        quantity=corr.quantity,
+        kappa=corr.kappa,
+        n_frames=n,
+        mean_a=mean_a.reshape(la.shape).copy(),
+        mean_b=mean_b.reshape(lb.shape).copy(),
+        pseudo_ghost_a=fin.ghost_a.reshape(la.shape),
+        pseudo_ghost_b=fin.ghost_b.reshape(lb.shape),
+        frame_sums_a=np.concatenate(corr._sums_a).astype(np.float64),
+        frame_sums_b=np.concatenate(corr._sums_b).astype(np.float64),
+        layout_a=la.describe(),
+        layout_b=lb.describe(),
+        pitch_a=la.pitch,
+        pitch_b=lb.pitch,
+        compute_path=corr.path,
+        path_reason=corr.path_reason,
+        device=corr.device,
+        calibration=corr.calibration,
+        stats=stats,
+        g2_undefined=fin.undefined,
+        created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        differential=corr.differential,
+        buckets=buckets,
+    )
