@@ -143,3 +143,30 @@ def assert_same_stack(got, expected) -> None:
         assert a.z == b.z
         np.testing.assert_array_equal(np.asarray(a.image), np.asarray(b.image))
         np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-12)
+
+
+def refocus_shared(url: str, path: str, z, tmp_path: Path,
+                   timeout: float = 300) -> tuple[dict, Path]:
+    """Register ``path`` (under the server's shared root), refocus it at ``z`` with the tests'
+    inputs, wait (bounded) for the job to end; returns its status document and, when it
+    succeeded, its ``stack.npz`` downloaded to ``tmp_path``."""
+    import requests
+
+    r = requests.post(f"{url}/datasets", json={"path": path}, timeout=30)
+    assert r.status_code == 201, r.text
+    r = requests.post(f"{url}/processes/refocus/execution", json=inputs(r.json()["id"], z),
+                      timeout=30)
+    assert r.status_code == 201, r.text
+    jid = r.json()["jobID"]
+
+    def finished():
+        st = requests.get(f"{url}/jobs/{jid}", timeout=30).json()
+        return st if st["status"] in ("successful", "failed", "dismissed") else None
+
+    st = wait_until(finished, timeout=timeout, interval=0.1, what="the job to finish")
+    out = tmp_path / f"{jid}.npz"
+    if st["status"] == "successful":
+        r = requests.get(f"{url}/jobs/{jid}/results/stack.npz", timeout=60)
+        assert r.status_code == 200, r.text
+        out.write_bytes(r.content)
+    return st, out

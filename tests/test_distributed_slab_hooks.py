@@ -5,7 +5,6 @@ cluster; the stacks equal one process's engine, progress reaches every plane, ca
 from __future__ import annotations
 
 import h5py
-import requests
 
 from cpi_cl.dataset import load_dataset, save_dataset_npz
 from cpi_cl.demo import demo_dataset
@@ -18,7 +17,7 @@ from cpi_cl.refocus import refocus_stack
 from cpi_cl.stack import load_stack_npz
 from tests.distributed_fixtures import assert_same_stack
 from tests.helpers import rel_err
-from tests.server_fixtures import Server, expected_plan, inputs, wait_until
+from tests.server_fixtures import Server, expected_plan, refocus_shared
 from tests.test_engines import random_dataset, random_plan
 
 
@@ -68,23 +67,9 @@ def test_serve_dask_refocuses_one_dataset_in_slabs(tmp_path, cluster) -> None:
     z = [189.0 + 1.75 * k for k in range(9)]
     with Server(tmp_path / "data", "--no-auth", "--shared-root", str(shared), "--dask",
                 cluster.address, "--dask-slab-threshold", "0") as srv:
-        r = requests.post(f"{srv.url}/datasets", json={"path": "scan.h5"}, timeout=30)
-        assert r.status_code == 201, r.text
-        r = requests.post(f"{srv.url}/processes/refocus/execution",
-                          json=inputs(r.json()["id"], z), timeout=30)
-        assert r.status_code == 201, r.text
-        jid = r.json()["jobID"]
-
-        def finished():
-            st = requests.get(f"{srv.url}/jobs/{jid}", timeout=30).json()
-            return st if st["status"] in ("successful", "failed", "dismissed") else None
-
-        st = wait_until(finished, timeout=300, interval=0.1, what="the slab job to finish")
+        st, got = refocus_shared(srv.url, "scan.h5", z, tmp_path)
         assert st["status"] == "successful", (st, srv.tail())
         assert st["planes"] == {"done": len(z), "total": len(z)}
         assert "slab" in srv.tail(400), "the job ran through the slab path"
-        r = requests.get(f"{srv.url}/jobs/{jid}/results/stack.npz", timeout=60)
-        assert r.status_code == 200
-        (tmp_path / "got.npz").write_bytes(r.content)
     want = refocus_stack(load_dataset(shared / "scan.h5"), expected_plan(z), OpenCLEngine())
-    assert_same_stack(load_stack_npz(tmp_path / "got.npz"), want)
+    assert_same_stack(load_stack_npz(got), want)

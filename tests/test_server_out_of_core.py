@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 
 import h5py
-import requests
 
 from cpi_cl.dataset import load_dataset
 from cpi_cl.demo import demo_dataset
@@ -15,7 +14,7 @@ from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.refocus import refocus_stack
 from cpi_cl.stack import load_stack_npz
 from tests.distributed_fixtures import assert_same_stack
-from tests.server_fixtures import Server, expected_plan, inputs, wait_until
+from tests.server_fixtures import Server, expected_plan, refocus_shared
 
 
 def _memory_plans(log: str) -> list[dict]:
@@ -37,24 +36,10 @@ def test_service_streams_a_chunked_gamma_over_its_memory_budget(tmp_path) -> Non
     z = [189.0 + 1.75 * k for k in range(9)]
     with Server(tmp_path / "data", "--no-auth", "--shared-root", str(shared), "--memory-budget",
                 "3M", workers=1) as srv:
-        r = requests.post(f"{srv.url}/datasets", json={"path": "scan.h5"}, timeout=30)
-        assert r.status_code == 201, r.text
-        r = requests.post(f"{srv.url}/processes/refocus/execution",
-                          json=inputs(r.json()["id"], z), timeout=30)
-        assert r.status_code == 201, r.text
-        jid = r.json()["jobID"]
-
-        def finished():
-            st = requests.get(f"{srv.url}/jobs/{jid}", timeout=30).json()
-            return st if st["status"] in ("successful", "failed", "dismissed") else None
-
-        st = wait_until(finished, timeout=300, interval=0.1, what="the streamed job to finish")
+        st, got = refocus_shared(srv.url, "scan.h5", z, tmp_path)
         assert st["status"] == "successful", (st, srv.tail())
-        r = requests.get(f"{srv.url}/jobs/{jid}/results/stack.npz", timeout=60)
-        assert r.status_code == 200
-        (tmp_path / "got.npz").write_bytes(r.content)
         plans = _memory_plans(srv.tail(400))
     assert plans and not plans[-1]["in_core"] and plans[-1]["slabs"] > 1, plans
     assert plans[-1]["budget"] == 3 << 20 and plans[-1]["gamma_lazy"], plans
     want = refocus_stack(load_dataset(shared / "scan.h5"), expected_plan(z), OpenCLEngine())
-    assert_same_stack(load_stack_npz(tmp_path / "got.npz"), want)
+    assert_same_stack(load_stack_npz(got), want)
