@@ -2,6 +2,13 @@
 
     .venv/bin/python benchmarks/bench_live.py [--side 64] [--frames 4096] [--block 256]
                                              [--planes 50] [--preview-every 1024]
+                                             [--clm | --shape-a H W --shape-b H W]
+                                             [--dtype uint16|bit1]
+
+``--clm``: the correlation light-field microscope's shapes of BENCHMARKS.md (D_A 155 x 155, D_B
+95 x 95: Gamma 0.87 GB float32, above the service's default live limit, so the embedded server
+gets ``CPI_CL_LIVE_MAX_GAMMA_BYTES`` raised to fit). ``--dtype bit1``: random 0/1 frames sent
+bit-packed (the popcount path).
 
 Starts ``cpi-cl serve --no-auth`` (no workers), creates an acquisition of two ``side x side``
 uint16 detectors (0.2 mm pitch, the demo's optics, ``--planes`` planes 189-203 mm), and pushes
@@ -17,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -35,6 +43,10 @@ from cpi_cl.live_client import LiveSession  # noqa: E402
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--side", type=int, default=64)
+    ap.add_argument("--shape-a", type=int, nargs=2, metavar=("H", "W"))
+    ap.add_argument("--shape-b", type=int, nargs=2, metavar=("H", "W"))
+    ap.add_argument("--clm", action="store_true", help="--shape-a 155 155 --shape-b 95 95")
+    ap.add_argument("--dtype", choices=("uint16", "bit1"), default="uint16")
     ap.add_argument("--frames", type=int, default=4096)
     ap.add_argument("--block", type=int, default=256)
     ap.add_argument("--planes", type=int, default=50)
@@ -47,9 +59,18 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     n, side = args.frames, args.side
-    a = rng.integers(900, 1100, (n, side, side), dtype=np.uint16)
-    b = rng.integers(900, 1100, (n, side, side), dtype=np.uint16)
-    geometry = {"shape_a": [side, side], "shape_b": [side, side], "dtype": "uint16",
+    sa = [155, 155] if args.clm else list(args.shape_a or (side, side))
+    sb = [95, 95] if args.clm else list(args.shape_b or (side, side))
+    if args.dtype == "bit1":
+        a = rng.random((n, *sa)) < 0.3
+        b = rng.random((n, *sb)) < 0.3
+    else:
+        a = rng.integers(900, 1100, (n, *sa), dtype=np.uint16)
+        b = rng.integers(900, 1100, (n, *sb), dtype=np.uint16)
+    gamma_bytes = 4 * int(np.prod(sa)) * int(np.prod(sb))
+    if gamma_bytes > (256 << 20):  # the embedded server inherits the environment
+        os.environ["CPI_CL_LIVE_MAX_GAMMA_BYTES"] = str(gamma_bytes + (1 << 20))
+    geometry = {"shape_a": sa, "shape_b": sb, "dtype": args.dtype,
                 "pitch_a": 0.2, "pitch_b": 0.2, "unit": "mm",
                 "optics": {"model": "arbitrary-planes", "f": 100.0, "za": 210.0, "zb": 190.0},
                 "z": [float(z) for z in np.linspace(189.0, 203.0, args.planes)],
@@ -93,7 +114,8 @@ def main(argv=None) -> int:
         s.close()
     client_lat = [t - acked[d["frames"]] for t, d in seen if d["frames"] in acked]
     out = {
-        "side": side, "gamma_mib": 4 * side**4 / 2**20, "planes": args.planes,
+        "shape_a": sa, "shape_b": sb, "dtype": args.dtype,
+        "gamma_mib": round(gamma_bytes / 2**20, 1), "planes": args.planes,
         "frames": n, "block": args.block, "preview_every": args.preview_every,
         "ingest_frames_per_s": round(n / wall, 1),
         "block_seconds_median": round(statistics.median(per_block), 4),

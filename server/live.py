@@ -270,6 +270,7 @@ class Acquisition:
         self.seq = 0
         self.asked: float | None = None  #: push time of the first frame not yet previewed
         self.preview_at = time.monotonic()  #: when the last preview was asked for
+        self._buffers: tuple[np.ndarray, ...] | None = None  #: the previews' Gamma buffers
         self.version = 0  #: bumped on every change of state or frame count
 
     # -- persistence -------------------------------------------------------------------------
@@ -311,6 +312,7 @@ class Acquisition:
                 if self.state == "receiving":
                     self.state = "expired"
                     self.ended = now()
+                    self._buffers = None  # no more previews
                     self.version += 1
                     self.save()
                     log.info("live acquisition expired", extra={"live": self.id,
@@ -404,16 +406,21 @@ class Acquisition:
     def refresh(self) -> None:
         """Refocus the current Gamma (and the half difference) at every plane."""
         t0 = time.perf_counter()
+        shape = (self.la.n_pix, self.lb.n_pix)
+        if self._buffers is None and not (self.la.packed and self.lb.packed):
+            # even, odd, total: reused by every preview (fresh arrays cost their page faults)
+            self._buffers = tuple(np.empty(shape, np.float32) for _ in range(3))
+        bufs = self._buffers
         with self.lock:
             if self.moments is None or self.moments.n == 0:
                 return
-            snap = self.moments.snapshot()
+            snap = self.moments.snapshot(None if bufs is None else bufs[:2])
             asked, self.asked = self.asked, None
         kappa = self.request.kappa
         (me, se), (mo, so) = snap.even, snap.odd
         both = se.n > 0 and so.n > 0
         # keep the halves for their difference: merge into a copy (binary: the exact counts)
-        m, s = snap.total() if both else snap.merged()
+        m, s = snap.total(None if bufs is None else bufs[2]) if both else snap.merged()
         gamma = finish_gamma(m, s, kappa).reshape(self.gamma_shape)
         images = self.previewer.apply(gamma)
         del m, gamma
@@ -671,6 +678,7 @@ class LiveManager:
             if acq.moments is not None:
                 acq.moments.close()
                 acq.moments = None
+            acq._buffers = None
             was = acq.state
             acq.state = "finished" if acq.dataset else "deleted"
             acq.version += 1
@@ -735,6 +743,7 @@ class LiveManager:
             acq.save()
             acq.moments.close()
             acq.moments = None
+            acq._buffers = None
             remove_checkpoint(acq.folder)
             acq.version += 1
         log.info("live acquisition finished", extra={"live": acq.id, "frames": acq.frames})
@@ -1041,6 +1050,7 @@ def delete_live(acq_id: str, request: Request, who: Caller) -> Response:
         if acq.moments is not None:
             acq.moments.close()
             acq.moments = None
+            acq._buffers = None
         acq.state = "finished" if acq.dataset else "deleted"
         acq.version += 1
         manager.acqs.pop(acq.id, None)

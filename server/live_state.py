@@ -110,17 +110,40 @@ class _Half:
             n += self.corr.state.n
         return c, sa, sb, n
 
-    def snapshot(self) -> tuple[np.ndarray, MomentState]:
-        """A copy of the co-moment ``M`` (float32) and the state of this half's frames."""
+    def _live_m(self) -> np.ndarray:
+        """The live correlator's ``M``: the host accumulator's own array (read, not copied:
+        the caller holds the acquisition's lock), else a copy read back from the device."""
+        m = getattr(self.corr.acc, "m", None)
+        if isinstance(m, np.ndarray) and m.shape == (self.la.n_pix, self.lb.n_pix):
+            return m
+        return self.corr.acc.comoment(copy=True)
+
+    def snapshot(self, out: np.ndarray | None = None) -> tuple[np.ndarray, MomentState]:
+        """A copy of the co-moment ``M`` (float32; written into ``out`` when given, a reused
+        buffer: a fresh Gamma-sized array costs a page fault per 4 KiB, seconds at the CLM
+        size) and the state of this half's frames."""
         pa, pb = self.la.n_pix, self.lb.n_pix
         if self.binary:
             return moments_of_counts(self.counts(), self.la, self.lb)
+        live = self.corr is not None and self.corr.state.n > 0
         if self.base is None:
-            m, s = np.zeros((pa, pb), dtype=np.float32), MomentState(pa, pb)
+            s = MomentState(pa, pb)
+            if out is None:
+                return (self.corr.acc.comoment(copy=True), copy.deepcopy(self.corr.state)) \
+                    if live else (np.zeros((pa, pb), dtype=np.float32), s)
+            if not live:
+                out[...] = 0
+                return out, s
+            np.copyto(out, self._live_m())
+            return out, copy.deepcopy(self.corr.state)
+        if out is None:
+            m = self.base[0].copy()
         else:
-            m, s = self.base[0].copy(), copy.deepcopy(self.base[1])
-        if self.corr is not None and self.corr.state.n:
-            merge_states(m, s, self.corr.acc.comoment(copy=True), copy.deepcopy(self.corr.state))
+            m = out
+            np.copyto(m, self.base[0])
+        s = copy.deepcopy(self.base[1])
+        if live:
+            merge_states(m, s, self._live_m(), copy.deepcopy(self.corr.state))
         return m, s
 
     def close(self) -> None:
@@ -170,11 +193,16 @@ class Snapshot:
         merge_states(m, s, *self.odd)
         return m, s
 
-    def total(self) -> tuple[np.ndarray, MomentState]:
-        """As :meth:`merged`, leaving both halves intact."""
+    def total(self, out: np.ndarray | None = None) -> tuple[np.ndarray, MomentState]:
+        """As :meth:`merged`, leaving both halves intact (into ``out`` when given)."""
         if self.counts is not None:
             return self.merged()
-        m, s = self.even[0].copy(), copy.deepcopy(self.even[1])
+        if out is None:
+            m = self.even[0].copy()
+        else:
+            m = out
+            np.copyto(m, self.even[0])
+        s = copy.deepcopy(self.even[1])
         merge_states(m, s, *self.odd)
         return m, s
 
@@ -222,10 +250,14 @@ class Moments:
             return np.zeros(0), np.zeros(0)
         return self._sums_a[0].copy(), self._sums_b[0].copy()
 
-    def snapshot(self) -> Snapshot:
+    def snapshot(self, out: tuple[np.ndarray, np.ndarray] | None = None) -> Snapshot:
+        """Copies of both halves (into the buffers ``out = (even, odd)`` when given; binary
+        acquisitions ignore them) and the frame sums."""
         sa, sb = self.frame_sums()
         if not self.binary:
-            return Snapshot(self.n, self.halves[0].snapshot(), self.halves[1].snapshot(), sa, sb)
+            oe, oo = (None, None) if out is None else out
+            return Snapshot(self.n, self.halves[0].snapshot(oe), self.halves[1].snapshot(oo),
+                            sa, sb)
         ce, co = self.halves[0].counts(), self.halves[1].counts()
         total = (ce[0] + co[0], ce[1] + co[1], ce[2] + co[2], ce[3] + co[3])
         return Snapshot(self.n, moments_of_counts(ce, self.la, self.lb),

@@ -42,6 +42,8 @@ def test_live_page_updates_on_events(tmp_path, rng):
         page.wait_for_function(
             "() => document.querySelector('#live-state').dataset.state === 'receiving'",
             timeout=60_000)
+        geom = page.text_content("#live-geometry")  # what the frames are, the preview pace
+        assert "8×8 + 6×8" in geom and "preview every 32 frames" in geom, geom
         shots = []
         for k0, k1 in ((0, 32), (32, 64)):
             r = requests.post(f"{srv.url}/live/{lid}/frames", data=body(a[k0:k1], b[k0:k1]),

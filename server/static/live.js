@@ -70,6 +70,15 @@ function showState(doc) {
   $("#live-state").dataset.state = doc.state;
   $("#live-frames").textContent = String(doc.frames);
   $("#live-frames").dataset.frames = String(doc.frames);
+  // what the frames are and when previews come (every N frames, and every N s if asked)
+  const sensors = doc.single_sensor
+    ? `one ${doc.shape_a.join("×")} sensor, two ROIs`
+    : `${doc.shape_a.join("×")} + ${doc.shape_b.join("×")}`;
+  const dtype = doc.dtype === "bit1" ? "1-bit packed (exact popcount)" : doc.dtype;
+  const pace = `preview every ${doc.preview_every} frames` +
+    (doc.preview_seconds ? ` or ${doc.preview_seconds} s` : "");
+  $("#live-geometry").textContent = `${sensors}, ${dtype}; Γ ${doc.gamma_shape.join("×")}; ${pace}` +
+    (doc.removed_at ? `; removed ${doc.removed_at} UTC` : "");
   $("#finish").disabled = doc.state === "finished" || doc.frames === 0;
   if (doc.dataset) {
     $("#live-dataset").textContent = `dataset ${doc.dataset}` + (doc.job ? `, job ${doc.job}` : "");
