@@ -17,7 +17,11 @@ a refocus job); with an exception it is left as it is (it resumes with
 sent with ``Live-Frame-Offset``, so a block retried after a dropped connection or a server
 restart is never counted twice. Frames are ``[N, h, w]`` (``[N, w]`` for 1D detectors) of the
 geometry's dtype; they are sent little-endian, A's frames then B's (the body layout of
-``server/live.py``).
+``server/live.py``). An acquisition of one sensor (``shape_b`` null: D_A and D_B are its
+``roi_a`` and ``roi_b``) takes ``s.push(frames)``, each frame sent once. ``dtype: "bit1"``
+acquisitions take 0/1 frames (bool or integer ``[N, (h,) w]``, bit-packed here with
+``np.packbits`` along rows, most significant bit first) or frames already packed that way
+(uint8 ``[N, (h,) ceil(w / 8)]``); the server counts them exactly (popcount).
 """
 
 from __future__ import annotations

@@ -141,6 +141,11 @@ def test_bit1_refuses_wrong_sizes(service, rng):
         s.push(np.full((2, 4, 9), 2, np.uint8), np.zeros((2, 4, 9), np.uint8))
     assert s.push(spad(rng, 3, [4, 9]), spad(rng, 3, [4, 9])) == 3  # packed by the client
     s.close()
+    # one sensor: a roi_b outside it, or a shape_b of another rank, is a clear 400
+    for extra in ({"shape_a": [4, 16], "roi_a": [0, 0, 8, 4], "roi_b": [12, 0, 8, 4]},
+                  {"shape_a": [4, 16], "shape_b": [16]}):
+        r = requests.post(srv.url + "/live", json=geometry(**extra), headers=h, timeout=60)
+        assert r.status_code == 400 and r.json()["type"].endswith("/invalid-geometry"), r.text
 
 
 def test_one_sensor_two_rois_pushed_once(service, rng):
