@@ -14,6 +14,7 @@ from cpi_cl.correlation.h5file import read_result
 from cpi_cl.demo import SCENE_Z, demo_dataset, demo_plan
 from cpi_cl.live_client import parse_sse
 from cpi_cl.refocus import refocus_stack
+from cpi_cl.simulate import chaotic_frames as simulated_frames
 from tests.helpers import rel_err
 from tests.server_fixtures import MODEL, Server, auth, make_token
 from tests.test_live import OCTET
@@ -21,18 +22,10 @@ from tests.test_live import OCTET
 N = 16  #: detector side (pixels)
 
 
-def chaotic_frames(rng: np.random.Generator, gamma: np.ndarray, n: int, mean: float = 50.0,
-                   sigma: float = 6.0):
-    """Gaussian (chaotic) intensity fluctuations whose cross-covariance is ``gamma``
-    [P_A, P_B]: ``a = mean + L_A x + e_a``, ``b = mean + L_B x + e_b`` with ``L_A L_B^T =
-    gamma`` (SVD), ``x`` a fresh speckle vector per frame and ``e`` independent detector noise
-    of standard deviation ``sigma``; float32 frames [n, N, N]."""
-    u, s, vt = np.linalg.svd(gamma)
-    la, lb = u * np.sqrt(s), vt.T * np.sqrt(s)
-    x = rng.standard_normal((n, s.size))
-    a = mean + x @ la.T + rng.normal(0.0, sigma, (n, s.size))
-    b = mean + x @ lb.T + rng.normal(0.0, sigma, (n, s.size))
-    return a.astype(np.float32).reshape(n, N, N), b.astype(np.float32).reshape(n, N, N)
+def chaotic_frames(rng: np.random.Generator, gamma: np.ndarray, n: int):
+    """:func:`cpi_cl.simulate.chaotic_frames` as ``[n, N, N]`` frames of each detector."""
+    a, b = simulated_frames(rng, gamma, n)
+    return a.reshape(n, N, N), b.reshape(n, N, N)
 
 
 def agreement(img: np.ndarray, truth: np.ndarray) -> float:
