@@ -19,8 +19,10 @@ baselines are timed on a few planes and scaled to the case's plane count (marked
 
 Whole-process rows (``--cold``, default: ``clm`` when the ``clm`` case runs, else ``48^4``):
 ``cpi-cl refocus FILE.h5 -o o.exr --optics clm --f 30 --ma 4.2 --mb 0.32 --z-range 28 30 0.04``
-(51 planes) timed as a subprocess, median of 3, with its own peak RSS (``wait4``), with the
-on-disk operator cache off and warm (alternating), next to the warm engine refocusing the same
+(51 planes) timed as a subprocess, median of 3, with its own peak RSS and CPU seconds (user +
+system of all its threads: the steadier figure on a shared machine; ``wait4``), with the
+on-disk cache (operators, visiting orders, the digest of an unchanged file's Gamma) off and
+warm (alternating), next to the warm engine refocusing the same
 file with the same plan in one process (best of 3), and their ratio. The HDF5 files are
 written once under ``$CPI_BENCH_DIR`` (default ``/tmp/cpi-cl-bench``) and read from the page
 cache after the first run. Sizes: ``clm`` = Gamma (155, 155, 95, 95) float32 (0.87 GB),
@@ -318,13 +320,16 @@ def worker_cli(case: str, repeats: int) -> dict:
         for _ in range(repeats):
             for m, env in modes.items():
                 runs[m].append(_run_cli(data, out, env))
-    res = {m: {"time": float(np.median([t for t, _ in r])), "times": [t for t, _ in r],
-               "rss_gb": max(g for _, g in r)} for m, r in runs.items()}
+    res = {m: {"time": float(np.median([t for t, _, _ in r])), "times": [t for t, _, _ in r],
+               "cpu": float(np.median([c for _, _, c in r])),
+               "rss_gb": max(g for _, g, _ in r)} for m, r in runs.items()}
     return {**res, "gamma_gb": float(np.prod(COLD_CASES[case][0])) * 4 / 2**30}
 
 
-def _run_cli(data: Path, out: Path, env: dict) -> tuple[float, float]:
-    """Seconds and peak RSS (GiB, of that process alone: wait4) of one ``cpi-cl refocus``
+def _run_cli(data: Path, out: Path, env: dict) -> tuple[float, float, float]:
+    """Seconds, peak RSS (GiB) and CPU seconds (user + system, every thread; on a shared
+    machine the steadier figure of the work done), of that process alone (wait4), of one
+    ``cpi-cl refocus``
     (run from the output's folder, so that PYTHONPATH, not the current folder, picks the
     source tree)."""
     t0 = time.perf_counter()
@@ -337,7 +342,7 @@ def _run_cli(data: Path, out: Path, env: dict) -> tuple[float, float]:
     proc.stderr.close()
     if proc.returncode != 0:
         raise SystemExit(f"cpi-cl refocus failed ({proc.returncode}):\n{err}")
-    return seconds, usage.ru_maxrss / 2**20  # KiB -> GiB
+    return seconds, usage.ru_maxrss / 2**20, usage.ru_utime + usage.ru_stime  # KiB -> GiB
 
 
 def worker_cli_warm(case: str, repeats: int) -> dict:
@@ -572,8 +577,8 @@ def print_cold(cold: list[str], repeats: int, results: dict | None) -> None:
     if not cold:
         return
     print()
-    print("| case | run | time s (median) | peak GiB | vs warm engine |")
-    print("|---|---|---|---|---|")
+    print("| case | run | time s (median) | CPU s (median) | peak GiB | vs warm engine |")
+    print("|---|---|---|---|---|---|")
     for case in cold:
         cli = run_worker("cli", case, repeats)
         warm = run_worker("cli_warm", case, repeats)
@@ -586,9 +591,9 @@ def print_cold(cold: list[str], repeats: int, results: dict | None) -> None:
             if mode not in cli:
                 continue
             r = cli[mode]
-            print(f"| {label} | {what} | {r['time']:.2f} | {r['rss_gb']:.2f} | "
+            print(f"| {label} | {what} | {r['time']:.2f} | {r['cpu']:.2f} | {r['rss_gb']:.2f} | "
                   f"{r['time'] / warm['time']:.1f}x |")
-        print(f"| {label} | warm engine (same file and plan) | {warm['time']:.3f} | "
+        print(f"| {label} | warm engine (same file and plan) | {warm['time']:.3f} | - | "
               f"{warm['rss_gb']:.2f} | 1.0x |")
         if os.environ.get("CPI_BENCH_SERVICE"):
             svc = run_worker("service", case, 1)
@@ -596,7 +601,7 @@ def print_cold(cold: list[str], repeats: int, results: dict | None) -> None:
                 results["cold"][case]["service"] = svc
             print(f"| {label} | service: new dataset, first job → results (upload "
                   f"{svc['upload']:.1f} s apart; EXR + {svc['outputs'] - 1} PNG previews) | "
-                  f"{svc['time']:.2f} | - | {svc['time'] / warm['time']:.1f}x "
+                  f"{svc['time']:.2f} | - | - | {svc['time'] / warm['time']:.1f}x "
                   f"({svc['time'] / cli['cache_off']['time']:.2f}x CLI) |")
     load = os.getloadavg()
     print(f"(cpi-cl refocus {' '.join(COLD_ARGS)} as a subprocess, HDF5 in the page cache; warm: "
