@@ -153,3 +153,21 @@ def test_a_mapped_gamma_pickles_as_a_read_one(rng, tmp_path):
     assert type(back) is ChunkedGamma
     np.testing.assert_array_equal(back[1:3], gamma[1:3])
     np.testing.assert_array_equal(np.asarray(g), gamma)
+
+
+@pytest.mark.parametrize("aperture", [False, True])
+def test_pieces_copied_by_several_threads_give_the_same_images(rng, tmp_path, cache,
+                                                               monkeypatch, aperture):
+    """Nothing to hash (a digest remembered, or none asked): the upload's pieces of one row are
+    copied by UPLOAD_THREADS threads; the images equal a one-piece upload's bit for bit."""
+    gamma = rng.random((13, 11, 9, 10), dtype=np.float32)
+    path = write_h5(tmp_path / "g.h5", gamma)
+    plan = clm_plan(aperture)
+    whole = OpenCLEngine().prepare(Dataset.create(gamma, 0.013, 0.026), plan).apply(gamma)
+    monkeypatch.setattr(opencl, "UPLOAD_PIECE_BYTES", 1)
+    monkeypatch.setattr(opencl, "UPLOAD_THREADS", 3)
+    ds = load_dataset(path, mmap=True, lazy=True)
+    op = OpenCLEngine().prepare(ds, plan)
+    for got in (op.apply(ds.gamma), op.apply(gamma)):
+        for a, b in zip(whole, got, strict=True):
+            np.testing.assert_array_equal(a, b)

@@ -33,6 +33,8 @@ GATHER_ROWS = 8  # rows per stage-2 work-item, the kernel's default
 INT32_MAX = 2**31 - 1
 #: Bytes of Gamma per piece of the in-core upload (small enough to be in cache for the hash)
 UPLOAD_PIECE_BYTES = 8 << 20
+#: Threads copying Gamma into the device layout when there is nothing to hash
+UPLOAD_THREADS = 2
 
 
 @dataclass
@@ -838,13 +840,18 @@ class OpenCLOperator:
             mapped[..., :nxb] = raw
             return
         r2 = ap.radius**2
-        if self._aperture_sq is None:  # [xa, xb] and [ya, yb], computed once
-            self._aperture_sq = (aperture_coordinate_sq(self.geom, ap, "x"),
-                                 aperture_coordinate_sq(self.geom, ap, "y"))
+        self._pack_prepare()
         ux, vy = self._aperture_sq
         for i in range(raw.shape[0]):
             keep = vy[a0 + i][None, :, None] <= (r2 - ux)[:, None, :]
             np.multiply(raw[i], keep, out=mapped[i, ..., :nxb])
+
+    def _pack_prepare(self) -> None:
+        """What :meth:`_pack` needs of the geometry, computed once (before threads pack)."""
+        ap = self.plan.aperture
+        if ap is not None and self._aperture_sq is None:  # [xa, xb] and [ya, yb]
+            self._aperture_sq = (aperture_coordinate_sq(self.geom, ap, "x"),
+                                 aperture_coordinate_sq(self.geom, ap, "y"))
 
     def _map_slab(self, buf, rows: int):
         import pyopencl as cl
@@ -871,10 +878,28 @@ class OpenCLOperator:
         # thread one piece behind (hashlib releases the GIL), a piece's pages are released once
         # both are done with it, at most a few pieces resident (issue 13)
         step = max(1, UPLOAD_PIECE_BYTES // (4 * nxa * nyb * nxb))
+        from concurrent.futures import ThreadPoolExecutor
+
         pool = pending = None
+        if hasher is None and UPLOAD_THREADS > 1 and nya > step:
+            # nothing to hash (or its digest known): pieces copied by several threads (numpy
+            # releases the GIL), each one's pages released after it
+            self._pack_prepare()
+
+            def one(a0: int) -> None:
+                raw = gamma[a0 : min(a0 + step, nya)]
+                self._pack(mapped[a0 : a0 + raw.shape[0]], raw, a0)
+                release(raw)
+
+            try:
+                with ThreadPoolExecutor(UPLOAD_THREADS, thread_name_prefix="cpi-cl-pack") as ex:
+                    for f in [ex.submit(one, a0) for a0 in range(0, nya, step)]:
+                        f.result()
+            finally:
+                mapped.base.release()
+            return buf
         if hasher is not None:
             from collections import deque
-            from concurrent.futures import ThreadPoolExecutor
 
             pool, pending = ThreadPoolExecutor(1, thread_name_prefix="cpi-cl-hash"), deque()
         try:
