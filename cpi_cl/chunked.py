@@ -13,6 +13,11 @@ file, deflate/shuffle/fletcher32 only) or :mod:`cpi_cl.zarr_reader` (Zarr: no sy
 keys outside the store, safe codecs only, bounded decoding), plus a bound on one chunk's decoded
 size (:data:`MAX_CHUNK_BYTES`) so that a slab read stays within its budget.
 
+A :class:`MappedGamma` (``load_dataset(path, mmap=True, lazy=True)`` of a contiguous little-endian
+float32 HDF5, what ``cpi-cl refocus`` opens) is the same interface over the file's pages: reads
+are read-only views (no copy), checked finite, released by the consumer once used, and its
+SHA-256 is remembered per unchanged file in :mod:`cpi_cl.diskcache`.
+
 A ChunkedGamma pickles as its file name and key (for Dask: each worker opens its own slabs from
 shared storage); unpickling opens and checks the file again.
 """
