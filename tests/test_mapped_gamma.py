@@ -56,12 +56,16 @@ def digests(folder: Path) -> list[Path]:
     return sorted(d.glob("*.bin")) if d.is_dir() else []
 
 
+@pytest.mark.parametrize("hash_in_thread", [True, False])
 @pytest.mark.parametrize("aperture", [False, True])
 def test_the_mapped_one_pass_gives_the_images_and_digest_of_a_read(rng, tmp_path, cache,
-                                                                   monkeypatch, aperture):
-    """Pieces of one row (so the hash thread runs several pieces behind the copy): the same
-    images, bit for bit, as Gamma read into memory, and the sha256 of its bytes."""
+                                                                   monkeypatch, aperture,
+                                                                   hash_in_thread):
+    """Pieces of one row (so the hash thread runs several pieces behind the copy, or each is
+    hashed after its copy): the same images, bit for bit, as Gamma read into memory, and the
+    sha256 of its bytes."""
     monkeypatch.setattr(opencl, "UPLOAD_PIECE_BYTES", 1)
+    monkeypatch.setattr(opencl, "HASH_IN_THREAD", hash_in_thread)
     gamma = rng.random((13, 11, 9, 10), dtype=np.float32)
     path = write_h5(tmp_path / "g.h5", gamma)
     mapped = load_dataset(path, mmap=True, lazy=True)

@@ -35,6 +35,8 @@ INT32_MAX = 2**31 - 1
 UPLOAD_PIECE_BYTES = 8 << 20
 #: Threads copying Gamma into the device layout when there is nothing to hash
 UPLOAD_THREADS = 2
+#: Hash the upload's pieces in a thread beside the copy (else after each piece's copy)
+HASH_IN_THREAD = True
 
 
 @dataclass
@@ -898,7 +900,7 @@ class OpenCLOperator:
             finally:
                 mapped.base.release()
             return buf
-        if hasher is not None:
+        if hasher is not None and HASH_IN_THREAD:
             from collections import deque
 
             pool, pending = ThreadPoolExecutor(1, thread_name_prefix="cpi-cl-hash"), deque()
@@ -908,6 +910,8 @@ class OpenCLOperator:
                 raw = gamma[a0:a1]
                 self._pack(mapped[a0:a1], raw, a0)
                 if pool is None:
+                    if hasher is not None:  # the piece is still in cache
+                        hasher.update(np.ascontiguousarray(raw, dtype=np.float32))
                     release(raw)
                     continue
                 raw = np.ascontiguousarray(raw, dtype=np.float32)
