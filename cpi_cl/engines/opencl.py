@@ -37,6 +37,7 @@ UPLOAD_PIECE_BYTES = 8 << 20
 UPLOAD_THREADS = 2
 #: Hash the upload's pieces in a thread beside the copy (else after each piece's copy)
 HASH_IN_THREAD = True
+HUGE_PAGE_BYTES = 2 << 20
 
 
 @dataclass
@@ -302,7 +303,9 @@ class OpenCLEngine:
     every kernel with OpenCL events (its own profiling queue); ``index_base_offset`` is a test
     aid (see ``GAMMA_OFFSET`` in ``kernels/refocus.cl``); ``loop_order`` forces
     ``batch-outer`` or ``slab-outer`` when streaming (default: the one that reads Gamma the
-    fewest times, :class:`~cpi_cl.engines.budget.MemoryPlan`)."""
+    fewest times, :class:`~cpi_cl.engines.budget.MemoryPlan`); ``huge_pages=True`` asks for
+    transparent huge pages under the large buffers on CPU devices (see
+    :meth:`_advise_huge_pages`: faster stage 1, slower first fill)."""
 
     name = "opencl"
 
@@ -319,6 +322,7 @@ class OpenCLEngine:
         profile: bool = False,
         index_base_offset: int = 0,
         loop_order: str | None = None,
+        huge_pages: bool = False,
     ) -> None:
         import pyopencl as cl
 
@@ -337,6 +341,7 @@ class OpenCLEngine:
         if loop_order not in (None, "batch-outer", "slab-outer"):
             raise ValueError(f"loop_order must be batch-outer or slab-outer, got {loop_order!r}")
         self.loop_order = loop_order
+        self.huge_pages = bool(huge_pages)
         if self.index_base_offset % 64:
             raise ValueError("index_base_offset must be a multiple of 64 floats (alignment)")
         # profiling only when asked: the runtime's shared queue may profile, this one not
@@ -440,8 +445,45 @@ class OpenCLEngine:
         if buf is None or buf.size < nbytes:
             self._pool.pop(role, None)
             buf = self._buffer(nbytes=nbytes)
+            self._advise_huge_pages(buf, nbytes)
             self._pool[role] = buf
         return buf
+
+    def _advise_huge_pages(self, buf, nbytes: int) -> None:
+        """With ``huge_pages`` on a CPU device (its buffers are host memory): ask the kernel for
+        transparent huge pages under a large new buffer before anything touches it
+        (``MADV_HUGEPAGE``; THP is often in ``madvise`` mode), so stage 1's scattered reads of
+        Gamma miss the TLB less. Opt-in: measured here, stage 1 of the warm CLM engine
+        0.80-0.99 s vs 1.07-1.21 s, but the first fill of the buffer 2.4-2.7 s vs 1.0 s (the
+        kernel compacts memory to find huge pages), so it pays only for a long-lived engine
+        (service, live imaging). Best effort: nothing happens where it is not available."""
+        import mmap
+
+        if not (self.huge_pages and self.rt.is_cpu and nbytes >= 8 * HUGE_PAGE_BYTES
+                and hasattr(mmap, "MADV_HUGEPAGE")):
+            return
+        import ctypes
+
+        import pyopencl as cl
+
+        try:
+            mapped, _ = cl.enqueue_map_buffer(self.queue, buf,
+                                              cl.map_flags.WRITE_INVALIDATE_REGION, 0,
+                                              (int(nbytes),), np.uint8, is_blocking=True)
+        except cl.Error:
+            return
+        try:
+            addr = mapped.ctypes.data
+            lo = -(-addr // HUGE_PAGE_BYTES) * HUGE_PAGE_BYTES
+            hi = (addr + int(nbytes)) // HUGE_PAGE_BYTES * HUGE_PAGE_BYTES
+            if hi > lo:
+                libc = ctypes.CDLL(None, use_errno=True)
+                libc.madvise(ctypes.c_void_p(lo), ctypes.c_size_t(hi - lo),
+                             ctypes.c_int(mmap.MADV_HUGEPAGE))
+        except (OSError, AttributeError):
+            pass
+        finally:
+            mapped.base.release()
 
     def release(self) -> None:
         """Free the device buffers and operators kept between calls."""
