@@ -453,10 +453,11 @@ class OpenCLEngine:
         """With ``huge_pages`` on a CPU device (its buffers are host memory): ask the kernel for
         transparent huge pages under a large new buffer before anything touches it
         (``MADV_HUGEPAGE``; THP is often in ``madvise`` mode), so stage 1's scattered reads of
-        Gamma miss the TLB less. Opt-in: measured here, stage 1 of the warm CLM engine
-        0.80-0.99 s vs 1.07-1.21 s, but the first fill of the buffer 2.4-2.7 s vs 1.0 s (the
-        kernel compacts memory to find huge pages), so it pays only for a long-lived engine
-        (service, live imaging). Best effort: nothing happens where it is not available."""
+        Gamma miss the TLB less. Opt-in: measured here (4 A/B pairs), stage 1 of the warm CLM
+        engine 0.80, 0.99, 0.73, 0.98 s vs 1.07, 1.21, 1.05, 0.95 s (not conclusive), and the
+        first fill of the buffer 1.4-2.7 s vs 0.55-1.0 s (the kernel compacts memory to find
+        huge pages), so at most for a long-lived engine (service, live imaging). Best effort:
+        nothing happens where it is not available."""
         import mmap
 
         if not (self.huge_pages and self.rt.is_cpu and nbytes >= 8 * HUGE_PAGE_BYTES
