@@ -385,8 +385,8 @@ class MappedGamma(ChunkedGamma):
 
     def release(self, view: np.ndarray) -> None:
         """Drop the resident pages under ``view`` (a read of this Γ), keeping them in the page
-        cache (:func:`cpi_cl.dataset.release_pages`)."""
-        from cpi_cl.dataset import release_pages
+        cache (:func:`cpi_cl.pages.release_pages`)."""
+        from cpi_cl.pages import release_pages
 
         release_pages(view)
 

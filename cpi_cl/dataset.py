@@ -38,6 +38,7 @@ import numpy as np
 from cpi_cl.errors import CPIError, DatasetError
 from cpi_cl.geometry import DetectorAxis, yx_pair
 from cpi_cl.hashing import array_sha256
+from cpi_cl.pages import _FileMap, release_pages
 from cpi_cl.units import UNKNOWN, parse_unit
 
 if TYPE_CHECKING:
@@ -149,29 +150,6 @@ class Dataset:
 def gamma_sha256(gamma: np.ndarray) -> str:
     """SHA-256 of an array's float32 bytes in C order (:func:`cpi_cl.hashing.array_sha256`)."""
     return array_sha256(gamma, release=release_pages)
-
-
-class _FileMap(mmap.mmap):
-    """A read-only shared map made by :func:`_map_contiguous`: the only kind whose pages
-    :func:`release_pages` drops (dropping those of a private, copy-on-write map, such as a
-    caller's ``np.memmap(mode="c")``, would discard its changes)."""
-
-
-def release_pages(view: np.ndarray) -> None:
-    """Let go of the resident pages under ``view`` when it lies in a read-only file map (a
-    Gamma from ``load_dataset(..., mmap=True)``): a pass over Gamma then keeps only its current
-    piece resident, and the data stays in the page cache for the next pass. No-op otherwise."""
-    base = view.base
-    while base is not None and not isinstance(base, _FileMap):
-        base = getattr(base, "base", None)
-    if base is None or view.nbytes == 0:
-        return
-    start = np.frombuffer(base, np.uint8, 1).ctypes.data
-    lo = view.ctypes.data - start
-    hi = lo + view.nbytes  # views passed here are contiguous
-    lo -= lo % mmap.PAGESIZE
-    hi = min(-(-hi // mmap.PAGESIZE) * mmap.PAGESIZE, len(base))
-    base.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
 
 
 def _scan_gamma(g: np.ndarray, piece: int, hasher=None) -> None:

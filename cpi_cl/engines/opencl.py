@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset, release_pages
+from cpi_cl.dataset import Dataset
 from cpi_cl.engines.budget import MemoryPlan, default_memory_budget
 from cpi_cl.engines.kernel_args import ContractPairsArgs, ContractPairsLanesArgs, GatherRowsArgs
 from cpi_cl.engines.partial import Stage1Partial
@@ -25,6 +25,7 @@ from cpi_cl.errors import CPIError, DeviceError, ResourceLimitError
 from cpi_cl.geometry import DetectorAxis
 from cpi_cl.opencl_runtime import Runtime, default_runtime
 from cpi_cl.optics import RefocusPlan
+from cpi_cl.pages import release_pages
 from cpi_cl.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask, plan_layouts
 from cpi_cl.sampling import AxisWeights, cached_axis_weights, grid_key
 
@@ -281,7 +282,7 @@ def slab_csr(row_ptr: np.ndarray, index: np.ndarray, weight: np.ndarray, stride:
 
 def _releaser(gamma) -> Callable[[np.ndarray], None]:
     """How to let go of a read's pages once used: a mapped lazy Gamma's ``release``
-    (:class:`cpi_cl.chunked.MappedGamma`), else :func:`cpi_cl.dataset.release_pages` (a no-op
+    (:class:`cpi_cl.chunked.MappedGamma`), else :func:`cpi_cl.pages.release_pages` (a no-op
     unless the ndarray lies in a file map)."""
     release = getattr(gamma, "release", None)
     if callable(release):
