@@ -228,32 +228,48 @@ def test_out_of_core_on_the_opencl_path(tmp_path, rng, runtime):
     assert err <= BOUND
 
 
-def test_cli_goes_out_of_core_when_gamma_exceeds_the_budget(tmp_path, rng, capsys):
-    """No --tile-size: the in-core correlation does not fit --memory-budget (Gamma 39 MB, a
-    budget 16 MB above what the process uses besides Gamma), so tiles are used."""
-    from cpi_cl.correlation.correlator import MARGIN_BYTES
-    from cpi_cl.correlation.memory import current_rss
+def test_cli_goes_out_of_core_when_gamma_exceeds_the_budget(tmp_path, rng):
+    """No --tile-size: the in-core correlation does not fit --memory-budget (Gamma 67 MB, a
+    budget 64 MB above what a fresh ``cpi-cl`` process uses with its modules loaded), so tiles
+    are used. Run as a subprocess: the budget counts the whole process, and a long pytest
+    process's own memory drifts between any measurement and the correlation's plan."""
+    import subprocess
+    import sys
 
-    a, b = frames(rng, 64, (56, 56)), frames(rng, 64, (56, 56))
+    from cpi_cl.correlation.correlator import MARGIN_BYTES
+
+    a, b = frames(rng, 64, (64, 64)), frames(rng, 64, (64, 64))
     np.save(tmp_path / "a.npy", a)
     np.save(tmp_path / "b.npy", b)
     ref = correlate_arrays(a, b, path="numpy")
-    budget = current_rss() + MARGIN_BYTES + (16 << 20)
-    assert main(["correlate", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "--path",
-                 "numpy", "--quiet", "--json", "--memory-budget", str(budget), "-o",
-                 str(tmp_path / "g.h5")]) == 0
-    out = json.loads(capsys.readouterr().out)
-    ooc = out["out_of_core"]
-    assert ooc["gamma_bytes"] == 4 * 56 ** 4 and ooc["tile_bytes"] < 16 << 20
+    probe = subprocess.run(
+        [sys.executable, "-c", "import h5py, numpy, cpi_cl.cli.main, "
+         "cpi_cl.cli.correlate_cmd, cpi_cl.correlation.tiled\n"
+         "from cpi_cl.correlation.memory import current_rss; print(current_rss())"],
+        capture_output=True, text=True, timeout=120, check=True)
+    # in core needs the 67 MB accumulator + 8 MB of final pass: refused; the tiles get what is
+    # left after the process grows by ~32 MB (SciPy's BLAS, the output file) before them
+    headroom = 64 << 20
+    budget = int(probe.stdout.split()[-1]) + MARGIN_BYTES + headroom
+
+    def correlate(out: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "cpi_cl.cli.main", "correlate", str(tmp_path / "a.npy"),
+             str(tmp_path / "b.npy"), "--path", "numpy", "--quiet", "--json",
+             "--memory-budget", str(budget), "-o", str(tmp_path / out)],
+            capture_output=True, text=True, timeout=300)
+
+    r = correlate("g.h5")
+    assert r.returncode == 0, r.stderr
+    ooc = json.loads(r.stdout)["out_of_core"]
+    assert ooc["gamma_bytes"] == 4 * 64 ** 4 and ooc["tile_bytes"] < headroom
     assert ooc["frame_passes"] >= 2
     ds = load_dataset(tmp_path / "g.h5", lazy=True)
     assert rel_err(np.asarray(ds.gamma), ref.gamma) <= BOUND
     ds.gamma.close()
     # an .npz output cannot be written out of core: the budget error stands
-    assert main(["correlate", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "--path",
-                 "numpy", "--quiet", "--memory-budget", str(budget), "-o",
-                 str(tmp_path / "g.npz")]) != 0
-    assert "memory budget" in capsys.readouterr().err
+    r = correlate("g.npz")
+    assert r.returncode != 0 and "memory budget" in r.stderr, r.stderr
 
 
 def test_tile_partials_with_whole_roi_buckets_merge_exactly(tmp_path, rng):

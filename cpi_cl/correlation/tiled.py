@@ -52,8 +52,10 @@ from cpi_cl.units import parse_unit
 MIN_TILE_FRAMES = 32
 #: fraction of the free budget a tile plans to use
 TILE_ROOM = 0.95
-#: bytes a tile plan leaves free besides (allocator growth over the passes)
-TILE_SLACK = 4 << 20
+#: bytes a tile plan leaves free besides: the process grows over the passes (HDF5's buffers of
+#: the written chunks, allocator arenas) and every tile checks the budget against its memory
+#: then — 12 MB of growth were seen at 64x64 ROIs, so 4 MB made a later tile fail
+TILE_SLACK = 24 << 20
 
 
 def sub_layout(layout: DetectorLayout, r0: int, r1: int) -> DetectorLayout:
@@ -259,12 +261,22 @@ def correlate_tiled(
     la, lb = layout_a, layout_b
 
     def make(a0: int, a1: int, b0: int, b1: int, plan: TilePlan, sums=None) -> Correlator:
-        return Correlator(
-            sub_layout(la, a0, a1), sub_layout(lb, b0, b1), source_a.dtype, sb.dtype,
-            kappa=kappa, quantity=quantity, path=tile_path, memory_budget=budget,
-            chunk_frames=plan.chunk_frames, runtime=rt, extra_frame_bytes=2 * raw_bytes,
-            differential=differential, bucket_layouts=None if sums else (la, lb),
-            bucket_sums=sums)
+        def tile(frames: int | None) -> Correlator:
+            return Correlator(
+                sub_layout(la, a0, a1), sub_layout(lb, b0, b1), source_a.dtype, sb.dtype,
+                kappa=kappa, quantity=quantity, path=tile_path, memory_budget=budget,
+                chunk_frames=frames, runtime=rt, extra_frame_bytes=2 * raw_bytes,
+                differential=differential, bucket_layouts=None if sums else (la, lb),
+                bucket_sums=sums)
+
+        try:
+            return tile(plan.chunk_frames)
+        except ResourceLimitError:
+            # the process grew since the plan (the output file, the allocator): a tile takes
+            # the frames per chunk that fit now, unless the caller fixed them
+            if chunk_frames is not None:
+                raise
+            return tile(None)
 
     if tile_path == "numpy":  # load the BLAS before the plan measures the process's memory
         from scipy.linalg import blas  # noqa: F401
@@ -313,6 +325,9 @@ def correlate_tiled(
                         res = corr.result(copy=False)
                     finally:
                         corr.close()
+                    # no reference to this tile's accumulator may outlive its writing: the next
+                    # tile's budget check counts the process's memory when it starts
+                    corr = None
                     if la.ndim == 2:
                         g[a0:a1, :, b0:b1, :] = res.gamma
                     else:
