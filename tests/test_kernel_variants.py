@@ -76,6 +76,10 @@ def test_unaligned_accumulating_variants_match_the_reference(rng, runtime):
     rt = _unaligned(runtime)
     for h_budget in (256 << 20, 1):  # batch-outer (H summed over slabs) and slab-outer
         ds = random_dataset(rng, True)
+        for _ in range(50):  # enough ya rows for several slabs of 2 (else nothing accumulates)
+            if ds.gamma.shape[0] >= 6:
+                break
+            ds = random_dataset(rng, True)
         plan = random_plan(rng, ds, n_planes=3)
         ref = refocus_stack(ds, plan, "reference")
         out = refocus_stack(ds, plan, OpenCLEngine(rt, stage1="blocks", slab_rows=2,

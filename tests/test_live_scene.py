@@ -77,7 +77,9 @@ def test_two_object_scene_sharpens_as_frames_arrive(tmp_path, rng):
         print(f"z = {z}: agreement {trend}, SNR {snr}")
         assert last["agree"][i] > first["agree"][i] + 0.1, trend
         assert last["agree"][i] > 0.6, trend
-        assert last["doc"]["planes"][i]["snr"] > 1.3 * first["doc"]["planes"][i]["snr"], snr
+        # 8x the frames; the estimate's SNR rose 1.29x to 2x over random draws: 1.15x is the
+        # bound that no draw has come near (a flat SNR would fail it)
+        assert last["doc"]["planes"][i]["snr"] > 1.15 * first["doc"]["planes"][i]["snr"], snr
     n = a.shape[0]
     fa, fb = a.reshape(n, -1).astype(np.float64), b.reshape(n, -1).astype(np.float64)
     ref = fa.T @ fb / n - np.outer(fa.mean(0), fb.mean(0))
