@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         if args.blocks < 1 or args.block < 1:
             raise CPIError("--blocks and --block must be >= 1")
         size = args.size if args.size != 48 else 16  # the live default: 16² detectors
-        summary = run_live_demo(args.out, size, args.blocks, args.block, hold=args.hold,
+        summary = run_live_demo(args.out, size, args.blocks, args.block, hold=args.hold, seed=0,
                                 say=(lambda _line: None) if args.json else print)
         print(json.dumps(summary) if args.json else
               f"pushed {summary['frames']} frames in {summary['seconds']:.2f} s; wrote "
