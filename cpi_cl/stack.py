@@ -91,8 +91,6 @@ class Stack:
 
         Returns ``(volume, x, y)`` with ``volume[z, y, x]`` (or ``[z, x]`` for 2D), float32.
         """
-        from scipy.interpolate import RegularGridInterpolator
-
         gx, gy = self.common_grid(step)
         out = []
         for p in self.planes:
@@ -102,12 +100,33 @@ class Stack:
                 continue
             xs, img = _ascending(p.x, p.image, axis=1)
             ys, img = _ascending(p.y, img, axis=0)
-            rgi = RegularGridInterpolator(
-                (ys, xs), img.astype(np.float64), bounds_error=False, fill_value=0.0
-            )
-            yy, xx = np.meshgrid(gy, gx, indexing="ij")
-            out.append(rgi(np.stack([yy.ravel(), xx.ravel()], axis=1)).reshape(yy.shape))
+            # bilinear = linear along y, then along x (a tensor product): two gathers of two
+            # taps each, O(pixels), where a 2D interpolator costs a search per output point
+            iy, wy = _linear_taps(ys, gy)
+            ix, wx = _linear_taps(xs, gx)
+            img = np.asarray(img, dtype=np.float64)
+            below = img[np.minimum(iy + 1, ys.size - 1)]
+            rows = img[iy] * (1.0 - wy)[:, None] + below * wy[:, None]
+            rows[~np.isfinite(wy)] = 0.0
+            plane = rows[:, ix] * (1.0 - wx) + rows[:, np.minimum(ix + 1, xs.size - 1)] * wx
+            plane[:, ~np.isfinite(wx)] = 0.0
+            out.append(plane)
         return np.asarray(out, dtype=np.float32), gx, gy
+
+
+def _linear_taps(coord: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear interpolation from ascending ``coord`` onto ``at``: ``(i, t)`` with value =
+    ``(1 - t) v[i] + t v[i + 1]``; ``t`` is NaN where ``at`` lies outside ``[coord[0],
+    coord[-1]]`` (the caller writes 0 there). A single-sample axis takes its value exactly at
+    its coordinate."""
+    at = np.asarray(at, dtype=np.float64)
+    coord = np.asarray(coord, dtype=np.float64)
+    if coord.size == 1:
+        return np.zeros(at.size, np.intp), np.where(at == coord[0], 0.0, np.nan)
+    i = np.clip(np.searchsorted(coord, at, side="right") - 1, 0, coord.size - 2)
+    t = (at - coord[i]) / (coord[i + 1] - coord[i])
+    outside = (at < coord[0]) | (at > coord[-1]) | np.isnan(at)
+    return i, np.where(outside, np.nan, t)
 
 
 def _ascending(coord: np.ndarray, image: np.ndarray, axis: int):
