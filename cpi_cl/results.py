@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import zipfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from cpi_cl import formats
@@ -31,6 +32,8 @@ FORMATS: dict[str, tuple[str, str, str]] = {
     for n, f in formats.FORMATS.items() if f.service
 }
 MANIFEST = "manifest.json"
+#: writers of one job's results running at once (:func:`write_results`)
+WRITER_THREADS = 3
 
 
 def available_formats() -> list[str]:
@@ -76,25 +79,24 @@ def write_results(stack: Stack, folder: Path) -> dict:
 
     folder.mkdir(parents=True, exist_ok=True)
     skipped = {}
-    for fmt in available_formats():
-        spec = formats.FORMATS[fmt]
-        name = FORMATS[fmt][0]
-        try:
-            if spec.zipped:
-                store = folder / name.removesuffix(".zip")
-                write_stack(store, stack, overwrite=True)
-                _zip_folder(store, folder / name)
-                shutil.rmtree(store, ignore_errors=True)
-            else:
-                write_stack(folder / name, stack, overwrite=True)
-        except StackError as exc:
-            # the cube formats need equally spaced z; a stack without them still has its
-            # per-plane formats (EXR, npz, HDF5), and the manifest says why the others are
-            # missing
-            if spec.kind == "planes":
-                raise
-            skipped[fmt] = str(exc)
-    preview_names, depth = _write_previews(stack, folder)
+    # the writers run side by side: each writes its own file(s), and their encoders (zlib in
+    # PNG, TIFF and Zarr, EXR's) release the GIL; one after another they took 2.8 s for a
+    # 51-plane stack of 130 x 130 against the refocus's 1.1 s (issue 13)
+    with ThreadPoolExecutor(WRITER_THREADS, thread_name_prefix="cpi-cl-results") as pool:
+        previews = pool.submit(_write_previews, stack, folder)  # the longest: first
+        written = {fmt: pool.submit(_write_format, stack, folder, fmt)
+                   for fmt in available_formats()}
+        for fmt, done in written.items():
+            try:
+                done.result()
+            except StackError as exc:
+                # the cube formats need equally spaced z; a stack without them still has its
+                # per-plane formats (EXR, npz, HDF5), and the manifest says why the others are
+                # missing
+                if formats.FORMATS[fmt].kind == "planes":
+                    raise
+                skipped[fmt] = str(exc)
+        preview_names, depth = previews.result()
     files = {}
     for p in sorted(folder.iterdir()):
         if p.is_file() and p.name != MANIFEST:
@@ -112,6 +114,19 @@ def write_results(stack: Stack, folder: Path) -> dict:
     }
     (folder / MANIFEST).write_text(json.dumps(manifest))
     return manifest
+
+
+def _write_format(stack: Stack, folder: Path, fmt: str) -> None:
+    """The result file of service format ``fmt`` in ``folder`` (a zipped store: written as a
+    folder, zipped, the folder removed)."""
+    name = FORMATS[fmt][0]
+    if formats.FORMATS[fmt].zipped:
+        store = folder / name.removesuffix(".zip")
+        write_stack(store, stack, overwrite=True)
+        _zip_folder(store, folder / name)
+        shutil.rmtree(store, ignore_errors=True)
+    else:
+        write_stack(folder / name, stack, overwrite=True)
 
 
 def _zip_folder(src: Path, dest: Path) -> None:

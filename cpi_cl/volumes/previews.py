@@ -30,6 +30,10 @@ from cpi_cl.volumes.meta import stack_unit
 
 Progress = Callable[[int, int], None]
 
+#: zlib level of the preview PNGs: level 1 encodes ~1.8x faster than PIL's default 6 for ~7 %
+#: more bytes (measured on the service's 51-plane previews, issue 13); previews are for display
+PNG_COMPRESS_LEVEL = 1
+
 
 def preview_volume(stack: Stack) -> tuple[Stack, Volume]:
     """``(stack by ascending z, its common-grid cube)``; z may be irregular (then
@@ -98,7 +102,7 @@ def write_previews(stack: Stack, folder: str | os.PathLike, *, overwrite: bool =
         nonlocal done
         path = out / name
         with atomic_path(path, overwrite=True) as tmp:
-            img.save(tmp, format="PNG")
+            img.save(tmp, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
         written.append(path)
         done += 1
         if progress:
