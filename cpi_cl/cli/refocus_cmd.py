@@ -55,10 +55,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
 
     from cpi_cl.correlation.memory import parse_size
+    from cpi_cl.engines.budget import ONE_SHOT_H_BUDGET
 
     output_format(args.output)  # fail on a bad extension before any work
     budget = parse_size(args.memory_budget) if args.memory_budget else None
-    options = {} if args.engine == "reference" else {"memory_budget": budget}
+    # one refocus per process: the smaller stage-1 batch lowers the peak, which matters
+    # here more than the per-call time of an engine that is not kept
+    options = {} if args.engine == "reference" else {"memory_budget": budget,
+                                                     "h_budget_bytes": ONE_SHOT_H_BUDGET}
     engine = make_engine(args.engine, **options)
     # mapped or lazy, never read whole up front: the engine's one pass over Gamma copies it from
     # the file's pages (or slab by slab from HDF5/Zarr chunks) into its device layout, checks

@@ -14,6 +14,12 @@ from dataclasses import asdict, dataclass
 HOST_FRACTION = 0.5
 DEVICE_FRACTION = 0.8
 FALLBACK_BUDGET = 2 << 30
+#: the stage-1 intermediate of one batch of planes for a process that refocuses once
+#: (``cpi-cl refocus``): half the engine's default (256 MiB). Measured on the CLM case
+#: (51 planes, 2-core CPU, PoCL): peak RSS 1.39 -> 1.26 GB, whole-process time unchanged
+#: within noise (three alternating runs each, issue 13); a kept engine (service worker,
+#: benchmarks) keeps the default, where the extra pass over Gamma costs 5-15 % per call
+ONE_SHOT_H_BUDGET = 128 << 20
 
 
 def default_memory_budget(runtime=None) -> tuple[int, str]:
