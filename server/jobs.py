@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-import shutil
 from typing import Annotated, Literal
 from urllib.parse import urlencode
 
@@ -305,12 +304,9 @@ def job_events(job_id: str, request: Request, who: Caller) -> dict:
                summary="Cancel a job (between planes) or remove a finished one")
 def dismiss_job(job_id: str, request: Request, who: Caller) -> dict:
     _job(request, who, job_id)
-    folder = request.app.state.settings.data_dir / "jobs" / job_id
-
-    def cleanup(_job_row: dict) -> None:
-        shutil.rmtree(folder, ignore_errors=True)
-
-    job = request.app.state.store.dismiss(job_id, cleanup)
+    # the folder is renamed to a trash name under the store's lock, deleted after the commit
+    job = request.app.state.store.dismiss(
+        job_id, request.app.state.settings.data_dir / "jobs" / job_id)
     log.info("job dismissed", extra={"job_id": job_id, "user": who.user})
     return status_info(job, base_url(request))
 

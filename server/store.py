@@ -13,6 +13,8 @@ from __future__ import annotations
 import contextlib
 import errno
 import json
+import os
+import shutil
 import sqlite3
 import threading
 import time
@@ -59,6 +61,9 @@ TOKEN_COLUMNS = {"expires": "REAL", "scope": "TEXT NOT NULL DEFAULT 'all'"}
 #: jobs columns added after the first release: ``plan``, the job's refocus plan as built once
 #: at submission (:func:`cpi_cl.optics.plan_to_json`; NULL for jobs queued before it was kept)
 JOB_COLUMNS = {"plan": "TEXT"}
+
+#: a dismissed job's folder is renamed to ``<jobs>/.trash-<job id>-<nonce>`` (see Store.dismiss)
+TRASH_PREFIX = ".trash-"
 
 ACTIVE = ("accepted", "running")
 FINISHED = ("successful", "failed", "dismissed")
@@ -240,8 +245,8 @@ class Store:
                     f"the server has {max(free, 0)} bytes free (after {reserved} promised to "
                     f"uploads in progress) and keeps {min_free_bytes} in reserve; {length} "
                     "bytes do not fit")
-            used = self._user_bytes(c, row["user"])
-            if used + length > quota_bytes:
+            used = self._over_quota(c, row["user"], length, quota_bytes)
+            if used is not None:
                 raise UploadRefused(
                     "quota-exceeded", f"user {row['user']} uses {used} of {quota_bytes} bytes; "
                     f"{length} more would exceed the quota")
@@ -276,9 +281,10 @@ class Store:
                            (dataset["id"],)).fetchone()
             if up is None:
                 return "gone"
-            charge = max(int(dataset["bytes"]), int(dataset["info"].get("data_bytes") or 0))
-            used = self._user_bytes(c, dataset["user"]) - up["length"]  # less this upload
-            if used + charge > quota_bytes:
+            charge = dataset_charge(dataset)
+            used = self._over_quota(c, dataset["user"], charge, quota_bytes,
+                                    less=up["length"])  # less this upload
+            if used is not None:
                 c.execute("UPDATE uploads SET state = 'rejected', error = ? WHERE id = ?",
                           (f"the dataset counts {charge} bytes (uncompressed); with the "
                            f"{used} bytes its owner uses that exceeds the quota of "
@@ -301,6 +307,14 @@ class Store:
         full length of uploads in progress."""
         return self._user_bytes(self.conn(), user)
 
+    def _over_quota(self, c: sqlite3.Connection, user: str, charge: int, quota_bytes: int,
+                    less: int = 0) -> int | None:
+        """The quota check, read in transaction ``c``: None when ``charge`` more bytes fit
+        ``user``'s ``quota_bytes``, else the bytes the user uses (less ``less``: an upload in
+        progress that the new dataset replaces)."""
+        used = self._user_bytes(c, user) - less
+        return used if used + charge > quota_bytes else None
+
     def _user_bytes(self, c: sqlite3.Connection, user: str) -> int:
         row = c.execute(
             f"SELECT (SELECT coalesce(sum({self._CHARGE}), 0) FROM datasets WHERE user = ? AND "
@@ -315,8 +329,18 @@ class Store:
                   "info, created) VALUES (:id, :user, :kind, :filename, :path, :source, :bytes, "
                   ":sha256, :info, :created)", {**d, "info": json.dumps(d["info"])})
 
-    def add_dataset(self, d: dict) -> None:
+    def add_dataset(self, d: dict, quota_bytes: int | None = None) -> None:
+        """Insert dataset row ``d``. With ``quota_bytes``, only when its charge (its file or
+        uncompressed Gamma, whichever is larger: :func:`dataset_charge`) fits its owner's quota,
+        checked in the transaction that inserts it, as :meth:`register_upload` does: concurrent
+        uploads and registrations cannot all pass one check. Raises :class:`OverQuota` (nothing
+        written) when it does not fit."""
         with self.tx() as c:
+            if quota_bytes is not None:
+                charge = dataset_charge(d)
+                used = self._over_quota(c, d["user"], charge, quota_bytes)
+                if used is not None:
+                    raise OverQuota(d["user"], used, charge, quota_bytes)
             self.ensure_user(c, d["user"])
             self._insert_dataset(c, d)
 
@@ -394,26 +418,81 @@ class Store:
         return self.all(sql + " ORDER BY created DESC, rowid DESC LIMIT ? OFFSET ?",
                         (*args, limit, offset))
 
-    def dismiss(self, job_id: str, cleanup: Callable[[dict], None]) -> dict | None:
-        """Cancel an active job or remove a finished one: status ``dismissed``. ``cleanup(job)``
-        deletes its files inside the transaction, so a worker can't finish it meanwhile."""
-        with self.tx() as c:
-            job = c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
-            if job is None:
-                return None
-            job = dict(job)
-            t = now()
-            if job["status"] in ACTIVE:
-                c.execute("UPDATE jobs SET status = 'dismissed', reason = 'cancelled', "
-                          "message = 'cancelled by the user', finished = ?, updated = ?, "
-                          "lease_owner = NULL, lease_expires = NULL WHERE id = ?", (t, t, job_id))
-                self._event(c, job_id, job["attempt"], "cancelled", f"was {job['status']}")
-            elif job["status"] != "dismissed":
-                c.execute("UPDATE jobs SET status = 'dismissed', results = NULL, updated = ?, "
-                          "message = 'results removed by the user' WHERE id = ?", (t, job_id))
-                self._event(c, job_id, job["attempt"], "removed", f"was {job['status']}")
-            cleanup(job)
+    def dismiss(self, job_id: str,
+                folder: Path | Callable[[dict], Path | None] | None = None) -> dict | None:
+        """Cancel an active job or remove a finished one: status ``dismissed``.
+
+        ``folder`` is the job's folder (or a function of the job's row that returns it; None:
+        the job has no files). Inside the transaction it is only *renamed* to a trash name
+        beside it (:func:`trash_name`; same folder, so the rename is atomic): a worker can't
+        commit results into it meanwhile (its ``finish`` waits for the lock, then finds the job
+        dismissed), yet the write lock is held for one rename, never for the deletion of a
+        results folder of many GB. The trash is deleted (:meth:`delete_trash`) after the
+        commit, with no lock held. A crash before the commit leaves the job as it was and its
+        files in the trash; a crash after it, a dismissed job's trash: :meth:`sweep_trash`, at
+        the next start, puts the first back and deletes the second, so nothing is lost and
+        nothing is left behind. A failed commit puts the folder back at once."""
+        trash = where = None
+        try:
+            with self.tx() as c:
+                job = c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+                if job is None:
+                    return None
+                job = dict(job)
+                t = now()
+                if job["status"] in ACTIVE:
+                    c.execute("UPDATE jobs SET status = 'dismissed', reason = 'cancelled', "
+                              "message = 'cancelled by the user', finished = ?, updated = ?, "
+                              "lease_owner = NULL, lease_expires = NULL WHERE id = ?",
+                              (t, t, job_id))
+                    self._event(c, job_id, job["attempt"], "cancelled", f"was {job['status']}")
+                elif job["status"] != "dismissed":
+                    c.execute("UPDATE jobs SET status = 'dismissed', results = NULL, "
+                              "updated = ?, message = 'results removed by the user' "
+                              "WHERE id = ?", (t, job_id))
+                    self._event(c, job_id, job["attempt"], "removed", f"was {job['status']}")
+                where = folder(job) if callable(folder) else folder
+                if where is not None:
+                    trash = _to_trash(Path(where), job_id)
+        except BaseException:
+            if trash is not None:  # rolled back: the job keeps its files
+                left = _restore(trash, Path(where))
+                if left is not None:
+                    self.delete_trash(left)
+            raise
+        if trash is not None:
+            self.delete_trash(trash)
         return self.job(job_id)
+
+    def delete_trash(self, trash: Path) -> None:
+        """Delete a dismissed job's trash folder (no lock held: it may take long)."""
+        shutil.rmtree(trash, ignore_errors=True)
+
+    def sweep_trash(self, jobs_dir: str | Path) -> dict[str, int]:
+        """Settle the trash folders a crash inside :meth:`dismiss` left in ``jobs_dir``: a
+        dismissed (or unknown) job's is deleted, any other job's (its dismissal was rolled
+        back) is put back as its folder. Run at the server's start; safe beside a dismissal
+        in progress (each decision is taken under the write lock, which a dismissal holds from
+        its rename to its commit). Returns ``{"deleted": n, "restored": m}``."""
+        jobs_dir = Path(jobs_dir)
+        counts = {"deleted": 0, "restored": 0}
+        try:
+            entries = sorted(p for p in jobs_dir.iterdir() if p.name.startswith(TRASH_PREFIX))
+        except FileNotFoundError:
+            return counts
+        for trash in entries:
+            job_id = trash_job(trash.name)
+            left: Path | None = trash
+            with self.tx() as c:
+                row = None if job_id is None else c.execute(
+                    "SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+                keep = row is not None and row["status"] != "dismissed"
+                if keep:
+                    left = _restore(trash, jobs_dir / job_id)  # renames only, under the lock
+            if left is not None:
+                self.delete_trash(left)
+            counts["restored" if keep else "deleted"] += 1
+        return counts
 
     # -- jobs: the worker side ---------------------------------------------------------------
     def claim(self, worker: str, lease: float) -> dict | None:
@@ -590,6 +669,60 @@ class Store:
         return [r["d"] for r in rows]
 
 
+def dataset_charge(d: dict) -> int:
+    """Bytes dataset row ``d`` counts against its owner's quota (as ``Store._CHARGE`` in SQL):
+    its file's ``bytes``, or its uncompressed Gamma (``info["data_bytes"]``) when larger."""
+    return max(int(d["bytes"]), int(d["info"].get("data_bytes") or 0))
+
+
+def trash_name(job_id: str) -> str:
+    """A fresh trash name for job ``job_id``'s folder (a sibling of it, hidden)."""
+    return f"{TRASH_PREFIX}{job_id}-{new_id()}"
+
+
+def trash_job(name: str) -> str | None:
+    """The job id in trash name ``name``; None when ``name`` is not one."""
+    if not name.startswith(TRASH_PREFIX):
+        return None
+    job_id, sep, nonce = name[len(TRASH_PREFIX):].rpartition("-")
+    return job_id if sep and job_id and nonce else None
+
+
+def _to_trash(folder: Path, job_id: str) -> Path | None:
+    """Rename ``folder`` to a fresh trash name beside it: the trash, or None when there was no
+    folder. A rename within one folder: atomic, quick whatever the folder holds."""
+    trash = folder.parent / trash_name(job_id)
+    try:
+        os.rename(folder, trash)
+    except FileNotFoundError:
+        return None
+    return trash
+
+
+def _restore(trash: Path, folder: Path) -> Path | None:
+    """Put a trash folder back as ``folder`` (renames only). When ``folder`` was made again
+    meanwhile (a worker still writing an attempt), the trash's entries it lacks move into it;
+    the trash is then returned, for the caller to delete what is left (older copies) once it
+    holds no lock. A trash already gone (put back by someone else) is fine: None."""
+    try:
+        os.rename(trash, folder)  # also onto an empty folder
+        return None
+    except FileNotFoundError:
+        return None
+    except OSError:
+        pass
+    try:
+        children = list(trash.iterdir())
+    except FileNotFoundError:
+        return None
+    for child in children:
+        with contextlib.suppress(FileNotFoundError, FileExistsError, IsADirectoryError,
+                                 NotADirectoryError):
+            if not (folder / child.name).exists():
+                os.rename(child, folder / child.name)
+    return trash
+
+
 class QuotaExceeded(Exception):
     """The user already has the maximum number of accepted + running jobs."""
 
@@ -606,6 +739,16 @@ class UploadRefused(Exception):
         super().__init__(detail)
         self.kind = kind
         self.detail = detail
+
+
+class OverQuota(UploadRefused):
+    """A dataset whose ``charge`` bytes do not fit its owner's quota: ``used`` of
+    ``quota_bytes`` bytes are taken already (kind ``quota-exceeded``)."""
+
+    def __init__(self, user: str, used: int, charge: int, quota_bytes: int) -> None:
+        super().__init__("quota-exceeded", f"the dataset takes {charge} bytes; with the {used} "
+                         f"bytes user {user} uses that exceeds the quota of {quota_bytes}")
+        self.user, self.used, self.charge, self.quota_bytes = user, used, charge, quota_bytes
 
 
 #: errno values of a write that found no room: a full disk, a full quota, a file-size limit
