@@ -68,6 +68,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cpi_cl.correlation.streaming import ArrayUpdates, check_options, run_stats, runtime_factory
 from cpi_cl.errors import CPIError, DeviceError, FramesError, ResourceLimitError
 
 KERNELS = "popcount.cl"
@@ -650,7 +651,7 @@ def use_popcount(path: str, source_a, source_b=None) -> bool:
     return path == "auto" and all(is_one_bit(s) for s in sources)
 
 
-class BinaryCorrelator:
+class BinaryCorrelator(ArrayUpdates):
     """:class:`~cpi_cl.correlation.Correlator` for 0/1 frames by exact popcount counts.
 
     Same constructor, ``chunk_frames``, :meth:`update`, :meth:`add_chunk`, :meth:`result` and
@@ -669,27 +670,15 @@ class BinaryCorrelator:
                  variant: str | None = None) -> None:
         from cpi_cl.correlation.memory import default_budget
         from cpi_cl.correlation.moments import MomentState
-        from cpi_cl.correlation.result import QUANTITIES, check_differential
 
-        if kappa not in (0, 1):
-            raise CPIError(f"kappa must be 0 or 1, got {kappa}")
-        check_differential(differential, kappa)
-        if quantity not in QUANTITIES:
-            raise CPIError(f"quantity must be one of {QUANTITIES}, got {quantity!r}")
-        if layout_a.ndim != layout_b.ndim:
-            raise FramesError(
-                f"D_A frames are {layout_a.ndim}D and D_B frames {layout_b.ndim}D: both detectors "
-                "must be 1D ([frame, x]) or both image sensors ([frame, y, x])")
+        check_options(layout_a, layout_b, kappa, quantity, differential)
         for who, dt in (("D_A", dtype_a), ("D_B", dtype_b)):
             if np.dtype(dt) != np.uint8:
                 raise FramesError(f"{who}: popcount correlation needs 1-bit or uint8 0/1 frames, "
                                   f"got storage dtype {np.dtype(dt)}")
         if chunk_frames is not None and chunk_frames < 1:
             raise CPIError(f"chunk frames must be >= 1, got {chunk_frames}")
-        if runtime is None:
-            from cpi_cl.opencl_runtime import create_runtime, default_runtime
-
-            runtime = create_runtime(device) if device is not None else default_runtime()
+        runtime = runtime_factory(runtime, device)()
         self.la, self.lb = layout_a, layout_b
         self.dtype_a = self.dtype_b = np.dtype(np.uint8)
         self.kappa, self.quantity = int(kappa), quantity
@@ -752,26 +741,6 @@ class BinaryCorrelator:
     @property
     def product_seconds(self) -> float:
         return self.counter.product_seconds
-
-    def update(self, frames_a, frames_b=None) -> None:
-        """Add frames (storage layout, full sensor); ``frames_b=None``: both detectors are ROIs
-        of ``frames_a``."""
-        from cpi_cl.correlation.result import _frame_format_ok
-
-        if self._closed:
-            raise CPIError("this correlator has been finished; start a new one")
-        a = np.asarray(frames_a)
-        b = a if frames_b is None else np.asarray(frames_b)
-        _frame_format_ok(self.la, self.dtype_a, a, "D_A")
-        _frame_format_ok(self.lb, self.dtype_b, b, "D_B")
-        if a.shape[0] != b.shape[0]:
-            raise FramesError(f"D_A has {a.shape[0]} frames and D_B {b.shape[0]}: the detectors "
-                              "must have the same number of frames")
-        if a.shape[0] == 0:
-            raise FramesError("no frames given")
-        for k0 in range(0, a.shape[0], self.chunk_frames):
-            k1 = min(k0 + self.chunk_frames, a.shape[0])
-            self.add_chunk(a[k0:k1], a[k0:k1] if frames_b is None else b[k0:k1])
 
     def _pixels(self, lay, chunk: np.ndarray, who: str) -> np.ndarray:
         """ROI pixels ``[n, h, w]`` uint8 0/1 (checked unless they come from packed bits)."""
@@ -859,7 +828,6 @@ class BinaryCorrelator:
         """The :class:`~cpi_cl.correlation.CorrelationResult` of the frames so far (``copy``
         is accepted for the float correlator's signature; ``copy=False`` also frees the
         device counts)."""
-        from cpi_cl.correlation.memory import peak_rss
         from cpi_cl.correlation.moments import MomentState, finalize_inplace
         from cpi_cl.correlation.result import FINALIZE_ROWS, bucket_images, correlator_result
 
@@ -884,22 +852,13 @@ class BinaryCorrelator:
         product_s = self.counter.product_seconds
         word_ops = self.counter.word_ops
         # the float path's figure of merit for the same Gamma (2 P_A P_B N), for the CLI's line
-        gflop = 2.0 * la.n_pix * lb.n_pix * n * 1e-9
-        stats = {
-            "seconds": round(seconds, 4),
-            "product_seconds": round(product_s, 4),
-            "gflop": float(f"{gflop:.4g}"),
-            "gflops": float(f"{gflop / seconds:.4g}") if seconds > 0 else None,
-            "product_gflops": float(f"{gflop / product_s:.4g}") if product_s > 0 else None,
-            "word_ops": word_ops,
-            "word_ops_per_s": float(f"{word_ops / product_s:.4g}") if product_s > 0 else None,
-            "frames_per_s": round(n / seconds, 2) if seconds > 0 else None,
-            "chunk_frames": self.chunk_frames,
-            "memory_budget": self.memory_budget,
-            "peak_rss": peak_rss(),
-            "popcount_kernel": self.counter.variant,
-            "popcount_options": list(self.counter.options),
-        }
+        stats = run_stats(seconds, product_s, la.n_pix * lb.n_pix, n, self.chunk_frames,
+                          self.memory_budget, work={
+                              "word_ops": word_ops,
+                              "word_ops_per_s": (float(f"{word_ops / product_s:.4g}")
+                                                 if product_s > 0 else None)})
+        stats["popcount_kernel"] = self.counter.variant
+        stats["popcount_options"] = list(self.counter.options)
         return correlator_result(self, m.reshape((*la.shape, *lb.shape)), n, exact.mean_a,
                                  exact.mean_b, fin, stats, buckets)
 

@@ -27,7 +27,7 @@ import numpy as np
 from cpi_cl.correlation.binary import BinaryCorrelator, use_popcount
 from cpi_cl.correlation.host_path import HostAccumulator
 from cpi_cl.correlation.layout import Binning, DetectorLayout, Roi, resolve_layout
-from cpi_cl.correlation.memory import current_rss, default_budget, peak_rss
+from cpi_cl.correlation.memory import current_rss, default_budget
 from cpi_cl.correlation.moments import MomentState, bucket_chunk, finalize_inplace
 from cpi_cl.correlation.opencl_path import (
     DEFAULT_BAND_BYTES,
@@ -48,6 +48,7 @@ from cpi_cl.correlation.sources import (
     FrameSource,
     packed_row_bytes,
 )
+from cpi_cl.correlation.streaming import ArrayUpdates, check_options, run_stats, runtime_factory
 from cpi_cl.errors import CPIError, FramesError, ResourceLimitError
 from cpi_cl.geometry import yx_pair
 from cpi_cl.units import parse_unit
@@ -56,7 +57,7 @@ DEFAULT_MAX_CHUNK = 1024
 MARGIN_BYTES = 64 << 20
 
 
-class Correlator:
+class Correlator(ArrayUpdates):
     """Incremental correlation of D_A and D_B frames (see the module docstring).
 
     ``path``: ``auto`` / ``numpy`` / ``opencl`` / ``measure`` (see
@@ -78,16 +79,7 @@ class Correlator:
                  extra_frame_bytes: int = 0, differential: bool = False,
                  bucket_layouts: tuple[DetectorLayout, DetectorLayout] | None = None,
                  bucket_sums: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        if kappa not in (0, 1):
-            raise CPIError(f"kappa must be 0 or 1, got {kappa}")
-        check_differential(differential, kappa)
-        if quantity not in QUANTITIES:
-            raise CPIError(f"quantity must be one of {QUANTITIES}, got {quantity!r}")
-        if layout_a.ndim != layout_b.ndim:
-            raise FramesError(
-                f"D_A frames are {layout_a.ndim}D and D_B frames {layout_b.ndim}D: both detectors "
-                "must be 1D ([frame, x]) or both image sensors ([frame, y, x])"
-            )
+        check_options(layout_a, layout_b, kappa, quantity, differential)
         if chunk_frames is not None and chunk_frames < 1:
             raise CPIError(f"chunk frames must be >= 1, got {chunk_frames}")
         self.la, self.lb = layout_a, layout_b
@@ -98,15 +90,8 @@ class Correlator:
         self.differential = bool(differential)
         pa, pb = layout_a.n_pix, layout_b.n_pix
 
-        def factory():
-            if runtime is not None:
-                return runtime
-            from cpi_cl.opencl_runtime import create_runtime, default_runtime
-
-            return create_runtime(device) if device is not None else default_runtime()
-
         self.path, self.path_reason, self.calibration, self.runtime = choose_path(
-            path, pa, pb, factory)
+            path, pa, pb, runtime_factory(runtime, device))
         self.device = (self.runtime.describe() if self.path == "opencl"
                        else "host CPU (NumPy/SciPy BLAS)")
         self.memory_budget = int(memory_budget) if memory_budget else default_budget()
@@ -168,26 +153,6 @@ class Correlator:
     def n_frames(self) -> int:
         return self.state.n
 
-    def update(self, frames_a, frames_b=None) -> None:
-        """Add frames (storage layout, full sensor: ``[n, (h,) w]``); ``frames_b=None``: both
-        detectors are ROIs of ``frames_a``."""
-        if self._closed:
-            raise CPIError("this correlator has been finished; start a new one")
-        a = np.asarray(frames_a)
-        b = a if frames_b is None else np.asarray(frames_b)
-        _frame_format_ok(self.la, self.dtype_a, a, "D_A")
-        _frame_format_ok(self.lb, self.dtype_b, b, "D_B")
-        if a.shape[0] != b.shape[0]:
-            raise FramesError(f"D_A has {a.shape[0]} frames and D_B {b.shape[0]}: the detectors "
-                              "must have the same number of frames")
-        if a.shape[0] == 0:
-            raise FramesError("no frames given")
-        for k0 in range(0, a.shape[0], self.chunk_frames):
-            k1 = min(k0 + self.chunk_frames, a.shape[0])
-            ca = a[k0:k1]
-            cb = ca if frames_b is None else b[k0:k1]
-            self.add_chunk(ca, cb)
-
     def add_chunk(self, chunk_a: np.ndarray, chunk_b: np.ndarray) -> None:
         """Add at most ``chunk_frames`` frames (native storage dtype, not re-validated)."""
         t0 = time.perf_counter()
@@ -241,20 +206,8 @@ class Correlator:
         gamma = m.reshape((*la.shape, *lb.shape))
         seconds = self.seconds + (time.perf_counter() - t0)
         n = self.state.n
-        gflop = 2.0 * la.n_pix * lb.n_pix * n * 1e-9
-        product_s = self.acc.product_seconds
-        # rates to 4 significant digits, not decimals: a tiny run's 0.0004 GFLOP/s is no 0
-        stats = {
-            "seconds": round(seconds, 4),
-            "product_seconds": round(product_s, 4),
-            "gflop": float(f"{gflop:.4g}"),
-            "gflops": float(f"{gflop / seconds:.4g}") if seconds > 0 else None,
-            "product_gflops": float(f"{gflop / product_s:.4g}") if product_s > 0 else None,
-            "frames_per_s": round(n / seconds, 2) if seconds > 0 else None,
-            "chunk_frames": self.chunk_frames,
-            "memory_budget": self.memory_budget,
-            "peak_rss": peak_rss(),
-        }
+        stats = run_stats(seconds, self.acc.product_seconds, la.n_pix * lb.n_pix, n,
+                          self.chunk_frames, self.memory_budget)
         if self.path == "opencl":
             stats["opencl_kernel"] = self.acc.product.variant
         return correlator_result(self, gamma, n, self.state.mean_a, self.state.mean_b, fin,
@@ -368,17 +321,7 @@ def correlate_sources(
     of frames once. ``progress(done, total)`` after every chunk. ``unit``: the length unit of
     the pitches and offsets, recorded in the result (None: unknown)."""
     unit = parse_unit(unit)  # a bad spelling fails before any work
-    same = source_b is None or source_b is source_a
-    sb = source_a if same else source_b
-    n = source_a.n_frames
-    if not same and sb.n_frames != n:
-        raise FramesError(f"D_A has {n} frames ({source_a.name}) and D_B {sb.n_frames} "
-                          f"({sb.name}): the detectors must have the same number of frames")
-    if max_frames is not None:
-        if max_frames < 1:
-            raise CPIError(f"max frames must be >= 1, got {max_frames}")
-        n = min(n, max_frames)
-    raw_bytes = source_a.frame_bytes + (0 if same else sb.frame_bytes)
+    same, sb, n, raw_bytes = _paired_sources(source_a, source_b, max_frames)
     cls = BinaryCorrelator if use_popcount(path, source_a, sb) else Correlator
     corr = cls(layout_a, layout_b, source_a.dtype, sb.dtype, kappa=kappa,
                       quantity=quantity, differential=differential, path=path,
@@ -403,6 +346,25 @@ def correlate_sources(
     res.inputs = _inputs(source_a, sb, same, digests, n)
     res.unit = unit
     return res
+
+
+def _paired_sources(source_a: FrameSource, source_b: FrameSource | None,
+                    max_frames: int | None) -> tuple[bool, FrameSource, int, int]:
+    """``(same, source_b, n, raw_bytes)`` of a correlation of ``source_a`` with ``source_b``
+    (``None`` or ``source_a`` itself: two ROIs of one stack, ``same``): the source read for D_B,
+    the frames to correlate (all, at most ``max_frames``) and the stored bytes of one frame of
+    both (one of a single stack). Different frame counts raise :class:`FramesError`."""
+    same = source_b is None or source_b is source_a
+    sb = source_a if same else source_b
+    n = source_a.n_frames
+    if not same and sb.n_frames != n:
+        raise FramesError(f"D_A has {n} frames ({source_a.name}) and D_B {sb.n_frames} "
+                          f"({sb.name}): the detectors must have the same number of frames")
+    if max_frames is not None:
+        if max_frames < 1:
+            raise CPIError(f"max frames must be >= 1, got {max_frames}")
+        n = min(n, max_frames)
+    return same, sb, n, source_a.frame_bytes + (0 if same else sb.frame_bytes)
 
 
 def feed_frames(corr: Correlator, source_a: FrameSource, source_b: FrameSource | None,

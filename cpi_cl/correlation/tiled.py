@@ -38,13 +38,15 @@ from cpi_cl.correlation.correlator import (
     Correlator,
     _FileHasher,
     _inputs,
+    _paired_sources,
     feed_frames,
     memory_needs,
 )
 from cpi_cl.correlation.layout import DetectorLayout, Roi
-from cpi_cl.correlation.memory import current_rss, default_budget, peak_rss
+from cpi_cl.correlation.memory import current_rss, default_budget
 from cpi_cl.correlation.opencl_path import DEFAULT_BAND_BYTES, OpenCLAccumulator, choose_path
 from cpi_cl.correlation.sources import FrameSource
+from cpi_cl.correlation.streaming import run_stats, runtime_factory
 from cpi_cl.errors import CPIError, FramesError, ResourceLimitError
 from cpi_cl.units import parse_unit
 
@@ -232,29 +234,12 @@ def correlate_tiled(
         raise CPIError("out-of-core correlation writes an HDF5 dataset file (.h5): Gamma does "
                        "not fit in memory, and .npz is written from memory")
     unit = parse_unit(unit)
-    same = source_b is None or source_b is source_a
-    sb = source_a if same else source_b
-    n = source_a.n_frames
-    if not same and sb.n_frames != n:
-        raise FramesError(f"D_A has {n} frames ({source_a.name}) and D_B {sb.n_frames} "
-                          f"({sb.name}): the detectors must have the same number of frames")
-    if max_frames is not None:
-        if max_frames < 1:
-            raise CPIError(f"max frames must be >= 1, got {max_frames}")
-        n = min(n, max_frames)
+    same, sb, n, raw_bytes = _paired_sources(source_a, source_b, max_frames)
     if layout_a.ndim != layout_b.ndim:
         raise FramesError("both detectors must be 1D ([frame, x]) or both image sensors")
     budget = int(memory_budget) if memory_budget else default_budget()
-    raw_bytes = source_a.frame_bytes + (0 if same else sb.frame_bytes)
-
-    def factory():
-        if runtime is not None:
-            return runtime
-        from cpi_cl.opencl_runtime import create_runtime, default_runtime
-
-        return create_runtime(device) if device is not None else default_runtime()
-
-    chosen, reason, calibration, rt = choose_path(path, layout_a.n_pix, layout_b.n_pix, factory)
+    chosen, reason, calibration, rt = choose_path(path, layout_a.n_pix, layout_b.n_pix,
+                                                  runtime_factory(runtime, device))
     tile_path = "opencl" if chosen == "opencl" else "numpy"
     shape = (*layout_a.shape, *layout_b.shape)
     chunks = gamma_chunks(shape)
@@ -353,25 +338,14 @@ def correlate_tiled(
                     del res
                 assert first is not None
                 wall = time.perf_counter() - t_start
-                gflop = 2.0 * la.n_pix * lb.n_pix * n * 1e-9
                 buckets = {}
                 if differential:
                     buckets = {**bucket_arrays, **{k: first.buckets[k] for k in
                                                    ("mean_bucket_a", "mean_bucket_b",
                                                     "cov_buckets")}}
-                stats = {
-                    "seconds": round(wall, 4),
-                    "product_seconds": round(product_s, 4),
-                    "gflop": float(f"{gflop:.4g}"),
-                    "gflops": float(f"{gflop / wall:.4g}") if wall > 0 else None,
-                    "product_gflops": (float(f"{gflop / product_s:.4g}") if product_s > 0
-                                       else None),
-                    "frames_per_s": round(n / wall, 2) if wall > 0 else None,
-                    "chunk_frames": plan.chunk_frames,
-                    "memory_budget": budget,
-                    "peak_rss": peak_rss(),
-                    "out_of_core": plan.describe(),
-                }
+                stats = {**run_stats(wall, product_s, la.n_pix * lb.n_pix, n,
+                                     plan.chunk_frames, budget),
+                         "out_of_core": plan.describe()}
                 digests = hasher.result() if hasher is not None else {}
                 result = CorrelationResult(
                     gamma=np.broadcast_to(np.float32(0), shape),  # placeholder: ndim, shape
