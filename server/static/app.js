@@ -1,33 +1,9 @@
 // The service's page: sign in, upload (tus), submit, job list with live progress, job viewer.
 "use strict";
 
-const $ = (sel) => document.querySelector(sel);
-// the token lives as long as the tab (sessionStorage), not on disk for every later visitor
-localStorage.removeItem("cpi-token");  // where versions before kept it
-const state = { token: sessionStorage.getItem("cpi-token") || "", job: null, timer: null, urls: [] };
-
-// The page talks to its own origin only: the server's absolute links may name the same service
-// by another host name (its --public-url or the address it listens on).
-function here(href) {
-  const u = new URL(href, location.href);
-  return u.pathname + u.search;
-}
-
-function headers(extra) {
-  const h = { ...(extra || {}) };
-  if (state.token) h.Authorization = `Bearer ${state.token}`;
-  return h;
-}
-
-async function api(path, opts = {}) {
-  const r = await fetch(here(path), { ...opts, headers: headers(opts.headers) });
-  if (!r.ok) {
-    let detail = r.statusText;
-    try { detail = (await r.json()).detail || detail; } catch (e) { /* not JSON */ }
-    throw new Error(`${r.status}: ${detail}`);
-  }
-  return r;
-}
+// the token: common.js, in sessionStorage; versions before kept it on disk
+localStorage.removeItem("cpi-token");
+const state = { job: null, timer: null, urls: [] };
 
 async function blobUrl(href) {
   const r = await api(href);
@@ -36,17 +12,8 @@ async function blobUrl(href) {
   return url;
 }
 
-function say(sel, text, error) {
-  const el = $(sel);
-  el.textContent = text;
-  el.className = error ? "error" : "muted";
-}
-
 async function signIn(ev) {
-  if (ev) ev.preventDefault();
-  state.token = $("#token").value.trim();
-  sessionStorage.setItem("cpi-token", state.token);
-  try {
+  await signInWith(ev, async () => {
     await api("/jobs?limit=1");
     say("#whoami", "signed in");
     state.signedIn = true;
@@ -54,9 +21,7 @@ async function signIn(ev) {
     await refreshJobs();
     if (!state.timer) state.timer = setInterval(tick, 700);
     openLinkedJob();
-  } catch (e) {
-    say("#whoami", `sign-in failed: ${e.message}`, true);
-  }
+  });
 }
 
 // Length units: the datasets listing gives each dataset's canonical unit id (cpi_cl.units):
@@ -314,9 +279,9 @@ function openLinkedJob() {
 }
 window.addEventListener("hashchange", () => { if (state.signedIn) openLinkedJob(); });
 
-$("#token").value = state.token;
+$("#token").value = auth.token;
 showUnits();
-if (state.token) {
+if (auth.token) {
   signIn();
 } else {
   say("#whoami", "not signed in: paste a token from `cpi-cl token create --user NAME` " +

@@ -3,36 +3,7 @@
 // URL), show every refreshed preview: the planes, the per-plane noise, the depth map.
 "use strict";
 
-const $ = (sel) => document.querySelector(sel);
-const state = { token: sessionStorage.getItem("cpi-token") || "", id: null, abort: null,
-                urls: [], seq: 0, finished: false };
-
-function here(href) {
-  const u = new URL(href, location.href);
-  return u.pathname + u.search;
-}
-
-function headers(extra) {
-  const h = { ...(extra || {}) };
-  if (state.token) h.Authorization = `Bearer ${state.token}`;
-  return h;
-}
-
-async function api(path, opts = {}) {
-  const r = await fetch(here(path), { ...opts, headers: headers(opts.headers) });
-  if (!r.ok) {
-    let detail = r.statusText;
-    try { detail = (await r.json()).detail || detail; } catch (e) { /* not JSON */ }
-    throw new Error(`${r.status}: ${detail}`);
-  }
-  return r;
-}
-
-function say(sel, text, error) {
-  const el = $(sel);
-  el.textContent = text;
-  el.className = error ? "error" : "muted";
-}
+const state = { id: null, abort: null, urls: [], seq: 0, finished: false };
 
 function fmt(v) {
   if (v === null || v === undefined) return "–";
@@ -40,10 +11,7 @@ function fmt(v) {
 }
 
 async function signIn(ev) {
-  if (ev) ev.preventDefault();
-  state.token = $("#token").value.trim();
-  sessionStorage.setItem("cpi-token", state.token);
-  try {
+  await signInWith(ev, async () => {
     const list = (await (await api("/live")).json()).live;
     say("#whoami", "signed in");
     const sel = $("#live-id");
@@ -59,9 +27,7 @@ async function signIn(ev) {
       sel.appendChild(o);
     }
     if (wanted) { sel.value = wanted; watch(); }
-  } catch (e) {
-    say("#whoami", `sign-in failed: ${e.message}`, true);
-  }
+  });
 }
 
 function showState(doc) {
@@ -208,5 +174,5 @@ async function finish() {
 $("#signin-form").addEventListener("submit", signIn);
 $("#watch-form").addEventListener("submit", watch);
 $("#finish").addEventListener("click", finish);
-if (state.token) { $("#token").value = state.token; }
-say("#whoami", state.token ? "" : "get a token with: cpi-cl token create --user NAME");
+if (auth.token) { $("#token").value = auth.token; }
+say("#whoami", auth.token ? "" : "get a token with: cpi-cl token create --user NAME");
