@@ -93,7 +93,7 @@ from server.live_state import (
     result_of,
 )
 from server.problems import Problem, not_found
-from server.store import new_id, now
+from server.store import OverQuota, new_id, now
 from server.times import rfc3339
 from server.urls import base_url
 
@@ -724,17 +724,18 @@ class LiveManager:
                 info = inspect(path, ".h5", "gamma", {}, max_data_bytes=s.max_dataset_bytes)
                 info["data_bytes"] = validated_bytes(info)
                 size = path.stat().st_size
-                charge = max(size, info["data_bytes"])
-                used = store.user_bytes(acq.user)
-                if used + charge > s.quota_bytes:
+                row = {"id": acq.id, "user": acq.user, "kind": "gamma",
+                       "filename": f"live-{acq.id}.h5", "path": str(path), "source": "upload",
+                       "bytes": size, "sha256": sha256_file(path), "info": info,
+                       "created": now()}
+                try:
+                    # the quota check and the insert in one transaction: an upload registered
+                    # or another acquisition finished meanwhile cannot pass the same check
+                    store.add_dataset(row, quota_bytes=s.quota_bytes)
+                except OverQuota as exc:
                     raise Problem(413, "quota-exceeded",
-                                  f"the dataset takes {charge} bytes; with the {used} bytes user "
-                                  f"{acq.user} uses that exceeds the quota of {s.quota_bytes}; "
-                                  "delete datasets and finish again (the acquisition is kept)")
-                store.add_dataset({"id": acq.id, "user": acq.user, "kind": "gamma",
-                                   "filename": f"live-{acq.id}.h5", "path": str(path),
-                                   "source": "upload", "bytes": size,
-                                   "sha256": sha256_file(path), "info": info, "created": now()})
+                                  f"{exc.detail}; delete datasets and finish again (the "
+                                  "acquisition is kept)") from exc
             except BaseException:
                 shutil.rmtree(folder, ignore_errors=True)
                 raise
@@ -783,7 +784,13 @@ class LiveGuard(Guard):
 
 
 def start(app) -> None:
-    """Make the manager (``app.state.live``) and resume the acquisitions on disk."""
+    """Make the manager (``app.state.live``) and resume the acquisitions on disk. First, as
+    the server's start-up recovery of the data folder: settle the trash that job dismissals
+    cut short by a crash left in ``data_dir/jobs`` (:meth:`server.store.Store.sweep_trash`;
+    here because this is the start-up hook the lifespan already runs in a thread)."""
+    swept = app.state.store.sweep_trash(app.state.settings.data_dir / "jobs")
+    if any(swept.values()):
+        log.info("dismissed jobs' trash swept", extra=swept)
     app.state.live = LiveManager(app)
     app.state.live.start()
 
