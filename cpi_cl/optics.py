@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -249,19 +249,12 @@ def plan_from_model(
     """Plan a z-stack for an optics model. ``p`` overrides the model's aperture coefficients."""
     zs = check_z(z)
     p1, p2 = p if p is not None else model.aperture_coefficients()
-    planes = tuple(
-        _plane(zi, *model.coefficients(zi), p1, p2, transform, orientation, four_d) for zi in zs
-    )
-    return RefocusPlan(
-        planes=planes,
-        aperture=_aperture(aperture_radius, p1, p2, orientation, four_d),
-        interpolation=interpolation,
-        correction=correction,
-        meta={
-            "model": model.name,
-            **{k: getattr(model, k) for k in ("f", "za", "zb", "ma", "mb") if hasattr(model, k)},
-        },
-    )
+    meta = {
+        "model": model.name,
+        **{k: getattr(model, k) for k in ("f", "za", "zb", "ma", "mb") if hasattr(model, k)},
+    }
+    return _plan(((zi, *model.coefficients(zi)) for zi in zs), p1, p2, transform,
+                 aperture_radius, orientation, four_d, interpolation, correction, meta)
 
 
 def plan_from_coefficients(
@@ -289,16 +282,36 @@ def plan_from_coefficients(
         raise GeometryError("explicit coefficients need p1, p2 for the aperture transform or cut")
     p1, p2 = p if p is not None else (0.0, 0.0)
     zs = check_z(z) if z is not None else [None] * len(alpha)
+    coefficients = ((zi, _finite("alpha", a), _finite("beta", b))
+                    for zi, a, b in zip(zs, alpha, beta, strict=True))
+    return _plan(coefficients, p1, p2, transform, aperture_radius, orientation, four_d,
+                 interpolation, correction, {"model": "explicit"})
+
+
+def _plan(
+    coefficients: Iterable[tuple[float | None, float, float]],
+    p1: float,
+    p2: float,
+    transform: str | tuple[float, float],
+    aperture_radius: float | None,
+    orientation: Orientation,
+    four_d: bool,
+    interpolation: str,
+    correction: bool,
+    meta: dict,
+) -> RefocusPlan:
+    """The plan of the planes ``(z, alpha, beta)`` in ``coefficients`` (z None when only the
+    coefficients are known), with the aperture coefficients ``p1``, ``p2`` for the transform and
+    the cut ``|p1 r_a + p2 r_b| > aperture_radius`` (:class:`Aperture`; None: no cut)."""
     planes = tuple(
-        _plane(zi, _finite("alpha", a), _finite("beta", b), p1, p2, transform, orientation, four_d)
-        for zi, a, b in zip(zs, alpha, beta, strict=True)
+        _plane(zi, a, b, p1, p2, transform, orientation, four_d) for zi, a, b in coefficients
     )
     return RefocusPlan(
         planes=planes,
         aperture=_aperture(aperture_radius, p1, p2, orientation, four_d),
         interpolation=interpolation,
         correction=correction,
-        meta={"model": "explicit"},
+        meta=meta,
     )
 
 
