@@ -288,18 +288,10 @@ def plan_from_coefficients(
                  interpolation, correction, {"model": "explicit"})
 
 
-def _plan(
-    coefficients: Iterable[tuple[float | None, float, float]],
-    p1: float,
-    p2: float,
-    transform: str | tuple[float, float],
-    aperture_radius: float | None,
-    orientation: Orientation,
-    four_d: bool,
-    interpolation: str,
-    correction: bool,
-    meta: dict,
-) -> RefocusPlan:
+def _plan(coefficients: Iterable[tuple[float | None, float, float]], p1: float, p2: float,
+          transform: str | tuple[float, float], aperture_radius: float | None,
+          orientation: Orientation, four_d: bool, interpolation: str, correction: bool,
+          meta: dict) -> RefocusPlan:
     """The plan of the planes ``(z, alpha, beta)`` in ``coefficients`` (z None when only the
     coefficients are known), with the aperture coefficients ``p1``, ``p2`` for the transform and
     the cut ``|p1 r_a + p2 r_b| > aperture_radius`` (:class:`Aperture`; None: no cut)."""
