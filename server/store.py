@@ -465,8 +465,12 @@ class Store:
         return self.job(job_id)
 
     def delete_trash(self, trash: Path) -> None:
-        """Delete a dismissed job's trash folder (no lock held: it may take long)."""
-        shutil.rmtree(trash, ignore_errors=True)
+        """Delete a dismissed job's trash (no lock held: it may take long): a folder and all it
+        holds, or a file or link that stood where the job's folder goes."""
+        if trash.is_symlink() or not trash.is_dir():
+            trash.unlink(missing_ok=True)
+        else:
+            shutil.rmtree(trash, ignore_errors=True)
 
     def sweep_trash(self, jobs_dir: str | Path) -> dict[str, int]:
         """Settle the trash folders a crash inside :meth:`dismiss` left in ``jobs_dir``: a

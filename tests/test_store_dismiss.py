@@ -244,3 +244,20 @@ def test_the_server_sweeps_the_trash_at_start_and_dismiss_leaves_none(tmp_path):
         assert r.status_code == 200, r.text
         assert r.json()["status"] == "dismissed"
         assert not kept_folder.exists() and trash_of(jobs) == []
+
+
+def test_a_file_or_link_where_the_jobs_folder_goes_is_removed_too(site, tmp_path):
+    """Whatever stands at the job's folder goes, and no trash stays: a plain file, or a link
+    (removed itself, never what it points to)."""
+    db, jobs = site
+    store = Store(db)
+    a, b = add_job(store), add_job(store)
+    (jobs / a).write_text("a file where the job's folder goes")
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "keep.txt").write_text("not the job's")
+    (jobs / b).symlink_to(outside, target_is_directory=True)
+    for jid in (a, b):
+        assert store.dismiss(jid, jobs / jid)["status"] == "dismissed"
+        assert not (jobs / jid).exists() and not (jobs / jid).is_symlink()
+    assert trash_of(jobs) == [] and (outside / "keep.txt").exists()
