@@ -416,23 +416,14 @@ class CooccurrenceCounter:
 def _tiled_kernel(rt, word_bits: int):
     """``(kernel, (LX, LY), options)``: the GPU kernel for the largest work-group shape of
     :data:`TILED_SHAPES` the compiled kernel can run on ``rt``'s device."""
+    from cpi_cl.correlation.opencl_path import largest_work_group
+
     wt = "ulong" if word_bits == 64 else "uint"
-    dev_limit = int(rt.device.max_work_group_size)
-    items = [int(v) for v in rt.device.max_work_item_sizes]
-    tried = []
-    for lx, ly in TILED_SHAPES:
-        if lx * ly > dev_limit or lx > items[0] or ly > items[1]:
-            continue
-        opts = (f"-DLX={lx}", f"-DLY={ly}", f"-DTA={TILED_TILE}", f"-DTB={TILED_TILE}",
-                f"-DKW={TILED_KW}", f"-DWORD_T={wt}")
-        knl = rt.kernel(KERNELS, "cooc_tiled", opts)
-        lim = rt.kernel_limits(knl)
-        if lx * ly <= lim["work_group_size"] and lim["local_mem_bytes"] <= lim["local_mem_size"]:
-            rt.record("cooc_tiled", [lx, ly], lim, options=list(opts), rejected=tried)
-            return knl, (lx, ly), opts
-        tried.append([lx, ly])
-    raise DeviceError(f"no work-group shape of the tiled popcount kernel runs on "
-                      f"{rt.describe()} (tried {tried})")
+    return largest_work_group(
+        rt, KERNELS, "cooc_tiled", TILED_SHAPES,
+        lambda lx, ly: (f"-DLX={lx}", f"-DLY={ly}", f"-DTA={TILED_TILE}", f"-DTB={TILED_TILE}",
+                        f"-DKW={TILED_KW}", f"-DWORD_T={wt}"),
+        "the tiled popcount kernel")
 
 
 # ------------------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -289,21 +290,35 @@ def tiled_product_kernel(rt: Runtime):
     if done is not None:
         lx, ly = done["local"]
         return rt.kernel(KERNELS, "accumulate_products", (f"-DLX={lx}", f"-DLY={ly}")), (lx, ly)
+    knl, shape, _ = largest_work_group(rt, KERNELS, "accumulate_products", TILED_SHAPES,
+                                       lambda lx, ly: (f"-DLX={lx}", f"-DLY={ly}"),
+                                       "the tiled correlation product")
+    return knl, shape
+
+
+def largest_work_group(rt: Runtime, source: str, name: str, shapes: Sequence[tuple[int, int]],
+                       options: Callable[[int, int], tuple[str, ...]], what: str
+                       ) -> tuple[object, tuple[int, int], tuple[str, ...]]:
+    """``(kernel, (LX, LY), options)``: kernel ``name`` of ``source`` built with
+    ``options(LX, LY)`` (a tuple of build options) for the first work-group shape of ``shapes``
+    (``(LX, LY)`` pairs, largest first) that ``rt``'s device runs: within its work-group limit and
+    its work-item limits per dimension, and within the compiled kernel's work-group size and
+    local memory. The choice (and the shapes rejected) is recorded on ``rt``; none fits:
+    :class:`~cpi_cl.errors.DeviceError` naming ``what``."""
     dev_limit = int(rt.device.max_work_group_size)
     items = [int(v) for v in rt.device.max_work_item_sizes]
     tried = []
-    for lx, ly in TILED_SHAPES:
+    for lx, ly in shapes:
         if lx * ly > dev_limit or lx > items[0] or ly > items[1]:
             continue
-        knl = rt.kernel(KERNELS, "accumulate_products", (f"-DLX={lx}", f"-DLY={ly}"))
+        opts = options(lx, ly)
+        knl = rt.kernel(source, name, opts)
         lim = rt.kernel_limits(knl)
         if lx * ly <= lim["work_group_size"] and lim["local_mem_bytes"] <= lim["local_mem_size"]:
-            rt.record("accumulate_products", [lx, ly], lim, options=[f"-DLX={lx}", f"-DLY={ly}"],
-                      rejected=tried)
-            return knl, (lx, ly)
+            rt.record(name, [lx, ly], lim, options=list(opts), rejected=tried)
+            return knl, (lx, ly), opts
         tried.append([lx, ly])
-    raise DeviceError(f"no work-group shape of the tiled correlation product runs on "
-                      f"{rt.describe()} (tried {tried})")
+    raise DeviceError(f"no work-group shape of {what} runs on {rt.describe()} (tried {tried})")
 
 
 VEC_ROWS = 8
