@@ -50,6 +50,15 @@ def refocus_stack(
             dataset_sha256 = sha.result()
         finally:
             pool.shutdown(wait=False)
+    return stack_of(ds, plan, layouts, images, eng, dataset_sha256)
+
+
+def stack_of(ds: Dataset, plan: RefocusPlan, layouts, images, eng, dataset_sha256: str | None,
+             info: dict | None = None) -> Stack:
+    """The stack of ``images`` (one per plane layout of ``layouts``, in order: ``[y, x]``, or
+    ``[x]`` for a 2D Gamma) refocused by ``eng`` with ``plan``: each plane's z, coefficients
+    and output grids (in the dataset's length unit), and the provenance ``meta`` (the dataset's
+    unit and digest, the engine and its device, the plan's options, then ``info``)."""
     planes = []
     for lay, img in zip(layouts, images, strict=True):
         coeffs = {"x": vars(lay.spec.x).copy()}
@@ -80,5 +89,6 @@ def refocus_stack(
         "grid_origin": plan.grid_origin,
         "aperture_radius": None if plan.aperture is None else plan.aperture.radius,
         **{f"optics_{k}": v for k, v in plan.meta.items()},
+        **(info or {}),
     }
     return Stack(planes, meta)

@@ -47,6 +47,7 @@ from cpi_cl.dataset import Dataset, load_dataset
 from cpi_cl.engines.partial import Stage1Partial
 from cpi_cl.errors import CPIError
 from cpi_cl.optics import RefocusPlan
+from cpi_cl.refocus import stack_of
 
 #: partials summed per reduction task unless told otherwise
 DEFAULT_FAN_IN = 4
@@ -247,7 +248,7 @@ def _finished(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | None,
         op = _operator(engine, ds, job)
         images = op.finish(partial)
         layouts = list(op.layouts)
-    return _stack(ds, job.plan, layouts, images, engine, dataset_sha256, extra or {})
+    return stack_of(ds, job.plan, layouts, images, engine, dataset_sha256, extra)
 
 
 def finish_stack(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | None = None,
@@ -305,36 +306,6 @@ def finish_results(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | N
 
 #: the final task of a run, by :func:`start_refocus_distributed`'s ``finish``
 FINISHERS = {"stack": finish_stack, "output": finish_output, "results": finish_results}
-
-
-def _stack(ds: Dataset, plan: RefocusPlan, layouts, images, engine, dataset_sha256,
-           info: dict):
-    """The stack of ``images`` with ``refocus_stack``'s planes and metadata."""
-    from cpi_cl.stack import Plane, Stack
-
-    planes = []
-    for lay, img in zip(layouts, images, strict=True):
-        coeffs = {"x": vars(lay.spec.x).copy()}
-        if lay.spec.y is not None:
-            coeffs["y"] = vars(lay.spec.y).copy()
-        planes.append(Plane(z=lay.spec.z, alpha=lay.spec.x.alpha, beta=lay.spec.x.beta,
-                            image=np.asarray(img), x=lay.gx.x,
-                            y=None if lay.gy is None else lay.gy.x, coefficients=coeffs))
-    meta = {
-        "software": f"cpi-cl {__version__}",
-        "unit": ds.unit,
-        "dataset_sha256": dataset_sha256,
-        "engine": engine.name,
-        "device": engine.device_description(),
-        "device_choice": getattr(engine, "device_choice", lambda: "host CPU (no OpenCL)")(),
-        "correction": plan.correction,
-        "interpolation": plan.interpolation,
-        "grid_origin": plan.grid_origin,
-        "aperture_radius": None if plan.aperture is None else plan.aperture.radius,
-        **{f"optics_{k}": v for k, v in plan.meta.items()},
-        **info,
-    }
-    return Stack(planes, meta)
 
 
 # --- client side ------------------------------------------------------------------------------
