@@ -8,7 +8,7 @@ import numpy as np
 
 from cpi_cl.dataset import Dataset
 from cpi_cl.errors import GeometryError, ResourceLimitError
-from cpi_cl.geometry import AxisGrid, axis_grid
+from cpi_cl.geometry import AxisCoefficients, AxisGrid, axis_grid
 from cpi_cl.optics import Aperture, PlaneSpec, RefocusPlan
 
 #: Refuse planes whose image has more pixels than this.
@@ -60,22 +60,13 @@ def _plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None,
             "plane coefficients do not match the dataset: "
             f"{'4D' if ds.four_d else '2D'} gamma but {'y' if spec.y else 'no y'} coefficients"
         )
-    gx = axis_grid(
-        spec.x,
-        ds.axis_a("x"),
-        ds.axis_b("x"),
-        _t_radius(aperture, "x", spec.x),
-        grid_origin,
-    )
-    gy = None
-    if spec.y is not None:
-        gy = axis_grid(
-            spec.y,
-            ds.axis_a("y"),
-            ds.axis_b("y"),
-            _t_radius(aperture, "y", spec.y),
-            grid_origin,
-        )
+
+    def grid(axis: str, co: AxisCoefficients) -> AxisGrid:
+        return axis_grid(co, ds.axis_a(axis), ds.axis_b(axis), _t_radius(aperture, axis, co),
+                         grid_origin)
+
+    gx = grid("x", spec.x)
+    gy = None if spec.y is None else grid("y", spec.y)
     layout = PlaneLayout(spec, gx, gy)
     if int(np.prod(layout.shape)) > MAX_IMAGE_PIXELS:
         raise ResourceLimitError(
