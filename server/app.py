@@ -96,6 +96,14 @@ class Service(FastAPI):
         await super().__call__(scope, receive, send)
 
 
+def _sweep_trash(app: FastAPI) -> None:
+    """Start-up recovery of ``data_dir/jobs``: settle the trash that job dismissals cut short
+    by a crash left (:meth:`server.store.Store.sweep_trash`)."""
+    swept = app.state.store.sweep_trash(app.state.settings.data_dir / "jobs")
+    if any(swept.values()):
+        log.info("dismissed jobs' trash swept", extra=swept)
+
+
 def create_app(settings: Settings) -> FastAPI:
     """The service for ``settings``; the store opens and the workers start in the lifespan."""
     settings.prepare()
@@ -105,6 +113,7 @@ def create_app(settings: Settings) -> FastAPI:
     async def lifespan(app: FastAPI):
         logs.setup()
         await anyio.to_thread.run_sync(tus.recover, app)
+        await anyio.to_thread.run_sync(_sweep_trash, app)
         await anyio.to_thread.run_sync(live.start, app)
         if settings.workers != 0:
             app.state.executor = LocalPoolExecutor(settings)

@@ -784,13 +784,7 @@ class LiveGuard(Guard):
 
 
 def start(app) -> None:
-    """Make the manager (``app.state.live``) and resume the acquisitions on disk. First, as
-    the server's start-up recovery of the data folder: settle the trash that job dismissals
-    cut short by a crash left in ``data_dir/jobs`` (:meth:`server.store.Store.sweep_trash`;
-    here because this is the start-up hook the lifespan already runs in a thread)."""
-    swept = app.state.store.sweep_trash(app.state.settings.data_dir / "jobs")
-    if any(swept.values()):
-        log.info("dismissed jobs' trash swept", extra=swept)
+    """Make the manager (``app.state.live``) and resume the acquisitions on disk."""
     app.state.live = LiveManager(app)
     app.state.live.start()
 
