@@ -89,8 +89,25 @@ class Stack:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Resample all planes (bi)linearly onto one grid; zero outside each plane's FOV.
 
-        Returns ``(volume, x, y)`` with ``volume[z, y, x]`` (or ``[z, x]`` for 2D), float32.
+        Returns ``(volume, x, y)`` with ``volume[z, y, x]`` (or ``[z, x]`` for 2D), float32,
+        read-only: the result is kept for these planes and this step, since every cube writer
+        and the previews ask for it (a job's results ask four times).
         """
+        planes = tuple(self.planes)  # the planes themselves: compared by identity
+        kept = self.__dict__.get("_common_grid")
+        if (kept is not None and kept[0] == step and len(kept[1]) == len(planes)
+                and all(a is b for a, b in zip(kept[1], planes, strict=True))):
+            return kept[2]
+        result = self._resample_common_grid(step)
+        for a in result:
+            if a is not None:
+                a.flags.writeable = False
+        self.__dict__["_common_grid"] = (step, planes, result)
+        return result
+
+    def _resample_common_grid(
+        self, step: float | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         gx, gy = self.common_grid(step)
         out = []
         for p in self.planes:

@@ -63,3 +63,20 @@ def test_single_row_plane_is_taken_at_its_coordinate(rng):
     row = int(np.flatnonzero(gy == 0.0)[0])
     np.testing.assert_allclose(vol[1, row], img[0], rtol=1e-6)
     assert np.all(np.delete(vol[1], row, axis=0) == 0.0)
+
+
+def test_common_grid_is_kept_per_planes_and_step(rng):
+    """The cube is computed once per stack, planes and step (every cube writer and the previews
+    ask for it), read-only, and computed again when the planes change."""
+    x = np.linspace(-0.1, 0.1, 7)
+    planes = [Plane(z=float(k), alpha=1.0, beta=0.0, image=rng.random((7, 7)).astype(np.float32),
+                    x=x, y=x) for k in range(3)]
+    stack = Stack(list(planes), {})
+    first = stack.to_common_grid()
+    assert stack.to_common_grid() is first
+    assert not first[0].flags.writeable
+    assert stack.to_common_grid(0.01) is not first
+    stack.planes[1] = Plane(z=1.0, alpha=1.0, beta=0.0, image=np.zeros((7, 7), np.float32),
+                            x=x, y=x)
+    again = stack.to_common_grid()
+    assert again is not first and np.all(again[0][1] == 0.0) and np.any(first[0][1] != 0.0)

@@ -54,8 +54,12 @@ def check_stack(stack: Stack) -> None:
 
 
 def z_sorted(stack: Stack) -> Stack:
-    """The stack with its planes in ascending z (stable); unchanged if any z is unknown."""
+    """The stack with its planes in ascending z (stable); ``stack`` itself when they already
+    are or when any z is unknown (so that what the writers compute of one stack, its
+    common-grid cube, is computed once: :meth:`Stack.to_common_grid`)."""
     if any(p.z is None for p in stack.planes):
         return stack
     order = sorted(range(len(stack.planes)), key=lambda k: stack.planes[k].z)
+    if order == list(range(len(order))):
+        return stack
     return Stack([stack.planes[k] for k in order], dict(stack.meta))

@@ -13,7 +13,9 @@ scale bar in physical units.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +35,8 @@ Progress = Callable[[int, int], None]
 #: zlib level of the preview PNGs: level 1 encodes ~1.8x faster than PIL's default 6 for ~7 %
 #: more bytes (measured on the service's 51-plane previews, issue 13); previews are for display
 PNG_COMPRESS_LEVEL = 1
+#: threads that write one stack's previews (:func:`write_previews`)
+PREVIEW_THREADS = 3
 
 
 def preview_volume(stack: Stack) -> tuple[Stack, Volume]:
@@ -97,16 +101,21 @@ def write_previews(stack: Stack, folder: str | os.PathLike, *, overwrite: bool =
     zr = z_range_text(st, vol)
     done, total = 0, len(names)
     written: list[Path] = []
+    lock = threading.Lock()
+
+    def saved(path: Path) -> None:
+        nonlocal done
+        with lock:
+            written.append(path)
+            done += 1
+            if progress:
+                progress(done, total)
 
     def save(name: str, img) -> None:
-        nonlocal done
         path = out / name
         with atomic_path(path, overwrite=True) as tmp:
             img.save(tmp, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
-        written.append(path)
-        done += 1
-        if progress:
-            progress(done, total)
+        saved(path)
 
     inside = fov_masks(vol, plane_extents(st))
     if not st.four_d:
@@ -115,19 +124,30 @@ def write_previews(stack: Stack, folder: str | os.PathLike, *, overwrite: bool =
             save("xz_depth.png", render_xz(vol, inside, depth_map(vol, window,
                                                                   extents=plane_extents(st)), zr))
         return written
-    for k, p in enumerate(st.planes):
-        save(f"planes/z{k:04d}.png", render_plane(p, k, vol.unit))
-    save("contact_sheet.png", render_contact_sheet(st, vol, inside))
-    save("mip.png", render_mip(vol, inside, zr))
-    if has_depth(st):
+
+    def planes() -> None:
+        for k, p in enumerate(st.planes):
+            save(f"planes/z{k:04d}.png", render_plane(p, k, vol.unit))
+
+    def overviews() -> None:
+        save("contact_sheet.png", render_contact_sheet(st, vol, inside))
+        save("mip.png", render_mip(vol, inside, zr))
+
+    def depth() -> None:
+        if not has_depth(st):
+            return
         dm = depth_map(vol, window, extents=plane_extents(st))
         save("all_in_focus.png", render_all_in_focus(vol, dm))
         save("depth.png", render_depth(vol, dm))
-        written.append(write_depth_tiff(out / "depth.tif", vol, dm))
-        done += 1
-        if progress:
-            progress(done, total)
-    return written
+        saved(write_depth_tiff(out / "depth.tif", vol, dm))
+
+    # three independent parts side by side (NumPy, SciPy's filters and the PNG encoder release
+    # the GIL): the depth map alone took 0.43 s of the 1.06 s of a 51-plane stack (issue 13)
+    with ThreadPoolExecutor(PREVIEW_THREADS, thread_name_prefix="cpi-cl-previews") as pool:
+        for part in [pool.submit(f) for f in (depth, planes, overviews)]:
+            part.result()
+    rank = {out / n: i for i, n in enumerate(names)}
+    return sorted(written, key=lambda path: rank.get(path, len(rank)))  # in preview_names order
 
 
 def render_plane(p: Plane, k: int, unit: str):
