@@ -365,6 +365,23 @@ def test_a_command_imports_only_what_it_uses(argv):
     assert not loaded & set(HEAVY), sorted(loaded & set(HEAVY))
 
 
+def test_a_refocus_loads_no_correlator(fig1_file, tmp_path):
+    """``cpi-cl refocus`` sizes memory with ``cpi_cl.correlation.memory``; the correlation
+    package's correlators (and what they import) stay unloaded (issue 13)."""
+    argv = ["refocus", str(fig1_file), "-o", str(tmp_path / "s.npz"), "--alpha", "0.4",
+            "--beta", "0.6", "--quiet", "--memory-budget", "1G"]
+    code = ("import sys\nfrom cpi_cl.cli.main import main\n"
+            f"rc = main({argv!r})\n"
+            "print(sorted(m for m in sys.modules if m.startswith('cpi_cl.correlation')))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120, cwd=Path(__file__).resolve().parent.parent)
+    assert r.returncode == 0, r.stderr
+    loaded = json.loads(r.stdout.strip().splitlines()[-1].replace("'", '"'))
+    assert (tmp_path / "s.npz").is_file()
+    assert "cpi_cl.correlation.memory" in loaded
+    assert not {"cpi_cl.correlation.correlator", "cpi_cl.correlation.binary"} & set(loaded)
+
+
 def test_every_command_is_registered_for_help():
     r = subprocess.run([sys.executable, "-m", "cpi_cl.cli.main", "--help"], capture_output=True,
                        text=True, timeout=60)

@@ -10,15 +10,27 @@ Modules: :mod:`~cpi_cl.correlation.sources` (frame readers),
 :mod:`~cpi_cl.correlation.h5file` (the versioned dataset file).
 """
 
-from cpi_cl.correlation.correlator import (
-    CorrelationResult,
-    Correlator,
-    correlate_arrays,
-    correlate_sources,
-)
-from cpi_cl.correlation.h5file import read_result, write_result
-from cpi_cl.correlation.layout import Binning, DetectorLayout, Roi, resolve_layout
-from cpi_cl.correlation.sources import ArraySource, FrameSource, RawSpec, open_frames
+from importlib import import_module
+
+#: the package's names and the module of each, imported on first use: a process that only
+#: sizes memory (``cpi_cl.correlation.memory``, e.g. ``cpi-cl refocus --memory-budget``) does
+#: not load the correlators (60 ms of ``cpi-cl refocus``'s start-up, issue 13)
+_EXPORTS = {
+    "CorrelationResult": "correlator", "Correlator": "correlator",
+    "correlate_arrays": "correlator", "correlate_sources": "correlator",
+    "read_result": "h5file", "write_result": "h5file",
+    "Binning": "layout", "DetectorLayout": "layout", "Roi": "layout", "resolve_layout": "layout",
+    "ArraySource": "sources", "FrameSource": "sources", "RawSpec": "sources",
+    "open_frames": "sources",
+}
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(import_module(f"{__name__}.{module}"), name)
+
 
 __all__ = [
     "ArraySource",
