@@ -134,15 +134,21 @@ class Stack:
 def _linear_taps(coord: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Linear interpolation from ascending ``coord`` onto ``at``: ``(i, t)`` with value =
     ``(1 - t) v[i] + t v[i + 1]``; ``t`` is NaN where ``at`` lies outside ``[coord[0],
-    coord[-1]]`` (the caller writes 0 there). A single-sample axis takes its value exactly at
-    its coordinate."""
+    coord[-1]]`` (the caller writes 0 there). A point within 1e-9 of a step outside an end is
+    on it: the common grid's ends are the planes' ends up to rounding, and a grid read back
+    from a file as ``x0 + k dx`` must not lose its edge column. A single-sample axis takes its
+    value at its coordinate (to the same tolerance of the common grid's step, else 1e-9)."""
     at = np.asarray(at, dtype=np.float64)
     coord = np.asarray(coord, dtype=np.float64)
     if coord.size == 1:
-        return np.zeros(at.size, np.intp), np.where(at == coord[0], 0.0, np.nan)
+        step = float(np.min(np.abs(np.diff(at)))) if at.size > 1 else 1.0
+        near = np.abs(at - coord[0]) <= 1e-9 * step
+        return np.zeros(at.size, np.intp), np.where(near, 0.0, np.nan)
+    tol = 1e-9 * float(np.min(np.diff(coord)))
+    outside = (at < coord[0] - tol) | (at > coord[-1] + tol) | np.isnan(at)
+    at = np.clip(at, coord[0], coord[-1])
     i = np.clip(np.searchsorted(coord, at, side="right") - 1, 0, coord.size - 2)
     t = (at - coord[i]) / (coord[i + 1] - coord[i])
-    outside = (at < coord[0]) | (at > coord[-1]) | np.isnan(at)
     return i, np.where(outside, np.nan, t)
 
 

@@ -18,6 +18,14 @@ def _axis(rng: np.random.Generator, n: int) -> np.ndarray:
     return c[::-1].copy() if rng.random() < 0.5 else c
 
 
+def _snap(at: np.ndarray, coord: np.ndarray) -> np.ndarray:
+    tol = 1e-9 * float(np.min(np.diff(coord)))
+    out = at.copy()
+    out[(at < coord[0]) & (at >= coord[0] - tol)] = coord[0]
+    out[(at > coord[-1]) & (at <= coord[-1] + tol)] = coord[-1]
+    return out
+
+
 def _reference(stack: Stack, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
     out = []
     for p in stack.planes:
@@ -27,7 +35,8 @@ def _reference(stack: Stack, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
         if ys[1] < ys[0]:
             ys, img = ys[::-1], img[::-1]
         rgi = RegularGridInterpolator((ys, xs), img, bounds_error=False, fill_value=0.0)
-        yy, xx = np.meshgrid(gy, gx, indexing="ij")
+        # a grid point within 1e-9 of a step past an end counts as on it (rounding)
+        yy, xx = np.meshgrid(_snap(gy, ys), _snap(gx, xs), indexing="ij")
         out.append(rgi(np.stack([yy.ravel(), xx.ravel()], axis=1)).reshape(yy.shape))
     return np.asarray(out)
 
@@ -80,3 +89,19 @@ def test_common_grid_is_kept_per_planes_and_step(rng):
                             x=x, y=x)
     again = stack.to_common_grid()
     assert again is not first and np.all(again[0][1] == 0.0) and np.any(first[0][1] != 0.0)
+
+
+def test_a_grid_read_back_to_rounding_keeps_its_edge_columns(rng):
+    """A plane whose grid is the same as another's to rounding (``x0 + k dx`` from a file
+    against ``centre + (k - (n - 1) / 2) d``) still fills the common grid's edge columns."""
+    n, d = 11, 0.0143270
+    exact = (np.arange(n) - (n - 1) / 2) * d
+    rounded = exact[0] + np.arange(n) * ((exact[-1] - exact[0]) / (n - 1))
+    rounded[0] += 2e-16  # an end a hair inside
+    rounded[-1] -= 2e-16
+    img = rng.random((n, n)).astype(np.float32) + 1.0
+    a = Plane(z=0.0, alpha=1.0, beta=0.0, image=img, x=exact, y=exact)
+    b = Plane(z=1.0, alpha=1.0, beta=0.0, image=img, x=rounded, y=rounded)
+    vol, gx, gy = Stack([a, b], {}).to_common_grid()
+    assert np.all(vol[1] > 0.0)  # no empty edge row or column
+    np.testing.assert_allclose(vol[1], vol[0], rtol=1e-6)
