@@ -368,8 +368,12 @@ def worker_cli_warm(case: str, repeats: int) -> dict:
 def worker_service(case: str, _repeats: int) -> dict:
     """The service on loopback (``cpi-cl serve --no-auth``, one worker, warmed up on a tiny
     job): the case's file uploaded (timed apart), then its first job (the CLI's planes) from
-    ``POST .../execution`` to the results document (the stack and a PNG preview per plane)."""
+    ``POST .../execution`` to the results document (the stack written; the other formats and
+    the previews are derived on first download: the first OME-TIFF and the first preview are
+    timed after it)."""
     import tempfile
+
+    import requests
 
     from cpi_cl.cli.service_demo import embedded_server
     from cpi_cl.client import Client
@@ -404,7 +408,19 @@ def worker_service(case: str, _repeats: int) -> dict:
             dataset = c.upload(data, resume=False)
             upload = time.perf_counter() - t0
             seconds, res = job(dataset, z_range=[float(v) for v in COLD_ARGS[-3:]])
-    return {"time": seconds, "upload": upload, "outputs": len(res.get("previews", [])) + 1}
+            jid = res["stack"]["href"].split("/jobs/")[1].split("/")[0]
+            written = [n for n, f in c.status(jid)["manifest"]["formats"].items()
+                       if "sha256" in f]
+            # the first downloads of what is derived from the stack on request
+            firsts = {}
+            for what, href in (("ome-tiff", f"{url}/jobs/{jid}/results?f=ome-tiff"),
+                               ("previews", res["previews"][0]["href"] if res["previews"]
+                                else None)):
+                if href:
+                    t0 = time.perf_counter()
+                    requests.get(href, timeout=600).raise_for_status()
+                    firsts[what] = time.perf_counter() - t0
+    return {"time": seconds, "upload": upload, "written": written, "first_download": firsts}
 
 
 WORKERS = {
@@ -599,8 +615,10 @@ def print_cold(cold: list[str], repeats: int, results: dict | None) -> None:
             svc = run_worker("service", case, 1)
             if results is not None:
                 results["cold"][case]["service"] = svc
+            firsts = ", ".join(f"{k} {v:.2f} s" for k, v in svc["first_download"].items())
             print(f"| {label} | service: new dataset, first job → results (upload "
-                  f"{svc['upload']:.1f} s apart; EXR + {svc['outputs'] - 1} PNG previews) | "
+                  f"{svc['upload']:.1f} s apart; written: {' + '.join(svc['written'])}; "
+                  f"first download, derived then: {firsts}) | "
                   f"{svc['time']:.2f} | - | - | {svc['time'] / warm['time']:.1f}x "
                   f"({svc['time'] / cli['cache_off']['time']:.2f}x CLI) |")
     load = os.getloadavg()

@@ -1,16 +1,25 @@
-"""The files a successful job leaves: the stack in every available format, PNG previews of each
-plane, the depth map, and a manifest with each file's size and sha256 (its ETag).
+"""The files a successful job leaves, and the ones derived from them on first download.
+
+A finished job writes its stack as ``stack.exr`` (the declared output: every plane on its own
+grid with the whole provenance, read back exactly by :func:`cpi_cl.volumes.read.read_stack`)
+and ``stack.npz`` (planes in the order requested), and a manifest with each file's size and
+sha256 (its ETag). The other formats (OME-TIFF, OME-Zarr, HDF5) and the PNG previews, the
+depth map and the overviews are listed in the manifest's ``derived`` table and written from
+``stack.exr`` by :func:`derive` when first asked for, once (a lock per results folder), each
+atomically with its size and sha256 in a sidecar under ``.derived/``. A job's first results are
+ready after the refocus and two fast writers (the eager writers took 2-3 s for a 51-plane stack,
+twice the refocus, issue 13), and a server stores the formats its users download.
 
 Written by the service's worker and by the Dask tasks alike; no HTTP here (the service serves
-the folder: :mod:`server.artifacts`)."""
+the folder: :mod:`server.jobs`)."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
 import zipfile
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from cpi_cl import formats
@@ -32,8 +41,13 @@ FORMATS: dict[str, tuple[str, str, str]] = {
     for n, f in formats.FORMATS.items() if f.service
 }
 MANIFEST = "manifest.json"
-#: writers of one job's results running at once (:func:`write_results`)
-WRITER_THREADS = 3
+#: the formats a finished job writes at once; ``exr`` is the source of every derived file
+EAGER_FORMATS = ("exr", "npz")
+SOURCE = "stack.exr"
+#: sidecars of the derived files (``<name>.json``: bytes, sha256, type) and the derive lock
+DERIVED = ".derived"
+#: the derived group of the previews, overviews and depth map (written together)
+PREVIEWS = "previews"
 
 
 def available_formats() -> list[str]:
@@ -74,29 +88,30 @@ def _write_previews(stack: Stack, folder: Path) -> tuple[list[dict], str | None]
 
 # --- writing a job's results -----------------------------------------------------------------
 def write_results(stack: Stack, folder: Path) -> dict:
-    """Write every output into ``folder`` (the attempt's own folder) and its manifest."""
+    """Write the eager outputs into ``folder`` (the attempt's own folder) and its manifest,
+    with the table of the files :func:`derive` writes later."""
     from cpi_cl.volumes.checks import StackError
+    from cpi_cl.volumes.grid import check_cube
 
     folder.mkdir(parents=True, exist_ok=True)
-    skipped = {}
-    # the writers run side by side: each writes its own file(s), and their encoders (zlib in
-    # PNG, TIFF and Zarr, EXR's) release the GIL; one after another they took 2.8 s for a
-    # 51-plane stack of 130 x 130 against the refocus's 1.1 s (issue 13)
-    with ThreadPoolExecutor(WRITER_THREADS, thread_name_prefix="cpi-cl-results") as pool:
-        previews = pool.submit(_write_previews, stack, folder)  # the longest: first
-        written = {fmt: pool.submit(_write_format, stack, folder, fmt)
-                   for fmt in available_formats()}
-        for fmt, done in written.items():
+    for fmt in EAGER_FORMATS:
+        _write_format(stack, folder, fmt)
+    skipped, derived = {}, {}
+    for fmt in available_formats():
+        if fmt in EAGER_FORMATS:
+            continue
+        if formats.FORMATS[fmt].kind != "planes":
             try:
-                done.result()
+                check_cube(stack, formats.FORMATS[fmt].title)
             except StackError as exc:
                 # the cube formats need equally spaced z; a stack without them still has its
-                # per-plane formats (EXR, npz, HDF5), and the manifest says why the others are
-                # missing
-                if formats.FORMATS[fmt].kind == "planes":
-                    raise
+                # per-plane formats, and the manifest says why the others are missing
                 skipped[fmt] = str(exc)
-        preview_names, depth = previews.result()
+                continue
+        derived[FORMATS[fmt][0]] = {"group": fmt, "type": FORMATS[fmt][2]}
+    previews, depth = _preview_entries(stack)
+    for name in [p["name"] for p in previews] + _extras(stack):
+        derived[name] = {"group": PREVIEWS, "type": media_type(name)}
     files = {}
     for p in sorted(folder.iterdir()):
         if p.is_file() and p.name != MANIFEST:
@@ -104,16 +119,89 @@ def write_results(stack: Stack, folder: Path) -> dict:
                              "type": media_type(p.name)}
     manifest = {
         "files": files,
-        "formats": [f for f in FORMATS if FORMATS[f][0] in files],
+        "derived": derived,
+        "formats": [f for f in FORMATS if FORMATS[f][0] in files or FORMATS[f][0] in derived],
         "skipped_formats": skipped,
         "planes": [{"index": k, "z": pl.z, "shape": list(pl.image.shape)}
                    for k, pl in enumerate(stack.planes)],
-        "previews": preview_names,
+        "previews": previews,
         "depth": depth,
         "meta": {k: str(v) for k, v in stack.meta.items()},
     }
     (folder / MANIFEST).write_text(json.dumps(manifest))
     return manifest
+
+
+def _preview_entries(stack: Stack) -> tuple[list[dict], str | None]:
+    """``([{name, z}], depth file name)`` of what :func:`_write_previews` writes for
+    ``stack``: plane previews in ascending z (4D stacks)."""
+    from cpi_cl.volumes.previews import has_depth
+
+    if not stack.four_d:
+        return [], "xz_depth.png" if has_depth(stack) else None
+    order = list(range(len(stack.planes)))
+    if all(p.z is not None for p in stack.planes):
+        order.sort(key=lambda k: stack.planes[k].z)
+    names = [{"name": f"preview-{k:04d}.png", "z": stack.planes[order[k]].z}
+             for k in range(len(stack.planes))]
+    return names, "depth.png" if has_depth(stack) else None
+
+
+def _extras(stack: Stack) -> list[str]:
+    """The overview images (and depth TIFF) :func:`_write_previews` writes for ``stack``."""
+    from cpi_cl.volumes.previews import preview_names
+
+    return [n for n in preview_names(stack) if not n.startswith("planes/")]
+
+
+def derived_meta(folder: Path, name: str) -> dict | None:
+    """``{bytes, sha256, type}`` of the derived file ``name`` once :func:`derive` wrote it
+    (None before)."""
+    try:
+        meta = json.loads((folder / DERIVED / f"{name}.json").read_text())
+    except (FileNotFoundError, NotADirectoryError, ValueError):
+        return None
+    return meta if (folder / name).is_file() else None
+
+
+def derive(folder: Path, manifest: dict, name: str) -> dict:
+    """Write the derived result ``name`` of the results ``folder`` from its ``stack.exr`` (with
+    the rest of its group: all previews at once), unless written already; returns its
+    :func:`derived_meta`. One derivation at a time per folder (``flock``: concurrent requests
+    for the same file wait and find it written). KeyError when ``name`` is not derived;
+    FileNotFoundError when the folder is gone (a job dismissed meanwhile)."""
+    entry = manifest.get("derived", {})[name]
+    meta = derived_meta(folder, name)
+    if meta is not None:
+        return meta
+    side = folder / DERIVED
+    side.mkdir(exist_ok=True)
+    with open(side / "lock", "a+b") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or the process dies
+        meta = derived_meta(folder, name)
+        if meta is not None:
+            return meta
+        from cpi_cl.volumes.read import read_stack
+
+        stack = read_stack(folder / SOURCE)
+        if entry["group"] == PREVIEWS:
+            _write_previews(stack, folder)
+            names = [n for n, e in manifest["derived"].items() if e["group"] == PREVIEWS]
+        else:
+            _write_format(stack, folder, entry["group"])
+            names = [name]
+        for n in names:
+            path = folder / n
+            if path.is_file():
+                record = {"bytes": path.stat().st_size, "sha256": sha256_file(path),
+                          "type": manifest["derived"][n]["type"]}
+                tmp = side / f".{n}.json.tmp"
+                tmp.write_text(json.dumps(record))
+                os.replace(tmp, side / f"{n}.json")
+    meta = derived_meta(folder, name)
+    if meta is None:
+        raise FileNotFoundError(f"{name} was not written from {SOURCE}")
+    return meta
 
 
 def _write_format(stack: Stack, folder: Path, fmt: str) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from pathlib import Path
 from typing import Annotated, Literal
 from urllib.parse import urlencode
 
@@ -15,7 +16,7 @@ from cpi_cl.dataset_files import header_dataset
 from cpi_cl.formats import SERVICE_FORMATS
 from cpi_cl.optics import plan_to_json
 from cpi_cl.request import PROCESS_REQUESTS, InputError
-from cpi_cl.results import FORMATS, available_formats
+from cpi_cl.results import FORMATS, available_formats, derive, derived_meta
 from server import logs
 from server.artifacts import digest_header
 from server.auth import Caller, Principal
@@ -81,10 +82,25 @@ def status_info(job: dict, base: str, manifest: dict | None = None) -> dict:
 
 
 def _file_link(manifest: dict, base: str, name: str, **extra) -> dict:
-    """The link to the result file ``name``; ``length`` in bytes, ``sha256`` its digest."""
+    """The link to the result file ``name``; ``length`` in bytes, ``sha256`` its digest (both
+    left out for a derived file not written yet: it is written on its first download)."""
     meta = manifest["files"][name]
-    return link(f"{base}/{name}", "enclosure", meta["type"], length=meta["bytes"],
-                sha256=meta["sha256"], **extra)
+    known = {"length": meta["bytes"], "sha256": meta["sha256"]} if "sha256" in meta else {}
+    return link(f"{base}/{name}", "enclosure", meta["type"], **known, **extra)
+
+
+def _results_dir(request: Request, job_id: str) -> Path:
+    return request.app.state.settings.data_dir / "jobs" / job_id / "results"
+
+
+def _with_derived(request: Request, job_id: str, manifest: dict) -> dict:
+    """The job's manifest with its derived files in ``files``: size and digest of those
+    written (:func:`cpi_cl.results.derived_meta`), the media type alone of the others."""
+    folder = _results_dir(request, job_id)
+    files = dict(manifest["files"])
+    for name, entry in manifest.get("derived", {}).items():
+        files[name] = derived_meta(folder, name) or {"type": entry["type"]}
+    return {**manifest, "files": files}
 
 
 def _manifest_doc(manifest: dict, base: str) -> dict:
@@ -289,7 +305,8 @@ def _job(request: Request, who: Principal, job_id: str) -> dict:
 def get_job(job_id: str, request: Request, who: Caller) -> dict:
     """statusInfo; a successful job's also has its ``manifest`` (formats, extras, metadata)."""
     job = _job(request, who, job_id)
-    manifest = json.loads(job["results"]) if job["status"] == "successful" else None
+    manifest = (_with_derived(request, job_id, json.loads(job["results"]))
+                if job["status"] == "successful" else None)
     return status_info(job, base_url(request), manifest)
 
 
@@ -321,7 +338,7 @@ def _results_of(request: Request, who: Principal, job_id: str) -> tuple[dict, di
     if job["status"] != "successful":
         raise Problem(404, "result-not-ready",
                       f"job {job_id} is {job['status']} ({job['progress']}%)", ogc=True)
-    return job, json.loads(job["results"])
+    return job, _with_derived(request, job_id, json.loads(job["results"]))
 
 
 @router.api_route("/jobs/{job_id}/results", methods=["GET", "HEAD"], tags=["jobs"],
@@ -337,7 +354,7 @@ def get_results(job_id: str, request: Request, who: Caller,
                           f"format {f} is not available for this job: "
                           + (why or "no writer on this server")
                           + f" (have {', '.join(manifest['formats'])})")
-        return _file(request, job_id, name, manifest["files"][name])
+        return _file(request, job_id, name, _written(request, job_id, manifest, name))
     base = f"{base_url(request)}/jobs/{job_id}/results"
     # the declared outputs only (results.yaml); the other formats, extra images and metadata
     # are in the job's document (``manifest``)
@@ -360,7 +377,24 @@ def get_result_file(job_id: str, name: str, request: Request,
         known = ", ".join(FORMATS[f][0] for f in available_formats())
         raise Problem(404, "no-such-result", f"job {job_id} has no result {name!r} ({known}, "
                       "preview-NNNN.png, depth.png)")
-    return _file(request, job_id, name, meta)
+    return _file(request, job_id, name, _written(request, job_id, manifest, name))
+
+
+def _written(request: Request, job_id: str, manifest: dict, name: str) -> dict:
+    """The file's size, digest and type; a derived file not written yet is written now from
+    the job's stack (:func:`cpi_cl.results.derive`; the endpoint runs in a worker thread, and
+    concurrent requests for it wait for the one that writes it). A full disk is a 507 (the
+    app's handler); a job dismissed meanwhile, a 410."""
+    meta = manifest["files"][name]
+    if "sha256" in meta:
+        return meta
+    try:
+        return derive(_results_dir(request, job_id), manifest, name)
+    except FileNotFoundError as exc:
+        if not _results_dir(request, job_id).is_dir():
+            raise Problem(410, "job-dismissed",
+                          f"the results of job {job_id} are gone") from exc
+        raise
 
 
 def _file(request: Request, job_id: str, name: str, meta: dict) -> Response:

@@ -46,12 +46,15 @@ def focus_stack() -> Stack:
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory) -> Path:
-    """A job's result folder written by the service's own code (``write_results``)."""
-    from cpi_cl.results import write_results
+    """A job's result folder written by the service's own code: ``write_results`` when the job
+    ends, then every derived file as its first download writes it (``derive``)."""
+    from cpi_cl.results import derive, write_results
 
     folder = tmp_path_factory.mktemp("results")
     manifest = write_results(focus_stack(), folder)
-    assert "stack.ome.zarr.zip" in manifest["files"] and "depth.tif" in manifest["files"]
+    assert "stack.ome.zarr.zip" in manifest["derived"] and "depth.tif" in manifest["derived"]
+    for name in manifest["derived"]:
+        derive(folder, manifest, name)
     return folder
 
 
@@ -81,7 +84,10 @@ def test_zipped_store_reads_like_the_folder(results, tmp_path):
 
     folder = write_stack(tmp_path / "s.ome.zarr", focus_stack())
     a, b = read_volume(folder), read_volume(results / "stack.ome.zarr.zip")
-    assert np.array_equal(a.data, b.data) and a.origin == b.origin and a.spacing == b.spacing
+    # the service's zip is derived from stack.exr, whose grids are x0 + k dx: equal to rounding
+    np.testing.assert_allclose(b.data, a.data, rtol=0, atol=1e-6 * float(np.max(np.abs(a.data))))
+    assert b.origin == pytest.approx(a.origin, rel=1e-12, abs=1e-12)
+    assert b.spacing == pytest.approx(a.spacing, rel=1e-12)
     assert len(read_stack(results / "stack.ome.zarr.zip").planes) == len(Z)
 
 

@@ -62,9 +62,9 @@ def regular_z(z: np.ndarray, what: str = "this format") -> float:
     return step
 
 
-def volume_from_stack(stack: Stack, what: str = "this format", step: float | None = None) -> Volume:
-    """Resample ``stack`` onto its common grid (:meth:`Stack.to_common_grid`), slices by
-    ascending z. ``step`` overrides the in-plane pitch (default: the finest plane's)."""
+def check_cube(stack: Stack, what: str = "this format") -> tuple[Stack, np.ndarray, float]:
+    """``(stack by ascending z, its z, the z step)`` when ``stack`` makes a regular cube (the z
+    of every plane known and equally spaced); StackError saying why not otherwise."""
     check_stack(stack)
     if any(p.z is None for p in stack.planes):
         raise StackError(
@@ -73,7 +73,13 @@ def volume_from_stack(stack: Stack, what: str = "this format", step: float | Non
         )
     st = z_sorted(stack)
     z = st.z_values().astype(np.float64)
-    dz = regular_z(z, what)
+    return st, z, regular_z(z, what)
+
+
+def volume_from_stack(stack: Stack, what: str = "this format", step: float | None = None) -> Volume:
+    """Resample ``stack`` onto its common grid (:meth:`Stack.to_common_grid`), slices by
+    ascending z. ``step`` overrides the in-plane pitch (default: the finest plane's)."""
+    st, z, dz = check_cube(stack, what)
     data, gx, gy = st.to_common_grid(step)
     meta = dict(st.meta)
     meta["plane_alpha"] = [p.alpha for p in st.planes]

@@ -187,6 +187,12 @@ async function showJob() {
   if (st.status === "successful" && !state.results) await showResults(id, st);
 }
 
+// " (N KiB)" when the link says its length; a format derived on first download does not
+// know it before then
+function size(link) {
+  return link.length == null ? "" : ` (${(link.length / 1024).toFixed(0)} KiB)`;
+}
+
 // the results document holds the declared outputs (stack, previews, depth); every format's
 // link is in the job's own document (st.manifest)
 async function showResults(id, st) {
@@ -207,7 +213,7 @@ async function showResults(id, st) {
     const b = document.createElement("button");
     b.type = "button";
     b.dataset.format = fmt;
-    b.textContent = `download ${fmt}: ${link.href.split("/").pop()} (${(link.length / 1024).toFixed(0)} KiB)`;
+    b.textContent = `download ${fmt}: ${link.href.split("/").pop()}${size(link)}`;
     b.title = link.type;
     b.addEventListener("click", () => download(link.href));
     dl.appendChild(b);
@@ -218,7 +224,7 @@ async function showResults(id, st) {
     const b = document.createElement("button");
     b.type = "button";
     b.dataset.extra = name;
-    b.textContent = `${name} (${(link.length / 1024).toFixed(0)} KiB)`;
+    b.textContent = `${name}${size(link)}`;
     b.addEventListener("click", () => download(link.href));
     dl.appendChild(b);
   }
