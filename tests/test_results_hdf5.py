@@ -49,9 +49,11 @@ def test_service_writes_and_serves_stack_h5_in_the_dataset_unit(job, tmp_path):
     link = formats["hdf5"]
     assert link["href"].endswith(f"/jobs/{job['id']}/results/stack.h5")
     assert link["type"] == "application/x-hdf5"
+    assert "sha256" not in link  # derived from stack.exr on its first download
     r = requests.get(link["href"], headers=auth(tok), timeout=60)
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == "application/x-hdf5"
+    link = job["client"].status(job["id"])["manifest"]["formats"]["hdf5"]  # now written
     assert hashlib.sha256(r.content).hexdigest() == link["sha256"]
     assert len(r.content) == link["length"]
     assert r.headers["repr-digest"] == \

@@ -101,11 +101,17 @@ def test_results_document_previews_and_depth(env, finished):
         "/stack.exr" if "exr" in st["manifest"]["formats"] else ".npz")
     assert len(doc["previews"]) == len(Z)
     assert sorted(p["z"] for p in doc["previews"]) == list(Z)
+    got = {}
     for link in [doc["previews"][0], doc["previews"][-1], doc["depth"]]:
         r = requests.get(link["href"], headers=auth(tok))
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
         assert r.content[:8] == b"\x89PNG\r\n\x1a\n"
-        assert hashlib.sha256(r.content).hexdigest() == link["sha256"]
+        assert r.headers["etag"] == f'"{hashlib.sha256(r.content).hexdigest()}"'
+        got[link["href"]] = hashlib.sha256(r.content).hexdigest()
+    # written on the first download: the document now gives their digests
+    doc = c.results(finished["job"])
+    for link in [doc["previews"][0], doc["previews"][-1], doc["depth"]]:
+        assert link["sha256"] == got[link["href"]]
 
 
 def test_result_download_etag_digest_range(env, finished):
