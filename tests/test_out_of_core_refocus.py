@@ -55,7 +55,9 @@ def test_slabs_match_in_core_and_reference(rng, runtime, four_d, h_budget):
 
 @pytest.mark.parametrize("order", ["batch-outer", "slab-outer"])
 def test_both_loop_orders_with_many_batches(rng, runtime, order):
-    """Either loop order forced, one plane per batch, slabs of random size."""
+    """Either loop order forced, the smallest batches (an H cap below one plane: no batch's
+    H above the largest plane's, which can still hold two small planes), slabs of random
+    size."""
     for _ in range(3):
         ds = random_dataset(rng, True)
         plan = random_plan(rng, ds, n_planes=4, with_aperture=bool(rng.random() < 0.5),
@@ -65,7 +67,9 @@ def test_both_loop_orders_with_many_batches(rng, runtime, order):
         rows = int(rng.integers(1, ds.gamma.shape[0]))
         op = OpenCLEngine(runtime, slab_rows=rows, h_budget_bytes=1,
                           loop_order=order).prepare(ds, plan, layouts)
-        assert op.memory.loop_order == order and op.memory.n_batches == 4
+        rows_of = [lay.gy.n_x for lay in layouts]
+        assert op.memory.loop_order == order and op.memory.n_batches == len(op.batches) >= 2
+        assert all(sum(rows_of[p] for p in b) <= max(rows_of) for b in op.batches)
         _compare(op.apply(ds.gamma), whole, TOL_IN_CORE, str(op.memory))
 
 
