@@ -606,7 +606,7 @@ class LiveManager:
                 raise Problem(503, "live-capacity", "the server holds its maximum of "
                               f"{MAX_TOTAL} live acquisitions; retry later",
                               headers={"Retry-After": "60"})
-            pending = sum(_charge(a.la, a.lb) for a in mine)
+            pending = self._promised(who.user)
             used = store.user_bytes(who.user)
             if used + pending + charge > s.quota_bytes:
                 raise Problem(413, "quota-exceeded",
@@ -628,6 +628,17 @@ class LiveManager:
                                                     "gamma": list(acq.gamma_shape),
                                                     "planes": len(plan.planes)})
         return acq
+
+    def promised_bytes(self, user: str) -> int:
+        """Bytes of quota ``user``'s live acquisitions not finished yet reserve: what their
+        datasets will count (:func:`_charge`). Uploads are checked against the quota beside
+        them (``server.tus``), so an acquisition created within the quota finishes within it."""
+        with self._mutex:
+            return self._promised(user)
+
+    def _promised(self, user: str) -> int:
+        return sum(_charge(a.la, a.lb) for a in self.acqs.values()
+                   if a.user == user and a.state != "finished")
 
     # -- previews ----------------------------------------------------------------------------
     def ask_preview(self, acq: Acquisition) -> None:
@@ -765,9 +776,19 @@ def _max_gamma_bytes() -> int:
     return int(raw)
 
 
+#: HDF5 structure of a finished acquisition's file beyond its arrays (superblock, groups,
+#: attributes, provenance: 23 KB measured for a 16 x 16 pair) and a chunk index allowance per
+#: Gamma byte, so that the quota an acquisition reserves covers the dataset it registers
+H5_OVERHEAD_BYTES = 64 << 10
+H5_INDEX_FRACTION = 1 / 256
+
+
 def _charge(la: DetectorLayout, lb: DetectorLayout) -> int:
-    """Bytes the finished dataset will take: Gamma plus its float64 diagnostics images."""
-    return 4 * la.n_pix * lb.n_pix + 8 * 4 * (la.n_pix + lb.n_pix)
+    """Bytes the finished dataset will take (its quota charge, reserved at creation): Gamma,
+    its float64 diagnostics images and the HDF5 file's own structure."""
+    gamma = 4 * la.n_pix * lb.n_pix
+    return (gamma + 8 * 4 * (la.n_pix + lb.n_pix) + H5_OVERHEAD_BYTES
+            + int(gamma * H5_INDEX_FRACTION))
 
 
 class LiveGuard(Guard):

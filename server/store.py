@@ -227,13 +227,15 @@ class Store:
     _CHARGE = "max(bytes, coalesce(json_extract(info, '$.data_bytes'), 0))"
 
     def create_upload(self, row: dict, *, quota_bytes: int, min_free_bytes: int,
-                      free_bytes: Callable[[], int]) -> None:
+                      free_bytes: Callable[[], int], promised_bytes: int = 0) -> None:
         """Accept an upload of ``row["length"]`` bytes, or raise :class:`UploadRefused`.
 
         The user's quota and the disk's free space are checked under the same write lock that
         inserts the row, so that concurrent uploads cannot all pass one check. ``free_bytes()``
         (the data folder's free bytes, measured under the lock) is reduced by the bytes every
-        upload in progress has yet to write: those are promised already."""
+        upload in progress has yet to write: those are promised already. ``promised_bytes``:
+        what the user's live acquisitions still receiving frames will register (their quota
+        is reserved when they are created)."""
         length = row["length"]
         with self.tx() as c:
             reserved = c.execute('SELECT coalesce(sum(length - "offset"), 0) FROM uploads '
@@ -245,11 +247,13 @@ class Store:
                     f"the server has {max(free, 0)} bytes free (after {reserved} promised to "
                     f"uploads in progress) and keeps {min_free_bytes} in reserve; {length} "
                     "bytes do not fit")
-            used = self._over_quota(c, row["user"], length, quota_bytes)
+            used = self._over_quota(c, row["user"], length + promised_bytes, quota_bytes)
             if used is not None:
+                live = (f" (and {promised_bytes} are reserved by live acquisitions)"
+                        if promised_bytes else "")
                 raise UploadRefused(
-                    "quota-exceeded", f"user {row['user']} uses {used} of {quota_bytes} bytes; "
-                    f"{length} more would exceed the quota")
+                    "quota-exceeded", f"user {row['user']} uses {used} of {quota_bytes} bytes"
+                    f"{live}; {length} more would exceed the quota")
             self.ensure_user(c, row["user"])
             c.execute("INSERT INTO uploads (id, user, filename, kind, length, metadata, created, "
                       "expires, state) VALUES (:id, :user, :filename, :kind, :length, :metadata, "
@@ -271,18 +275,19 @@ class Store:
             c.execute("UPDATE uploads SET state = ?, error = ? WHERE id = ?",
                       (state, error, upload_id))
 
-    def register_upload(self, dataset: dict, quota_bytes: int) -> str:
+    def register_upload(self, dataset: dict, quota_bytes: int, promised_bytes: int = 0) -> str:
         """Close upload ``dataset["id"]`` as complete and insert its dataset row, in one
         transaction: ``"registered"``; ``"over-quota"`` (the upload is rejected instead) when
         the dataset's charge (its file or uncompressed Gamma, whichever is larger) does not fit
-        the owner's quota; ``"gone"`` when the upload was closed meanwhile (nothing written)."""
+        the owner's quota beside ``promised_bytes`` (reserved by the owner's live
+        acquisitions); ``"gone"`` when the upload was closed meanwhile (nothing written)."""
         with self.tx() as c:
             up = c.execute("SELECT length FROM uploads WHERE id = ? AND state = 'uploading'",
                            (dataset["id"],)).fetchone()
             if up is None:
                 return "gone"
             charge = dataset_charge(dataset)
-            used = self._over_quota(c, dataset["user"], charge, quota_bytes,
+            used = self._over_quota(c, dataset["user"], charge + promised_bytes, quota_bytes,
                                     less=up["length"])  # less this upload
             if used is not None:
                 c.execute("UPDATE uploads SET state = 'rejected', error = ? WHERE id = ?",

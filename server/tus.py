@@ -190,7 +190,8 @@ def create(request: Request, who: Caller) -> Response:
     part.touch()  # before the row: a PATCH never has to create it
     try:
         store.create_upload(row, quota_bytes=s.quota_bytes, min_free_bytes=s.min_free_bytes,
-                            free_bytes=lambda: shutil.disk_usage(s.data_dir).free)
+                            free_bytes=lambda: shutil.disk_usage(s.data_dir).free,
+                            promised_bytes=_live_promised(request.app, who.user))
     except BaseException as exc:
         part.unlink(missing_ok=True)
         if isinstance(exc, UploadRefused):
@@ -463,7 +464,7 @@ def finalize(app, up: dict) -> None:
     outcome = store.register_upload({
         "id": up["id"], "user": up["user"], "kind": up["kind"], "filename": up["filename"],
         "path": str(final), "source": "upload", "bytes": up["length"], "sha256": digest,
-        "info": info, "created": now()}, s.quota_bytes)
+        "info": info, "created": now()}, s.quota_bytes, _live_promised(app, up["user"]))
     if outcome != "registered":
         shutil.rmtree(folder, ignore_errors=True)
         log.info("upload rejected", extra={"upload": up["id"], "reason": outcome})
@@ -471,10 +472,17 @@ def finalize(app, up: dict) -> None:
             raise Problem(413, "quota-exceeded",
                           f"{up['filename']} holds {info['data_bytes']} bytes of data "
                           f"uncompressed, which exceed the quota of {s.quota_bytes} bytes of "
-                          f"user {up['user']}", headers=tus_headers())
+                          f"user {up['user']} (beside what the user's datasets and live "
+                          "acquisitions hold)", headers=tus_headers())
         raise not_found("upload", up["id"])
     log.info("dataset registered", extra={"dataset": up["id"], "user": up["user"],
                                           "kind": up["kind"], "shape": info["shape"]})
+
+
+def _live_promised(app, user: str) -> int:
+    """Quota bytes ``user``'s live acquisitions reserve (0 before the live manager starts)."""
+    live = getattr(app.state, "live", None)
+    return live.promised_bytes(user) if live is not None else 0
 
 
 def _validate(app, up: dict, src: Path, ext: str, extra: dict) -> dict:

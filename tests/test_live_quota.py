@@ -19,7 +19,7 @@ from server.auth import Principal
 from server.config import Settings
 from server.live import LiveManager, LiveRequest
 from server.problems import Problem
-from server.store import OverQuota, Store, dataset_charge, new_id, now
+from server.store import OverQuota, Store, UploadRefused, dataset_charge, new_id, now
 from tests.server_fixtures import Server, auth, make_token
 from tests.test_live import OCTET, body, frames, geometry, is_problem
 from tests.test_server_tus import TUS, meta
@@ -192,10 +192,11 @@ def test_add_dataset_within_quota_is_one_transaction(live):
     assert used(store, "dave") == QUOTA
 
 
-def test_finish_over_quota_is_a_413_and_keeps_the_acquisition(tmp_path, rng_module):
-    """Through a real ``cpi-cl serve``: an upload in progress fills the quota after the
-    acquisition was created; finish answers 413 quota-exceeded and keeps the frames; once
-    the upload is terminated the same acquisition finishes."""
+def test_a_live_acquisition_reserves_its_quota_against_uploads(tmp_path, rng_module):
+    """Through a real ``cpi-cl serve``: an acquisition's dataset is counted from its creation,
+    so an upload that would take that room is refused when it is created (413, naming the
+    reservation; before, it was accepted and the acquisition got the 413 at finish); the
+    acquisition finishes; an upload that fits beside it is accepted."""
     data = tmp_path / "data"
     tok = make_token(data, "erin")
     h = auth(tok)
@@ -212,18 +213,38 @@ def test_finish_over_quota_is_a_413_and_keeps_the_acquisition(tmp_path, rng_modu
         r = requests.post(f"{srv.url}/uploads", timeout=60, headers={
             **TUS, **h, "Upload-Length": str(quota - 4096),
             "Upload-Metadata": meta(filename="g.npz")})
-        assert r.status_code == 201, r.text
-        upload = r.headers["Location"]
-        r = requests.post(f"{srv.url}/live/{acq}/finish", headers=h, timeout=60)
         doc = is_problem(r, 413, "quota-exceeded")
-        assert "acquisition is kept" in doc["detail"]
-        r = requests.get(f"{srv.url}/live/{acq}", headers=h, timeout=60)
-        assert r.json()["state"] == "receiving" and r.json()["frames"] == N_FRAMES
-        r = requests.delete(upload if upload.startswith("http") else srv.url + upload,
-                            headers={**TUS, **h}, timeout=60)
-        assert r.status_code == 204, r.text
+        assert "reserved by live acquisitions" in doc["detail"], doc
         r = requests.post(f"{srv.url}/live/{acq}/finish", headers=h, timeout=60)
         assert r.status_code == 200, r.text
         r = requests.get(f"{srv.url}/datasets/{acq}", headers=h, timeout=60)
         assert r.status_code == 200, r.text
         assert json.loads(r.text)["id"] == acq
+        charge = json.loads(r.text).get("bytes")
+        r = requests.post(f"{srv.url}/uploads", timeout=60, headers={
+            **TUS, **h, "Upload-Length": "4096", "Upload-Metadata": meta(filename="s.npz")})
+        assert r.status_code == 201, (r.text, charge)
+
+
+def test_uploads_are_checked_beside_the_reservations(live):
+    """The Store's checks with the live manager's reservation: creation and registration
+    refuse what fits alone but not beside an acquisition still receiving frames."""
+    store, manager, charge = live["store"], live["manager"], live["charge"]
+    user = "frank"
+    started(live, user)
+    promised = manager.promised_bytes(user)
+    assert promised >= charge
+    row = {"id": new_id(), "user": user, "filename": "g.npz", "kind": "gamma",
+           "length": QUOTA - promised + 1, "metadata": "{}", "created": now(),
+           "expires": now() + 3600}
+    with pytest.raises(UploadRefused) as info:
+        store.create_upload(row, quota_bytes=QUOTA, min_free_bytes=0,
+                            free_bytes=lambda: 1 << 50, promised_bytes=promised)
+    assert info.value.kind == "quota-exceeded" and "reserved" in info.value.detail
+    up = reserve(store, user, 1000)  # fits beside the reservation
+    outcome = store.register_upload(
+        {"id": up, "user": user, "kind": "gamma", "filename": "g.npz", "path": "/x/g.npz",
+         "source": "upload", "bytes": 1000, "sha256": None,
+         "info": {"data_bytes": QUOTA - promised + 1}, "created": now()}, QUOTA, promised)
+    assert outcome == "over-quota"
+    assert used(store, user) == 0
