@@ -28,7 +28,7 @@ from pathlib import Path
 import requests
 
 from cpi_cl.atomic import atomic_path
-from cpi_cl.errors import CPIError
+from cpi_cl.errors import CPIError, ServiceProblem
 from cpi_cl.formats import DOWNLOAD_SUFFIXES, FORMATS, SERVICE_FORMATS, download_format
 from cpi_cl.hashing import sha256_file
 
@@ -88,25 +88,12 @@ def upload_file(path: str | os.PathLike):
         yield p
 
 
-class ServiceError(CPIError):
+class ServiceError(ServiceProblem):
     """The service answered with a problem (RFC 9457); ``status`` and ``problem`` tell which."""
-
-    def __init__(self, status: int, problem: dict | None, text: str = "") -> None:
-        self.status = status
-        self.problem = problem or {}
-        detail = self.problem.get("detail") or text or "no detail"
-        super().__init__(f"service answered {status}: {detail}")
 
 
 def _raise_for(resp: requests.Response) -> None:
-    if resp.status_code < 400:
-        return
-    try:
-        body = resp.json()
-    except ValueError:
-        body = None
-    raise ServiceError(resp.status_code, body if isinstance(body, dict) else None,
-                       resp.text[:500])
+    ServiceError.raise_for(resp)
 
 
 def file_sha256(path: str | os.PathLike) -> str:

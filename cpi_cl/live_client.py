@@ -35,30 +35,19 @@ from collections.abc import Iterator
 import numpy as np
 import requests
 
-from cpi_cl.errors import CPIError
+from cpi_cl.errors import CPIError, ServiceProblem
 
 #: attempts per block on a connection error or a 5xx answer (the offset makes retries safe)
 RETRIES = 5
 
 
-class LiveError(CPIError):
+class LiveError(ServiceProblem):
     """The service refused a live request; ``status`` and ``problem`` (RFC 9457) tell why."""
-
-    def __init__(self, status: int, problem: dict | None, text: str = "") -> None:
-        self.status = status
-        self.problem = problem or {}
-        detail = self.problem.get("detail") or text or "no detail"
-        super().__init__(f"service answered {status}: {detail}")
 
 
 def _check(resp: requests.Response) -> requests.Response:
-    if resp.status_code < 400:
-        return resp
-    try:
-        body = resp.json()
-    except ValueError:
-        body = None
-    raise LiveError(resp.status_code, body if isinstance(body, dict) else None, resp.text[:500])
+    LiveError.raise_for(resp)
+    return resp
 
 
 class LiveSession:
