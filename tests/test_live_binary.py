@@ -20,6 +20,7 @@ from cpi_cl.errors import CPIError
 from cpi_cl.live_client import LiveSession
 from tests.helpers import rel_err
 from tests.server_fixtures import MODEL, Server, auth, cli, make_token
+from tests.test_live import reference_gamma
 
 OCTET = {"Content-Type": "application/octet-stream"}
 
@@ -39,15 +40,6 @@ def spad(rng, n: int, shape, p: float = 0.3, common=None) -> np.ndarray:
     q = np.broadcast_to(np.reshape(q, (-1,) + (1,) * len(shape)) if np.ndim(q) else q,
                         (n, *shape))
     return (rng.random((n, *shape)) < q).astype(np.uint8)
-
-
-def reference_gamma(a: np.ndarray, b: np.ndarray, kappa: int = 1) -> np.ndarray:
-    """``<I_A I_B> - kappa <I_A><I_B>`` in float64, [ya, xa, yb, xb]."""
-    n = a.shape[0]
-    fa = a.reshape(n, -1).astype(np.float64)
-    fb = b.reshape(n, -1).astype(np.float64)
-    g = fa.T @ fb / n - kappa * np.outer(fa.mean(0), fb.mean(0))
-    return g.reshape(*a.shape[1:], *b.shape[1:])
 
 
 def assert_rounded_once(g: np.ndarray, ref: np.ndarray) -> None:
