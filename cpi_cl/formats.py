@@ -47,6 +47,7 @@ class OutputFormat:
     service: bool = False  #: the service writes it for every job
     download: str | None = None  #: the name of the job's result file (service formats)
     zipped: bool = False  #: the store is a folder; the service serves it zipped
+    image_planes: bool = False  #: a cube of image planes [y, x] only (no 2D-gamma stacks)
 
     @property
     def all_suffixes(self) -> tuple[str, ...]:
@@ -93,7 +94,7 @@ FORMATS: dict[str, OutputFormat] = {f.name: f for f in (
                  (".ome.tiff", ".ome.tif"),
                  "cpi_cl.volumes.ometiff:write_ome_tiff", "cpi_cl.volumes.ometiff:read_ome_tiff",
                  "image/tiff", "cube", requires=("tifffile",), service=True,
-                 download="stack.ome.tif"),
+                 download="stack.ome.tif", image_planes=True),
     OutputFormat("ome-zarr", "OME-Zarr 0.4 with a 2x pyramid", (".ome.zarr",),
                  "cpi_cl.volumes.omezarr:write_ome_zarr", "cpi_cl.volumes.omezarr:read_ome_zarr",
                  "application/zip", "cube", requires=("zarr",),
@@ -110,7 +111,7 @@ FORMATS: dict[str, OutputFormat] = {f.name: f for f in (
     OutputFormat("imagej-tiff", "ImageJ hyperstack of the common-grid cube", (".tiff", ".tif"),
                  "cpi_cl.volumes.imagej:write_imagej_tiff",
                  "cpi_cl.volumes.imagej:read_imagej_tiff",
-                 "image/tiff", "cube", requires=("tifffile",)),
+                 "image/tiff", "cube", requires=("tifffile",), image_planes=True),
 )}
 
 #: the formats a job's results hold (when :meth:`OutputFormat.available`), in listing order

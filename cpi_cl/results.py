@@ -60,30 +60,20 @@ def media_type(name: str) -> str:
     return formats.media_type(name)
 
 
-def _write_previews(stack: Stack, folder: Path) -> tuple[list[dict], str | None]:
+def _write_previews(stack: Stack, folder: Path) -> None:
     """Plane previews, depth map, MIP, contact sheet and all-in-focus image through
-    :mod:`cpi_cl.volumes.previews`. Returns ([{name, z}], depth file name); previews are in
-    ascending z."""
+    :mod:`cpi_cl.volumes.previews`, under the names the manifest lists for them
+    (:func:`_preview_entries`, :func:`_extras`)."""
     from cpi_cl.volumes.previews import write_previews
 
-    order = list(range(len(stack.planes)))
-    if all(p.z is not None for p in stack.planes):
-        order.sort(key=lambda k: stack.planes[k].z)
     tmp = folder / "previews.tmp"
     write_previews(stack, tmp, overwrite=True)
-    names = []
-    for k in range(len(stack.planes)):
-        src = tmp / "planes" / f"z{k:04d}.png"
-        if src.exists():
-            names.append({"name": f"preview-{k:04d}.png", "z": stack.planes[order[k]].z})
-            os.replace(src, folder / names[-1]["name"])
-    for extra in ("depth.png", "depth.tif", "mip.png", "contact_sheet.png", "all_in_focus.png",
-                  "xz.png", "xz_depth.png"):
+    for k, entry in enumerate(_preview_entries(stack)[0]):
+        os.replace(tmp / "planes" / f"z{k:04d}.png", folder / entry["name"])
+    for extra in _extras(stack):
         if (tmp / extra).exists():
             os.replace(tmp / extra, folder / extra)
     shutil.rmtree(tmp, ignore_errors=True)
-    depth = next((d for d in ("depth.png", "xz_depth.png") if (folder / d).exists()), None)
-    return names, depth
 
 
 # --- writing a job's results -----------------------------------------------------------------
@@ -102,7 +92,8 @@ def write_results(stack: Stack, folder: Path) -> dict:
             continue
         if formats.FORMATS[fmt].kind != "planes":
             try:
-                check_cube(stack, formats.FORMATS[fmt].title)
+                check_cube(stack, formats.FORMATS[fmt].title,
+                           image_planes=formats.FORMATS[fmt].image_planes)
             except StackError as exc:
                 # the cube formats need equally spaced z; a stack without them still has its
                 # per-plane formats, and the manifest says why the others are missing

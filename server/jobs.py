@@ -17,6 +17,7 @@ from cpi_cl.formats import SERVICE_FORMATS
 from cpi_cl.optics import plan_to_json
 from cpi_cl.request import PROCESS_REQUESTS, InputError
 from cpi_cl.results import FORMATS, available_formats, derive, derived_meta
+from cpi_cl.volumes.checks import StackError
 from server import logs
 from server.artifacts import digest_header
 from server.auth import Caller, Principal
@@ -390,6 +391,9 @@ def _written(request: Request, job_id: str, manifest: dict, name: str) -> dict:
         return meta
     try:
         return derive(_results_dir(request, job_id), manifest, name)
+    except StackError as exc:  # a writer refusing this stack (write_results checks first)
+        raise Problem(404, "format-not-available",
+                      f"{name} is not available for this job: {exc}") from exc
     except FileNotFoundError as exc:
         if not _results_dir(request, job_id).is_dir():
             raise Problem(410, "job-dismissed",

@@ -187,3 +187,20 @@ def test_a_full_disk_during_a_derivation_is_507_and_the_next_download_derives(
         assert r.status_code == 200
         assert r.headers["etag"] == f'"{hashlib.sha256(r.content).hexdigest()}"'
         assert zipfile.ZipFile(io.BytesIO(r.content)).namelist()
+
+
+def test_a_2d_stack_lists_only_what_its_writers_take(rng, tmp_path):
+    """A 2D-gamma stack (planes ``[x]``): OME-TIFF needs image planes, so the manifest skips it
+    and says why; every file it lists as derived is then written (none refused on download)."""
+    n = int(rng.integers(20, 40))
+    ds = Dataset.create(rng.random((n, n), dtype=np.float32) + 0.1, 0.2, 0.2, unit="mm")
+    stack = refocus_stack(ds, plan_from_model(ArbitraryPlanes(100.0, 210.0, 190.0),
+                                              np.linspace(193.0, 197.0, 4), four_d=False),
+                          "reference")
+    folder = tmp_path / "results"
+    manifest = write_results(stack, folder)
+    assert "image planes" in manifest["skipped_formats"]["ome-tiff"]
+    assert FORMATS["ome-tiff"][0] not in manifest["derived"]
+    assert {"stack.ome.zarr.zip", "stack.h5", "xz.png"} <= set(manifest["derived"])
+    for name in manifest["derived"]:
+        assert derive(folder, manifest, name)["sha256"] == _sha(folder / name)

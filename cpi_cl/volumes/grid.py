@@ -62,10 +62,21 @@ def regular_z(z: np.ndarray, what: str = "this format") -> float:
     return step
 
 
-def check_cube(stack: Stack, what: str = "this format") -> tuple[Stack, np.ndarray, float]:
+def require_image_planes(four_d: bool, what: str) -> None:
+    """StackError unless the planes are images ``[y, x]`` (``what`` stores only those)."""
+    if not four_d:
+        raise StackError(f"{what} needs image planes [y, x]; a 2D-gamma stack has no y axis "
+                         "(write .ome.zarr, .exr, .h5 or .npz)")
+
+
+def check_cube(stack: Stack, what: str = "this format", *,
+               image_planes: bool = False) -> tuple[Stack, np.ndarray, float]:
     """``(stack by ascending z, its z, the z step)`` when ``stack`` makes a regular cube (the z
-    of every plane known and equally spaced); StackError saying why not otherwise."""
+    of every plane known and equally spaced; with ``image_planes``, 4D planes
+    :func:`require_image_planes`); StackError saying why not otherwise."""
     check_stack(stack)
+    if image_planes:
+        require_image_planes(stack.four_d, what)
     if any(p.z is None for p in stack.planes):
         raise StackError(
             f"{what} needs the z of every plane, but this stack was refocused from explicit "

@@ -21,7 +21,7 @@ from cpi_cl.errors import CPIError
 from cpi_cl.stack import Stack
 from cpi_cl.units import symbol
 from cpi_cl.volumes.checks import StackError
-from cpi_cl.volumes.grid import Volume, volume_from_stack
+from cpi_cl.volumes.grid import Volume, require_image_planes, volume_from_stack
 from cpi_cl.volumes.meta import FORMAT_MARKER, FORMAT_VERSION, dumps, loads, unit_names
 from cpi_cl.volumes.ometiff import grid_record, volume_from_record
 from cpi_cl.volumes.tiffutil import check_complete, open_tiff, read_pages
@@ -34,9 +34,7 @@ def write_imagej_tiff(path: str | os.PathLike, stack: Stack | Volume, *,
                       overwrite: bool = False) -> Path:
     """Write the common-grid cube as an ImageJ hyperstack (atomically)."""
     vol = stack if isinstance(stack, Volume) else volume_from_stack(stack, "ImageJ TIFF")
-    if vol.axes != "zyx":
-        raise StackError("ImageJ TIFF needs image planes [y, x]; a 2D-gamma stack has no y axis "
-                         "(write .ome.zarr, .exr, .h5 or .npz)")
+    require_image_planes(vol.axes == "zyx", "ImageJ TIFF")
     if vol.data.nbytes > MAX_BYTES:
         raise StackError(f"the cube is {vol.data.nbytes / 2**30:.1f} GiB; ImageJ TIFF is limited "
                          "to 4 GB: write .ome.tif (BigTIFF) or .ome.zarr")

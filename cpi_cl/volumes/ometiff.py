@@ -22,8 +22,7 @@ import numpy as np
 from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
 from cpi_cl.stack import Stack
-from cpi_cl.volumes.checks import StackError
-from cpi_cl.volumes.grid import Volume, volume_from_stack
+from cpi_cl.volumes.grid import Volume, require_image_planes, volume_from_stack
 from cpi_cl.volumes.meta import (
     FORMAT_MARKER,
     FORMAT_VERSION,
@@ -63,9 +62,7 @@ def write_ome_tiff(path: str | os.PathLike, stack: Stack | Volume, *, overwrite:
     """Write the common-grid cube as OME-TIFF (atomically). ``compression``: a tifffile
     compression name (``zlib``, ``zstd``...) or None (default, fastest and most portable)."""
     vol = stack if isinstance(stack, Volume) else volume_from_stack(stack, "OME-TIFF")
-    if vol.axes != "zyx":
-        raise StackError("OME-TIFF needs image planes [y, x]; a 2D-gamma stack has no y axis "
-                         "(write .ome.zarr, .exr, .h5 or .npz)")
+    require_image_planes(vol.axes == "zyx", "OME-TIFF")
     import tifffile
 
     ome, _, _ = unit_names(vol.unit)
