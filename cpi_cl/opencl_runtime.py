@@ -7,11 +7,24 @@ provenance as ``device_choice``):
    ``PLATFORM[:DEVICE]``, each part an index or a case-insensitive substring of the platform's
    name/vendor/version or of the device's name (``0:1``, ``Intel``, ``rusticl``, ``PoCL 3.1``);
    this is the only way a simulator (Oclgrind) is ever chosen next to a real device;
-2. otherwise the best device by a fixed ranking: GPUs first, most compute units then most global
-   memory; then CPU runtimes, the PoCL bundled with the package (``pocl-binary-distribution``,
-   the one CI tests) first, then most compute units; then other accelerators; simulators (a
-   device that reports itself as both CPU and GPU, as Oclgrind does, or names itself an
-   emulator) last, used only when nothing else is present. Ties keep the enumeration order.
+2. otherwise the best *usable* device by a fixed ranking: GPUs first, most compute units then
+   most global memory; then CPU runtimes, the fastest by the probe's measurement first (so the
+   runtime that serves this CPU best wins whatever its name); then other accelerators;
+   simulators (a device that reports itself as both CPU and GPU, as Oclgrind does, or names
+   itself an emulator) last, used only when nothing else is present. Ties keep the enumeration
+   order.
+
+A device is usable when it builds, runs and computes right a small kernel
+(:mod:`cpi_cl.opencl_probe`, cached per machine): a listed device whose compiler fails (the PyPI
+PoCL on CPUs newer than its LLVM, such as AMD Zen 5) is skipped, and the choice says so. A
+device named explicitly that is not usable is a :class:`~cpi_cl.errors.DeviceError` that names
+the devices that work.
+
+The ICD loader (pyopencl's ocl-icd) is shown the CPU runtimes installed in the Python prefix:
+before the process's first platform query, unless the user set ``OCL_ICD_VENDORS`` or
+``OCL_ICD_FILENAMES``, :func:`prepare_icd_loader` points ``OCL_ICD_VENDORS`` at a private
+folder holding the system's registrations (``/etc/OpenCL/vendors``) plus Intel's CPU runtime
+from the ``intel-opencl-rt`` wheel (whose own ``.icd`` names a placeholder path).
 
 ``CPI_CL_FORCE_GPU_PATH=1`` makes the kernels treat any device as non-CPU (the ``lanes`` refocus
 kernel, the tiled correlation product, separate device memory): how the GPU host path is tested
@@ -27,9 +40,12 @@ on mobile GPUs), never from constants; each choice is recorded in :attr:`Runtime
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import re
+import sys
 import threading
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,9 +61,101 @@ FORCE_GPU_PATH_ENV = "CPI_CL_FORCE_GPU_PATH"
 CLASSES = ("gpu", "cpu", "accelerator", "simulator")
 
 RANKING_RULE = (
-    "GPUs by compute units then memory, then CPU runtimes (the bundled PoCL first, then by "
-    "compute units), then other accelerators; simulators only when named or alone"
+    "usable devices only; GPUs by compute units then memory, then CPU runtimes (fastest by the "
+    "probe first), then other accelerators; simulators only when named or alone"
 )
+
+#: where the system registers OpenCL implementations (ocl-icd's default vendors folder)
+SYSTEM_VENDORS = Path("/etc/OpenCL/vendors")
+#: what to install when no device works, by machine
+INSTALL_HINT = (
+    "install a CPU runtime that knows this CPU: `apt-get install pocl-opencl-icd` (Debian's "
+    "PoCL) or `pip install 'cpi-cl[intel]'` (Intel's CPU runtime, x86-64 Linux), or name a "
+    "working device with PYOPENCL_CTX (`cpi-cl devices` lists them)"
+)
+
+
+_ICD_PREPARED = False
+
+
+def _intel_cpu_runtime() -> Path | None:
+    """``libintelocl.so`` of the ``intel-opencl-rt`` wheel in this Python's prefix, when its
+    companion ``intel-cmplr-lib-rt`` (libimf, libsvml) is there too (without it the platform
+    does not appear)."""
+    for prefix in dict.fromkeys((sys.prefix, sys.base_prefix)):
+        lib = Path(prefix) / "lib"
+        if (lib / "libintelocl.so").is_file() and any(lib.glob("libimf.so*")):
+            return lib / "libintelocl.so"
+    return None
+
+
+def _private_folder(name: str) -> Path:
+    """A folder only this user can write, for ICD files (they name libraries to load)."""
+    import stat
+    import tempfile
+
+    from cpi_cl.diskcache import cache_dir
+
+    base = cache_dir()
+    if base is not None:
+        folder = base / name
+        try:
+            folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+            st = folder.stat()
+            if st.st_uid == os.getuid() and not st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+                return folder
+        except OSError:
+            pass
+    return Path(tempfile.mkdtemp(prefix=f"cpi-cl-{name}-"))
+
+
+def prepare_icd_loader() -> str | None:
+    """Point the ICD loader at the system's implementations plus the prefix's Intel CPU runtime
+    (see the module docstring); once per process, before the first platform query. Returns the
+    folder set as ``OCL_ICD_VENDORS``, or None when left alone (set by the user, or nothing to
+    add)."""
+    global _ICD_PREPARED
+    if _ICD_PREPARED:
+        return None
+    _ICD_PREPARED = True
+    if os.environ.get("OCL_ICD_VENDORS") or os.environ.get("OCL_ICD_FILENAMES"):
+        return None
+    intel = _intel_cpu_runtime()
+    if intel is None:
+        return None
+    files: dict[str, str] = {}
+    try:
+        for icd in sorted(SYSTEM_VENDORS.glob("*.icd")):
+            files[icd.name] = icd.read_text()
+    except OSError:
+        pass
+    files.setdefault("cpi-cl-intel-cpu.icd", f"{intel}\n")
+    digest = hashlib.sha256(json.dumps(sorted(files.items())).encode()).hexdigest()[:16]
+    folder = _private_folder("opencl-vendors") / digest
+    try:
+        folder.mkdir(mode=0o700, exist_ok=True)
+        for name, text in files.items():
+            target = folder / name
+            if not target.is_file() or target.read_text() != text:
+                tmp = folder / f".{name}.{os.getpid()}"
+                tmp.write_text(text)
+                os.replace(tmp, target)
+    except OSError:
+        return None
+    os.environ["OCL_ICD_VENDORS"] = str(folder)
+    return str(folder)
+
+
+def get_platforms() -> list:
+    """``pyopencl.get_platforms()`` after :func:`prepare_icd_loader`; ``[]`` when there is no
+    ICD at all."""
+    import pyopencl as cl
+
+    prepare_icd_loader()
+    try:
+        return cl.get_platforms()
+    except cl.Error:
+        return []
 
 
 def kernel_dir() -> Path:
@@ -112,7 +220,11 @@ class Runtime:
             prg = _PROGRAMS.get(key)
             if prg is None:
                 try:
-                    prg = cl.Program(self.context, source).build(options=list(options))
+                    with warnings.catch_warnings():
+                        # Intel's compiler logs remarks on every successful build; a failed
+                        # build's log is in the error below
+                        warnings.simplefilter("ignore", cl.CompilerWarning)
+                        prg = cl.Program(self.context, source).build(options=list(options))
                 except cl.Error as exc:
                     raise DeviceError(f"building {source_name} failed: {exc}") from exc
                 _PROGRAMS[key] = prg
@@ -220,25 +332,30 @@ def is_bundled_pocl(dev) -> bool:
     return re.search(rf"PoCL {re.escape(v)}(?![\d.+])", dev.platform.version) is not None
 
 
-def _rank_key(dev, index: int) -> tuple:
-    cls = device_class(dev)
-    cu, mem = int(dev.max_compute_units), int(dev.global_mem_size)
-    bundled = cls == "cpu" and is_bundled_pocl(dev)
-    return (CLASSES.index(cls), 0 if bundled else 1, -cu, -mem, index)
+def _rank_key(entry: dict, index: int) -> tuple:
+    """Sort key of the ranking (module docstring): unusable devices after every usable one;
+    CPU runtimes by the probe's rate (the bundled PoCL first when the probe was skipped)."""
+    cls = entry["class"]
+    cu, mem = entry["compute_units"], entry["global_mem_bytes"]
+    gflops = entry.get("probe_gflops")
+    if cls == "cpu":
+        speed = (0, -gflops) if gflops is not None else (1, 0 if entry["bundled"] else 1)
+        return (0 if entry["usable"] else 1, CLASSES.index(cls), *speed, -cu, -mem, index)
+    return (0 if entry["usable"] else 1, CLASSES.index(cls), 0, 0, -cu, -mem, index)
 
 
-def enumerate_devices(platforms=None) -> list[dict]:
+def enumerate_devices(platforms=None, *, probe: bool = True) -> list[dict]:
     """Every device as a dict (``spec``, ``name``, ``platform``, ``version``, ``class``,
-    ``compute_units``, ``global_mem_bytes``, ``max_work_group_size``, ``bundled``, ``rank``
-    (1 = best by the ranking), ``device`` = the pyopencl object), in enumeration order.
-    Platforms that report no device are skipped."""
+    ``compute_units``, ``global_mem_bytes``, ``max_work_group_size``, ``bundled``,
+    ``usable`` and ``probe`` (the probe's verdict: why usable or not), ``probe_gflops`` (its
+    measured rate, None if not measured), ``rank`` (1 = best by the ranking; unusable devices
+    rank after every usable one), ``device`` = the pyopencl object), in enumeration order.
+    Platforms that report no device are skipped. ``probe=False``: no probe (every device
+    listed as usable, unmeasured)."""
     import pyopencl as cl
 
     if platforms is None:
-        try:
-            platforms = cl.get_platforms()
-        except cl.Error:  # no ICD at all: no devices (create_runtime says how to get one)
-            platforms = []
+        platforms = get_platforms()  # no ICD at all: no devices (create_runtime says how)
     out = []
     for i, p in enumerate(platforms):
         try:
@@ -251,6 +368,7 @@ def enumerate_devices(platforms=None) -> list[dict]:
                 "name": d.name.strip(),
                 "platform": p.name.strip(),
                 "version": p.version.strip(),
+                "driver_version": d.driver_version.strip(),
                 "type": " | ".join(n for n in ("CPU", "GPU", "ACCELERATOR", "CUSTOM")
                                    if int(d.type) & getattr(cl.device_type, n)),
                 "class": device_class(d),
@@ -260,35 +378,64 @@ def enumerate_devices(platforms=None) -> list[dict]:
                 "bundled": is_bundled_pocl(d),
                 "device": d,
             })
-    order = sorted(range(len(out)), key=lambda k: _rank_key(out[k]["device"], k))
+    if probe:
+        from cpi_cl.opencl_probe import verdicts
+
+        found = verdicts(out)
+    for e in out:
+        v = found[e["spec"]] if probe else None
+        e["usable"] = True if v is None else v.usable
+        e["probe"] = "not probed" if v is None else v.reason
+        e["probe_gflops"] = None if v is None else v.gflops
+    order = sorted(range(len(out)), key=lambda k: _rank_key(out[k], k))
     for rank, k in enumerate(order, start=1):
         out[k]["rank"] = rank
     return out
 
 
-def _default_device(platforms):
-    """``(device, why)`` by the ranking of the module docstring."""
-    entries = enumerate_devices(platforms)
+def _label(entry: dict) -> str:
+    return f"{entry['spec']} {entry['name']} [{entry['platform']}, {entry['version']}]"
+
+
+def _skipped_note(entries: list[dict]) -> str:
+    bad = [e for e in entries if not e["usable"]]
+    return "".join(f"; skipped {_label(e)}: {e['probe']}" for e in bad)
+
+
+def no_usable_device_error(entries: list[dict]) -> DeviceError:
+    """The DeviceError when no listed device can run kernels: every device and why."""
     if not entries:
-        raise DeviceError("OpenCL platforms found but no devices")
-    best = min(entries, key=lambda e: e["rank"])
+        return DeviceError(f"no OpenCL device found; {INSTALL_HINT}")
+    listed = "; ".join(f"{_label(e)}: {e['probe']}" for e in entries)
+    return DeviceError(f"no OpenCL device can build and run kernels ({listed}); {INSTALL_HINT}")
+
+
+def _default_device(platforms):
+    """``(device, why)`` by the ranking of the module docstring (usable devices only)."""
+    entries = enumerate_devices(platforms)
+    usable = [e for e in entries if e["usable"]]
+    if not usable:
+        raise no_usable_device_error(entries)
+    best = min(usable, key=lambda e: e["rank"])
     n = len(entries)
     if best["class"] == "simulator":
-        why = (f"only a simulator is present ({best['name']}); ranked 1st of {n} "
+        why = (f"only a simulator is usable ({best['name']}); ranked 1st of {n} "
                f"({RANKING_RULE})")
     else:
+        rate = ("" if best["probe_gflops"] is None
+                else f", probe {best['probe_gflops']:.1f} GFLOP/s")
         detail = {
             "gpu": f"GPU with {best['compute_units']} compute units and "
                    f"{best['global_mem_bytes'] / 2**30:.1f} GiB",
             "cpu": ("the bundled PoCL (pocl-binary-distribution), CPU runtime"
-                    if best["bundled"] else f"CPU runtime with {best['compute_units']} compute "
-                    "units"),
+                    if best["bundled"] else f"CPU runtime {best['platform']}")
+                   + f" with {best['compute_units']} compute units{rate}",
             "accelerator": f"accelerator with {best['compute_units']} compute units",
         }[best["class"]]
-        skipped = sum(e["class"] == "simulator" for e in entries)
+        skipped = sum(e["class"] == "simulator" and e["usable"] for e in entries)
         why = (f"{detail}; ranked 1st of {n} device(s) ({RANKING_RULE})"
                + (f"; {skipped} simulator(s) not used" if skipped else ""))
-    return best["device"], f"ranking: {why}"
+    return best["device"], f"ranking: {why}{_skipped_note(entries)}"
 
 
 def _matches(text: str, part: str) -> bool:
@@ -328,29 +475,44 @@ def _device_from_spec(platforms, spec: str):
 _DEFAULT: Runtime | None = None
 
 
+def _check_requested(platforms, dev, spec: str) -> None:
+    """A device named explicitly must pass the probe; else a DeviceError naming the devices
+    that do work."""
+    entries = enumerate_devices(platforms)
+    mine = next((e for e in entries if e["device"] == dev), None)
+    if mine is None or mine["usable"]:
+        return
+    good = [e for e in entries if e["usable"]]
+    if good:
+        best = min(good, key=lambda e: e["rank"])
+        works = "; ".join(_label(e) for e in sorted(good, key=lambda e: e["rank"]))
+        way = (f"devices that work: {works} (for example PYOPENCL_CTX={best['spec']!r}, or "
+               "unset PYOPENCL_CTX to take the best)")
+    else:
+        way = INSTALL_HINT
+    raise DeviceError(f"the OpenCL device {spec!r} ({_label(mine)}) cannot be used: "
+                      f"{mine['probe']}; {way}")
+
+
 def create_runtime(device: str | None = None, *, profile: bool = True) -> Runtime:
     """A new runtime; ``device`` uses ``PYOPENCL_CTX`` syntax and overrides the environment.
     ``profile``: its queue records event times — on by default because the correlation's
     diagnostics report the product kernels' device seconds from them; the refocus engine opens
-    its own queue and profiles only when asked (``OpenCLEngine(profile=True)``)."""
+    its own queue and profiles only when asked (``OpenCLEngine(profile=True)``).
+    DeviceError when the named device, or every device, fails the probe."""
     try:
         import pyopencl as cl
     except ImportError as exc:  # pragma: no cover - dependency of the package
         raise DeviceError(f"pyopencl is not importable: {exc}") from exc
-    try:
-        platforms = cl.get_platforms()
-    except cl.Error as exc:
-        raise DeviceError(
-            "no OpenCL platform found; install an ICD (pip install pocl-binary-distribution "
-            f"gives a CPU one): {exc}"
-        ) from exc
+    platforms = get_platforms()
     if not platforms:
-        raise DeviceError("no OpenCL platform found (pip install pocl-binary-distribution)")
+        raise DeviceError(f"no OpenCL platform found; {INSTALL_HINT}")
     env = os.environ.get("PYOPENCL_CTX")
     spec = device if device is not None else env
     try:
         if spec:
             dev = _device_from_spec(platforms, spec)
+            _check_requested(platforms, dev, spec)
             # the same words whichever way the spec came (argument or environment), so that
             # outputs of workers given the same device have the same provenance
             why = f"requested as {spec!r} (PYOPENCL_CTX syntax)"
@@ -377,8 +539,8 @@ def default_runtime() -> Runtime:
 
 
 def list_devices() -> list[str]:
-    """``platform:device  name`` lines for every OpenCL device (enumeration order)."""
-    return [
-        f"{e['spec']}  {e['name']}  [{e['platform']}, {e['device'].version.strip()}]"
-        for e in enumerate_devices()
-    ]
+    """``platform:device  name`` lines for every usable OpenCL device, best ranked first (the
+    devices a command may be given; ``cpi-cl devices`` lists the others too, and why not)."""
+    usable = sorted((e for e in enumerate_devices() if e["usable"]), key=lambda e: e["rank"])
+    return [f"{e['spec']}  {e['name']}  [{e['platform']}, {e['device'].version.strip()}]"
+            for e in usable]

@@ -27,15 +27,17 @@ class Executor(Protocol):
 
 
 def opencl_devices() -> list[str]:
-    """``PYOPENCL_CTX`` specs (``platform:device``) of the devices that get a worker each: every
-    GPU, or, when there is none, the best-ranked device alone (several CPU runtimes drive the
-    same cores, and a simulator such as Oclgrind is never chosen unasked); [] without any."""
+    """``PYOPENCL_CTX`` specs (``platform:device``) of the usable devices that get a worker
+    each: every GPU, or, when there is none, the best-ranked device alone (several CPU
+    runtimes drive the same cores, and a simulator such as Oclgrind is never chosen unasked);
+    [] without any."""
     try:
         from cpi_cl.opencl_runtime import enumerate_devices
 
         devices = enumerate_devices()
     except Exception:
         return []
+    devices = [d for d in devices if d["usable"]]  # the probe's verdict (cpi_cl.opencl_probe)
     gpus = [d["spec"] for d in devices if d["class"] == "gpu"]
     if gpus:
         return gpus

@@ -5,13 +5,15 @@ plugin said).
 Two real ``dask worker`` processes, named 0 and 1, share a private ``OCL_ICD_VENDORS`` folder
 holding a second OpenCL implementation (Intel's CPU runtime of the ``intel`` extra, else
 Debian's PoCL), as tests/test_opencl_matrix.py sets them up; the plugin's ``devices`` list pins
-worker 0 to the bundled PoCL and worker 1 to the other implementation, and no ``PYOPENCL_CTX`` is
-set, so the default device would be the bundled PoCL on both. Each correlation's diagnostics
-(the partial's ``device`` and ``path_reason``) must name its worker's device and spec.
+worker 0 to the best-ranked usable device and worker 1 to the other usable one, and no
+``PYOPENCL_CTX`` is set, so the default device would be the best-ranked one on both. Each
+correlation's diagnostics (the partial's ``device`` and ``path_reason``) must name its worker's
+device and spec.
 
-Where no second implementation is installed both workers get the bundled PoCL; the spec is
-still decisive: a runtime opened from the plugin's spec records ``requested as '<spec>'`` as its
-choice, the ranked default records the ranking instead.
+Where only one device is usable (one implementation installed, or the bundled PoCL unable to
+build on this CPU, as on AMD Zen 5) both workers get it; the spec is still decisive: a runtime
+opened from the plugin's spec records ``requested as '<spec>'`` as its choice, the ranked
+default records the ranking instead.
 """
 
 from __future__ import annotations
@@ -47,12 +49,14 @@ def test_frame_correlation_runs_on_the_device_the_plugin_assigned(tmp_path, rng)
     env, second = _worker_env(tmp_path)
     report = devices_json({**os.environ, **env})
     devices = report["devices"]
-    bundled = next(d for d in devices if d["bundled"])
-    others = [d for d in devices if not d["bundled"]]
+    usable = sorted((d for d in devices if d["usable"]), key=lambda d: d["rank"])
+    assert usable, devices
+    others = usable[1:]
     if not others:
-        print(f"one OpenCL device only ({second or 'no second implementation installed'}); "
-              "both workers get the bundled PoCL and the recorded spec decides")
-    pinned = [bundled, others[0] if others else bundled]
+        print(f"one usable OpenCL device only ({second or 'no second implementation installed'}"
+              f"; {[(d['name'], d['probe']) for d in devices]}); both workers get it and the "
+              "recorded spec decides")
+    pinned = [usable[0], others[0] if others else usable[0]]
 
     shared = tmp_path / "shared"
     shared.mkdir()

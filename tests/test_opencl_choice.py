@@ -18,10 +18,15 @@ from tests.test_engines import random_dataset, random_plan
 
 
 def test_specs_by_index_and_by_name(runtime):
-    first = enumerate_devices()[0]
-    word = first["platform"].split()[0]  # platform 0 is the first that can match its name
-    for spec in ("0", "0:0", first["spec"], word.lower(), f"{word.upper()}:0",
-                 f"0:{first['name'][:8]}"):
+    devices = enumerate_devices()
+    first = next(e for e in devices if e["usable"])  # a named unusable device is refused
+    i, j = first["spec"].split(":")
+    specs = [first["spec"], f"{i}:{first['name'][:8]}"] + ([i] if j == "0" else [])
+    word = first["platform"].split()[0]
+    if sum(word.lower() in e["platform"].lower() for e in devices if e["spec"].endswith(":0")
+           ) == 1 and j == "0":  # a platform named by a word no other platform has
+        specs += [word.lower(), f"{word.upper()}:0"]
+    for spec in specs:
         rt = create_runtime(spec)
         assert rt.device == first["device"], spec
         assert rt.choice == f"requested as {spec!r} (PYOPENCL_CTX syntax)"

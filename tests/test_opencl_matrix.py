@@ -9,7 +9,10 @@ cell). An implementation that is not installed is skipped with the reason.
 Each cell writes the implementation's ICD file (absolute library path) into a private
 ``OCL_ICD_VENDORS`` folder, so the system-wide ICD list is never involved; pyopencl's loader
 always adds the bundled PoCL, so the cell first asks ``cpi-cl devices --json`` (which must rank
-the bundled PoCL first, and explain it) for the spec of the implementation under test.
+the usable devices first, and explain it) for the spec of the implementation under test. An
+implementation whose probe says it cannot build here (the PyPI PoCL on CPUs newer than its
+LLVM, such as AMD Zen 5) is skipped with the probe's reason; any other implementation must pass
+the probe.
 """
 
 from __future__ import annotations
@@ -84,9 +87,11 @@ def _run(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
                           text=True, timeout=900)
 
 
-def devices_json(env: dict[str, str]) -> dict:
+def devices_json(env: dict[str, str], *, usable: bool = True) -> dict:
+    """``cpi-cl devices --json``; ``usable``: a usable device must be selected (exit 0), else
+    exit 3 is allowed too (no usable device, ``selected`` null)."""
     proc = _run(["-m", "cpi_cl.cli.main", "devices", "--json"], env)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert proc.returncode in ((0,) if usable else (0, 3)), proc.stdout + proc.stderr
     return json.loads(proc.stdout)
 
 
@@ -94,24 +99,31 @@ def devices_json(env: dict[str, str]) -> dict:
                          ids=[f"{i}-{p}" + (f"-limit{n}" if n else "") for i, p, n in CELLS])
 def test_opencl_matrix(tmp_path, rng, impl, path, limit):
     env = _env(tmp_path, impl, limit)
-    report = devices_json(env)
+    report = devices_json(env, usable=False)
     devices = report["devices"]
-    # the ranking: the bundled PoCL first among CPU runtimes, said so
-    assert report["selected"]["bundled"], report["selected"]
-    assert "ranking" in report["selected"]["choice"]
-    table = report["work_sizes"]
-    assert {"prepare_frames", "gather_rows", "contract_pairs"} <= set(table), table
-    if limit is not None:  # what the device allows, in the table
-        assert all(v["work_group_size"] <= limit for v in table.values()), table
-        assert all(int(np.prod(v["local"])) <= limit for v in table.values()), table
+    bundled = next(d for d in devices if d["bundled"])
     if impl == "pypi-pocl":
-        target = report["selected"]
+        target = bundled
+        if not target["usable"]:
+            assert report["selected"] is None and "cannot build" in target["probe"], report
+            pytest.skip(f"the PyPI PoCL cannot build on this CPU: {target['probe']}")
     else:
         others = [d for d in devices if not d["bundled"]]
         if not others:
             pytest.skip(f"{impl}: the library loads but reports no OpenCL device here")
         assert len(others) == 1, others
         target = others[0]
+        assert target["usable"], f"{impl} fails the device probe: {target['probe']}"
+    # the ranking: the best usable device, said so; an unusable one is never selected
+    selected = report["selected"]
+    assert selected is not None and selected["usable"] and selected["rank"] == 1, report
+    assert "ranking" in selected["choice"]
+    assert all(d["rank"] > selected["rank"] for d in devices if not d["usable"]), devices
+    table = report["work_sizes"]
+    assert {"prepare_frames", "gather_rows", "contract_pairs"} <= set(table), table
+    if limit is not None:  # what the device allows, in the table
+        assert all(v["work_group_size"] <= limit for v in table.values()), table
+        assert all(int(np.prod(v["local"])) <= limit for v in table.values()), table
     env["PYOPENCL_CTX"] = target["spec"]
     if path == "gpu":
         env["CPI_CL_FORCE_GPU_PATH"] = "1"
@@ -135,8 +147,8 @@ def test_opencl_matrix(tmp_path, rng, impl, path, limit):
 
 def test_devices_ranking_skips_simulators_and_explains(tmp_path):
     """With Oclgrind (which claims to be a CPU, a GPU and an accelerator) and, where installed,
-    Debian's PoCL next to the bundled PoCL, the ranking picks the bundled PoCL and says why;
-    naming the simulator in PYOPENCL_CTX picks it."""
+    Debian's PoCL next to the bundled PoCL, the ranking picks the fastest usable CPU runtime
+    (by the probe) and says why; naming the simulator in PYOPENCL_CTX picks it."""
     vendors = tmp_path / "vendors"
     vendors.mkdir()
     oclgrind = Path("/usr/lib/oclgrind/liboclgrind-rt-icd.so")
@@ -153,8 +165,13 @@ def test_devices_ranking_skips_simulators_and_explains(tmp_path):
     assert classes.get("Oclgrind Simulator") == "simulator", classes
     assert len(report["devices"]) == (3 if pocl else 2), report["devices"]
     sel = report["selected"]
-    assert sel["bundled"] and sel["class"] == "cpu" and sel["rank"] == 1, sel
-    assert "bundled PoCL" in sel["choice"] and "1 simulator(s) not used" in sel["choice"]
+    cpus = [d for d in report["devices"] if d["class"] == "cpu" and d["usable"]]
+    if not cpus:
+        pytest.skip("no CPU runtime can build here (the PyPI PoCL on a CPU newer than its "
+                    "LLVM, and no Debian PoCL)")
+    assert sel["class"] == "cpu" and sel["rank"] == 1 and sel["usable"], sel
+    assert sel["probe_gflops"] == max(d["probe_gflops"] for d in cpus), report["devices"]
+    assert "CPU runtime" in sel["choice"] and "1 simulator(s) not used" in sel["choice"]
     text = _run(["-m", "cpi_cl.cli.main", "devices"], env)
     assert text.returncode == 0, text.stderr
     assert "why: ranking:" in text.stdout and "class=simulator" in text.stdout

@@ -2,11 +2,15 @@
 :mod:`cpi_cl.opencl_runtime`) and why, and the local work sizes each kernel gets on it.
 
 ``--json`` prints one object: ``devices`` (every device, in enumeration order, with its
-``spec``, ``class``, ``rank``...), ``selected`` (the chosen one plus ``choice`` = why and
-``host_path`` = which kernel variants run) and ``work_sizes`` (kernel name -> ``local`` size and
-the limits it was chosen from: the kernel's ``work_group_size``, ``preferred_multiple``,
-``local_mem_bytes``...). ``work_sizes_error`` says why the table is missing when a kernel failed
-to build.
+``spec``, ``class``, ``rank``, ``usable`` and ``probe``: the probe's verdict and why, see
+:mod:`cpi_cl.opencl_probe`), ``selected`` (the chosen one plus ``choice`` = why and
+``host_path`` = which kernel variants run; null when no device is usable, and ``error`` says
+why) and ``work_sizes`` (kernel name -> ``local`` size and the limits it was chosen from: the
+kernel's ``work_group_size``, ``preferred_multiple``, ``local_mem_bytes``...).
+``work_sizes_error`` says why the table is missing when a kernel failed to build.
+
+Exit code 0 when the selected device builds every kernel, 3 (a device failure, as every
+command) when no device is usable or the selected one fails a build.
 """
 
 from __future__ import annotations
@@ -35,14 +39,16 @@ def report() -> dict:
     from cpi_cl.engines import make_engine
 
     devices = enumerate_devices()
-    rt = create_runtime()
+    out: dict = {"devices": [_public(e) for e in devices]}
+    try:
+        rt = create_runtime()
+    except DeviceError as exc:
+        out.update(selected=None, error=str(exc), work_sizes={})
+        return out
     selected = next((e for e in devices if e["device"] == rt.device), None)
-    out = {
-        "devices": [_public(e) for e in devices],
-        "selected": {**(_public(selected) if selected else {"name": rt.device.name.strip()}),
-                     "description": rt.describe(), "choice": rt.choice,
-                     "host_path": rt.host_path()},
-    }
+    out["selected"] = {**(_public(selected) if selected else {"name": rt.device.name.strip()}),
+                       "description": rt.describe(), "choice": rt.choice,
+                       "host_path": rt.host_path()}
     try:
         sizes = {**make_engine("opencl", rt).work_sizes(), **correlation_sizes(rt)}
         out["work_sizes"] = dict(sorted(sizes.items()))
@@ -54,12 +60,19 @@ def report() -> dict:
 
 def run(args: argparse.Namespace) -> int:
     rep = report()
+    failed = rep["selected"] is None or "work_sizes_error" in rep
     if args.json:
         print(json.dumps(rep, indent=2))
-        return 0
+        return 3 if failed else 0
     for e in rep["devices"]:
+        verdict = "usable" if e["usable"] else "NOT USABLE"
         print(f"{e['spec']}  {e['name']}  [{e['platform']}, {e['version']}]  "
-              f"class={e['class']} rank={e['rank']}")
+              f"class={e['class']} rank={e['rank']}  {verdict}: {e['probe']}")
+    if rep["selected"] is None:
+        print(f"selected: none ({rep['error']})")
+        print("refocus, the service and live previews run on the host engine "
+              "(--engine auto); correlate on the host BLAS path (--path auto)")
+        return 3
     sel = rep["selected"]
     print(f"selected: {sel['description']}")
     print(f"why: {sel['choice']}")
@@ -69,4 +82,4 @@ def run(args: argparse.Namespace) -> int:
               f"preferred multiple {ws['preferred_multiple']})")
     if "work_sizes_error" in rep:
         print(f"work sizes: {rep['work_sizes_error']}")
-    return 0
+    return 3 if failed else 0
