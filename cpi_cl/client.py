@@ -28,7 +28,7 @@ from pathlib import Path
 import requests
 
 from cpi_cl.atomic import atomic_path
-from cpi_cl.errors import CPIError, ServiceProblem
+from cpi_cl.errors import CPIError, DeviceError, ServiceProblem
 from cpi_cl.formats import DOWNLOAD_SUFFIXES, FORMATS, SERVICE_FORMATS, download_format
 from cpi_cl.hashing import sha256_file
 
@@ -272,8 +272,11 @@ class Client:
             if bar is not None:
                 bar.close()
         if st["status"] != "successful":
-            raise CPIError(f"job {job_id} {st['status']} ({st.get('reason', '')}): "
-                           f"{st.get('message', '')}")
+            text = f"job {job_id} {st['status']} ({st.get('reason', '')}): {st.get('message', '')}"
+            if st.get("reason") == "system-error" and \
+                    str(st.get("message", "")).startswith("DeviceError"):
+                raise DeviceError(text)  # the CLI's device-failure exit code (3), not bad input
+            raise CPIError(text)
         return st
 
     def results(self, job_id: str) -> dict:

@@ -153,13 +153,15 @@ class LiveSession:
                        f"attempts: {last}")
 
     # -- previews ----------------------------------------------------------------------------
-    def events(self, timeout: float = 60.0) -> Iterator[tuple[str, dict]]:
+    def events(self, timeout: float = 60.0, deadline: float | None = None
+               ) -> Iterator[tuple[str, dict]]:
         """``(event, data)`` from ``GET /live/{id}/events`` (``state`` and ``preview``); stops
-        when the server ends the stream or after ``timeout`` s without a byte."""
+        when the server ends the stream, after ``timeout`` s without a byte, or (``deadline``,
+        a ``time.monotonic()`` value) once past it, keep-alive comments included."""
         with self.http.get(self.url + self.path + "/events", stream=True,
                            timeout=(self.timeout, timeout)) as resp:
             _check(resp)
-            yield from parse_sse(resp.iter_lines(decode_unicode=True))
+            yield from parse_sse(_until(resp.iter_lines(decode_unicode=True), deadline))
 
     def preview(self) -> dict | None:
         """The latest preview document, or None before the first."""
@@ -171,18 +173,20 @@ class LiveSession:
             raise
 
     def wait_preview(self, frames: int, timeout: float = 120.0) -> dict:
-        """The first preview of at least ``frames`` frames (from the event stream)."""
+        """The first preview of at least ``frames`` frames (from the event stream). CPIError
+        after ``timeout`` s, or at once when the server reports that a preview failed."""
         deadline = time.monotonic() + timeout
         p = self.preview()
         if p is not None and p["frames"] >= frames:
             return p
         while time.monotonic() < deadline:
             try:
-                for kind, data in self.events(timeout=max(1.0, deadline - time.monotonic())):
+                for kind, data in self.events(timeout=max(1.0, deadline - time.monotonic()),
+                                              deadline=deadline):
                     if kind == "preview" and data["frames"] >= frames:
                         return data
-                    if time.monotonic() > deadline:
-                        break
+                    if kind == "state" and data.get("preview_error"):
+                        raise CPIError(f"the live preview failed: {data['preview_error']}")
             except requests.ConnectionError:
                 time.sleep(0.5)
         raise CPIError(f"no preview of {frames} frames within {timeout:g} s")
@@ -253,6 +257,14 @@ def wire_frames(info: dict, det: str, frames) -> np.ndarray:
     if x.dtype != dtype:
         raise CPIError(f"{name}: dtype {x.dtype}, the acquisition takes {dtype}")
     return np.ascontiguousarray(x, dtype=dtype.newbyteorder("<"))
+
+
+def _until(lines: Iterator, deadline: float | None) -> Iterator:
+    """``lines`` until ``deadline`` (``time.monotonic()``; None: all of them)."""
+    for line in lines:
+        yield line
+        if deadline is not None and time.monotonic() > deadline:
+            return
 
 
 def parse_sse(lines) -> Iterator[tuple[str, dict]]:

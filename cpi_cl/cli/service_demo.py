@@ -26,6 +26,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _stop_with_parent() -> None:
+    """In the server's child, before exec: SIGTERM when the demo's process dies, however it
+    dies (Linux ``PR_SET_PDEATHSIG``), so a demo killed on a timeout leaves no server."""
+    import ctypes
+    import signal
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)
+
+
 @contextlib.contextmanager
 def embedded_server(data_dir: Path, *, workers: int = 1, timeout: float = 60.0):
     """A ``cpi-cl serve --no-auth`` on a free loopback port for the duration of the block;
@@ -36,7 +46,8 @@ def embedded_server(data_dir: Path, *, workers: int = 1, timeout: float = 60.0):
     proc = subprocess.Popen(
         [sys.executable, "-m", "cpi_cl.cli.main", "serve", "--no-auth", "--data-dir",
          str(data_dir), "--port", str(port), "--workers", str(workers)],
-        stdout=log, stderr=subprocess.STDOUT)
+        stdout=log, stderr=subprocess.STDOUT,
+        preexec_fn=_stop_with_parent if sys.platform.startswith("linux") else None)
     try:
         deadline = time.monotonic() + timeout
         while True:
