@@ -12,7 +12,9 @@ Every measurement runs in its own subprocess so that its peak RSS is its own. Ca
   microscope (f = 30 mm, M_A = 4.2, M_B = 0.32, 13 um / 26 um pixels after binning),
   z = 28..30 mm, aperture transform, correction on.
 
-Engines: ``opencl`` (ours), ``sparse`` (the separable formulation with scipy.sparse, one thread,
+Engines: ``opencl`` (ours), ``host`` (ours without OpenCL: NumPy/SciPy float32 on every core,
+:class:`cpi_cl.engines.host.HostEngine`, the fallback of ``auto``; its row is produced even when
+no OpenCL device runs), ``sparse`` (the separable formulation with scipy.sparse, one thread,
 Gamma transposed to [ya, yb, xa, xb] first — the best single-process NumPy/SciPy formulation we
 have), ``map_coordinates`` (direct 4D sampling with scipy.ndimage, the textbook method). The
 baselines are timed on a few planes and scaled to the case's plane count (marked ``*``).
@@ -137,6 +139,37 @@ def worker_opencl(case: str, repeats: int) -> dict:
         **work,
         "rss_gb": peak_rss_gb(),
     }
+
+
+def worker_host(case: str, repeats: int) -> dict:
+    from cpi_cl.engines.host import HostEngine
+    from cpi_cl.planes import plan_layouts
+    from cpi_cl.refocus import refocus_stack
+
+    ds, plan, c = make_case(case)
+    engine = HostEngine()
+    first, best = first_and_best(lambda: refocus_stack(ds, plan, engine), repeats)
+    layouts = plan_layouts(ds, plan)
+    return {"time": best, "first_call": first, "planes": len(layouts),
+            "device": engine.device_description(), **host_work(ds, plan, layouts),
+            "rss_gb": peak_rss_gb()}
+
+
+def host_work(ds, plan, layouts) -> dict:
+    """Multiply-adds and bytes of the host engine: the OpenCL engine's two stages, once (its
+    aperture-mask correction is geometry only, computed once per operator); Gamma read once
+    and its column blocks written and read once, the stage-1 intermediate written and read
+    once."""
+    from cpi_cl.sampling import axis_weights
+
+    nya, nxa, nyb, nxb = ds.gamma.shape
+    mad = rows = 0.0
+    for lay in layouts:
+        wy = axis_weights(lay.gy, ds.axis_a("y"), ds.axis_b("y"), plan.interpolation)
+        wx = axis_weights(lay.gx, ds.axis_a("x"), ds.axis_b("x"), plan.interpolation)
+        mad += wy.nnz * nxa * nxb + wx.nnz * lay.gy.n_x
+        rows += lay.gy.n_x
+    return {"mad": mad, "bytes": float(3 * ds.gamma.nbytes + 2 * 4 * rows * nxa * nxb)}
 
 
 def engine_work(ds, plan, layouts, engine) -> dict:
@@ -425,6 +458,7 @@ def worker_service(case: str, _repeats: int) -> dict:
 
 WORKERS = {
     "opencl": worker_opencl,
+    "host": worker_host,
     "sparse": worker_sparse,
     "map_coordinates": worker_map_coordinates,
     "floors": worker_floors,
@@ -500,30 +534,42 @@ def main() -> int:
     )
     rows = []
     for case in cases:
-        ocl = run_worker("opencl", case, args.repeats)
+        try:
+            ocl = run_worker("opencl", case, args.repeats)
+        except SystemExit as exc:  # no OpenCL device runs here: the host row still comes
+            print(f"# {case}: no opencl row ({str(exc).strip().splitlines()[-1]})")
+            ocl = None
+        host = run_worker("host", case, args.repeats)
         sparse = run_worker("sparse", case, 1)
         mapc = run_worker("map_coordinates", case, 1)
-        results["cases"][case] = {"opencl": ocl, "sparse": sparse, "map_coordinates": mapc}
-        t_bytes = ocl["bytes"] / floors["copy_bw"]
-        t_flops = 2 * ocl["mad"] / floors["gemm_flops"]
-        floor = max(t_bytes, t_flops)
-        bound = "bytes" if t_bytes >= t_flops else "GEMM"
-        n = ocl["planes"]
-        rows.append(
-            (
-                case,
-                "opencl",
-                ocl["time"],
-                n / ocl["time"],
-                2 * ocl["mad"] / ocl["time"] / 1e9,
-                ocl["bytes"] / ocl["time"] / 1e9,
-                f"{ocl['time'] / floor:.1f}x {bound}",
-                f"{sparse['time'] / ocl['time']:.1f}",
-                f"{mapc['time'] / ocl['time']:.0f}",
-                ocl["rss_gb"],
-                ocl["device"],
+        results["cases"][case] = {"opencl": ocl, "host": host, "sparse": sparse,
+                                  "map_coordinates": mapc}
+        n = host["planes"]
+        floor_line = ""
+        for name, r in (("opencl", ocl), ("host", host)):
+            if r is None:
+                continue
+            t_bytes = r["bytes"] / floors["copy_bw"]
+            t_flops = 2 * r["mad"] / floors["gemm_flops"]
+            floor = max(t_bytes, t_flops)
+            bound = "bytes" if t_bytes >= t_flops else "GEMM"
+            floor_line += (f"; {name} floor {floor:.3f} s (bytes {t_bytes:.3f} s, GEMM "
+                           f"{t_flops:.3f} s)")
+            rows.append(
+                (
+                    case,
+                    name,
+                    r["time"],
+                    n / r["time"],
+                    2 * r["mad"] / r["time"] / 1e9,
+                    r["bytes"] / r["time"] / 1e9,
+                    f"{r['time'] / floor:.1f}x {bound}",
+                    f"{sparse['time'] / r['time']:.1f}",
+                    f"{mapc['time'] / r['time']:.0f}",
+                    r["rss_gb"],
+                    r["device"],
+                )
             )
-        )
         for name, r in (("sparse*", sparse), ("map_coordinates*", mapc)):
             rows.append(
                 (
@@ -540,12 +586,17 @@ def main() -> int:
                     "host, 1 thread",
                 )
             )
-        kern = ", ".join(f"{k} {v:.3f} s" for k, v in ocl["kernels"].items())
+        if ocl is not None:
+            kern = ", ".join(f"{k} {v:.3f} s" for k, v in ocl["kernels"].items())
+            print(
+                f"# {case}: opencl first call {ocl['first_call']:.2f} s (build + first "
+                f"touch); profile of the best run: host weights {ocl['host_weights']:.3f} s, "
+                f"upload {ocl['upload']:.3f} s, {kern}"
+            )
+        ratio = "" if ocl is None else f", {host['time'] / ocl['time']:.1f}x opencl"
         print(
-            f"# {case}: opencl first call {ocl['first_call']:.2f} s (build + first touch); "
-            f"profile of the best run: host weights {ocl['host_weights']:.3f} s, "
-            f"upload {ocl['upload']:.3f} s, {kern}; floor {floor:.3f} s "
-            f"(bytes {t_bytes:.3f} s, GEMM {t_flops:.3f} s); sparse transpose "
+            f"# {case}: host first call {host['first_call']:.2f} s (operators, divisors, "
+            f"first touch), warm {host['time']:.3f} s{ratio}{floor_line}; sparse transpose "
             f"{sparse['transpose']:.2f} s (not in its time)"
         )
     head = (
