@@ -77,7 +77,7 @@ def _compiler_environment() -> str:
 
 
 def _source() -> str:
-    from cpi_cl.opencl_runtime import kernel_source
+    from cpi_cl.kernel_files import kernel_source
 
     return kernel_source(KERNEL_FILE)
 

@@ -50,6 +50,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cpi_cl.errors import DeviceError
+from cpi_cl.kernel_files import kernel_dir, kernel_source
+
+__all__ = ["Runtime", "create_runtime", "default_runtime", "enumerate_devices", "get_platforms",
+           "kernel_dir", "kernel_source", "list_devices", "prepare_icd_loader"]
 
 _LOCK = threading.Lock()
 _PROGRAMS: dict[tuple, object] = {}
@@ -156,19 +160,6 @@ def get_platforms() -> list:
         return cl.get_platforms()
     except cl.Error:
         return []
-
-
-def kernel_dir() -> Path:
-    """Folder of the ``.cl`` sources: in the installed package, or ``kernels/`` of a checkout."""
-    here = Path(__file__).resolve().parent
-    for candidate in (here / "kernels", here.parent / "kernels"):
-        if (candidate / "refocus.cl").is_file():
-            return candidate
-    raise DeviceError(f"OpenCL kernel sources not found next to {here}")
-
-
-def kernel_source(name: str) -> str:
-    return (kernel_dir() / name).read_text()
 
 
 def _force_gpu_path() -> bool:
