@@ -29,7 +29,7 @@ class Settings:
     port: int = 8765
     workers: int | None = None  #: None: one per OpenCL device
     no_auth: bool = False
-    engine: str = "opencl"
+    engine: str = "auto"
     #: bytes one job's refocus may hold, host and device (None: the engine's default, half the
     #: available memory); a chunked HDF5/Zarr Gamma above it is streamed in slabs
     memory_budget: int | None = None

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from cpi_cl.cli import options
 from cpi_cl.correlation.memory import parse_size
+from cpi_cl.engines import ENGINES
 from cpi_cl.errors import CPIError
 
 GiB = 1 << 30
@@ -25,9 +26,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="worker processes (default: one per OpenCL device; 0: none)")
     p.add_argument("--no-auth", action="store_true",
                    help="single-user laptop mode: no tokens, every request is the admin 'local'")
-    p.add_argument("--engine", choices=("opencl", "reference"), default=d.engine,
-                   help="refocus engine of the workers: opencl (float32, default) or reference "
-                   "(NumPy float64, slow; for checking)")
+    p.add_argument("--engine", choices=ENGINES, default=d.engine,
+                   help="refocus engine of the workers: auto (default: opencl when a device "
+                   "can run the kernels, else host), opencl (float32 on the device, no "
+                   "fallback), host (NumPy/SciPy float32) or reference (NumPy float64, slow; "
+                   "for checking)")
     p.add_argument("--shared-root", type=Path, default=None,
                    help="folder whose files may be registered as datasets without upload")
     p.add_argument("--max-upload-gib", type=float, default=d.max_upload_bytes / GiB,

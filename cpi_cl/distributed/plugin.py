@@ -37,7 +37,7 @@ class OpenCLPlugin(WorkerPlugin):
     name = PLUGIN_NAME
 
     def __init__(self, device: str | None = None, devices: Sequence[str] = (),
-                 engine: str = "opencl", h_budget_bytes: int = 256 << 20) -> None:
+                 engine: str = "auto", h_budget_bytes: int = 256 << 20) -> None:
         self.device = device
         self.devices = tuple(devices)
         self.engine_name = engine
@@ -79,10 +79,22 @@ class OpenCLPlugin(WorkerPlugin):
     def _open(self):
         from cpi_cl.engines import make_engine
 
-        if self.engine_name == "reference":
-            return make_engine("reference")
+        if self.engine_name in ("reference", "host"):
+            return make_engine(self.engine_name)
         from cpi_cl.opencl_runtime import create_runtime
 
+        if self.engine_name == "auto":
+            # a worker without a usable device refocuses on its host (the engine's
+            # device_choice says why), as one process would
+            try:
+                runtime = create_runtime(self.spec)
+            except DeviceError as exc:
+                if self.spec:  # a device the user named: its failure, not another engine
+                    raise
+                from cpi_cl.engines import host_fallback
+
+                return host_fallback(exc)
+            return make_engine("auto", runtime, h_budget_bytes=self.h_budget_bytes)
         return make_engine("opencl", create_runtime(self.spec),
                            h_budget_bytes=self.h_budget_bytes)
 
@@ -100,7 +112,7 @@ class OpenCLPlugin(WorkerPlugin):
         device could not be opened, as for refocusing: never another device instead."""
         if self.engine_name == "reference":
             return None
-        return self.get_engine().rt
+        return getattr(self.get_engine(), "rt", None)  # None: the host engine (no device)
 
     def dataset(self, path: str | os.PathLike, info: dict | None = None) -> Dataset:
         """The dataset at ``path``, read once while it is unchanged (chunks of one dataset on

@@ -41,10 +41,12 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     from cpi_cl.optics import RefocusPlan
     from cpi_cl.planes import PlaneLayout
 
-#: engine names accepted by :func:`make_engine` (and ``cpi-cl refocus --engine``)
-ENGINES = ("opencl", "reference")
+#: engine names accepted by :func:`make_engine` (and ``cpi-cl refocus --engine``); ``auto``
+#: is OpenCL when a device can build and run the kernels, else the host engine (issue 22)
+ENGINES = ("auto", "opencl", "host", "reference")
 
-__all__ = ["ENGINES", "Engine", "PreparedRefocus", "Stage1Partial", "make_engine"]
+__all__ = ["ENGINES", "Engine", "PreparedRefocus", "Stage1Partial", "host_fallback",
+           "make_engine"]
 
 
 @runtime_checkable
@@ -76,15 +78,37 @@ class Engine(Protocol):
                 progress: Callable[[int], None] | None = None) -> list[np.ndarray]: ...
 
 
-def make_engine(name: str = "opencl", runtime=None, **options) -> Engine:
-    """The engine called ``name``: ``opencl`` (default; ``runtime`` = a
-    :class:`cpi_cl.opencl_runtime.Runtime`, default the process-wide one; ``options`` as
-    :class:`~cpi_cl.engines.opencl.OpenCLEngine`: ``memory_budget``, ``h_budget_bytes``,
-    ``profile``...) or ``reference`` (NumPy float64 on the host, no options)."""
+def make_engine(name: str = "auto", runtime=None, **options) -> Engine:
+    """The engine called ``name``:
+
+    ``auto`` (default)
+        the OpenCL engine on the chosen device (``runtime``, else the process-wide one) when
+        that device builds the refocus kernels; otherwise, when the device was the ranking's
+        choice (not named by the user), with a :class:`RuntimeWarning` and the reason in its
+        ``device_choice()`` (every output's provenance), the host engine;
+    ``opencl``
+        the OpenCL engine, no fallback: a device that cannot build is a
+        :class:`~cpi_cl.errors.DeviceError` (exit code 3 in the CLI); ``options`` as
+        :class:`~cpi_cl.engines.opencl.OpenCLEngine` (``memory_budget``, ``h_budget_bytes``,
+        ``profile``...);
+    ``host``
+        NumPy/SciPy float32 on the host's cores (:class:`~cpi_cl.engines.host.HostEngine`;
+        ``memory_budget``, ``threads``); the OpenCL engine's results without OpenCL;
+    ``reference``
+        NumPy float64 on the host, slow: the yardstick of the tests (no options).
+    """
+    if name == "auto":
+        return _auto_engine(runtime, **options)
     if name == "opencl":
         from cpi_cl.engines.opencl import OpenCLEngine
 
         return OpenCLEngine(runtime, **options)
+    if name == "host":
+        from cpi_cl.engines.host import HostEngine
+
+        if runtime is not None:
+            raise CPIError("the host engine runs no OpenCL runtime")
+        return HostEngine(**_host_options(options))
     if name == "reference":
         from cpi_cl.engines.reference import ReferenceEngine
 
@@ -93,3 +117,51 @@ def make_engine(name: str = "opencl", runtime=None, **options) -> Engine:
             raise CPIError(f"the reference engine takes no options (got {unknown or 'runtime'})")
         return ReferenceEngine()
     raise CPIError(f"unknown engine {name!r}; choose one of {', '.join(ENGINES)}")
+
+
+#: options of the OpenCL engine that the host engine also takes
+_HOST_OPTIONS = ("memory_budget", "threads")
+
+
+def _host_options(options: dict) -> dict:
+    """The options that apply to the host engine (the OpenCL engine's device tuning, such as
+    ``h_budget_bytes`` or ``profile``, has no meaning there and is dropped)."""
+    return {k: v for k, v in options.items() if k in _HOST_OPTIONS}
+
+
+def _auto_engine(runtime=None, **options) -> Engine:
+    """OpenCL when the device can build and run the refocus kernels, else the host engine
+    with the reason (see :func:`make_engine`). A device named by the user (``PYOPENCL_CTX``,
+    or a runtime opened from a spec) is never replaced: its failure is the DeviceError."""
+    import os
+
+    from cpi_cl.errors import DeviceError
+
+    if runtime is not None:
+        named = runtime.choice.startswith("requested")
+    else:
+        named = bool(os.environ.get("PYOPENCL_CTX", "").strip())
+    try:
+        from cpi_cl.engines.opencl import OpenCLEngine
+
+        engine = OpenCLEngine(runtime, **{k: v for k, v in options.items() if k != "threads"})
+        engine.work_sizes()  # builds refocus.cl: a driver whose compiler fails says so here
+        return engine
+    except DeviceError as exc:
+        if named:
+            raise
+        return host_fallback(exc, **options)
+
+
+def host_fallback(error: Exception, **options) -> Engine:
+    """The host engine in place of an OpenCL engine that could not be made (``error``): a
+    :class:`RuntimeWarning`, and the reason in its ``device_choice()``."""
+    import warnings
+
+    from cpi_cl.engines.host import HostEngine
+
+    text = str(error).strip()
+    reason = text.splitlines()[0] if text else type(error).__name__
+    why = f"host engine: no OpenCL device could run the refocus kernels ({reason})"
+    warnings.warn(f"cpi-cl: {why}", RuntimeWarning, stacklevel=3)
+    return HostEngine(**_host_options(options), choice=why)
