@@ -13,7 +13,15 @@ each measurement runs in its own process with the implementation's default kerne
   ``benchmarks/run.py`` (aperture transform, correction on); best of 3 after a warm-up;
 * ``clm``: ``benchmarks/run.py``'s CLM case, Gamma (155, 155, 95, 95), 50 planes; best of 2;
 * ``product``: the correlation product ``M += XA^T XB`` at 1024 x 1024 pixels x 256 frames in
-  GFLOP/s (the calibration of ``--path measure``), with the host BLAS of the same process.
+  GFLOP/s (the calibration of ``--path measure``), with the host BLAS of the same process;
+* ``probe``: the device probe's rate (``cpi_cl/opencl_probe.py``), by which the default ranking
+  orders CPU runtimes, and its verdict: an implementation that cannot build here (the PyPI PoCL
+  on AMD Zen 5) is listed with the reason;
+* ``host``: the host engine (NumPy/SciPy, no OpenCL; what ``--engine auto`` falls back to) on
+  the same refocus cases, in the same run.
+
+Each refocus figure is the best warm call and the first call of a fresh process (kernel build
+or PoCL cache hit, first touches, the operator's host work): a user pays the first.
 """
 
 from __future__ import annotations
@@ -33,9 +41,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _refocus(shape, planes: int, model: str, pitch, z, repeats: int) -> dict:
+def _refocus(shape, planes: int, model: str, pitch, z, repeats: int,
+             engine_name: str = "opencl") -> dict:
     from cpi_cl.dataset import Dataset
-    from cpi_cl.engines.opencl import OpenCLEngine
+    from cpi_cl.engines import make_engine
     from cpi_cl.optics import ArbitraryPlanes, CorrelationLightFieldMicroscope, plan_from_model
     from cpi_cl.refocus import refocus_stack
 
@@ -44,21 +53,31 @@ def _refocus(shape, planes: int, model: str, pitch, z, repeats: int) -> dict:
     m = (ArbitraryPlanes(100.0, 210.0, 190.0) if model == "arbitrary"
          else CorrelationLightFieldMicroscope(30.0, 4.2, 0.32))
     plan = plan_from_model(m, np.linspace(*z, planes), transform="aperture")
-    engine = OpenCLEngine()
+    engine = make_engine(engine_name)
     first, best = first_and_best(lambda: refocus_stack(ds, plan, engine), repeats)
     engine.release()
-    return {"seconds": best, "first_call": first, "stage1": engine.stage1}
+    return {"seconds": best, "first_call": first, "stage1": getattr(engine, "stage1", "-")}
+
+
+REFOCUS_CASES = {
+    "48^4": ((48, 48, 48, 48), 50, "arbitrary", (0.2, 0.2), (185.0, 205.0), 3),
+    "clm": ((155, 155, 95, 95), 50, "clm", (0.013, 0.026), (28.0, 30.0), 2),
+}
 
 
 def worker(case: str) -> dict:
+    if case.startswith("host:"):  # the host engine: no OpenCL in this process
+        from cpi_cl.engines.host import HostEngine
+
+        out = {"device": HostEngine().device_description(), "host_path": "host"}
+        out.update(_refocus(*REFOCUS_CASES[case[5:]], engine_name="host"))
+        return out
     from cpi_cl.opencl_runtime import default_runtime
 
     rt = default_runtime()
     out = {"device": rt.describe(), "host_path": rt.host_path()}
-    if case == "48^4":
-        out.update(_refocus((48, 48, 48, 48), 50, "arbitrary", (0.2, 0.2), (185.0, 205.0), 3))
-    elif case == "clm":
-        out.update(_refocus((155, 155, 95, 95), 50, "clm", (0.013, 0.026), (28.0, 30.0), 2))
+    if case in REFOCUS_CASES:
+        out.update(_refocus(*REFOCUS_CASES[case]))
     elif case == "product":
         from cpi_cl.correlation.opencl_path import calibrate
 
@@ -66,9 +85,26 @@ def worker(case: str) -> dict:
     return out
 
 
+def _worker(case: str, env: dict, timeout: float) -> dict:
+    try:
+        proc = subprocess.run([sys.executable, __file__, "--worker", case], env=env,
+                              capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"skipped": f"over {timeout:.0f} s"}
+    if proc.returncode != 0:
+        return {"skipped": f"failed: {proc.stderr.strip().splitlines()[-1:]}"}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def run(impl: str, case: str, gpu_path: bool, timeout: float) -> dict:
     from tests.test_opencl_matrix import IMPLEMENTATIONS
 
+    if impl == "host":
+        if case == "product":
+            return {"skipped": "the host correlation is NumPy's BLAS (the last column)"}
+        if case == "probe":
+            return {"skipped": "no OpenCL device"}
+        return _worker(f"host:{case}", dict(os.environ), timeout)
     find, extra, hint = IMPLEMENTATIONS[impl]
     lib = find()
     if lib is None:
@@ -87,15 +123,12 @@ def run(impl: str, case: str, gpu_path: bool, timeout: float) -> dict:
         want = [d for d in devices if d["bundled"] == (impl == "pypi-pocl")]
         if not want:
             return {"skipped": "the library reports no device here"}
+        if not want[0]["usable"]:
+            return {"skipped": f"unusable here: {want[0]['probe']}"}
+        if case == "probe":
+            return {"gflops": want[0]["probe_gflops"], "verdict": want[0]["probe"]}
         env["PYOPENCL_CTX"] = want[0]["spec"]
-        try:
-            proc = subprocess.run([sys.executable, __file__, "--worker", case], env=env,
-                                  capture_output=True, text=True, cwd=ROOT, timeout=timeout)
-        except subprocess.TimeoutExpired:
-            return {"skipped": f"over {timeout:.0f} s"}
-    if proc.returncode != 0:
-        return {"skipped": f"failed: {proc.stderr.strip().splitlines()[-1:]}"}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+        return _worker(case, env, timeout)
 
 
 def better(new: dict, old: dict | None) -> bool:
@@ -104,6 +137,8 @@ def better(new: dict, old: dict | None) -> bool:
         return old is None
     if "seconds" in new:
         return new["seconds"] < old["seconds"]
+    if "gflops" in new:  # the probe: measured once per machine (cached), kept as found
+        return False
     return new["opencl_gflops"] > old["opencl_gflops"]
 
 
@@ -124,10 +159,10 @@ def main() -> int:
     if args.worker:
         print(json.dumps(worker(args.worker)))
         return 0
-    cases = ["48^4", "product"] + (["clm"] if args.clm else [])
+    cases = ["probe", "48^4", "product"] + (["clm"] if args.clm else [])
     rows: dict[str, dict] = {}
     for _ in range(max(1, args.rounds)):
-        for impl in args.only or list(IMPLEMENTATIONS):
+        for impl in args.only or [*IMPLEMENTATIONS, "host"]:
             row = rows.setdefault(impl, {})
             for case in cases:
                 if "skipped" in row.get(case, {}):
@@ -136,19 +171,23 @@ def main() -> int:
                 if better(got, row.get(case)):
                     row[case] = got
             print(impl, json.dumps(row), flush=True)
-    base = rows.get("pypi-pocl", {})
-    print(f"\n{'implementation':18} {'48^4 x 50 (s)':>14} {'vs PoCL':>8} {'CLM x 50 (s)':>13} "
-          f"{'product GFLOP/s':>16} {'host BLAS':>10}")
+    timed = [r for r in rows.values() if "seconds" in r.get("48^4", {})]
+    base = min(timed, key=lambda r: r["48^4"]["seconds"]) if timed else {}
+    print(f"\n{'implementation':18} {'probe GF/s':>10} {'48^4 x 50 (s)':>14} {'first':>7} "
+          f"{'vs best':>8} {'CLM x 50 (s)':>13} {'first':>7} {'product GFLOP/s':>16} "
+          f"{'host BLAS':>10}")
     for impl, r in rows.items():
-        def sec(case, r=r):
-            v = r.get(case, {}).get("seconds")
+        def sec(case, key="seconds", r=r):
+            v = r.get(case, {}).get(key)
             return "-" if v is None else f"{v:.3f}"
 
         rel = (f"{r['48^4']['seconds'] / base['48^4']['seconds']:.2f}x"
-               if "seconds" in r["48^4"] and "seconds" in base.get("48^4", {}) else "-")
-        prod = r["product"]
-        print(f"{impl:18} {sec('48^4'):>14} {rel:>8} {sec('clm'):>13} "
-              f"{prod.get('opencl_gflops', '-'):>16} {prod.get('numpy_gflops', '-'):>10}")
+               if "seconds" in r["48^4"] and base else "-")
+        prod, probe = r.get("product", {}), r.get("probe", {}).get("gflops")
+        print(f"{impl:18} {'-' if probe is None else f'{probe:.1f}':>10} {sec('48^4'):>14} "
+              f"{sec('48^4', 'first_call'):>7} {rel:>8} {sec('clm'):>13} "
+              f"{sec('clm', 'first_call'):>7} {prod.get('opencl_gflops', '-'):>16} "
+              f"{prod.get('numpy_gflops', '-'):>10}")
         for case, v in r.items():
             if "skipped" in v:
                 print(f"    {case}: skipped ({v['skipped']})")
