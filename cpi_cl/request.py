@@ -36,6 +36,7 @@ from typing import Any, Union
 
 from cpi_cl.errors import CPIError
 from cpi_cl.optics import (
+    MAX_PLANES,
     MODELS,
     ExplicitCoefficients,
     Orientation,
@@ -179,10 +180,14 @@ class RefocusRequest:
             raise InputError(INVALID_PARAMETER,
                              f"{self._name('z_range')} is (start, stop, step), got {list(zr)}")
         start, stop, step = (self._number("z_range", v) for v in zr)
+        shown = (f"--z-range {start} {stop} {step}" if self.style == "args"
+                 else f"z_range {[start, stop, step]}")
         if step == 0 or (stop - start) / step < 0:
-            shown = (f"--z-range {start} {stop} {step}" if self.style == "args"
-                     else f"z_range {[start, stop, step]}")
             raise InputError(NO_VALID_PLANE, f"{shown} gives no planes")
+        if not math.isfinite((stop - start) / step):
+            # a subnormal step, or a span past the float range: more planes than any count
+            raise InputError(INVALID_PARAMETER, f"{shown} gives more planes than can be "
+                             f"counted; the limit is {MAX_PLANES}")
         self._checked(lambda n: check_plane_count(n, f"planes from {self._name('z_range')}"),
                       _range_count(start, stop, step))
         return start, stop, step

@@ -599,6 +599,8 @@ def test_json_body_abuse(env):
     for name, zr, allowed in (("step 0", [190, 195, 0], {400}),
                               ("backwards", [195, 190, 1], {400}),
                               ("10^12 planes", [0, 1e9, 1e-3], {400, 422}),
+                              ("subnormal step", [189, 190, 5e-324], {400, 422}),
+                              ("span past the float range", [-1e308, 1e308, 1], {400, 422}),
                               ("nan step", [190, 195, "@@"], {422})):
         body = json.dumps(_with(z_only, "z_range", zr)).encode().replace(b'"@@"', b"NaN")
         t.record(cat, f"z_range {name}", _post_job(env, body), allowed=allowed)

@@ -259,6 +259,11 @@ def test_the_rules_are_the_same_from_every_entry_point(tmp_path):
          "invalid-parameter", f"the limit is {MAX_PLANES}"),
         (["--z-range", "5", "1", "1"], {"z_range": [5.0, 1.0, 1.0]}, "no-valid-plane",
          "gives no planes"),
+        # a subnormal step and a span past the float range: (stop - start) / step is inf
+        (["--z-range", "189", "190", "5e-324"], {"z_range": [189.0, 190.0, 5e-324]},
+         "invalid-parameter", f"the limit is {MAX_PLANES}"),
+        (["--z-range", "0", "1e308", "1e-10"], {"z_range": [0.0, 1e308, 1e-10]},
+         "invalid-parameter", f"the limit is {MAX_PLANES}"),
         (["--z", "1", "--z-range", "1", "2", "1"], {"z": [1.0], "z_range": [1.0, 2.0, 1.0]},
          "invalid-parameter", "not both"),
         ([], {}, "invalid-parameter", "give the planes"),
