@@ -75,8 +75,17 @@ def _require_tus(request: Request) -> None:
                       headers={"Tus-Version": TUS_VERSION})
 
 
+def _header(request: Request, name: str) -> str | None:
+    """The one value of header ``name`` (None when absent). A tus header given twice is a 400:
+    taking the first, as the parser does, would let two readers of one request disagree."""
+    values = request.headers.getlist(name)
+    if len(values) > 1:
+        raise Problem(400, "invalid-header", f"{name} is given {len(values)} times")
+    return values[0] if values else None
+
+
 def _int_header(request: Request, name: str) -> int | None:
-    raw = request.headers.get(name)
+    raw = _header(request, name)
     if raw is None:
         return None
     if not _DECIMAL.fullmatch(raw):
@@ -167,7 +176,7 @@ def create(request: Request, who: Caller) -> Response:
         raise Problem(413, "upload-too-large",
                       f"Upload-Length {length} exceeds the maximum of {s.max_upload_bytes} bytes",
                       max_bytes=s.max_upload_bytes)
-    raw_meta = request.headers.get("upload-metadata")
+    raw_meta = _header(request, "upload-metadata")
     meta = parse_metadata(raw_meta)
     filename = display_name(meta.get("filename") or "")
     if not filename:
@@ -233,7 +242,7 @@ def terminate(upload_id: str, request: Request, who: Caller) -> Response:
 
 
 def _checksum(request: Request):
-    raw = request.headers.get("upload-checksum")
+    raw = _header(request, "upload-checksum")
     if raw is None:
         return None
     alg, _, value = raw.strip().partition(" ")

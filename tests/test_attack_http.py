@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import json
 import os
 import resource
 import socket
@@ -380,3 +381,43 @@ def test_problem_details_never_show_the_servers_folders(tmp_path):
         for r in answers:
             assert r.status_code < 500, r.text
             assert str(data) not in r.text and os.path.realpath(data) not in r.text, r.text
+
+
+# -- security probe (issue 25): a tus header given twice -----------------------------------------
+def test_a_tus_header_given_twice_is_refused(tmp_path):
+    """Two ``Upload-Length`` (or ``Upload-Metadata``) lines in one request: a 400 problem,
+    not the first value taken."""
+    import http.client
+    from urllib.parse import urlsplit
+
+    data = tmp_path / "data"
+    tok = make_token(data, "ana")
+    meta = "filename " + base64.b64encode(b"g.npz").decode()
+    with Server(data, workers=0) as srv:
+        host = urlsplit(srv.url)
+
+        def create(headers: list[tuple[str, str]]) -> tuple[int, dict]:
+            conn = http.client.HTTPConnection(host.hostname, host.port, timeout=30)
+            try:
+                conn.putrequest("POST", "/uploads")
+                for k, v in [*TUS.items(), *auth(tok).items(), ("Content-Length", "0"),
+                             *headers]:
+                    conn.putheader(k, v)
+                conn.endheaders()
+                r = conn.getresponse()
+                body = r.read()
+                return r.status, json.loads(body) if body else {}
+            finally:
+                conn.close()
+
+        for twice in ([("Upload-Length", "10"), ("Upload-Length", "99999")],
+                      [("Upload-Length", "10"), ("Upload-Length", "10")]):
+            status, problem = create([*twice, ("Upload-Metadata", meta)])
+            assert status == 400 and problem["type"].endswith("invalid-header"), problem
+            assert "given 2 times" in problem["detail"]
+        status, problem = create([("Upload-Length", "10"), ("Upload-Metadata", meta),
+                                  ("Upload-Metadata", "filename " + base64.b64encode(
+                                      b"other.h5").decode())])
+        assert status == 400 and "upload-metadata is given 2 times" in problem["detail"], problem
+        status, _ = create([("Upload-Length", "10"), ("Upload-Metadata", meta)])
+        assert status == 201  # the same request with each header once is created
