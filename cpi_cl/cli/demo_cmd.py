@@ -7,12 +7,13 @@ import json
 import time
 from pathlib import Path
 
+from cpi_cl.cli.options import add_engine_option
 from cpi_cl.cli.progress import plane_progress
 from cpi_cl.dataset import save_dataset_npz
 from cpi_cl.demo import demo_dataset, demo_plan
 from cpi_cl.errors import CPIError
 from cpi_cl.outputs import write_stack
-from cpi_cl.refocus import ENGINES, refocus_stack
+from cpi_cl.refocus import refocus_stack
 from cpi_cl.volumes.previews import write_previews
 
 
@@ -20,13 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="simulate a CPI scene, refocus a stack, write it out")
     p.add_argument("--out", default="cpi-cl-demo", help="output folder (default: cpi-cl-demo)")
     p.add_argument("--size", type=int, default=48, help="pixels per detector side (default 48)")
-    p.add_argument("--engine", choices=ENGINES, default="auto",
-                   help="auto (default): float32 on the OpenCL device (PYOPENCL_CTX or the "
-                        "best usable one), or on the host engine when no device can run the "
-                        "kernels (a warning, and the reason in the output's device_choice); "
-                        "opencl: the device or an error (exit 3); host: NumPy/SciPy float32 "
-                        "on the host's cores; reference: NumPy float64, slow, the ground "
-                        "truth of the tests")
+    add_engine_option(p)
     p.add_argument("--json", action="store_true")
     p.add_argument("--service", action="store_true",
                    help="run the job through an embedded cpi-cl service (upload, submit, EXR)")

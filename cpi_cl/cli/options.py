@@ -88,6 +88,19 @@ def add_unit_option(p, help_text: str) -> None:
                    help=help_text + " (mm, um or µm or micron, nm, m, cm)")
 
 
+def add_engine_option(p: argparse.ArgumentParser) -> None:
+    """``--engine`` (:data:`cpi_cl.engines.ENGINES`, default ``auto``)."""
+    from cpi_cl.engines import ENGINES
+
+    p.add_argument("--engine", choices=ENGINES, default="auto",
+                   help="auto (default): float32 on the OpenCL device (PYOPENCL_CTX or the "
+                        "best usable one), or on the host engine when no device can run the "
+                        "kernels (a warning, and the reason in the output's device_choice); "
+                        "opencl: the device or an error (exit 3); host: NumPy/SciPy float32 "
+                        "on the host's cores; reference: NumPy float64, slow, the ground "
+                        "truth of the tests")
+
+
 def add_model_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("optics model")
     g.add_argument(

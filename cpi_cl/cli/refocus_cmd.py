@@ -6,11 +6,17 @@ import argparse
 import json
 import time
 
-from cpi_cl.cli.options import add_model_options, add_plane_options, add_unit_option, plan_from_args
+from cpi_cl.cli.options import (
+    add_engine_option,
+    add_model_options,
+    add_plane_options,
+    add_unit_option,
+    plan_from_args,
+)
 from cpi_cl.cli.progress import plane_progress
 from cpi_cl.dataset import load_dataset
 from cpi_cl.outputs import output_format, write_stack
-from cpi_cl.refocus import ENGINES, make_engine, refocus_stack
+from cpi_cl.refocus import make_engine, refocus_stack
 from cpi_cl.units import symbol
 
 
@@ -35,13 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="how Gamma is sampled at the refocused detector coordinates: "
                         "linear (default: the two pixel centres around, weights 1-w "
                         "and w, per axis) or nearest (the closest pixel centre)")
-    p.add_argument("--engine", choices=ENGINES, default="auto",
-                   help="auto (default): float32 on the OpenCL device (PYOPENCL_CTX or the "
-                        "best usable one), or on the host engine when no device can run the "
-                        "kernels (a warning, and the reason in the output's device_choice); "
-                        "opencl: the device or an error (exit 3); host: NumPy/SciPy float32 "
-                        "on the host's cores; reference: NumPy float64, slow, the ground "
-                        "truth of the tests")
+    add_engine_option(p)
     p.add_argument("--memory-budget", metavar="SIZE",
                    help="bytes the refocus may allocate, host and device together, e.g. 512M, "
                         "4G (as correlate's flag); a Gamma larger than fits is streamed through "

@@ -41,10 +41,10 @@ from cpi_cl.engines.opencl import (
     _Reader,
     _releaser,
     execution_order,
+    settled_digest,
     slab_bounds,
 )
-from cpi_cl.engines.partial import Stage1Partial
-from cpi_cl.errors import CPIError
+from cpi_cl.engines.partial import Stage1Partial, slab_rows
 from cpi_cl.optics import RefocusPlan
 from cpi_cl.pages import release_pages
 from cpi_cl.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask, plan_layouts
@@ -509,13 +509,7 @@ class HostOperator:
                 for img, part in zip(images, self._slab_2d(raw, a0), strict=True):
                     img += part
         images = [np.asarray(img, np.float32) for img in self._correct(images)]
-        if hasher is not None:
-            self.last_sha256 = hasher.hexdigest()
-            record = getattr(gamma, "record_sha256", None)
-            if callable(record):
-                record(self.last_sha256)
-        elif known is not None:
-            self.last_sha256 = known
+        self.last_sha256 = settled_digest(gamma, hasher, known)
         if progress is not None:
             for p in range(len(images)):
                 progress(p + 1)
@@ -526,12 +520,7 @@ class HostOperator:
         along axis 0 alone (float64): add the partials of disjoint slabs covering axis 0, then
         :meth:`finish`."""
         g = np.asarray(gamma_slab)
-        a0, n = int(start), int(g.shape[0]) if g.ndim else 0
-        if g.shape[1:] != self.shape[1:] or a0 < 0 or a0 + n > self.shape[0] or n < 1:
-            raise CPIError(f"a slab of shape {g.shape} at row {a0} is not part of gamma of "
-                           f"shape {self.shape}")
-        rows = np.zeros(self.shape[0], np.int64)
-        rows[a0 : a0 + n] = 1
+        a0, rows = int(start), slab_rows(self.shape, g.shape, start)
         if self.four_d:
             acc = self._new_acc()
             self._add_slab_4d(g, a0, acc)

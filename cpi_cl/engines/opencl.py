@@ -20,7 +20,7 @@ import numpy as np
 from cpi_cl.dataset import Dataset
 from cpi_cl.engines.budget import MemoryPlan, default_memory_budget
 from cpi_cl.engines.kernel_args import ContractPairsArgs, ContractPairsLanesArgs, GatherRowsArgs
-from cpi_cl.engines.partial import Stage1Partial
+from cpi_cl.engines.partial import Stage1Partial, slab_rows
 from cpi_cl.errors import CPIError, DeviceError, ResourceLimitError
 from cpi_cl.geometry import DetectorAxis
 from cpi_cl.opencl_runtime import Runtime, default_runtime
@@ -546,6 +546,19 @@ class _DeviceErrors:
         raise DeviceError(f"OpenCL failure on {self.rt.describe()}: {exc}") from exc
 
 
+def settled_digest(gamma, hasher, known: str | None) -> str | None:
+    """The SHA-256 of Gamma after an apply: the hash of what it read (``hasher``, handed to a
+    lazy Gamma's ``record_sha256`` so its file need not be hashed again), else the digest
+    already ``known`` (None when neither)."""
+    if hasher is None:
+        return known
+    digest = hasher.hexdigest()
+    record = getattr(gamma, "record_sha256", None)
+    if callable(record):
+        record(digest)
+    return digest
+
+
 class _Reader:
     """Reads slabs of Gamma in a thread, one ahead of the consumer: :meth:`get` hands back
     slab ``s`` (reading and dropping any listed before it, e.g. slabs no plane needs that are
@@ -1062,13 +1075,7 @@ class OpenCLOperator:
                 images = self._apply_4d_in_core(gamma, progress, hasher)
             else:
                 images = self._apply_4d_slabs(gamma, progress, hasher)
-        if hasher is not None:
-            self.last_sha256 = hasher.hexdigest()
-            record = getattr(gamma, "record_sha256", None)
-            if callable(record):
-                record(self.last_sha256)
-        elif known is not None:
-            self.last_sha256 = known
+        self.last_sha256 = settled_digest(gamma, hasher, known)
         return images
 
     def _read_sequence(self) -> list[int]:
@@ -1299,12 +1306,7 @@ class OpenCLOperator:
         along axis 0 alone (float64): add the partials of disjoint slabs covering axis 0, then
         :meth:`finish`."""
         g = np.ascontiguousarray(gamma_slab, dtype=np.float32)
-        a0, n = int(start), int(g.shape[0]) if g.ndim else 0
-        if g.shape[1:] != self.shape[1:] or a0 < 0 or a0 + n > self.shape[0] or n < 1:
-            raise CPIError(f"a slab of shape {g.shape} at row {a0} is not part of gamma of "
-                           f"shape {self.shape}")
-        rows = np.zeros(self.shape[0], np.int64)
-        rows[a0 : a0 + n] = 1
+        a0, rows = int(start), slab_rows(self.shape, g.shape, start)
         with _DeviceErrors(self.rt):
             images = self._partial_4d(g, a0) if self.four_d else self._partial_2d(g, a0)
         return Stage1Partial([img.astype(np.float64) for img in images], rows)

@@ -9,6 +9,19 @@ import numpy as np
 from cpi_cl.errors import CPIError
 
 
+def slab_rows(shape: tuple[int, ...], slab_shape: tuple[int, ...], start: int) -> np.ndarray:
+    """The :attr:`Stage1Partial.rows` of a slab of shape ``slab_shape`` at row ``start`` of a
+    Gamma of shape ``shape`` (1 on its rows of axis 0, 0 elsewhere); CPIError when the slab is
+    not part of that Gamma."""
+    a0, n = int(start), int(slab_shape[0]) if len(slab_shape) else 0
+    if tuple(slab_shape[1:]) != tuple(shape[1:]) or a0 < 0 or a0 + n > shape[0] or n < 1:
+        raise CPIError(f"a slab of shape {tuple(slab_shape)} at row {a0} is not part of gamma "
+                       f"of shape {tuple(shape)}")
+    rows = np.zeros(shape[0], np.int64)
+    rows[a0 : a0 + n] = 1
+    return rows
+
+
 @dataclass
 class Stage1Partial:
     """The refocused images of the rows of Gamma seen so far, before the correction.
