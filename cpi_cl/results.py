@@ -8,7 +8,9 @@ depth map and the overviews are listed in the manifest's ``derived`` table and w
 ``stack.exr`` by :func:`derive` when first asked for, once (a lock per results folder), each
 atomically with its size and sha256 in a sidecar under ``.derived/``. A job's first results are
 ready after the refocus and two fast writers (the eager writers took 2-3 s for a 51-plane stack,
-twice the refocus, issue 13), and a server stores the formats its users download.
+twice the refocus, issue 13), and a server stores the formats its users download. Every file
+here goes through :mod:`cpi_cl.atomic`: complete and durable under its final name before the
+manifest or a sidecar lists it, never half written.
 
 Written by the service's worker and by the Dask tasks alike; no HTTP here (the service serves
 the folder: :mod:`server.jobs`)."""
@@ -17,12 +19,11 @@ from __future__ import annotations
 
 import fcntl
 import json
-import os
-import shutil
 import zipfile
 from pathlib import Path
 
 from cpi_cl import formats
+from cpi_cl.atomic import atomic_path, atomic_write_text, replace_many, scratch_directory
 from cpi_cl.hashing import sha256_file
 from cpi_cl.outputs import write_stack
 from cpi_cl.stack import Stack
@@ -66,14 +67,13 @@ def _write_previews(stack: Stack, folder: Path) -> None:
     (:func:`_preview_entries`, :func:`_extras`)."""
     from cpi_cl.volumes.previews import write_previews
 
-    tmp = folder / "previews.tmp"
-    write_previews(stack, tmp, overwrite=True)
-    for k, entry in enumerate(_preview_entries(stack)[0]):
-        os.replace(tmp / "planes" / f"z{k:04d}.png", folder / entry["name"])
-    for extra in _extras(stack):
-        if (tmp / extra).exists():
-            os.replace(tmp / extra, folder / extra)
-    shutil.rmtree(tmp, ignore_errors=True)
+    with scratch_directory(folder / PREVIEWS) as tmp:
+        write_previews(stack, tmp, overwrite=True)  # each file written durably
+        moves = [(tmp / "planes" / f"z{k:04d}.png", folder / entry["name"])
+                 for k, entry in enumerate(_preview_entries(stack)[0])]
+        moves += [(tmp / extra, folder / extra) for extra in _extras(stack)
+                  if (tmp / extra).exists()]
+        replace_many(moves)
 
 
 # --- writing a job's results -----------------------------------------------------------------
@@ -119,7 +119,7 @@ def write_results(stack: Stack, folder: Path) -> dict:
         "depth": depth,
         "meta": {k: str(v) for k, v in stack.meta.items()},
     }
-    (folder / MANIFEST).write_text(json.dumps(manifest))
+    atomic_write_text(folder / MANIFEST, json.dumps(manifest))
     return manifest
 
 
@@ -186,9 +186,7 @@ def derive(folder: Path, manifest: dict, name: str) -> dict:
             if path.is_file():
                 record = {"bytes": path.stat().st_size, "sha256": sha256_file(path),
                           "type": manifest["derived"][n]["type"]}
-                tmp = side / f".{n}.json.tmp"
-                tmp.write_text(json.dumps(record))
-                os.replace(tmp, side / f"{n}.json")
+                atomic_write_text(side / f"{n}.json", json.dumps(record))
     meta = derived_meta(folder, name)
     if meta is None:
         raise FileNotFoundError(f"{name} was not written from {SOURCE}")
@@ -200,10 +198,10 @@ def _write_format(stack: Stack, folder: Path, fmt: str) -> None:
     folder, zipped, the folder removed)."""
     name = FORMATS[fmt][0]
     if formats.FORMATS[fmt].zipped:
-        store = folder / name.removesuffix(".zip")
-        write_stack(store, stack, overwrite=True)
-        _zip_folder(store, folder / name)
-        shutil.rmtree(store, ignore_errors=True)
+        with scratch_directory(folder / name) as tmp:
+            store = tmp / name.removesuffix(".zip")
+            write_stack(store, stack, overwrite=True)
+            _zip_folder(store, folder / name)
     else:
         write_stack(folder / name, stack, overwrite=True)
 
@@ -211,8 +209,9 @@ def _write_format(stack: Stack, folder: Path, fmt: str) -> None:
 def _zip_folder(src: Path, dest: Path) -> None:
     """Zip the Zarr store ``src`` with its root group at the zip's root (``.zgroup``,
     ``.zattrs``, ``0/.zarray``...), uncompressed (the chunks are compressed already), so that
-    ``zarr.storage.ZipStore(dest, mode="r")`` opens it as it is."""
-    with zipfile.ZipFile(dest, "w", compression=zipfile.ZIP_STORED) as zf:
+    ``zarr.storage.ZipStore(dest, mode="r")`` opens it as it is. Written atomically."""
+    with atomic_path(dest, overwrite=True) as tmp, \
+            zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
         for p in sorted(src.rglob("*")):
             if p.is_file():
                 zf.write(p, p.relative_to(src).as_posix())

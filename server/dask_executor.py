@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import shutil
 import threading
 import time
@@ -31,6 +30,7 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cpi_cl import atomic
 from cpi_cl.errors import CPIError
 from server import logs
 from server.config import Settings
@@ -306,7 +306,7 @@ class DaskExecutor:
         def commit() -> None:
             if results.exists():
                 shutil.rmtree(results)
-            os.replace(run.folder, results)
+            atomic.replace(run.folder, results)  # durable before the store says successful
 
         self.runs.pop(run.id, None)
         if store.finish(run.id, run.attempt, self.id, "successful", results=manifest,

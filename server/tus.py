@@ -31,6 +31,7 @@ import anyio
 from fastapi import APIRouter, Request, Response
 from starlette.requests import ClientDisconnect
 
+from cpi_cl import atomic
 from cpi_cl.dataset_files import (
     check_metadata,
     display_name,
@@ -469,7 +470,7 @@ def finalize(app, up: dict) -> None:
     info = _validate(app, up, src, ext, meta["extra"])
     folder.mkdir(parents=True, exist_ok=True)
     if src != final:
-        os.replace(src, final)
+        atomic.replace(src, final)  # the bytes were fsynced per PATCH; now the name is too
     outcome = store.register_upload({
         "id": up["id"], "user": up["user"], "kind": up["kind"], "filename": up["filename"],
         "path": str(final), "source": "upload", "bytes": up["length"], "sha256": digest,

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cpi_cl.atomic import replace_many
 from cpi_cl.dataset_files import frame_parameters, load_frames, load_gamma
 from cpi_cl.errors import CPIError
 from cpi_cl.refocus import make_engine
@@ -195,10 +196,12 @@ class Worker:
             replaced = folder.parent / f"replaced-{attempt}"
 
             def commit() -> None:
-                # renames only: this runs under the store's write lock
+                # renames only (and one fsync of the job folder, so that the results are on
+                # disk before the store says successful): this runs under the store's write lock
+                moves: list[tuple[Path, Path]] = []
                 if results.exists():  # left by an attempt that crashed inside finish()
-                    os.replace(results, replaced)
-                os.replace(folder, results)
+                    moves.append((results, replaced))
+                replace_many([*moves, (folder, results)])
 
             if self.store.finish(jid, attempt, self.id, "successful", results=manifest,
                                  message=f"{len(stack)} planes", commit_files=commit):

@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cpi_cl.atomic import atomic_path
 from cpi_cl.correlation.layout import DetectorLayout
 from cpi_cl.errors import CPIError
 
@@ -131,7 +132,9 @@ def frame_sums_range(job: TileJob, f0: int, f1: int) -> dict:
     """The whole ROIs' per-frame sums of frames ``f0:f1`` (the buckets ``S_A``, ``S_B`` of a
     differential Gamma, float64, binned as the layouts bin), saved as a ``[2, f1 - f0]`` ``.npy``
     in the scratch folder; returns ``{"sums": path, "start": f0, "stop": f1}`` (reused when
-    already there: safe to rerun)."""
+    already there: safe to rerun). The file is written through :func:`cpi_cl.atomic.atomic_path`:
+    concurrent attempts of the task each write their own temporary, and the file is always one
+    attempt's whole output."""
     out = _p(job, str(Path(job.scratch) / f"sums-frames-{f0:09d}-{f1:09d}.npy"))
     if out.is_file():
         try:
@@ -155,10 +158,8 @@ def frame_sums_range(job: TileJob, f0: int, f1: int) -> dict:
         sa.release(k0, k1)
         if not same:
             sb.release(k0, k1)
-    tmp = out.with_name(out.name + ".part")
-    with open(tmp, "wb") as fh:
+    with atomic_path(out, overwrite=True) as tmp, open(tmp, "wb") as fh:
         np.save(fh, sums)
-    os.replace(tmp, out)
     return {"sums": str(out), "start": f0, "stop": f1, "reused": False}
 
 
@@ -207,7 +208,9 @@ def correlate_tile_range(job: TileJob, tile: tuple[int, int, int, int], f0: int,
 
 def finish_tile(job: TileJob, tile: tuple[int, int, int, int], parts: Sequence[dict]) -> dict:
     """Merge a tile's frame ranges in frame order, finalise its Gamma (saved as ``.npy`` in the
-    scratch folder); returns the tile's diagnostics (per-detector arrays, not Gamma)."""
+    scratch folder); returns the tile's diagnostics (per-detector arrays, not Gamma). Safe to
+    run twice at once (a retry, a speculative copy): each attempt writes its own temporary
+    (:func:`cpi_cl.atomic.atomic_path`) and the tile file is always one attempt's whole output."""
     from cpi_cl.correlation.partial import finalize_partial, merge_partial_files
 
     la, lb = tile_layouts(job, tile)
@@ -218,10 +221,8 @@ def finish_tile(job: TileJob, tile: tuple[int, int, int, int], parts: Sequence[d
     res = finalize_partial(merged, la, lb, kappa=job.kappa, quantity=job.quantity,
                            differential=job.differential)
     out = _p(job, str(Path(job.scratch) / f"{_tile_name(tile)}.npy"))
-    tmp = out.with_name(out.name + ".part")
-    with open(tmp, "wb") as fh:
+    with atomic_path(out, overwrite=True) as tmp, open(tmp, "wb") as fh:
         np.save(fh, np.ascontiguousarray(res.gamma, dtype=np.float32))
-    os.replace(tmp, out)
     return {"tile": tuple(tile), "gamma": str(out), "mean_a": res.mean_a, "mean_b": res.mean_b,
             "ghost_a": res.pseudo_ghost_a, "ghost_b": res.pseudo_ghost_b,
             "frame_sums_a": res.frame_sums_a, "frame_sums_b": res.frame_sums_b,
@@ -235,7 +236,6 @@ def assemble_tiles(job: TileJob, tiles: Sequence[dict], stats: dict) -> dict:
     folder; returns a summary."""
     import h5py
 
-    from cpi_cl.atomic import atomic_path
     from cpi_cl.correlation.correlator import CorrelationResult
     from cpi_cl.correlation.h5file import gamma_chunks, write_h5_metadata
     from cpi_cl.units import parse_unit
