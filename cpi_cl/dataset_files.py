@@ -36,6 +36,7 @@ from cpi_cl.safeio import (
     nbytes,
     npy_file_header,
     strip_path,
+    tiff_pages,
 )
 from cpi_cl.units import UNKNOWN, parse_unit
 
@@ -276,27 +277,14 @@ def _inspect_zarr(path: Path, max_bytes: int | None, *, zipped: bool = True) -> 
 
 
 def _inspect_tif(path: Path, max_bytes: int | None) -> dict:
-    """Uncompressed TIFF pages only: a compressed strip is inflated by tifffile without a bound
-    (zlib.decompress), so its memory would not follow from the declared sizes."""
+    """Uncompressed TIFF pages only (:func:`~cpi_cl.safeio.tiff_pages`), holding at least the
+    bytes the series declares."""
     try:
         import tifffile
     except ImportError as exc:  # pragma: no cover - optional dependency
         raise DatasetError("TIFF frames need the tifffile package on the server") from exc
-    size = path.stat().st_size
     with tifffile.TiffFile(path) as tf:
-        stored = 0
-        for page in tf.pages:
-            key = page.keyframe
-            if key.compression != 1 or page.compression != 1:
-                raise DatasetError("TIFF frames must be stored uncompressed (or send a .npy "
-                                   "[t, y, x] stack)")
-            for off, count in zip(page.dataoffsets, page.databytecounts, strict=True):
-                if off + count > size:
-                    raise DatasetError(
-                        f"the TIFF header places {count} bytes at offset {off}, past the end of "
-                        f"the {size}-byte file"
-                    )
-                stored += count
+        stored = tiff_pages(tf, path.stat().st_size)
         series = tf.series[0]
         dtype = np.dtype(series.dtype)
         check_real("the frames", dtype)

@@ -6,9 +6,9 @@ rechunk``), never to read untrusted ones, so that every byte decoded goes throug
 
 - the store: a directory whose files are all regular files below its root (no symbolic link is
   followed, no key leaves the root: keys are built here from integer chunk indices, never taken
-  from the metadata), or a zip whose members are stored or deflated (unencrypted, declared sizes
-  possible for the compressed bytes, no duplicate names); metadata documents ``zarr.json`` of at
-  most :data:`MAX_JSON_BYTES`;
+  from the metadata), or a zip checked by :func:`cpi_cl.safeio.open_zip` (the same zip checks
+  as an ``.npz``), without duplicate names; metadata documents ``zarr.json`` of at most
+  :data:`MAX_JSON_BYTES`;
 - the array metadata: ``zarr_format`` 3, ``node_type`` ``array``, a real numeric
   ``data_type``, a ``regular`` chunk grid, the ``default`` or ``v2`` chunk key encoding with
   separator ``/`` or ``.``, no storage transformers, and codecs limited to
@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl.errors import DatasetError
-from cpi_cl.safeio import DEFLATE_MAX_RATIO, MAX_CHUNKS, check_limit, check_small, nbytes
+from cpi_cl.safeio import MAX_CHUNKS, check_limit, check_small, nbytes, open_zip
 
 MAX_JSON_BYTES = 1 << 20
 MAX_CHUNK_BYTES = 256 << 20  #: decoded bytes of one chunk (what one read holds besides the slab)
@@ -152,40 +152,13 @@ class ZipStore(_Store):
 
     def __init__(self, path: Path) -> None:
         self.name = Path(path).name
-        size = os.stat(path).st_size
-        try:
-            self._zip = zipfile.ZipFile(path)
-        except zipfile.BadZipFile as exc:
-            raise DatasetError(f"{self.name}: not a valid zip file ({exc})") from exc
-        try:
-            infos = self._zip.infolist()
-            if len(infos) > MAX_ZIP_ENTRIES:
-                raise DatasetError(f"{self.name}: {len(infos)} zip members (at most "
-                                   f"{MAX_ZIP_ENTRIES})")
-            self._members: dict[str, zipfile.ZipInfo] = {}
-            for zi in infos:
-                if zi.filename in self._members:
-                    raise DatasetError(f"{self.name}: two zip members named {zi.filename!r}")
-                if zi.flag_bits & 0x1:
-                    raise DatasetError(f"{self.name}: member {zi.filename!r} is encrypted")
-                if zi.header_offset + zi.compress_size > size:
-                    raise DatasetError(f"{self.name}: member {zi.filename!r} lies past the end "
-                                       "of the file")
-                if zi.compress_type == zipfile.ZIP_STORED:
-                    if zi.file_size != zi.compress_size:
-                        raise DatasetError(f"{self.name}: stored member {zi.filename!r} "
-                                           "declares two sizes")
-                elif zi.compress_type == zipfile.ZIP_DEFLATED:
-                    if zi.file_size > DEFLATE_MAX_RATIO * zi.compress_size + 64:
-                        raise DatasetError(f"{self.name}: member {zi.filename!r} declares an "
-                                           "impossible deflate ratio")
-                else:
-                    raise DatasetError(f"{self.name}: member {zi.filename!r} uses zip "
-                                       f"compression {zi.compress_type} (stored or deflate)")
-                self._members[zi.filename] = zi
-        except BaseException:
-            self._zip.close()
-            raise
+        self._zip, infos = open_zip(path, f"the Zarr zip {self.name}", MAX_ZIP_ENTRIES)
+        self._members: dict[str, zipfile.ZipInfo] = {}
+        for zi in infos:
+            if zi.filename in self._members:
+                self._zip.close()
+                raise DatasetError(f"{self.name}: two zip members named {zi.filename!r}")
+            self._members[zi.filename] = zi
 
     def size(self, key: str) -> int | None:
         zi = self._members.get(key)

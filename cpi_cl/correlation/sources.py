@@ -6,15 +6,25 @@ counts in any unit. Storage dtypes: ``uint8``, ``uint16``, ``float32`` (either b
 byte, most significant bit first (``np.packbits`` order, TIFF ``FillOrder=1``), each row padded to
 a whole byte.
 
-Readers (all stream: memory is bounded by the chunk asked for, not by the file):
+Readers (all stream: memory is bounded by the chunk asked for, not by the file). Frame files
+are untrusted like datasets: every container is opened and checked by :mod:`cpi_cl.safeio`,
+the same code the dataset readers use, and a refusal is a :class:`FramesError`:
 
-* ``.npy`` -- memory-mapped; the header is checked against the file size; never ``allow_pickle``.
+* ``.npy`` -- memory-mapped; the header must declare exactly the bytes that follow it; never
+  ``allow_pickle``.
 * ``.npz`` -- member ``KEY`` (``file.npz::KEY``, or the only member, or ``frames``): memory-mapped
-  when stored uncompressed, read sequentially when deflated.
+  when stored uncompressed, read sequentially when deflated; the zip's directory and the
+  member's header checked first (:class:`~cpi_cl.safeio.NpzReader`).
 * HDF5 (``.h5``, ``.hdf5``, ``.nxs``) -- dataset ``file.h5::/path`` (or the only 2D/3D dataset,
-  or ``frames``); unallocated chunks (which HDF5 would read as fill values) are an error.
-* multi-page TIFF (``.tif``, ``.tiff``) -- one page per frame (tifffile).
+  or ``frames``), reached by hard links only and stored in the file itself (no external links,
+  external storage or virtual datasets); unallocated chunks (which HDF5 would read as fill
+  values) are an error.
+* multi-page TIFF (``.tif``, ``.tiff``) -- one page per frame (tifffile); every page's data
+  inside the file.
 * raw binary -- declared :class:`RawSpec` (dtype, shape, header offset); memory-mapped.
+
+``open_frames(..., max_bytes=N)`` also refuses a stack of more than ``N`` uncompressed bytes
+(what it declares), before anything is read or inflated.
 
 Pixel geometry (ROI, binning) is in :mod:`cpi_cl.correlation.layout`.
 """
@@ -22,6 +32,7 @@ Pixel geometry (ROI, binning) is in :mod:`cpi_cl.correlation.layout`.
 from __future__ import annotations
 
 import contextlib
+import math
 import mmap
 import os
 import struct
@@ -32,7 +43,17 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.errors import FramesError
+from cpi_cl.errors import DatasetError, FramesError
+from cpi_cl.safeio import (
+    NpyHeader,
+    NpzReader,
+    check_limit,
+    h5_check_storage,
+    h5_dataset_at,
+    nbytes,
+    npy_file_header,
+    tiff_pages,
+)
 
 #: storage dtypes the correlator accepts (after byte-order normalisation; bool is read as uint8)
 SUPPORTED_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32))
@@ -95,12 +116,14 @@ class FrameSource:
     packed_width: int | None = None
     sequential: bool = False
 
-    def _init_layout(self, file_dtype, storage_shape, packed_width: int | None) -> None:
+    def _init_layout(self, file_dtype, storage_shape, packed_width: int | None,
+                     max_bytes: int | None = None) -> None:
         self.file_dtype = np.dtype(file_dtype)
         self.storage_shape = tuple(int(s) for s in storage_shape)
         self.packed_width = packed_width
         where = self.name
         self.dtype = storage_dtype(self.file_dtype, where)
+        check_limit(where, nbytes(self.storage_shape, self.file_dtype.itemsize), max_bytes)
         if len(self.storage_shape) not in (2, 3):
             raise FramesError(
                 f"{where}: a frame stack is [frame, x] or [frame, y, x], got shape "
@@ -137,7 +160,7 @@ class FrameSource:
 
     @property
     def frame_bytes(self) -> int:
-        return int(np.prod(self.storage_shape[1:])) * self.dtype.itemsize
+        return math.prod(self.storage_shape[1:]) * self.dtype.itemsize
 
     def describe(self) -> str:
         kind = f"bit-packed 1-bit ({self.packed_width} px rows)" if self.packed_width else str(
@@ -192,11 +215,11 @@ class MmapSource(FrameSource):
 
     def __init__(self, path: Path, offset: int, dtype, storage_shape, *, name: str,
                  packed_width: int | None = None, available: int | None = None,
-                 exact: bool = False) -> None:
+                 exact: bool = False, max_bytes: int | None = None) -> None:
         self.name = name
         self.file = Path(path)
-        self._init_layout(dtype, storage_shape, packed_width)
-        need = int(np.prod(self.storage_shape)) * self.file_dtype.itemsize
+        self._init_layout(dtype, storage_shape, packed_width, max_bytes)
+        need = nbytes(self.storage_shape, self.file_dtype.itemsize)
         size = self.file.stat().st_size
         have = (size - offset) if available is None else min(available, size - offset)
         if have < need:
@@ -238,44 +261,33 @@ class MmapSource(FrameSource):
 
 
 class NpzStreamSource(FrameSource):
-    """A deflated ``.npz`` member, decompressed sequentially (frames must be read in order)."""
+    """A deflated ``.npz`` member, decompressed sequentially (frames must be read in order);
+    it owns ``reader``, whose header of ``member`` (checked) is ``header``."""
 
     sequential = True
 
-    def __init__(self, path: Path, member: str, *, name: str, packed_width: int | None) -> None:
+    def __init__(self, reader: NpzReader, member: str, header: NpyHeader, *, name: str,
+                 packed_width: int | None, max_bytes: int | None = None) -> None:
         self.name = name
-        self.file = Path(path)
+        self.file = reader.path
+        self._z = reader
         self._member = member
-        self._zip = zipfile.ZipFile(self.file)
-        info = self._zip.getinfo(member)
-        self._fh = self._zip.open(info)
-        shape, fortran, dtype = _read_npy_header(self._fh, name)
-        if fortran and len(shape) > 1:
-            raise FramesError(f"{name}: Fortran-ordered arrays are not supported; save the frames "
-                              "C-ordered [frame, y, x]")
-        self._init_layout(dtype, shape, packed_width)
-        header = self._fh.tell()
-        need = int(np.prod(self.storage_shape)) * self.file_dtype.itemsize
-        if info.file_size - header < need:
-            raise FramesError(
-                f"{name}: truncated: the header declares {self.storage_shape} {self.file_dtype} "
-                f"({need} bytes) but the member holds {info.file_size - header}"
-            )
+        self._init_layout(header.dtype, header.shape, packed_width, max_bytes)
+        self._fh = reader.open_data(member)
         self._pos = 0
 
     def read(self, k0: int, k1: int) -> np.ndarray:
         self._check_range(k0, k1)
-        if k0 < self._pos:  # restart the stream (rare: only when a caller goes back)
-            self._fh.close()
-            self._fh = self._zip.open(self._member)
-            _read_npy_header(self._fh, self.name)
-            self._pos = 0
-        fb = int(np.prod(self.storage_shape[1:])) * self.file_dtype.itemsize
+        fb = self.frame_bytes
         try:
+            if k0 < self._pos:  # restart the stream (rare: only when a caller goes back)
+                self._fh.close()
+                self._fh = self._z.open_data(self._member)
+                self._pos = 0
             if k0 > self._pos:
                 _read_exact(self._fh, (k0 - self._pos) * fb, self.name)
             buf = _read_exact(self._fh, (k1 - k0) * fb, self.name)
-        except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, DatasetError) as exc:
             raise FramesError(f"{self.name}: corrupt or truncated compressed data: {exc}") from exc
         self._pos = k1
         a = np.frombuffer(buf, dtype=self.file_dtype).reshape((k1 - k0, *self.storage_shape[1:]))
@@ -285,73 +297,36 @@ class NpzStreamSource(FrameSource):
         with contextlib.suppress(Exception):
             self._fh.close()
         with contextlib.suppress(Exception):
-            self._zip.close()
+            self._z.close()
 
 
 class H5Source(FrameSource):
-    """A dataset of an HDF5 file (read with h5py, hyperslab by hyperslab)."""
+    """A dataset of an HDF5 file (read with h5py, hyperslab by hyperslab), checked by
+    :func:`cpi_cl.safeio.h5_dataset_at` and :func:`~cpi_cl.safeio.h5_check_storage` (a dataset
+    whose data are not all in the file would read as fill values or as another file's bytes)."""
 
     def __init__(self, path: Path, dataset: str | None, *, name: str,
-                 packed_width: int | None) -> None:
+                 packed_width: int | None, max_bytes: int | None = None) -> None:
         import h5py
 
         self.file = Path(path)
+        self.name = name
         try:
             self._f = h5py.File(self.file, "r")
         except OSError as exc:
             raise FramesError(f"{path}: not a readable HDF5 file ({exc})") from exc
         try:
-            ds = self._f[dataset] if dataset else _pick_h5_dataset(self._f, path)
-        except KeyError as exc:
-            self._f.close()
-            raise FramesError(f"{path}: no dataset {dataset!r} in the HDF5 file") from exc
-        except FramesError:
+            ds = (h5_dataset_at(self._f, dataset, real=False) if dataset
+                  else _pick_h5_dataset(self._f, path))
+            if ds is None:
+                raise FramesError(f"{path}: no dataset {dataset!r} in the HDF5 file")
+            self.name = f"{name}::{ds.name}"
+            self._init_layout(ds.dtype, ds.shape, packed_width, max_bytes)
+            h5_check_storage(ds, self.name, self.file.stat().st_size)
+        except BaseException:
             self._f.close()
             raise
-        if not isinstance(ds, h5py.Dataset):
-            self._f.close()
-            raise FramesError(f"{path}: {dataset!r} is a group, not a dataset")
-        self.name = f"{name}::{ds.name}"
         self._ds = ds
-        try:
-            self._init_layout(ds.dtype, ds.shape, packed_width)
-            self._check_storage(ds)
-        except FramesError:
-            self._f.close()
-            raise
-
-    def _check_storage(self, ds) -> None:
-        """A dataset whose data are not all in the file (truncated writes, unallocated chunks)
-        would read as fill values: refuse it."""
-        import h5py
-
-        if ds.is_virtual or ds.external:
-            return
-        if ds.id.get_create_plist().get_layout() == h5py.h5d.COMPACT:
-            return  # stored inside the object header: present whenever the header is
-        dcpl = ds.id
-        if ds.chunks is None:
-            if ds.compression is None and dcpl.get_offset() is None and ds.size:
-                raise FramesError(f"{self.name}: the dataset's data were never written")
-            off = dcpl.get_offset()
-            if off is not None:
-                end = off + dcpl.get_storage_size()
-                size = self.file.stat().st_size
-                if end > size or dcpl.get_storage_size() < ds.size * ds.dtype.itemsize:
-                    raise FramesError(
-                        f"{self.name}: truncated: the dataset needs bytes up to {end}, the file "
-                        f"has {size}"
-                    )
-        else:
-            expect = 1
-            for n, c in zip(ds.shape, ds.chunks, strict=True):
-                expect *= -(-n // c)
-            have = dcpl.get_num_chunks()
-            if have < expect:
-                raise FramesError(
-                    f"{self.name}: only {have} of {expect} chunks are stored (the rest would read "
-                    "as fill values): incomplete or truncated file"
-                )
 
     def read(self, k0: int, k1: int) -> np.ndarray:
         self._check_range(k0, k1)
@@ -375,12 +350,12 @@ def _pick_h5_dataset(f, path):
         if isinstance(obj, h5py.Dataset) and obj.ndim in (2, 3):
             found.append(obj)
 
-    f.visititems(visit)
+    f.visititems(visit)  # hard links only: soft and external links are not followed
     named = [d for d in found if d.name.rsplit("/", 1)[-1] == "frames"]
     if len(named) == 1:
-        return named[0]
+        return h5_dataset_at(f, named[0].name, real=False)
     if len(found) == 1:
-        return found[0]
+        return h5_dataset_at(f, found[0].name, real=False)
     names = [d.name for d in found] or "none"
     raise FramesError(f"{path}: name the frame dataset as FILE::/path (2D/3D datasets: {names})")
 
@@ -415,7 +390,7 @@ class TiffSource(FrameSource):
     page; otherwise every page of the file is a frame and all pages must have the shape and dtype
     of the first. 1-bit pages are read as uint8 0/1."""
 
-    def __init__(self, path: Path, *, name: str) -> None:
+    def __init__(self, path: Path, *, name: str, max_bytes: int | None = None) -> None:
         import tifffile
 
         self.name = name
@@ -434,16 +409,15 @@ class TiffSource(FrameSource):
             broken = [m for m in log.messages if "offset" in m or "corrupt" in m.lower()]
             if broken:
                 raise FramesError(f"{path}: truncated or corrupt TIFF ({broken[0]})")
+            # a page at a time is decoded, so compressed pages are bounded by one page
+            tiff_pages(self._t, size, compressed=True)
             self._mm = None
             if len(shape) == 3 and series.dataoffset is not None and dtype != np.bool_:
                 # uncompressed and contiguous (as tifffile writes stacks): memory-map it
                 self._mode = "contiguous"
-                if series.dataoffset + series.nbytes > size:
-                    raise FramesError(f"{path}: truncated: the image data end at byte "
-                                      f"{series.dataoffset + series.nbytes}, the file has {size}")
                 self._mm = MmapSource(self.file, series.dataoffset,
                                       np.dtype(dtype).newbyteorder(self._t.byteorder), shape,
-                                      name=name)
+                                      name=name, max_bytes=max_bytes)
             elif len(shape) == 3:
                 self._mode = "series"
                 if shape[0] > n_pages or len(series.pages) != shape[0]:
@@ -456,11 +430,10 @@ class TiffSource(FrameSource):
             else:
                 raise FramesError(f"{path}: TIFF pages must be single-channel 2D images; the "
                                   f"series has shape {shape}")
-            self._init_layout(dtype, shape, None)
-        except FramesError:
+            self._init_layout(dtype, shape, None, max_bytes)
+        except BaseException:
             self._t.close()
             raise
-        self._size = size
         self._series = series
 
     def read(self, k0: int, k1: int) -> np.ndarray:
@@ -468,14 +441,6 @@ class TiffSource(FrameSource):
         if self._mm is not None:
             return self._mm.read(k0, k1)
         try:
-            if self._series.dataoffset is None:
-                for k in range(k0, k1):
-                    page = self._t.pages[k]
-                    ends = [o + c for o, c in zip(page.dataoffsets, page.databytecounts,
-                                                  strict=True)]
-                    if ends and max(ends) > self._size:
-                        raise FramesError(f"{self.name}: truncated: page {k} data end at byte "
-                                          f"{max(ends)}, the file has {self._size}")
             if self._mode == "series":
                 a = self._t.asarray(key=slice(k0, k1), series=0)
             else:
@@ -487,7 +452,7 @@ class TiffSource(FrameSource):
                               f"({type(exc).__name__}: {exc})") from exc
         a = np.asarray(a)
         want = (k1 - k0, *self.storage_shape[1:])
-        if a.size != int(np.prod(want)) or a.dtype != self.file_dtype:
+        if a.size != math.prod(want) or a.dtype != self.file_dtype:
             raise FramesError(f"{self.name}: pages {k0}..{k1} are {a.dtype} {a.shape}, expected "
                               f"{self.file_dtype} frames of {self.storage_shape[1:]} (all pages "
                               "must have the same shape and dtype)")
@@ -541,8 +506,10 @@ def split_spec(spec: str | os.PathLike) -> tuple[Path, str | None]:
 
 
 def open_frames(spec: str | os.PathLike, *, raw: RawSpec | None = None,
-                packed_width: int | None = None) -> FrameSource:
-    """Open a frame stack (see the module docstring for formats and ``FILE::KEY``)."""
+                packed_width: int | None = None, max_bytes: int | None = None) -> FrameSource:
+    """Open a frame stack (see the module docstring for formats and ``FILE::KEY``); at most
+    ``max_bytes`` uncompressed bytes (None: no limit beyond the file's own consistency).
+    Whatever the file holds, a refusal is a :class:`FramesError`."""
     path, key = split_spec(spec)
     if not path.exists():
         raise FramesError(f"frame file not found: {path}")
@@ -554,21 +521,24 @@ def open_frames(spec: str | os.PathLike, *, raw: RawSpec | None = None,
         if raw is not None or suffix in RAW_SUFFIXES:
             if raw is None:
                 raise FramesError(f"{path}: a raw binary file needs --raw-dtype and --raw-shape")
-            return _open_raw(path, raw)
+            return _open_raw(path, raw, max_bytes)
         if suffix in NPY_SUFFIXES:
-            return _open_npy(path, name, packed_width)
+            return _open_npy(path, name, packed_width, max_bytes)
         if suffix in NPZ_SUFFIXES:
-            return _open_npz(path, key, packed_width)
+            return _open_npz(path, key, packed_width, max_bytes)
         if suffix in H5_SUFFIXES:
-            return H5Source(path, key, name=name, packed_width=packed_width)
+            return H5Source(path, key, name=name, packed_width=packed_width, max_bytes=max_bytes)
         if suffix in TIFF_SUFFIXES:
             if packed_width is not None:
                 raise FramesError(f"{path}: TIFF files carry their own bit depth; drop "
                                   "--bit-packed")
-            return TiffSource(path, name=name)
+            return TiffSource(path, name=name, max_bytes=max_bytes)
     except FramesError:
         raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, struct.error) as exc:
+    except DatasetError as exc:  # a refusal of cpi_cl.safeio, about this frame file
+        raise FramesError(f"{path}: {exc}") from exc
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, struct.error, zlib.error,
+            TypeError, RuntimeError) as exc:
         raise FramesError(f"cannot read frames from {path}: {exc}") from exc
     raise FramesError(
         f"unknown frame file type {suffix!r} for {path} (expected .npy, .npz, .h5/.hdf5, "
@@ -583,76 +553,62 @@ def _read_exact(fh, n: int, name: str) -> bytes:
     return buf
 
 
-def _read_npy_header(fh, name: str):
-    fmt = np.lib.format
-    try:
-        version = fmt.read_magic(fh)
-        if version == (1, 0):
-            return fmt.read_array_header_1_0(fh)
-        if version == (2, 0):
-            return fmt.read_array_header_2_0(fh)
-    except (ValueError, EOFError) as exc:
-        raise FramesError(f"{name}: not a valid .npy header ({exc})") from exc
-    raise FramesError(f"{name}: unsupported .npy format version {version}")
-
-
-def _open_npy(path: Path, name: str, packed_width: int | None) -> FrameSource:
-    with open(path, "rb") as fh:
-        shape, fortran, dtype = _read_npy_header(fh, name)
-        offset = fh.tell()
-    storage_dtype(dtype, name)  # object arrays and unsupported dtypes fail here, before mmap
-    if fortran and len(shape) > 1:
-        raise FramesError(f"{name}: Fortran-ordered .npy is not supported; save the frames "
+def _c_ordered(header: NpyHeader, name: str) -> None:
+    if header.fortran and len(header.shape) > 1:
+        raise FramesError(f"{name}: Fortran-ordered arrays are not supported; save the frames "
                           "C-ordered [frame, y, x] (np.ascontiguousarray)")
-    return MmapSource(path, offset, dtype, shape, name=name, packed_width=packed_width)
 
 
-def _open_npz(path: Path, key: str | None, packed_width: int | None) -> FrameSource:
+def _open_npy(path: Path, name: str, packed_width: int | None,
+              max_bytes: int | None) -> FrameSource:
+    header = npy_file_header(path, real=False)
+    storage_dtype(header.dtype, name)  # unsupported dtypes fail here, before the map
+    _c_ordered(header, name)
+    return MmapSource(path, header.length, header.dtype, header.shape, name=name,
+                      packed_width=packed_width, exact=True, max_bytes=max_bytes)
+
+
+def _open_npz(path: Path, key: str | None, packed_width: int | None,
+              max_bytes: int | None) -> FrameSource:
+    z = NpzReader(path)
     try:
-        z = zipfile.ZipFile(path)
-    except zipfile.BadZipFile as exc:
-        raise FramesError(f"{path}: not a valid .npz (zip) file ({exc})") from exc
-    with z:
-        names = [n for n in z.namelist() if n.endswith(".npy")]
+        names = z.arrays
         if key is not None:
-            member = key if key.endswith(".npy") else f"{key}.npy"
+            member = key[:-4] if key.endswith(".npy") else key
             if member not in names:
-                raise FramesError(f"{path}: no array {key!r} (has {[n[:-4] for n in names]})")
+                raise FramesError(f"{path}: no array {key!r} (has {names})")
         elif len(names) == 1:
             member = names[0]
-        elif "frames.npy" in names:
-            member = "frames.npy"
+        elif "frames" in names:
+            member = "frames"
         else:
             raise FramesError(f"{path}: name the frame array as FILE.npz::KEY (arrays: "
-                              f"{[n[:-4] for n in names]})")
-        info = z.getinfo(member)
-    name = f"{path}::{member[:-4]}"
-    if info.compress_type != zipfile.ZIP_STORED:
-        return NpzStreamSource(path, member, name=name, packed_width=packed_width)
-    with open(path, "rb") as fh:
-        fh.seek(info.header_offset)
-        local = fh.read(30)
-        if len(local) != 30 or local[:4] != b"PK\x03\x04":
-            raise FramesError(f"{name}: corrupt zip member header")
-        n_name, n_extra = struct.unpack("<HH", local[26:30])
-        start = info.header_offset + 30 + n_name + n_extra
-        fh.seek(start)
-        shape, fortran, dtype = _read_npy_header(fh, name)
-        offset = fh.tell()
-    storage_dtype(dtype, name)
-    if fortran and len(shape) > 1:
-        raise FramesError(f"{name}: Fortran-ordered arrays are not supported")
-    return MmapSource(path, offset, dtype, shape, name=name, packed_width=packed_width,
-                      available=info.file_size - (offset - start))
+                              f"{names})")
+        name = f"{path}::{member}"
+        header = z.header(member)
+        storage_dtype(header.dtype, name)
+        _c_ordered(header, name)
+        offset = z.stored_offset(member)
+        if offset is None:
+            source: FrameSource = NpzStreamSource(z, member, header, name=name,
+                                                  packed_width=packed_width, max_bytes=max_bytes)
+            z = None  # the stream source owns the reader now
+            return source
+        return MmapSource(path, offset, header.dtype, header.shape, name=name,
+                          packed_width=packed_width, available=header.nbytes, exact=True,
+                          max_bytes=max_bytes)
+    finally:
+        if z is not None:
+            z.close()
 
 
-def _open_raw(path: Path, raw: RawSpec) -> FrameSource:
+def _open_raw(path: Path, raw: RawSpec, max_bytes: int | None = None) -> FrameSource:
     dt = RAW_DTYPES[raw.dtype]
     packed = raw.dtype == "bit1"
     storage = list(raw.shape)
     if packed:
         storage[-1] = packed_row_bytes(raw.shape[-1])
-    frame_bytes = int(np.prod(storage[1:])) * dt.itemsize
+    frame_bytes = math.prod(storage[1:]) * dt.itemsize
     if storage[0] == -1:
         data = path.stat().st_size - raw.offset
         if data <= 0 or data % frame_bytes:
@@ -662,4 +618,5 @@ def _open_raw(path: Path, raw: RawSpec) -> FrameSource:
             )
         storage[0] = data // frame_bytes
     return MmapSource(path, raw.offset, dt, storage, name=str(path),
-                      packed_width=raw.shape[-1] if packed else None, exact=True)
+                      packed_width=raw.shape[-1] if packed else None, exact=True,
+                      max_bytes=max_bytes)
