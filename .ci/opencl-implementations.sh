@@ -3,12 +3,12 @@
 # (tests/test_opencl_matrix.py):
 # - Debian's PoCL (libpocl2 + pocl-opencl-icd), registered in /etc/OpenCL/vendors: a CPU runtime
 #   that knows CPUs newer than the PyPI PoCL's LLVM 14 (AMD Zen 5, where the PyPI PoCL cannot
-#   build any kernel); the device probe (cpi_cl/opencl_probe.py) ranks it against the others;
+#   build any kernel); the device probe (cpi_cl/opencl/probe.py) ranks it against the others;
 # - Mesa rusticl on llvmpipe (mesa-opencl-icd), libraries only: dpkg leaves out its ICD files
 #   (its clover platform has no CPU device and rusticl needs RUSTICL_ENABLE), and the matrix
 #   writes its own ICD files into a private OCL_ICD_VENDORS folder.
 # Intel's CPU runtime comes from PyPI (the `intel` extra of pyproject.toml) and is shown to the
-# ICD loader by cpi_cl/opencl_runtime.py. Installed when missing and we are root; otherwise the
+# ICD loader by cpi_cl/opencl/runtime.py. Installed when missing and we are root; otherwise the
 # matrix cells are skipped with a printed reason.
 set -u
 libdir=/usr/lib/$(uname -m)-linux-gnu

@@ -68,8 +68,8 @@ def correlation(tmp: Path, frames: int, side: int) -> list[dict]:
 def slab_reads(tmp: Path, side: int) -> list[dict]:
     import h5py
 
-    from cpi_cl.chunked import open_gamma
-    from cpi_cl.dataset import load_dataset
+    from cpi_cl.files.chunked import open_gamma
+    from cpi_cl.files.dataset import load_dataset
 
     shape = (side,) * 4
     rng = np.random.default_rng(3)

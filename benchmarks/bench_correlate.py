@@ -129,7 +129,7 @@ def main() -> int:
               f"wall incl. start-up {r['wall_s']} s)")
     try:
         from cpi_cl.correlation.opencl_path import calibrate
-        from cpi_cl.opencl_runtime import default_runtime
+        from cpi_cl.opencl.runtime import default_runtime
 
         rt = default_runtime()
         cal = calibrate(rt, 24025, 9025)

@@ -28,8 +28,6 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.dataset import save_dataset_npz
-from cpi_cl.demo import demo_dataset, demo_plan
 from cpi_cl.distributed.plugin import OpenCLPlugin
 from cpi_cl.distributed.tasks import (
     ChunkSpec,
@@ -39,7 +37,9 @@ from cpi_cl.distributed.tasks import (
     write_output,
 )
 from cpi_cl.engines.opencl import OpenCLEngine
+from cpi_cl.files.dataset import save_dataset_npz
 from cpi_cl.refocus import refocus_stack
+from cpi_cl.scenes.demo import demo_dataset, demo_plan
 
 
 def free_port() -> int:

@@ -45,12 +45,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from cpi_cl.dataset import load_dataset  # noqa: E402
-from cpi_cl.demo import demo_dataset, demo_plan  # noqa: E402
 from cpi_cl.distributed.plugin import OpenCLPlugin  # noqa: E402
 from cpi_cl.distributed.slabs import refocus_dataset_distributed  # noqa: E402
 from cpi_cl.engines.opencl import OpenCLEngine  # noqa: E402
-from cpi_cl.planes import plan_layouts  # noqa: E402
+from cpi_cl.files.dataset import load_dataset  # noqa: E402
+from cpi_cl.model.planes import plan_layouts  # noqa: E402
+from cpi_cl.scenes.demo import demo_dataset, demo_plan  # noqa: E402
 
 
 def write_chunked(path: Path, ds, chunk_rows: int) -> Path:
@@ -64,8 +64,7 @@ def write_chunked(path: Path, ds, chunk_rows: int) -> Path:
 
 def cli_plan(ds, planes: int):
     """The plan ``cpi-cl refocus`` builds for bench_out_of_core.py's options."""
-    from cpi_cl.cli.options import add_model_options, add_plane_options
-    from cpi_cl.planning import plan_from_args
+    from cpi_cl.cli.options import add_model_options, add_plane_options, plan_from_args
 
     p = argparse.ArgumentParser()
     add_model_options(p)
@@ -113,7 +112,7 @@ def main() -> int:
     try:
         from distributed import Client, LocalCluster
 
-        from cpi_cl.correlation.memory import parse_size
+        from cpi_cl.system.memory import parse_size
 
         budget = parse_size(args.memory_budget) if args.memory_budget else None
         if args.gamma is not None:

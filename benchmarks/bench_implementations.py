@@ -14,7 +14,7 @@ each measurement runs in its own process with the implementation's default kerne
 * ``clm``: ``benchmarks/run.py``'s CLM case, Gamma (155, 155, 95, 95), 50 planes; best of 2;
 * ``product``: the correlation product ``M += XA^T XB`` at 1024 x 1024 pixels x 256 frames in
   GFLOP/s (the calibration of ``--path measure``), with the host BLAS of the same process;
-* ``probe``: the device probe's rate (``cpi_cl/opencl_probe.py``), by which the default ranking
+* ``probe``: the device probe's rate (``cpi_cl/opencl/probe.py``), by which the default ranking
   orders CPU runtimes, and its verdict: an implementation that cannot build here (the PyPI PoCL
   on AMD Zen 5) is listed with the reason;
 * ``host``: the host engine (NumPy/SciPy, no OpenCL; what ``--engine auto`` falls back to) on
@@ -43,9 +43,13 @@ sys.path.insert(0, str(ROOT))
 
 def _refocus(shape, planes: int, model: str, pitch, z, repeats: int,
              engine_name: str = "opencl") -> dict:
-    from cpi_cl.dataset import Dataset
     from cpi_cl.engines import make_engine
-    from cpi_cl.optics import ArbitraryPlanes, CorrelationLightFieldMicroscope, plan_from_model
+    from cpi_cl.files.dataset import Dataset
+    from cpi_cl.model.optics import (
+        ArbitraryPlanes,
+        CorrelationLightFieldMicroscope,
+        plan_from_model,
+    )
     from cpi_cl.refocus import refocus_stack
 
     gamma = np.random.default_rng(1).random(shape, dtype=np.float32)
@@ -72,7 +76,7 @@ def worker(case: str) -> dict:
         out = {"device": HostEngine().device_description(), "host_path": "host"}
         out.update(_refocus(*REFOCUS_CASES[case[5:]], engine_name="host"))
         return out
-    from cpi_cl.opencl_runtime import default_runtime
+    from cpi_cl.opencl.runtime import default_runtime
 
     rt = default_runtime()
     out = {"device": rt.describe(), "host_path": rt.host_path()}

@@ -12,7 +12,7 @@ bit-packed (the popcount path).
 
 Starts ``cpi-cl serve --no-auth`` (no workers), creates an acquisition of two ``side x side``
 uint16 detectors (0.2 mm pitch, the demo's optics, ``--planes`` planes 189-203 mm), and pushes
-``--frames`` random frames in blocks of ``--block`` through :class:`cpi_cl.live_client.
+``--frames`` random frames in blocks of ``--block`` through :class:`cpi_cl.clients.live_client.
 LiveSession` while an event-stream reader runs. Reported: frames/s ingested (pushes' wall time,
 previews running meanwhile in the server), the time per block (merge + checkpoint + answer), and
 per preview the server's ``latency_s`` (first frame of the preview acknowledged -> preview
@@ -37,7 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpi_cl.cli.service_demo import embedded_server  # noqa: E402
-from cpi_cl.live_client import LiveSession  # noqa: E402
+from cpi_cl.clients.live_client import LiveSession  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -102,7 +102,7 @@ def zarr_copy(data: Path) -> Path:
 
 def io_floor(data: Path, raw: bool = False) -> float:
     """Seconds to read every slab (one chunk row) of Gamma once, page cache: the library's
-    reader (:func:`cpi_cl.chunked.open_gamma`, finiteness check included), or raw h5py."""
+    reader (:func:`cpi_cl.files.chunked.open_gamma`, finiteness check included), or raw h5py."""
     t0 = time.perf_counter()
     if raw:
         import h5py
@@ -112,7 +112,7 @@ def io_floor(data: Path, raw: bool = False) -> float:
             for a in range(g.shape[0]):
                 g[a]
     else:
-        from cpi_cl.chunked import open_gamma
+        from cpi_cl.files.chunked import open_gamma
 
         g = open_gamma(data)
         for a in range(g.shape[0]):
@@ -131,8 +131,8 @@ def machine() -> str:
 
 
 def main() -> int:
-    from cpi_cl.correlation.memory import parse_size
-    from cpi_cl.stack import load_stack_npz
+    from cpi_cl.system.memory import parse_size
+    from cpi_cl.volumes.stack import load_stack_npz
     from tests.helpers import rel_err
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

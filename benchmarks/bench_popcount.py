@@ -76,7 +76,7 @@ def main(argv=None) -> int:
         correlate_binary,
         pack_pixels,
     )
-    from cpi_cl.opencl_runtime import default_runtime
+    from cpi_cl.opencl.runtime import default_runtime
 
     rt = default_runtime()
     s, n, nf = args.size, args.frames, min(args.float_frames, args.frames)

@@ -26,9 +26,9 @@ import requests
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpi_cl.cli.service_demo import embedded_server  # noqa: E402
-from cpi_cl.client import Client  # noqa: E402
-from cpi_cl.dataset import save_dataset_npz  # noqa: E402
-from cpi_cl.demo import demo_dataset  # noqa: E402
+from cpi_cl.clients.client import Client  # noqa: E402
+from cpi_cl.files.dataset import save_dataset_npz  # noqa: E402
+from cpi_cl.scenes.demo import demo_dataset  # noqa: E402
 
 MiB = 1 << 20
 

@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset
-from cpi_cl.optics import CorrelationLightFieldMicroscope, plan_from_model
-from cpi_cl.outputs import write_stack
-from cpi_cl.planes import plan_layouts
-from cpi_cl.stack import Plane, Stack
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import CorrelationLightFieldMicroscope, plan_from_model
+from cpi_cl.model.planes import plan_layouts
+from cpi_cl.volumes.outputs import write_stack
+from cpi_cl.volumes.stack import Plane, Stack
 
 FORMATS = (".npz", ".exr", ".ome.tif", ".tif", ".ome.zarr", ".h5")
 EXR_EXTRA = ("piz", "none")

@@ -82,8 +82,12 @@ CASES = {
 
 
 def make_case(name: str):
-    from cpi_cl.dataset import Dataset
-    from cpi_cl.optics import ArbitraryPlanes, CorrelationLightFieldMicroscope, plan_from_model
+    from cpi_cl.files.dataset import Dataset
+    from cpi_cl.model.optics import (
+        ArbitraryPlanes,
+        CorrelationLightFieldMicroscope,
+        plan_from_model,
+    )
 
     c = CASES[name]
     rng = np.random.default_rng(1)
@@ -110,7 +114,7 @@ def peak_rss_gb() -> float:
 # ----------------------------------------------------------------------------------------------
 def worker_opencl(case: str, repeats: int) -> dict:
     from cpi_cl.engines.opencl import OpenCLEngine
-    from cpi_cl.planes import plan_layouts
+    from cpi_cl.model.planes import plan_layouts
     from cpi_cl.refocus import refocus_stack
 
     ds, plan, c = make_case(case)
@@ -143,7 +147,7 @@ def worker_opencl(case: str, repeats: int) -> dict:
 
 def worker_host(case: str, repeats: int) -> dict:
     from cpi_cl.engines.host import HostEngine
-    from cpi_cl.planes import plan_layouts
+    from cpi_cl.model.planes import plan_layouts
     from cpi_cl.refocus import refocus_stack
 
     ds, plan, c = make_case(case)
@@ -160,7 +164,7 @@ def host_work(ds, plan, layouts) -> dict:
     aperture-mask correction is geometry only, computed once per operator); Gamma read once
     and its column blocks written and read once, the stage-1 intermediate written and read
     once."""
-    from cpi_cl.sampling import axis_weights
+    from cpi_cl.model.sampling import axis_weights
 
     nya, nxa, nyb, nxb = ds.gamma.shape
     mad = rows = 0.0
@@ -174,7 +178,7 @@ def host_work(ds, plan, layouts) -> dict:
 
 def engine_work(ds, plan, layouts, engine) -> dict:
     """Multiply-adds and bytes the OpenCL engine's two stages cannot avoid."""
-    from cpi_cl.sampling import axis_weights
+    from cpi_cl.model.sampling import axis_weights
 
     nya, nxa, nyb, nxb = ds.gamma.shape
     mad = 0.0
@@ -193,8 +197,8 @@ def engine_work(ds, plan, layouts, engine) -> dict:
 def worker_sparse(case: str, repeats: int) -> dict:
     import scipy.sparse as sp
 
-    from cpi_cl.planes import plan_layouts
-    from cpi_cl.sampling import axis_weights
+    from cpi_cl.model.planes import plan_layouts
+    from cpi_cl.model.sampling import axis_weights
 
     ds, plan, c = make_case(case)
     layouts = plan_layouts(ds, plan)[: c["baseline_planes"]]
@@ -235,7 +239,7 @@ def worker_sparse(case: str, repeats: int) -> dict:
 def worker_map_coordinates(case: str, repeats: int) -> dict:
     from scipy.ndimage import map_coordinates
 
-    from cpi_cl.planes import plan_layouts
+    from cpi_cl.model.planes import plan_layouts
 
     ds, plan, c = make_case(case)
     layouts = plan_layouts(ds, plan)[: max(1, c["baseline_planes"] - 1)]
@@ -384,8 +388,8 @@ def worker_cli_warm(case: str, repeats: int) -> dict:
     from cpi_cl.cli import refocus_cmd
     from cpi_cl.cli.main import build_parser
     from cpi_cl.cli.options import plan_from_args
-    from cpi_cl.dataset import load_dataset
     from cpi_cl.engines.opencl import OpenCLEngine
+    from cpi_cl.files.dataset import load_dataset
     from cpi_cl.refocus import refocus_stack
 
     data = cold_dataset(case)
@@ -409,9 +413,9 @@ def worker_service(case: str, _repeats: int) -> dict:
     import requests
 
     from cpi_cl.cli.service_demo import embedded_server
-    from cpi_cl.client import Client
-    from cpi_cl.dataset import save_dataset_npz
-    from cpi_cl.demo import demo_dataset
+    from cpi_cl.clients.client import Client
+    from cpi_cl.files.dataset import save_dataset_npz
+    from cpi_cl.scenes.demo import demo_dataset
 
     data = cold_dataset(case)
     optics = {"model": "clm", "f": 30.0, "ma": 4.2, "mb": 0.32}

@@ -8,11 +8,11 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from cpi_cl import __version__
-from cpi_cl.dataset import Dataset
 from cpi_cl.engines import ENGINES, make_engine
-from cpi_cl.optics import RefocusPlan
-from cpi_cl.planes import plan_layouts
-from cpi_cl.stack import Plane, Stack
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import RefocusPlan
+from cpi_cl.model.planes import plan_layouts
+from cpi_cl.volumes.stack import Plane, Stack
 
 __all__ = ["ENGINES", "make_engine", "refocus_stack"]  # the factory: cpi_cl.engines
 
@@ -77,12 +77,12 @@ def stack_of(ds: Dataset, plan: RefocusPlan, layouts, images, eng, dataset_sha25
         )
     meta = {
         "software": f"cpi-cl {__version__}",
-        # the dataset's length unit (cpi_cl.units), or "unknown": every writer labels with it
+        # the dataset's length unit (cpi_cl.model.units), or "unknown": every writer labels with it
         "unit": ds.unit,
         "dataset_sha256": dataset_sha256,
         "engine": eng.name,
         "device": eng.device_description(),
-        # why this device (PYOPENCL_CTX or the ranking of cpi_cl.opencl_runtime)
+        # why this device (PYOPENCL_CTX or the ranking of cpi_cl.opencl.runtime)
         "device_choice": getattr(eng, "device_choice", lambda: "host CPU (no OpenCL)")(),
         "correction": plan.correction,
         "interpolation": plan.interpolation,

@@ -8,7 +8,8 @@ Modules: :mod:`.app` (the FastAPI app), :mod:`.store` (SQLite: leases, fencing),
 :mod:`.logs`, :mod:`.config`.
 
 The service builds on the library and never the reverse: dataset-file validation is
-:mod:`cpi_cl.dataset_files`, result files :mod:`cpi_cl.results`, the job inputs and their plan
-:mod:`cpi_cl.request` (schema :mod:`cpi_cl.request_schema`), the output formats
-:mod:`cpi_cl.formats` (tests/test_layers.py checks it).
+:mod:`cpi_cl.files.dataset_files`, result files :mod:`cpi_cl.volumes.results`, the job inputs and
+their plan
+:mod:`cpi_cl.request.requests` (schema :mod:`cpi_cl.request.schema`), the output formats
+:mod:`cpi_cl.volumes.formats` (tests/test_layers.py checks it).
 """

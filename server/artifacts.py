@@ -1,4 +1,5 @@
-"""HTTP headers for result files; the files themselves are written by :mod:`cpi_cl.results`."""
+"""HTTP headers for result files; the files themselves are written by
+:mod:`cpi_cl.volumes.results`."""
 
 from __future__ import annotations
 

@@ -94,5 +94,5 @@ PRIVATE_FILE = 0o600
 def private_umask() -> None:
     """Files and folders the service creates from now on are its account's alone (umask 077).
 
-    Call it before :mod:`cpi_cl.atomic` is imported: that module reads the umask once."""
+    Call it before :mod:`cpi_cl.system.atomic` is imported: that module reads the umask once."""
     os.umask(0o077)

@@ -30,8 +30,8 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cpi_cl import atomic
 from cpi_cl.errors import CPIError
+from cpi_cl.system import atomic
 from server import logs
 from server.config import Settings
 from server.store import Store, job_plan

@@ -32,12 +32,12 @@ def opencl_devices() -> list[str]:
     runtimes drive the same cores, and a simulator such as Oclgrind is never chosen unasked);
     [] without any."""
     try:
-        from cpi_cl.opencl_runtime import enumerate_devices
+        from cpi_cl.opencl.runtime import enumerate_devices
 
         devices = enumerate_devices()
     except Exception:
         return []
-    devices = [d for d in devices if d["usable"]]  # the probe's verdict (cpi_cl.opencl_probe)
+    devices = [d for d in devices if d["usable"]]  # the probe's verdict (cpi_cl.opencl.probe)
     gpus = [d["spec"] for d in devices if d["class"] == "gpu"]
     if gpus:
         return gpus

@@ -12,12 +12,12 @@ from urllib.parse import urlencode
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, JSONResponse
 
-from cpi_cl.dataset_files import header_dataset
-from cpi_cl.formats import SERVICE_FORMATS
-from cpi_cl.optics import plan_to_json
-from cpi_cl.request import PROCESS_REQUESTS, InputError
-from cpi_cl.results import FORMATS, available_formats, derive, derived_meta
+from cpi_cl.files.dataset_files import header_dataset
+from cpi_cl.model.optics import plan_to_json
+from cpi_cl.request.requests import PROCESS_REQUESTS, InputError
 from cpi_cl.volumes.checks import StackError
+from cpi_cl.volumes.formats import SERVICE_FORMATS
+from cpi_cl.volumes.results import FORMATS, available_formats, derive, derived_meta
 from server import logs
 from server.artifacts import digest_header
 from server.auth import Caller, Principal
@@ -96,7 +96,7 @@ def _results_dir(request: Request, job_id: str) -> Path:
 
 def _with_derived(request: Request, job_id: str, manifest: dict) -> dict:
     """The job's manifest with its derived files in ``files``: size and digest of those
-    written (:func:`cpi_cl.results.derived_meta`), the media type alone of the others."""
+    written (:func:`cpi_cl.volumes.results.derived_meta`), the media type alone of the others."""
     folder = _results_dir(request, job_id)
     files = dict(manifest["files"])
     for name, entry in manifest.get("derived", {}).items():
@@ -383,7 +383,8 @@ def get_result_file(job_id: str, name: str, request: Request,
 
 def _written(request: Request, job_id: str, manifest: dict, name: str) -> dict:
     """The file's size, digest and type; a derived file not written yet is written now from
-    the job's stack (:func:`cpi_cl.results.derive`; the endpoint runs in a worker thread, and
+    the job's stack (:func:`cpi_cl.volumes.results.derive`; the endpoint runs in a worker thread,
+    and
     concurrent requests for it wait for the one that writes it). A full disk is a 507 (the
     app's handler); a job dismissed meanwhile, a 410."""
     meta = manifest["files"][name]

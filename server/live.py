@@ -67,12 +67,13 @@ from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.requests import ClientDisconnect
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.correlation import ArraySource, Binning, DetectorLayout, Roi, resolve_layout
-from cpi_cl.dataset_files import header_dataset, inspect, validated_bytes
 from cpi_cl.errors import CPIError
-from cpi_cl.hashing import sha256_file
-from cpi_cl.request_models import InputError, RefocusInputs, build_plan
+from cpi_cl.files.dataset_files import header_dataset, inspect, validated_bytes
+from cpi_cl.request.requests import InputError, build_plan
+from cpi_cl.request.schema import RefocusInputs
+from cpi_cl.system.atomic import atomic_path
+from cpi_cl.system.hashing import sha256_file
 from server import logs
 from server.auth import Caller, Principal
 from server.guard import Guard
@@ -584,7 +585,7 @@ class LiveManager:
                           max_bytes=limit)
         try:
             plan = _plan(req)
-            from cpi_cl.planes import plan_layouts
+            from cpi_cl.model.planes import plan_layouts
 
             plan_layouts(header_dataset({
                 "shape": [*la.shape, *lb.shape], "pitch_a": list(la.pitch),

@@ -23,10 +23,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cpi_cl import __version__
-from cpi_cl.dataset import Dataset
-from cpi_cl.optics import RefocusPlan
-from cpi_cl.planes import PlaneLayout, plan_layouts
-from cpi_cl.stack import Plane, Stack
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import RefocusPlan
+from cpi_cl.model.planes import PlaneLayout, plan_layouts
+from cpi_cl.volumes.stack import Plane, Stack
 
 Operator = Callable[[np.ndarray], list[np.ndarray]]
 

@@ -23,7 +23,7 @@ float64 definition rounded once whatever the block sizes, checkpoints and restar
 A half is the moments restored from the last checkpoint (``base``: ``M`` and its
 :class:`~cpi_cl.correlation.moments.MomentState`) plus a live ``Correlator`` of the frames
 added since this process started; a snapshot merges the two. The checkpoint
-(``moments.npz`` in the acquisition's folder, written atomically with :mod:`cpi_cl.atomic`)
+(``moments.npz`` in the acquisition's folder, written atomically with :mod:`cpi_cl.system.atomic`)
 holds both halves, the frame count and the per-frame sums. It is written every so often (it is
 two Gamma-sized arrays); in between, every block is appended to the journal ``frames.log``
 (its raw bytes, frame offset and CRC-32) and fsynced before it is acknowledged. A restart
@@ -46,11 +46,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.correlation import Correlator, DetectorLayout
 from cpi_cl.correlation.moments import MomentState, finalize_inplace, merge_states
 from cpi_cl.correlation.partial import PartialMoments, finalize_partial
 from cpi_cl.errors import CPIError
+from cpi_cl.system.atomic import atomic_path
 
 CHECKPOINT = "moments.npz"
 JOURNAL = "frames.log"

@@ -1,7 +1,8 @@
 """The processes (OGC API - Processes): execute requests and process descriptions.
 
-The inputs of each process are the library's request schema (:mod:`cpi_cl.request_schema`, the
-shape of :class:`cpi_cl.request.RefocusRequest`), which means exactly what the ``cpi-cl refocus``
+The inputs of each process are the library's request schema (:mod:`cpi_cl.request.schema`, the
+shape of :class:`cpi_cl.request.requests.RefocusRequest`), which means exactly what the ``cpi-cl
+refocus``
 flags mean.
 """
 
@@ -13,8 +14,8 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, WithJsonSchema
 from pydantic.json_schema import SkipJsonSchema
 
-from cpi_cl.request_schema import ReconstructInputs, RefocusInputs
-from cpi_cl.results import FORMATS, available_formats
+from cpi_cl.request.schema import ReconstructInputs, RefocusInputs
+from cpi_cl.volumes.results import FORMATS, available_formats
 
 
 class Subscriber(BaseModel):

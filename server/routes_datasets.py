@@ -11,8 +11,8 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from cpi_cl.dataset_files import check_metadata, extension, inspect, kind_of
 from cpi_cl.errors import DatasetError
+from cpi_cl.files.dataset_files import check_metadata, extension, inspect, kind_of
 from server.auth import Caller
 from server.problems import Problem, not_found
 from server.store import new_id, now

@@ -59,7 +59,7 @@ BUSY_TIMEOUT_MS = 30000  #: how long a write waits for the lock by default
 #: tokens columns added after the first release: name -> declaration (ALTER TABLE ADD COLUMN)
 TOKEN_COLUMNS = {"expires": "REAL", "scope": "TEXT NOT NULL DEFAULT 'all'"}
 #: jobs columns added after the first release: ``plan``, the job's refocus plan as built once
-#: at submission (:func:`cpi_cl.optics.plan_to_json`; NULL for jobs queued before it was kept)
+#: at submission (:func:`cpi_cl.model.optics.plan_to_json`; NULL for jobs queued before it was kept)
 JOB_COLUMNS = {"plan": "TEXT"}
 
 #: a dismissed job's folder is renamed to ``<jobs>/.trash-<job id>-<nonce>`` (see Store.dismiss)
@@ -80,14 +80,15 @@ def new_id() -> str:
 
 def job_plan(job: dict, geometry=None):
     """The refocus plan of ``job`` (a jobs row): the one built and stored at submission
-    (:func:`cpi_cl.optics.plan_from_json` of its ``plan``). A job queued by a server from before
+    (:func:`cpi_cl.model.optics.plan_from_json` of its ``plan``). A job queued by a server from
+    before
     plans were stored has none: its plan is built from its inputs here, once per read
     (``geometry``: the loaded dataset, or ``four_d`` as a bool; a ``reconstruct`` job is 4D)."""
-    from cpi_cl.optics import plan_from_json
+    from cpi_cl.model.optics import plan_from_json
 
     if job.get("plan"):
         return plan_from_json(job["plan"])
-    from cpi_cl.request import PROCESS_REQUESTS
+    from cpi_cl.request.requests import PROCESS_REQUESTS
 
     request = PROCESS_REQUESTS[job["process"]].from_json(json.loads(job["inputs"]))
     return request.to_plan(bool(geometry.four_d) if hasattr(geometry, "four_d") else geometry)

@@ -31,8 +31,8 @@ import anyio
 from fastapi import APIRouter, Request, Response
 from starlette.requests import ClientDisconnect
 
-from cpi_cl import atomic
-from cpi_cl.dataset_files import (
+from cpi_cl.errors import DatasetError
+from cpi_cl.files.dataset_files import (
     check_metadata,
     display_name,
     extension,
@@ -40,8 +40,8 @@ from cpi_cl.dataset_files import (
     kind_of,
     validated_bytes,
 )
-from cpi_cl.errors import DatasetError
-from cpi_cl.hashing import sha256_file
+from cpi_cl.system import atomic
+from cpi_cl.system.hashing import sha256_file
 from server import logs
 from server.auth import Caller, Principal
 from server.problems import Problem, not_found

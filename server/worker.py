@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import replace_many
-from cpi_cl.dataset_files import frame_parameters, load_frames, load_gamma
 from cpi_cl.errors import CPIError
+from cpi_cl.files.dataset_files import frame_parameters, load_frames, load_gamma
 from cpi_cl.refocus import make_engine
-from cpi_cl.results import write_results
+from cpi_cl.system.atomic import replace_many
+from cpi_cl.volumes.results import write_results
 from server import logs
 from server.config import Settings
 from server.store import Store, job_plan
@@ -279,7 +279,7 @@ def _gamma_bytes(info: dict) -> int:
 
 
 def load_mapped_gamma(path: str | os.PathLike, info: dict):
-    """The job's dataset as :func:`cpi_cl.dataset_files.load_gamma` reads it (the file read
+    """The job's dataset as :func:`cpi_cl.files.dataset_files.load_gamma` reads it (the file read
     again as untrusted), with an HDF5 Gamma stored contiguously *mapped* as ``cpi-cl refocus``
     does: no copy of Gamma in the worker, finiteness and the provenance hash in one pass over the
     file's pages (issue 13)."""

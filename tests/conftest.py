@@ -10,7 +10,8 @@ import tempfile
 import numpy as np
 import pytest
 
-# The engine's on-disk operator cache (cpi_cl/diskcache.py): one fresh folder per test session,
+# The engine's on-disk operator cache (cpi_cl/system/diskcache.py): one fresh folder per test
+# session,
 # inherited by every subprocess the tests start, so a run neither reads entries left by an
 # earlier run nor writes into the user's ~/.cache.
 os.environ["CPI_CL_CACHE_DIR"] = tempfile.mkdtemp(prefix="cpi-cl-test-cache-")
@@ -35,7 +36,7 @@ def pytest_report_header(config) -> list[str]:
     import subprocess
     import sys
 
-    code = ("from cpi_cl.opencl_runtime import create_runtime\n"
+    code = ("from cpi_cl.opencl.runtime import create_runtime\n"
             "rt = create_runtime()\n"
             "print(f'opencl: {rt.describe()}'); print(f'opencl choice: {rt.choice}')\n"
             "print(f'opencl kernel variants: {rt.host_path()}')\n")
@@ -52,7 +53,7 @@ def pytest_report_header(config) -> list[str]:
 @pytest.fixture(scope="session")
 def runtime():
     """The OpenCL runtime (PoCL here and in CI). Missing OpenCL is a failure, not a skip."""
-    from cpi_cl.opencl_runtime import default_runtime
+    from cpi_cl.opencl.runtime import default_runtime
 
     return default_runtime()
 

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.dataset import save_dataset_npz
-from cpi_cl.demo import demo_dataset
-from cpi_cl.optics import ArbitraryPlanes, Orientation, plan_from_model
+from cpi_cl.files.dataset import save_dataset_npz
+from cpi_cl.model.optics import ArbitraryPlanes, Orientation, plan_from_model
+from cpi_cl.scenes.demo import demo_dataset
 from tests.helpers import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -34,7 +34,7 @@ def dask_command() -> list[str]:
 
 def opencl_spec() -> str:
     """``PYOPENCL_CTX`` of the first OpenCL device (PoCL here)."""
-    from cpi_cl.opencl_runtime import list_devices
+    from cpi_cl.opencl.runtime import list_devices
 
     return list_devices()[0].split()[0]
 
@@ -146,7 +146,7 @@ def summary_of(stdout: str) -> dict:
 def write_datasets(folder: Path, sizes: list[int]) -> list[Path]:
     """Demo scenes of ``n`` x ``n`` pixels per detector, one ``.npz`` each; each scaled
     differently so that no two datasets are the same."""
-    from cpi_cl.dataset import Dataset
+    from cpi_cl.files.dataset import Dataset
 
     paths = []
     for k, n in enumerate(sizes):

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import requests
 
-from cpi_cl.dataset import Dataset, save_dataset_npz
-from cpi_cl.demo import demo_dataset
-from cpi_cl.optics import ArbitraryPlanes, Orientation, plan_from_model
+from cpi_cl.files.dataset import Dataset, save_dataset_npz
+from cpi_cl.model.optics import ArbitraryPlanes, Orientation, plan_from_model
+from cpi_cl.scenes.demo import demo_dataset
 from tests.helpers import free_port, wait_until  # noqa: F401 (used by the server tests)
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -1,4 +1,5 @@
-"""Hostile dataset files: validation (``cpi_cl.dataset_files.inspect``) and the library's loaders
+"""Hostile dataset files: validation (``cpi_cl.files.dataset_files.inspect``) and the library's
+loaders
 never read outside the file, never allocate more than the headers declare (and the limit allows),
 and answer every bad file with a DatasetError; through the real service such uploads are 422
 problems, a restart stays clean, and a refocus job never returns another file's bytes.
@@ -28,10 +29,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from numpy.lib import format as npf
 
-from cpi_cl.client import Client
-from cpi_cl.dataset import load_dataset
-from cpi_cl.dataset_files import inspect, load_frames, load_gamma
+from cpi_cl.clients.client import Client
 from cpi_cl.errors import CPIError, DatasetError
+from cpi_cl.files.dataset import load_dataset
+from cpi_cl.files.dataset_files import inspect, load_frames, load_gamma
 from tests.server_fixtures import ROOT, Server, auth, make_token
 
 PITCHES = {"pitch_a": [0.2], "pitch_b": [0.2]}
@@ -232,8 +233,8 @@ def test_declared_bombs_are_refused_without_allocating(tmp_path):
         "import json, resource, sys\n"
         "from pathlib import Path\n"
         "from tests.test_attack_datasets import _bombs\n"
-        "from cpi_cl.dataset_files import inspect\n"
-        "from cpi_cl.dataset import load_dataset\n"
+        "from cpi_cl.files.dataset_files import inspect\n"
+        "from cpi_cl.files.dataset import load_dataset\n"
         "from cpi_cl.errors import DatasetError\n"
         "out = {}\n"
         "for name, (p, ext, extra) in _bombs(Path(sys.argv[1])).items():\n"

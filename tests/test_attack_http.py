@@ -18,7 +18,7 @@ import time
 
 import requests
 
-from cpi_cl.client import Client
+from cpi_cl.clients.client import Client
 from tests.server_fixtures import (
     MODEL,
     Server,

@@ -28,8 +28,8 @@ import requests
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cpi_cl.client import Client
-from cpi_cl.demo import demo_dataset
+from cpi_cl.clients.client import Client
+from cpi_cl.scenes.demo import demo_dataset
 from tests.attack_cases import (
     TUS,
     MiB,

@@ -18,11 +18,11 @@ import pytest
 import zarr
 import zarr.storage
 
-from cpi_cl.chunked import ChunkedGamma, open_gamma
-from cpi_cl.dataset import load_dataset
-from cpi_cl.dataset_files import inspect, load_gamma
 from cpi_cl.errors import DatasetError
-from cpi_cl.hashing import array_sha256
+from cpi_cl.files.chunked import ChunkedGamma, open_gamma
+from cpi_cl.files.dataset import load_dataset
+from cpi_cl.files.dataset_files import inspect, load_gamma
+from cpi_cl.system.hashing import array_sha256
 
 SECRET = (np.arange(64, dtype=np.float32) * 7 + 12345).reshape(8, 8)
 
@@ -253,7 +253,7 @@ def test_zarr_keys_cannot_leave_the_store(tmp_path, rng):
         "name": "default", "configuration": {"separator": "/../../"}})
     with pytest.raises(DatasetError, match="separator"):
         load_dataset(p)
-    from cpi_cl.zarr_reader import DirectoryStore
+    from cpi_cl.files.zarr_reader import DirectoryStore
 
     store = DirectoryStore(p)
     for key in ("../secret", "gamma/../../x", "/etc/passwd", "gamma//c"):

@@ -11,10 +11,10 @@ import h5py
 import numpy as np
 import pytest
 
-from cpi_cl.dataset import Dataset, load_dataset, save_dataset_npz
-from cpi_cl.optics import ArbitraryPlanes, plan_from_model
+from cpi_cl.files.dataset import Dataset, load_dataset, save_dataset_npz
+from cpi_cl.model.optics import ArbitraryPlanes, plan_from_model
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.volumes.stack import load_stack_npz
 from tests.helpers import rel_err
 
 FIG1_FLAGS = ["--optics", "arbitrary-planes", "--f", "100", "--za", "210", "--zb", "190"]
@@ -366,19 +366,20 @@ def test_a_command_imports_only_what_it_uses(argv):
 
 
 def test_a_refocus_loads_no_correlator(fig1_file, tmp_path):
-    """``cpi-cl refocus`` sizes memory with ``cpi_cl.correlation.memory``; the correlation
-    package's correlators (and what they import) stay unloaded (issue 13)."""
+    """``cpi-cl refocus`` sizes memory with ``cpi_cl.system.memory``; the correlation
+    package's correlators (and what they import) stay unloaded (60 ms of its start-up)."""
     argv = ["refocus", str(fig1_file), "-o", str(tmp_path / "s.npz"), "--alpha", "0.4",
             "--beta", "0.6", "--quiet", "--memory-budget", "1G"]
     code = ("import sys\nfrom cpi_cl.cli.main import main\n"
             f"rc = main({argv!r})\n"
-            "print(sorted(m for m in sys.modules if m.startswith('cpi_cl.correlation')))")
+            "print(sorted(m for m in sys.modules if m.startswith(('cpi_cl.correlation',\n"
+            "                                                   'cpi_cl.system'))))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        timeout=120, cwd=Path(__file__).resolve().parent.parent)
     assert r.returncode == 0, r.stderr
     loaded = json.loads(r.stdout.strip().splitlines()[-1].replace("'", '"'))
     assert (tmp_path / "s.npz").is_file()
-    assert "cpi_cl.correlation.memory" in loaded
+    assert "cpi_cl.system.memory" in loaded
     assert not {"cpi_cl.correlation.correlator", "cpi_cl.correlation.binary"} & set(loaded)
 
 

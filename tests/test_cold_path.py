@@ -1,7 +1,7 @@
 """The cold path (issue 13): host work kept on disk between processes, never trusted.
 
 A second process refocusing the same geometry loads the sparse weights and the stage-1
-operators from the on-disk cache (:mod:`cpi_cl.diskcache`) and gets the same images; a cache
+operators from the on-disk cache (:mod:`cpi_cl.system.diskcache`) and gets the same images; a cache
 entry that is corrupt, truncated or crafted to point outside the device buffers is ignored.
 """
 
@@ -15,12 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpi_cl import diskcache, sampling
-from cpi_cl.dataset import Dataset, save_dataset_npz
 from cpi_cl.engines import opencl
 from cpi_cl.engines.opencl import OpenCLEngine
-from cpi_cl.optics import CorrelationLightFieldMicroscope, plan_from_model
+from cpi_cl.files.dataset import Dataset, save_dataset_npz
+from cpi_cl.model import sampling
+from cpi_cl.model.optics import CorrelationLightFieldMicroscope, plan_from_model
 from cpi_cl.refocus import refocus_stack
+from cpi_cl.system import diskcache
 
 
 @pytest.fixture
@@ -78,7 +79,7 @@ def test_second_process_loads_the_operators_and_gets_the_same_images(rng, cache,
 
 def test_loaded_weights_equal_built_ones(rng, cache):
     ds, plan = clm_case(rng)
-    from cpi_cl.planes import plan_layouts
+    from cpi_cl.model.planes import plan_layouts
 
     lay = plan_layouts(ds, plan)[2]
     args = (lay.gy, ds.axis_a("y"), ds.axis_b("y"), "linear")
@@ -138,7 +139,7 @@ def test_a_well_formed_entry_that_reads_outside_gamma_is_refused(rng, cache):
 
 def test_a_weights_entry_with_indices_off_the_detector_is_refused(rng, cache):
     ds, plan = clm_case(rng)
-    from cpi_cl.planes import plan_layouts
+    from cpi_cl.model.planes import plan_layouts
 
     lay = plan_layouts(ds, plan)[0]
     args = (lay.gx, ds.axis_a("x"), ds.axis_b("x"), "linear")
@@ -235,7 +236,7 @@ def write_h5(path: Path, gamma: np.ndarray, **create) -> Path:
 
 
 def test_a_mapped_gamma_is_the_file_s_and_read_only(rng, tmp_path):
-    from cpi_cl.dataset import load_dataset
+    from cpi_cl.files.dataset import load_dataset
 
     gamma = rng.random((7, 6, 5, 9), dtype=np.float32)
     path = write_h5(tmp_path / "g.h5", gamma)
@@ -250,7 +251,7 @@ def test_a_mapped_gamma_is_the_file_s_and_read_only(rng, tmp_path):
 @pytest.mark.parametrize("create", [dict(chunks=(1, 5, 6, 7)), dict(compression="gzip"),
                                     dict(dtype=">f4"), dict(dtype="<f8")])
 def test_layouts_that_cannot_be_mapped_are_read(rng, tmp_path, create):
-    from cpi_cl.dataset import load_dataset
+    from cpi_cl.files.dataset import load_dataset
 
     gamma = rng.random((4, 5, 6, 7), dtype=np.float32)
     ds = load_dataset(write_h5(tmp_path / "g.h5", gamma, **create), mmap=True)
@@ -259,8 +260,8 @@ def test_layouts_that_cannot_be_mapped_are_read(rng, tmp_path, create):
 
 
 def test_a_mapped_gamma_with_nan_is_refused(rng, tmp_path):
-    from cpi_cl.dataset import load_dataset
     from cpi_cl.errors import DatasetError
+    from cpi_cl.files.dataset import load_dataset
 
     gamma = rng.random((4, 5, 6, 7), dtype=np.float32)
     gamma[3, 4, 5, 6] = np.nan
@@ -270,7 +271,7 @@ def test_a_mapped_gamma_with_nan_is_refused(rng, tmp_path):
 
 @pytest.mark.parametrize("aperture", [False, True])
 def test_refocusing_a_mapped_gamma_gives_the_same_images(rng, tmp_path, cache, aperture):
-    from cpi_cl.dataset import load_dataset
+    from cpi_cl.files.dataset import load_dataset
 
     ds, plan = clm_case(rng, aperture)
     path = write_h5(tmp_path / "g.h5", ds.gamma)
@@ -294,7 +295,7 @@ def test_passes_over_a_mapped_gamma_keep_little_of_it_resident(rng, tmp_path):
         f.attrs["pitch_b"] = 0.026
     code = (
         "import sys\n"
-        "from cpi_cl.dataset import load_dataset\n"
+        "from cpi_cl.files.dataset import load_dataset\n"
         "def hwm():\n"
         "    for line in open('/proc/self/status'):\n"
         "        if line.startswith('VmHWM:'):\n"

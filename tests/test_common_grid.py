@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import RegularGridInterpolator
 
-from cpi_cl.stack import Plane, Stack
+from cpi_cl.volumes.stack import Plane, Stack
 
 
 def _axis(rng: np.random.Generator, n: int) -> np.ndarray:

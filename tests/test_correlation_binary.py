@@ -22,9 +22,9 @@ from cpi_cl.correlation.binary import (
     use_popcount,
 )
 from cpi_cl.correlation.correlator import correlate_arrays, correlate_sources, feed_frames
-from cpi_cl.correlation.layout import Binning, Roi, resolve_layout
 from cpi_cl.correlation.sources import ArraySource
 from cpi_cl.errors import CPIError, FramesError
+from cpi_cl.model.layout import Binning, Roi, resolve_layout
 from tests.helpers import rel_err
 
 KERNELS = (("vec", 64), ("tiled", 64), ("tiled", 32))

@@ -11,8 +11,8 @@ import pytest
 from cpi_cl.cli.main import EXIT_BAD_INPUT, EXIT_EXISTS, main
 from cpi_cl.correlation import read_result
 from cpi_cl.correlation.h5file import FORMAT_VERSION
-from cpi_cl.dataset import load_dataset
 from cpi_cl.errors import DatasetError
+from cpi_cl.files.dataset import load_dataset
 from tests.helpers import rel_err
 
 

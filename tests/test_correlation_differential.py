@@ -15,7 +15,6 @@ import pytest
 
 from cpi_cl.cli.main import EXIT_BAD_INPUT, main
 from cpi_cl.correlation import ArraySource, Binning, Roi, correlate_arrays, resolve_layout
-from cpi_cl.correlation.memory import parse_size
 from cpi_cl.correlation.partial import (
     correlate_range,
     finalize_partial,
@@ -25,6 +24,7 @@ from cpi_cl.correlation.partial import (
     save_partial,
 )
 from cpi_cl.errors import CPIError, FramesError
+from cpi_cl.system.memory import parse_size
 from tests.helpers import rel_err, write_camera_stack
 
 #: Gamma_diff vs the float64 definition, relative (Frobenius); float32 rounding of M is ~1e-7

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from cpi_cl.correlation.correlator import memory_needs
-from cpi_cl.correlation.layout import DetectorLayout, Roi
 from cpi_cl.correlation.opencl_path import (
     DEFAULT_BAND_BYTES,
     INT32_MAX,
@@ -26,6 +25,7 @@ from cpi_cl.correlation.opencl_path import (
 )
 from cpi_cl.correlation.tiled import plan_tiles
 from cpi_cl.errors import ResourceLimitError
+from cpi_cl.model.layout import DetectorLayout, Roi
 
 KERNELS = Path(__file__).resolve().parents[1] / "kernels" / "correlate.cl"
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from cpi_cl.correlation import Binning, Correlator, correlate_arrays, resolve_layout
-from cpi_cl.correlation.memory import RssSampler, current_rss, parse_size, peak_rss
 from cpi_cl.correlation.sources import ArraySource
 from cpi_cl.errors import CPIError, ResourceLimitError
+from cpi_cl.system.memory import RssSampler, current_rss, parse_size, peak_rss
 from tests.helpers import write_camera_stack
 
 

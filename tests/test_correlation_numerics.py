@@ -301,7 +301,7 @@ def test_opencl_under_each_pocl_work_group_method(rng, tmp_path, method):
         "print(e)\n"
         "assert e <= 1e-4\n"
         "import pyopencl as cl\n"
-        "from cpi_cl.opencl_runtime import default_runtime\n"
+        "from cpi_cl.opencl.runtime import default_runtime\n"
         "from cpi_cl.correlation.opencl_path import ProductKernel\n"
         "rt = default_runtime()\n"
         "xa = g.standard_normal((32, 128)).astype(np.float32)\n"

@@ -21,11 +21,11 @@ from cpi_cl.correlation import (
     read_result,
     resolve_layout,
 )
-from cpi_cl.correlation.h5file import gamma_chunks
 from cpi_cl.correlation.tiled import correlate_tiled, plan_tiles, sub_layout
-from cpi_cl.dataset import load_dataset, save_dataset_npz
 from cpi_cl.errors import ResourceLimitError
-from cpi_cl.hashing import array_sha256
+from cpi_cl.files.chunked import gamma_chunks
+from cpi_cl.files.dataset import load_dataset, save_dataset_npz
+from cpi_cl.system.hashing import array_sha256
 from tests.helpers import rel_err
 
 BOUND = 1e-6
@@ -174,7 +174,7 @@ def test_gamma_chunks_are_slabs_of_whole_rows():
 
 # --- rechunk -------------------------------------------------------------------------------------
 def test_rechunk_round_trip_keeps_gamma_sha256_and_metadata(tmp_path, rng):
-    from cpi_cl.dataset import Dataset
+    from cpi_cl.files.dataset import Dataset
 
     g = rng.standard_normal((9, 4, 3, 5)).astype(np.float32)
     digest = array_sha256(g)
@@ -245,7 +245,7 @@ def test_cli_goes_out_of_core_when_gamma_exceeds_the_budget(tmp_path, rng):
     probe = subprocess.run(
         [sys.executable, "-c", "import h5py, numpy, cpi_cl.cli.main, "
          "cpi_cl.cli.correlate_cmd, cpi_cl.correlation.tiled\n"
-         "from cpi_cl.correlation.memory import current_rss; print(current_rss())"],
+         "from cpi_cl.system.memory import current_rss; print(current_rss())"],
         capture_output=True, text=True, timeout=120, check=True)
     # in core needs the 67 MB accumulator + 8 MB of final pass: refused; the tiles get what is
     # left after the process grows by ~32 MB (SciPy's BLAS, the output file) before them

@@ -8,8 +8,8 @@ import json
 
 import numpy as np
 
-from cpi_cl.dataset import load_dataset
-from cpi_cl.demo import SCENE_Z, demo_dataset
+from cpi_cl.files.dataset import load_dataset
+from cpi_cl.scenes.demo import SCENE_Z, demo_dataset
 from tests.server_fixtures import cli
 
 

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
 
-from cpi_cl.stack import Plane, Stack
 from cpi_cl.volumes.depth import depth_map
 from cpi_cl.volumes.grid import Volume
 from cpi_cl.volumes.previews import write_previews
+from cpi_cl.volumes.stack import Plane, Stack
 
 N = 64  # pixels per side
 DX = 0.1  # mm per pixel

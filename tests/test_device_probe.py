@@ -6,7 +6,7 @@ The failure of the PyPI PoCL on CPUs newer than its LLVM (AMD Zen 5: ``unknown t
 ``POCL_EXTRA_BUILD_FLAGS`` on every build, the bundled and Debian's PoCL alike. With a private,
 empty ``OCL_ICD_VENDORS`` folder the bundled PoCL is the only device (pyopencl's loader always
 adds it), so no OpenCL device works at all; with the default folder, Intel's CPU runtime of the
-``intel`` extra is there too (cpi_cl.opencl_runtime.prepare_icd_loader) and takes over.
+``intel`` extra is there too (cpi_cl.opencl.runtime.prepare_icd_loader) and takes over.
 Every command runs as a subprocess, as a user runs it, with a bounded time.
 """
 
@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpi_cl.dataset import load_dataset, save_dataset_npz
-from cpi_cl.demo import demo_dataset, demo_plan
+from cpi_cl.files.dataset import load_dataset, save_dataset_npz
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.scenes.demo import demo_dataset, demo_plan
+from cpi_cl.volumes.stack import load_stack_npz
 from tests.helpers import rel_err
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -95,7 +95,7 @@ def demo_file(tmp_path_factory) -> tuple[Path, np.ndarray]:
     ds = demo_dataset(24)
     path = save_dataset_npz(folder / "demo.npz", ds)
     z = [193.0, 195.0, 197.0]
-    from cpi_cl.optics import ArbitraryPlanes, plan_from_model
+    from cpi_cl.model.optics import ArbitraryPlanes, plan_from_model
 
     plan = plan_from_model(ArbitraryPlanes(100, 210, 190), z, four_d=True)
     ref = refocus_stack(load_dataset(path), plan, "reference")
@@ -180,7 +180,7 @@ def test_correlate_with_no_working_opencl_gives_the_float64_result(tmp_path, rng
 def test_service_job_and_demo_with_no_working_opencl(tmp_path, monkeypatch, demo_file):
     """The service's worker falls back to the host engine (the job succeeds, its stack says
     why), and so does ``cpi-cl demo --service``, which ``make demo`` runs."""
-    from cpi_cl.client import Client
+    from cpi_cl.clients.client import Client
     from tests.server_fixtures import Server
 
     path, want = demo_file

@@ -9,10 +9,10 @@ import time
 
 import numpy as np
 
-from cpi_cl.dataset import load_dataset
 from cpi_cl.distributed.tasks import done_path
-from cpi_cl.outputs import write_stack
+from cpi_cl.files.dataset import load_dataset
 from cpi_cl.refocus import refocus_stack
+from cpi_cl.volumes.outputs import write_stack
 from cpi_cl.volumes.read import read_stack
 from tests.distributed_fixtures import (
     MODEL,

@@ -19,7 +19,6 @@ from cpi_cl.correlation.partial import (
     merge_partials,
     save_partial,
 )
-from cpi_cl.dataset import load_dataset
 from cpi_cl.distributed.paths import PathOutsideRoot
 from cpi_cl.distributed.tasks import (
     Cancelled,
@@ -31,8 +30,9 @@ from cpi_cl.distributed.tasks import (
     partial_name,
 )
 from cpi_cl.errors import CPIError
+from cpi_cl.files.dataset import load_dataset
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.volumes.stack import load_stack_npz
 from tests.distributed_fixtures import assert_same_stack, register_frames
 from tests.helpers import rel_err
 from tests.server_fixtures import Server, expected_plan, inputs, wait_until

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import requests
 
-from cpi_cl.dataset import load_dataset
 from cpi_cl.distributed.plugin import describe_worker
 from cpi_cl.engines.opencl import OpenCLEngine
+from cpi_cl.files.dataset import load_dataset
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.volumes.stack import load_stack_npz
 from tests.distributed_fixtures import (
     assert_same_stack,
     register_frames,
@@ -138,8 +138,8 @@ def test_reconstruct_and_bad_input_on_dask(tmp_path, cluster, rng) -> None:
     if not reconstruct_available():
         pytest.skip("cpi_cl.correlation is not installed: no reconstruct process")
     from cpi_cl.correlation.correlator import correlate_arrays
-    from cpi_cl.correlation.layout import Binning, Roi
-    from cpi_cl.dataset import Dataset, save_dataset_npz
+    from cpi_cl.files.dataset import Dataset, save_dataset_npz
+    from cpi_cl.model.layout import Binning, Roi
 
     shared = tmp_path / "shared"
     shared.mkdir()

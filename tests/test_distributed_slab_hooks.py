@@ -6,15 +6,15 @@ from __future__ import annotations
 
 import h5py
 
-from cpi_cl.dataset import load_dataset, save_dataset_npz
-from cpi_cl.demo import demo_dataset
 from cpi_cl.distributed.batch import BatchRunner
 from cpi_cl.distributed.manifest import BatchJob, is_complete
 from cpi_cl.distributed.plugin import OpenCLPlugin
 from cpi_cl.engines.opencl import OpenCLEngine
-from cpi_cl.planes import plan_layouts
+from cpi_cl.files.dataset import load_dataset, save_dataset_npz
+from cpi_cl.model.planes import plan_layouts
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.scenes.demo import demo_dataset
+from cpi_cl.volumes.stack import load_stack_npz
 from tests.distributed_fixtures import assert_same_stack
 from tests.helpers import rel_err
 from tests.server_fixtures import Server, expected_plan, refocus_shared

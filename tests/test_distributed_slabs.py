@@ -15,7 +15,6 @@ import h5py
 import numpy as np
 import pytest
 
-from cpi_cl.dataset import Dataset
 from cpi_cl.distributed.plugin import OpenCLPlugin
 from cpi_cl.distributed.slabs import (
     SlabJob,
@@ -30,9 +29,10 @@ from cpi_cl.distributed.slabs import (
 )
 from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.errors import CPIError
-from cpi_cl.outputs import write_stack
-from cpi_cl.planes import plan_layouts
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.planes import plan_layouts
 from cpi_cl.refocus import refocus_stack
+from cpi_cl.volumes.outputs import write_stack
 from cpi_cl.volumes.read import read_stack
 from tests.distributed_fixtures import DaskCluster
 from tests.helpers import rel_err, wait_until
@@ -172,7 +172,7 @@ def test_finishers_for_batch_and_service(slab_cluster, runtime, rng, tmp_path) -
     assert summary["planes"] == 3 and summary["output"] == str(out)
     assert is_complete(out, inputs) == (True, "complete")
     assert done_path(out).is_file()
-    from cpi_cl.stack import load_stack_npz
+    from cpi_cl.volumes.stack import load_stack_npz
 
     _compare(load_stack_npz(out), want, "finish=output")
 
@@ -362,8 +362,8 @@ def test_correlation_tiles_by_frame_ranges(slab_cluster, rng, tmp_path, quantity
     single-process correlation; the file is a chunked dataset that refocusing reads lazily."""
     from cpi_cl.correlation import ArraySource, Binning, Roi, correlate_arrays, resolve_layout
     from cpi_cl.correlation.h5file import read_result
-    from cpi_cl.dataset import load_dataset
     from cpi_cl.distributed.tiles import correlate_distributed
+    from cpi_cl.files.dataset import load_dataset
 
     n = int(rng.integers(150, 300))
     frames = rng.poisson(5.0, (n, 8, 18)).astype(np.uint16)

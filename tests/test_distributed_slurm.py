@@ -20,12 +20,12 @@ import pytest
 
 from cpi_cl.cli.batch_cmd import _slurm_options
 from cpi_cl.cli.main import build_parser
-from cpi_cl.dataset import load_dataset
 from cpi_cl.distributed.manifest import read_manifest
 from cpi_cl.distributed.slurm import SlurmOptions, job_script, make_cluster
 from cpi_cl.errors import CPIError
-from cpi_cl.outputs import write_stack
+from cpi_cl.files.dataset import load_dataset
 from cpi_cl.refocus import refocus_stack
+from cpi_cl.volumes.outputs import write_stack
 from cpi_cl.volumes.read import read_stack
 from tests.distributed_fixtures import (
     MODEL,

@@ -9,7 +9,6 @@ import os
 import numpy as np
 import pytest
 
-from cpi_cl.dataset import load_dataset
 from cpi_cl.distributed.chunks import assemble
 from cpi_cl.distributed.manifest import is_complete, plan_batch, read_manifest
 from cpi_cl.distributed.paths import PathOutsideRoot, inside
@@ -23,8 +22,9 @@ from cpi_cl.distributed.tasks import (
 )
 from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.errors import CPIError
-from cpi_cl.outputs import write_stack
+from cpi_cl.files.dataset import load_dataset
 from cpi_cl.refocus import refocus_stack
+from cpi_cl.volumes.outputs import write_stack
 from cpi_cl.volumes.read import read_stack
 from tests.distributed_fixtures import (
     MODEL,

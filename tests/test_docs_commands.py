@@ -229,8 +229,8 @@ def check_synopsis(cmd: str) -> list[str]:
 
 # --------------------------------------------------------------------------- inputs
 def _gamma_npz(path: Path) -> None:
-    from cpi_cl.dataset import save_dataset_npz
-    from cpi_cl.demo import demo_dataset
+    from cpi_cl.files.dataset import save_dataset_npz
+    from cpi_cl.scenes.demo import demo_dataset
 
     save_dataset_npz(path, demo_dataset(16))
 
@@ -238,7 +238,7 @@ def _gamma_npz(path: Path) -> None:
 def _gamma_h5(path: Path) -> None:
     import h5py
 
-    from cpi_cl.demo import demo_dataset
+    from cpi_cl.scenes.demo import demo_dataset
 
     ds = demo_dataset(16)
     from cpi_cl.correlation import correlate_arrays, write_result
@@ -272,9 +272,9 @@ def _spad_bin(path: Path) -> None:
 
 
 def _stack_exr(path: Path) -> None:
-    from cpi_cl.demo import demo_dataset, demo_plan
-    from cpi_cl.outputs import write_stack
     from cpi_cl.refocus import refocus_stack
+    from cpi_cl.scenes.demo import demo_dataset, demo_plan
+    from cpi_cl.volumes.outputs import write_stack
 
     plan = demo_plan(np.array([193.0, 196.0, 199.0]))
     write_stack(path, refocus_stack(demo_dataset(16), plan, "opencl"))
@@ -283,7 +283,7 @@ def _stack_exr(path: Path) -> None:
 def _dataset_h5(path: Path) -> None:
     import h5py
 
-    from cpi_cl.demo import demo_dataset
+    from cpi_cl.scenes.demo import demo_dataset
 
     ds = demo_dataset(16)
     with h5py.File(path, "w") as f:

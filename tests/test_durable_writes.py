@@ -1,4 +1,4 @@
-"""Durable, atomic writes (:mod:`cpi_cl.atomic`) and the writers that go through it.
+"""Durable, atomic writes (:mod:`cpi_cl.system.atomic`) and the writers that go through it.
 
 The fsyncs are observed by wrapping ``os.fsync`` (the OS call, not our code): each call records
 the inode it flushed, so that the order "file flushed, renamed, folder flushed" is checked on
@@ -18,8 +18,8 @@ from unittest import mock
 import numpy as np
 import pytest
 
-from cpi_cl import atomic
-from cpi_cl.atomic import atomic_directory, atomic_path, atomic_write_text, temporary_name
+from cpi_cl.system import atomic
+from cpi_cl.system.atomic import atomic_directory, atomic_path, atomic_write_text, temporary_name
 
 REAL_FSYNC = os.fsync
 REAL_REPLACE = os.replace
@@ -164,8 +164,8 @@ def test_a_failed_folder_write_leaves_the_old_folder_and_no_temporary(tmp_path):
 
 
 def test_a_real_writer_failing_midway_keeps_the_old_stack(tmp_path):
-    from cpi_cl.outputs import write_stack
-    from cpi_cl.stack import Plane, Stack, load_stack_npz
+    from cpi_cl.volumes.outputs import write_stack
+    from cpi_cl.volumes.stack import Plane, Stack, load_stack_npz
 
     x = np.linspace(-1.0, 1.0, 8)
     stack = Stack([Plane(z=0.0, alpha=1.0, beta=0.0, image=np.ones((8, 8), np.float32), x=x,
@@ -178,7 +178,7 @@ def test_a_real_writer_failing_midway_keeps_the_old_stack(tmp_path):
         fh.write(b"PK\x03\x04 half a zip")
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    with mock.patch("cpi_cl.stack.np.savez", savez_then_disk_full), \
+    with mock.patch("cpi_cl.volumes.stack.np.savez", savez_then_disk_full), \
             pytest.raises(OSError, match="No space"):
         write_stack(final, stack, overwrite=True)
     assert final.read_bytes() == before
@@ -187,8 +187,8 @@ def test_a_real_writer_failing_midway_keeps_the_old_stack(tmp_path):
 
 
 def test_results_manifest_and_files_are_written_durably(tmp_path, journal):
-    from cpi_cl.results import MANIFEST, write_results
-    from cpi_cl.stack import Plane, Stack
+    from cpi_cl.volumes.results import MANIFEST, write_results
+    from cpi_cl.volumes.stack import Plane, Stack
 
     x = np.linspace(-1.0, 1.0, 16)
     rng = np.random.default_rng(3)
@@ -207,9 +207,9 @@ def test_results_manifest_and_files_are_written_durably(tmp_path, journal):
 # --- two attempts of one distributed task at once ------------------------------------------
 @pytest.fixture
 def tile_job(tmp_path):
-    from cpi_cl.correlation.layout import Binning, Roi, resolve_layout
     from cpi_cl.correlation.sources import ArraySource
     from cpi_cl.distributed.tiles import TileJob, tile_bounds
+    from cpi_cl.model.layout import Binning, Roi, resolve_layout
 
     rng = np.random.default_rng(11)
     n = 48

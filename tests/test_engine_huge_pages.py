@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset
 from cpi_cl.engines.opencl import HUGE_PAGE_BYTES, OpenCLEngine
-from cpi_cl.optics import CorrelationLightFieldMicroscope, plan_from_model
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import CorrelationLightFieldMicroscope, plan_from_model
 from cpi_cl.refocus import refocus_stack
 
 

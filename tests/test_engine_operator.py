@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from cpi_cl import refocus
-from cpi_cl.dataset import Dataset
 from cpi_cl.engines import Engine, PreparedRefocus, make_engine
 from cpi_cl.engines.kernel_args import KERNEL_ARGS
 from cpi_cl.engines.opencl import INT32_MAX, OpenCLEngine, slab_csr
 from cpi_cl.errors import CPIError
-from cpi_cl.opencl_runtime import kernel_source
-from cpi_cl.optics import ArbitraryPlanes, plan_from_model
-from cpi_cl.planes import plan_layouts
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import ArbitraryPlanes, plan_from_model
+from cpi_cl.model.planes import plan_layouts
+from cpi_cl.opencl.runtime import kernel_source
 from tests.helpers import rel_err
 from tests.test_engines import random_dataset, random_plan
 

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from scipy.interpolate import RegularGridInterpolator
 
-from cpi_cl.dataset import Dataset
 from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.errors import GeometryError
-from cpi_cl.optics import Orientation, plan_from_coefficients
-from cpi_cl.planes import aperture_mask, plan_layouts
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import Orientation, plan_from_coefficients
+from cpi_cl.model.planes import aperture_mask, plan_layouts
 from cpi_cl.refocus import refocus_stack
 from tests.helpers import rel_err
 

@@ -48,8 +48,9 @@ def test_the_library_and_the_help_need_no_extra():
     command's help import without FastAPI, uvicorn or Dask."""
     r = _run(SERVICE + CLUSTER, (
         "import json\n"
-        "import cpi_cl.refocus, cpi_cl.request_models, cpi_cl.dataset_files, cpi_cl.results\n"
-        "import cpi_cl.client, cpi_cl.planning\n"
+        "import cpi_cl.refocus, cpi_cl.request.requests, cpi_cl.files.dataset_files\n"
+        "import cpi_cl.volumes.results\n"
+        "import cpi_cl.clients.client, cpi_cl.request.schema\n"
         "from cpi_cl.cli.main import main\n"
         "try:\n    main(['--help'])\nexcept SystemExit as e:\n    assert e.code == 0\n"
         "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))\n"))

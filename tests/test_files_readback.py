@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Plane, Stack
+from cpi_cl.volumes.stack import Plane, Stack
 from tests.volumes_helpers import META, analytic_stack
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -48,7 +48,7 @@ def focus_stack() -> Stack:
 def results(tmp_path_factory) -> Path:
     """A job's result folder written by the service's own code: ``write_results`` when the job
     ends, then every derived file as its first download writes it (``derive``)."""
-    from cpi_cl.results import derive, write_results
+    from cpi_cl.volumes.results import derive, write_results
 
     folder = tmp_path_factory.mktemp("results")
     manifest = write_results(focus_stack(), folder)
@@ -79,7 +79,7 @@ def test_service_zip_has_the_zarr_group_at_its_root(results):
 
 def test_zipped_store_reads_like_the_folder(results, tmp_path):
     pytest.importorskip("zarr", reason="OME-Zarr needs zarr >= 3 (Python >= 3.11)")
-    from cpi_cl.outputs import write_stack
+    from cpi_cl.volumes.outputs import write_stack
     from cpi_cl.volumes.read import read_stack, read_volume
 
     folder = write_stack(tmp_path / "s.ome.zarr", focus_stack())

@@ -1,4 +1,5 @@
-"""The one output-format registry (cpi_cl/formats.py, issue 11 part 3): every registered format
+"""The one output-format registry (cpi_cl/volumes/formats.py, issue 11 part 3): every registered
+format
 round-trips through its own writer and reader and reads the same through a library nobody here
 wrote (OpenEXR, tifffile, zarr, h5py, numpy); suffix -> format -> media type is one answer for
 the writers, the readers, the service's result files, the client and the CLI."""
@@ -14,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpi_cl import formats
 from cpi_cl.errors import CPIError
+from cpi_cl.volumes import formats
 from cpi_cl.volumes.grid import volume_from_stack
 from tests.volumes_helpers import analytic_stack
 
@@ -52,7 +53,7 @@ def independent_read(fmt: str, path: Path) -> list[np.ndarray]:
 
 
 def test_every_registered_format_round_trips(rng, tmp_path):
-    from cpi_cl.outputs import WRITERS, output_format, write_stack
+    from cpi_cl.volumes.outputs import WRITERS, output_format, write_stack
     from cpi_cl.volumes.read import file_format, read_stack, read_volume
 
     stack = analytic_stack(rng)
@@ -88,9 +89,9 @@ def test_every_registered_format_round_trips(rng, tmp_path):
 
 
 def test_suffix_format_and_media_type_agree_for_every_service_format(tmp_path):
-    from cpi_cl.client import SUFFIX_FORMATS, format_for
-    from cpi_cl.results import FORMATS, available_formats, media_type
+    from cpi_cl.clients.client import SUFFIX_FORMATS, format_for
     from cpi_cl.volumes.read import SUFFIXES
+    from cpi_cl.volumes.results import FORMATS, available_formats, media_type
 
     assert list(FORMATS) == list(formats.SERVICE_FORMATS)
     assert "hdf5" in FORMATS and FORMATS["hdf5"] == ("stack.h5", ".h5", "application/x-hdf5")
@@ -115,7 +116,7 @@ def test_suffix_format_and_media_type_agree_for_every_service_format(tmp_path):
 
 def test_tables_that_derive_from_the_registry():
     """What used to be separate tables now equals the registry's views."""
-    from cpi_cl.outputs import WRITERS
+    from cpi_cl.volumes.outputs import WRITERS
     from cpi_cl.volumes.read import CUBE_FORMATS, SUFFIXES
 
     assert set(WRITERS) == {s for f in formats.FORMATS.values() for s in f.suffixes} == {
@@ -148,7 +149,7 @@ def test_the_service_takes_every_service_format_as_f():
 
 def test_the_cli_names_each_file_as_the_registry_does(rng, tmp_path):
     """``cpi-cl info`` (the CLI's reader) answers each written file's registered format."""
-    from cpi_cl.outputs import write_stack
+    from cpi_cl.volumes.outputs import write_stack
 
     stack = analytic_stack(rng, n=3)
     for name, fmt in formats.FORMATS.items():

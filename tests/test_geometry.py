@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cpi_cl.errors import GeometryError
-from cpi_cl.geometry import (
+from cpi_cl.model.geometry import (
     AxisCoefficients,
     DetectorAxis,
     axis_grid,
@@ -21,7 +21,7 @@ from cpi_cl.geometry import (
     refocusing_matrix,
     t_range_rectangular,
 )
-from cpi_cl.optics import ArbitraryPlanes, CorrelationLightFieldMicroscope, second_row
+from cpi_cl.model.optics import ArbitraryPlanes, CorrelationLightFieldMicroscope, second_row
 
 FIG1 = ArbitraryPlanes(f=100.0, za=210.0, zb=190.0)
 

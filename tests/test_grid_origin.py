@@ -12,13 +12,13 @@ import pytest
 
 from cpi_cl.cli.main import build_parser, main
 from cpi_cl.cli.options import plan_from_args
-from cpi_cl.dataset import Dataset, save_dataset_npz
 from cpi_cl.errors import GeometryError
-from cpi_cl.geometry import AxisCoefficients, DetectorAxis, axis_grid
-from cpi_cl.optics import RefocusPlan
-from cpi_cl.planes import aperture_mask, plan_layouts
+from cpi_cl.files.dataset import Dataset, save_dataset_npz
+from cpi_cl.model.geometry import AxisCoefficients, DetectorAxis, axis_grid
+from cpi_cl.model.optics import RefocusPlan
+from cpi_cl.model.planes import aperture_mask, plan_layouts
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.volumes.stack import load_stack_npz
 from tests.helpers import rel_err
 from tests.test_engines import _direct_refocus_scipy, random_dataset, random_plan
 
@@ -137,7 +137,8 @@ def test_setup_authors_clm_is_the_clm_with_the_mirrored_arm():
 
 def test_service_inputs_and_submit_carry_the_grid_origin():
     from cpi_cl.cli.submit_cmd import inputs_from_args
-    from cpi_cl.request_models import RefocusInputs, build_plan
+    from cpi_cl.request.requests import build_plan
+    from cpi_cl.request.schema import RefocusInputs
 
     argv = ["submit", "d.npz", "-o", "s.npz", "--setup", "authors-clm", "--f", "30", "--ma",
             "4.2", "--mb", "0.32", "--z", "29", "--grid-origin", "edge"]

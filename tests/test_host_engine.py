@@ -10,10 +10,10 @@ import h5py
 import numpy as np
 import pytest
 
-from cpi_cl.dataset import load_dataset
 from cpi_cl.engines import make_engine
 from cpi_cl.engines.host import HostEngine
-from cpi_cl.planes import plan_layouts
+from cpi_cl.files.dataset import load_dataset
+from cpi_cl.model.planes import plan_layouts
 from cpi_cl.refocus import refocus_stack
 from tests.helpers import rel_err
 from tests.test_engines import random_dataset, random_plan

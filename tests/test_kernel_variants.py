@@ -10,7 +10,7 @@ import numpy as np
 
 from cpi_cl.correlation import correlate_arrays
 from cpi_cl.engines.opencl import OpenCLEngine
-from cpi_cl.opencl_runtime import Runtime, kernel_source
+from cpi_cl.opencl.runtime import Runtime, kernel_source
 from cpi_cl.refocus import refocus_stack
 from tests.helpers import rel_err
 from tests.test_correlation_numerics import cpi_frames, flat, reference

@@ -4,6 +4,9 @@
   imports ``server``, not even inside a function (the CLI commands that start or talk to the
   service may);
 - the service never imports the CLI: nothing under ``server/`` imports ``cpi_cl.cli``;
+- the library's parts import only the parts below them (:data:`LAYERS`, imports inside
+  functions included, ``if TYPE_CHECKING:`` blocks excluded): each subpackage's docstring says
+  what it may import, and a module outside every part is refused;
 - no import cycle among the ``cpi_cl`` modules at module level (the imports that run when a
   module is imported: function bodies and ``if TYPE_CHECKING:`` blocks excluded), nor when the
   imports inside functions count too (a cycle hidden in a function is still a tangle: a module
@@ -157,6 +160,73 @@ def module_cycles(root: Path, *, top_level: bool = True) -> list[list[str]]:
                 if len(comp) > 1 or node in graph[node]:
                     cycles.append(sorted(comp))
     return cycles
+
+
+#: the library's parts, bottom first: a part may import its own modules and those of the parts
+#: on lower rows (the row's order inside a row is no rank: parts of one row never import each
+#: other). ``cpi_cl`` alone is the package's face (its errors and version).
+LAYERS: list[tuple[str, ...]] = [
+    ("cpi_cl.errors",),
+    ("cpi_cl", "cpi_cl.extras"),
+    ("cpi_cl.system",),
+    ("cpi_cl.model",),
+    ("cpi_cl.files", "cpi_cl.opencl"),
+    ("cpi_cl.engines", "cpi_cl.correlation"),
+    ("cpi_cl.volumes",),
+    ("cpi_cl.request", "cpi_cl.clients"),
+    ("cpi_cl.refocus", "cpi_cl.scenes"),
+    ("cpi_cl.distributed",),
+    ("cpi_cl.cli",),
+]
+
+
+def part_of(name: str) -> tuple[int, str] | None:
+    """``(row, part)`` of module ``name`` in :data:`LAYERS` (the longest part that holds it)."""
+    best = None
+    for row, parts in enumerate(LAYERS):
+        for part in parts:
+            if (name == part or (part != "cpi_cl" and name.startswith(part + "."))) and (
+                    best is None or len(part) > len(best[1])):
+                best = (row, part)
+    return best
+
+
+def upward_imports(root: Path) -> list[str]:
+    """``module -> target`` for every import of a ``cpi_cl`` module from a part that is not
+    below the importer's (imports in functions count; TYPE_CHECKING blocks do not), and
+    ``module: in no part`` for a module outside :data:`LAYERS`."""
+    mods = modules(root, "cpi_cl")
+    known = set(mods)
+    found = []
+    for name, path in mods.items():
+        here = part_of(name)
+        if here is None:
+            found.append(f"{name}: in no part of LAYERS")
+            continue
+        for target in sorted(imported(path, name, top_level=False, known=known,
+                                      typing=False)):
+            there = part_of(target) if target in known else None
+            if there is None or there[1] == here[1]:
+                continue
+            if there[0] >= here[0]:
+                found.append(f"{name} ({here[1]}) -> {target} ({there[1]})")
+    return found
+
+
+def test_each_part_imports_only_the_parts_below_it():
+    found = upward_imports(ROOT)
+    assert not found, "imports that do not point down the layers:\n" + "\n".join(found)
+
+
+def test_every_part_says_its_role_and_what_it_may_import():
+    for parts in LAYERS:
+        for part in parts:
+            path = ROOT / Path(*part.split("."))
+            init = path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
+            doc = ast.get_docstring(ast.parse(init.read_text(encoding="utf-8"))) or ""
+            assert doc, f"{init} has no docstring"
+            if path.is_dir() and part != "cpi_cl":
+                assert "may import" in doc.lower(), f"{init}: say what the part may import"
 
 
 def test_the_library_never_imports_the_server():

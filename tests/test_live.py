@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import requests
 
+from cpi_cl.clients.live_client import LiveSession, parse_sse
 from cpi_cl.correlation import correlate_arrays
 from cpi_cl.correlation.h5file import read_result
-from cpi_cl.dataset import Dataset
-from cpi_cl.live_client import LiveSession, parse_sse
+from cpi_cl.files.dataset import Dataset
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.request_models import build_plan
+from cpi_cl.request.requests import build_plan
 from tests.helpers import rel_err, wait_until
 from tests.server_fixtures import MODEL, Server, auth, make_token
 
@@ -278,7 +278,7 @@ def test_live_expires_keeping_its_frames(service, rng):
 def test_live_python_client(service, rng):
     srv, tokens = service
 
-    from cpi_cl.client import Client
+    from cpi_cl.clients.client import Client
 
     a, b = frames(rng, 70)
     with Client(srv.url, tokens["alice"]).live(geometry(kappa=0, preview_every=64)) as s:

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import requests
 
+from cpi_cl.clients.live_client import LiveSession
 from cpi_cl.correlation import ArraySource, Binning, Roi, resolve_layout
 from cpi_cl.correlation.binary import BinaryCorrelator
 from cpi_cl.errors import CPIError
-from cpi_cl.live_client import LiveSession
 from tests.helpers import rel_err
 from tests.server_fixtures import MODEL, Server, auth, cli, make_token
 from tests.test_live import reference_gamma

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import requests
 
-from cpi_cl.live_client import LiveSession
+from cpi_cl.clients.live_client import LiveSession
 from tests.helpers import wait_until
 from tests.server_fixtures import Server, auth, make_token
 from tests.test_live import frames, geometry

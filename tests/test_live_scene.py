@@ -10,11 +10,11 @@ import io
 import numpy as np
 import requests
 
+from cpi_cl.clients.live_client import parse_sse
 from cpi_cl.correlation.h5file import read_result
-from cpi_cl.demo import SCENE_Z, demo_dataset, demo_plan
-from cpi_cl.live_client import parse_sse
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.simulate import chaotic_frames as simulated_frames
+from cpi_cl.scenes.demo import SCENE_Z, demo_dataset, demo_plan
+from cpi_cl.scenes.simulate import chaotic_frames as simulated_frames
 from tests.helpers import rel_err
 from tests.server_fixtures import MODEL, Server, auth, make_token
 from tests.test_live import OCTET
@@ -23,7 +23,7 @@ N = 16  #: detector side (pixels)
 
 
 def chaotic_frames(rng: np.random.Generator, gamma: np.ndarray, n: int):
-    """:func:`cpi_cl.simulate.chaotic_frames` as ``[n, N, N]`` frames of each detector."""
+    """:func:`cpi_cl.scenes.simulate.chaotic_frames` as ``[n, N, N]`` frames of each detector."""
     a, b = simulated_frames(rng, gamma, n)
     return a.reshape(n, N, N), b.reshape(n, N, N)
 

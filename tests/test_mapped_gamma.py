@@ -1,5 +1,5 @@
 """The CLI's one pass over a mapped Gamma (issue 13): ``load_dataset(mmap=True, lazy=True)`` of a
-contiguous float32 HDF5 makes no pass of its own (:class:`cpi_cl.chunked.MappedGamma`); the
+contiguous float32 HDF5 makes no pass of its own (:class:`cpi_cl.files.chunked.MappedGamma`); the
 engine's upload checks it finite and hashes it in a thread beside the copy into the device
 layout; the digest is remembered per unchanged file and recomputed when the file changes.
 """
@@ -11,15 +11,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpi_cl import chunked, sampling
-from cpi_cl.chunked import ChunkedGamma, MappedGamma
-from cpi_cl.dataset import Dataset, load_dataset
 from cpi_cl.engines import opencl
 from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.errors import DatasetError
-from cpi_cl.hashing import array_sha256
-from cpi_cl.optics import CorrelationLightFieldMicroscope, plan_from_model
+from cpi_cl.files import chunked
+from cpi_cl.files.chunked import ChunkedGamma, MappedGamma
+from cpi_cl.files.dataset import Dataset, load_dataset
+from cpi_cl.model import sampling
+from cpi_cl.model.optics import CorrelationLightFieldMicroscope, plan_from_model
 from cpi_cl.refocus import refocus_stack
+from cpi_cl.system.hashing import array_sha256
 
 
 @pytest.fixture
@@ -117,7 +118,7 @@ def test_a_file_changed_just_before_it_was_opened_is_not_remembered(rng, tmp_pat
 
 
 def test_a_crafted_digest_entry_of_the_wrong_shape_is_ignored(rng, tmp_path, cache):
-    from cpi_cl import diskcache
+    from cpi_cl.system import diskcache
 
     gamma = rng.random((6, 5, 7, 8), dtype=np.float32)
     g = load_dataset(write_h5(tmp_path / "g.h5", gamma), mmap=True, lazy=True).gamma

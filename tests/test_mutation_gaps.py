@@ -13,8 +13,8 @@ import pytest
 import requests
 
 from cpi_cl.errors import GeometryError, ResourceLimitError
-from cpi_cl.geometry import AxisCoefficients, DetectorAxis, axis_grid
-from cpi_cl.optics import MAX_PLANES, Aperture, ArbitraryPlanes, plan_from_model
+from cpi_cl.model.geometry import AxisCoefficients, DetectorAxis, axis_grid
+from cpi_cl.model.optics import MAX_PLANES, Aperture, ArbitraryPlanes, plan_from_model
 from server.store import Store, new_id, now
 from tests.attack_cases import TUS, metadata
 from tests.server_fixtures import Server, auth, make_token

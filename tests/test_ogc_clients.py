@@ -73,7 +73,7 @@ def env(tmp_path_factory):
     data = tmp / "data"
     tok = make_token(data, "ogc")
     with Server(data) as srv:
-        from cpi_cl.client import Client
+        from cpi_cl.clients.client import Client
 
         dataset = Client(srv.url, tok).upload(dataset_file(tmp)[0], resume=False)
         yield {"url": srv.url, "tok": tok, "dataset": dataset, "srv": srv}

@@ -11,7 +11,7 @@ import pytest
 from cpi_cl.correlation import correlate_arrays
 from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.errors import DeviceError
-from cpi_cl.opencl_runtime import Runtime, create_runtime, enumerate_devices
+from cpi_cl.opencl.runtime import Runtime, create_runtime, enumerate_devices
 from tests.helpers import rel_err
 from tests.test_correlation_numerics import cpi_frames, flat, reference
 from tests.test_engines import random_dataset, random_plan

@@ -1,5 +1,5 @@
 """The optics models against values worked out by hand from the paper's formulas (never from
-cpi_cl.optics itself): alpha, beta (eq. 3, App. A.1-A.2), the aperture coefficients p1, p2
+cpi_cl.model.optics itself): alpha, beta (eq. 3, App. A.1-A.2), the aperture coefficients p1, p2
 (eqs. 15-16) and the second row (c, d) of B (Sec. 3.2.2, Fig. 2), per axis, with each arm
 mirrored along x, y or both.
 
@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from cpi_cl.optics import (
+from cpi_cl.model.optics import (
     ArbitraryPlanes,
     CorrelationLightFieldMicroscope,
     Orientation,

@@ -14,7 +14,7 @@ import pytest
 from cpi_cl.engines import Stage1Partial, make_engine
 from cpi_cl.engines.opencl import OpenCLEngine
 from cpi_cl.errors import CPIError, ResourceLimitError
-from cpi_cl.planes import plan_layouts
+from cpi_cl.model.planes import plan_layouts
 from cpi_cl.refocus import refocus_stack
 from tests.helpers import rel_err
 from tests.test_engines import random_dataset, random_plan
@@ -201,7 +201,7 @@ def test_cli_memory_budget_streams_and_reports_the_plan(rng, tmp_path):
     import subprocess
     import sys
 
-    from cpi_cl.stack import load_stack_npz
+    from cpi_cl.volumes.stack import load_stack_npz
 
     g = rng.normal(size=(9, 8, 7, 10)).astype(np.float32) + 1
     path = tmp_path / "d.h5"
@@ -254,7 +254,7 @@ class _CountingLazyGamma:
         return out
 
     def sha256(self) -> str:
-        from cpi_cl.hashing import array_sha256
+        from cpi_cl.system.hashing import array_sha256
 
         return array_sha256(np.ascontiguousarray(self[0 : self.shape[0]]))
 
@@ -264,8 +264,8 @@ def test_a_lazy_gamma_is_read_once_for_refocus_and_hash(rng, runtime, four_d):
     """refocus_stack on a lazy Gamma: the provenance digest comes from the refocus's own read
     (each row once), in-core and in slabs aligned to the stored chunks; equal to the digest of
     the array; results equal in-core."""
-    from cpi_cl.dataset import Dataset
-    from cpi_cl.hashing import array_sha256
+    from cpi_cl.files.dataset import Dataset
+    from cpi_cl.system.hashing import array_sha256
 
     ds = random_dataset(rng, four_d)
     plan = random_plan(rng, ds, n_planes=3, with_aperture=False)

@@ -24,7 +24,7 @@ def test_wheel_contains_kernels_and_finds_them(tmp_path):
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target",
                     str(target), str(wheel)], check=True, timeout=300)
     out = subprocess.run(
-        [sys.executable, "-c", "from cpi_cl.opencl_runtime import kernel_dir; print(kernel_dir())"],
+        [sys.executable, "-c", "from cpi_cl.opencl.runtime import kernel_dir; print(kernel_dir())"],
         capture_output=True, text=True, check=True, cwd=tmp_path,
         env={**os.environ, "PYTHONPATH": str(target)},
     ).stdout.strip()

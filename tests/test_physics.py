@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cpi_cl.demo import MODEL as DEMO_MODEL
-from cpi_cl.demo import SCENE_Z, demo_dataset, demo_plan
-from cpi_cl.optics import Aperture, ArbitraryPlanes, plan_from_coefficients, plan_from_model
+from cpi_cl.model.optics import Aperture, ArbitraryPlanes, plan_from_coefficients, plan_from_model
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.simulate import Layer, gaussian_slits, simulate
+from cpi_cl.scenes.demo import MODEL as DEMO_MODEL
+from cpi_cl.scenes.demo import SCENE_Z, demo_dataset, demo_plan
+from cpi_cl.scenes.simulate import Layer, gaussian_slits, simulate
 from tests.helpers import rel_err
 
 FIG1 = ArbitraryPlanes(f=100.0, za=210.0, zb=190.0)
@@ -115,7 +115,7 @@ def test_two_object_scene_each_contrast_peaks_at_its_own_z():
 def test_pseudo_ghost_identity(rng, four_d):
     """The plane in focus on D_A (beta = 0) is Gamma summed over r_b (cpi-notes Sec. 2)."""
     shape = (9, 11, 7, 8) if four_d else (23, 17)
-    from cpi_cl.dataset import Dataset
+    from cpi_cl.files.dataset import Dataset
 
     ds = Dataset.create(
         rng.normal(size=shape).astype(np.float32) + 1,

@@ -1,5 +1,6 @@
 """One request, one plan: the HTTP body, the CLI flags and a batch manifest entry describe the
-same refocus with the same :class:`cpi_cl.request.RefocusRequest`, whose plan is built once per
+same refocus with the same :class:`cpi_cl.request.requests.RefocusRequest`, whose plan is built
+once per
 job, stored with it and read back by the worker; one z value goes from the HTTP body to the
 EXR attribute ``cpi.z``; ``cpi-cl submit --unit`` reaches the results.
 
@@ -18,12 +19,12 @@ import requests
 
 from cpi_cl.cli.main import build_parser
 from cpi_cl.cli.submit_cmd import inputs_from_args
-from cpi_cl.client import Client
-from cpi_cl.dataset import load_dataset
+from cpi_cl.clients.client import Client
 from cpi_cl.distributed.manifest import plan_batch, read_manifest
 from cpi_cl.errors import GeometryError
-from cpi_cl.geometry import AxisCoefficients
-from cpi_cl.optics import (
+from cpi_cl.files.dataset import load_dataset
+from cpi_cl.model.geometry import AxisCoefficients
+from cpi_cl.model.optics import (
     MAX_PLANES,
     MODELS,
     Aperture,
@@ -35,8 +36,8 @@ from cpi_cl.optics import (
     plan_from_json,
     plan_to_json,
 )
-from cpi_cl.request import ERROR_KINDS, InputError, ReconstructRequest, RefocusRequest
-from cpi_cl.request_schema import Optics as SchemaOptics
+from cpi_cl.request.requests import ERROR_KINDS, InputError, ReconstructRequest, RefocusRequest
+from cpi_cl.request.schema import Optics as SchemaOptics
 from cpi_cl.volumes.read import read_stack
 from server.store import Store, job_plan
 from tests.distributed_fixtures import toml_manifest
@@ -317,7 +318,7 @@ def test_requests_read_back_from_their_json():
 
 
 def test_the_json_schema_names_the_library_models():
-    """A new optics model goes into cpi_cl.optics.MODELS; the JSON schema must offer it with
+    """A new optics model goes into cpi_cl.model.optics.MODELS; the JSON schema must offer it with
     the same parameter names (and nothing else)."""
     import typing
 

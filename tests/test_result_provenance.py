@@ -63,8 +63,8 @@ def test_correlation_provenance_of_a_dataset_file(results, tmp_path, suffix):
 
 
 def test_provenance_of_a_simulated_dataset_is_empty(tmp_path):
-    from cpi_cl.dataset import save_dataset_npz
-    from cpi_cl.demo import demo_dataset
+    from cpi_cl.files.dataset import save_dataset_npz
+    from cpi_cl.scenes.demo import demo_dataset
 
     assert correlation_provenance(save_dataset_npz(tmp_path / "s.npz", demo_dataset(8))) == {}
 

@@ -1,5 +1,5 @@
 """A job's results: the stack written when the job finishes (EXR, npz), every other format and
-the previews derived from ``stack.exr`` on first download (:func:`cpi_cl.results.derive`),
+the previews derived from ``stack.exr`` on first download (:func:`cpi_cl.volumes.results.derive`),
 once, read back by independent readers (tifffile, zarr, h5py, Pillow) and served by a real
 server with their size, digest and ETag; a full disk during a derivation is a 507 that leaves
 nothing behind, and the next download derives the file."""
@@ -18,13 +18,13 @@ import requests
 import tifffile
 from PIL import Image
 
-from cpi_cl.client import Client
-from cpi_cl.dataset import Dataset
-from cpi_cl.optics import ArbitraryPlanes, plan_from_model
-from cpi_cl.outputs import write_stack
+from cpi_cl.clients.client import Client
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import ArbitraryPlanes, plan_from_model
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.results import DERIVED, FORMATS, derive, derived_meta, write_results
 from cpi_cl.volumes.grid import volume_from_stack
+from cpi_cl.volumes.outputs import write_stack
+from cpi_cl.volumes.results import DERIVED, FORMATS, derive, derived_meta, write_results
 from tests.server_fixtures import Server, auth, dataset_file, inputs, make_token
 from tests.test_attack_uploads import fill, small_disk  # noqa: F401 (the fixture)
 

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import requests
 
-from cpi_cl.client import Client
-from cpi_cl.dataset import save_dataset_npz
-from cpi_cl.demo import demo_dataset
+from cpi_cl.clients.client import Client
+from cpi_cl.files.dataset import save_dataset_npz
 from cpi_cl.refocus import refocus_stack
+from cpi_cl.scenes.demo import demo_dataset
 from cpi_cl.volumes.read import read_stack
 from tests.server_fixtures import Server, assert_same_stack, auth, expected_plan, inputs, make_token
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import requests
 
-from cpi_cl.client import Client
+from cpi_cl.clients.client import Client
 from tests.server_fixtures import MODEL, Server, auth, dataset_file, inputs, make_token
 
 OGC = "http://www.opengis.net/def/exceptions/ogcapi-processes-1/1.0/"

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cpi_cl.dataset_files import inspect
-from cpi_cl.request_models import RefocusInputs
+from cpi_cl.files.dataset_files import inspect
+from cpi_cl.request.schema import RefocusInputs
 from server.config import Settings
 from server.store import Store, new_id, now
 from server.worker import PROGRESS_BUSY_SECONDS, PROGRESS_SECONDS, Worker

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import requests
 
-from cpi_cl.client import Client, file_sha256
+from cpi_cl.clients.client import Client, file_sha256
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.volumes.stack import load_stack_npz
 from tests.server_fixtures import (
     Server,
     assert_same_stack,
@@ -207,7 +207,7 @@ def test_demo_through_the_service(tmp_path):
     """``cpi-cl demo --service``: embedded server, client upload, submit, download, stop."""
     import json
 
-    from cpi_cl.demo import demo_dataset, demo_plan
+    from cpi_cl.scenes.demo import demo_dataset, demo_plan
     from cpi_cl.volumes.read import read_stack
 
     r = cli("demo", "--service", "--size", "16", "--out", str(tmp_path), "--json", timeout=180)
@@ -224,7 +224,7 @@ def test_reconstruct_correlates_frames_then_refocuses(env, tmp_path, rng):
     if not reconstruct_available():
         pytest.skip("cpi_cl.correlation is not installed: no reconstruct process")
     from cpi_cl.correlation.correlator import correlate_arrays
-    from cpi_cl.correlation.layout import Binning, Roi
+    from cpi_cl.model.layout import Binning, Roi
 
     frames = rng.poisson(5.0, (300, 8, 16)).astype(np.uint16)
     path = tmp_path / "frames.npy"
@@ -245,7 +245,7 @@ def test_reconstruct_correlates_frames_then_refocuses(env, tmp_path, rng):
 
 
 def test_bad_data_fails_the_job_with_reason_bad_input(env, tmp_path):
-    from cpi_cl.dataset import Dataset, save_dataset_npz
+    from cpi_cl.files.dataset import Dataset, save_dataset_npz
 
     g = np.ones((6, 6, 6, 6), np.float32)
     ds = Dataset.create(g, 0.2, 0.2)

@@ -8,11 +8,11 @@ import json
 
 import h5py
 
-from cpi_cl.dataset import load_dataset
-from cpi_cl.demo import demo_dataset
 from cpi_cl.engines.opencl import OpenCLEngine
+from cpi_cl.files.dataset import load_dataset
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.scenes.demo import demo_dataset
+from cpi_cl.volumes.stack import load_stack_npz
 from tests.distributed_fixtures import assert_same_stack
 from tests.server_fixtures import Server, expected_plan, refocus_shared
 

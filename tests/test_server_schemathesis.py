@@ -25,7 +25,7 @@ def test_schemathesis_finds_no_server_errors(tmp_path):
     data = tmp_path / "data"
     tok = make_token(data, "fuzz", admin=True)
     with Server(data, "--shared-root", str(tmp_path), workers=0) as srv:
-        from cpi_cl.client import Client
+        from cpi_cl.clients.client import Client
 
         Client(srv.url, tok).upload(dataset_file(tmp_path, 8)[0], resume=False)
         r = subprocess.run(

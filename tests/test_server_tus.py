@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import requests
 
-from cpi_cl.client import Client, ServiceError
+from cpi_cl.clients.client import Client, ServiceError
 from tests.server_fixtures import Server, auth, dataset_file, make_token
 
 TUS = {"Tus-Resumable": "1.0.0"}

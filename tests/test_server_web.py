@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.volumes.stack import load_stack_npz
 from tests.server_fixtures import Server, assert_same_stack, dataset_file, expected_plan, make_token
 
 CHROMIUM = "/usr/bin/chromium"
@@ -145,9 +145,9 @@ def test_page_shows_the_dataset_unit_on_every_length_and_offers_stack_h5(tmp_pat
                                    reason="playwright is not installed (pip install '.[test]')")
     import h5py
 
-    from cpi_cl.client import Client
-    from cpi_cl.dataset import save_dataset_npz
-    from cpi_cl.demo import demo_dataset
+    from cpi_cl.clients.client import Client
+    from cpi_cl.files.dataset import save_dataset_npz
+    from cpi_cl.scenes.demo import demo_dataset
     from cpi_cl.volumes.read import read_stack
 
     data = tmp_path / "data"

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import requests
 
-from cpi_cl.client import Client, file_sha256
+from cpi_cl.clients.client import Client, file_sha256
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.volumes.stack import load_stack_npz
 from tests.server_fixtures import (
     Server,
     assert_same_stack,

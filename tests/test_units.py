@@ -18,14 +18,14 @@ import pytest
 
 from cpi_cl.cli.main import main
 from cpi_cl.correlation import read_result
-from cpi_cl.dataset import Dataset, load_dataset, save_dataset_npz
 from cpi_cl.errors import CPIError, DatasetError
-from cpi_cl.optics import ArbitraryPlanes, plan_from_model
-from cpi_cl.outputs import write_stack
+from cpi_cl.files.dataset import Dataset, load_dataset, save_dataset_npz
+from cpi_cl.model.optics import ArbitraryPlanes, plan_from_model
+from cpi_cl.model.units import UNITS, UNKNOWN, parse_unit
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz, save_stack_npz
-from cpi_cl.units import UNITS, UNKNOWN, parse_unit
 from cpi_cl.volumes.info import describe, summary_lines
+from cpi_cl.volumes.outputs import write_stack
+from cpi_cl.volumes.stack import load_stack_npz, save_stack_npz
 
 FORMATS = ("s.ome.tif", "s.tif", "s.ome.zarr", "s.exr", "s.h5", "s.npz")
 
@@ -58,7 +58,7 @@ def test_each_format_gets_its_own_vocabulary():
 def _scene(unit: str | None):
     """The demo scene with every length in µm (f = 100 000 µm, 200 µm pixels): a genuine µm
     dataset, and its refocused stack (three planes, reference engine)."""
-    from cpi_cl.demo import ORIENTATION, demo_dataset
+    from cpi_cl.scenes.demo import ORIENTATION, demo_dataset
 
     mm = demo_dataset(16)
     ds = Dataset.create(mm.gamma, 200.0, 200.0, unit=unit)
@@ -162,7 +162,7 @@ def test_ome_zarr_of_a_micrometre_stack_validates_as_ngff(um_stack, tmp_path):
 
 def test_the_same_physical_pitch_in_mm_and_in_um_differs_by_1000(tmp_path):
     """What Fiji reads: the demo's mm stack and the µm scene have the same physical pixel."""
-    from cpi_cl.demo import demo_dataset, demo_plan
+    from cpi_cl.scenes.demo import demo_dataset, demo_plan
 
     mm_stack = refocus_stack(demo_dataset(16), demo_plan(np.array([193.0, 196.0, 199.0])),
                              "reference")
@@ -267,7 +267,7 @@ def test_a_hostile_unit_in_hdf5_is_refused(tmp_path, value, match):
 
 
 def test_a_stack_npz_without_unit_reads_as_unknown(um_stack, tmp_path):
-    from cpi_cl.stack import Stack
+    from cpi_cl.volumes.stack import Stack
 
     old = Stack(um_stack.planes, {k: v for k, v in um_stack.meta.items() if k != "unit"})
     assert load_stack_npz(save_stack_npz(tmp_path / "old.npz", old)).unit == UNKNOWN
@@ -361,14 +361,14 @@ def test_simulate_unit_is_recorded(tmp_path, capsys):
 
 
 def test_the_demo_dataset_says_mm():
-    from cpi_cl.demo import demo_dataset
+    from cpi_cl.scenes.demo import demo_dataset
 
     assert demo_dataset(8).unit == "mm"
 
 
 # --- the service's dataset inspection -----------------------------------------------------------
 def test_service_inspection_reports_the_unit(tmp_path):
-    from cpi_cl.dataset_files import check_metadata, inspect, load_gamma
+    from cpi_cl.files.dataset_files import check_metadata, inspect, load_gamma
 
     ds = Dataset.create(np.ones((4, 4), np.float32), 13.0, 13.0, unit="um")
     p = save_dataset_npz(tmp_path / "g.npz", ds)
@@ -389,7 +389,7 @@ def test_the_service_carries_the_unit_from_upload_to_results(tmp_path):
     """A real ``cpi-cl serve``: a µm .npz (unit in the file) and a bare .npy gamma (unit in the
     upload metadata) come back from refocus jobs labelled µm; the dataset description says so;
     a job's ``unit`` input overrides the dataset's."""
-    from cpi_cl.client import Client
+    from cpi_cl.clients.client import Client
     from tests.server_fixtures import Server, make_token
 
     ds, _ = _scene("um")
@@ -419,9 +419,9 @@ def test_the_service_carries_the_unit_from_upload_to_results(tmp_path):
 
 def test_previews_label_lengths_with_the_units_symbol():
     """Scale bars, colour bars and plane titles are read by people: µm, not the key ``um``."""
-    from cpi_cl.stack import Plane
     from cpi_cl.volumes.previews import plane_title
     from cpi_cl.volumes.render import format_length
+    from cpi_cl.volumes.stack import Plane
 
     assert format_length(5, "um") == "5 µm"
     assert format_length(2, "unknown") == "2 unknown unit"

@@ -1,6 +1,7 @@
 """One set of hostile files, fed to every reader of uploaded bytes: the dataset readers
-(:func:`cpi_cl.dataset_files.inspect`, the service's registration check, and
-:func:`cpi_cl.dataset.load_dataset`) and the frame sources (:func:`cpi_cl.correlation.open_frames`,
+(:func:`cpi_cl.files.dataset_files.inspect`, the service's registration check, and
+:func:`cpi_cl.files.dataset.load_dataset`) and the frame sources
+(:func:`cpi_cl.correlation.open_frames`,
 every frame read). Each reader must refuse each file with its CPIError (DatasetError for
 datasets, FramesError for frames): never accept it, never crash with another exception or a
 MemoryError, never read another file's bytes, never hang.
@@ -23,9 +24,9 @@ import numpy as np
 import pytest
 
 from cpi_cl.correlation import open_frames
-from cpi_cl.dataset import load_dataset
-from cpi_cl.dataset_files import check_metadata, inspect
 from cpi_cl.errors import DatasetError, FramesError
+from cpi_cl.files.dataset import load_dataset
+from cpi_cl.files.dataset_files import check_metadata, inspect
 from tests.attack_cases import (
     HostileFile,
     Member,

@@ -13,15 +13,15 @@ import tifffile
 import zarr
 
 from cpi_cl.errors import CPIError
-from cpi_cl.outputs import WRITERS, write_stack
-from cpi_cl.stack import Plane, Stack
 from cpi_cl.volumes.checks import StackError
 from cpi_cl.volumes.grid import volume_from_stack
 from cpi_cl.volumes.hdf5 import read_h5, read_h5_volume
 from cpi_cl.volumes.imagej import read_imagej_tiff
 from cpi_cl.volumes.ometiff import read_ome_tiff
 from cpi_cl.volumes.omezarr import read_ome_zarr
+from cpi_cl.volumes.outputs import WRITERS, write_stack
 from cpi_cl.volumes.read import read_stack
+from cpi_cl.volumes.stack import Plane, Stack
 from tests.volumes_helpers import analytic_stack, assert_same_planes, field, random_stack
 
 NGFF_SPACE_UNITS = {"angstrom", "centimeter", "foot", "inch", "kilometer", "meter",
@@ -312,7 +312,7 @@ def test_bad_output_paths(rng, tmp_path):
 
 
 def test_outputs_import_no_volume_libraries():
-    code = ("import sys, cpi_cl.outputs; "
+    code = ("import sys, cpi_cl.volumes.outputs; "
             "print(sorted(m for m in ('OpenEXR', 'tifffile', 'zarr', 'PIL') if m in sys.modules))")
     import subprocess
     import sys

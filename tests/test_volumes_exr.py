@@ -9,9 +9,9 @@ import OpenEXR
 import pytest
 
 from cpi_cl.errors import CPIError
-from cpi_cl.outputs import write_stack
 from cpi_cl.volumes.checks import StackError
 from cpi_cl.volumes.exr import read_exr, write_exr
+from cpi_cl.volumes.outputs import write_stack
 from tests.volumes_helpers import assert_same_planes, random_stack
 
 LOSSLESS = ("zip", "zips", "piz", "rle", "none")
@@ -84,8 +84,8 @@ def test_2d_stack_parts_of_height_one(rng, tmp_path):
 
 
 def test_refocused_stack_carries_dataset_hash(tmp_path):
-    from cpi_cl.demo import demo_dataset, demo_plan
     from cpi_cl.refocus import refocus_stack
+    from cpi_cl.scenes.demo import demo_dataset, demo_plan
 
     ds = demo_dataset(16)
     stack = refocus_stack(ds, demo_plan(np.array([193.0, 199.0])), "opencl")
@@ -135,7 +135,7 @@ def test_truncated_file_is_refused(rng, tmp_path, keep):
 
 
 def test_descending_coordinates_are_stored_smallest_y_first(rng, tmp_path):
-    from cpi_cl.stack import Plane, Stack
+    from cpi_cl.volumes.stack import Plane, Stack
 
     x = np.linspace(1.0, -1.0, 7)  # descending
     y = np.linspace(2.0, -2.0, 5)

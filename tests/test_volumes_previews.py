@@ -103,7 +103,7 @@ def test_2d_stack_previews(rng, tmp_path):
 
 
 def test_cli_refocus_info_preview(scene, tmp_path):
-    from cpi_cl.dataset import save_dataset_npz
+    from cpi_cl.files.dataset import save_dataset_npz
 
     ds, _, _ = scene
     data = save_dataset_npz(tmp_path / "scene.npz", ds)

@@ -1,5 +1,5 @@
 """The service worker maps an HDF5 Gamma (as ``cpi-cl refocus`` does) instead of reading a copy,
-keeping the untrusted-file checks of :func:`cpi_cl.dataset_files.load_gamma`; a job on an HDF5
+keeping the untrusted-file checks of :func:`cpi_cl.files.dataset_files.load_gamma`; a job on an HDF5
 dataset through a real server gives the library's stack."""
 
 from __future__ import annotations
@@ -8,13 +8,13 @@ import h5py
 import numpy as np
 import pytest
 
-from cpi_cl.client import Client
-from cpi_cl.dataset import Dataset
-from cpi_cl.dataset_files import extension, inspect, kind_of, load_gamma
+from cpi_cl.clients.client import Client
 from cpi_cl.errors import DatasetError
-from cpi_cl.hashing import array_sha256
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.files.dataset_files import extension, inspect, kind_of, load_gamma
 from cpi_cl.refocus import refocus_stack
-from cpi_cl.stack import load_stack_npz
+from cpi_cl.system.hashing import array_sha256
+from cpi_cl.volumes.stack import load_stack_npz
 from server.worker import load_mapped_gamma
 from tests.server_fixtures import (
     MODEL,

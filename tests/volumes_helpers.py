@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cpi_cl.stack import Plane, Stack
+from cpi_cl.volumes.stack import Plane, Stack
 
 #: provenance of the synthetic stacks; their lengths are in mm, and they say so
 META = {"software": "cpi-cl test", "engine": "reference", "device": "none", "correction": True,
@@ -78,8 +78,8 @@ def two_object_scene(n: int = 40):
     """A CPI scene (the demo's optics) with gaussian slits at z = 193 around x = -1.6 and
     two discs (r = 0.35) at z = 199 at (1.6, 1.1) and (1.2, -1.0); returns
     ``(dataset, plan, objects)`` with ``objects = [(z_true, mask(x, y)), ...]``."""
-    from cpi_cl.demo import MODEL, ORIENTATION, demo_plan
-    from cpi_cl.simulate import Layer, dots, gaussian_slits, shifted, simulate
+    from cpi_cl.scenes.demo import MODEL, ORIENTATION, demo_plan
+    from cpi_cl.scenes.simulate import Layer, dots, gaussian_slits, shifted, simulate
 
     slits = shifted(gaussian_slits(width=0.25, spacing=1.0, count=3), dx=-1.6)
     discs_at = ((1.6, 1.1), (1.2, -1.0))

@@ -154,7 +154,7 @@ def _job_watch(client, slurm_ids: list[str], on_gone):
 
 def _local_devices() -> list[str]:
     try:
-        from cpi_cl.opencl_runtime import list_devices
+        from cpi_cl.opencl.runtime import list_devices
 
         return [line.split()[0] for line in list_devices()]
     except Exception:
@@ -259,7 +259,7 @@ def _apply_unit(manifest, unit: str | None) -> None:
     """``--unit``: the unit of every job that names none; a job naming another is an error."""
     if unit is None:
         return
-    from cpi_cl.units import parse_unit
+    from cpi_cl.model.units import parse_unit
 
     for k, job in enumerate(manifest.jobs):
         own = job.get("unit")

@@ -5,7 +5,7 @@ Two stacks (one per detector), or one stack and two ROIs (``--roi-a``, ``--roi-b
 with every diagnostic) or ``.npz`` (``gamma``, ``pitch_a``, ``pitch_b``, ... as ``cpi-cl refocus``
 reads); the output is written under a temporary name and renamed when complete. In ``.h5``
 Gamma is stored in chunks of whole rows of its first axis (slabs along ``ya``/``xa``: what a
-streamed refocus reads; ``cpi_cl.correlation.h5file.gamma_chunks``). When Gamma does not fit
+streamed refocus reads; ``cpi_cl.files.chunked.gamma_chunks``). When Gamma does not fit
 ``--memory-budget`` (or ``--tile-size`` asks for it), an ``.h5`` output is computed out of core,
 tile by tile straight into the file, reading the frames once per tile
 (:mod:`cpi_cl.correlation.tiled`).
@@ -128,11 +128,11 @@ def run(args: argparse.Namespace) -> int:
 
     from cpi_cl.correlation.correlator import check_differential, correlate_sources
     from cpi_cl.correlation.h5file import output_kind, write_result
-    from cpi_cl.correlation.layout import Binning, Roi, resolve_layout
-    from cpi_cl.correlation.memory import parse_size
     from cpi_cl.correlation.sources import RawSpec, open_frames
     from cpi_cl.correlation.tiled import correlate_tiled
     from cpi_cl.errors import ResourceLimitError
+    from cpi_cl.model.layout import Binning, Roi, resolve_layout
+    from cpi_cl.system.memory import parse_size
 
     out = Path(args.output)
     output_kind(out)  # a bad extension fails before any work

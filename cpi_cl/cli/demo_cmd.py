@@ -9,11 +9,11 @@ from pathlib import Path
 
 from cpi_cl.cli.options import add_engine_option
 from cpi_cl.cli.progress import plane_progress
-from cpi_cl.dataset import save_dataset_npz
-from cpi_cl.demo import demo_dataset, demo_plan
 from cpi_cl.errors import CPIError
-from cpi_cl.outputs import write_stack
+from cpi_cl.files.dataset import save_dataset_npz
 from cpi_cl.refocus import refocus_stack
+from cpi_cl.scenes.demo import demo_dataset, demo_plan
+from cpi_cl.volumes.outputs import write_stack
 from cpi_cl.volumes.previews import write_previews
 
 

@@ -1,9 +1,9 @@
 """``cpi-cl devices``: list OpenCL devices, the one chosen (``PYOPENCL_CTX`` or the ranking of
-:mod:`cpi_cl.opencl_runtime`) and why, and the local work sizes each kernel gets on it.
+:mod:`cpi_cl.opencl.runtime`) and why, and the local work sizes each kernel gets on it.
 
 ``--json`` prints one object: ``devices`` (every device, in enumeration order, with its
 ``spec``, ``class``, ``rank``, ``usable`` and ``probe``: the probe's verdict and why, see
-:mod:`cpi_cl.opencl_probe`), ``selected`` (the chosen one plus ``choice`` = why and
+:mod:`cpi_cl.opencl.probe`), ``selected`` (the chosen one plus ``choice`` = why and
 ``host_path`` = which kernel variants run; null when no device is usable, and ``error`` says
 why) and ``work_sizes`` (kernel name -> ``local`` size and the limits it was chosen from: the
 kernel's ``work_group_size``, ``preferred_multiple``, ``local_mem_bytes``...).
@@ -19,7 +19,7 @@ import argparse
 import json
 
 from cpi_cl.errors import DeviceError
-from cpi_cl.opencl_runtime import create_runtime, enumerate_devices
+from cpi_cl.opencl.runtime import create_runtime, enumerate_devices
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -129,7 +129,7 @@ class Follower:
         self._sizes: dict[str, tuple[int, int]] = {}
 
     def save(self) -> None:
-        from cpi_cl.atomic import atomic_path
+        from cpi_cl.system.atomic import atomic_path
 
         with atomic_path(self.folder / STATE, overwrite=True) as tmp:
             tmp.write_text(json.dumps(self.state, indent=1))
@@ -151,8 +151,8 @@ class Follower:
         """Push one pair from frame ``offset``; returns its frame count."""
         import numpy as np
 
+        from cpi_cl.clients.live_client import wire_frames
         from cpi_cl.errors import CPIError
-        from cpi_cl.live_client import wire_frames
 
         info = self.session.info
         single = bool(info.get("single_sensor"))
@@ -209,8 +209,8 @@ class Follower:
 
 
 def run(args: argparse.Namespace) -> int:
+    from cpi_cl.clients.live_client import LiveSession
     from cpi_cl.errors import CPIError
-    from cpi_cl.live_client import LiveSession
 
     folder = Path(args.follow)
     if not folder.is_dir():

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl.cli.service_demo import embedded_server
-from cpi_cl.dataset import Dataset, save_dataset_npz
-from cpi_cl.demo import APERTURE_RADIUS, MODEL, SCENE_Z, demo_dataset
 from cpi_cl.extras import require
-from cpi_cl.simulate import chaotic_frames
+from cpi_cl.files.dataset import Dataset, save_dataset_npz
+from cpi_cl.scenes.demo import APERTURE_RADIUS, MODEL, SCENE_Z, demo_dataset
+from cpi_cl.scenes.simulate import chaotic_frames
 
 
 def live_geometry(size: int, block: int) -> dict:
@@ -35,7 +35,7 @@ def run_live_demo(out: str | Path = "cpi-cl-demo", size: int = 16, blocks: int =
     seconds the server stays up after the acquisition (to look at the page). The acquired
     Gamma is saved as ``out/live-dataset.npz``. Returns a summary."""
     require("service")
-    from cpi_cl.live_client import LiveSession
+    from cpi_cl.clients.live_client import LiveSession
 
     rng = np.random.default_rng(seed)
     ds = demo_dataset(size)

@@ -6,8 +6,8 @@ import argparse
 import json
 
 from cpi_cl.cli.options import add_model_options, add_plane_options, pair, plan_from_args, shape
-from cpi_cl.dataset import Dataset, load_dataset
-from cpi_cl.planes import plane_layout
+from cpi_cl.files.dataset import Dataset, load_dataset
+from cpi_cl.model.planes import plane_layout
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -103,8 +103,8 @@ def _aperture_p(args, plan, co, axis: str = "x"):
     ap = plan.aperture
     if ap is not None:
         return (ap.p1_x, ap.p2_x) if axis == "x" else (ap.p1_y, ap.p2_y)
-    from cpi_cl.cli.options import model_from_args
-    from cpi_cl.optics import Orientation
+    from cpi_cl.model.optics import Orientation
+    from cpi_cl.request.requests import model_from_args
 
     if args.p1 is not None:
         p = (args.p1, args.p2)

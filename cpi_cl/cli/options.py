@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import argparse
 
-from cpi_cl.geometry import GRID_ORIGINS
-from cpi_cl.optics import TRANSFORMS
-from cpi_cl.planning import model_from_args, plan_from_args  # noqa: F401 (re-exported)
+from cpi_cl.model.geometry import GRID_ORIGINS
+from cpi_cl.model.optics import TRANSFORMS, RefocusPlan
+from cpi_cl.request.requests import RefocusRequest
 
 MODELS = ("arbitrary-planes", "clm", "explicit")
 
@@ -81,8 +81,8 @@ def flip_axes(text: str) -> tuple[str, ...]:
 
 def add_unit_option(p, help_text: str) -> None:
     """``--unit U``: a length unit (``mm``, ``um``/``µm``/``micron``, ``nm``, ``m``...), parsed
-    to its canonical id by :func:`cpi_cl.units.parse_unit`; default None (not given)."""
-    from cpi_cl.units import argparse_unit
+    to its canonical id by :func:`cpi_cl.model.units.parse_unit`; default None (not given)."""
+    from cpi_cl.model.units import argparse_unit
 
     p.add_argument("--unit", type=argparse_unit, default=None, metavar="UNIT",
                    help=help_text + " (mm, um or µm or micron, nm, m, cm)")
@@ -186,10 +186,17 @@ def slab_threshold(text: str) -> int | None:
         return None
     if text.strip() == "0":
         return 0
-    from cpi_cl.correlation.memory import parse_size
     from cpi_cl.errors import CPIError
+    from cpi_cl.system.memory import parse_size
 
     try:
         return parse_size(text)
     except CPIError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def plan_from_args(args: argparse.Namespace, *, four_d: bool) -> RefocusPlan:
+    """The refocus plan described by the model, plane, transform and aperture flags (the
+    argparse destinations of :func:`add_model_options` and :func:`add_plane_options`; errors
+    name the flags)."""
+    return RefocusRequest.from_args(args).to_plan(bool(four_d))

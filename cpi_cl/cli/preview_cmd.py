@@ -35,7 +35,7 @@ def default_folder(path: str) -> Path:
 
 def _depth_preview(path: str, out: Path, overwrite: bool) -> list[Path]:
     """``out/depth.png``: the colour rendering of a depth map TIFF."""
-    from cpi_cl.atomic import atomic_path
+    from cpi_cl.system.atomic import atomic_path
     from cpi_cl.volumes.depthfile import read_depth_tiff, render_depth_image
 
     img = render_depth_image(read_depth_tiff(path))

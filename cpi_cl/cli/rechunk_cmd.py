@@ -2,7 +2,7 @@
 
 IN: ``.npz``, ``.h5``/``.hdf5`` (any layout, e.g. a contiguous ``cpi-cl correlate`` file of an
 older version) or a Zarr v3 group (``.zarr`` directory, ``.zarr.zip``); OUT: ``.h5`` or
-``.zarr``/``.zarr.zip`` (:mod:`cpi_cl.rechunk`). Memory is bounded by ``--memory-budget``, not
+``.zarr``/``.zarr.zip`` (:mod:`cpi_cl.files.rechunk`). Memory is bounded by ``--memory-budget``, not
 by Gamma.
 """
 
@@ -24,7 +24,7 @@ def _chunks(text: str) -> tuple[int, ...]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from cpi_cl.rechunk import COMPRESSIONS
+    from cpi_cl.files.rechunk import COMPRESSIONS
 
     p = sub.add_parser(
         "rechunk", help="convert a Gamma dataset (npz/HDF5/Zarr) to chunked HDF5 or Zarr v3",
@@ -49,8 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cpi_cl.correlation.memory import parse_size
-    from cpi_cl.rechunk import rechunk
+    from cpi_cl.files.rechunk import rechunk
+    from cpi_cl.system.memory import parse_size
 
     rep = rechunk(args.input, args.output, chunks=args.chunks, compression=args.compression,
                   level=args.level, memory_budget=parse_size(args.memory_budget),

@@ -14,10 +14,10 @@ from cpi_cl.cli.options import (
     plan_from_args,
 )
 from cpi_cl.cli.progress import plane_progress
-from cpi_cl.dataset import load_dataset
-from cpi_cl.outputs import output_format, write_stack
+from cpi_cl.files.dataset import load_dataset
+from cpi_cl.model.units import symbol
 from cpi_cl.refocus import make_engine, refocus_stack
-from cpi_cl.units import symbol
+from cpi_cl.volumes.outputs import output_format, write_stack
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -57,8 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
 
-    from cpi_cl.correlation.memory import parse_size
     from cpi_cl.engines.budget import ONE_SHOT_H_BUDGET
+    from cpi_cl.system.memory import parse_size
 
     output_format(args.output)  # fail on a bad extension before any work
     budget = parse_size(args.memory_budget) if args.memory_budget else None

@@ -6,9 +6,9 @@ import argparse
 from pathlib import Path
 
 from cpi_cl.cli import options
-from cpi_cl.correlation.memory import parse_size
 from cpi_cl.engines import ENGINES
 from cpi_cl.errors import CPIError
+from cpi_cl.system.memory import parse_size
 
 GiB = 1 << 30
 
@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         require("cluster", ("dask", "distributed"))
     from server.config import private_umask
 
-    private_umask()  # first: cpi_cl.atomic reads the umask once, when imported
+    private_umask()  # first: cpi_cl.system.atomic reads the umask once, when imported
     from server import logs
     from server.app import create_app
     from server.serving import serve

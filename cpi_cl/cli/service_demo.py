@@ -13,11 +13,11 @@ from pathlib import Path
 
 import requests
 
-from cpi_cl.client import Client
-from cpi_cl.dataset import save_dataset_npz
-from cpi_cl.demo import APERTURE_RADIUS, MODEL, SCENE_Z, demo_dataset
+from cpi_cl.clients.client import Client
 from cpi_cl.errors import CPIError
 from cpi_cl.extras import require
+from cpi_cl.files.dataset import save_dataset_npz
+from cpi_cl.scenes.demo import APERTURE_RADIUS, MODEL, SCENE_Z, demo_dataset
 
 
 def _free_port() -> int:

@@ -9,15 +9,15 @@ from cpi_cl.cli.options import (
     add_model_options,
     add_unit_option,
     float_list,
-    model_from_args,
     pair,
     shape,
 )
-from cpi_cl.dataset import save_dataset_npz
 from cpi_cl.errors import CPIError
-from cpi_cl.optics import Orientation, plan_from_model
-from cpi_cl.simulate import PROFILES, Layer, simulate
-from cpi_cl.units import symbol
+from cpi_cl.files.dataset import save_dataset_npz
+from cpi_cl.model.optics import Orientation, plan_from_model
+from cpi_cl.model.units import symbol
+from cpi_cl.request.requests import model_from_args
+from cpi_cl.scenes.simulate import PROFILES, Layer, simulate
 
 
 def layer_spec(text: str) -> tuple[float, str, list[float]]:

@@ -51,14 +51,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def inputs_from_args(args: argparse.Namespace) -> dict:
     """The service's ``inputs`` for the refocus flags (the same meanings: one request,
-    :meth:`cpi_cl.request.RefocusRequest.from_args`), less ``dataset``."""
-    from cpi_cl.request import RefocusRequest
+    :meth:`cpi_cl.request.requests.RefocusRequest.from_args`), less ``dataset``."""
+    from cpi_cl.request.requests import RefocusRequest
 
     return RefocusRequest.from_args(args).with_dataset(None).to_json()
 
 
 def run(args: argparse.Namespace) -> int:
-    from cpi_cl.client import Client, check_uploadable, format_for
+    from cpi_cl.clients.client import Client, check_uploadable, format_for
 
     format_for(args.output)  # fail on a bad extension before any upload
     if os.path.exists(args.output) and not args.overwrite:

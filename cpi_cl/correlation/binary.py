@@ -167,7 +167,7 @@ class CooccurrenceCounter:
     device from blocks of packed words (:func:`pack_pixels`), merged exactly.
 
     ``variant``: ``"vec"`` (CPU devices) or ``"tiled"`` (GPUs); default by the device type
-    (:attr:`cpi_cl.opencl_runtime.Runtime.is_cpu`). ``word_bits`` 32 or 64 (the tiled kernel;
+    (:attr:`cpi_cl.opencl.runtime.Runtime.is_cpu`). ``word_bits`` 32 or 64 (the tiled kernel;
     the CPU kernel always reads 64-bit words). ``band_bytes``: bytes of ``C`` per device
     buffer (bands of rows of ``C``, also within the device's allocation limit).
     ``vec_options``: overrides of :data:`VEC_OPTIONS` (e.g. ``{"SWAR": 0, "CSA_LEVELS": 0}``:
@@ -585,7 +585,7 @@ def correlate_binary(frames_a, frames_b=None, *, kappa: int = 1, runtime=None, r
     a = check_binary(a, "frames_a")
     b = check_binary(b, "frames_b")
     if runtime is None:
-        from cpi_cl.opencl_runtime import default_runtime
+        from cpi_cl.opencl.runtime import default_runtime
 
         runtime = default_runtime()
     n = a.shape[0]
@@ -659,8 +659,8 @@ class BinaryCorrelator(ArrayUpdates):
                  device: str | None = None, runtime=None, band_bytes: int = DEFAULT_BAND_BYTES,
                  extra_frame_bytes: int = 0, differential: bool = False,
                  variant: str | None = None) -> None:
-        from cpi_cl.correlation.memory import default_budget
         from cpi_cl.correlation.moments import MomentState
+        from cpi_cl.system.memory import default_budget
 
         check_options(layout_a, layout_b, kappa, quantity, differential)
         for who, dt in (("D_A", dtype_a), ("D_B", dtype_b)):
@@ -698,7 +698,7 @@ class BinaryCorrelator(ArrayUpdates):
         return (1, r.w) if lay.ndim == 1 else (r.h, r.w)
 
     def _plan(self, pa: int, pb: int, chunk_frames: int | None, extra: int) -> int:
-        from cpi_cl.correlation.memory import current_rss
+        from cpi_cl.system.memory import current_rss
 
         la, lb = self.la, self.lb
         # host: C read back (uint32) + int64 binned copy when binning + Gamma float32 + one

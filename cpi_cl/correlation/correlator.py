@@ -26,8 +26,6 @@ import numpy as np
 
 from cpi_cl.correlation.binary import BinaryCorrelator, use_popcount
 from cpi_cl.correlation.host_path import HostAccumulator
-from cpi_cl.correlation.layout import Binning, DetectorLayout, Roi, resolve_layout
-from cpi_cl.correlation.memory import current_rss, default_budget
 from cpi_cl.correlation.moments import MomentState, bucket_chunk, finalize_inplace
 from cpi_cl.correlation.opencl_path import (
     DEFAULT_BAND_BYTES,
@@ -50,8 +48,10 @@ from cpi_cl.correlation.sources import (
 )
 from cpi_cl.correlation.streaming import ArrayUpdates, check_options, run_stats, runtime_factory
 from cpi_cl.errors import CPIError, FramesError, ResourceLimitError
-from cpi_cl.geometry import yx_pair
-from cpi_cl.units import parse_unit
+from cpi_cl.model.geometry import yx_pair
+from cpi_cl.model.layout import Binning, DetectorLayout, Roi, resolve_layout
+from cpi_cl.model.units import parse_unit
+from cpi_cl.system.memory import current_rss, default_budget
 
 DEFAULT_MAX_CHUNK = 1024
 MARGIN_BYTES = 64 << 20

@@ -23,7 +23,8 @@ Layout version 1 (``docs/dataset-format.md`` has the full description and an h5p
     /provenance           attrs inputs (JSON list: detector, source, file, sha256, ...),
                           input_sha256 (strings)
 
-``cpi_cl.dataset.load_dataset`` reads the refocusing part (``gamma``, pitches, offsets) of this
+``cpi_cl.files.dataset.load_dataset`` reads the refocusing part (``gamma``, pitches, offsets) of
+this
 file; :func:`read_result` reads everything back.
 
 The ``.npz`` form holds ``gamma``, ``pitch_a``, ``pitch_b``, ``offset_a``, ``offset_b`` (what
@@ -38,17 +39,17 @@ with ``allow_pickle=False``.
 from __future__ import annotations
 
 import json
-import math
 import os
 from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.correlation.correlator import CorrelationResult
-from cpi_cl.dataset_version import FORMAT_VERSION, check_version
 from cpi_cl.errors import CPIError, DatasetError
-from cpi_cl.units import is_known, parse_unit
+from cpi_cl.files.chunked import gamma_chunks
+from cpi_cl.files.dataset_version import FORMAT_VERSION, check_version
+from cpi_cl.model.units import is_known, parse_unit
+from cpi_cl.system.atomic import atomic_path
 
 FORMAT_NAME = "correlation-dataset"
 H5_SUFFIXES = (".h5", ".hdf5", ".cpi")
@@ -58,28 +59,6 @@ DIAGNOSTICS = ("mean_a", "mean_b", "pseudo_ghost_a", "pseudo_ghost_b", "frame_su
 #: diagnostics of a differential Gamma: arrays, then scalars (written only when differential)
 BUCKET_ARRAYS = ("k_a", "k_b", "cov_a_bucket", "cov_b_bucket")
 BUCKET_SCALARS = ("mean_bucket_a", "mean_bucket_b", "cov_buckets")
-#: target bytes of one stored chunk of Gamma (what one read of a slab decodes at a time)
-GAMMA_CHUNK_BYTES = 4 << 20
-
-
-def gamma_chunks(shape: tuple[int, ...], target: int = GAMMA_CHUNK_BYTES,
-                 itemsize: int = 4) -> tuple[int, ...]:
-    """The chunk shape of a stored Gamma, for the refocus access pattern: slabs of whole rows
-    along axis 0 (``ya`` of ``[ya, xa, yb, xb]``, ``xa`` of ``[xa, xb]``).
-
-    A chunk is ``(k, *shape[1:])`` - ``k`` whole rows of axis 0, as many as fit ``target``
-    bytes (at least 1) - so a slab ``gamma[a0:a1]`` decodes only chunks it needs, each once.
-    When one row is larger than ``target``, the chunk is one row split along the next axis,
-    ``(1, c, ...)``, and so on: a slab still reads whole chunks, ``ceil(xa / c)`` per row."""
-    shape = tuple(int(s) for s in shape)
-    chunks = list(shape)
-    for axis in range(len(shape)):
-        inner = math.prod(shape[axis + 1:]) * itemsize  # bytes of one step along this axis
-        if inner <= target:
-            chunks[axis] = max(1, min(shape[axis], target // inner))
-            break
-        chunks[axis] = 1
-    return tuple(chunks)
 
 
 def definition(res: CorrelationResult) -> str:
@@ -230,7 +209,7 @@ def _write_npz(tmp: Path, res: CorrelationResult) -> None:
 # ------------------------------------------------------------------------------------------------
 def read_result(path: str | os.PathLike, *, lazy: bool = False) -> CorrelationResult:
     """Read a file written by :func:`write_result` (all metadata). ``lazy`` (``.h5``): Gamma
-    stays on disk as a :class:`~cpi_cl.chunked.ChunkedGamma` (an out-of-core result)."""
+    stays on disk as a :class:`~cpi_cl.files.chunked.ChunkedGamma` (an out-of-core result)."""
     p = Path(path)
     if not p.is_file():
         raise DatasetError(f"dataset file not found: {p}")
@@ -274,7 +253,7 @@ def _read_h5(p: Path, lazy: bool = False) -> CorrelationResult:
         buckets = ({**{n: d[n][()] for n in BUCKET_ARRAYS},
                     **{n: float(d.attrs[n]) for n in BUCKET_SCALARS}} if differential else {})
         if lazy:
-            from cpi_cl.chunked import open_gamma
+            from cpi_cl.files.chunked import open_gamma
 
             gamma = open_gamma(p, kind="hdf5")
         else:

@@ -10,8 +10,8 @@ import time
 
 import numpy as np
 
-from cpi_cl.correlation.layout import DetectorLayout
 from cpi_cl.correlation.moments import N_EXTRA, ChunkTerms
+from cpi_cl.model.layout import DetectorLayout
 
 
 class HostAccumulator:

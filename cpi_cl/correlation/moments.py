@@ -92,7 +92,7 @@ def bucket_chunk(px_a: np.ndarray, frame_sums_a: np.ndarray, mean_a: np.ndarray,
                  layout_b) -> BucketChunk:
     """Bucket moments of one chunk from its ROI pixels ``px_*`` [n, h, w], its per-frame bucket
     values ``frame_sums_*`` [n] and exact pixel means ``mean_*`` [P] (float64); ``layout_*``
-    give the binning (:class:`~cpi_cl.correlation.layout.DetectorLayout`)."""
+    give the binning (:class:`~cpi_cl.model.layout.DetectorLayout`)."""
     msa, msb = float(frame_sums_a.mean()), float(frame_sums_b.mean())
     wa, wb = frame_sums_a - msa, frame_sums_b - msb
 

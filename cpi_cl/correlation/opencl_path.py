@@ -19,7 +19,7 @@ wrong probe result, a calibration that fails) makes ``auto`` and ``measure`` fal
 path with a warning, and the reason says why.
 
 Work sizes come from the device (``CL_KERNEL_WORK_GROUP_SIZE`` of each compiled kernel, see
-:meth:`cpi_cl.opencl_runtime.Runtime.local_size`): ``prepare_frames`` runs with the largest power
+:meth:`cpi_cl.opencl.runtime.Runtime.local_size`): ``prepare_frames`` runs with the largest power
 of two <= 64 the kernel allows, the tiled product with the largest LX x LY work-group of
 :data:`TILED_SHAPES` that fits (its ``reqd_work_group_size`` is compiled from the same ``-D``
 values, so the device can always honour it), the vector product with the largest of 16/8/4/2/1.
@@ -33,10 +33,10 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from cpi_cl.correlation.layout import DetectorLayout
 from cpi_cl.correlation.moments import N_EXTRA, ChunkTerms
 from cpi_cl.errors import CPIError, DeviceError, ResourceLimitError
-from cpi_cl.opencl_runtime import Runtime
+from cpi_cl.model.layout import DetectorLayout
+from cpi_cl.opencl.runtime import Runtime
 
 KERNELS = "correlate.cl"
 TILE = 64  # rows and columns of M per work-group
@@ -398,9 +398,9 @@ def probe(rt: Runtime, dtype_a=np.uint16, dtype_b=np.uint16) -> float:
     """Run the whole OpenCL pipeline once on tiny frames of these dtypes (build, zeroing,
     prepare_frames, product, read-back) and return its relative error against float64, so that
     ``auto`` learns of a kernel that fails on this device before it commits to OpenCL."""
-    from cpi_cl.correlation.layout import Binning, resolve_layout
     from cpi_cl.correlation.moments import MomentState
     from cpi_cl.correlation.sources import ArraySource
+    from cpi_cl.model.layout import Binning, resolve_layout
 
     rng = np.random.default_rng(0)
     n = 5

@@ -41,7 +41,6 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.correlation.binary import BinaryCorrelator, use_popcount
 from cpi_cl.correlation.correlator import (
     FINALIZE_ROWS,
@@ -52,10 +51,11 @@ from cpi_cl.correlation.correlator import (
     check_differential,
     feed_frames,
 )
-from cpi_cl.correlation.layout import DetectorLayout
 from cpi_cl.correlation.moments import BucketMoments, MomentState, finalize_inplace, merge_states
 from cpi_cl.correlation.sources import FrameSource
 from cpi_cl.errors import CPIError, FramesError
+from cpi_cl.model.layout import DetectorLayout
+from cpi_cl.system.atomic import atomic_path
 
 FORMAT = "cpi-cl-partial/1"
 

@@ -10,11 +10,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cpi_cl import __version__
-from cpi_cl.correlation.layout import DetectorLayout
 from cpi_cl.correlation.moments import MomentState
 from cpi_cl.correlation.sources import packed_row_bytes, storage_dtype
 from cpi_cl.errors import CPIError, FramesError
-from cpi_cl.units import UNKNOWN
+from cpi_cl.model.layout import DetectorLayout
+from cpi_cl.model.units import UNKNOWN
 
 QUANTITIES = ("gamma", "g2-1")
 FINALIZE_ROWS = 256
@@ -28,7 +28,8 @@ class CorrelationResult:
     binned images of each detector (``pseudo_ghost_a[r_a] = sum_rb Gamma(r_a, r_b)`` of Gamma
     with ``kappa``, also when g2 - 1 is stored); ``frame_sums_*`` float64 per-frame sums of the
     binned ROI (drift; the buckets ``S_A``, ``S_B`` of a differential Gamma); pitches ``(y, x)``
-    of the binned pixels in detector length units, ``unit`` (:mod:`cpi_cl.units`: ``um``, ``mm``...
+    of the binned pixels in detector length units, ``unit`` (:mod:`cpi_cl.model.units`: ``um``,
+    ``mm``...
     or ``unknown``). ``differential``: Gamma is Gamma_diff, with
     ``buckets`` its diagnostics (:func:`~cpi_cl.correlation.moments.bucket_diagnostics`: ``k_a``
     and ``cov_a_bucket`` images of D_A's shape, ``k_b``, ``cov_b_bucket`` of D_B's, scalars).
@@ -64,8 +65,8 @@ class CorrelationResult:
     unit: str = UNKNOWN
 
     def to_dataset(self):
-        """The :class:`cpi_cl.dataset.Dataset` that refocusing reads."""
-        from cpi_cl.dataset import Dataset
+        """The :class:`cpi_cl.files.dataset.Dataset` that refocusing reads."""
+        from cpi_cl.files.dataset import Dataset
 
         return Dataset.create(self.gamma, self.pitch_a, self.pitch_b, self.offset_a,
                               self.offset_b, unit=self.unit)

@@ -7,14 +7,14 @@ byte, most significant bit first (``np.packbits`` order, TIFF ``FillOrder=1``), 
 a whole byte.
 
 Readers (all stream: memory is bounded by the chunk asked for, not by the file). Frame files
-are untrusted like datasets: every container is opened and checked by :mod:`cpi_cl.safeio`,
+are untrusted like datasets: every container is opened and checked by :mod:`cpi_cl.files.safeio`,
 the same code the dataset readers use, and a refusal is a :class:`FramesError`:
 
 * ``.npy`` -- memory-mapped; the header must declare exactly the bytes that follow it; never
   ``allow_pickle``.
 * ``.npz`` -- member ``KEY`` (``file.npz::KEY``, or the only member, or ``frames``): memory-mapped
   when stored uncompressed, read sequentially when deflated; the zip's directory and the
-  member's header checked first (:class:`~cpi_cl.safeio.NpzReader`).
+  member's header checked first (:class:`~cpi_cl.files.safeio.NpzReader`).
 * HDF5 (``.h5``, ``.hdf5``, ``.nxs``) -- dataset ``file.h5::/path`` (or the only 2D/3D dataset,
   or ``frames``), reached by hard links only and stored in the file itself (no external links,
   external storage or virtual datasets); unallocated chunks (which HDF5 would read as fill
@@ -26,7 +26,7 @@ the same code the dataset readers use, and a refusal is a :class:`FramesError`:
 ``open_frames(..., max_bytes=N)`` also refuses a stack of more than ``N`` uncompressed bytes
 (what it declares), before anything is read or inflated.
 
-Pixel geometry (ROI, binning) is in :mod:`cpi_cl.correlation.layout`.
+Pixel geometry (ROI, binning) is in :mod:`cpi_cl.model.layout`.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl.errors import DatasetError, FramesError
-from cpi_cl.safeio import (
+from cpi_cl.files.safeio import (
     NpyHeader,
     NpzReader,
     check_limit,
@@ -302,7 +302,8 @@ class NpzStreamSource(FrameSource):
 
 class H5Source(FrameSource):
     """A dataset of an HDF5 file (read with h5py, hyperslab by hyperslab), checked by
-    :func:`cpi_cl.safeio.h5_dataset_at` and :func:`~cpi_cl.safeio.h5_check_storage` (a dataset
+    :func:`cpi_cl.files.safeio.h5_dataset_at` and :func:`~cpi_cl.files.safeio.h5_check_storage` (a
+    dataset
     whose data are not all in the file would read as fill values or as another file's bytes)."""
 
     def __init__(self, path: Path, dataset: str | None, *, name: str,
@@ -535,7 +536,7 @@ def open_frames(spec: str | os.PathLike, *, raw: RawSpec | None = None,
             return TiffSource(path, name=name, max_bytes=max_bytes)
     except FramesError:
         raise
-    except DatasetError as exc:  # a refusal of cpi_cl.safeio, about this frame file
+    except DatasetError as exc:  # a refusal of cpi_cl.files.safeio, about this frame file
         raise FramesError(f"{path}: {exc}") from exc
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, struct.error, zlib.error,
             TypeError, RuntimeError) as exc:

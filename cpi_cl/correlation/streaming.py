@@ -14,10 +14,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cpi_cl.correlation.layout import DetectorLayout
-from cpi_cl.correlation.memory import peak_rss
 from cpi_cl.correlation.result import QUANTITIES, _frame_format_ok, check_differential
 from cpi_cl.errors import CPIError, FramesError
+from cpi_cl.model.layout import DetectorLayout
+from cpi_cl.system.memory import peak_rss
 
 
 class ArrayUpdates:
@@ -104,7 +104,7 @@ def runtime_factory(runtime=None, device: str | None = None) -> Callable[[], obj
     def factory():
         if runtime is not None:
             return runtime
-        from cpi_cl.opencl_runtime import create_runtime, default_runtime
+        from cpi_cl.opencl.runtime import create_runtime, default_runtime
 
         return create_runtime(device) if device is not None else default_runtime()
 

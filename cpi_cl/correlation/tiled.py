@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.correlation.correlator import (
     DEFAULT_MAX_CHUNK,
     MARGIN_BYTES,
@@ -42,13 +41,14 @@ from cpi_cl.correlation.correlator import (
     feed_frames,
     memory_needs,
 )
-from cpi_cl.correlation.layout import DetectorLayout, Roi
-from cpi_cl.correlation.memory import current_rss, default_budget
 from cpi_cl.correlation.opencl_path import DEFAULT_BAND_BYTES, OpenCLAccumulator, choose_path
 from cpi_cl.correlation.sources import FrameSource
 from cpi_cl.correlation.streaming import run_stats, runtime_factory
 from cpi_cl.errors import CPIError, FramesError, ResourceLimitError
-from cpi_cl.units import parse_unit
+from cpi_cl.model.layout import DetectorLayout, Roi
+from cpi_cl.model.units import parse_unit
+from cpi_cl.system.atomic import atomic_path
+from cpi_cl.system.memory import current_rss, default_budget
 
 #: frames per chunk a tile must leave room for (fewer would make each pass slow)
 MIN_TILE_FRAMES = 32
@@ -222,13 +222,13 @@ def correlate_tiled(
     """Correlate as :func:`~cpi_cl.correlation.correlator.correlate_sources` does, tile by tile
     into the HDF5 dataset file ``output`` (written under a temporary name, renamed when
     complete; layout of :mod:`~cpi_cl.correlation.h5file`, Gamma chunked by
-    :func:`~cpi_cl.correlation.h5file.gamma_chunks`). Returns the result with ``gamma`` a lazy
-    :class:`~cpi_cl.chunked.ChunkedGamma` over the written file and ``stats["out_of_core"]``
+    :func:`~cpi_cl.files.chunked.gamma_chunks`). Returns the result with ``gamma`` a lazy
+    :class:`~cpi_cl.files.chunked.ChunkedGamma` over the written file and ``stats["out_of_core"]``
     (:meth:`TilePlan.describe`). ``progress(done, total)`` counts frames over all passes."""
     import h5py
 
-    from cpi_cl.chunked import open_gamma
-    from cpi_cl.correlation.h5file import gamma_chunks, output_kind, write_h5_metadata
+    from cpi_cl.correlation.h5file import output_kind, write_h5_metadata
+    from cpi_cl.files.chunked import gamma_chunks, open_gamma
 
     if output_kind(output) != "h5":
         raise CPIError("out-of-core correlation writes an HDF5 dataset file (.h5): Gamma does "

@@ -7,6 +7,8 @@ See ``docs/cluster.md``. Modules: :mod:`~cpi_cl.distributed.plugin` (the worker 
 (running a batch), :mod:`~cpi_cl.distributed.slabs` (one dataset in slabs across workers),
 :mod:`~cpi_cl.distributed.tiles` (one correlation in tiles x frame ranges),
 :mod:`~cpi_cl.distributed.slurm` (``SLURMCluster`` configuration).
+
+May import: every part of the library below the CLI (never :mod:`server`).
 """
 
 from cpi_cl.extras import require

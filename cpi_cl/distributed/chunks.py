@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Plane, Stack
+from cpi_cl.system.atomic import atomic_path
+from cpi_cl.volumes.stack import Plane, Stack
 
 FORMAT = "cpi-cl-chunk/1"
 

@@ -3,7 +3,8 @@ already complete.
 
 A manifest is a list of jobs (``[[job]]`` in TOML, ``jobs:`` in YAML), each with ``dataset``,
 ``output`` (its extension picks the format) and the refocus inputs of the service (one
-:class:`cpi_cl.request.RefocusRequest`, :meth:`~cpi_cl.request.RefocusRequest.from_manifest`:
+:class:`cpi_cl.request.requests.RefocusRequest`,
+:meth:`~cpi_cl.request.requests.RefocusRequest.from_manifest`:
 ``optics``, ``z`` or ``z_range``, ``transform``, ``aperture``, ``p``, ``flip_a``, ``flip_b``,
 ``correction``, ``interpolation``, ``grid_origin``, ``unit``), which mean what the ``cpi-cl
 refocus`` flags mean; ``unit`` overrides the dataset's length unit in the output (``cpi-cl
@@ -26,10 +27,10 @@ from pathlib import Path
 from cpi_cl.distributed.paths import PathOutsideRoot, as_roots, file_sha256, inside, tree_sha256
 from cpi_cl.distributed.tasks import DONE_FORMAT, done_path
 from cpi_cl.errors import CPIError
-from cpi_cl.formats import CUBE_SUFFIXES
-from cpi_cl.optics import RefocusPlan
-from cpi_cl.outputs import output_format
-from cpi_cl.request import MANIFEST_FIELDS, RefocusRequest
+from cpi_cl.model.optics import RefocusPlan
+from cpi_cl.request.requests import MANIFEST_FIELDS, RefocusRequest
+from cpi_cl.volumes.formats import CUBE_SUFFIXES
+from cpi_cl.volumes.outputs import output_format
 
 try:
     import tomllib
@@ -193,7 +194,7 @@ def plan_batch(manifest: Manifest, roots=None, *, overwrite: bool = False,
 
 def _plan_job(k: int, raw: dict, where: str, manifest: Manifest, rs: tuple[Path, ...],
               seen: dict[Path, int], verify: bool) -> BatchJob:
-    from cpi_cl.dataset_files import extension, header_dataset, inspect, kind_of
+    from cpi_cl.files.dataset_files import extension, header_dataset, inspect, kind_of
 
     request = RefocusRequest.from_manifest(raw, where)
     inputs = request.parameters()

@@ -14,7 +14,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from cpi_cl.errors import CPIError
-from cpi_cl.hashing import sha256_file
+from cpi_cl.system.hashing import sha256_file
 
 CHUNK = 1 << 22
 
@@ -54,7 +54,7 @@ def inside(path: str | os.PathLike, roots: Iterable[str | os.PathLike],
 
 
 def file_sha256(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes (:func:`cpi_cl.hashing.sha256_file`)."""
+    """SHA-256 of a file's bytes (:func:`cpi_cl.system.hashing.sha256_file`)."""
     return sha256_file(path)
 
 

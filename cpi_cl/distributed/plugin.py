@@ -19,8 +19,8 @@ from pathlib import Path
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from cpi_cl.dataset import Dataset, load_dataset
 from cpi_cl.errors import DeviceError
+from cpi_cl.files.dataset import Dataset, load_dataset
 
 PLUGIN_NAME = "cpi-cl-opencl"
 log = logging.getLogger("cpi_cl.distributed")
@@ -81,7 +81,7 @@ class OpenCLPlugin(WorkerPlugin):
 
         if self.engine_name in ("reference", "host"):
             return make_engine(self.engine_name)
-        from cpi_cl.opencl_runtime import create_runtime
+        from cpi_cl.opencl.runtime import create_runtime
 
         if self.engine_name == "auto":
             # a worker without a usable device refocuses on its host (the engine's
@@ -128,7 +128,7 @@ class OpenCLPlugin(WorkerPlugin):
             if info is None:
                 ds = load_dataset(p)
             else:
-                from cpi_cl.dataset_files import load_gamma
+                from cpi_cl.files.dataset_files import load_gamma
 
                 ds = load_gamma(p, info)
             self._cache = (key, ds)

@@ -4,14 +4,15 @@ it is read, the stage-1 partials summed by a tree reduction, stage 2 on one work
 Gamma is never shipped through the scheduler. Every task gets a :class:`SlabJob` (the dataset's
 *path* on shared storage, the plan, engine options: a few kB) and the bounds ``a0:a1`` of its
 slab along axis 0 (``ya`` of ``gamma[ya, xa, yb, xb]`` in 4D, ``xa`` of ``gamma[xa, xb]`` in 2D);
-it opens the dataset lazily itself (:func:`cpi_cl.dataset.load_dataset` ``lazy=True``, contract
+it opens the dataset lazily itself (:func:`cpi_cl.files.dataset.load_dataset` ``lazy=True``,
+contract
 C1), reads only rows ``a0:a1``, and refocuses them with the worker's prepared operator
 (contract C2: ``engine.prepare(ds, plan, layouts, memory_budget=)`` once per worker and
 geometry, then ``op.partial(slab, a0)``). What travels between workers are the
 :class:`~cpi_cl.engines.partial.Stage1Partial` results (float64 images, one per plane: the size
 of the output stack, not of Gamma), summed ``fan_in`` at a time (2-8) until one is left; the
-finish task applies the correction (``op.finish``), builds the :class:`~cpi_cl.stack.Stack`
-and optionally writes it (:func:`cpi_cl.outputs.write_stack`) on shared storage.
+finish task applies the correction (``op.finish``), builds the :class:`~cpi_cl.volumes.stack.Stack`
+and optionally writes it (:func:`cpi_cl.volumes.outputs.write_stack`) on shared storage.
 
 The worker's engine is the one of its :class:`~cpi_cl.distributed.plugin.OpenCLPlugin` (the
 device the plugin assigned; tasks of one worker take turns on it through the plugin's lock); a
@@ -43,10 +44,10 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl import __version__
-from cpi_cl.dataset import Dataset, load_dataset
 from cpi_cl.engines.partial import Stage1Partial
 from cpi_cl.errors import CPIError
-from cpi_cl.optics import RefocusPlan
+from cpi_cl.files.dataset import Dataset, load_dataset
+from cpi_cl.model.optics import RefocusPlan
 from cpi_cl.refocus import stack_of
 
 #: partials summed per reduction task unless told otherwise
@@ -83,7 +84,8 @@ class SlabJob:
     to ``engine.prepare``; ``unit``: override of the dataset's length unit; ``cancel``: name of
     the ``distributed.Event`` that cancels the run; ``output``: where the finish task writes the
     stack (None: not written); ``overwrite``: may replace it; ``info``: a service dataset
-    description (its checked loader, :func:`cpi_cl.dataset_files.load_gamma`, opens the file)."""
+    description (its checked loader, :func:`cpi_cl.files.dataset_files.load_gamma`, opens the
+    file)."""
 
     dataset: str
     plan: RefocusPlan
@@ -132,7 +134,7 @@ def open_dataset(job: SlabJob) -> Dataset:
             if job.info is None:
                 ds = load_dataset(p, lazy=True)
             else:
-                from cpi_cl.dataset_files import load_gamma
+                from cpi_cl.files.dataset_files import load_gamma
 
                 ds = load_gamma(p, job.info, lazy=True)
         _DATASETS[key] = ds  # most recent last
@@ -235,7 +237,7 @@ def add_partials(*parts: Stage1Partial) -> Stage1Partial:
 
 
 def gamma_digest(job: SlabJob) -> str:
-    """SHA-256 of Gamma's float32 bytes (as :attr:`cpi_cl.dataset.Dataset.sha256`), read slab
+    """SHA-256 of Gamma's float32 bytes (as :attr:`cpi_cl.files.dataset.Dataset.sha256`), read slab
     by slab on a worker."""
     return open_dataset(job).sha256
 
@@ -253,12 +255,13 @@ def _finished(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | None,
 
 def finish_stack(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | None = None,
                  extra: dict | None = None):
-    """Stage 2 of the summed partial (the correction), as a :class:`~cpi_cl.stack.Stack` with
+    """Stage 2 of the summed partial (the correction), as a :class:`~cpi_cl.volumes.stack.Stack`
+    with
     the provenance of :func:`cpi_cl.refocus.refocus_stack` (plus ``extra``); written to
     ``job.output`` when set."""
     stack = _finished(job, partial, dataset_sha256, extra)
     if job.output is not None:
-        from cpi_cl.outputs import write_stack
+        from cpi_cl.volumes.outputs import write_stack
 
         write_stack(_path(job, job.output), stack, overwrite=job.overwrite)
     return stack
@@ -271,10 +274,10 @@ def finish_output(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | No
     batch`` checks to skip a complete output); returns write_output's summary."""
     import json
 
-    from cpi_cl.atomic import atomic_path
     from cpi_cl.distributed.paths import tree_sha256
     from cpi_cl.distributed.tasks import DONE_FORMAT, done_path
-    from cpi_cl.outputs import write_stack
+    from cpi_cl.system.atomic import atomic_path
+    from cpi_cl.volumes.outputs import write_stack
 
     if job.output is None:
         raise CPIError("finish_output needs the job's output path")
@@ -295,8 +298,8 @@ def finish_output(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | No
 def finish_results(job: SlabJob, partial: Stage1Partial, dataset_sha256: str | None = None,
                    extra: dict | None = None, folder: str | None = None) -> dict:
     """Stage 2 and a service job's result files in the attempt ``folder``
-    (:func:`cpi_cl.results.write_results`); returns the results manifest."""
-    from cpi_cl.results import write_results
+    (:func:`cpi_cl.volumes.results.write_results`); returns the results manifest."""
+    from cpi_cl.volumes.results import write_results
 
     if folder is None:
         raise CPIError("finish_results needs the attempt folder")
@@ -464,7 +467,8 @@ class SlabRefocus:
 
     def result(self, timeout: float | None = None,
                progress: Callable[[int, int], None] | None = None):
-        """Wait for the stack (a :class:`~cpi_cl.stack.Stack`); ``progress(done, total)`` after
+        """Wait for the stack (a :class:`~cpi_cl.volumes.stack.Stack`); ``progress(done, total)``
+        after
         each finished slab, in this thread (an exception from it cancels the run and is
         raised). SlabsCancelled after :meth:`cancel`; a slab's error is raised as it is (the
         other tasks cancelled); TimeoutError after ``timeout`` seconds (the run continues)."""
@@ -602,7 +606,8 @@ def refocus_dataset_distributed(
     header: dict | None = None,
 ):
     """Refocus one (large) dataset across the workers of ``client``; returns the
-    :class:`~cpi_cl.stack.Stack` (the images equal ``engine.refocus`` in one process to float32
+    :class:`~cpi_cl.volumes.stack.Stack` (the images equal ``engine.refocus`` in one process to
+    float32
     rounding: the slabs' sums are added in float64).
 
     ``dataset_path``: HDF5 / Zarr v3 Gamma on storage every worker mounts at the same path
@@ -611,7 +616,8 @@ def refocus_dataset_distributed(
     chunks); ``fan_in``: partials per reduction task (2-8 sensible); ``engine``: None = each
     worker plugin's engine (its OpenCL device), or ``"reference"``; ``memory_budget``: bytes per
     worker's operator (``engine.prepare``); ``unit``: length-unit override; ``output``: write the
-    stack there from the finishing worker (format by suffix, :func:`cpi_cl.outputs.write_stack`);
+    stack there from the finishing worker (format by suffix,
+    :func:`cpi_cl.volumes.outputs.write_stack`);
     ``gamma_sha256``: True = hash Gamma in one more task for the provenance (reads the file once
     more), a known digest, or None; ``progress(done, total)`` per finished slab (raise to
     cancel); ``timeout``: seconds to wait (TimeoutError; the run is cancelled); ``info``,

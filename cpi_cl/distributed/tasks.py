@@ -26,11 +26,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from cpi_cl import __version__
-from cpi_cl.atomic import atomic_path
 from cpi_cl.distributed.chunks import assemble, load_chunk, save_chunk
 from cpi_cl.distributed.paths import inside, tree_sha256
 from cpi_cl.distributed.plugin import current_plugin
-from cpi_cl.optics import RefocusPlan
+from cpi_cl.model.optics import RefocusPlan
+from cpi_cl.system.atomic import atomic_path
 
 DONE_SUFFIX = ".cpi-done.json"
 DONE_FORMAT = "cpi-cl-done/1"
@@ -51,7 +51,7 @@ class ChunkSpec:
     ``roots``: the shared-storage roots every path must lie in; ``cancel``: name of a
     ``distributed.Event`` that cancels the job; ``info``: a service dataset description (its
     loader is used), None for a plain ``.npz``/``.h5`` dataset; ``unit``: the request's
-    override of the dataset's length unit (a canonical id, :mod:`cpi_cl.units`), None to keep
+    override of the dataset's length unit (a canonical id, :mod:`cpi_cl.model.units`), None to keep
     the dataset's. ``plan`` is the job's plan as built once (never rebuilt by a task).
     """
 
@@ -203,7 +203,7 @@ def write_output(chunks: Sequence[dict], output: str, roots: Sequence[str], tota
     """Assemble ``chunks`` (results of :func:`refocus_chunk`) into ``output`` (the extension
     picks the format), then write its sidecar with the output's sha256 and ``record``, and
     remove the scratch folder. Replaces an existing output (the client decided it may)."""
-    from cpi_cl.outputs import write_stack
+    from cpi_cl.volumes.outputs import write_stack
 
     CancelCheck(cancel)()
     t0 = time.time()
@@ -225,8 +225,8 @@ def write_output(chunks: Sequence[dict], output: str, roots: Sequence[str], tota
 def write_service_results(chunks: Sequence[dict], folder: str, roots: Sequence[str],
                           total: int, cancel: str | None = None) -> dict:
     """Assemble a service job's chunks and write its result files into the attempt ``folder``
-    (:func:`cpi_cl.results.write_results`); returns the results manifest."""
-    from cpi_cl.results import write_results
+    (:func:`cpi_cl.volumes.results.write_results`); returns the results manifest."""
+    from cpi_cl.volumes.results import write_results
 
     CancelCheck(cancel)()
     dest = inside(folder, roots)
@@ -241,9 +241,9 @@ def _frame_setup(frames: str, info: dict, inputs: dict, roots: Sequence[str]):
     ROIs, binning and pitch read as :func:`server.worker.correlate` reads them."""
     import numpy as np
 
-    from cpi_cl.correlation.layout import resolve_layout
     from cpi_cl.correlation.sources import ArraySource
-    from cpi_cl.dataset_files import frame_parameters, load_frames
+    from cpi_cl.files.dataset_files import frame_parameters, load_frames
+    from cpi_cl.model.layout import resolve_layout
 
     roi_a, roi_b, binning, pitch = frame_parameters(info, inputs)
     src = ArraySource(np.asarray(load_frames(inside(frames, roots), info)), name="frames_a")
@@ -290,8 +290,8 @@ def merge_frame_chunks(parts: Sequence[dict], frames: str, info: dict, inputs: d
     saved as an ``.npz`` dataset at ``output``; returns its path (the refocus chunks' dataset).
     ``total``: frames expected (a missing range is an error)."""
     from cpi_cl.correlation.partial import finalize_partial, merge_partial_files
-    from cpi_cl.dataset import save_dataset_npz
     from cpi_cl.errors import CPIError
+    from cpi_cl.files.dataset import save_dataset_npz
 
     CancelCheck(cancel)()
     out = inside(output, roots)

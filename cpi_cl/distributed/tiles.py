@@ -8,7 +8,7 @@ of those frames (:func:`cpi_cl.correlation.partial.correlate_range`, on the work
 OpenCL device) and saves it next to the output (a tile-sized file). One task per tile merges its
 frame ranges in frame order (exact, Chan et al.), finalises the tile's Gamma and saves it; the
 last task writes the chunked HDF5 dataset file (layout of :mod:`cpi_cl.correlation.h5file`,
-Gamma chunked by :func:`~cpi_cl.correlation.h5file.gamma_chunks`) from the tiles, with the
+Gamma chunked by :func:`~cpi_cl.files.chunked.gamma_chunks`) from the tiles, with the
 diagnostics assembled as :func:`cpi_cl.correlation.tiled.correlate_tiled` assembles them (means
 of a detector from the tiles of the other's first block, pseudo-ghost images and per-frame sums
 summed over blocks). Nothing Gamma-sized goes through the scheduler or between workers: tasks
@@ -42,9 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
-from cpi_cl.correlation.layout import DetectorLayout
 from cpi_cl.errors import CPIError
+from cpi_cl.model.layout import DetectorLayout
+from cpi_cl.system.atomic import atomic_path
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ class TileJob:
     roots: tuple[str, ...] = ()
     overwrite: bool = False
     #: a service frame-stack description: frames read by its loader
-    #: (:func:`cpi_cl.dataset_files.load_frames`, two ROIs of one stack), not open_frames
+    #: (:func:`cpi_cl.files.dataset_files.load_frames`, two ROIs of one stack), not open_frames
     frames_info: dict | None = None
     #: a differential Gamma (buckets of the whole ROIs in every task; ``kappa`` must be 1)
     differential: bool = False
@@ -92,7 +92,7 @@ def _sources(job: TileJob):
 
     if job.frames_info is not None:
         from cpi_cl.correlation.sources import ArraySource
-        from cpi_cl.dataset_files import load_frames
+        from cpi_cl.files.dataset_files import load_frames
 
         frames = load_frames(_p(job, job.frames_a), job.frames_info)
         return ArraySource(np.asarray(frames), name="frames_a"), None
@@ -132,7 +132,8 @@ def frame_sums_range(job: TileJob, f0: int, f1: int) -> dict:
     """The whole ROIs' per-frame sums of frames ``f0:f1`` (the buckets ``S_A``, ``S_B`` of a
     differential Gamma, float64, binned as the layouts bin), saved as a ``[2, f1 - f0]`` ``.npy``
     in the scratch folder; returns ``{"sums": path, "start": f0, "stop": f1}`` (reused when
-    already there: safe to rerun). The file is written through :func:`cpi_cl.atomic.atomic_path`:
+    already there: safe to rerun). The file is written through
+    :func:`cpi_cl.system.atomic.atomic_path`:
     concurrent attempts of the task each write their own temporary, and the file is always one
     attempt's whole output."""
     out = _p(job, str(Path(job.scratch) / f"sums-frames-{f0:09d}-{f1:09d}.npy"))
@@ -210,7 +211,8 @@ def finish_tile(job: TileJob, tile: tuple[int, int, int, int], parts: Sequence[d
     """Merge a tile's frame ranges in frame order, finalise its Gamma (saved as ``.npy`` in the
     scratch folder); returns the tile's diagnostics (per-detector arrays, not Gamma). Safe to
     run twice at once (a retry, a speculative copy): each attempt writes its own temporary
-    (:func:`cpi_cl.atomic.atomic_path`) and the tile file is always one attempt's whole output."""
+    (:func:`cpi_cl.system.atomic.atomic_path`) and the tile file is always one attempt's whole
+    output."""
     from cpi_cl.correlation.partial import finalize_partial, merge_partial_files
 
     la, lb = tile_layouts(job, tile)
@@ -237,8 +239,9 @@ def assemble_tiles(job: TileJob, tiles: Sequence[dict], stats: dict) -> dict:
     import h5py
 
     from cpi_cl.correlation.correlator import CorrelationResult
-    from cpi_cl.correlation.h5file import gamma_chunks, write_h5_metadata
-    from cpi_cl.units import parse_unit
+    from cpi_cl.correlation.h5file import write_h5_metadata
+    from cpi_cl.files.chunked import gamma_chunks
+    from cpi_cl.model.units import parse_unit
 
     la, lb = job.layout_a, job.layout_b
     shape = (*la.shape, *lb.shape)
@@ -477,6 +480,6 @@ def correlate_distributed(
     ``chunk_frames``, ``memory_budget``, pitches' ``offset_a``/``offset_b`` and ``unit``,
     ``roots``, ``scratch``, ``overwrite``, ``retries``. ``progress(done, total)`` per finished
     (tile, frame range) task (raise to cancel). Layouts as
-    :func:`~cpi_cl.correlation.layout.resolve_layout` gives them."""
+    :func:`~cpi_cl.model.layout.resolve_layout` gives them."""
     run = start_correlate_distributed(client, frames_a, layout_a, layout_b, output, **options)
     return run.result(timeout=timeout, progress=progress)

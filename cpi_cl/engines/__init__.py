@@ -1,6 +1,6 @@
 """Refocus engines: the :class:`Engine` protocol and :func:`make_engine`, the one factory.
 
-An engine turns a dataset's Gamma and a :class:`~cpi_cl.optics.RefocusPlan` into images. It
+An engine turns a dataset's Gamma and a :class:`~cpi_cl.model.optics.RefocusPlan` into images. It
 does so in two steps that callers may also take apart:
 
 ``op = engine.prepare(ds, plan, layouts, memory_budget=...)``
@@ -24,6 +24,9 @@ A new engine goes in a module of this package: a class with ``name``,
 ``partial()`` and ``finish()``, and ``refocus()``; add its name to :data:`ENGINES` and a branch
 to :func:`make_engine`; test it against :class:`~cpi_cl.engines.reference.ReferenceEngine`
 (tests/test_engines.py's random geometry).
+
+May import: :mod:`cpi_cl.errors`, :mod:`cpi_cl.system`, :mod:`cpi_cl.model`,
+:mod:`cpi_cl.files`, :mod:`cpi_cl.opencl`.
 """
 
 from __future__ import annotations
@@ -37,9 +40,9 @@ from cpi_cl.errors import CPIError
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import numpy as np
 
-    from cpi_cl.dataset import Dataset
-    from cpi_cl.optics import RefocusPlan
-    from cpi_cl.planes import PlaneLayout
+    from cpi_cl.files.dataset import Dataset
+    from cpi_cl.model.optics import RefocusPlan
+    from cpi_cl.model.planes import PlaneLayout
 
 #: engine names accepted by :func:`make_engine` (and ``cpi-cl refocus --engine``); ``auto``
 #: is OpenCL when a device can build and run the kernels, else the host engine (issue 22)

@@ -26,7 +26,7 @@ def default_memory_budget(runtime=None) -> tuple[int, str]:
     """``(bytes, why)``: half of the host memory available now (``MemAvailable``; 2 GiB when
     unknown), and for a device with memory of its own (not a CPU device) at most 80 % of its
     global memory."""
-    from cpi_cl.correlation.memory import available_memory
+    from cpi_cl.system.memory import available_memory
 
     avail = available_memory()
     host = int(HOST_FRACTION * avail) if avail else FALLBACK_BUDGET

@@ -1,7 +1,7 @@
 """The host engine: the OpenCL engine's float32 refocus with NumPy/SciPy on the host's cores.
 
 The same separable formulation as :mod:`cpi_cl.engines.opencl`, with the same per-plane, per-axis
-sparse weights (:func:`cpi_cl.sampling.cached_axis_weights`)::
+sparse weights (:func:`cpi_cl.model.sampling.cached_axis_weights`)::
 
     image[y, x] = sum W_y[y; ya, yb] W_x[x; xa, xb] gamma[ya, xa, yb, xb]
 
@@ -32,7 +32,6 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import scipy.sparse as sp
 
-from cpi_cl.dataset import Dataset
 from cpi_cl.engines.budget import MemoryPlan, default_memory_budget
 from cpi_cl.engines.opencl import (
     UPLOAD_PIECE_BYTES,
@@ -45,10 +44,11 @@ from cpi_cl.engines.opencl import (
     slab_bounds,
 )
 from cpi_cl.engines.partial import Stage1Partial, slab_rows
-from cpi_cl.optics import RefocusPlan
-from cpi_cl.pages import release_pages
-from cpi_cl.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask, plan_layouts
-from cpi_cl.sampling import AxisWeights, cached_axis_weights, grid_key
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import RefocusPlan
+from cpi_cl.model.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask, plan_layouts
+from cpi_cl.model.sampling import AxisWeights, cached_axis_weights, grid_key
+from cpi_cl.system.pages import release_pages
 
 try:  # the kernel behind ``csr @ dense``, called directly: it adds into a buffer we keep
     from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
@@ -490,7 +490,7 @@ class HostOperator:
         """Refocus ``gamma`` (the prepared shape; an ndarray or a lazy array sliced along axis
         0): float32 images, ``[y, x]`` in 4D and ``[x]`` in 2D; ``progress(k)`` after plane k
         (an exception raised from it stops the run). ``sha256``: also hash Gamma's float32
-        C-order bytes as they are read (:func:`cpi_cl.hashing.array_sha256`'s digest) into
+        C-order bytes as they are read (:func:`cpi_cl.system.hashing.array_sha256`'s digest) into
         :attr:`last_sha256`."""
         self._check_gamma(gamma)
         self.last_sha256 = None

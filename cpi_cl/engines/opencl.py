@@ -1,6 +1,7 @@
 """The OpenCL engine: float32 sparse contractions on any OpenCL 1.2 device.
 
-Per plane and axis the host builds the sparse weights of ``cpi_cl.sampling`` in float64 (cheap:
+Per plane and axis the host builds the sparse weights of ``cpi_cl.model.sampling`` in float64
+(cheap:
 about one entry per detector pixel pair) and uploads them once as float32 CSR. The device then
 runs ``kernels/refocus.cl``: stage 1 contracts the y pixel pairs of gamma for every plane of a
 batch in one pass over gamma, stage 2 contracts the x pairs. The aperture cut is applied to gamma
@@ -17,17 +18,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset
 from cpi_cl.engines.budget import MemoryPlan, default_memory_budget
 from cpi_cl.engines.kernel_args import ContractPairsArgs, ContractPairsLanesArgs, GatherRowsArgs
 from cpi_cl.engines.partial import Stage1Partial, slab_rows
 from cpi_cl.errors import CPIError, DeviceError, ResourceLimitError
-from cpi_cl.geometry import DetectorAxis
-from cpi_cl.opencl_runtime import Runtime, default_runtime
-from cpi_cl.optics import RefocusPlan
-from cpi_cl.pages import release_pages
-from cpi_cl.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask, plan_layouts
-from cpi_cl.sampling import AxisWeights, cached_axis_weights, grid_key
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.geometry import DetectorAxis
+from cpi_cl.model.optics import RefocusPlan
+from cpi_cl.model.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask, plan_layouts
+from cpi_cl.model.sampling import AxisWeights, cached_axis_weights, grid_key
+from cpi_cl.opencl.runtime import Runtime, default_runtime
+from cpi_cl.system.pages import release_pages
 
 KERNELS = "refocus.cl"
 GATHER_ROWS = 8  # rows per stage-2 work-item, the kernel's default
@@ -147,10 +148,10 @@ DISK_NAMESPACE = "opencl-operators"
 
 
 def _host_operators_cached(wy, wx, shape, pitch: int, batches):
-    """:func:`_host_operators`, kept on disk (:mod:`cpi_cl.diskcache`) when every operator
+    """:func:`_host_operators`, kept on disk (:mod:`cpi_cl.system.diskcache`) when every operator
     carries its geometry key: a second process with the same geometry loads it. A loaded entry
     is used only if its every device index is in range and each order is a permutation."""
-    from cpi_cl import diskcache
+    from cpi_cl.system import diskcache
 
     if not _fingerprint() or not all(op.key for op in (*wy, *wx)):
         return _host_operators(wy, wx, shape, pitch, batches)
@@ -222,7 +223,8 @@ def _fingerprint() -> str:
     if _FINGERPRINT is None:
         import sys
 
-        from cpi_cl import diskcache, sampling
+        from cpi_cl.model import sampling
+        from cpi_cl.system import diskcache
 
         _FINGERPRINT = diskcache.source_fingerprint(sys.modules[__name__], sampling)
     return _FINGERPRINT
@@ -282,7 +284,8 @@ def slab_csr(row_ptr: np.ndarray, index: np.ndarray, weight: np.ndarray, stride:
 
 def _releaser(gamma) -> Callable[[np.ndarray], None]:
     """How to let go of a read's pages once used: a mapped lazy Gamma's ``release``
-    (:class:`cpi_cl.chunked.MappedGamma`), else :func:`cpi_cl.pages.release_pages` (a no-op
+    (:class:`cpi_cl.files.chunked.MappedGamma`), else :func:`cpi_cl.system.pages.release_pages` (a
+    no-op
     unless the ndarray lies in a file map)."""
     release = getattr(gamma, "release", None)
     if callable(release):
@@ -363,7 +366,7 @@ class OpenCLEngine:
         return self.rt.choice
 
     # local sizes: wanted sizes per kernel, capped by what the compiled kernel allows on the
-    # device (cpi_cl.opencl_runtime.Runtime.local_size)
+    # device (cpi_cl.opencl.runtime.Runtime.local_size)
     def _gather_local(self, knl) -> int:
         return self.rt.local_size("gather_rows", knl, 8 if self.rt.is_cpu else 64)
 
@@ -1056,14 +1059,14 @@ class OpenCLOperator:
         """Refocus ``gamma`` (the prepared shape; an ndarray or a lazy array sliced along axis
         0); float32 images, ``progress(k)`` after plane k (an exception raised from it stops
         the run). ``sha256``: also hash Gamma's float32 C-order bytes while reading them (the
-        digest of :func:`cpi_cl.hashing.array_sha256`), into :attr:`last_sha256`, when this
+        digest of :func:`cpi_cl.system.hashing.array_sha256`), into :attr:`last_sha256`, when this
         pass reads every row once in order (else it is None): a lazy Gamma is then read once
         for both."""
         import hashlib
 
         self._check_gamma(gamma)
         self.last_sha256 = None
-        # a digest remembered for this unchanged file (cpi_cl.chunked.MappedGamma): no hashing
+        # a digest remembered for this unchanged file (cpi_cl.files.chunked.MappedGamma): no hashing
         known = getattr(gamma, "known_sha256", None) if sha256 else None
         known = known() if callable(known) else None
         hasher = (hashlib.sha256() if sha256 and known is None and self._hashable_reads()

@@ -10,14 +10,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset
 from cpi_cl.engines.partial import Stage1Partial
 from cpi_cl.errors import CPIError
-from cpi_cl.geometry import AxisGrid
-from cpi_cl.hashing import array_sha256
-from cpi_cl.interpolation import stencil as _stencil
-from cpi_cl.optics import RefocusPlan
-from cpi_cl.planes import PlaneLayout, aperture_mask, plan_layouts
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.geometry import AxisGrid
+from cpi_cl.model.interpolation import stencil as _stencil
+from cpi_cl.model.optics import RefocusPlan
+from cpi_cl.model.planes import PlaneLayout, aperture_mask, plan_layouts
+from cpi_cl.system.hashing import array_sha256
 
 
 def _refocus_2d(g: np.ndarray, ds: Dataset, gx: AxisGrid, method: str) -> np.ndarray:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Plane, Stack
+from cpi_cl.volumes.stack import Plane, Stack
 
 
 class StackError(CPIError):

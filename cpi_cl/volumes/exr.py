@@ -9,7 +9,7 @@ its own size, ``(0, 0)-(nx-1, ny-1)``; the shared display window is the union of
 Per-part attributes (doubles unless noted; lengths in ``cpi.unit``): ``cpi.z`` (NaN when the
 plane has no z), ``cpi.dx``, ``cpi.dy`` (object-space pitch), ``cpi.x0``, ``cpi.y0``
 (coordinates of the centre of pixel [0, 0]), ``cpi.alpha``, ``cpi.beta`` (x-axis coefficients),
-``cpi.unit`` (string: the canonical unit of :mod:`cpi_cl.units`, ``mm``, ``um``..., or
+``cpi.unit`` (string: the canonical unit of :mod:`cpi_cl.model.units`, ``mm``, ``um``..., or
 ``unknown``), ``cpi.dims`` (string ``"yx"`` or ``"x"``), ``cpi.coefficients`` (JSON
 string, B of each axis). First part only: ``cpi.format`` (string), ``cpi.software``,
 ``cpi.dataset_sha256``, ``cpi.engine``, ``cpi.device`` (strings), ``cpi.correction`` (int 0/1),
@@ -26,11 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Plane, Stack
+from cpi_cl.system.atomic import atomic_path
 from cpi_cl.volumes.checks import check_stack, z_sorted
 from cpi_cl.volumes.meta import FORMAT_MARKER, FORMAT_VERSION, dumps, loads, meta_text, stack_unit
+from cpi_cl.volumes.stack import Plane, Stack
 
 #: Compression names accepted by :func:`write_exr`; ``pxr24`` is lossy (24-bit floats).
 COMPRESSIONS = ("zip", "zips", "piz", "rle", "none", "pxr24")

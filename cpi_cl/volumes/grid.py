@@ -2,7 +2,7 @@
 
 A :class:`Volume` is a regular cube ``data[z, y, x]`` (``data[z, x]`` for a 2D gamma), float32,
 with ``origin`` = coordinates of the centre of voxel ``[0, 0, 0]`` and ``spacing`` = voxel
-steps, both in ZYX order and in ``unit`` (:mod:`cpi_cl.units`; ``unknown`` unless the stack
+steps, both in ZYX order and in ``unit`` (:mod:`cpi_cl.model.units`; ``unknown`` unless the stack
 says). Row 0 is the smallest y, column 0 the smallest x, slice 0 the smallest z. The cube
 formats (OME-TIFF, ImageJ, OME-Zarr, the HDF5 ``/volume``) need planes of known z with equal
 steps; the per-plane formats (EXR, HDF5 ``/planes``, NPZ) take any stack."""
@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cpi_cl.stack import Plane, Stack
-from cpi_cl.units import UNKNOWN
+from cpi_cl.model.units import UNKNOWN
 from cpi_cl.volumes.checks import StackError, check_stack, z_sorted
 from cpi_cl.volumes.meta import stack_unit
+from cpi_cl.volumes.stack import Plane, Stack
 
 #: Relative tolerance on equal z steps for a cube.
 Z_STEP_RTOL = 1e-6

@@ -1,6 +1,6 @@
 """HDF5 stacks: the native planes (exact grids) and, when the z steps allow, the common cube.
 
-Layout (all lengths in the root attribute ``unit``: the canonical unit of :mod:`cpi_cl.units`,
+Layout (all lengths in the root attribute ``unit``: the canonical unit of :mod:`cpi_cl.model.units`,
 ``mm``, ``um``..., or ``unknown``):
 
 * root attributes: ``cpi_format`` (``"cpi-cl stack hdf5 1"``), ``unit``, ``meta`` (JSON of the
@@ -35,10 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Plane, Stack
-from cpi_cl.units import nexus_unit, symbol
+from cpi_cl.model.units import nexus_unit, symbol
+from cpi_cl.system.atomic import atomic_path
 from cpi_cl.volumes.checks import StackError, check_stack, z_sorted
 from cpi_cl.volumes.grid import Volume, volume_from_stack
 from cpi_cl.volumes.meta import (
@@ -50,6 +49,7 @@ from cpi_cl.volumes.meta import (
     stack_unit,
     unit_from_name,
 )
+from cpi_cl.volumes.stack import Plane, Stack
 
 FORMAT = f"{FORMAT_MARKER} hdf5 {FORMAT_VERSION}"
 #: root attributes of the layout itself; provenance items of these names live in ``meta`` only

@@ -16,14 +16,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Stack
-from cpi_cl.units import symbol
+from cpi_cl.model.units import symbol
+from cpi_cl.system.atomic import atomic_path
 from cpi_cl.volumes.checks import StackError
 from cpi_cl.volumes.grid import Volume, require_image_planes, volume_from_stack
 from cpi_cl.volumes.meta import FORMAT_MARKER, FORMAT_VERSION, dumps, loads, unit_names
 from cpi_cl.volumes.ometiff import grid_record, volume_from_record
+from cpi_cl.volumes.stack import Stack
 from cpi_cl.volumes.tiffutil import check_complete, open_tiff, read_pages
 
 FORMAT = f"{FORMAT_MARKER} imagej-tiff {FORMAT_VERSION}"

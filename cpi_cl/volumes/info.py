@@ -2,7 +2,7 @@
 
 :func:`describe` returns a JSON-able dict (``format``, ``kind`` = ``stack`` | ``volume`` |
 ``dataset`` | ``depth`` (a ``depth.tif``), planes, z range and step, pitches, value range,
-``unit`` (canonical, :mod:`cpi_cl.units`; ``unknown`` when the file does not say),
+``unit`` (canonical, :mod:`cpi_cl.model.units`; ``unknown`` when the file does not say),
 provenance); :func:`summary_lines` turns it into text for people, and says so when the unit is
 unknown. A dataset (``.npz``, HDF5, or a Zarr v3 group ``x.zarr`` / ``x.zarr.zip``) also reports
 how Gamma is stored (``chunking``) and the estimated peak memory of a refocus of it
@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Stack
-from cpi_cl.units import is_known, symbol
+from cpi_cl.model.units import is_known, symbol
 from cpi_cl.volumes.grid import Volume
 from cpi_cl.volumes.meta import correlation_line, correlation_provenance, jsonable, stack_unit
 from cpi_cl.volumes.read import (
@@ -30,6 +29,7 @@ from cpi_cl.volumes.read import (
     read_stack,
     read_volume,
 )
+from cpi_cl.volumes.stack import Stack
 
 PROVENANCE = ("software", "dataset_sha256", "engine", "device", "correction", "interpolation")
 
@@ -103,7 +103,7 @@ def refocus_memory(shape, chunks, file_itemsize: int = 4) -> dict:
 
 
 def describe_dataset(path: Path) -> dict:
-    from cpi_cl.dataset import gamma_sha256, load_dataset
+    from cpi_cl.files.dataset import gamma_sha256, load_dataset
 
     ds = load_dataset(path, lazy=True)
     g = ds.gamma
@@ -140,7 +140,7 @@ def _is_dataset(path: Path, fmt: str) -> bool:
         except (OSError, ValueError, EOFError) as exc:
             raise CPIError(f"{path} is not a readable .npz file: {exc}") from exc
     if fmt == "ome-zarr":  # a Zarr v3 group holding a Gamma array is a dataset
-        from cpi_cl.zarr_reader import open_store
+        from cpi_cl.files.zarr_reader import open_store
 
         try:
             store = open_store(path)

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from cpi_cl.errors import CPIError
-from cpi_cl.units import imagej_unit, ngff_unit, ome_unit, parse_unit
+from cpi_cl.model.units import imagej_unit, ngff_unit, ome_unit, parse_unit
 
 #: Marker written by every cpi-cl volume file; readers refuse files without it.
 FORMAT_MARKER = "cpi-cl stack"
@@ -19,13 +19,13 @@ FORMAT_VERSION = 1
 
 
 def stack_unit(meta: dict) -> str:
-    """The length unit of a stack's coordinates, canonical (:mod:`cpi_cl.units`):
+    """The length unit of a stack's coordinates, canonical (:mod:`cpi_cl.model.units`):
     ``meta['unit']``, or ``unknown`` when the stack does not say (nothing is assumed mm)."""
     return parse_unit(meta.get("unit"), "stack length unit")
 
 
 def unit_names(unit: str) -> tuple[str | None, str | None, str]:
-    """``(ome, ngff, imagej)`` spellings of a length unit (:mod:`cpi_cl.units`); the OME and
+    """``(ome, ngff, imagej)`` spellings of a length unit (:mod:`cpi_cl.model.units`); the OME and
     NGFF ones are None for an unknown unit. CPIError for a spelling that is no unit."""
     return ome_unit(unit), ngff_unit(unit), imagej_unit(unit)
 

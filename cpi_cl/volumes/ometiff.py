@@ -19,9 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Stack
+from cpi_cl.system.atomic import atomic_path
 from cpi_cl.volumes.grid import Volume, require_image_planes, volume_from_stack
 from cpi_cl.volumes.meta import (
     FORMAT_MARKER,
@@ -32,6 +31,7 @@ from cpi_cl.volumes.meta import (
     unit_from_name,
     unit_names,
 )
+from cpi_cl.volumes.stack import Stack
 from cpi_cl.volumes.tiffutil import check_complete, open_tiff, read_pages
 
 FORMAT = f"{FORMAT_MARKER} ome-tiff {FORMAT_VERSION}"

@@ -23,12 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl import __version__
-from cpi_cl.atomic import atomic_directory
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Stack
+from cpi_cl.system.atomic import atomic_directory
 from cpi_cl.volumes.grid import Volume, volume_from_stack
 from cpi_cl.volumes.meta import FORMAT_MARKER, FORMAT_VERSION, jsonable, unit_names
 from cpi_cl.volumes.ometiff import grid_record, volume_from_record
+from cpi_cl.volumes.stack import Stack
 
 FORMAT = f"{FORMAT_MARKER} ome-zarr {FORMAT_VERSION}"
 #: Stop the pyramid when the smaller in-plane side would drop below this many pixels.

@@ -20,15 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
-from cpi_cl.stack import Plane, Stack
-from cpi_cl.units import symbol
+from cpi_cl.model.units import symbol
+from cpi_cl.system.atomic import atomic_path
 from cpi_cl.volumes import render
 from cpi_cl.volumes.checks import check_stack, z_sorted
 from cpi_cl.volumes.depth import DepthMap, depth_map, fov_masks, plane_extents
 from cpi_cl.volumes.grid import Z_STEP_RTOL, Volume
 from cpi_cl.volumes.meta import stack_unit
+from cpi_cl.volumes.stack import Plane, Stack
 
 Progress = Callable[[int, int], None]
 

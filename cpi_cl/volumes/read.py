@@ -11,11 +11,11 @@ import os
 from pathlib import Path
 
 from cpi_cl.errors import CPIError
-from cpi_cl.formats import FORMATS, READ_SUFFIXES, format_of
-from cpi_cl.stack import Stack
+from cpi_cl.volumes.formats import FORMATS, READ_SUFFIXES, format_of
 from cpi_cl.volumes.grid import Volume, stack_from_volume, volume_from_stack
+from cpi_cl.volumes.stack import Stack
 
-#: suffix -> format name (longest suffix wins); derived from :data:`cpi_cl.formats.FORMATS`
+#: suffix -> format name (longest suffix wins); derived from :data:`cpi_cl.volumes.formats.FORMATS`
 SUFFIXES = dict(READ_SUFFIXES)
 #: formats that store a cube (the rest store native planes)
 CUBE_FORMATS = tuple(n for n, f in FORMATS.items() if f.kind == "cube")

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from cpi_cl.units import symbol
+from cpi_cl.model.units import symbol
 
 #: Control points of a perceptually uniform blue-green-yellow map (viridis-like), 0..1.
 _CMAP = np.array([

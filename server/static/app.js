@@ -24,7 +24,7 @@ async function signIn(ev) {
   });
 }
 
-// Length units: the datasets listing gives each dataset's canonical unit id (cpi_cl.units):
+// Length units: the datasets listing gives each dataset's canonical unit id (cpi_cl.model.units):
 // m, cm, mm, um, nm, or "unknown" when the file does not say. Nothing is assumed.
 const UNIT_SYMBOLS = { m: "m", cm: "cm", mm: "mm", um: "µm", "µm": "µm", nm: "nm" };
 

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset
-from cpi_cl.optics import CorrelationLightFieldMicroscope, plan_from_model
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import CorrelationLightFieldMicroscope, plan_from_model
 from cpi_cl.refocus import refocus_stack
 
 

@@ -26,9 +26,9 @@ def _rel(a, ref) -> float:
 
 
 def _refocus(rng, rt) -> dict[str, float]:
-    from cpi_cl.dataset import Dataset
     from cpi_cl.engines.opencl import OpenCLEngine
-    from cpi_cl.optics import plan_from_coefficients
+    from cpi_cl.files.dataset import Dataset
+    from cpi_cl.model.optics import plan_from_coefficients
     from cpi_cl.refocus import refocus_stack
 
     out = {}
@@ -96,7 +96,7 @@ def _correlation(rng, rt) -> dict[str, float]:
 
 
 def main() -> int:
-    from cpi_cl.opencl_runtime import create_runtime
+    from cpi_cl.opencl.runtime import create_runtime
 
     rng = np.random.default_rng(int(sys.argv[1]) if len(sys.argv) > 1 else 0)
     rt = create_runtime()

@@ -8,9 +8,9 @@ import sys
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset
 from cpi_cl.engines.opencl import OpenCLEngine
-from cpi_cl.optics import plan_from_coefficients
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import plan_from_coefficients
 from cpi_cl.refocus import refocus_stack
 
 CASES = [

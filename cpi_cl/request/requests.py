@@ -4,17 +4,19 @@ Every entry point describes a refocus the same way and turns it into a :class:`R
 
 - the service's JSON ``inputs`` (``POST /processes/refocus/execution``):
   :meth:`RefocusRequest.from_json` (the shape checked by the pydantic models of
-  :mod:`cpi_cl.request_schema`, from which the OGC process description is generated);
+  :mod:`cpi_cl.request.schema`, from which the OGC process description is generated);
 - the ``cpi-cl refocus`` / ``submit`` / ``optics`` flags: :meth:`RefocusRequest.from_args`;
 - a job of a batch manifest: :meth:`RefocusRequest.from_manifest`.
 
 The request then gives *the* plan, :meth:`RefocusRequest.to_plan` (a
-:class:`cpi_cl.optics.RefocusPlan`), once per job; the service stores it with the job
-(:func:`cpi_cl.optics.plan_to_json`) and its executors read it back instead of planning again.
+:class:`cpi_cl.model.optics.RefocusPlan`), once per job; the service stores it with the job
+(:func:`cpi_cl.model.optics.plan_to_json`) and its executors read it back instead of planning again.
 
-Every rule about the planes lives here or in :mod:`cpi_cl.optics`, and nowhere else: z finite and
-at most :data:`cpi_cl.optics.MAX_PLANES` planes (:func:`cpi_cl.optics.check_z`,
-:func:`cpi_cl.optics.check_plane_count`), ``z`` or ``z_range`` but not both, a range that gives
+Every rule about the planes lives here or in :mod:`cpi_cl.model.optics`, and nowhere else: z finite
+and
+at most :data:`cpi_cl.model.optics.MAX_PLANES` planes (:func:`cpi_cl.model.optics.check_z`,
+:func:`cpi_cl.model.optics.check_plane_count`), ``z`` or ``z_range`` but not both, a range that
+gives
 planes, the models' parameters, transform, aperture, flips, interpolation, grid origin, unit.
 Every violation is an :class:`InputError` whose ``kind`` is one of :data:`ERROR_KINDS` (the
 service answers it as a problem of that type, status 400) and whose message names the field as
@@ -35,7 +37,7 @@ from dataclasses import dataclass, field
 from typing import Any, Union
 
 from cpi_cl.errors import CPIError
-from cpi_cl.optics import (
+from cpi_cl.model.optics import (
     MAX_PLANES,
     MODELS,
     ExplicitCoefficients,
@@ -66,7 +68,7 @@ class InputError(CPIError):
         self.kind = kind
 
 
-#: the optics a request may name: the models of :data:`cpi_cl.optics.MODELS`, or explicit
+#: the optics a request may name: the models of :data:`cpi_cl.model.optics.MODELS`, or explicit
 #: coefficients
 OPTICS_TYPES: tuple[type, ...] = (*MODELS.values(), ExplicitCoefficients)
 Optics = Union[OPTICS_TYPES]  # noqa: UP007 (built from the registry)
@@ -82,7 +84,7 @@ class RefocusRequest:
     sampling, correction, grid origin and length unit (see the module docstring).
 
     ``z`` (a list) or ``z_range`` (start, stop, step; stop inclusive); ``transform`` one of
-    :data:`cpi_cl.optics.TRANSFORMS`, an explicit ``(c, d)`` pair, or None (the default:
+    :data:`cpi_cl.model.optics.TRANSFORMS`, an explicit ``(c, d)`` pair, or None (the default:
     ``aperture`` for a model, and for explicit coefficients ``aperture`` when ``p`` is given,
     else ``shear-a``); ``p`` = ``(p1, p2)`` overrides the model's aperture coefficients;
     ``dataset`` names the data (a service id, a path) and is not part of the plan. ``style``
@@ -128,7 +130,7 @@ class RefocusRequest:
         elif self.z is None and self.z_range is None:
             raise InputError(INVALID_PARAMETER, self._no_planes_message())
         # what the optics check themselves is theirs to check, reported when planned (the
-        # same InputError): the aperture radius, p1, p2, c, d (cpi_cl.optics.Aperture,
+        # same InputError): the aperture radius, p1, p2, c, d (cpi_cl.model.optics.Aperture,
         # second_row), transform names, flip axes (Orientation), interpolation and grid origin
         # (RefocusPlan)
         if self.transform is not None:
@@ -144,7 +146,7 @@ class RefocusRequest:
         put("flip_b", tuple(self.flip_b or ()))
         put("correction", bool(self.correction))
         if self.unit is not None:
-            from cpi_cl.units import UNKNOWN, parse_unit
+            from cpi_cl.model.units import UNKNOWN, parse_unit
 
             u = self._checked(parse_unit, self.unit)
             put("unit", None if u == UNKNOWN else u)
@@ -219,7 +221,7 @@ class RefocusRequest:
         return len(self.z or ())
 
     def to_plan(self, geometry=None) -> RefocusPlan:
-        """The refocus plan. ``geometry``: a :class:`cpi_cl.dataset.Dataset` (or a header
+        """The refocus plan. ``geometry``: a :class:`cpi_cl.files.dataset.Dataset` (or a header
         dataset with its pitches, offsets and Gamma's shape: nothing of Gamma is read), whose
         dimensionality picks 2D or 4D planes and against which every plane's grid is checked
         (``no-valid-plane`` when one has none); a bool ``four_d`` alone, or None (4D), plans
@@ -242,7 +244,7 @@ class RefocusRequest:
         except CPIError as exc:
             raise InputError(INVALID_PARAMETER, str(exc)) from exc
         if geometry is not None and not isinstance(geometry, bool):
-            from cpi_cl.planes import plan_layouts
+            from cpi_cl.model.planes import plan_layouts
 
             try:
                 plan_layouts(geometry, plan)
@@ -257,14 +259,14 @@ class RefocusRequest:
     # -- mappings --------------------------------------------------------------------------
     @classmethod
     def _schema(cls):
-        from cpi_cl.request_schema import RefocusInputs
+        from cpi_cl.request.schema import RefocusInputs
 
         return RefocusInputs
 
     @classmethod
     def from_json(cls, inputs: Mapping | Any) -> RefocusRequest:
         """The request of the service's ``inputs`` (a dict, or its pydantic model already
-        validated): shape checked by :mod:`cpi_cl.request_schema` (``invalid-parameter``
+        validated): shape checked by :mod:`cpi_cl.request.schema` (``invalid-parameter``
         naming the first problems), meaning here."""
         from pydantic import BaseModel, ValidationError
 
@@ -410,7 +412,7 @@ class ReconstructRequest(RefocusRequest):
 
     @classmethod
     def _schema(cls):
-        from cpi_cl.request_schema import ReconstructInputs
+        from cpi_cl.request.schema import ReconstructInputs
 
         return ReconstructInputs
 
@@ -473,3 +475,12 @@ def model_from_args(args: argparse.Namespace):
 def _pydantic_message(exc) -> str:
     return "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}"
                      for e in exc.errors()[:5])
+
+
+def build_plan(inputs: dict, four_d: bool) -> RefocusPlan:
+    """The refocus plan of validated service ``inputs`` (the fields of
+    :class:`~cpi_cl.request.schema.RefocusInputs`, or of ``ReconstructInputs`` when they name
+    ROIs or a binning), 4D or 2D."""
+    keys = ("roi_a", "roi_b", "binning")
+    cls = ReconstructRequest if any(k in inputs for k in keys) else RefocusRequest
+    return cls.from_json(inputs).to_plan(bool(four_d))

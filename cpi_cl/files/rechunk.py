@@ -2,7 +2,8 @@
 
 The input is read slab by slab along axis 0 (``ya`` of ``gamma[ya, xa, yb, xb]``, ``xa`` of
 ``gamma[xa, xb]``) - from an ``.npz`` member sequentially (stored or deflated), from HDF5 and
-Zarr through :class:`~cpi_cl.chunked.ChunkedGamma` - with every check of an untrusted file, and
+Zarr through :class:`~cpi_cl.files.chunked.ChunkedGamma` - with every check of an untrusted file,
+and
 each slab (whole output chunks along axis 0) is written before the next is read, so memory is
 bounded by ``memory_budget`` (about three slabs), not by Gamma.
 
@@ -11,7 +12,7 @@ detectors, diagnostics, provenance - copied as they are, otherwise the pitches, 
 of the refocusing layout) or a Zarr v3 group, a directory ``.zarr`` or a zip ``.zarr.zip``
 (array ``gamma``; ``pitch_a``, ``pitch_b``, ``offset_a``, ``offset_b`` and ``unit`` as group
 attributes; every chunk written, also an all-zero one). Chunks default to
-:func:`cpi_cl.correlation.h5file.gamma_chunks` (whole rows of axis 0, ~4 MiB).
+:func:`cpi_cl.files.chunked.gamma_chunks` (whole rows of axis 0, ~4 MiB).
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.chunked import check_finite
 from cpi_cl.errors import CPIError, DatasetError
+from cpi_cl.files.chunked import check_finite
 
 COMPRESSIONS = ("none", "gzip", "zstd")
 DEFAULT_BUDGET = 256 << 20
@@ -57,10 +58,10 @@ class RechunkReport:
 
 class _NpzGamma:
     """The ``gamma`` member of an ``.npz`` read row by row, in order (stored or deflated):
-    headers checked by :class:`cpi_cl.safeio.NpzReader`, C order only."""
+    headers checked by :class:`cpi_cl.files.safeio.NpzReader`, C order only."""
 
     def __init__(self, path: Path, max_bytes: int | None) -> None:
-        from cpi_cl.safeio import NpzReader, check_real
+        from cpi_cl.files.safeio import NpzReader, check_real
 
         self._reader = NpzReader(path, max_bytes)
         try:
@@ -106,7 +107,7 @@ class _NpzGamma:
 
 
 def _parse_chunks(chunks, shape: tuple[int, ...]) -> tuple[int, ...]:
-    from cpi_cl.correlation.h5file import gamma_chunks
+    from cpi_cl.files.chunked import gamma_chunks
 
     if chunks is None:
         return gamma_chunks(shape)
@@ -133,10 +134,10 @@ def rechunk(src: str | os.PathLike, dst: str | os.PathLike, *, chunks=None,
             memory_budget: int = DEFAULT_BUDGET, overwrite: bool = False,
             max_bytes: int | None = None) -> RechunkReport:
     """Copy the Gamma dataset ``src`` to ``dst`` with ``chunks`` (default
-    :func:`~cpi_cl.correlation.h5file.gamma_chunks`) and ``compression`` (``none``, ``gzip``
+    :func:`~cpi_cl.files.chunked.gamma_chunks`) and ``compression`` (``none``, ``gzip``
     (HDF5 deflate + shuffle / Zarr gzip) or ``zstd`` (Zarr only)), slab by slab within
     ``memory_budget`` bytes; see the module docstring."""
-    from cpi_cl.dataset import load_dataset
+    from cpi_cl.files.dataset import load_dataset
 
     src, dst = Path(src), Path(dst)
     fmt = output_format(dst)
@@ -152,8 +153,8 @@ def rechunk(src: str | os.PathLike, dst: str | os.PathLike, *, chunks=None,
     ds = load_dataset(src, lazy=True, max_bytes=max_bytes) if src.suffix.lower() != ".npz" \
         else None
     if ds is None:  # npz: stream the member; geometry from the small members
-        from cpi_cl.dataset import DATASET_KEYS, Dataset
-        from cpi_cl.safeio import NpzReader
+        from cpi_cl.files.dataset import DATASET_KEYS, Dataset
+        from cpi_cl.files.safeio import NpzReader
 
         with NpzReader(src, max_bytes) as z:
             small = {k: z.read(k, max_elements=2) for k in DATASET_KEYS[1:] if k in z}
@@ -199,7 +200,7 @@ def rechunk(src: str | os.PathLike, dst: str | os.PathLike, *, chunks=None,
 
 
 def _geometry_items(ds) -> dict:
-    from cpi_cl.units import is_known
+    from cpi_cl.model.units import is_known
 
     out = {k: [float(v) for v in getattr(ds, k)] for k in
            ("pitch_a", "pitch_b", "offset_a", "offset_b")}
@@ -212,7 +213,7 @@ def _write_h5(src: Path, dst: Path, shape, chunks, compression, level, geometry,
               overwrite) -> int:
     import h5py
 
-    from cpi_cl.atomic import atomic_path
+    from cpi_cl.system.atomic import atomic_path
 
     opts = {}
     if compression == "gzip":
@@ -262,7 +263,7 @@ def _write_zarr(dst: Path, shape, chunks, compression, level, geometry, slabs, h
     import zarr
     import zarr.storage
 
-    from cpi_cl.atomic import atomic_directory, atomic_path
+    from cpi_cl.system.atomic import atomic_directory, atomic_path
 
     if compression == "gzip":
         comp = [zarr.codecs.GzipCodec(level=5 if level is None else int(level))]

@@ -3,15 +3,17 @@
 Each :class:`OutputFormat` names a format once: its id (the service's ``?f=`` value and the
 name :func:`cpi_cl.volumes.read.file_format` answers), the file suffixes that pick it, its
 writer and reader (``"module:function"``, imported only when used, so that importing this
-module, :mod:`cpi_cl.outputs` or the CLI loads no OpenEXR, tifffile, zarr or h5py), the media
+module, :mod:`cpi_cl.volumes.outputs` or the CLI loads no OpenEXR, tifffile, zarr or h5py), the
+media
 type its file is served with, whether it stores one common-grid cube (``kind="cube"``: the
 stack is resampled, and needs equally spaced z) or the native planes (``kind="planes"``),
 whether the service writes it for every job, and the file name a job's result has.
 
 Everything else derives from :data:`FORMATS`: the writers by extension
-(:data:`cpi_cl.outputs.WRITERS`), the readers and suffix table of :mod:`cpi_cl.volumes.read`,
-the result files of :mod:`cpi_cl.results`, the client's download formats
-(:func:`cpi_cl.client.format_for`) and the cube suffixes the batch manifests check
+(:data:`cpi_cl.volumes.outputs.WRITERS`), the readers and suffix table of
+:mod:`cpi_cl.volumes.read`,
+the result files of :mod:`cpi_cl.volumes.results`, the client's download formats
+(:func:`cpi_cl.clients.client.format_for`) and the cube suffixes the batch manifests check
 (:data:`CUBE_SUFFIXES`). Adding a format is one entry here (and its writer/reader module).
 
 Suffixes are lower case with their dot; a file name picks the format whose suffix it ends with,
@@ -64,7 +66,7 @@ class OutputFormat:
         return all(_installed(m) for m in self.requires)
 
     def write(self, path: str | os.PathLike, stack, **options) -> Path:
-        """Call the writer (no checks: :func:`cpi_cl.outputs.write_stack` makes them)."""
+        """Call the writer (no checks: :func:`cpi_cl.volumes.outputs.write_stack` makes them)."""
         return _resolve(self.writer)(path, stack, **options)
 
     def read(self, path: str | os.PathLike):
@@ -101,7 +103,7 @@ FORMATS: dict[str, OutputFormat] = {f.name: f for f in (
                  read_suffixes=(".ome.zarr.zip", ".zarr.zip", ".zarr"), service=True,
                  download="stack.ome.zarr.zip", zipped=True),
     OutputFormat("npz", "the project's stack .npz", (".npz",),
-                 "cpi_cl.stack:save_stack_npz", "cpi_cl.stack:load_stack_npz",
+                 "cpi_cl.volumes.stack:save_stack_npz", "cpi_cl.volumes.stack:load_stack_npz",
                  "application/octet-stream", "planes", service=True, download="stack.npz"),
     OutputFormat("hdf5", "HDF5 with the native planes, the cube and NeXus NXdata",
                  (".hdf5", ".h5"),

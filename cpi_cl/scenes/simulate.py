@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset
 from cpi_cl.errors import CPIError
-from cpi_cl.geometry import DetectorAxis
-from cpi_cl.optics import NO_FLIP, Aperture, Orientation
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.geometry import DetectorAxis
+from cpi_cl.model.optics import NO_FLIP, Aperture, Orientation
 
 Profile = Callable[..., np.ndarray]
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cpi_cl.errors import ResourceLimitError
-from cpi_cl.geometry import EDGE_TOLERANCE, AxisGrid, DetectorAxis, line_t_interval
-from cpi_cl.interpolation import stencil
+from cpi_cl.model.geometry import EDGE_TOLERANCE, AxisGrid, DetectorAxis, line_t_interval
+from cpi_cl.model.interpolation import stencil
 
 #: Refuse a single axis operator with more non-zeros than this (~16 bytes each on the host).
 MAX_AXIS_NNZ = 100_000_000
@@ -146,12 +146,12 @@ _grid_key = grid_key  # the name older callers use
 def _code_fingerprint() -> str:
     global _FINGERPRINT
     if _FINGERPRINT is None:
-        import cpi_cl.geometry
-        import cpi_cl.interpolation
-        from cpi_cl import diskcache
+        import cpi_cl.model.geometry
+        import cpi_cl.model.interpolation
+        from cpi_cl.system import diskcache
 
         _FINGERPRINT = diskcache.source_fingerprint(
-            sys.modules[__name__], cpi_cl.geometry, cpi_cl.interpolation)
+            sys.modules[__name__], cpi_cl.model.geometry, cpi_cl.model.interpolation)
     return _FINGERPRINT
 
 
@@ -161,7 +161,7 @@ DISK_NAMESPACE = "axis-weights"
 
 def _from_disk(key: str, da: DetectorAxis, db: DetectorAxis, n_rows: int) -> AxisWeights | None:
     """The operator stored under ``key`` if the entry is whole and every index is in range."""
-    from cpi_cl import diskcache
+    from cpi_cl.system import diskcache
 
     z = diskcache.load(DISK_NAMESPACE, key)
     if z is None or set(z) != {"row_ptr", "ia", "ib", "weight", "n_samples"}:
@@ -181,7 +181,7 @@ def _from_disk(key: str, da: DetectorAxis, db: DetectorAxis, n_rows: int) -> Axi
 
 
 def _to_disk(key: str, op: AxisWeights, da: DetectorAxis, db: DetectorAxis) -> None:
-    from cpi_cl import diskcache
+    from cpi_cl.system import diskcache
 
     small = np.int16 if max(da.n, db.n) < 2**15 else np.int32
     diskcache.store(DISK_NAMESPACE, key, {
@@ -192,7 +192,7 @@ def _to_disk(key: str, op: AxisWeights, da: DetectorAxis, db: DetectorAxis) -> N
 def cached_axis_weights(grid: AxisGrid, da: DetectorAxis, db: DetectorAxis,
                         method: str) -> AxisWeights:
     """:func:`axis_weights`, remembered for recent geometries (least recently used first out),
-    and on disk (:mod:`cpi_cl.diskcache`, keyed by the geometry and this code's source).
+    and on disk (:mod:`cpi_cl.system.diskcache`, keyed by the geometry and this code's source).
 
     The x and y axes of symmetric setups, and every repeat refocus of the same geometry (live
     imaging: new gamma, same optics), reuse the operator instead of rebuilding it; so does

@@ -9,7 +9,7 @@ depth map and the overviews are listed in the manifest's ``derived`` table and w
 atomically with its size and sha256 in a sidecar under ``.derived/``. A job's first results are
 ready after the refocus and two fast writers (the eager writers took 2-3 s for a 51-plane stack,
 twice the refocus, issue 13), and a server stores the formats its users download. Every file
-here goes through :mod:`cpi_cl.atomic`: complete and durable under its final name before the
+here goes through :mod:`cpi_cl.system.atomic`: complete and durable under its final name before the
 manifest or a sidecar lists it, never half written.
 
 Written by the service's worker and by the Dask tasks alike; no HTTP here (the service serves
@@ -22,11 +22,11 @@ import json
 import zipfile
 from pathlib import Path
 
-from cpi_cl import formats
-from cpi_cl.atomic import atomic_path, atomic_write_text, replace_many, scratch_directory
-from cpi_cl.hashing import sha256_file
-from cpi_cl.outputs import write_stack
-from cpi_cl.stack import Stack
+from cpi_cl.system.atomic import atomic_path, atomic_write_text, replace_many, scratch_directory
+from cpi_cl.system.hashing import sha256_file
+from cpi_cl.volumes import formats
+from cpi_cl.volumes.outputs import write_stack
+from cpi_cl.volumes.stack import Stack
 
 
 def _writer_suffix(f: formats.OutputFormat) -> str:
@@ -36,7 +36,7 @@ def _writer_suffix(f: formats.OutputFormat) -> str:
 
 
 #: ``?f=`` name -> (file name served, writer extension, media type); a view of the service
-#: formats of :data:`cpi_cl.formats.FORMATS`
+#: formats of :data:`cpi_cl.volumes.formats.FORMATS`
 FORMATS: dict[str, tuple[str, str, str]] = {
     n: (f.download, _writer_suffix(f), f.media_type)  # type: ignore[arg-type]
     for n, f in formats.FORMATS.items() if f.service
@@ -57,7 +57,7 @@ def available_formats() -> list[str]:
 
 
 def media_type(name: str) -> str:
-    """The media type of the result file ``name`` (:func:`cpi_cl.formats.media_type`)."""
+    """The media type of the result file ``name`` (:func:`cpi_cl.volumes.formats.media_type`)."""
     return formats.media_type(name)
 
 

@@ -7,16 +7,17 @@ C-contiguous float32 array, checks them finite (NaN/Inf raise
 :class:`~cpi_cl.errors.DatasetError`) and returns it. Reading a slab costs the slab plus one
 decoded chunk.
 
-Files are untrusted: they are opened with the checks of :mod:`cpi_cl.safeio` (HDF5: hard links
+Files are untrusted: they are opened with the checks of :mod:`cpi_cl.files.safeio` (HDF5: hard links
 only, no external storage or virtual datasets, real numbers, every chunk present and inside the
-file, deflate/shuffle/fletcher32 only) or :mod:`cpi_cl.zarr_reader` (Zarr: no symbolic links or
+file, deflate/shuffle/fletcher32 only) or :mod:`cpi_cl.files.zarr_reader` (Zarr: no symbolic links
+or
 keys outside the store, safe codecs only, bounded decoding), plus a bound on one chunk's decoded
 size (:data:`MAX_CHUNK_BYTES`) so that a slab read stays within its budget.
 
 A :class:`MappedGamma` (``load_dataset(path, mmap=True, lazy=True)`` of a contiguous little-endian
 float32 HDF5, what ``cpi-cl refocus`` opens) is the same interface over the file's pages: reads
 are read-only views (no copy), checked finite, released by the consumer once used, and its
-SHA-256 is remembered per unchanged file in :mod:`cpi_cl.diskcache`.
+SHA-256 is remembered per unchanged file in :mod:`cpi_cl.system.diskcache`.
 
 A ChunkedGamma pickles as its file name and key (for Dask: each worker opens its own slabs from
 shared storage); unpickling opens and checks the file again.
@@ -38,6 +39,30 @@ from cpi_cl.errors import DatasetError
 MAX_CHUNK_BYTES = 256 << 20  #: decoded bytes of one stored chunk a lazy read may need
 HASH_SLAB_BYTES = 64 << 20  #: bytes per slab when hashing or scanning a whole Γ
 FINITE_PIECE = 1 << 22  #: elements checked for NaN/Inf at a time (bounds the bool temporary)
+
+
+#: target bytes of one stored chunk of Gamma (what one read of a slab decodes at a time)
+GAMMA_CHUNK_BYTES = 4 << 20
+
+
+def gamma_chunks(shape: tuple[int, ...], target: int = GAMMA_CHUNK_BYTES,
+                 itemsize: int = 4) -> tuple[int, ...]:
+    """The chunk shape of a stored Gamma, for the refocus access pattern: slabs of whole rows
+    along axis 0 (``ya`` of ``[ya, xa, yb, xb]``, ``xa`` of ``[xa, xb]``).
+
+    A chunk is ``(k, *shape[1:])`` - ``k`` whole rows of axis 0, as many as fit ``target``
+    bytes (at least 1) - so a slab ``gamma[a0:a1]`` decodes only chunks it needs, each once.
+    When one row is larger than ``target``, the chunk is one row split along the next axis,
+    ``(1, c, ...)``, and so on: a slab still reads whole chunks, ``ceil(xa / c)`` per row."""
+    shape = tuple(int(s) for s in shape)
+    chunks = list(shape)
+    for axis in range(len(shape)):
+        inner = math.prod(shape[axis + 1:]) * itemsize  # bytes of one step along this axis
+        if inner <= target:
+            chunks[axis] = max(1, min(shape[axis], target // inner))
+            break
+        chunks[axis] = 1
+    return tuple(chunks)
 
 
 def check_finite(a: np.ndarray, start: int = 0) -> None:
@@ -159,7 +184,7 @@ class ChunkedGamma:
 
     def sha256(self) -> str:
         """SHA-256 of Γ's float32 C-order bytes, hashed slab by slab (equal to
-        :func:`cpi_cl.hashing.array_sha256` of the whole array); also checks it finite."""
+        :func:`cpi_cl.system.hashing.array_sha256` of the whole array); also checks it finite."""
         h = hashlib.sha256()
         for _, slab in self.iter_slabs():
             h.update(slab)
@@ -210,7 +235,7 @@ _H5_FILTERS = {1: "deflate", 2: "shuffle", 3: "fletcher32"}
 
 
 class H5Backend(_Backend):
-    """An HDF5 dataset (``name`` below the root, a hard link), checked by :mod:`cpi_cl.safeio`
+    """An HDF5 dataset (``name`` below the root, a hard link), checked by :mod:`cpi_cl.files.safeio`
     when opened; the file stays open read-only until :meth:`close`."""
 
     def __init__(self, path: Path, name: str = "gamma", max_bytes: int | None = None,
@@ -218,7 +243,7 @@ class H5Backend(_Backend):
         import h5py
         from h5py import h5d
 
-        from cpi_cl.safeio import h5_check_storage, h5_dataset
+        from cpi_cl.files.safeio import h5_check_storage, h5_dataset
 
         self.path, self.name, self.max_bytes = Path(path), name, max_bytes
         self._f = h5py.File(self.path, "r")
@@ -268,11 +293,11 @@ class H5Backend(_Backend):
 
 
 class ZarrBackend(_Backend):
-    """A Zarr v3 array read by :mod:`cpi_cl.zarr_reader` (never by zarr-python)."""
+    """A Zarr v3 array read by :mod:`cpi_cl.files.zarr_reader` (never by zarr-python)."""
 
     def __init__(self, path: Path, name: str = "gamma", max_bytes: int | None = None,
                  *, store=None) -> None:
-        from cpi_cl import zarr_reader as zr
+        from cpi_cl.files import zarr_reader as zr
 
         self.path, self.name, self.max_bytes = Path(path), name, max_bytes
         self._own = store is None
@@ -293,7 +318,7 @@ class ZarrBackend(_Backend):
         self.compression = [c for c in (meta.compressor, "crc32c" if meta.crc32c else None) if c]
 
     def read_into(self, a0: int, a1: int, out: np.ndarray) -> None:
-        from cpi_cl.zarr_reader import read_chunk
+        from cpi_cl.files.zarr_reader import read_chunk
 
         m = self.meta
         grid = m.grid
@@ -321,9 +346,10 @@ class ZarrBackend(_Backend):
 def open_gamma(path: str | os.PathLike, *, name: str = "gamma", max_bytes: int | None = None,
                kind: str | None = None) -> ChunkedGamma:
     """A :class:`ChunkedGamma` over ``name`` in an HDF5 file or a Zarr v3 store (``kind``
-    ``"hdf5"``/``"zarr"``, default from the path: see :func:`cpi_cl.zarr_reader.is_zarr_path`),
+    ``"hdf5"``/``"zarr"``, default from the path: see
+    :func:`cpi_cl.files.zarr_reader.is_zarr_path`),
     checked as untrusted; ``max_bytes`` bounds its declared (stored, uncompressed) size."""
-    from cpi_cl.zarr_reader import is_zarr_path
+    from cpi_cl.files.zarr_reader import is_zarr_path
 
     p = Path(path)
     kind = kind or ("zarr" if is_zarr_path(p) else "hdf5")
@@ -356,7 +382,8 @@ class MappedGamma(ChunkedGamma):
     :class:`ChunkedGamma`'s.
 
     Its SHA-256 (:meth:`sha256`, or the digest a pass that read every row in order hands to
-    :meth:`record_sha256`) is remembered in :mod:`cpi_cl.diskcache` keyed by the file's identity
+    :meth:`record_sha256`) is remembered in :mod:`cpi_cl.system.diskcache` keyed by the file's
+    identity
     (path, device, inode, size, mtime and ctime in ns, Γ's offset and shape), so the next
     process on the same unchanged file needs no hash pass (:meth:`known_sha256`). Only a file
     whose timestamps are older than :data:`DIGEST_SETTLE_S` at opening and whose stat is the
@@ -385,8 +412,8 @@ class MappedGamma(ChunkedGamma):
 
     def release(self, view: np.ndarray) -> None:
         """Drop the resident pages under ``view`` (a read of this Γ), keeping them in the page
-        cache (:func:`cpi_cl.pages.release_pages`)."""
-        from cpi_cl.pages import release_pages
+        cache (:func:`cpi_cl.system.pages.release_pages`)."""
+        from cpi_cl.system.pages import release_pages
 
         release_pages(view)
 
@@ -396,7 +423,7 @@ class MappedGamma(ChunkedGamma):
 
     def known_sha256(self) -> str | None:
         """The remembered SHA-256 of this unchanged file's Γ, or None."""
-        from cpi_cl import diskcache
+        from cpi_cl.system import diskcache
 
         if self._stat is None or _stat_key(self.path) != self._stat:
             return None
@@ -409,7 +436,7 @@ class MappedGamma(ChunkedGamma):
     def record_sha256(self, digest: str) -> None:
         """Remember ``digest`` (of all of Γ, read since this object was opened) for this file,
         if it had settled before it was opened and has not changed since."""
-        from cpi_cl import diskcache
+        from cpi_cl.system import diskcache
 
         st = self._stat
         if st is None or _stat_key(self.path) != st or len(digest) != 64:
@@ -458,7 +485,7 @@ def _stat_key(path: Path) -> tuple | None:
 def open_mapped(path: str | os.PathLike, mapped: np.ndarray, offset: int, *,
                 name: str = "gamma", max_bytes: int | None = None) -> MappedGamma:
     """A :class:`MappedGamma` over ``mapped`` (the file's Γ, from
-    ``cpi_cl.dataset._map_contiguous``, ``offset`` its byte offset in the file)."""
+    ``cpi_cl.files.dataset._map_contiguous``, ``offset`` its byte offset in the file)."""
     p = Path(path)
     try:
         return MappedGamma(H5Backend(p, name, max_bytes), mapped, offset)

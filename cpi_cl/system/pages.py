@@ -1,6 +1,7 @@
 """Pages of a read-only file map of Gamma: the map type whose pages may be dropped, and the
 call that drops the resident pages under a view after a pass over it (the data stays in the page
-cache for the next pass). Below :mod:`cpi_cl.dataset` and :mod:`cpi_cl.chunked`, which both map
+cache for the next pass). Below :mod:`cpi_cl.files.dataset` and :mod:`cpi_cl.files.chunked`, which
+both map
 files."""
 
 from __future__ import annotations

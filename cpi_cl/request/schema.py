@@ -3,8 +3,10 @@
 schemas are generated from these models) and of the jobs of a batch manifest.
 
 Shape only: types, names, bounds, the models' discriminator. What the fields mean, and every rule
-that involves more than one field, is :class:`cpi_cl.request.RefocusRequest` (which validates a
-dict with these models first: :meth:`~cpi_cl.request.RefocusRequest.from_json`). Each field is
+that involves more than one field, is :class:`cpi_cl.request.requests.RefocusRequest` (which
+validates a
+dict with these models first: :meth:`~cpi_cl.request.requests.RefocusRequest.from_json`). Each
+field is
 the ``cpi-cl refocus`` flag of the same name; lengths are in the dataset's unit.
 """
 
@@ -14,11 +16,11 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from cpi_cl.geometry import GRID_ORIGINS
-from cpi_cl.optics import MAX_PLANES, TRANSFORMS
+from cpi_cl.model.geometry import GRID_ORIGINS
+from cpi_cl.model.optics import MAX_PLANES, TRANSFORMS
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
-Transform = Literal[TRANSFORMS]  # the named second rows of B (cpi_cl.optics.second_row)
+Transform = Literal[TRANSFORMS]  # the named second rows of B (cpi_cl.model.optics.second_row)
 Axes = Annotated[str, Field(pattern=r"^(|x|y|xy|yx)$", description="mirrored axes: x, y or xy")]
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cpi_cl.geometry import EDGE_TOLERANCE, DetectorAxis
+from cpi_cl.model.geometry import EDGE_TOLERANCE, DetectorAxis
 
 METHODS = ("linear", "nearest")
 

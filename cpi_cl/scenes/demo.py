@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset
-from cpi_cl.optics import ArbitraryPlanes, Orientation, RefocusPlan, plan_from_model
-from cpi_cl.simulate import Layer, dots, gaussian_slits, shifted, simulate
+from cpi_cl.files.dataset import Dataset
+from cpi_cl.model.optics import ArbitraryPlanes, Orientation, RefocusPlan, plan_from_model
+from cpi_cl.scenes.simulate import Layer, dots, gaussian_slits, shifted, simulate
 
 MODEL = ArbitraryPlanes(f=100.0, za=210.0, zb=190.0)
 UNIT = "mm"

@@ -2,7 +2,7 @@
 
 A :class:`Plane` keeps its own grid (FOV and dx change with z): ``image[y, x]`` (or ``image[x]``
 for a 2D gamma) with pixel-centre coordinates ``x`` and ``y`` in object-space length units:
-the dataset's unit, kept as ``meta["unit"]`` (:mod:`cpi_cl.units`; absent = unknown).
+the dataset's unit, kept as ``meta["unit"]`` (:mod:`cpi_cl.model.units`; absent = unknown).
 :meth:`Stack.to_common_grid` resamples every plane onto one regular cube ``volume[z, y, x]``.
 """
 
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError
+from cpi_cl.system.atomic import atomic_path
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,7 @@ class Stack:
     @property
     def unit(self) -> str:
         """The canonical length unit of the coordinates (``unknown`` when the meta lacks it)."""
-        from cpi_cl.units import parse_unit
+        from cpi_cl.model.units import parse_unit
 
         return parse_unit(self.meta.get("unit"), "stack length unit")
 

@@ -4,7 +4,7 @@ Axis order: a 2D Gamma is ``gamma[xa, xb]`` (1D detectors); a 4D Gamma is
 ``gamma[ya, xa, yb, xb]`` (two image sensors, row-major images). Pitches and offsets are in
 detector length units (the unit of the optics model's lengths), given per detector either as a
 scalar (same for y and x) or as a ``(y, x)`` pair. That unit is the dataset's ``unit``
-(:mod:`cpi_cl.units`: ``mm``, ``um``...), or ``unknown`` when the file does not say: it is
+(:mod:`cpi_cl.model.units`: ``mm``, ``um``...), or ``unknown`` when the file does not say: it is
 carried into everything refocused from the dataset, never assumed.
 
 Files: ``.npz`` with arrays ``gamma``, ``pitch_a``, ``pitch_b`` and optional ``offset_a``,
@@ -16,7 +16,8 @@ layout version newer than this code knows is refused. A Zarr v3 group (a directo
 or a zip ``x.zarr.zip``) holds the same names: an array ``gamma``, pitches and offsets as small
 arrays or as attributes of the root group or of ``gamma``, ``unit`` an attribute.
 
-``load_dataset(path, lazy=True)`` keeps Γ on disk (:class:`cpi_cl.chunked.ChunkedGamma`, read in
+``load_dataset(path, lazy=True)`` keeps Γ on disk (:class:`cpi_cl.files.chunked.ChunkedGamma`, read
+in
 slabs along axis 0) for HDF5 and Zarr; a Zarr group is always read that way (``lazy=False``
 reads all of it into memory after the same checks).
 """
@@ -36,13 +37,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cpi_cl.errors import CPIError, DatasetError
-from cpi_cl.geometry import DetectorAxis, yx_pair
-from cpi_cl.hashing import array_sha256
-from cpi_cl.pages import _FileMap, release_pages
-from cpi_cl.units import UNKNOWN, parse_unit
+from cpi_cl.model.geometry import DetectorAxis, yx_pair
+from cpi_cl.model.units import UNKNOWN, parse_unit
+from cpi_cl.system.hashing import array_sha256
+from cpi_cl.system.pages import _FileMap, release_pages
 
 if TYPE_CHECKING:
-    from cpi_cl.chunked import ChunkedGamma
+    from cpi_cl.files.chunked import ChunkedGamma
 
 MAX_NAN_SCAN_CHUNK = 1 << 24
 
@@ -54,8 +55,10 @@ def _pair(name: str, value: object, default: float | None = None) -> tuple[float
 @dataclass(frozen=True)
 class Dataset:
     """Gamma with its detectors. ``pitch_*``/``offset_*`` are ``(y, x)`` pairs (y unused in 2D),
-    in ``unit`` (a canonical id of :mod:`cpi_cl.units`, or ``unknown``). ``gamma`` is a float32
-    ndarray or a lazy :class:`~cpi_cl.chunked.ChunkedGamma` (``gamma.is_lazy``; contract C1)."""
+    in ``unit`` (a canonical id of :mod:`cpi_cl.model.units`, or ``unknown``). ``gamma`` is a
+    float32
+    ndarray or a lazy :class:`~cpi_cl.files.chunked.ChunkedGamma` (``gamma.is_lazy``; contract
+    C1)."""
 
     gamma: np.ndarray | ChunkedGamma
     pitch_a: tuple[float, float]
@@ -77,7 +80,7 @@ class Dataset:
         check_finite: bool = True,
     ) -> Dataset:
         """Validate and build a dataset; Gamma is kept as float32 (copied only if needed).
-        ``unit``: any spelling :func:`cpi_cl.units.parse_unit` takes; None = unknown. A lazy
+        ``unit``: any spelling :func:`cpi_cl.model.units.parse_unit` takes; None = unknown. A lazy
         Gamma (C1) is kept as it is: its slabs are checked finite as they are read."""
         lazy = bool(getattr(gamma, "is_lazy", False))
         g = gamma if lazy else np.asarray(gamma)
@@ -128,7 +131,7 @@ class Dataset:
 
     @property
     def is_lazy(self) -> bool:
-        """Whether Gamma stays on disk (:class:`~cpi_cl.chunked.ChunkedGamma`)."""
+        """Whether Gamma stays on disk (:class:`~cpi_cl.files.chunked.ChunkedGamma`)."""
         return bool(getattr(self.gamma, "is_lazy", False))
 
     def axis_a(self, axis: str) -> DetectorAxis:
@@ -148,7 +151,8 @@ class Dataset:
 
 
 def gamma_sha256(gamma: np.ndarray) -> str:
-    """SHA-256 of an array's float32 bytes in C order (:func:`cpi_cl.hashing.array_sha256`)."""
+    """SHA-256 of an array's float32 bytes in C order
+    (:func:`cpi_cl.system.hashing.array_sha256`)."""
     return array_sha256(gamma, release=release_pages)
 
 
@@ -177,25 +181,26 @@ def load_dataset(path: str | os.PathLike, *, max_bytes: int | None = None,
                  mmap: bool = False, lazy: bool = False) -> Dataset:
     """Read a dataset from ``.npz``, HDF5 or a Zarr v3 group (see module docstring).
 
-    ``lazy``: an HDF5 or Zarr Gamma stays on disk as a :class:`~cpi_cl.chunked.ChunkedGamma`
+    ``lazy``: an HDF5 or Zarr Gamma stays on disk as a :class:`~cpi_cl.files.chunked.ChunkedGamma`
     (read slab by slab along axis 0, each slab checked finite; contract C1); an ``.npz`` is read
     into memory as without it. All checks below apply to the lazy paths too; a stored chunk may
-    decode to at most :data:`cpi_cl.chunked.MAX_CHUNK_BYTES`.
+    decode to at most :data:`cpi_cl.files.chunked.MAX_CHUNK_BYTES`.
 
     ``mmap``: an HDF5 Gamma stored contiguously as little-endian float32 is mapped read-only
     from the file instead of read into memory (no copy of Gamma in the process; the passes over
     it release their pages as they go, :func:`release_pages`). For a process that owns the file
     for its run (the CLI): a file truncated while mapped ends the process (SIGBUS). With
-    ``lazy`` too, such a Gamma is a :class:`~cpi_cl.chunked.MappedGamma` (views of the map,
+    ``lazy`` too, such a Gamma is a :class:`~cpi_cl.files.chunked.MappedGamma` (views of the map,
     checked finite as they are read, its digest remembered per unchanged file): the load
     makes no pass over it at all.
 
-    The file is treated as untrusted (:mod:`cpi_cl.safeio`): only data stored in the file itself
+    The file is treated as untrusted (:mod:`cpi_cl.files.safeio`): only data stored in the file
+    itself
     is read (no HDF5 external storage, virtual datasets, soft or external links), and every
     declared size is checked before anything is allocated, so reading Gamma costs at most its
     declared uncompressed size, which must be at most ``max_bytes`` (None: no limit beyond the
     file's own consistency). Pitches and offsets are at most 2 numbers each."""
-    from cpi_cl.zarr_reader import is_zarr_path
+    from cpi_cl.files.zarr_reader import is_zarr_path
 
     p = Path(path)
     zarr = is_zarr_path(p)
@@ -219,7 +224,7 @@ def load_dataset(path: str | os.PathLike, *, max_bytes: int | None = None,
 
 
 def _load_npz(p: Path, max_bytes: int | None) -> Dataset:
-    from cpi_cl.safeio import NpzReader
+    from cpi_cl.files.safeio import NpzReader
 
     with NpzReader(p, max_bytes) as z:
         missing = [k for k in ("gamma", "pitch_a", "pitch_b") if k not in z]
@@ -235,7 +240,7 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = 
              ) -> Dataset:
     import h5py
 
-    from cpi_cl.safeio import (
+    from cpi_cl.files.safeio import (
         h5_attribute,
         h5_check_storage,
         h5_dataset,
@@ -247,7 +252,7 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = 
     with h5py.File(p, "r") as f:
         version = h5_attribute(f, "cpi_cl_format_version", 1)
         if version is not None:  # the versioned layout of `cpi-cl correlate`
-            from cpi_cl.dataset_version import check_version
+            from cpi_cl.files.dataset_version import check_version
 
             check_version(version.reshape(-1)[0] if version.size else None, p)
         g = h5_dataset(f, "gamma")
@@ -268,7 +273,7 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = 
             gamma = h5_read(g, "gamma", max_bytes=max_bytes)
             return Dataset.create(gamma, **items, unit=unit)
     if lazy:
-        from cpi_cl.chunked import open_gamma, open_mapped
+        from cpi_cl.files.chunked import open_gamma, open_mapped
 
         # mapped and lazy: no pass over Gamma here; the refocus's single pass checks it
         # finite and hashes it (issue 13)
@@ -284,15 +289,15 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = 
 
 
 def _load_zarr(p: Path, max_bytes: int | None, lazy: bool) -> Dataset:
-    from cpi_cl import zarr_reader as zr
-    from cpi_cl.chunked import ChunkedGamma, ZarrBackend
+    from cpi_cl.files import zarr_reader as zr
+    from cpi_cl.files.chunked import ChunkedGamma, ZarrBackend
 
     store = zr.open_store(p)
     try:
         attrs = zr.read_group(store)
         version = attrs.get("cpi_cl_format_version")
         if version is not None:
-            from cpi_cl.dataset_version import check_version
+            from cpi_cl.files.dataset_version import check_version
 
             check_version(version, p)
         g = ChunkedGamma(ZarrBackend(p, "gamma", max_bytes, store=store))
@@ -362,7 +367,7 @@ def _map_contiguous(p: Path, g, size: int) -> np.ndarray | None:
 def save_dataset_npz(path: str | os.PathLike, ds: Dataset) -> Path:
     """Write a dataset as ``.npz`` atomically (temporary name, then rename); ``unit`` is
     written only when known (a file without it reads back as unknown)."""
-    from cpi_cl.atomic import atomic_path
+    from cpi_cl.system.atomic import atomic_path
 
     p = Path(path)
     with atomic_path(p) as tmp:

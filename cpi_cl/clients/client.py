@@ -27,13 +27,13 @@ from pathlib import Path
 
 import requests
 
-from cpi_cl.atomic import atomic_path
 from cpi_cl.errors import CPIError, DeviceError, ServiceProblem
-from cpi_cl.formats import DOWNLOAD_SUFFIXES, FORMATS, SERVICE_FORMATS, download_format
-from cpi_cl.hashing import sha256_file
+from cpi_cl.system.atomic import atomic_path
+from cpi_cl.system.hashing import sha256_file
+from cpi_cl.volumes.formats import DOWNLOAD_SUFFIXES, FORMATS, SERVICE_FORMATS, download_format
 
 #: download format for an output file name (longest suffix first); derived from the service
-#: formats of :data:`cpi_cl.formats.FORMATS`
+#: formats of :data:`cpi_cl.volumes.formats.FORMATS`
 SUFFIX_FORMATS: tuple[tuple[str, str], ...] = tuple(DOWNLOAD_SUFFIXES.items())
 
 
@@ -306,9 +306,9 @@ class Client:
         return self.request("DELETE", f"/jobs/{job_id}").json()
 
     def live(self, geometry: dict | None = None, **kw):
-        """A live acquisition on this server (:class:`cpi_cl.live_client.LiveSession`):
+        """A live acquisition on this server (:class:`cpi_cl.clients.live_client.LiveSession`):
         ``with client.live(geometry) as s: s.push(frames_a, frames_b)``."""
-        from cpi_cl.live_client import live_session
+        from cpi_cl.clients.live_client import live_session
 
         return live_session(self, geometry, **kw)
 

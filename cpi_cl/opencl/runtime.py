@@ -15,7 +15,7 @@ provenance as ``device_choice``):
    order.
 
 A device is usable when it builds, runs and computes right a small kernel
-(:mod:`cpi_cl.opencl_probe`, cached per machine): a listed device whose compiler fails (the PyPI
+(:mod:`cpi_cl.opencl.probe`, cached per machine): a listed device whose compiler fails (the PyPI
 PoCL on CPUs newer than its LLVM, such as AMD Zen 5) is skipped, and the choice says so. A
 device named explicitly that is not usable is a :class:`~cpi_cl.errors.DeviceError` that names
 the devices that work.
@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cpi_cl.errors import DeviceError
-from cpi_cl.kernel_files import kernel_dir, kernel_source
+from cpi_cl.opencl.kernel_files import kernel_dir, kernel_source
 
 __all__ = ["Runtime", "create_runtime", "default_runtime", "enumerate_devices", "get_platforms",
            "kernel_dir", "kernel_source", "list_devices", "prepare_icd_loader"]
@@ -98,7 +98,7 @@ def _private_folder(name: str) -> Path:
     import stat
     import tempfile
 
-    from cpi_cl.diskcache import cache_dir
+    from cpi_cl.system.diskcache import cache_dir
 
     base = cache_dir()
     if base is not None:
@@ -370,7 +370,7 @@ def enumerate_devices(platforms=None, *, probe: bool = True) -> list[dict]:
                 "device": d,
             })
     if probe:
-        from cpi_cl.opencl_probe import verdicts
+        from cpi_cl.opencl.probe import verdicts
 
         found = verdicts(out)
     for e in out:

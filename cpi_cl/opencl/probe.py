@@ -2,19 +2,19 @@
 
 A driver can list a device and still fail every program build (the PyPI PoCL on a CPU newer
 than its LLVM: ``unknown target CPU 'generic'`` on AMD Zen 5), or build and compute wrong.
-Before the ranking of :mod:`cpi_cl.opencl_runtime` trusts a device, :func:`verdicts` builds
+Before the ranking of :mod:`cpi_cl.opencl.runtime` trusts a device, :func:`verdicts` builds
 ``kernels/probe.cl`` on it (stage 1 of the refocus in miniature), runs it, checks the result
 against NumPy in float64 and times it: a :class:`Verdict` per device, ``usable`` with the
 kernel's rate (``gflops``, best of :data:`REPEATS` runs, wall clock: some drivers' event
 profiling returns 0), or not, with the reason.
 
-The probe runs in a child process (``python -m cpi_cl.opencl_probe SPEC...``) under a time
+The probe runs in a child process (``python -m cpi_cl.opencl.probe SPEC...``) under a time
 limit, so a driver that crashes or hangs in its compiler takes the child down, not the command
 or the service worker that asked; a child that dies is followed by one child per device, to
 tell which device did it.
 
 Verdicts are kept in ``opencl-devices.json`` in the cache folder
-(:func:`cpi_cl.diskcache.cache_dir`), keyed by the platform's version, the device's name,
+(:func:`cpi_cl.system.diskcache.cache_dir`), keyed by the platform's version, the device's name,
 version and driver version, the probe's source and the environment variables that steer a
 driver's compiler (``POCL_*``, ``RUSTICL_*``...): a machine pays the probe once (about 0.2-1 s a
 device), not every command. ``CPI_CL_DEVICE_PROBE=0`` skips the probe (every device is taken
@@ -77,7 +77,7 @@ def _compiler_environment() -> str:
 
 
 def _source() -> str:
-    from cpi_cl.kernel_files import kernel_source
+    from cpi_cl.opencl.kernel_files import kernel_source
 
     return kernel_source(KERNEL_FILE)
 
@@ -192,7 +192,7 @@ def probe_device(dev) -> Verdict:
 
 
 def _child_main(specs: list[str]) -> int:
-    """``python -m cpi_cl.opencl_probe SPEC...``: one JSON object ``{spec: verdict}``."""
+    """``python -m cpi_cl.opencl.probe SPEC...``: one JSON object ``{spec: verdict}``."""
     import pyopencl as cl
 
     platforms = cl.get_platforms()
@@ -208,7 +208,7 @@ def _child_main(specs: list[str]) -> int:
 # the parent: cached verdicts, children for the rest
 # ------------------------------------------------------------------------------------------------
 def _cache_path() -> Path | None:
-    from cpi_cl.diskcache import cache_dir
+    from cpi_cl.system.diskcache import cache_dir
 
     folder = cache_dir()
     return None if folder is None else folder / CACHE_FILE
@@ -260,7 +260,7 @@ def _run_child(specs: list[str]) -> dict[str, Verdict]:
     """Verdicts of ``specs`` from one child; every spec gets one (a crash or a hang is the
     verdict of all the child's devices)."""
     try:
-        proc = subprocess.run([sys.executable, "-m", "cpi_cl.opencl_probe", *specs],
+        proc = subprocess.run([sys.executable, "-m", "cpi_cl.opencl.probe", *specs],
                               capture_output=True, text=True, timeout=TIMEOUT_S,
                               env=os.environ.copy())
     except subprocess.TimeoutExpired:
@@ -281,7 +281,7 @@ def _run_child(specs: list[str]) -> dict[str, Verdict]:
 
 
 def verdicts(entries: list[dict]) -> dict[str, Verdict]:
-    """``{spec: Verdict}`` for the devices of :func:`cpi_cl.opencl_runtime.enumerate_devices`
+    """``{spec: Verdict}`` for the devices of :func:`cpi_cl.opencl.runtime.enumerate_devices`
     (entries with ``spec`` and ``device``): cached ones read, the others probed in children."""
     if not entries:
         return {}

@@ -17,7 +17,7 @@ from typing import ClassVar
 import numpy as np
 
 from cpi_cl.errors import GeometryError
-from cpi_cl.geometry import GRID_ORIGINS, AxisCoefficients
+from cpi_cl.model.geometry import GRID_ORIGINS, AxisCoefficients
 
 TRANSFORMS = ("aperture", "rotation", "shear-a", "shear-b")
 #: The most planes one request may ask for (a z list, a z range, alpha/beta lists): the one
@@ -106,7 +106,7 @@ class CorrelationLightFieldMicroscope:
 #: service's ``optics.model``): a frozen dataclass of float parameters (its fields are the
 #: parameters' names in every entry point: ``--f``, ``"f"``...) with ``coefficients(z)`` and
 #: ``aperture_coefficients()``. A new model goes here (and, for the service's JSON schema, as
-#: a pydantic model of the same name and fields in :mod:`cpi_cl.request_schema`;
+#: a pydantic model of the same name and fields in :mod:`cpi_cl.request.schema`;
 #: tests/test_request_model.py checks that the two agree).
 MODELS: dict[str, type] = {m.name: m for m in (ArbitraryPlanes, CorrelationLightFieldMicroscope)}
 
@@ -211,7 +211,7 @@ class PlaneSpec:
 @dataclass(frozen=True)
 class RefocusPlan:
     """Everything that defines a stack: planes, aperture cut, interpolation, correction, and
-    where the output grids start (``grid_origin``, :data:`cpi_cl.geometry.GRID_ORIGINS`)."""
+    where the output grids start (``grid_origin``, :data:`cpi_cl.model.geometry.GRID_ORIGINS`)."""
 
     planes: tuple[PlaneSpec, ...]
     aperture: Aperture | None = None

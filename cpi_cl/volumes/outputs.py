@@ -1,6 +1,6 @@
 """Write a stack to the format its file name asks for (the extension picks the writer).
 
-The formats, their suffixes and writers are registered once, in :mod:`cpi_cl.formats`; the
+The formats, their suffixes and writers are registered once, in :mod:`cpi_cl.volumes.formats`; the
 volume writers live in :mod:`cpi_cl.volumes` and are imported only when used, so that this
 module (and the CLI) starts without OpenEXR, tifffile or zarr.
 """
@@ -12,13 +12,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 from cpi_cl.errors import CPIError
-from cpi_cl.formats import FORMATS, WRITE_SUFFIXES, lazy_writer, write_suffix
-from cpi_cl.stack import Stack
+from cpi_cl.volumes.formats import FORMATS, WRITE_SUFFIXES, lazy_writer, write_suffix
+from cpi_cl.volumes.stack import Stack
 
 Writer = Callable[..., Path]
 
 #: extension (lower case, with dot) -> writer(path, stack, overwrite=..., **options) -> Path;
-#: derived from :data:`cpi_cl.formats.FORMATS`
+#: derived from :data:`cpi_cl.volumes.formats.FORMATS`
 WRITERS: dict[str, Writer] = {ext: lazy_writer(FORMATS[fmt])
                               for ext, fmt in sorted(WRITE_SUFFIXES.items())}
 

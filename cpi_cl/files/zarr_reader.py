@@ -6,7 +6,7 @@ rechunk``), never to read untrusted ones, so that every byte decoded goes throug
 
 - the store: a directory whose files are all regular files below its root (no symbolic link is
   followed, no key leaves the root: keys are built here from integer chunk indices, never taken
-  from the metadata), or a zip checked by :func:`cpi_cl.safeio.open_zip` (the same zip checks
+  from the metadata), or a zip checked by :func:`cpi_cl.files.safeio.open_zip` (the same zip checks
   as an ``.npz``), without duplicate names; metadata documents ``zarr.json`` of at most
   :data:`MAX_JSON_BYTES`;
 - the array metadata: ``zarr_format`` 3, ``node_type`` ``array``, a real numeric
@@ -16,7 +16,7 @@ rechunk``), never to read untrusted ones, so that every byte decoded goes throug
   ``crc32c`` last): no sharding, no blosc, no filters that a plugin would run;
 - sizes, before anything is read: the declared shape's bytes against the caller's limit, a
   chunk at most :data:`MAX_CHUNK_BYTES` (and the caller's limit), at most
-  ``cpi_cl.safeio.MAX_CHUNKS`` chunks;
+  ``cpi_cl.files.safeio.MAX_CHUNKS`` chunks;
 - each chunk when read: present (a missing chunk, which Zarr would read as the fill value, is
   an error: incomplete store), stored bytes at most one chunk plus codec overhead for
   uncompressed chunks exactly one chunk, decompressed into a buffer of exactly one chunk (a
@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl.errors import DatasetError
-from cpi_cl.safeio import MAX_CHUNKS, check_limit, check_small, nbytes, open_zip
+from cpi_cl.files.safeio import MAX_CHUNKS, check_limit, check_small, nbytes, open_zip
 
 MAX_JSON_BYTES = 1 << 20
 MAX_CHUNK_BYTES = 256 << 20  #: decoded bytes of one chunk (what one read holds besides the slab)

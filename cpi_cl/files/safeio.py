@@ -1,8 +1,10 @@
 """Reading untrusted array containers (``.npy``, ``.npz`` and other zips, HDF5, TIFF) without
 leaving the file and without allocating more than the file's headers declare and the caller
 allows. This module is the one place where each container is opened and checked: the dataset
-readers (:mod:`cpi_cl.dataset`, :mod:`cpi_cl.dataset_files`, :mod:`cpi_cl.chunked`,
-:mod:`cpi_cl.zarr_reader`) and the frame sources (:mod:`cpi_cl.correlation.sources`) all use it.
+readers (:mod:`cpi_cl.files.dataset`, :mod:`cpi_cl.files.dataset_files`,
+:mod:`cpi_cl.files.chunked`,
+:mod:`cpi_cl.files.zarr_reader`) and the frame sources (:mod:`cpi_cl.correlation.sources`) all use
+it.
 
 Every file may come from someone else (a service upload, a shared folder), so a reader:
 

@@ -1,8 +1,9 @@
 """The version of the dataset file layout (``cpi_cl_format_version``): what
-:mod:`cpi_cl.correlation.h5file` writes and every reader (:func:`cpi_cl.dataset.load_dataset`,
-:mod:`cpi_cl.dataset_files`) checks before it reads, so that a file of a newer layout is refused
+:mod:`cpi_cl.correlation.h5file` writes and every reader (:func:`cpi_cl.files.dataset.load_dataset`,
+:mod:`cpi_cl.files.dataset_files`) checks before it reads, so that a file of a newer layout is
+refused
 rather than misread. Its own module so that loading a dataset needs nothing of the correlation
-package (which builds on :mod:`cpi_cl.dataset`)."""
+package (which builds on :mod:`cpi_cl.files.dataset`)."""
 
 from __future__ import annotations
 

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset
 from cpi_cl.errors import GeometryError, ResourceLimitError
-from cpi_cl.geometry import AxisCoefficients, AxisGrid, axis_grid
-from cpi_cl.optics import Aperture, PlaneSpec, RefocusPlan
+from cpi_cl.model.geometry import AxisCoefficients, AxisGrid, axis_grid
+from cpi_cl.model.optics import Aperture, PlaneSpec, RefocusPlan
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from cpi_cl.files.dataset import Dataset
 
 #: Refuse planes whose image has more pixels than this.
 MAX_IMAGE_PIXELS = 1 << 26
@@ -41,7 +44,7 @@ def _t_radius(aperture: Aperture | None, axis: str, co) -> float | None:
 def plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None,
                  grid_origin: str = "centre") -> PlaneLayout:
     """Grids of one plane for ``ds`` (steps 2-6 of Sec. 4), starting at ``grid_origin``
-    (:data:`cpi_cl.geometry.GRID_ORIGINS`); errors name the plane."""
+    (:data:`cpi_cl.model.geometry.GRID_ORIGINS`); errors name the plane."""
     try:
         return _plane_layout(ds, spec, aperture, grid_origin)
     except (GeometryError, ResourceLimitError) as exc:

@@ -2,13 +2,14 @@
 
 A dataset is a correlation function Gamma (``kind = "gamma"``: ``.npz``, ``.h5``/``.hdf5``
 (contiguous or chunked), a Zarr v3 group packed as a zip (``.zip``, e.g. ``gamma.zarr.zip``:
-:mod:`cpi_cl.zarr_reader` has its rules; a ``.zarr`` directory for batch manifests, never an
+:mod:`cpi_cl.files.zarr_reader` has its rules; a ``.zarr`` directory for batch manifests, never an
 upload), or a bare ``.npy`` array with the detector pitches
 given in the upload metadata) or a stack of camera
 frames (``kind = "frames"``: ``.tif``/``.tiff`` or ``.npy`` ``[t, y, x]``, with ROI and binning
 metadata) for the ``reconstruct`` process.
 
-Every file is untrusted (:mod:`cpi_cl.safeio` has the rules). Validation reads headers and small
+Every file is untrusted (:mod:`cpi_cl.files.safeio` has the rules). Validation reads headers and
+small
 members only - never the whole array, except that the deflated chunks of an HDF5 Gamma are
 inflated once, each with a bound of one chunk - and checks that the sizes they declare fit the
 bytes actually in the file and the configured limit. Workers check again before they read.
@@ -22,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cpi_cl.dataset import Dataset, load_dataset
 from cpi_cl.errors import CPIError, DatasetError
-from cpi_cl.safeio import (
+from cpi_cl.files.dataset import Dataset, load_dataset
+from cpi_cl.files.safeio import (
     NpzReader,
     check_limit,
     check_real,
@@ -38,7 +39,7 @@ from cpi_cl.safeio import (
     strip_path,
     tiff_pages,
 )
-from cpi_cl.units import UNKNOWN, parse_unit
+from cpi_cl.model.units import UNKNOWN, parse_unit
 
 GAMMA_FORMATS = (".npz", ".h5", ".hdf5", ".npy", ".zip", ".zarr")
 FRAME_FORMATS = (".tif", ".tiff", ".npy")
@@ -135,7 +136,8 @@ def inspect(path: Path, ext: str, kind: str, extra: dict, *,
     (upload metadata) for keys the file does not set.
 
     Nothing outside the file is read and nothing is allocated beyond small headers (pitches,
-    offsets: at most 2 numbers each); see :mod:`cpi_cl.safeio` for the rules. Data of more than
+    offsets: at most 2 numbers each); see :mod:`cpi_cl.files.safeio` for the rules. Data of more
+    than
     ``max_data_bytes`` uncompressed bytes is refused (None: no limit beyond the file's own
     consistency, i.e. about a thousand times its size at most).
 
@@ -207,7 +209,7 @@ def _set_unit(info: dict, text: str | None) -> None:
 def _inspect_h5(path: Path, max_bytes: int | None) -> dict:
     import h5py
 
-    from cpi_cl.dataset_version import check_version
+    from cpi_cl.files.dataset_version import check_version
 
     with h5py.File(path, "r") as f:
         version = h5_attribute(f, "cpi_cl_format_version", 1)
@@ -236,10 +238,10 @@ def _inspect_zarr(path: Path, max_bytes: int | None, *, zipped: bool = True) -> 
     """A Zarr v3 group in a zip (an upload) or a directory (a batch manifest's dataset):
     metadata checked, every chunk present with a plausible size (nothing decoded: each chunk is
     decoded later into a buffer of exactly one chunk)."""
-    from cpi_cl.chunked import ZarrBackend
-    from cpi_cl.dataset import _zarr_small
-    from cpi_cl.dataset_version import check_version
-    from cpi_cl.zarr_reader import DirectoryStore, ZipStore, read_group, read_small
+    from cpi_cl.files.chunked import ZarrBackend
+    from cpi_cl.files.dataset import _zarr_small
+    from cpi_cl.files.dataset_version import check_version
+    from cpi_cl.files.zarr_reader import DirectoryStore, ZipStore, read_group, read_small
 
     if zipped:  # the file's format is ``ext`` (an upload is inspected under a temporary name)
         store = ZipStore(path)
@@ -277,7 +279,7 @@ def _inspect_zarr(path: Path, max_bytes: int | None, *, zipped: bool = True) -> 
 
 
 def _inspect_tif(path: Path, max_bytes: int | None) -> dict:
-    """Uncompressed TIFF pages only (:func:`~cpi_cl.safeio.tiff_pages`), holding at least the
+    """Uncompressed TIFF pages only (:func:`~cpi_cl.files.safeio.tiff_pages`), holding at least the
     bytes the series declares."""
     try:
         import tifffile
@@ -348,7 +350,8 @@ def _registered_npy(path: Path, limit: int, info: dict) -> np.ndarray:
 def load_gamma(path: str | os.PathLike, info: dict, *, lazy: bool = False,
                mmap: bool = False) -> Dataset:
     """The full dataset, in a worker (``lazy``: an HDF5 or Zarr Gamma stays on disk as a
-    :class:`~cpi_cl.chunked.ChunkedGamma`, with the same checks; ``mmap``: an HDF5 Gamma stored
+    :class:`~cpi_cl.files.chunked.ChunkedGamma`, with the same checks; ``mmap``: an HDF5 Gamma
+    stored
     contiguously is mapped read-only instead of copied, finiteness and the digest taken in one
     pass — the service never rewrites a registered file in place, so the map stays valid).
 
@@ -395,7 +398,7 @@ def frame_parameters(info: dict, inputs: dict):
     """``(roi_a, roi_b, binning, pitch)`` of a ``reconstruct`` job on a frame stack: the job's
     inputs first, then the dataset's upload metadata. ROIs are ``(x, y, w, h)`` on the sensor;
     one binning for both detectors; pitch in the dataset's length unit."""
-    from cpi_cl.correlation.layout import Binning, Roi
+    from cpi_cl.model.layout import Binning, Roi
 
     roi_a = inputs.get("roi_a") or info.get("roi_a")
     roi_b = inputs.get("roi_b") or info.get("roi_b")

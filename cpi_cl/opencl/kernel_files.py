@@ -8,12 +8,13 @@ from cpi_cl.errors import DeviceError
 
 
 def kernel_dir() -> Path:
-    """Folder of the ``.cl`` sources: in the installed package, or ``kernels/`` of a checkout."""
-    here = Path(__file__).resolve().parent
-    for candidate in (here / "kernels", here.parent / "kernels"):
+    """Folder of the ``.cl`` sources: ``cpi_cl/kernels`` in the installed package (the wheel
+    puts them there), or ``kernels/`` at the top of a checkout."""
+    package = Path(__file__).resolve().parent.parent
+    for candidate in (package / "kernels", package.parent / "kernels"):
         if (candidate / "refocus.cl").is_file():
             return candidate
-    raise DeviceError(f"OpenCL kernel sources not found next to {here}")
+    raise DeviceError(f"OpenCL kernel sources not found next to {package}")
 
 
 def kernel_source(name: str) -> str:
