@@ -4,8 +4,7 @@ One :class:`Previewer` per acquisition holds the refocus operator, prepared once
 acquisition's geometry (the weights depend only on pitches, offsets, Gamma's shape and the plan,
 never on Gamma's values): :func:`make_operator` is the one place that makes it,
 ``cpi_cl.engines.make_engine(name).prepare(template, plan, layouts)``, and every preview calls
-its ``apply(gamma)``. (An engine without ``prepare`` falls back to ``engine.refocus`` per
-preview.)
+its ``apply(gamma)``.
 
 Noise: refocusing is linear in Gamma, so the image of the half difference ``D = Gamma_even -
 Gamma_odd`` is the difference of the halves' images; a plane's ``noise`` is ``rms(R(D)) / 2``
@@ -39,18 +38,8 @@ def make_operator(engine_name: str, template: Dataset, plan: RefocusPlan,
     from cpi_cl.engines import make_engine
 
     engine = make_engine(engine_name)
-    prepare = getattr(engine, "prepare", None)
-    if prepare is not None:  # the prepared operator (contract C2)
-        prepared = prepare(template, plan, layouts)
-        return (lambda g: [np.asarray(x) for x in prepared.apply(g)]), \
-            engine.device_description()
-
-    def apply(g: np.ndarray) -> list[np.ndarray]:
-        ds = Dataset(g, template.pitch_a, template.pitch_b, template.offset_a,
-                     template.offset_b, template.unit)
-        return [np.asarray(x) for x in engine.refocus(ds, plan, layouts)]
-
-    return apply, engine.device_description()
+    prepared = engine.prepare(template, plan, layouts)  # every engine is a prepared operator
+    return (lambda g: [np.asarray(x) for x in prepared.apply(g)]), engine.device_description()
 
 
 @dataclass
