@@ -6,12 +6,12 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo demo-live test system-deps lint bench mutants
+.PHONY: demo demo-live test system-deps lint bench mutants lock
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[all,test,intel]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[all,test,intel]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -38,3 +38,17 @@ bench: $(STAMP)
 # e.g. --max 20, --worktree, --files server/tus.py, --list.
 mutants: $(STAMP)
 	$(PY) tools/mutants.py $(MUTANTS_ARGS)
+
+# constraints.txt: the versions make and CI install, refreshed from a fresh unconstrained install
+# (then run make test before committing it); pinned for this Python's version only
+lock:
+	rm -rf .lock-venv && $(PYTHON) -m venv .lock-venv
+	.lock-venv/bin/python -m pip install --quiet --upgrade pip
+	.lock-venv/bin/python -m pip install --quiet '.[all,test,intel]'
+	v=$$($(PYTHON) -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")'); \
+	{ echo "# Versions that make and CI install (pip -c): the set the test suite last passed with, on CPython $$v"; \
+	  echo "# (lines for other Pythons apply nothing: pip then resolves as pyproject.toml allows)."; \
+	  echo "# Refresh: make lock (a fresh venv, unconstrained install, pip freeze), then make test."; \
+	  .lock-venv/bin/python -m pip freeze --exclude-editable | grep -v '^cpi-cl' \
+	    | sed "s/$$/ ; python_version == \"$$v\"/"; } > constraints.txt
+	rm -rf .lock-venv
