@@ -100,13 +100,18 @@ class LocalPoolExecutor:
                     store.forget_process(p.pid)
                 except Exception:  # the store is busy: the stale row only misleads /readyz
                     log.exception("could not drop the dead worker's row")
-                time.sleep(delay)
+                if self._stopping.wait(delay):
+                    return  # the pool is stopping: a worker that a shutdown ended stays down
                 backoff[k] = min(max(0.5, delay * 2), 10.0)
                 self.restarts += 1
                 self._spawn(k)
 
     def stop(self, timeout: float = 10.0) -> None:
         self._stopping.set()
+        # the supervisor first: a restart it was making would otherwise start a worker after
+        # the list below was taken, and that worker would run on without its server
+        if self._thread.is_alive():
+            self._thread.join(timeout)
         with self._lock:
             procs = list(self.procs.values())
         for p in procs:

@@ -28,6 +28,7 @@ from cpi_cl.errors import CPIError
 from cpi_cl.files.dataset_files import frame_parameters, load_frames, load_gamma
 from cpi_cl.refocus import make_engine
 from cpi_cl.system.atomic import replace_many
+from cpi_cl.system.processes import stop_with_parent
 from cpi_cl.volumes.results import write_results
 from server import logs
 from server.config import Settings
@@ -77,15 +78,6 @@ class Fenced(Exception):
 
 class Shutdown(Exception):
     """The worker was asked to stop; the job goes back to the queue."""
-
-
-def _die_with_parent() -> None:
-    """Ask Linux to send SIGTERM when the server process dies (no orphaned workers)."""
-    with contextlib.suppress(Exception):
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 class Heartbeat(threading.Thread):
@@ -304,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     settings = Settings.from_json(Path(args.settings).read_text())
     logs.setup()
-    _die_with_parent()
+    stop_with_parent()  # the server dies, even by kill -9: this worker stops too
     try:
         worker = Worker(settings, args.index)
     except Exception:

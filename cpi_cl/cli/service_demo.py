@@ -18,22 +18,13 @@ from cpi_cl.errors import CPIError
 from cpi_cl.extras import require
 from cpi_cl.files.dataset import save_dataset_npz
 from cpi_cl.scenes.demo import APERTURE_RADIUS, MODEL, SCENE_Z, demo_dataset
+from cpi_cl.system.processes import child_preexec
 
 
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _stop_with_parent() -> None:
-    """In the server's child, before exec: SIGTERM when the demo's process dies, however it
-    dies (Linux ``PR_SET_PDEATHSIG``), so a demo killed on a timeout leaves no server."""
-    import ctypes
-    import signal
-
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)
 
 
 @contextlib.contextmanager
@@ -47,7 +38,7 @@ def embedded_server(data_dir: Path, *, workers: int = 1, timeout: float = 60.0):
         [sys.executable, "-m", "cpi_cl.cli.main", "serve", "--no-auth", "--data-dir",
          str(data_dir), "--port", str(port), "--workers", str(workers)],
         stdout=log, stderr=subprocess.STDOUT,
-        preexec_fn=_stop_with_parent if sys.platform.startswith("linux") else None)
+        preexec_fn=child_preexec())  # a demo killed on a timeout leaves no server
     try:
         deadline = time.monotonic() + timeout
         while True:
