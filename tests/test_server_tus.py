@@ -108,6 +108,10 @@ def test_protocol_errors(env):
     assert_problem(create(url, tok, 100), 400, "invalid-metadata")  # no filename
     assert_problem(create(url, tok, 100, filename="notes.txt"), 400, "invalid-metadata")
     assert_problem(create(url, tok, 100, filename="g.npy"), 400, "invalid-metadata")  # pitches
+    for bad in ("0", "-1", "0.2,0", "-0.0"):  # declared pitches that no dataset can have
+        r = create(url, tok, 100, filename="g.npy", pitch_a=bad, pitch_b="0.2")
+        assert_problem(r, 400, "invalid-metadata")
+        assert "pitch_a must be positive" in r.json()["detail"], r.json()
     r = requests.post(f"{url}/uploads", headers={**TUS, **auth(tok), "Upload-Length": "9",
                                                  "Upload-Metadata": "filename %%%"})
     assert_problem(r, 400, "invalid-metadata")
@@ -181,10 +185,9 @@ def test_headers_that_lie_about_the_size_register_nothing(env):
         f.attrs["pitch_a"] = 0.2
         f.attrs["pitch_b"] = 0.2
     _rejected(env, "g.h5", h5.read_bytes()[:-2000], 422, "invalid-dataset")
-    buf = io.BytesIO()
-    np.save(buf, np.zeros((3, 5), np.float32))
-    _rejected(env, "g.npy", buf.getvalue(), 422, "invalid-dataset", pitch_a="0.2",
-              pitch_b="0")  # a zero pitch is no geometry
+    # a zero pitch is no geometry: refused at creation, before any byte or quota is taken
+    r = create(env["url"], env["tok"], 128, filename="g.npy", pitch_a="0.2", pitch_b="0")
+    assert_problem(r, 400, "invalid-metadata")
 
 
 def test_quota_counts_uploads_in_progress_and_termination_frees_it(env):

@@ -102,6 +102,10 @@ def check_metadata(ext: str, kind: str, metadata: dict[str, str]) -> dict:
     for key in ("pitch_a", "pitch_b", "offset_a", "offset_b", "pitch"):
         v = numbers(key, metadata.get(key))
         if v is not None:
+            if key.startswith("pitch") and not all(x > 0 for x in v):
+                # refused here, not only when the dataset is built: an upload would otherwise
+                # reserve quota for bytes that can never become a dataset
+                raise DatasetError(f"metadata {key} must be positive, got {metadata[key]!r}")
             extra[key] = v
     if metadata.get("unit"):  # the length unit of the pitches, for files that do not say
         try:
