@@ -327,6 +327,16 @@ def test_zarr_missing_oversized_or_inflating_chunks_are_refused(tmp_path, rng):
     (q / "gamma" / "c" / "0" / "0").write_bytes(bytes(1 << 20))
     with pytest.raises(DatasetError, match="stores"):
         load_dataset(q, lazy=True)
+    # an uncompressed chunk shorter than its chunk: refused when the store is opened (an upload
+    # is inspected this way), not only when a job reads that chunk
+    short = _zarr(tmp_path / "s.zarr", g, chunks=(4, 8), compressors=None)
+    (short / "gamma" / "c" / "0" / "0").write_bytes(bytes(11))
+    with pytest.raises(DatasetError, match="stores 11 bytes for 128"):
+        load_dataset(short, lazy=True)
+    from cpi_cl.files.dataset_files import inspect
+
+    with pytest.raises(DatasetError, match="stores 11 bytes"):
+        inspect(short, ".zarr", "gamma", {})
     # a gzip chunk that inflates to 64 MiB in a 128-byte chunk's slot
     r = _zarr(tmp_path / "bomb.zarr", g, chunks=(4, 8), compressors=zarr.codecs.GzipCodec())
     bomb = zlib.compress(bytes(64 << 20), 9)[:4096]

@@ -140,10 +140,9 @@ def inspect(path: Path, ext: str, kind: str, extra: dict, *,
     (upload metadata) for keys the file does not set.
 
     Nothing outside the file is read and nothing is allocated beyond small headers (pitches,
-    offsets: at most 2 numbers each); see :mod:`cpi_cl.files.safeio` for the rules. Data of more
-    than
-    ``max_data_bytes`` uncompressed bytes is refused (None: no limit beyond the file's own
-    consistency, i.e. about a thousand times its size at most).
+    offsets: at most 2 numbers each); see :mod:`cpi_cl.files.safeio` for the rules. Data of
+    more than ``max_data_bytes`` uncompressed bytes is refused (None: no limit beyond the file's
+    own consistency, i.e. about a thousand times its size at most).
 
     Every failure, whatever the file holds, is a :class:`DatasetError` (never an IndexError,
     TypeError, MemoryError...) whose message does not name the server's folders, so that the

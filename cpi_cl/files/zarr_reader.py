@@ -349,8 +349,10 @@ def stored_limit(meta: ZarrArrayMeta) -> int:
 def check_chunks(store: _Store, meta: ZarrArrayMeta) -> int:
     """Every chunk of ``meta`` is present with a plausible stored size (nothing is read);
     returns the stored bytes in all. DatasetError for a missing chunk (Zarr would read the fill
-    value: an incomplete store) or one larger than :func:`stored_limit`."""
+    value: an incomplete store), one larger than :func:`stored_limit`, or an uncompressed one
+    whose size is not exactly its chunk's (and checksum's) bytes."""
     limit = stored_limit(meta)
+    exact = limit if meta.compressor is None else None  # uncompressed: no codec overhead
     total = 0
     for index in np.ndindex(*meta.grid):
         key = meta.key(index)
@@ -359,7 +361,7 @@ def check_chunks(store: _Store, meta: ZarrArrayMeta) -> int:
             raise DatasetError(f"chunk {key!r} of the Zarr store is missing (it would read as "
                                "the fill value): incomplete store (write it with "
                                "write_empty_chunks)")
-        if n > limit:
+        if n > limit or (exact is not None and n != exact):
             raise DatasetError(f"chunk {key!r} stores {n} bytes for {meta.chunk_bytes} of data")
         total += n
     return total
