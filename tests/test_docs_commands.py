@@ -20,8 +20,9 @@ it stands. Per document, in one fresh folder and in document order:
 * **Python blocks** (```` ```python ````) run as a script in the folder; they must exit 0.
 * **File blocks**: a ``toml``/``yaml``/``json``/``ini`` block whose first line is a comment
   naming a file (``# campaign.toml; ...``) is written to that file, for the commands after it.
-* ``make ...`` runs with the repository's Makefile and ``.venv`` linked into the folder; it is
-  skipped (with the reason) when ``make -n`` shows that it would reinstall ``.venv``.
+* ``make ...`` runs with the repository's Makefile, ``constraints.txt`` and ``.venv`` linked
+  into the folder; it is skipped (with the reason) when ``make -n`` shows that it would
+  reinstall ``.venv``.
 * ``cpi-cl serve ...`` is started in the background as written and waited for (``/livez`` on its
   ``--host``/``--port``); it is stopped at the end of the document. ``cpi-cl token create``
   prints the token on its last line: it is put into ``$TOKEN`` and ``$CPI_CL_TOKEN``.
@@ -407,7 +408,7 @@ def make_session(tmp_path: Path) -> Session:
     work = tmp_path / "work"
     work.mkdir()
     # `make` targets run from the repository's Makefile and virtual environment, as written
-    for name in ("Makefile", "pyproject.toml", ".venv"):
+    for name in ("Makefile", "pyproject.toml", "constraints.txt", ".venv"):
         if (ROOT / name).exists():
             (work / name).symlink_to(ROOT / name)
     return Session(work, env)
