@@ -383,7 +383,7 @@ def test_problem_details_never_show_the_servers_folders(tmp_path):
             assert str(data) not in r.text and os.path.realpath(data) not in r.text, r.text
 
 
-# -- security probe (issue 25): a tus header given twice -----------------------------------------
+# -- a tus header given twice ----------------------------------------------------------------------
 def test_a_tus_header_given_twice_is_refused(tmp_path):
     """Two ``Upload-Length`` (or ``Upload-Metadata``) lines in one request: a 400 problem,
     not the first value taken."""

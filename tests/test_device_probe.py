@@ -1,5 +1,5 @@
-"""A device that cannot build is never chosen, and every command still gives the right result
-(issue 22).
+"""A device that cannot build is never chosen, and every command still gives the right
+result.
 
 The failure of the PyPI PoCL on CPUs newer than its LLVM (AMD Zen 5: ``unknown target CPU
 'generic'``) is made on any machine: PoCL refuses an invalid option in

@@ -45,7 +45,7 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     from cpi_cl.model.planes import PlaneLayout
 
 #: engine names accepted by :func:`make_engine` (and ``cpi-cl refocus --engine``); ``auto``
-#: is OpenCL when a device can build and run the kernels, else the host engine (issue 22)
+#: is OpenCL when a device can build and run the kernels, else the host engine
 ENGINES = ("auto", "opencl", "host", "reference")
 
 __all__ = ["ENGINES", "Engine", "PreparedRefocus", "Stage1Partial", "host_fallback",

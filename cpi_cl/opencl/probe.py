@@ -1,4 +1,4 @@
-"""Whether an OpenCL device can build and run kernels, and how fast it is (issue 22).
+"""Whether an OpenCL device can build and run kernels, and how fast it is.
 
 A driver can list a device and still fail every program build (the PyPI PoCL on a CPU newer
 than its LLVM: ``unknown target CPU 'generic'`` on AMD Zen 5), or build and compute wrong.
