@@ -51,6 +51,16 @@ TARGETS: dict[str, list[str]] = {
                         "tests/test_server_api.py", "tests/test_server_tus.py"],
 }
 
+#: files whose hand-made mutants run, with the tests that guard them, but that the generated
+#: sample leaves out (their fast subsets guard a few behaviours, not the whole file)
+HAND_TARGETS: dict[str, list[str]] = {
+    "cpi_cl/volumes/results.py": ["tests/test_service_behaviours.py"],
+    "server/guard.py": ["tests/test_service_behaviours.py"],
+    "server/live.py": ["tests/test_service_behaviours.py", "tests/test_live_quota.py"],
+    "cpi_cl/correlation/partial.py": ["tests/test_correlation_behaviours.py"],
+    "server/live_state.py": ["tests/test_correlation_behaviours.py", "tests/test_live_state.py"],
+}
+
 
 @dataclass(frozen=True)
 class Hand:
@@ -62,7 +72,8 @@ class Hand:
     why: str
 
 
-#: The 14 hand-made one-line bugs of issue 10 (the first three are the ones it names).
+#: Hand-made one-line bugs: the 14 of the first audit (the first three are the ones it named),
+#: then those of the reliability audit.
 HAND = [
     Hand("server/tus.py", 'if offset != up["offset"]:', 'if offset < up["offset"]:',
          "tus: an Upload-Offset ahead of the server's passes (must be 409)"),
@@ -100,6 +111,19 @@ HAND = [
          "store: one job over the per-user limit accepted"),
     Hand("server/store.py", "if busy:", "if not busy:",
          "store: a dataset with running jobs deleted, an idle one kept"),
+    # behaviours the reliability audit found unpinned (tests/test_*_behaviours.py pin them)
+    Hand("cpi_cl/volumes/results.py", "order.sort(key=lambda k: stack.planes[k].z)",
+         "order.sort(key=lambda k: stack.planes[k].z, reverse=True)",
+         "results: preview entries in descending z"),
+    Hand("server/guard.py", 'self.received += len(message.get("body", b""))',
+         'self.received = len(message.get("body", b""))',
+         "guard: only the last chunk of a chunked body counted against the limit"),
+    Hand("server/live.py", "pending = self._promised(who.user)", "pending = 0",
+         "live: the owner's other acquisitions' reservations ignored by the quota"),
+    Hand("cpi_cl/correlation/partial.py", "if p.start != acc.stop:",
+         "if p.start > acc.stop:", "partials: overlapping frame ranges merged (frames twice)"),
+    Hand("server/live_state.py", "skip = self.n - offset", "skip = 0",
+         "live journal: a record straddling the checkpoint replayed whole"),
 ]
 
 #: Generated mutants that no test can tell from the original, left out of the sample:
@@ -251,9 +275,9 @@ def choose(tree: Path, budget: int, seed: int, files: list[str]) -> tuple[list[M
     rng = random.Random(seed)
     known = {(m.file, m.line, m.new) for m in hand}
     per = {f: [m for m in generated(f, (tree / f).read_text())
-               if (m.file, m.line, m.new) not in known] for f in files}
+               if (m.file, m.line, m.new) not in known] for f in files if f in TARGETS}
     picked: list[Mutant] = []
-    order = list(files)
+    order = list(per)
     while left and any(per.values()):
         for f in order:
             if left and per[f]:
@@ -319,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=10, help="sample of the generated mutants")
     p.add_argument("--worktree", action="store_true",
                    help="mutate a copy of the working tree instead of HEAD")
-    p.add_argument("--files", nargs="*", default=list(TARGETS), help="target files")
+    p.add_argument("--files", nargs="*", default=[*TARGETS, *HAND_TARGETS],
+                   help="target files")
     p.add_argument("--list", action="store_true", help="list the mutants, run nothing")
     p.add_argument("--baseline-only", action="store_true",
                    help="only time each file's unmutated test subset")
@@ -327,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     # a SIGTERM (timeout, kill) unwinds like Ctrl-C: the copy is removed, the test run killed
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    unknown = [f for f in args.files if f not in TARGETS]
+    unknown = [f for f in args.files if f not in TARGETS and f not in HAND_TARGETS]
     if unknown:
         p.error(f"no test subset for {unknown}; known: {', '.join(TARGETS)}")
     with tempfile.TemporaryDirectory(prefix="cpi-mutants-") as tmp:
@@ -343,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
                       + m.diff())
             return 0
         check_isolation(tree)
-        subsets = {f: TARGETS[f] for f in args.files}
+        subsets = {f: {**TARGETS, **HAND_TARGETS}[f] for f in args.files}
         for f, tests in subsets.items():
             status, secs = run_tests(tree, tests, args.timeout)
             print(f"baseline {f}: {status} in {secs:.0f} s ({' '.join(tests)})", flush=True)
