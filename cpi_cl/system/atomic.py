@@ -89,6 +89,21 @@ def _fsync_tree(folder: Path) -> None:
         fsync_path(d)
 
 
+def remove_tree(folder: Path, patience: float = 5.0) -> None:
+    """Remove ``folder`` and everything in it, trying again for up to ``patience`` seconds: a
+    writer with I/O threads of its own (zarr writes chunks from its event-loop thread) may
+    still create files in it after the error that stopped it reached us, and one pass of
+    ``rmtree`` then leaves a folder behind."""
+    import time
+
+    deadline = time.monotonic() + patience
+    while True:
+        shutil.rmtree(folder, ignore_errors=True)
+        if not os.path.lexists(folder) or time.monotonic() > deadline:
+            return
+        time.sleep(0.05)
+
+
 def _parents(*paths: Path) -> list[Path]:
     """The distinct parent folders of ``paths``, in order."""
     seen: dict[Path, None] = {}
@@ -147,7 +162,7 @@ def atomic_directory(final: str | os.PathLike, *, overwrite: bool = False) -> It
             os.replace(final, old)
         os.replace(tmp, final)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove_tree(tmp)
         if old is not None and not final.exists():
             with contextlib.suppress(OSError):
                 os.replace(old, final)  # the new folder did not make it: put the old one back
@@ -206,4 +221,4 @@ def scratch_directory(near: str | os.PathLike, suffix: str = ".tmp") -> Iterator
     try:
         yield tmp
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove_tree(tmp)
