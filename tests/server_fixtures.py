@@ -102,6 +102,17 @@ class Server:
 
 
 
+@contextlib.contextmanager
+def service_session(tmp_path_factory, name: str, user: str, *args: str, workers: int = 1):
+    """A module's server: a fresh data folder named ``name``, a token for ``user`` and
+    ``cpi-cl serve *args``; yields ``{"srv", "tok", "base"}`` and stops the server after."""
+    base = tmp_path_factory.mktemp(name)
+    data = base / "data"
+    tok = make_token(data, user)
+    with Server(data, *args, workers=workers) as srv:
+        yield {"srv": srv, "tok": tok, "base": base}
+
+
 def auth(token: str | None) -> dict[str, str]:
     return {"Authorization": f"Bearer {token}"} if token else {}
 

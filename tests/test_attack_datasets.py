@@ -33,7 +33,7 @@ from cpi_cl.clients.client import Client
 from cpi_cl.errors import CPIError, DatasetError
 from cpi_cl.files.dataset import load_dataset
 from cpi_cl.files.dataset_files import inspect, load_frames, load_gamma
-from tests.server_fixtures import ROOT, Server, auth, make_token
+from tests.server_fixtures import ROOT, auth, service_session
 
 PITCHES = {"pitch_a": [0.2], "pitch_b": [0.2]}
 #: a recognisable float32 pattern: the "other user's" bytes that must never come back
@@ -505,11 +505,9 @@ SERVICE_LIMIT = 128 << 20  #: --max-dataset-bytes of the test service
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    base = tmp_path_factory.mktemp("attack-datasets")
-    data = base / "data"
-    tok = make_token(data, "mallory")
-    with Server(data, "--max-dataset-bytes", str(SERVICE_LIMIT), workers=1) as srv:
-        yield {"srv": srv, "tok": tok, "base": base}
+    with service_session(tmp_path_factory, "attack-datasets", "mallory",
+                         "--max-dataset-bytes", str(SERVICE_LIMIT)) as env:
+        yield env
 
 
 def _explicit_job(url: str, tok: str, dataset: str, interpolation: str) -> dict:

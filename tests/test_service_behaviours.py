@@ -27,7 +27,7 @@ from cpi_cl.volumes.meta import stack_unit
 from cpi_cl.volumes.previews import render_plane
 from cpi_cl.volumes.stack import load_stack_npz
 from server.live import LiveRequest, _charge, _layouts
-from tests.server_fixtures import Server, auth, dataset_file, inputs, make_token
+from tests.server_fixtures import Server, auth, dataset_file, inputs, make_token, service_session
 from tests.test_live import OCTET, body, frames, geometry, is_problem
 
 GiB = 1 << 30
@@ -42,11 +42,9 @@ CHUNK = 1024  #: bytes per chunk of the chunked bodies
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
     """One server with a worker (refocus jobs) and the JSON body limit of ``LIMIT_KIB``."""
-    base = tmp_path_factory.mktemp("behaviours")
-    data = base / "data"
-    tok = make_token(data, "alice")
-    with Server(data, "--max-json-kib", str(LIMIT_KIB), workers=1) as srv:
-        yield {"srv": srv, "tok": tok, "base": base}
+    with service_session(tmp_path_factory, "behaviours", "alice", "--max-json-kib",
+                         str(LIMIT_KIB)) as env:
+        yield env
 
 
 # -- previews of a stack requested in descending z ---------------------------------------------
