@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import struct
 import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -114,6 +115,13 @@ def _container_cases(folder: Path) -> list[HostileFile]:
         flag = 6 if sig == b"PK\x03\x04" else 8
         encrypted[at + flag] |= 1
     F.append(HostileFile("zip-encrypted-member", "enc.npz", bytes(encrypted)))
+    # the local header declares other sizes than the central directory (a streaming unzip
+    # would read other bytes than the ones the directory's checks saw)
+    local = bytearray(build_zip([stored("gamma.npy", member), *_pitch_members()]))
+    at = local.find(b"PK\x03\x04")
+    declared = struct.unpack("<I", local[at + 22:at + 26])[0]
+    local[at + 18:at + 26] = struct.pack("<II", declared + 64, declared + 64)
+    F.append(HostileFile("zip-local-header-size-lies", "local.npz", bytes(local)))
     cut = build_zip([stored("gamma.npy", member), *_pitch_members()])
     F.append(HostileFile("zip-truncated-member", "cut.npz", build_zip([
         stored("gamma.npy", member[:-40]), *_pitch_members()])))
@@ -271,7 +279,8 @@ def test_dataset_readers_refuse_every_hostile_file(hostile):
                          + ["zip-bomb-256MiB", "zip-stored-size-lies",
                             "zip-deflate-ratio-impossible", "zip-two-gammas", "zip-bzip2-member",
                             "zip-lzma-member", "zip-encrypted-member", "zip-truncated-member",
-                            "zip-cut-in-the-directory", "h5-frames-external-storage",
+                            "zip-cut-in-the-directory", "zip-local-header-size-lies",
+                            "h5-frames-external-storage",
                             "h5-frames-virtual-dataset", "h5-frames-external-link",
                             "h5-frames-unwritten-chunks", "h5-frames-truncated"])
 def test_frame_sources_refuse_hostile_containers(hostile, case):

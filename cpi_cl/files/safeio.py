@@ -185,10 +185,37 @@ def open_zip(path: str | os.PathLike, what: str, max_members: int = MAX_ZIP_MEMB
     except (zipfile.BadZipFile, ValueError, EOFError, struct.error) as exc:
         raise DatasetError(f"{what} is not a valid zip file ({exc})") from exc
     try:
-        return zf, zip_members(zf, size, what, max_members)
+        infos = zip_members(zf, size, what, max_members)
+        with open(path, "rb") as fh:
+            for zi in infos:
+                _check_local_sizes(fh, zi, what)
+        return zf, infos
     except BaseException:
         zf.close()
         raise
+
+
+#: zip flag bit 3: the sizes follow the data (a data descriptor), the local header holds zeros
+_DATA_DESCRIPTOR = 0x08
+_ZIP64_SIZE = 0xFFFFFFFF
+
+
+def _check_local_sizes(fh, zi: zipfile.ZipInfo, what: str) -> None:
+    """A member's local header declares the central directory's sizes: a reader that walks
+    local headers (a streaming unzip, another zip library) would otherwise read other bytes
+    than the ones checked here."""
+    fh.seek(zi.header_offset)
+    local = fh.read(ZIP_LOCAL_HEADER)
+    if len(local) != ZIP_LOCAL_HEADER or local[:4] != b"PK\x03\x04":
+        raise DatasetError(f"member {zi.filename!r} of {what} has a corrupt local header")
+    flags, = struct.unpack("<H", local[6:8])
+    compressed, size = struct.unpack("<II", local[18:26])
+    if flags & _DATA_DESCRIPTOR or _ZIP64_SIZE in (compressed, size):
+        return  # sizes after the data, or in the zip64 extra field: the directory's stand
+    if (compressed, size) != (zi.compress_size, zi.file_size):
+        raise DatasetError(f"member {zi.filename!r} of {what}: its local header declares "
+                           f"{size} bytes ({compressed} stored), the directory {zi.file_size} "
+                           f"({zi.compress_size} stored)")
 
 
 def zip_stored_offset(fh, zi: zipfile.ZipInfo, file_size: int, what: str) -> int:
