@@ -50,12 +50,15 @@ class Server:
         self.args = ["--workers", str(workers), "--lease-seconds", str(lease), *args]
         self.proc: subprocess.Popen | None = None
         self.log = self.data_dir.parent / f"server-{self.port}.log"
+        self._log_file = None
         self.starts = 0
 
     def start(self, timeout: float = 60.0) -> Server:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.starts += 1
-        log = open(self.log, "a")
+        if self._log_file is not None:
+            self._log_file.close()
+        log = self._log_file = open(self.log, "a")  # closed by stop()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "cpi_cl.cli.main", "serve", "--data-dir", str(self.data_dir),
              "--host", "127.0.0.1", "--port", str(self.port), *self.args],
@@ -78,6 +81,14 @@ class Server:
             return ""
 
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> None:
+        try:
+            self._stop(sig, timeout)
+        finally:
+            if self._log_file is not None and (self.proc is None or self.proc.poll() is not None):
+                self._log_file.close()
+                self._log_file = None
+
+    def _stop(self, sig: int, timeout: float) -> None:
         if self.proc is None or self.proc.poll() is not None:
             return
         self.proc.send_signal(sig)
