@@ -428,3 +428,26 @@ def test_previews_label_lengths_with_the_units_symbol():
     plane = Plane(z=193000.0, alpha=1.0, beta=0.0, image=np.zeros((2, 2), np.float32),
                   x=np.arange(2.0), y=np.arange(2.0))
     assert plane_title(plane, 0, "um") == "z = 193000 µm"
+
+
+def test_cpi_cl_optics_labels_every_length_with_its_unit(tmp_path, capsys):
+    """``cpi-cl optics``: z, FOV, dx and dt carry the unit of the pitches (``--unit``, else
+    the dataset's), the ratios (alpha, beta, p1, p2) none; with no unit known the table says
+    so instead of showing bare lengths as if they had one."""
+    flags = ["optics", "--f", "100", "--za", "210", "--zb", "190", "--z", "190,200",
+             "--shape-a", "20", "--shape-b", "20", "--pitch-a", "0.2", "--pitch-b", "0.2"]
+    assert main([*flags, "--unit", "mm"]) == 0
+    header = capsys.readouterr().out.splitlines()[0].split()
+    assert " ".join(header).startswith("z (mm) alpha beta p1 p2 FOV (mm) dx (mm) dt (mm)")
+    assert main([*flags, "--unit", "micron", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["unit"] for r in rows] == ["um", "um"]
+    ds = Dataset.create(np.zeros((20, 20), np.float32), 0.2, 0.2, unit="um")
+    path = save_dataset_npz(tmp_path / "d.npz", ds)
+    assert main(["optics", "--f", "100", "--za", "210", "--zb", "190", "--z", "190",
+                 "--dataset", str(path)]) == 0
+    assert "z (µm)" in capsys.readouterr().out.splitlines()[0]
+    assert main(flags) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "(mm)" not in out[0] and "(µm)" not in out[0]
+    assert "--unit" in out[-1] and "unit of the pitches" in out[-1]

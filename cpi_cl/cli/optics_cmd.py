@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 
-from cpi_cl.cli.options import add_model_options, add_plane_options, pair, plan_from_args, shape
+from cpi_cl.cli.options import (
+    add_model_options,
+    add_plane_options,
+    add_unit_option,
+    pair,
+    plan_from_args,
+    shape,
+)
 from cpi_cl.files.dataset import Dataset, load_dataset
 from cpi_cl.model.planes import plane_layout
 
@@ -22,7 +29,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--pitch-b", type=pair, help="D_B pixel pitch (or y,x)")
     g.add_argument("--offset-a", type=pair, default=(0.0, 0.0))
     g.add_argument("--offset-b", type=pair, default=(0.0, 0.0))
-    p.add_argument("--json", action="store_true", help="a JSON list, one object per plane")
+    add_unit_option(p, "length unit of the pitches and offsets, and so of z, FOV, dx and dt in "
+                       "the table; default: the dataset's (--dataset), else unknown")
+    p.add_argument("--json", action="store_true",
+                   help="a JSON list, one object per plane (with its length unit)")
     p.set_defaults(func=run)
 
 
@@ -71,12 +81,15 @@ def run(args: argparse.Namespace) -> int:
             from cpi_cl.errors import CPIError
 
             raise CPIError(f"{name} must be positive")
+    from cpi_cl.model.units import UNKNOWN, symbol
+
+    unit = args.unit or (ds.unit if args.dataset else UNKNOWN)
     plan = plan_from_args(args, four_d=ds.four_d)
     rows = []
     for spec in plan.planes:
         lay = plane_layout(ds, spec, plan.aperture)
         p1, p2 = _aperture_p(args, plan, spec.x)
-        row = {"z": spec.z, **_axis_info(lay.gx, p1, p2)}
+        row = {"z": spec.z, "unit": unit, **_axis_info(lay.gx, p1, p2)}
         if lay.gy is not None:
             py1, py2 = _aperture_p(args, plan, spec.y, axis="y")
             row["y"] = _axis_info(lay.gy, py1, py2)
@@ -84,9 +97,12 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows))
         return 0
+    # z, FOV, dx and dt are lengths in the unit of the pitches; alpha, beta, p1, p2 are ratios
+    lengths = ("z", "FOV", "dx", "dt")
+    label = "" if unit == UNKNOWN else f" ({symbol(unit)})"
     names = (("z", 10), ("alpha", 10), ("beta", 10), ("p1", 9), ("p2", 9), ("FOV", 10),
              ("dx", 10), ("dt", 10), ("M", 6), ("N_t", 6))
-    print(" ".join(f"{n:>{w}}" for n, w in names))
+    print(" ".join(f"{n + (label if n in lengths else ''):>{w}}" for n, w in names))
     for r in rows:
         z = "-" if r["z"] is None else f"{r['z']:.4g}"
         p1 = "-" if r["p1"] is None else f"{r['p1']:.4g}"
@@ -95,6 +111,8 @@ def run(args: argparse.Namespace) -> int:
             f"{z:>10} {r['alpha']:>10.5g} {r['beta']:>10.5g} {p1:>9} {p2:>9} {r['fov']:>10.5g} "
             f"{r['dx']:>10.5g} {r['dt']:>10.5g} {r['n_x']:>6} {r['n_t']:>6}"
         )
+    if unit == UNKNOWN:
+        print("(z, FOV, dx, dt in the unit of the pitches, which none gave: --unit names it)")
     return 0
 
 
