@@ -20,6 +20,9 @@ def default_data_dir() -> Path:
     return Path(base) / "cpi-cl" / "service"
 
 
+#: environment variable naming the server process that started a worker (it checks it at start)
+SERVER_PID_ENV = "CPI_CL_SERVER_PID"
+
 @dataclass(frozen=True)
 class Settings:
     """Everything the server and its workers need to agree on."""

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Protocol
 
 from server import logs
-from server.config import Settings
+from server.config import SERVER_PID_ENV, Settings
 
 log = logs.get("executor")
 
@@ -69,6 +69,7 @@ class LocalPoolExecutor:
 
     def _spawn(self, index: int) -> None:
         env = dict(os.environ)
+        env[SERVER_PID_ENV] = str(os.getpid())  # the worker checks it is still there
         if self.devices:
             env["PYOPENCL_CTX"] = self.devices[index % len(self.devices)]
         proc = subprocess.Popen(

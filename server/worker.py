@@ -31,7 +31,7 @@ from cpi_cl.system.atomic import replace_many
 from cpi_cl.system.processes import stop_with_parent
 from cpi_cl.volumes.results import write_results
 from server import logs
-from server.config import Settings
+from server.config import SERVER_PID_ENV, Settings
 from server.store import Store, job_plan
 
 log = logs.get("worker")
@@ -296,7 +296,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     settings = Settings.from_json(Path(args.settings).read_text())
     logs.setup()
-    stop_with_parent()  # the server dies, even by kill -9: this worker stops too
+    # the server dies, even by kill -9: this worker stops too; a server that died while this
+    # worker was still importing sends no signal, so the parent is checked once here
+    server_pid = int(os.environ.get(SERVER_PID_ENV, "0") or 0) or None
+    if not stop_with_parent(server_pid):
+        log.warning("worker exits: its server is gone", extra={"server_pid": server_pid})
+        return 0
     try:
         worker = Worker(settings, args.index)
     except Exception:
