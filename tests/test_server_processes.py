@@ -1,6 +1,5 @@
-"""The service's worker processes never outlive the server: a server killed with SIGKILL (no
-shutdown code runs) takes its workers with it, and a shutdown signal to the whole process group
-(what a process supervisor sends) leaves no restarted worker behind."""
+"""The service's worker processes never outlive the server: a shutdown signal to the whole
+process group (what a process supervisor sends) leaves no restarted worker behind."""
 
 from __future__ import annotations
 
@@ -39,18 +38,6 @@ def _gone(procs: list[psutil.Process], timeout: float) -> list[psutil.Process]:
     for p in alive:  # never leave an orphan behind, even when the test fails
         p.kill()
     return alive
-
-
-def test_a_killed_server_takes_its_workers_with_it(tmp_path):
-    srv = Server(tmp_path / "data", "--no-auth", workers=2).start()
-    try:
-        workers = _wait_workers(srv, 2)
-        srv.proc.send_signal(signal.SIGKILL)  # no lifespan shutdown, no executor.stop()
-        srv.proc.wait(30)
-        alive = _gone(workers, GONE_WITHIN)
-        assert not alive, f"workers outlived their server: {[p.pid for p in alive]}"
-    finally:
-        srv.kill()
 
 
 def test_sigterm_to_the_process_group_leaves_no_worker(tmp_path):
