@@ -11,7 +11,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[all,test,intel]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[all,intel]' --group dev
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -44,7 +44,7 @@ mutants: $(STAMP)
 lock:
 	rm -rf .lock-venv && $(PYTHON) -m venv .lock-venv
 	.lock-venv/bin/python -m pip install --quiet --upgrade pip
-	.lock-venv/bin/python -m pip install --quiet '.[all,test,intel]'
+	.lock-venv/bin/python -m pip install --quiet '.[all,intel]' --group dev
 	v=$$($(PYTHON) -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")'); \
 	{ echo "# Versions that make and CI install (pip -c): the set the test suite last passed with, on CPython $$v"; \
 	  echo "# (lines for other Pythons apply nothing: pip then resolves as pyproject.toml allows)."; \

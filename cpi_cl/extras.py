@@ -1,11 +1,13 @@
 """The optional parts of cpi-cl and the extra that installs each.
 
-``pip install cpi-cl`` gives the library, the CLI and the service client. The HTTP service
-(``cpi-cl serve``, ``cpi-cl token``, ``cpi-cl demo --service``) needs ``cpi-cl[service]``
-(FastAPI, uvicorn, prometheus-client); cluster runs (``cpi-cl batch``, ``cpi-cl serve --dask``,
-:mod:`cpi_cl.distributed`) need ``cpi-cl[cluster]`` (Dask distributed, dask-jobqueue);
-``cpi-cl[all]`` installs both. :func:`require` turns a missing one into a message that says what
-to install, before anything fails halfway.
+``pip install cpi-cl`` gives the library and the CLI. The HTTP service (``cpi-cl serve``,
+``cpi-cl token``) needs ``cpi-cl[service]`` (FastAPI, uvicorn, prometheus-client); its client
+(``cpi-cl submit``, ``cpi-cl live``, :mod:`cpi_cl.clients`) needs ``cpi-cl[client]`` (requests,
+tuspy), and ``cpi-cl demo --service`` / ``--live`` both; cluster runs (``cpi-cl batch``,
+``cpi-cl serve --dask``, :mod:`cpi_cl.distributed`) need ``cpi-cl[cluster]`` (Dask
+distributed, dask-jobqueue); ``cpi-cl[all]`` installs all of them and the napari readers.
+:func:`require` turns a missing one into a message that says what to install, before anything
+fails halfway.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from cpi_cl.errors import CPIError
 #: extra -> (what it enables, the top-level modules it installs)
 EXTRAS: dict[str, tuple[str, tuple[str, ...]]] = {
     "service": ("the HTTP service", ("fastapi", "uvicorn", "prometheus_client")),
+    "client": ("the service's client", ("requests", "tusclient")),
     "cluster": ("running on a Dask cluster", ("dask", "distributed", "dask_jobqueue")),
 }
 

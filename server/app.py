@@ -19,13 +19,14 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from cpi_cl import __version__
-from server import jobs, live, logs, ops, routes_datasets, tus
-from server.config import Settings
-from server.executor import LocalPoolExecutor
-from server.guard import Guard
-from server.metrics import Metrics
-from server.problems import MEDIA_TYPE, PROBLEM_SCHEMA, Problem, hide_path
-from server.store import Store, disk_full
+
+from . import jobs, live, logs, ops, routes_datasets, tus
+from .config import Settings
+from .executor import LocalPoolExecutor
+from .guard import Guard
+from .metrics import Metrics
+from .problems import MEDIA_TYPE, PROBLEM_SCHEMA, Problem, hide_path
+from .store import Store, disk_full
 
 log = logs.get("http")
 STATIC = Path(__file__).resolve().parent / "static"
@@ -84,7 +85,7 @@ def _problem_handlers(app: FastAPI) -> None:
 
 
 class Service(FastAPI):
-    """The FastAPI application with :class:`server.guard.Guard` outermost, so that its limits
+    """The FastAPI application with :class:`cpi_cl.server.guard.Guard` outermost, so that its limits
     and headers cover every answer, Starlette's own 500 included."""
 
     guard: Guard
@@ -98,7 +99,7 @@ class Service(FastAPI):
 
 def _sweep_trash(app: FastAPI) -> None:
     """Start-up recovery of ``data_dir/jobs``: settle the trash that job dismissals cut short
-    by a crash left (:meth:`server.store.Store.sweep_trash`)."""
+    by a crash left (:meth:`cpi_cl.server.store.Store.sweep_trash`)."""
     swept = app.state.store.sweep_trash(app.state.settings.data_dir / "jobs")
     if any(swept.values()):
         log.info("dismissed jobs' trash swept", extra=swept)

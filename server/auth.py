@@ -15,8 +15,8 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from server.problems import Problem
-from server.store import Store
+from .problems import Problem
+from .store import Store
 
 PREFIX = "cpi_"
 SCOPES = ("all", "metrics")

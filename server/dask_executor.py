@@ -4,7 +4,7 @@
 state stays in the service's store exactly as with local workers: a dispatcher thread *claims*
 accepted jobs under a lease (its heartbeats keep it), splits each into chunks of planes submitted
 as Dask tasks (:mod:`cpi_cl.distributed.tasks`), records progress as chunks finish, and commits the
-results with the same fenced :meth:`~server.store.Store.finish`. A cancelled job (``DELETE
+results with the same fenced :meth:`~cpi_cl.server.store.Store.finish`. A cancelled job (``DELETE
 /jobs/ID``) no longer matches the dispatcher's fence: it sets the job's ``distributed.Event``,
 which running chunks check between planes, and cancels the queued tasks. A lost Dask worker's
 chunks are rerun by the scheduler; a lost service loses its leases, and the jobs are requeued
@@ -32,9 +32,10 @@ from pathlib import Path
 
 from cpi_cl.errors import CPIError
 from cpi_cl.system import atomic
-from server import logs
-from server.config import Settings
-from server.store import Store, job_plan
+
+from . import logs
+from .config import Settings
+from .store import Store, job_plan
 
 log = logs.get("dask-executor")
 
@@ -404,7 +405,7 @@ class DaskExecutor:
 
 
 def attach(app, address: str, **options) -> None:
-    """Make ``app`` (from :func:`server.app.create_app`, with ``workers=0``) run its jobs on
+    """Make ``app`` (from :func:`cpi_cl.server.app.create_app`, with ``workers=0``) run its jobs on
     the Dask scheduler at ``address``: the executor starts after the app's own start-up and is
     stopped by the app's shutdown like the local pool would be."""
     import anyio

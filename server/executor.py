@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 from typing import Protocol
 
-from server import logs
-from server.config import SERVER_PID_ENV, Settings
+from . import logs
+from .config import SERVER_PID_ENV, Settings
 
 log = logs.get("executor")
 
@@ -73,7 +73,7 @@ class LocalPoolExecutor:
         if self.devices:
             env["PYOPENCL_CTX"] = self.devices[index % len(self.devices)]
         proc = subprocess.Popen(
-            [sys.executable, "-m", "server.worker", "--settings", str(self.settings_file),
+            [sys.executable, "-m", "cpi_cl.server.worker", "--settings", str(self.settings_file),
              "--index", str(index)],
             env=env, cwd=str(Path(__file__).resolve().parent.parent),
         )
@@ -83,7 +83,7 @@ class LocalPoolExecutor:
                                           "device": env.get("PYOPENCL_CTX")})
 
     def _supervise(self) -> None:
-        from server.store import Store
+        from .store import Store
 
         store = Store(self.settings.db_path)
         backoff: dict[int, float] = {}

@@ -18,9 +18,9 @@ import uuid
 from collections.abc import Awaitable, Callable
 from typing import Any
 
-from server import logs
-from server.config import Settings
-from server.problems import Problem
+from . import logs
+from .config import Settings
+from .problems import Problem
 
 log = logs.get("http")
 
@@ -137,7 +137,7 @@ class _Body:
         wait = max(0.0, min(s.request_timeout, behind - elapsed))
         try:
             message = await asyncio.wait_for(self._receive(), wait)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             await self.answer(self.too_slow())
             return {"type": "http.disconnect"}
         if message["type"] == "http.request":
@@ -172,7 +172,7 @@ class _Body:
         headers = {"Connection": "close"}
         path = self.scope.get("path", "")
         if path.startswith("/uploads"):
-            from server.tus import TUS_VERSION  # tus imports the app's modules; late on purpose
+            from .tus import TUS_VERSION  # tus imports the app's modules; late on purpose
 
             headers["Tus-Resumable"] = TUS_VERSION
         response = problem.response(path, headers)

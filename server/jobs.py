@@ -18,20 +18,21 @@ from cpi_cl.request.requests import PROCESS_REQUESTS, InputError
 from cpi_cl.volumes.checks import StackError
 from cpi_cl.volumes.formats import SERVICE_FORMATS
 from cpi_cl.volumes.results import FORMATS, available_formats, derive, derived_meta
-from server import logs
-from server.artifacts import digest_header
-from server.auth import Caller, Principal
-from server.problems import Problem, not_found
-from server.processes import (
+
+from . import logs
+from .artifacts import digest_header
+from .auth import Caller, Principal
+from .problems import Problem, not_found
+from .processes import (
     PROCESSES,
     ReconstructRequest,
     RefocusRequest,
     describe,
     process_available,
 )
-from server.store import JOB_STATUSES, QuotaExceeded, new_id
-from server.times import rfc3339
-from server.urls import base_url
+from .store import JOB_STATUSES, QuotaExceeded, new_id
+from .times import rfc3339
+from .urls import base_url
 
 router = APIRouter()
 log = logs.get("jobs")

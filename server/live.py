@@ -16,12 +16,12 @@ largest block, ``max_block_frames``). ``dtype: "bit1"`` declares bit-packed 1-bi
 row of ``w`` pixels is ``ceil(w / 8)`` bytes, most significant bit first, padded to a whole byte
 (``np.packbits(frames, axis=-1)``, the layout ``cpi-cl correlate --bit-packed`` reads); they are
 counted exactly by AND + popcount (:class:`~cpi_cl.correlation.binary.BinaryCorrelator`) and
-Gamma is the float64 definition rounded once (:mod:`server.live_state`). With ``shape_b``
+Gamma is the float64 definition rounded once (:mod:`.live_state`). With ``shape_b``
 omitted (null), D_A and D_B are ``roi_a`` and ``roi_b`` of the one sensor ``shape_a``: the body
 is N frames of that sensor, pushed once (``frame_bytes_b`` is 0).
 
 A block is appended to the acquisition's journal in the data folder (fsynced), merged into the
-running moments exactly as ``cpi-cl correlate`` merges a chunk (:mod:`server.live_state`), and
+running moments exactly as ``cpi-cl correlate`` merges a chunk (:mod:`.live_state`), and
 only then acknowledged; every ``checkpoint_seconds`` the moments are checkpointed atomically and
 the journal emptied. An acknowledged frame survives a killed server, which resumes every
 acquisition from its checkpoint and journal at start-up. With ``Live-Frame-Offset`` a retried
@@ -31,7 +31,7 @@ is 409 with the count.
 
 Every ``preview_every`` frames (and, with ``preview_seconds``, also when that many seconds
 passed since the last preview and frames came in since) the current Gamma is refocused at the
-planes with one prepared operator per acquisition (:mod:`server.live_preview`), with a per-plane
+planes with one prepared operator per acquisition (:mod:`.live_preview`), with a per-plane
 noise estimate from the two interleaved half-sums (even and odd blocks of ``noise_block``
 frames) and a depth map; ``GET /live/{id}/events`` (Server-Sent Events) announces each one
 (``event: preview``, JSON data) and every change of state (``event: state``). The images
@@ -74,10 +74,11 @@ from cpi_cl.request.requests import InputError, build_plan
 from cpi_cl.request.schema import RefocusInputs
 from cpi_cl.system.atomic import atomic_path
 from cpi_cl.system.hashing import sha256_file
-from server import logs
-from server.auth import Caller, Principal
-from server.guard import Guard
-from server.live_preview import (
+
+from . import logs
+from .auth import Caller, Principal
+from .guard import Guard
+from .live_preview import (
     Preview,
     Previewer,
     depth_of,
@@ -86,17 +87,17 @@ from server.live_preview import (
     npy_bytes,
     plane_png,
 )
-from server.live_state import (
+from .live_state import (
     Moments,
     finish_gamma,
     half_difference,
     remove_checkpoint,
     result_of,
 )
-from server.problems import Problem, not_found
-from server.store import OverQuota, new_id, now
-from server.times import rfc3339
-from server.urls import base_url
+from .problems import Problem, not_found
+from .store import OverQuota, new_id, now
+from .times import rfc3339
+from .urls import base_url
 
 router = APIRouter(tags=["live"])
 log = logs.get("live")
@@ -633,7 +634,7 @@ class LiveManager:
     def promised_bytes(self, user: str) -> int:
         """Bytes of quota ``user``'s live acquisitions not finished yet reserve: what their
         datasets will count (:func:`_charge`). Uploads are checked against the quota beside
-        them (``server.tus``), so an acquisition created within the quota finishes within it."""
+        them (``.tus``), so an acquisition created within the quota finishes within it."""
         with self._mutex:
             return self._promised(user)
 
@@ -793,7 +794,7 @@ def _charge(la: DetectorLayout, lb: DetectorLayout) -> int:
 
 
 class LiveGuard(Guard):
-    """:class:`server.guard.Guard` that lets a frames block (``POST /live/{id}/frames``) be as
+    """:class:`.guard.Guard` that lets a frames block (``POST /live/{id}/frames``) be as
     large as :data:`MAX_BODY_BYTES` (and ``--max-upload-bytes``); the route bounds each block to
     its acquisition's ``max_block_frames``."""
 
@@ -909,7 +910,7 @@ async def _read_body(request: Request, limit: int, acq: Acquisition) -> bytearra
         except ClientDisconnect:
             raise Problem(400, "incomplete-body", "the block did not arrive whole; none of its "
                           "frames were kept") from None
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise Problem(408, "request-timeout", f"the block stalled for {timeout:g} s; none "
                           "of its frames were kept") from None
         if len(buf) + len(chunk) > limit:
@@ -1038,7 +1039,7 @@ def finish_live(acq_id: str, request: Request, who: Caller,
     manager = _manager(request)
     acq = manager.get(who, acq_id)
     manager.finish(acq)
-    from server.routes_datasets import describe
+    from .routes_datasets import describe
 
     base = base_url(request)
     job = _submit_refocus(request, who, acq) if body is not None and body.refocus else None
@@ -1050,8 +1051,8 @@ def finish_live(acq_id: str, request: Request, who: Caller,
 
 
 def _submit_refocus(request: Request, who: Principal, acq: Acquisition) -> dict:
-    from server import jobs
-    from server.processes import RefocusRequest
+    from . import jobs
+    from .processes import RefocusRequest
 
     body = RefocusRequest(inputs=RefocusInputs(**_refocus_inputs(acq.request, acq.id)))
     resp = jobs.execute_refocus(body, request, who, idempotency_key=f"live-{acq.id}")

@@ -8,9 +8,9 @@ import time
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import JSONResponse
 
-from server import logs
-from server.auth import Caller, metrics_reader, optional_admin
-from server.problems import Problem, redact
+from . import logs
+from .auth import Caller, metrics_reader, optional_admin
+from .problems import Problem, redact
 
 router = APIRouter(tags=["operations"])
 log = logs.get("ops")

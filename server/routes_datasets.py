@@ -13,11 +13,12 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from cpi_cl.errors import DatasetError
 from cpi_cl.files.dataset_files import check_metadata, extension, inspect, kind_of
-from server.auth import Caller
-from server.problems import Problem, not_found
-from server.store import new_id, now
-from server.times import rfc3339
-from server.urls import base_url
+
+from .auth import Caller
+from .problems import Problem, not_found
+from .store import new_id, now
+from .times import rfc3339
+from .urls import base_url
 
 router = APIRouter(tags=["datasets"])
 Number = float | list[float]

@@ -10,7 +10,7 @@
   keep-alive or a slow head); when every one of them is busy with a request, the new one is
   answered 503 and closed.
 - uvicorn's ``limit_concurrency`` (503 when that many requests are in flight) and
-  ``timeout_keep_alive``; the body deadlines are :mod:`server.guard`'s.
+  ``timeout_keep_alive``; the body deadlines are :mod:`cpi_cl.server.guard`'s.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ import resource
 import h11
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-from server import logs
-from server.config import Settings
+from . import logs
+from .config import Settings
 
 log = logs.get("http")
 

@@ -42,11 +42,12 @@ from cpi_cl.files.dataset_files import (
 )
 from cpi_cl.system import atomic
 from cpi_cl.system.hashing import sha256_file
-from server import logs
-from server.auth import Caller, Principal
-from server.problems import Problem, not_found
-from server.store import NO_SPACE, UploadRefused, disk_full, new_id, now
-from server.urls import base_url
+
+from . import logs
+from .auth import Caller, Principal
+from .problems import Problem, not_found
+from .store import NO_SPACE, UploadRefused, disk_full, new_id, now
+from .urls import base_url
 
 TUS_VERSION = "1.0.0"
 EXTENSIONS = "creation,termination,checksum,expiration"
@@ -383,7 +384,7 @@ async def _receive(request: Request, up: dict, check) -> int:
             except ClientDisconnect:
                 disconnected = True
                 break
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 timed_out = True
                 break
             if start + written + len(buf) + len(chunk) > up["length"]:

@@ -1,6 +1,6 @@
 """A worker process: claims jobs from the store, refocuses them, writes results per attempt.
 
-Run by the local executor as ``python -m server.worker --settings FILE --index K`` with
+Run by the local executor as ``python -m cpi_cl.server.worker --settings FILE --index K`` with
 ``PYOPENCL_CTX`` naming its device. Everything it knows about a job lives in the store: the lease
 it holds, the attempt number that fences it, progress, and cancellation (a cancelled job simply
 stops matching the worker's fenced updates, which aborts the run at the next plane).
@@ -30,9 +30,10 @@ from cpi_cl.refocus import make_engine
 from cpi_cl.system.atomic import replace_many
 from cpi_cl.system.processes import stop_with_parent
 from cpi_cl.volumes.results import write_results
-from server import logs
-from server.config import SERVER_PID_ENV, Settings
-from server.store import Store, job_plan
+
+from . import logs
+from .config import SERVER_PID_ENV, Settings
+from .store import Store, job_plan
 
 log = logs.get("worker")
 
@@ -290,7 +291,7 @@ def correlate(frames, info: dict, inputs: dict):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m server.worker")
+    ap = argparse.ArgumentParser(prog="python -m cpi_cl.server.worker")
     ap.add_argument("--settings", required=True, help="settings JSON written by the server")
     ap.add_argument("--index", type=int, default=0)
     args = ap.parse_args(argv)

@@ -305,7 +305,7 @@ def test_a_store_from_before_token_expiry_is_migrated(tmp_path):
     """A store whose tokens table has no expires/scope columns keeps its tokens working."""
     import sqlite3
 
-    from server.store import SCHEMA
+    from cpi_cl.server.store import SCHEMA
 
     data = tmp_path / "data"
     data.mkdir()
@@ -357,7 +357,7 @@ def test_every_answer_carries_the_security_headers(tmp_path):
 
 # -- finding 10: no absolute server paths in errors ----------------------------------------------
 def test_problem_details_never_show_the_servers_folders(tmp_path):
-    from server.problems import Problem, hide_path
+    from cpi_cl.server.problems import Problem, hide_path
 
     root = tmp_path / "srv" / "data"
     hide_path(root, "<data-dir>")

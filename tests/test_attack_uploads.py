@@ -22,10 +22,10 @@ import h5py
 import numpy as np
 import pytest
 import requests
+from cpi_cl.server.jobs import _check_range
+from cpi_cl.server.problems import Problem
+from cpi_cl.server.store import Store, disk_full
 
-from server.jobs import _check_range
-from server.problems import Problem
-from server.store import Store, disk_full
 from tests.server_fixtures import Server, auth, dataset_file, inputs, make_token
 from tests.test_server_tus import TUS, assert_problem, create, head, patch
 

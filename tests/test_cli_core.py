@@ -347,7 +347,7 @@ def test_outputs_get_the_umask_mode_not_0600(fig1_file, tmp_path):
     assert not list(tmp_path.glob(".s.npz.*"))  # no temporary left behind
 
 
-HEAVY = ("scipy", "server", "fastapi", "uvicorn", "dask", "distributed", "tifffile", "zarr",
+HEAVY = ("scipy", "cpi_cl.server", "fastapi", "uvicorn", "dask", "distributed", "tifffile", "zarr",
          "h5py", "OpenEXR", "pyopencl", "PIL", "requests")
 
 
@@ -357,7 +357,8 @@ def test_a_command_imports_only_what_it_uses(argv):
     demo pulled in SciPy and the server for every refocus: 0.9 s of a cold run)."""
     code = ("import sys\nfrom cpi_cl.cli.main import main\n"
             f"try:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
-            "print(sorted({m.split('.')[0] for m in sys.modules}))")
+            "print(sorted({m.split('.')[0] for m in sys.modules}\n"
+            "             | {m for m in sys.modules if m == 'cpi_cl.server'}))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        cwd=Path(__file__).resolve().parent.parent)
     assert r.returncode == 0, r.stderr

@@ -15,6 +15,7 @@ import zipfile
 
 import numpy as np
 import pytest
+from cpi_cl.server.live_state import JOURNAL, Moments, finish_gamma
 
 from cpi_cl.correlation import ArraySource, Binning, open_frames, resolve_layout
 from cpi_cl.correlation.binary import BinaryCorrelator, CooccurrenceCounter, pack_frames
@@ -28,7 +29,6 @@ from cpi_cl.correlation.partial import (
 from cpi_cl.correlation.sources import NpzStreamSource
 from cpi_cl.errors import CPIError
 from cpi_cl.opencl.runtime import FORCE_GPU_PATH_ENV, create_runtime
-from server.live_state import JOURNAL, Moments, finish_gamma
 from tests.helpers import rel_err
 
 

@@ -90,7 +90,7 @@ def test_partials_merged_equal_the_single_process_correlation(tmp_path, rng, pat
 def test_frame_chunk_tasks_write_the_gamma_of_the_service(tmp_path, rng) -> None:
     """The tasks (run in this process) give the Gamma file the one-task ``reconstruct`` gave;
     paths outside the shared root are refused."""
-    from server.worker import correlate
+    from cpi_cl.server.worker import correlate
 
     frames = _frames(rng, 500)
     np.save(tmp_path / "frames.npy", frames)

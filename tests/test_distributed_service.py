@@ -133,7 +133,7 @@ def test_reconstruct_and_bad_input_on_dask(tmp_path, cluster, rng) -> None:
     """``reconstruct`` correlates in frame-range tasks merged exactly, then refocuses in
     chunks; a dataset whose data is bad fails the job with reason bad-input (not a retry loop,
     not a system error)."""
-    from server.processes import reconstruct_available
+    from cpi_cl.server.processes import reconstruct_available
 
     if not reconstruct_available():
         pytest.skip("cpi_cl.correlation is not installed: no reconstruct process")

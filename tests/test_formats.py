@@ -139,7 +139,7 @@ def test_the_batch_manifest_checks_the_registry_cube_suffixes():
 
 def test_the_service_takes_every_service_format_as_f():
     pytest.importorskip("fastapi", reason="the service extra is not installed")
-    from server.jobs import FormatName
+    from cpi_cl.server.jobs import FormatName
 
     offered = set(typing.get_args(FormatName))
     missing = set(formats.SERVICE_FORMATS) - offered

@@ -1,9 +1,9 @@
 """The import layers, read from the source (every module's AST; nothing is imported):
 
-- the library never imports the service: no module of ``cpi_cl/`` outside ``cpi_cl/cli/``
-  imports ``server``, not even inside a function (the CLI commands that start or talk to the
-  service may);
-- the service never imports the CLI: nothing under ``server/`` imports ``cpi_cl.cli``;
+- the checkout's ``server/`` is the package ``cpi_cl.server`` (as the wheel installs it), one
+  part of :data:`LAYERS` above the library and below the CLI: the library never imports the
+  service, not even inside a function (the CLI commands that start or talk to it may), and the
+  service never imports the CLI;
 - the library's parts import only the parts below them (:data:`LAYERS`, imports inside
   functions included, ``if TYPE_CHECKING:`` blocks excluded): each subpackage's docstring says
   what it may import, and a module outside every part is refused;
@@ -31,9 +31,23 @@ def module_name(path: Path, root: Path) -> str:
     return ".".join(parts)
 
 
-def modules(root: Path, package: str) -> dict[str, Path]:
-    """Every module of ``package`` (a folder under ``root``) by dotted name."""
-    return {module_name(p, root): p for p in sorted((root / package).rglob("*.py"))}
+#: packages whose sources sit elsewhere in the checkout than their dotted name says
+SOURCE_FOLDERS = {"cpi_cl.server": "server"}
+
+
+def package_folder(root: Path, package: str) -> Path:
+    """The folder of ``package`` in the checkout at ``root``."""
+    return root / SOURCE_FOLDERS.get(package, Path(*package.split(".")))
+
+
+def modules(root: Path) -> dict[str, Path]:
+    """Every module of ``cpi_cl`` by dotted name, with the packages of :data:`SOURCE_FOLDERS`
+    (``server/jobs.py`` is ``cpi_cl.server.jobs``)."""
+    found = {module_name(p, root): p for p in sorted((root / "cpi_cl").rglob("*.py"))}
+    for package, folder in SOURCE_FOLDERS.items():
+        found.update({package + module_name(p, root)[len(folder):]: p
+                      for p in sorted((root / folder).rglob("*.py"))})
+    return found
 
 
 def _is_type_checking(node: ast.If) -> bool:
@@ -89,31 +103,11 @@ def _under(target: str, package: str) -> bool:
     return target == package or target.startswith(package + ".")
 
 
-def library_imports_of_server(root: Path) -> list[str]:
-    """``module -> server...`` for every import of the service below the CLI."""
-    found = []
-    for name, path in modules(root, "cpi_cl").items():
-        if _under(name, "cpi_cl.cli"):
-            continue
-        found += [f"{name} -> {t}" for t in sorted(imported(path, name, top_level=False))
-                  if _under(t, "server")]
-    return found
-
-
-def server_imports_of_cli(root: Path) -> list[str]:
-    """``module -> cpi_cl.cli...`` for every import of the CLI by the service."""
-    found = []
-    for name, path in modules(root, "server").items():
-        targets = imported(path, name, top_level=False, known=set(modules(root, "cpi_cl")))
-        found += [f"{name} -> {t}" for t in sorted(targets) if _under(t, "cpi_cl.cli")]
-    return found
-
-
 def module_cycles(root: Path, *, top_level: bool = True) -> list[list[str]]:
     """The import cycles among the ``cpi_cl`` modules (strongly connected components of more
     than one module, or a module importing itself), at module level or (``top_level=False``)
     counting the imports inside functions too."""
-    mods = modules(root, "cpi_cl")
+    mods = modules(root)
     known = set(mods)
     graph = {n: sorted(t for t in imported(p, n, top_level=top_level, known=known,
                                            typing=False) if t in known)
@@ -176,14 +170,15 @@ LAYERS: list[tuple[str, ...]] = [
     ("cpi_cl.request", "cpi_cl.clients"),
     ("cpi_cl.refocus", "cpi_cl.scenes"),
     ("cpi_cl.distributed",),
+    ("cpi_cl.server",),
     ("cpi_cl.cli",),
 ]
 
 
-def part_of(name: str) -> tuple[int, str] | None:
-    """``(row, part)`` of module ``name`` in :data:`LAYERS` (the longest part that holds it)."""
+def part_of(name: str, layers: list[tuple[str, ...]]) -> tuple[int, str] | None:
+    """``(row, part)`` of module ``name`` in ``layers`` (the longest part that holds it)."""
     best = None
-    for row, parts in enumerate(LAYERS):
+    for row, parts in enumerate(layers):
         for part in parts:
             if (name == part or (part != "cpi_cl" and name.startswith(part + "."))) and (
                     best is None or len(part) > len(best[1])):
@@ -191,21 +186,21 @@ def part_of(name: str) -> tuple[int, str] | None:
     return best
 
 
-def upward_imports(root: Path) -> list[str]:
+def upward_imports(root: Path, layers: list[tuple[str, ...]] = LAYERS) -> list[str]:
     """``module -> target`` for every import of a ``cpi_cl`` module from a part that is not
     below the importer's (imports in functions count; TYPE_CHECKING blocks do not), and
     ``module: in no part`` for a module outside :data:`LAYERS`."""
-    mods = modules(root, "cpi_cl")
+    mods = modules(root)
     known = set(mods)
     found = []
     for name, path in mods.items():
-        here = part_of(name)
+        here = part_of(name, layers)
         if here is None:
             found.append(f"{name}: in no part of LAYERS")
             continue
         for target in sorted(imported(path, name, top_level=False, known=known,
                                       typing=False)):
-            there = part_of(target) if target in known else None
+            there = part_of(target, layers) if target in known else None
             if there is None or there[1] == here[1]:
                 continue
             if there[0] >= here[0]:
@@ -221,23 +216,12 @@ def test_each_part_imports_only_the_parts_below_it():
 def test_every_part_says_its_role_and_what_it_may_import():
     for parts in LAYERS:
         for part in parts:
-            path = ROOT / Path(*part.split("."))
+            path = package_folder(ROOT, part)
             init = path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
             doc = ast.get_docstring(ast.parse(init.read_text(encoding="utf-8"))) or ""
             assert doc, f"{init} has no docstring"
             if path.is_dir() and part != "cpi_cl":
                 assert "may import" in doc.lower(), f"{init}: say what the part may import"
-
-
-def test_the_library_never_imports_the_server():
-    found = library_imports_of_server(ROOT)
-    assert not found, "modules of cpi_cl/ (outside cpi_cl/cli/) import the service:\n" + \
-        "\n".join(found)
-
-
-def test_the_server_never_imports_the_cli():
-    found = server_imports_of_cli(ROOT)
-    assert not found, "server/ imports the CLI:\n" + "\n".join(found)
 
 
 def test_no_import_cycles_among_library_modules():
@@ -261,14 +245,17 @@ def test_the_checks_see_imports_inside_functions_and_cycles(tmp_path):
     for p in (lib / "__init__.py", lib / "cli" / "__init__.py", lib / "cli" / "options.py",
               tmp_path / "server" / "__init__.py"):
         p.write_text("")
-    (lib / "a.py").write_text("import cpi_cl.b\n\ndef f():\n    from server.x import y\n")
+    (lib / "a.py").write_text("import cpi_cl.b\n\ndef f():\n    from cpi_cl.server.x import y\n")
     (lib / "b.py").write_text("from cpi_cl import a\n")
     (lib / "c.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
                               "    from cpi_cl import d\n")
     (lib / "d.py").write_text("from cpi_cl.c import TYPE_CHECKING\n")
-    (tmp_path / "server" / "p.py").write_text("def g():\n    from cpi_cl.cli import options\n")
-    assert library_imports_of_server(tmp_path) == ["cpi_cl.a -> server.x"]
-    assert server_imports_of_cli(tmp_path) == ["server.p -> cpi_cl.cli.options"]
+    (tmp_path / "server" / "p.py").write_text("def g():\n    from ..cli import options\n")
+    (tmp_path / "server" / "x.py").write_text("y = 1\n")
+    found = upward_imports(tmp_path, layers=[("cpi_cl.a", "cpi_cl.b", "cpi_cl.c", "cpi_cl.d"),
+                                             ("cpi_cl.server",), ("cpi_cl.cli",)])
+    assert "cpi_cl.a (cpi_cl.a) -> cpi_cl.server.x (cpi_cl.server)" in found
+    assert "cpi_cl.server.p (cpi_cl.server) -> cpi_cl.cli.options (cpi_cl.cli)" in found
     assert module_cycles(tmp_path) == [["cpi_cl.a", "cpi_cl.b"]]
     (lib / "b.py").write_text("def h():\n    from cpi_cl import a\n")
     assert module_cycles(tmp_path) == []

@@ -13,13 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import requests
+from cpi_cl.server.app import create_app
+from cpi_cl.server.auth import Principal
+from cpi_cl.server.config import Settings
+from cpi_cl.server.live import LiveManager, LiveRequest
+from cpi_cl.server.problems import Problem
+from cpi_cl.server.store import OverQuota, Store, UploadRefused, dataset_charge, new_id, now
 
-from server.app import create_app
-from server.auth import Principal
-from server.config import Settings
-from server.live import LiveManager, LiveRequest
-from server.problems import Problem
-from server.store import OverQuota, Store, UploadRefused, dataset_charge, new_id, now
 from tests.server_fixtures import Server, auth, make_token
 from tests.test_live import OCTET, body, frames, geometry, is_problem
 from tests.test_server_tus import TUS, meta

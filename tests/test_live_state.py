@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from cpi_cl.server.live_state import JOURNAL, Moments, finish_gamma, half_difference
 
 from cpi_cl.correlation import ArraySource, Binning, correlate_arrays, resolve_layout
 from cpi_cl.correlation.moments import MomentState
-from server.live_state import JOURNAL, Moments, finish_gamma, half_difference
 from tests.helpers import rel_err
 
 SHAPE_A, SHAPE_B = (6, 5), (4, 7)

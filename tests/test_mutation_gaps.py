@@ -11,11 +11,11 @@ import socket
 import numpy as np
 import pytest
 import requests
+from cpi_cl.server.store import Store, new_id, now
 
 from cpi_cl.errors import GeometryError, ResourceLimitError
 from cpi_cl.model.geometry import AxisCoefficients, DetectorAxis, axis_grid
 from cpi_cl.model.optics import MAX_PLANES, Aperture, ArbitraryPlanes, plan_from_model
-from server.store import Store, new_id, now
 from tests.attack_cases import TUS, metadata
 from tests.server_fixtures import Server, auth, make_token
 

@@ -177,7 +177,8 @@ def test_devices_ranking_skips_simulators_and_explains(tmp_path):
     assert "why: ranking:" in text.stdout and "class=simulator" in text.stdout
 
     # the service's local pool: one worker on the ranked CPU runtime, none on the simulator
-    pool = _run(["-c", "from server.executor import opencl_devices; print(opencl_devices())"], env)
+    pool = _run(["-c", "from cpi_cl.server.executor import opencl_devices\n"
+                       "print(opencl_devices())"], env)
     assert pool.returncode == 0, pool.stderr
     assert pool.stdout.strip() == repr([sel["spec"]]), (pool.stdout, sel)
 

@@ -16,6 +16,7 @@ import sqlite3
 import numpy as np
 import pytest
 import requests
+from cpi_cl.server.store import Store, job_plan
 
 from cpi_cl.cli.main import build_parser
 from cpi_cl.cli.submit_cmd import inputs_from_args
@@ -39,7 +40,6 @@ from cpi_cl.model.optics import (
 from cpi_cl.request.requests import ERROR_KINDS, InputError, ReconstructRequest, RefocusRequest
 from cpi_cl.request.schema import Optics as SchemaOptics
 from cpi_cl.volumes.read import read_stack
-from server.store import Store, job_plan
 from tests.distributed_fixtures import toml_manifest
 from tests.server_fixtures import Server, auth, cli, dataset_file, make_token
 

@@ -74,7 +74,7 @@ def test_service_writes_and_serves_stack_h5_in_the_dataset_unit(job, tmp_path):
 
 def test_the_client_downloads_stack_h5_by_its_suffix(job, tmp_path):
     """``Client.download(job, "x.h5")`` (and so ``cpi-cl submit -o x.h5``) asks ``?f=hdf5``."""
-    from server.jobs import FormatName  # the ``?f=`` values the service takes
+    from cpi_cl.server.jobs import FormatName  # the ``?f=`` values the service takes
 
     assert "hdf5" in typing.get_args(FormatName)
     got = job["client"].download(job["id"], tmp_path / "client.h5")

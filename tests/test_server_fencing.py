@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cpi_cl.server.config import Settings
+from cpi_cl.server.store import Store, new_id, now
+from cpi_cl.server.worker import PROGRESS_BUSY_SECONDS, PROGRESS_SECONDS, Worker
 
 from cpi_cl.files.dataset_files import inspect
 from cpi_cl.request.schema import RefocusInputs
-from server.config import Settings
-from server.store import Store, new_id, now
-from server.worker import PROGRESS_BUSY_SECONDS, PROGRESS_SECONDS, Worker
 from tests.server_fixtures import MODEL, dataset_file
 
 Z = np.linspace(189.0, 203.0, 40)

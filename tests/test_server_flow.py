@@ -219,7 +219,7 @@ def test_demo_through_the_service(tmp_path):
 
 
 def test_reconstruct_correlates_frames_then_refocuses(env, tmp_path, rng):
-    from server.processes import reconstruct_available
+    from cpi_cl.server.processes import reconstruct_available
 
     if not reconstruct_available():
         pytest.skip("cpi_cl.correlation is not installed: no reconstruct process")

@@ -16,10 +16,10 @@ GONE_WITHIN = 30.0
 
 
 def _workers(srv: Server) -> list[psutil.Process]:
-    """The server's worker processes (``python -m server.worker``)."""
+    """The server's worker processes (``python -m cpi_cl.server.worker``)."""
     me = psutil.Process(srv.proc.pid)
     return [p for p in me.children(recursive=True)
-            if "server.worker" in " ".join(p.cmdline())]
+            if "cpi_cl.server.worker" in " ".join(p.cmdline())]
 
 
 def _wait_workers(srv: Server, n: int, timeout: float = 60.0) -> list[psutil.Process]:
@@ -51,7 +51,7 @@ def test_sigterm_to_the_process_group_leaves_no_worker(tmp_path):
         srv.proc.wait(60)
         # whatever the server started meanwhile (a restart racing the shutdown) counts too
         leftover = [p for p in psutil.process_iter(["cmdline"])
-                    if "server.worker" in " ".join(p.info["cmdline"] or [])
+                    if "cpi_cl.server.worker" in " ".join(p.info["cmdline"] or [])
                     and str(srv.data_dir) in " ".join(p.info["cmdline"] or [])]
         alive = _gone([*workers, *leftover], GONE_WITHIN)
         assert not alive, f"workers outlived their server: {[p.pid for p in alive]}"

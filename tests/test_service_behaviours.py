@@ -21,12 +21,12 @@ import time
 import numpy as np
 import pytest
 import requests
+from cpi_cl.server.live import LiveRequest, _charge, _layouts
 
 from cpi_cl.clients.client import Client
 from cpi_cl.volumes.meta import stack_unit
 from cpi_cl.volumes.previews import render_plane
 from cpi_cl.volumes.stack import load_stack_npz
-from server.live import LiveRequest, _charge, _layouts
 from tests.server_fixtures import Server, auth, dataset_file, inputs, make_token, service_session
 from tests.test_live import OCTET, body, frames, geometry, is_problem
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 import requests
+from cpi_cl.server.store import TRASH_PREFIX, Store, new_id, trash_job, trash_name
 
-from server.store import TRASH_PREFIX, Store, new_id, trash_job, trash_name
 from tests.server_fixtures import ROOT, Server, auth, make_token
 
 WAIT = 120.0  #: generous bound on every wait for another thread (never reached when correct)
@@ -168,7 +168,7 @@ def test_trash_names():
 CRASH_AFTER_COMMIT = """
 import os, sys
 from pathlib import Path
-from server.store import Store
+from cpi_cl.server.store import Store
 
 class Crash(Store):
     def delete_trash(self, trash):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
+from cpi_cl.server.worker import load_mapped_gamma
 
 from cpi_cl.clients.client import Client
 from cpi_cl.errors import DatasetError
@@ -15,7 +16,6 @@ from cpi_cl.files.dataset_files import extension, inspect, kind_of, load_gamma
 from cpi_cl.refocus import refocus_stack
 from cpi_cl.system.hashing import array_sha256
 from cpi_cl.volumes.stack import load_stack_npz
-from server.worker import load_mapped_gamma
 from tests.server_fixtures import (
     MODEL,
     Server,

@@ -288,6 +288,13 @@ def choose(tree: Path, budget: int, seed: int, files: list[str]) -> tuple[list[M
 
 def make_copy(dest: Path, worktree: bool) -> None:
     """The tree to mutate: HEAD's files, or the working tree's tracked and untracked files."""
+    _copy_files(dest, worktree)
+    # the editable install maps cpi_cl.server to the checkout's server/: a link inside the
+    # copy's package makes the copy's own server/ the one imported there
+    (dest / "cpi_cl" / "server").symlink_to(Path("..") / "server")
+
+
+def _copy_files(dest: Path, worktree: bool) -> None:
     if worktree:
         names = subprocess.run(["git", "ls-files", "-z", "-co", "--exclude-standard"], cwd=ROOT,
                                capture_output=True, check=True).stdout.split(b"\0")
@@ -327,9 +334,9 @@ def run_tests(tree: Path, tests: list[str], timeout: float) -> tuple[str, float]
 
 def check_isolation(tree: Path) -> None:
     """The copy's packages, not the checkout's, must be the ones imported there."""
-    r = subprocess.run([sys.executable, "-c", "import cpi_cl, server, tests; print(cpi_cl.__file__,"
-                        " server.__file__, tests.__file__)"], cwd=tree, env=_env(),
-                       capture_output=True, text=True, check=True)
+    r = subprocess.run([sys.executable, "-c", "import cpi_cl, cpi_cl.server, tests; print("
+                        "cpi_cl.__file__, cpi_cl.server.__file__, tests.__file__)"], cwd=tree,
+                       env=_env(), capture_output=True, text=True, check=True)
     paths = r.stdout.split()
     if not all(Path(p).resolve().is_relative_to(tree.resolve()) for p in paths):
         raise SystemExit(f"the copy imports code from outside it: {paths}")

@@ -10,6 +10,7 @@ from pathlib import Path
 from cpi_cl.cli.options import add_engine_option
 from cpi_cl.cli.progress import plane_progress
 from cpi_cl.errors import CPIError
+from cpi_cl.extras import require
 from cpi_cl.files.dataset import save_dataset_npz
 from cpi_cl.refocus import refocus_stack
 from cpi_cl.scenes.demo import demo_dataset, demo_plan
@@ -38,6 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "live", False) or getattr(args, "service", False):
+        require("service")  # the embedded server
+        require("client")  # and the client that talks to it
     if getattr(args, "live", False):
         from cpi_cl.cli.live_demo import run_live_demo
 

@@ -34,6 +34,8 @@ import re
 import time
 from pathlib import Path
 
+from cpi_cl.extras import require
+
 STATE = ".cpi-cl-live.json"
 SUFFIXES = (".npy", ".tif", ".tiff")
 _PAIR = re.compile(r"^(?P<name>.+)_(?P<det>[AB])(?P<ext>\.npy|\.tiff?)$")
@@ -209,6 +211,7 @@ class Follower:
 
 
 def run(args: argparse.Namespace) -> int:
+    require("client")
     from cpi_cl.clients.live_client import LiveSession
     from cpi_cl.errors import CPIError
 

@@ -14,7 +14,7 @@ GiB = 1 << 30
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from server.config import Settings, default_data_dir
+    from cpi_cl.server.config import Settings, default_data_dir
 
     d = Settings()
     p = sub.add_parser("serve", help="run the HTTP service (tus uploads, OGC processes/jobs)")
@@ -99,8 +99,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def settings_from_args(args: argparse.Namespace):
-    from server.config import Settings, default_data_dir
-    from server.urls import check_public_url
+    from cpi_cl.server.config import Settings, default_data_dir
+    from cpi_cl.server.urls import check_public_url
 
     if args.port < 0 or args.port > 65535:
         raise CPIError(f"--port must be 0-65535, got {args.port}")
@@ -147,12 +147,12 @@ def run(args: argparse.Namespace) -> int:
     require("service")
     if args.dask:
         require("cluster", ("dask", "distributed"))
-    from server.config import private_umask
+    from cpi_cl.server.config import private_umask
 
     private_umask()  # first: cpi_cl.system.atomic reads the umask once, when imported
-    from server import logs
-    from server.app import create_app
-    from server.serving import serve
+    from cpi_cl.server import logs
+    from cpi_cl.server.app import create_app
+    from cpi_cl.server.serving import serve
 
     settings = settings_from_args(args)
     if args.dask:  # the Dask executor replaces the local worker pool
@@ -162,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
     logs.setup(args.log_level)
     app = create_app(settings)
     if args.dask:
-        from server.dask_executor import attach
+        from cpi_cl.server.dask_executor import attach
 
         attach(app, args.dask, chunk_planes=args.dask_chunk_planes,
                chunk_frames=args.dask_chunk_frames, slab_threshold=args.dask_slab_threshold)

@@ -14,6 +14,7 @@ import os
 import sys
 
 from cpi_cl.cli.options import add_model_options, add_plane_options, add_unit_option
+from cpi_cl.extras import require
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,6 +59,7 @@ def inputs_from_args(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    require("client")
     from cpi_cl.clients.client import Client, check_uploadable, format_for
 
     format_for(args.output)  # fail on a bad extension before any upload

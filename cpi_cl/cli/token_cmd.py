@@ -48,9 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _store(args: argparse.Namespace):
     from cpi_cl.extras import require
 
-    require("service")  # the tokens are the service's (server.auth)
-    from server.config import Settings, default_data_dir, private_umask
-    from server.store import Store
+    require("service")  # the tokens are the service's (cpi_cl.server.auth)
+    from cpi_cl.server.config import Settings, default_data_dir, private_umask
+    from cpi_cl.server.store import Store
 
     private_umask()
     settings = Settings(data_dir=(args.data_dir or default_data_dir()).resolve())
@@ -62,7 +62,7 @@ def run_create(args: argparse.Namespace) -> int:
     from cpi_cl.extras import require
 
     require("service")
-    from server.auth import create_token
+    from cpi_cl.server.auth import create_token
 
     if args.admin and args.metrics:
         raise CPIError("a token is --admin or --metrics, not both")

@@ -8,7 +8,7 @@ See ``docs/cluster.md``. Modules: :mod:`~cpi_cl.distributed.plugin` (the worker 
 :mod:`~cpi_cl.distributed.tiles` (one correlation in tiles x frame ranges),
 :mod:`~cpi_cl.distributed.slurm` (``SLURMCluster`` configuration).
 
-May import: every part of the library below the CLI (never :mod:`server`).
+May import: every part of the library below the CLI (never :mod:`cpi_cl.server`).
 """
 
 from cpi_cl.extras import require

@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,11 +32,6 @@ from cpi_cl.model.optics import RefocusPlan
 from cpi_cl.request.requests import MANIFEST_FIELDS, RefocusRequest
 from cpi_cl.volumes.formats import CUBE_SUFFIXES
 from cpi_cl.volumes.outputs import output_format
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
 
 JOB_FIELDS = MANIFEST_FIELDS
 #: formats that resample the stack onto one regular cube (need equally spaced z)

@@ -238,7 +238,7 @@ def write_service_results(chunks: Sequence[dict], folder: str, roots: Sequence[s
 
 def _frame_setup(frames: str, info: dict, inputs: dict, roots: Sequence[str]):
     """``(source, layout_a, layout_b)`` of a service frame stack: two ROIs of one sensor, the
-    ROIs, binning and pitch read as :func:`server.worker.correlate` reads them."""
+    ROIs, binning and pitch read as :func:`cpi_cl.server.worker.correlate` reads them."""
     import numpy as np
 
     from cpi_cl.correlation.sources import ArraySource

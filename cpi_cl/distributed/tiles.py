@@ -37,7 +37,7 @@ import time
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -298,7 +298,7 @@ def assemble_tiles(job: TileJob, tiles: Sequence[dict], stats: dict) -> dict:
                 compute_path=str(tiles[0]["compute_path"]),
                 path_reason=str(tiles[0]["path_reason"]), device="; ".join(devices),
                 stats=stats, g2_undefined=sum(int(r["g2_undefined"]) for r in tiles),
-                created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                created=datetime.now(UTC).isoformat(timespec="seconds"),
                 unit=parse_unit(job.unit), differential=bool(job.differential),
                 buckets=buckets)
             write_h5_metadata(f, g, res)

@@ -13,7 +13,7 @@ here goes through :mod:`cpi_cl.system.atomic`: complete and durable under its fi
 manifest or a sidecar lists it, never half written.
 
 Written by the service's worker and by the Dask tasks alike; no HTTP here (the service serves
-the folder: :mod:`server.jobs`)."""
+the folder: :mod:`cpi_cl.server.jobs`)."""
 
 from __future__ import annotations
 
