@@ -6,8 +6,8 @@
                                              [--dtype uint16|bit1]
 
 ``--clm``: the correlation light-field microscope's shapes of BENCHMARKS.md (D_A 155 x 155, D_B
-95 x 95: Gamma 0.87 GB float32, above the service's default live limit, so the embedded server
-gets ``CPI_CL_LIVE_MAX_GAMMA_BYTES`` raised to fit). ``--dtype bit1``: random 0/1 frames sent
+95 x 95: Gamma 0.87 GB float32, within the service's default live memory, sized from the
+machine). ``--dtype bit1``: random 0/1 frames sent
 bit-packed (the popcount path).
 
 Starts ``cpi-cl serve --no-auth`` (no workers), creates an acquisition of two ``side x side``
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 import tempfile
@@ -68,8 +67,6 @@ def main(argv=None) -> int:
         a = rng.integers(900, 1100, (n, *sa), dtype=np.uint16)
         b = rng.integers(900, 1100, (n, *sb), dtype=np.uint16)
     gamma_bytes = 4 * int(np.prod(sa)) * int(np.prod(sb))
-    if gamma_bytes > (256 << 20):  # the embedded server inherits the environment
-        os.environ["CPI_CL_LIVE_MAX_GAMMA_BYTES"] = str(gamma_bytes + (1 << 20))
     geometry = {"shape_a": sa, "shape_b": sb, "dtype": args.dtype,
                 "pitch_a": 0.2, "pitch_b": 0.2, "unit": "mm",
                 "optics": {"model": "arbitrary-planes", "f": 100.0, "za": 210.0, "zb": 190.0},

@@ -36,6 +36,9 @@ class Settings:
     #: bytes one job's refocus may hold, host and device (None: the engine's default, half the
     #: available memory); a chunked HDF5/Zarr Gamma above it is streamed in slabs
     memory_budget: int | None = None
+    #: bytes of host memory all live acquisitions may hold together (None: memory_budget, else
+    #: 75 % of the memory available when the server starts); each holds ~5 copies of its Gamma
+    live_memory_bytes: int | None = None
     shared_root: Path | None = None
     max_upload_bytes: int = 64 * GiB
     max_dataset_bytes: int = 64 * GiB  #: uncompressed bytes of one dataset's primary array

@@ -15,7 +15,7 @@ import zipfile
 
 import numpy as np
 import pytest
-from cpi_cl.server.live_state import JOURNAL, Moments, finish_gamma
+from cpi_cl.server.live.moments import JOURNAL, Moments, finish_gamma
 
 from cpi_cl.correlation import ArraySource, Binning, open_frames, resolve_layout
 from cpi_cl.correlation.binary import BinaryCorrelator, CooccurrenceCounter, pack_frames

@@ -1,35 +1,69 @@
-"""The live Gamma limit (issue 16) on a real ``cpi-cl serve``: 256 MiB by default, raised for
-one server by ``$CPI_CL_LIVE_MAX_GAMMA_BYTES`` (so the CLM shapes, Gamma 0.87 GB, can run
-live); a malformed value stops the server at start with a clear message."""
+"""The live memory limit on a real ``cpi-cl serve``: sized from the machine by default (75 % of
+the memory available at start, as a job's memory budget; an acquisition holds about 5 copies of
+its float32 Gamma), set by ``--live-memory``; an acquisition that cannot fit is refused with the
+figures, and the acquisitions held together stay within it."""
 
 from __future__ import annotations
 
 import pytest
 import requests
 
+from cpi_cl.system.memory import default_budget
 from tests.server_fixtures import Server, auth, make_token
 from tests.test_live import geometry
 
-# Gamma (128 x 128) x (72 x 72) float32 = 340 MB: above the default 256 MiB
+# Gamma (128 x 128) x (72 x 72) float32 = 340 MB
 BIG = {"shape_a": [128, 128], "shape_b": [72, 72], "pitch_a": 0.2, "pitch_b": 0.2}
+BIG_GAMMA = 4 * 128 * 128 * 72 * 72
+# the correlation light-field microscope: D_A 155 x 155, D_B 95 x 95, Gamma 0.87 GB
+CLM = {"shape_a": [155, 155], "shape_b": [95, 95], "pitch_a": 0.013, "pitch_b": 0.013}
+CLM_GAMMA = 4 * 155 * 155 * 95 * 95
+COPIES = 5
 
 
-def test_live_gamma_limit_is_configurable(tmp_path, monkeypatch):
+def test_the_instrument_sizes_fit_the_default_limit(tmp_path):
+    """With no limit given, an acquisition at the CLM shapes is accepted wherever the machine
+    has the memory it needs (here: 24 GB)."""
+    if default_budget() < COPIES * CLM_GAMMA * 1.2:  # the server measures again at its start
+        pytest.skip(f"this machine has {default_budget()} bytes of default budget; the CLM "
+                    f"shapes need about {COPIES * CLM_GAMMA}")
     data = tmp_path / "data"
     h = auth(make_token(data, "lab"))
-    monkeypatch.delenv("CPI_CL_LIVE_MAX_GAMMA_BYTES", raising=False)
     with Server(data, workers=0) as srv:
+        r = requests.post(srv.url + "/live", json=geometry(**CLM), headers=h, timeout=60)
+        assert r.status_code == 201, r.text
+        assert r.json()["gamma_shape"] == [155, 155, 95, 95]
+        requests.delete(f"{srv.url}/live/{r.json()['id']}", headers=h, timeout=60)
+
+
+def test_live_memory_bounds_one_gamma_and_all_together(tmp_path):
+    data = tmp_path / "data"
+    h = auth(make_token(data, "lab"))
+    one_gib = 1 << 30
+    with Server(data, "--live-memory", "1G", workers=0) as srv:
         r = requests.post(srv.url + "/live", json=geometry(**BIG), headers=h, timeout=60)
         assert r.status_code == 413, r.text
         doc = r.json()
-        assert doc["type"].endswith("/gamma-too-large") and doc["max_bytes"] == 256 << 20
-        assert "CPI_CL_LIVE_MAX_GAMMA_BYTES" in doc["detail"]
-    monkeypatch.setenv("CPI_CL_LIVE_MAX_GAMMA_BYTES", str(512 << 20))
-    with Server(data, workers=0) as srv:
+        assert doc["type"].endswith("/gamma-too-large")
+        assert doc["max_bytes"] == one_gib // COPIES and doc["live_memory_bytes"] == one_gib
+        assert str(BIG_GAMMA) in doc["detail"] and "--live-memory" in doc["detail"]
+    with Server(data, "--live-memory", "2G", workers=0) as srv:
+        first = requests.post(srv.url + "/live", json=geometry(**BIG), headers=h, timeout=60)
+        assert first.status_code == 201, first.text
+        # a second one fits alone (340 MB < 2 GiB / 5) but not beside the first
+        r = requests.post(srv.url + "/live", json=geometry(**BIG), headers=h, timeout=60)
+        assert r.status_code == 503, r.text
+        doc = r.json()
+        assert doc["type"].endswith("/live-memory") and r.headers["Retry-After"] == "60"
+        assert doc["held_bytes"] == COPIES * BIG_GAMMA and doc["live_memory_bytes"] == 2 * one_gib
+        requests.delete(f"{srv.url}/live/{first.json()['id']}", headers=h, timeout=60)
         r = requests.post(srv.url + "/live", json=geometry(**BIG), headers=h, timeout=60)
         assert r.status_code == 201, r.text
-        assert r.json()["gamma_shape"] == [128, 128, 72, 72]
         requests.delete(f"{srv.url}/live/{r.json()['id']}", headers=h, timeout=60)
-    monkeypatch.setenv("CPI_CL_LIVE_MAX_GAMMA_BYTES", "lots")
-    with pytest.raises(RuntimeError, match="CPI_CL_LIVE_MAX_GAMMA_BYTES"):
-        Server(data, workers=0).start(timeout=60)
+
+
+def test_a_malformed_live_memory_stops_the_server_at_start(tmp_path):
+    data = tmp_path / "data"
+    make_token(data, "lab")
+    with pytest.raises(RuntimeError):
+        Server(data, "--live-memory", "lots", workers=0).start(timeout=60)

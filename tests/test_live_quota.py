@@ -16,7 +16,8 @@ import requests
 from cpi_cl.server.app import create_app
 from cpi_cl.server.auth import Principal
 from cpi_cl.server.config import Settings
-from cpi_cl.server.live import LiveManager, LiveRequest
+from cpi_cl.server.live.inputs import LiveRequest
+from cpi_cl.server.live.manager import LiveManager
 from cpi_cl.server.problems import Problem
 from cpi_cl.server.store import OverQuota, Store, UploadRefused, dataset_charge, new_id, now
 

@@ -1,4 +1,4 @@
-"""The live acquisition's moments without a server (server/live_state.py): the even/odd
+"""The live acquisition's moments without a server (server/live/moments.py): the even/odd
 halves merge into correlate's Gamma, their difference is the halves' Gamma difference, and the
 journal replays every whole record after the checkpoint and nothing torn or corrupt."""
 
@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cpi_cl.server.live_state import JOURNAL, Moments, finish_gamma, half_difference
+from cpi_cl.server.live.moments import JOURNAL, Moments, finish_gamma, half_difference
 
 from cpi_cl.correlation import ArraySource, Binning, correlate_arrays, resolve_layout
 from cpi_cl.correlation.moments import MomentState

@@ -21,7 +21,8 @@ import time
 import numpy as np
 import pytest
 import requests
-from cpi_cl.server.live import LiveRequest, _charge, _layouts
+from cpi_cl.server.live.inputs import LiveRequest, layouts_of
+from cpi_cl.server.live.manager import charge
 
 from cpi_cl.clients.client import Client
 from cpi_cl.volumes.meta import stack_unit
@@ -183,8 +184,8 @@ def test_a_live_acquisition_is_refused_when_the_owners_other_reservations_leave_
     creates one; once the first user discards one of theirs, their new one is created."""
     data = tmp_path / "data"
     alice, bob = auth(make_token(data, "alice")), auth(make_token(data, "bob"))
-    charge = _charge(*_layouts(LiveRequest(**geometry())))  # what one acquisition reserves
-    quota = 2 * charge + charge // 2
+    reserved = charge(*layouts_of(LiveRequest(**geometry())))  # what one acquisition reserves
+    quota = 2 * reserved + reserved // 2
     with Server(data, "--quota-gib", repr(quota / GiB), "--min-free-gib", "0",
                 workers=0) as srv:
         mine = []

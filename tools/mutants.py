@@ -56,9 +56,9 @@ TARGETS: dict[str, list[str]] = {
 HAND_TARGETS: dict[str, list[str]] = {
     "cpi_cl/volumes/results.py": ["tests/test_service_behaviours.py"],
     "server/guard.py": ["tests/test_service_behaviours.py"],
-    "server/live.py": ["tests/test_service_behaviours.py", "tests/test_live_quota.py"],
+    "server/live/manager.py": ["tests/test_service_behaviours.py", "tests/test_live_quota.py"],
     "cpi_cl/correlation/partial.py": ["tests/test_correlation_behaviours.py"],
-    "server/live_state.py": ["tests/test_correlation_behaviours.py", "tests/test_live_state.py"],
+    "server/live/moments.py": ["tests/test_correlation_behaviours.py", "tests/test_live_state.py"],
 }
 
 
@@ -118,11 +118,11 @@ HAND = [
     Hand("server/guard.py", 'self.received += len(message.get("body", b""))',
          'self.received = len(message.get("body", b""))',
          "guard: only the last chunk of a chunked body counted against the limit"),
-    Hand("server/live.py", "pending = self._promised(who.user)", "pending = 0",
+    Hand("server/live/manager.py", "pending = self._promised(who.user)", "pending = 0",
          "live: the owner's other acquisitions' reservations ignored by the quota"),
     Hand("cpi_cl/correlation/partial.py", "if p.start != acc.stop:",
          "if p.start > acc.stop:", "partials: overlapping frame ranges merged (frames twice)"),
-    Hand("server/live_state.py", "skip = self.n - offset", "skip = 0",
+    Hand("server/live/moments.py", "skip = self.n - offset", "skip = 0",
          "live journal: a record straddling the checkpoint replayed whole"),
 ]
 

@@ -39,6 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="bytes one job's refocus may hold, host and device together (512M, 4G; "
                    "default: half the available memory): a chunked HDF5 or Zarr Gamma larger "
                    "than fits is read and refocused slab by slab")
+    p.add_argument("--live-memory", default=None, metavar="SIZE",
+                   help="host memory all live acquisitions may hold together (each holds about "
+                   "5 copies of its float32 Gamma; default: --memory-budget, else 75%% of the "
+                   "memory available at start)")
     p.add_argument("--max-dataset-bytes", type=int, default=d.max_dataset_bytes,
                    help="uncompressed bytes of one dataset's Gamma or frame stack (a small "
                    "compressed upload can declare a huge array; default %(default)s)")
@@ -124,6 +128,7 @@ def settings_from_args(args: argparse.Namespace):
         host=args.host, port=args.port, workers=args.workers, no_auth=args.no_auth,
         engine=args.engine,
         memory_budget=None if args.memory_budget is None else parse_size(args.memory_budget),
+        live_memory_bytes=None if args.live_memory is None else parse_size(args.live_memory),
         shared_root=None if args.shared_root is None else args.shared_root.resolve(),
         max_upload_bytes=int(args.max_upload_gib * GiB),
         max_dataset_bytes=args.max_dataset_bytes,

@@ -28,15 +28,16 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def embedded_server(data_dir: Path, *, workers: int = 1, timeout: float = 60.0):
-    """A ``cpi-cl serve --no-auth`` on a free loopback port for the duration of the block;
-    yields its URL."""
+def embedded_server(data_dir: Path, *, workers: int = 1, timeout: float = 60.0,
+                    serve_args: tuple[str, ...] = ()):
+    """A ``cpi-cl serve --no-auth`` (with ``serve_args``) on a free loopback port for the
+    duration of the block; yields its URL."""
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
     log = open(Path(data_dir) / "server.log", "ab")
     proc = subprocess.Popen(
         [sys.executable, "-m", "cpi_cl.cli.main", "serve", "--no-auth", "--data-dir",
-         str(data_dir), "--port", str(port), "--workers", str(workers)],
+         str(data_dir), "--port", str(port), "--workers", str(workers), *serve_args],
         stdout=log, stderr=subprocess.STDOUT,
         preexec_fn=child_preexec())  # a demo killed on a timeout leaves no server
     try:
