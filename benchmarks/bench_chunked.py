@@ -1,4 +1,4 @@
-"""Chunked Gamma benchmark (issue 14): out-of-core correlation and lazy slab reads.
+"""Chunked Gamma benchmark: out-of-core correlation and lazy slab reads.
 
 1. ``cpi-cl correlate`` of synthetic uint16 frames (D_A, D_B ``side x side``, ``--path numpy``),
    in core and out of core with ``--tile-size`` of 1/4 and 1/16 of Gamma, each in a fresh

@@ -1,4 +1,4 @@
-"""Live acquisition throughput and preview latency on loopback (issue 16).
+"""Live acquisition throughput and preview latency on loopback.
 
     .venv/bin/python benchmarks/bench_live.py [--side 64] [--frames 4096] [--block 256]
                                              [--planes 50] [--preview-every 1024]

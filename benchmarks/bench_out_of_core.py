@@ -1,4 +1,4 @@
-"""Out-of-core refocusing (issue 14): in-core vs ``--memory-budget`` runs of ``cpi-cl refocus``
+"""Out-of-core refocusing: in-core vs ``--memory-budget`` runs of ``cpi-cl refocus``
 on one chunked HDF5 Gamma, side by side in one run.
 
     .venv/bin/python benchmarks/bench_out_of_core.py                      # 96^4 (340 MB)

@@ -6,7 +6,7 @@ Side by side in one run, on the same random 1-bit frames (two S x S ROIs, densit
                         variant and options), device time of the count kernels for all frames,
                         frames already packed 64 per word;
 * ``popcount builtin``  the same CPU kernel with the builtin ``popcount`` (``SWAR=0``), the
-                        variant the prototype of issue 16 found slow on PoCL; beside it the
+                        variant a first prototype found slow on PoCL; beside it the
                         written-out count without carry-save adders (``CSA_LEVELS=0``) and
                         the default kernel in one launch over all columns (no column bands);
 * ``correlate_binary``  the whole array-level call (packing, uploads, counts, Gamma in float64);

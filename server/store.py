@@ -22,6 +22,8 @@ import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from cpi_cl.errors import ResourceLimitError
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS users (
     name TEXT PRIMARY KEY, admin INTEGER NOT NULL DEFAULT 0, created REAL NOT NULL);
@@ -733,22 +735,26 @@ def _restore(trash: Path, folder: Path) -> Path | None:
     return trash
 
 
-class QuotaExceeded(Exception):
-    """The user already has the maximum number of accepted + running jobs."""
-
-    def __init__(self, active: int) -> None:
-        super().__init__(f"{active} jobs already accepted or running")
-        self.active = active
-
-
-class UploadRefused(Exception):
-    """An upload that does not fit; ``kind`` names the problem (``quota-exceeded``,
-    ``insufficient-storage``)."""
+class Refused(ResourceLimitError):
+    """A request the store refuses because it does not fit the service's limits; ``kind``
+    names the problem the routes answer with, ``detail`` says why."""
 
     def __init__(self, kind: str, detail: str) -> None:
         super().__init__(detail)
         self.kind = kind
         self.detail = detail
+
+
+class QuotaExceeded(Refused):
+    """The user already has the maximum number of accepted + running jobs."""
+
+    def __init__(self, active: int) -> None:
+        super().__init__("too-many-jobs", f"{active} jobs already accepted or running")
+        self.active = active
+
+
+class UploadRefused(Refused):
+    """An upload that does not fit (``quota-exceeded``, ``insufficient-storage``)."""
 
 
 class OverQuota(UploadRefused):

@@ -275,7 +275,7 @@ def load_mapped_gamma(path: str | os.PathLike, info: dict):
     """The job's dataset as :func:`cpi_cl.files.dataset_files.load_gamma` reads it (the file read
     again as untrusted), with an HDF5 Gamma stored contiguously *mapped* as ``cpi-cl refocus``
     does: no copy of Gamma in the worker, finiteness and the provenance hash in one pass over the
-    file's pages (issue 13)."""
+    file's pages."""
     return load_gamma(path, info, mmap=True)
 
 

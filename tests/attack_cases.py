@@ -3,7 +3,7 @@ classifies the server's answers.
 
 Every case says what a correct server must do with it: ``refuse`` (a 4xx problem, optionally
 one of a few exact statuses) or ``any`` (a 2xx or a 4xx, but never a 5xx). Each case also names
-the finding of issue 10 that it reproduces, so that a failure points at the fix it needs.
+the security finding it reproduces, so that a failure points at the fix it needs.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ class Outcome:
     case: str
     status: int | None  #: None: no answer (connection dropped or timed out)
     verdict: str  #: one of VERDICTS
-    finding: str = ""  #: the finding of issue 10 it reproduces ("" for regression probes)
+    finding: str = ""  #: the security finding it reproduces ("" for regression probes)
     note: str = ""
 
     def line(self) -> str:

@@ -1,4 +1,4 @@
-"""The HTTP layer under attack (issue 10, findings 5, 7, 10), against a real ``cpi-cl serve`` on
+"""The HTTP layer under attack, against a real ``cpi-cl serve`` on
 127.0.0.1: bodies too large (chunked too), slow heads and bodies, a descriptor flood under a low
 RLIMIT_NOFILE, a forged Host, private files, token expiry and revocation, /metrics and /readyz,
 the page's security headers, and problem details that never show the server's folders.

@@ -227,7 +227,7 @@ def env(tmp_path_factory, request):
         for tok, job in zip((alice, bob), jobs, strict=True):
             Client(srv.url, tok).wait(job, progress=False, timeout=240)
         files = Client(srv.url, alice).results(jobs[0])["stack"]
-        size = files.get("length", files.get("bytes"))  # OGC links say length (issue 15)
+        size = files.get("length", files.get("bytes"))  # OGC links say length
         e = Env(srv, base, alice, bob, good, hashlib.sha256(good_path.read_bytes()).hexdigest(),
                 good_path.read_bytes(), bob_dataset, bob_path,
                 hashlib.sha256(bob_file.read_bytes()).hexdigest(), bob_upload, 10,

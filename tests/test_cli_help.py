@@ -1,4 +1,4 @@
-"""Every option the issue found without a help text has one (issue 15, part 4: ``--engine``,
+"""Every option has a help text (``--engine``,
 ``--interpolation``, ``--pitch-a``, ``--seed``), read from the real parser of each command."""
 
 from __future__ import annotations

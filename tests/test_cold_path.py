@@ -1,4 +1,4 @@
-"""The cold path (issue 13): host work kept on disk between processes, never trusted.
+"""The cold path: host work kept on disk between processes, never trusted.
 
 A second process refocusing the same geometry loads the sparse weights and the stage-1
 operators from the on-disk cache (:mod:`cpi_cl.system.diskcache`) and gets the same images; a cache

@@ -92,7 +92,7 @@ def test_out_of_core_equals_in_core(tmp_path, rng, case, mode):
     for name in ("pseudo_ghost_a", "pseudo_ghost_b"):
         assert rel_err(getattr(back, name), getattr(ref, name)) <= BOUND
     assert back.g2_undefined == ref.g2_undefined and back.n_frames == n
-    with h5py.File(out) as f:  # (read_result restoring it is issue 15's patch)
+    with h5py.File(out) as f:
         assert bool(f.attrs["differential"]) == ref.differential
     if mode == "differential":
         for name, value in ref.buckets.items():

@@ -1,4 +1,4 @@
-"""``cpi-cl demo --live`` (issue 16): a simulated chaotic-light acquisition of the demo's
+"""``cpi-cl demo --live``: a simulated chaotic-light acquisition of the demo's
 two-object scene through an embedded service; the previews' signal-to-noise ratio at the scene's
 planes rises as blocks arrive and the saved Gamma refocuses like any dataset."""
 

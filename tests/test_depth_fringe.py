@@ -1,4 +1,4 @@
-"""Depth from focus gives no depth where nothing is in focus (issue 15: the yellow/purple rims
+"""Depth from focus gives no depth where nothing is in focus (the yellow/purple rims
 around the demo's discs in depth.png).
 
 A synthetic stack with a known answer: a textured disc at z0, blurred in the other planes by a

@@ -1,4 +1,4 @@
-"""One dataset across a real Dask cluster (issue 14, part 4): Gamma in slabs along axis 0, each
+"""One dataset across a real Dask cluster: Gamma in slabs along axis 0, each
 slab read from the shared file by the worker that refocuses it, partials summed by a tree
 reduction, stage 2 on one worker. Against the single-process OpenCL engine on fresh random
 geometry (2D and 4D, aperture and correction), the tasks' inputs (a path and two row numbers,

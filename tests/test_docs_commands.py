@@ -1,4 +1,4 @@
-"""Every command in README.md and docs/*.md, run as written (issue 15).
+"""Every command in README.md and docs/*.md, run as written.
 
 The commands are parsed from the Markdown, not listed here, so an edited document is tested as
 it stands. Per document, in one fresh folder and in document order:

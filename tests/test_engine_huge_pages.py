@@ -1,4 +1,4 @@
-"""``OpenCLEngine(huge_pages=True)`` (issue 13): transparent huge pages asked for under the large
+"""``OpenCLEngine(huge_pages=True)``: transparent huge pages asked for under the large
 device buffers of a CPU device change no result (the same kernels on the same values)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Files the project hands out, read back by the project and by other tools (issue 15, part 4):
+"""Files the project hands out, read back by the project and by other tools:
 the service's ``stack.ome.zarr.zip`` (Zarr group at the zip root, opened by zarr's own
 ``ZipStore``), the previews' ``depth.tif`` (``cpi-cl info`` / ``cpi-cl preview``), and the HDF5
 stack's typed provenance and NeXus NXdata attributes."""

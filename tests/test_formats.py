@@ -1,4 +1,4 @@
-"""The one output-format registry (cpi_cl/volumes/formats.py, issue 11 part 3): every registered
+"""The one output-format registry (cpi_cl/volumes/formats.py): every registered
 format
 round-trips through its own writer and reader and reads the same through a library nobody here
 wrote (OpenEXR, tifffile, zarr, h5py, numpy); suffix -> format -> media type is one answer for

@@ -1,4 +1,4 @@
-"""Live acquisitions (issue 16) against a real ``cpi-cl serve`` on 127.0.0.1: blocks of frames
+"""Live acquisitions against a real ``cpi-cl serve`` on 127.0.0.1: blocks of frames
 pushed as raw bytes, Gamma equal to the float64 definition and to ``correlate``, previews read
 from the real Server-Sent Events stream, the finished dataset, a killed server resuming from its
 checkpoint, hostile requests answered with problem+json 4xx."""

@@ -1,4 +1,4 @@
-"""Live acquisitions of bit-packed 1-bit frames and of one sensor with two ROIs (issue 16),
+"""Live acquisitions of bit-packed 1-bit frames and of one sensor with two ROIs,
 against a real ``cpi-cl serve`` on 127.0.0.1: packed rows (MSB first, rows padded to whole
 bytes, as ``cpi-cl correlate --bit-packed`` reads them) are counted exactly by popcount, so the
 live Gamma is the float64 definition rounded once -- across blocks, checkpoints and a killed

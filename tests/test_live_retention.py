@@ -1,4 +1,4 @@
-"""Live acquisitions over time (issue 16), against a real ``cpi-cl serve`` on 127.0.0.1:
+"""Live acquisitions over time, against a real ``cpi-cl serve`` on 127.0.0.1:
 previews every ``preview_seconds`` (not only every ``preview_every`` frames), expired and finished
 acquisitions reaped after ``retention_seconds`` (their files removed, a finished one's dataset
 kept), ``GET /live`` listing only the caller's acquisitions. Waits are bounded and generous;

@@ -1,4 +1,4 @@
-"""Done-when test of issue 16: chaotic-light frames of the demo's two-object scene pushed block
+"""Chaotic-light frames of the demo's two-object scene pushed block
 by block into a live acquisition; each object's image at its own plane gets closer to the
 noise-free one (and its reported SNR rises) as frames accumulate, and the finished dataset is
 the float64 Gamma of the same frames."""

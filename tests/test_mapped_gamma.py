@@ -1,4 +1,4 @@
-"""The CLI's one pass over a mapped Gamma (issue 13): ``load_dataset(mmap=True, lazy=True)`` of a
+"""The CLI's one pass over a mapped Gamma: ``load_dataset(mmap=True, lazy=True)`` of a
 contiguous float32 HDF5 makes no pass of its own (:class:`cpi_cl.files.chunked.MappedGamma`); the
 engine's upload checks it finite and hashes it in a thread beside the copy into the device
 layout; the digest is remembered per unchanged file and recomputed when the file changes.

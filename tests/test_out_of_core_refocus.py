@@ -1,5 +1,5 @@
 """Out-of-core refocusing: Gamma streamed through the device in slabs along axis 0, stage 1
-summed over slabs (issue 14), against the in-core engine and the float64 reference on fresh
+summed over slabs, against the in-core engine and the float64 reference on fresh
 random geometry, 2D and 4D, with aperture and correction; slab boundaries (slabs of one row, an
 uneven last slab), both loop orders, a lazy (HDF5) Gamma, and the additive partials."""
 

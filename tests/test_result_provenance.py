@@ -1,4 +1,4 @@
-"""A differential correlation dataset keeps what it is when read back (issue 15): ``read_result``
+"""A differential correlation dataset keeps what it is when read back: ``read_result``
 restores ``differential`` and the bucket diagnostics from ``.h5`` and ``.npz``, and ``cpi-cl
 info`` says whether a dataset's Gamma is differential, with its buckets."""
 
@@ -15,8 +15,6 @@ from cpi_cl.correlation import correlate_arrays, read_result, write_result
 from cpi_cl.volumes.meta import BUCKET_SCALARS, correlation_provenance
 
 BUCKET_ARRAYS = ("k_a", "k_b", "cov_a_bucket", "cov_b_bucket")
-#: until the read_result / info patch of issue 15 (helper G's report) lands in
-#: cpi_cl/correlation/h5file.py and cpi_cl/volumes/info.py; strict: remove this with the patch
 
 
 def frames(rng: np.random.Generator, n: int = 120):

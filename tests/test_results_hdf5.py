@@ -1,4 +1,4 @@
-"""``stack.h5`` among a job's results (issue 15: HDF5 downloads shown), through a real
+"""``stack.h5`` among a job's results (HDF5 downloads shown), through a real
 ``cpi-cl serve`` on 127.0.0.1: listed in the job's formats with ``application/x-hdf5``, served
 with that type, its digest and the dataset's unit (µm), and equal to the library's stack."""
 

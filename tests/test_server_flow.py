@@ -282,7 +282,7 @@ def test_unequal_z_steps_give_the_per_plane_formats_and_say_why_not_the_cubes(en
 
 def test_the_progress_bar_counts_planes(env, finished, capsys):
     """The client's bar is in planes (``15/15 … plane/s``), not a percentage whose rate read
-    "390%/s" (issue 15)."""
+    "390%/s"."""
     url, tok = env["srv"].url, env["tokens"]["alice"]
     Client(url, tok).wait(finished["job"], progress=True, timeout=120)
     err = capsys.readouterr().err.replace("\r", "\n")

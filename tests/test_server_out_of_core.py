@@ -1,5 +1,5 @@
 """The local service refocuses a chunked HDF5 Gamma larger than ``serve --memory-budget`` slab by
-slab (issue 14): the worker opens it lazily, the engine streams it, and the stack equals the
+slab: the worker opens it lazily, the engine streams it, and the stack equals the
 library's in-core refocus of the same file."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``cpi-cl submit`` against a real server (issue 15, part 4): a file already uploaded is found by
+"""``cpi-cl submit`` against a real server: a file already uploaded is found by
 its sha256 (``GET /datasets?sha256=``) and not sent again; only the caller's own datasets count;
 ``.h5`` and Zarr v3 datasets (folder or zip) go through; another folder is refused before any
 request; the zipped OME-Zarr download opens with ``cpi-cl info``."""

@@ -1,4 +1,4 @@
-"""Physical units carried, not assumed (issue 15, part 2).
+"""Physical units carried, not assumed.
 
 A dataset in µm comes out in µm in every format, as read by readers that are not ours
 (tifffile + ElementTree / ome-types for OME-XML, zarr (+ ome-zarr-models) for NGFF, OpenEXR, h5py,

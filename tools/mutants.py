@@ -8,7 +8,7 @@ are printed with their diffs: each is either a missing test or an equivalent mut
 The mutants are applied in a private copy of the tree (``git archive HEAD`` by default, the
 working tree with ``--worktree``) under a temporary folder, never in the checkout itself; the
 copy is run with the checkout's interpreter and no bytecode cache, so every run imports the
-mutated source. Mutants: the hand-made ones of issue 10 (``HAND``) plus a deterministic sample
+mutated source. Mutants: the hand-made ones (``HAND``) plus a deterministic sample
 of generated ones per file (``--max`` in all, ``--seed``), leaving out the generated mutants
 judged equivalent (``EQUIVALENT``, each with its reason).
 

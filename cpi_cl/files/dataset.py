@@ -276,7 +276,7 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = 
         from cpi_cl.files.chunked import open_gamma, open_mapped
 
         # mapped and lazy: no pass over Gamma here; the refocus's single pass checks it
-        # finite and hashes it (issue 13)
+        # finite and hashes it
         lazy_gamma = (open_gamma(p, max_bytes=max_bytes, kind="hdf5") if gamma is None else
                       open_mapped(p, gamma, offset, max_bytes=max_bytes))
         return Dataset.create(lazy_gamma, **items, unit=unit)

@@ -33,7 +33,7 @@ from cpi_cl.volumes.stack import Plane, Stack
 Progress = Callable[[int, int], None]
 
 #: zlib level of the preview PNGs: level 1 encodes ~1.8x faster than PIL's default 6 for ~7 %
-#: more bytes (measured on the service's 51-plane previews, issue 13); previews are for display
+#: more bytes (measured on the service's 51-plane previews); previews are for display
 PNG_COMPRESS_LEVEL = 1
 #: threads that write one stack's previews (:func:`write_previews`)
 PREVIEW_THREADS = 3
@@ -142,7 +142,7 @@ def write_previews(stack: Stack, folder: str | os.PathLike, *, overwrite: bool =
         saved(write_depth_tiff(out / "depth.tif", vol, dm))
 
     # three independent parts side by side (NumPy, SciPy's filters and the PNG encoder release
-    # the GIL): the depth map alone took 0.43 s of the 1.06 s of a 51-plane stack (issue 13)
+    # the GIL): the depth map alone took 0.43 s of the 1.06 s of a 51-plane stack
     with ThreadPoolExecutor(PREVIEW_THREADS, thread_name_prefix="cpi-cl-previews") as pool:
         for part in [pool.submit(f) for f in (depth, planes, overviews)]:
             part.result()

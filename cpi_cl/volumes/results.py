@@ -8,7 +8,7 @@ depth map and the overviews are listed in the manifest's ``derived`` table and w
 ``stack.exr`` by :func:`derive` when first asked for, once (a lock per results folder), each
 atomically with its size and sha256 in a sidecar under ``.derived/``. A job's first results are
 ready after the refocus and two fast writers (the eager writers took 2-3 s for a 51-plane stack,
-twice the refocus, issue 13), and a server stores the formats its users download. Every file
+twice the refocus), and a server stores the formats its users download. Every file
 here goes through :mod:`cpi_cl.system.atomic`: complete and durable under its final name before the
 manifest or a sidecar lists it, never half written.
 
