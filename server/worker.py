@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import math
 import os
 import re
@@ -310,12 +311,22 @@ def main(argv: list[str] | None = None) -> int:
         return 3
 
     def on_term(signum, frame) -> None:
+        if server_pid is not None and os.getppid() != server_pid:
+            # the server is gone (the parent-death signal): no one will take this job's result,
+            # its lease expires and a new server requeues it; finishing it first kept workers
+            # running for the rest of their job after a kill -9
+            os._exit(0)
         worker.stop.set()
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
     worker.serve()
-    return 0
+    # skip the interpreter's teardown: an OpenCL runtime's exit handlers (its thread pools)
+    # can hold a stopped worker for seconds; everything it owns is written and closed
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 if __name__ == "__main__":
