@@ -167,7 +167,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("cpi_cl.files", "cpi_cl.opencl"),
     ("cpi_cl.engines", "cpi_cl.correlation"),
     ("cpi_cl.volumes",),
-    ("cpi_cl.request", "cpi_cl.clients"),
+    ("cpi_cl.request", "cpi_cl.clients", "cpi_cl.napari"),
     ("cpi_cl.refocus", "cpi_cl.scenes"),
     ("cpi_cl.distributed",),
     ("cpi_cl.server",),
