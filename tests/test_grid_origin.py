@@ -1,6 +1,6 @@
 """The paper's grid origin (``--grid-origin edge``): x_j = x_0 + j dx with x_0 the lower bound of
 the field of view (Sec. 3.3, eq. 17), through the plan, both engines and the stack file; and the
-``--setup authors-clm`` preset for the authors' mirrored arm."""
+``--setup authors-clm`` preset for the authors' mirrored arm and their t."""
 
 from __future__ import annotations
 
@@ -118,19 +118,31 @@ def _plan(argv: list[str]):
     return args, plan_from_args(args, four_d=True)
 
 
-def test_setup_authors_clm_is_the_clm_with_the_mirrored_arm():
+def test_setup_authors_clm_is_the_clm_with_the_mirrored_arm_and_their_t():
     clm = ["--f", "30000", "--ma", "4.2", "--mb", "0.32", "--z-range", "28000", "30000", "500"]
-    args, preset = _plan(["--setup", "authors-clm", *clm])
-    _, by_hand = _plan(["--optics", "clm", "--flip-b", "y", *clm])
-    assert args.optics == "clm" and args.flip_b == ("y",)
-    assert preset == by_hand
-    s = preset.planes[0]
-    assert s.y.beta == -s.x.beta and s.y.alpha == s.x.alpha  # beta_y = -beta_x
-    # explicit flags win over the preset, given before or after it
+    _, preset = _plan(["--setup", "authors-clm", *clm])
+    d = -1 / 0.32  # t = -r_b / M_B on both axes, the mirror on y only
+    _, by_hand = _plan(["--optics", "clm", "--flip-b", "y", "--c", "0", f"--d={d!r}", *clm])
+    assert preset == by_hand and preset.meta["setup"] == "authors-clm"
+    for s in preset.planes:
+        z = s.z
+        alpha, beta = -(z / 30000) / 4.2, (1 - z / 30000) / 0.32
+        assert (s.x.alpha, s.x.beta, s.x.c, s.x.d) == pytest.approx((alpha, beta, 0, d))
+        assert (s.y.alpha, s.y.beta, s.y.c, s.y.d) == pytest.approx((alpha, -beta, 0, d))
+    # explicit flags win over the preset, given before or after it; none undoes its flip
     for argv in (["--flip-b", "x", "--setup", "authors-clm"],
                  ["--setup", "authors-clm", "--flip-b", "x"]):
-        args, _ = _plan([*argv, *clm])
-        assert args.flip_b == ("x",) and args.optics == "clm"
+        s = _plan([*argv, *clm])[1].planes[0]
+        assert s.x.beta == -s.y.beta < 0 and s.x.d == s.y.d == d
+    s = _plan(["--setup", "authors-clm", "--flip-b", "none", *clm])[1].planes[0]
+    assert s.x.beta == s.y.beta > 0
+    s = _plan(["--setup", "authors-clm", "--transform", "aperture", *clm])[1].planes[0]
+    assert (s.x.d, s.y.d) == pytest.approx((-d, d))  # (p1, p2) with the flips' signs
+    from cpi_cl.request.requests import InputError
+
+    with pytest.raises(InputError, match="--setup authors-clm is --optics clm"):
+        _plan(["--setup", "authors-clm", "--optics", "arbitrary-planes", "--za", "1", "--zb",
+               "2", *clm])
     assert _plan(["--grid-origin", "edge", *clm])[1].grid_origin == "edge"
     assert _plan(clm)[1].grid_origin == "centre"
 
@@ -143,8 +155,8 @@ def test_service_inputs_and_submit_carry_the_grid_origin():
     argv = ["submit", "d.npz", "-o", "s.npz", "--setup", "authors-clm", "--f", "30", "--ma",
             "4.2", "--mb", "0.32", "--z", "29", "--grid-origin", "edge"]
     inputs = inputs_from_args(build_parser("submit").parse_args(argv))
-    assert inputs["grid_origin"] == "edge" and inputs["flip_b"] == "y"
-    assert inputs["optics"]["model"] == "clm"
+    assert inputs["grid_origin"] == "edge" and inputs["setup"] == "authors-clm"
+    assert inputs["optics"]["model"] == "clm" and "flip_b" not in inputs
     body = RefocusInputs(dataset="x", **inputs).model_dump()
     plan = build_plan(body, four_d=True)
     assert plan.grid_origin == "edge" and plan.planes[0].y.beta == -plan.planes[0].x.beta

@@ -117,7 +117,9 @@ def test_web_page_upload_submit_watch_slide_download(tmp_path):
         page.screenshot(path=str(shot), full_page=True)
         browser.close()
         assert not errors, errors
-    assert_same_stack(load_stack_npz(got_path), refocus_stack(ds, expected_plan(zs), "opencl"))
+    # the form flips nothing by default
+    assert_same_stack(load_stack_npz(got_path),
+                      refocus_stack(ds, expected_plan(zs, flip_b=""), "opencl"))
     img = np.asarray(Image.open(shot).convert("L"), dtype=np.float64)
     assert img.shape[0] > 500 and img.shape[1] >= 1280
     assert img.std() > 10 and len(np.unique(img)) > 50, "the screenshot looks blank"
@@ -237,5 +239,5 @@ def test_page_shows_the_dataset_unit_on_every_length_and_offers_stack_h5(tmp_pat
         assert f.attrs["unit"] == "um" and f["planes/z0000/x"].attrs["units"] == "um"
     stack = read_stack(got)
     assert stack.unit == "um"
-    assert_same_stack(stack, refocus_stack(um, expected_plan(zs), "opencl"))
+    assert_same_stack(stack, refocus_stack(um, expected_plan(zs, flip_b=""), "opencl"))
     print(f"screenshot: {shot}")

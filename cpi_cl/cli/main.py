@@ -13,9 +13,10 @@ import sys
 from cpi_cl import __version__
 from cpi_cl.errors import CPIError, DeviceError
 
-#: Subcommands; ``cpi_cl.cli.<name>_cmd`` defines ``register(subparsers)`` for each.
-COMMANDS = ("simulate", "optics", "refocus", "demo", "devices", "info", "preview", "serve",
-            "token", "submit", "correlate", "batch", "rechunk", "live")
+#: Subcommands; ``cpi_cl.cli.<name>_cmd`` (``-`` spelt ``_``) defines ``register(subparsers)``
+#: for each.
+COMMANDS = ("simulate", "optics", "refocus", "check-setup", "demo", "devices", "info", "preview",
+            "serve", "token", "submit", "correlate", "batch", "rechunk", "live")
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_DEVICE, EXIT_EXISTS = 0, 1, 2, 3, 4
 
@@ -43,7 +44,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"cpi-cl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in (only,) if only in COMMANDS else COMMANDS:
-        importlib.import_module(f"cpi_cl.cli.{name}_cmd").register(sub)
+        importlib.import_module(f"cpi_cl.cli.{name.replace('-', '_')}_cmd").register(sub)
     return parser
 
 

@@ -121,8 +121,7 @@ def _aperture_p(args, plan, co, axis: str = "x"):
     ap = plan.aperture
     if ap is not None:
         return (ap.p1_x, ap.p2_x) if axis == "x" else (ap.p1_y, ap.p2_y)
-    from cpi_cl.model.optics import Orientation
-    from cpi_cl.request.requests import model_from_args
+    from cpi_cl.request.requests import model_from_args, orientation_from_args
 
     if args.p1 is not None:
         p = (args.p1, args.p2)
@@ -131,5 +130,5 @@ def _aperture_p(args, plan, co, axis: str = "x"):
         if model is None:
             return None, None
         p = model.aperture_coefficients()
-    sa, sb = Orientation(tuple(args.flip_a), tuple(args.flip_b)).signs(axis)
+    sa, sb = orientation_from_args(args).signs(axis)
     return sa * p[0], sb * p[1]

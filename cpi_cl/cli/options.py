@@ -8,36 +8,12 @@ from __future__ import annotations
 import argparse
 
 from cpi_cl.model.geometry import GRID_ORIGINS
+from cpi_cl.model.optics import MODELS as OPTICS_MODELS
 from cpi_cl.model.optics import TRANSFORMS, RefocusPlan
+from cpi_cl.model.setups import SETUPS
 from cpi_cl.request.requests import RefocusRequest
 
-MODELS = ("arbitrary-planes", "clm", "explicit")
-
-#: ``--setup NAME``: flag sets of known instruments (argparse destinations and values).
-#: ``authors-clm``: the authors' correlation light-field microscope, whose D_B arm is mirrored
-#: along y (their code uses beta_y = -beta_x, p2_y = -p2_x).
-SETUPS: dict[str, dict] = {
-    "authors-clm": {"optics": "clm", "flip_b": ("y",)},
-}
-
-
-def _setup_flags(name: str) -> str:
-    """The flags a preset stands for, as a user would type them."""
-    out = []
-    for dest, value in SETUPS[name].items():
-        text = "".join(value) if isinstance(value, tuple) else str(value)
-        out.append(f"--{dest.replace('_', '-')} {text}")
-    return " ".join(out)
-
-
-class _SetupAction(argparse.Action):
-    """Fill in a preset's flags; flags given explicitly (before or after) take precedence."""
-
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        for dest, value in SETUPS[values].items():
-            if getattr(namespace, dest, None) == parser.get_default(dest):
-                setattr(namespace, dest, value)
-        setattr(namespace, self.dest, values)
+MODELS = (*OPTICS_MODELS, "explicit")
 
 
 def float_list(text: str) -> list[float]:
@@ -73,9 +49,13 @@ def shape(text: str) -> tuple[int, ...]:
 
 
 def flip_axes(text: str) -> tuple[str, ...]:
+    """``--flip-a``/``--flip-b``: ``x``, ``y``, ``xy`` -> the axes; ``none`` -> ``()`` (no
+    mirror, over a ``--setup``'s)."""
+    if text.strip().lower() == "none":
+        return ()
     axes = tuple(c for c in text.lower() if c in "xy")
     if not axes or len(axes) != len(text.strip()):
-        raise argparse.ArgumentTypeError(f"expected x, y or xy, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected x, y, xy or none, got {text!r}")
     return axes
 
 
@@ -107,12 +87,17 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
         "--optics",
         choices=MODELS,
         default=None,
-        help="model giving alpha(z), beta(z), p1, p2 (default: arbitrary-planes if "
-        "--f is given, explicit if --alpha is given)",
+        help="model giving alpha(z), beta(z), p1, p2 (default: --setup's, else "
+        "arbitrary-planes if --f is given, explicit if --alpha is given). arbitrary-planes "
+        "takes both images upright; single-lens: one lens with both detectors behind it, "
+        "whose images are inverted (signed magnifications)",
     )
     g.add_argument("--f", type=float, help="focal length (lengths in the detector pitch unit)")
-    g.add_argument("--za", type=float, help="arbitrary-planes: plane imaged on D_A")
-    g.add_argument("--zb", type=float, help="arbitrary-planes: plane imaged on D_B")
+    g.add_argument("--za", type=float,
+                   help="arbitrary-planes, single-lens: plane imaged on D_A (its distance "
+                        "from the lens)")
+    g.add_argument("--zb", type=float,
+                   help="arbitrary-planes, single-lens: plane imaged on D_B")
     g.add_argument("--ma", type=float, help="clm: microscope magnification onto D_A")
     g.add_argument("--mb", type=float, help="clm: magnification of the objective onto D_B")
     g.add_argument("--p1", type=float, help="aperture coefficient p1 (overrides the model)")
@@ -120,25 +105,27 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--flip-a",
         type=flip_axes,
-        default=(),
+        default=None,
         metavar="AXES",
-        help="axes (x, y, xy) along which D_A is mirrored",
+        help="detector axes (x, y, xy) along which D_A is mirrored relative to the object "
+        "frame (an extra reflection in its arm); none: not mirrored (over --setup's). "
+        "Default: --setup's, else none. cpi-cl check-setup measures which flips a dataset needs",
     )
     g.add_argument(
         "--flip-b",
         type=flip_axes,
-        default=(),
+        default=None,
         metavar="AXES",
-        help="axes along which D_B is mirrored (real setups: --flip-b y)",
+        help="axes along which D_B is mirrored (x, y, xy, none); default: --setup's, else none",
     )
     g.add_argument(
         "--setup",
         choices=tuple(SETUPS),
-        action=_SetupAction,
-        help="a known instrument's flags; "
-        + "; ".join(f"{k} = {_setup_flags(k)}" for k in SETUPS)
-        + " (the authors' CLM with its mirrored D_B arm). Flags given explicitly win; give "
-        "--f, --ma, --mb of the acquisition as usual",
+        default=None,
+        help="a known instrument: "
+        + "; ".join(f"{k} = {s.flags()}" for k, s in SETUPS.items())
+        + ". Flags given explicitly (--optics excepted: it must be the setup's) win; give the "
+        "acquisition's --f and --za --zb or --ma --mb as usual (docs/setups.md)",
     )
 
 

@@ -14,9 +14,9 @@ from cpi_cl.cli.options import (
 )
 from cpi_cl.errors import CPIError
 from cpi_cl.files.dataset import save_dataset_npz
-from cpi_cl.model.optics import Orientation, plan_from_model
+from cpi_cl.model.optics import plan_from_model
 from cpi_cl.model.units import symbol
-from cpi_cl.request.requests import model_from_args
+from cpi_cl.request.requests import model_from_args, orientation_from_args
 from cpi_cl.scenes.simulate import PROFILES, Layer, simulate
 
 
@@ -74,12 +74,13 @@ def run(args: argparse.Namespace) -> int:
         raise CPIError("simulate writes .npz datasets")
     if out.exists() and not args.overwrite:
         raise FileExistsError(f"{out} exists (use --overwrite to replace it)")
-    no_model = all(getattr(args, k) is None for k in ("optics", "f", "za", "zb", "ma", "mb"))
+    no_model = all(getattr(args, k) is None
+                   for k in ("optics", "setup", "f", "za", "zb", "ma", "mb"))
     model = None if no_model else model_from_args(args)
     if model is None:
         raise CPIError("simulate needs an optics model: --optics arbitrary-planes --f F --za ZA "
                        "--zb ZB, or --optics clm --f F --ma MA --mb MB")
-    orientation = Orientation(tuple(args.flip_a), tuple(args.flip_b))
+    orientation = orientation_from_args(args)
     layers = [
         Layer(PROFILES[kind](*params), *model.coefficients(z), z=z)
         for z, kind, params in args.layer

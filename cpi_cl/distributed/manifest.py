@@ -6,8 +6,8 @@ A manifest is a list of jobs (``[[job]]`` in TOML, ``jobs:`` in YAML), each with
 :class:`cpi_cl.request.requests.RefocusRequest`,
 :meth:`~cpi_cl.request.requests.RefocusRequest.from_manifest`:
 ``optics``, ``z`` or ``z_range``, ``transform``, ``aperture``, ``p``, ``flip_a``, ``flip_b``,
-``correction``, ``interpolation``, ``grid_origin``, ``unit``), which mean what the ``cpi-cl
-refocus`` flags mean; ``unit`` overrides the dataset's length unit in the output (``cpi-cl
+``setup``, ``correction``, ``interpolation``, ``grid_origin``, ``unit``), which mean what the
+``cpi-cl refocus`` flags mean; ``unit`` overrides the dataset's length unit in the output (``cpi-cl
 batch --unit`` gives it to every job that names none). An optional ``[defaults]`` table is
 merged into every job and an optional ``[slurm]`` table configures ``--slurm``
 (:mod:`cpi_cl.distributed.slurm`). Relative paths are relative to the manifest's folder.

@@ -46,6 +46,8 @@ class ArbitraryPlanes:
 
     ``c(z) = (z - zb) / (za - zb)``, ``M_i = f / (z_i - f)``,
     ``alpha = c / M_A``, ``beta = (1 - c) / M_B``, ``(p1, p2) = (alpha(0), beta(0))`` (lens plane).
+    The images are taken upright (``x_i = M_i r``); one lens with both detectors behind it
+    inverts them: :class:`SingleLens`.
     """
 
     f: float
@@ -102,13 +104,50 @@ class CorrelationLightFieldMicroscope:
         return 0.0, 1.0 / self.mb
 
 
+@dataclass(frozen=True)
+class SingleLens(ArbitraryPlanes):
+    """The paper's Fig. 1 layout: CPI between arbitrary planes with one lens of focal length
+    ``f`` and both detectors behind it, D_A conjugate to the plane at ``za`` and D_B to the
+    plane at ``zb`` (distances from the lens, on the object side; lengths in one unit).
+
+    A single lens forms real, *inverted* images: a point at transverse position ``r`` (a 2D
+    vector: x and y alike) on the plane at ``z_i`` is imaged at ``x_i = m_i r`` on its detector
+    with the signed lateral magnification ``m_i = -f / (z_i - f)`` (thin-lens equation, image
+    distance ``s_i = f z_i / (z_i - f)``, ``m_i = -s_i / z_i``). :class:`ArbitraryPlanes` writes
+    eq. (A2) with ``M_i = f / (z_i - f) > 0``, i.e. upright images, so it describes this layout
+    only with both detectors mirrored on every axis. Here the coefficients are those of
+    App. A.2 with the signed magnifications, ``alpha = c / m_A``, ``beta = (1 - c) / m_B``,
+    ``(p1, p2) = (alpha(0), beta(0))`` (the lens plane is the limiting aperture: ``t`` is the
+    transverse coordinate on the lens, so ``--aperture`` takes the lens radius).
+
+    Why the inversion is in the model and not in flips: it is what one lens does to both
+    images on both axes at once (a point inversion, i.e. a rotation by 180 degrees, with the
+    sign given by the thin-lens equation: positive again for a plane inside the focal length),
+    not a mirror of one arm along one axis. Flips (:class:`Orientation`) stay free for what
+    the layout adds on top - a beam-splitter reflection in one arm, a camera read out
+    reversed - and compose with the inversion instead of replacing it: ``--flip-b y`` on top of
+    this model is D_B's extra mirror, whereas a preset written as ``--flip-a xy --flip-b xy``
+    would lose its x inversion to an explicit ``--flip-b y``. The signed magnifications also
+    put an off-axis detector's field of view on the right side (``alpha * offset_a + beta *
+    offset_b``).
+    """
+
+    name: ClassVar[str] = "single-lens"
+
+    def magnifications(self) -> tuple[float, float]:
+        """Signed lateral magnifications ``(m_A, m_B) = (-f / (za - f), -f / (zb - f))``:
+        negative for real (inverted) images."""
+        return self.f / (self.f - self.za), self.f / (self.f - self.zb)
+
+
 #: The optics models that give alpha(z), beta(z), p1, p2, by name (``--optics NAME``, the
 #: service's ``optics.model``): a frozen dataclass of float parameters (its fields are the
 #: parameters' names in every entry point: ``--f``, ``"f"``...) with ``coefficients(z)`` and
 #: ``aperture_coefficients()``. A new model goes here (and, for the service's JSON schema, as
 #: a pydantic model of the same name and fields in :mod:`cpi_cl.request.schema`;
 #: tests/test_request_model.py checks that the two agree).
-MODELS: dict[str, type] = {m.name: m for m in (ArbitraryPlanes, CorrelationLightFieldMicroscope)}
+MODELS: dict[str, type] = {m.name: m for m in (ArbitraryPlanes, SingleLens,
+                                               CorrelationLightFieldMicroscope)}
 
 
 def model_parameters(model: type | object) -> tuple[str, ...]:

@@ -34,11 +34,13 @@ class PlaneLayout:
 
 def _t_radius(aperture: Aperture | None, axis: str, co) -> float | None:
     """Radius to use as the t range of ``axis``: only when its second row is the aperture's
-    (``c = p1, d = p2``, eq. 16); any other transform keeps the rectangular range of eq. (14)."""
+    (``c = p1, d = p2``, eq. 16), or its opposite (t the aperture coordinate counted the other
+    way, as in the authors' CLM code: the same range ``[-radius, radius]``); any other
+    transform keeps the rectangular range of eq. (14)."""
     if aperture is None:
         return None
-    p = (aperture.p1_x, aperture.p2_x) if axis == "x" else (aperture.p1_y, aperture.p2_y)
-    return aperture.radius if (co.c, co.d) == p else None
+    p1, p2 = (aperture.p1_x, aperture.p2_x) if axis == "x" else (aperture.p1_y, aperture.p2_y)
+    return aperture.radius if (co.c, co.d) in ((p1, p2), (-p1, -p2)) else None
 
 
 def plane_layout(ds: Dataset, spec: PlaneSpec, aperture: Aperture | None,

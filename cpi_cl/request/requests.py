@@ -17,14 +17,17 @@ and
 at most :data:`cpi_cl.model.optics.MAX_PLANES` planes (:func:`cpi_cl.model.optics.check_z`,
 :func:`cpi_cl.model.optics.check_plane_count`), ``z`` or ``z_range`` but not both, a range that
 gives
-planes, the models' parameters, transform, aperture, flips, interpolation, grid origin, unit.
+planes, the models' parameters, transform, aperture, flips, interpolation, grid origin, unit, and
+what a named setup (:data:`cpi_cl.model.setups.SETUPS`) fills in: its optics model, its flips and
+its second row of B, each only where the request gives none.
 Every violation is an :class:`InputError` whose ``kind`` is one of :data:`ERROR_KINDS` (the
 service answers it as a problem of that type, status 400) and whose message names the field as
 the entry point spells it (``--z-range`` on the command line, ``z_range`` in JSON).
 
 Lengths (``f``, ``za``, ``zb``, ``z``, ``aperture``) are in the dataset's unit (``unit``
 overrides the dataset's own; nothing is rescaled). Axes: ``flip_a``/``flip_b`` name the detector
-axes (``x``, ``y``) along which D_A/D_B are mirrored relative to the object frame.
+axes (``x``, ``y``) along which D_A/D_B are mirrored relative to the object frame; ``()`` is no
+mirror, None (only with a setup) the setup's.
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ from cpi_cl.model.optics import (
     plan_from_coefficients,
     plan_from_model,
 )
+from cpi_cl.model.setups import SETUPS, Setup
 
 #: The problem types of a request that is well-formed but gives no plan.
 INVALID_PARAMETER = "invalid-parameter"
@@ -87,9 +91,12 @@ class RefocusRequest:
     :data:`cpi_cl.model.optics.TRANSFORMS`, an explicit ``(c, d)`` pair, or None (the default:
     ``aperture`` for a model, and for explicit coefficients ``aperture`` when ``p`` is given,
     else ``shear-a``); ``p`` = ``(p1, p2)`` overrides the model's aperture coefficients;
-    ``dataset`` names the data (a service id, a path) and is not part of the plan. ``style``
-    says how messages name the fields (``json`` or ``args``) and is not part of the request's
-    value. Invalid values raise :class:`InputError` at construction."""
+    ``dataset`` names the data (a service id, a path) and is not part of the plan. ``setup``
+    names a known instrument (:data:`cpi_cl.model.setups.SETUPS`): ``optics`` must be its
+    model, and where ``flip_a``, ``flip_b`` (None: not given) or ``transform`` are not given
+    the setup's apply (:attr:`orientation`, :meth:`second_row`). ``style`` says how messages
+    name the fields (``json`` or ``args``) and is not part of the request's value. Invalid
+    values raise :class:`InputError` at construction."""
 
     optics: Optics
     z: tuple[float, ...] | None = None
@@ -97,13 +104,14 @@ class RefocusRequest:
     transform: str | tuple[float, float] | None = None
     aperture: float | None = None
     p: tuple[float, float] | None = None
-    flip_a: tuple[str, ...] = ()
-    flip_b: tuple[str, ...] = ()
+    flip_a: tuple[str, ...] | None = ()
+    flip_b: tuple[str, ...] | None = ()
     correction: bool = True
     interpolation: str = "linear"
     grid_origin: str = "centre"
     unit: str | None = None
     dataset: str | None = None
+    setup: str | None = None
     style: str = field(default="json", compare=False, repr=False)
 
     # -- validation: the one place ---------------------------------------------------------
@@ -142,14 +150,49 @@ class RefocusRequest:
             if len(p) != 2:
                 raise InputError(INVALID_PARAMETER, f"p is a (p1, p2) pair, got {list(p)}")
             put("p", p)
-        put("flip_a", tuple(self.flip_a or ()))
-        put("flip_b", tuple(self.flip_b or ()))
+        setup = self.setup_info
+        if setup is not None:
+            got = self.optics.name
+            if got != setup.model:
+                raise InputError(INVALID_PARAMETER, _setup_model_message(setup, got, self.style))
+        for name in ("flip_a", "flip_b"):
+            v = getattr(self, name)
+            # without a setup "not given" is no mirror: one value, one request
+            put(name, None if v is None and setup is not None else tuple(v or ()))
         put("correction", bool(self.correction))
         if self.unit is not None:
             from cpi_cl.model.units import UNKNOWN, parse_unit
 
             u = self._checked(parse_unit, self.unit)
             put("unit", None if u == UNKNOWN else u)
+
+    @property
+    def setup_info(self) -> Setup | None:
+        """The named setup (None without one); InputError for an unknown name."""
+        if self.setup is None:
+            return None
+        if self.setup not in SETUPS:
+            raise InputError(INVALID_PARAMETER, f"unknown {self._name('setup')} "
+                             f"{self.setup!r}; choose one of {', '.join(SETUPS)}")
+        return SETUPS[self.setup]
+
+    @property
+    def orientation(self) -> Orientation:
+        """The flips of both detectors: those given, else the setup's, else none."""
+        return resolve_orientation(self.setup_info, self.flip_a, self.flip_b)
+
+    def second_row(self) -> str | tuple[float, float]:
+        """The transform of the plan: the one given, else the setup's second row of B, else
+        ``aperture`` (a model; for explicit coefficients ``aperture`` with ``p``, else
+        ``shear-a``)."""
+        if self.transform is not None:
+            return self.transform
+        if isinstance(self.optics, ExplicitCoefficients):
+            return "aperture" if self.p is not None else "shear-a"
+        setup = self.setup_info
+        row = None if setup is None else setup.second_row(
+            self.p if self.p is not None else self.optics.aperture_coefficients())
+        return "aperture" if row is None else row
 
     def _name(self, name: str) -> str:
         """How this request's entry point spells a field (``--z-range`` or ``z_range``)."""
@@ -230,17 +273,18 @@ class RefocusRequest:
             bool(geometry) if isinstance(geometry, bool) else bool(geometry.four_d))
         try:
             common = dict(aperture_radius=self.aperture, p=self.p,
-                          orientation=Orientation(self.flip_a, self.flip_b), four_d=four_d,
-                          interpolation=self.interpolation, correction=self.correction)
+                          orientation=self.orientation, four_d=four_d,
+                          interpolation=self.interpolation, correction=self.correction,
+                          transform=self.second_row())
             if isinstance(self.optics, ExplicitCoefficients):
-                transform = self.transform or ("aperture" if self.p is not None else "shear-a")
                 plan = plan_from_coefficients(self.optics.alpha, self.optics.beta,
-                                              z=self.z_values(), transform=transform, **common)
+                                              z=self.z_values(), **common)
             else:
-                plan = plan_from_model(self.optics, self.z_values(),
-                                       transform=self.transform or "aperture", **common)
+                plan = plan_from_model(self.optics, self.z_values(), **common)
             if plan.grid_origin != self.grid_origin:
                 plan = dataclasses.replace(plan, grid_origin=self.grid_origin)
+            if self.setup is not None:
+                plan.meta["setup"] = self.setup
         except CPIError as exc:
             raise InputError(INVALID_PARAMETER, str(exc)) from exc
         if geometry is not None and not isinstance(geometry, bool):
@@ -315,10 +359,11 @@ class RefocusRequest:
         return cls(
             optics=model, z=d.get("z"), z_range=d.get("z_range"),
             transform=tuple(t) if isinstance(t, list) else t, aperture=d.get("aperture"),
-            p=d.get("p"), flip_a=tuple(d.get("flip_a") or ""), flip_b=tuple(d.get("flip_b") or ""),
+            p=d.get("p"), flip_a=_axes_field(d.get("flip_a")),
+            flip_b=_axes_field(d.get("flip_b")),
             correction=d.get("correction", True), interpolation=d.get("interpolation", "linear"),
             grid_origin=d.get("grid_origin", "centre"), unit=d.get("unit"),
-            dataset=d.get("dataset"), style=style, **extra)
+            dataset=d.get("dataset"), setup=d.get("setup"), style=style, **extra)
 
     @classmethod
     def _extra_fields(cls) -> tuple[str, ...]:
@@ -346,19 +391,23 @@ class RefocusRequest:
         return cls(
             optics=model, z=args.z, z_range=args.z_range,
             transform=(args.c, args.d) if args.c is not None else args.transform,
-            aperture=args.aperture, p=p, flip_a=tuple(args.flip_a or ()),
-            flip_b=tuple(args.flip_b or ()),
+            aperture=args.aperture, p=p, flip_a=getattr(args, "flip_a", None),
+            flip_b=getattr(args, "flip_b", None),
             correction=not getattr(args, "no_correction", False),
             interpolation=getattr(args, "interpolation", None) or "linear",
             grid_origin=getattr(args, "grid_origin", None) or "centre",
             unit=getattr(args, "unit", None),
-            dataset=getattr(args, "dataset", None), style="args")
+            dataset=getattr(args, "dataset", None), setup=getattr(args, "setup", None),
+            style="args")
 
     def parameters(self) -> dict:
         """The request as the schema's complete, canonical inputs (every field, defaults
         filled in) less ``dataset``: what a batch sidecar records and hashes."""
         d = self._schema().model_validate({**self.to_json(), "dataset": "-"}).model_dump()
         d.pop("dataset")
+        if d.get("setup") is None:
+            # absent, not null: the sidecars of jobs written before setups existed stay valid
+            d.pop("setup", None)
         return d
 
     def to_json(self) -> dict:
@@ -380,10 +429,14 @@ class RefocusRequest:
                     "aperture": self.aperture, "p": None if self.p is None else list(self.p),
                     "unit": self.unit}
         d.update({k: v for k, v in optional.items() if v is not None})
-        if self.flip_a:
-            d["flip_a"] = "".join(self.flip_a)
-        if self.flip_b:
-            d["flip_b"] = "".join(self.flip_b)
+        for name in ("flip_a", "flip_b"):
+            v = getattr(self, name)
+            if v:
+                d[name] = "".join(v)
+            elif v is not None and self.setup is not None:
+                d[name] = "none"  # explicitly no mirror, over the setup's
+        if self.setup is not None:
+            d["setup"] = self.setup
         return d
 
 
@@ -444,6 +497,47 @@ def _range_count(start: float, stop: float, step: float) -> int:
     return int(math.floor((stop - start) / step + 1e-9)) + 1
 
 
+def _axes_field(v: str | None) -> tuple[str, ...] | None:
+    """A JSON ``flip_a``/``flip_b``: ``""`` or absent is not given (None), ``"none"`` no
+    mirror, else the axes."""
+    if not v:
+        return None
+    return () if v == "none" else tuple(v)
+
+
+def resolve_orientation(setup: Setup | None, flip_a: tuple[str, ...] | None,
+                        flip_b: tuple[str, ...] | None) -> Orientation:
+    """The flips given (a tuple, ``()`` for none), else the setup's, else none."""
+    def pick(given, preset):
+        return tuple(given) if given is not None else tuple(preset)
+
+    return Orientation(pick(flip_a, setup.flip_a if setup else ()),
+                       pick(flip_b, setup.flip_b if setup else ()))
+
+
+def setup_from_args(args: argparse.Namespace) -> Setup | None:
+    """The setup ``--setup`` names (None without one)."""
+    name = getattr(args, "setup", None)
+    if name is None:
+        return None
+    if name not in SETUPS:
+        raise InputError(INVALID_PARAMETER, f"unknown --setup {name!r}; choose one of "
+                         f"{', '.join(SETUPS)}")
+    return SETUPS[name]
+
+
+def orientation_from_args(args: argparse.Namespace) -> Orientation:
+    """The flips of ``--flip-a``/``--flip-b`` (None: not given), else ``--setup``'s."""
+    return resolve_orientation(setup_from_args(args), getattr(args, "flip_a", None),
+                               getattr(args, "flip_b", None))
+
+
+def _setup_model_message(setup: Setup, got: str, style: str) -> str:
+    if style == "args":
+        return f"--setup {setup.name} is --optics {setup.model}; got --optics {got}"
+    return f"setup {setup.name} needs optics model {setup.model!r}; got {got!r}"
+
+
 def _make_model(name: str, params: dict, style: str):
     missing = [k for k, v in params.items() if v is None]
     if missing:
@@ -457,12 +551,16 @@ def _make_model(name: str, params: dict, style: str):
 
 
 def model_from_args(args: argparse.Namespace):
-    """The optics model the flags name (``--optics``, else ``explicit`` with ``--alpha``,
-    ``clm`` with ``--ma``, else ``arbitrary-planes``), its parameters from the flags of the same
-    names; None for explicit coefficients. InputError naming the missing flags."""
-    name = args.optics or ("explicit" if getattr(args, "alpha", None) is not None
-                           else "clm" if getattr(args, "ma", None) is not None
-                           else "arbitrary-planes")
+    """The optics model the flags name (``--optics``, else ``--setup``'s, else ``explicit``
+    with ``--alpha``, ``clm`` with ``--ma``, else ``arbitrary-planes``), its parameters from the
+    flags of the same names; None for explicit coefficients. InputError naming the missing
+    flags, or an ``--optics`` that is not ``--setup``'s."""
+    setup = setup_from_args(args)
+    if setup is not None and args.optics not in (None, setup.model):
+        raise InputError(INVALID_PARAMETER, _setup_model_message(setup, args.optics, "args"))
+    name = args.optics or (setup.model if setup is not None else None) or (
+        "explicit" if getattr(args, "alpha", None) is not None
+        else "clm" if getattr(args, "ma", None) is not None else "arbitrary-planes")
     if name == ExplicitCoefficients.name:
         return None
     if name not in MODELS:

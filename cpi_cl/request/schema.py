@@ -18,10 +18,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from cpi_cl.model.geometry import GRID_ORIGINS
 from cpi_cl.model.optics import MAX_PLANES, TRANSFORMS
+from cpi_cl.model.setups import SETUPS
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
 Transform = Literal[TRANSFORMS]  # the named second rows of B (cpi_cl.model.optics.second_row)
-Axes = Annotated[str, Field(pattern=r"^(|x|y|xy|yx)$", description="mirrored axes: x, y or xy")]
+Axes = Annotated[str, Field(pattern=r"^(|none|x|y|xy|yx)$",
+                            description="mirrored axes: x, y or xy; none: no mirror (over a "
+                                        "setup's); empty: not given (the setup's, or none)")]
+SetupName = Literal[tuple(SETUPS)]  # cpi_cl.model.setups.SETUPS
 
 
 class ArbitraryPlanes(BaseModel):
@@ -29,6 +33,17 @@ class ArbitraryPlanes(BaseModel):
 
     model_config = _STRICT
     model: Literal["arbitrary-planes"]
+    f: float
+    za: float
+    zb: float
+
+
+class SingleLens(BaseModel):
+    """One lens of focal length f, D_A and D_B behind it conjugate to za and zb: both images
+    inverted (signed magnifications; the paper's Fig. 1)."""
+
+    model_config = _STRICT
+    model: Literal["single-lens"]
     f: float
     za: float
     zb: float
@@ -53,7 +68,7 @@ class Explicit(BaseModel):
     beta: Annotated[list[float], Field(min_length=1, max_length=MAX_PLANES)]
 
 
-Optics = Annotated[ArbitraryPlanes | CorrelationLightFieldMicroscope | Explicit,
+Optics = Annotated[ArbitraryPlanes | SingleLens | CorrelationLightFieldMicroscope | Explicit,
                    Field(discriminator="model")]
 
 
@@ -74,6 +89,10 @@ class RefocusInputs(BaseModel):
                                            description="[p1, p2] overriding the model")] = None
     flip_a: Axes = ""
     flip_b: Axes = ""
+    setup: Annotated[SetupName | None, Field(
+        description="a known instrument (--setup): its optics model (optics.model must be "
+                    "it), and its flips and second row of B where flip_a, flip_b, transform "
+                    "are not given")] = None
     correction: bool = True
     interpolation: Literal["linear", "nearest"] = "linear"
     grid_origin: Annotated[Literal[GRID_ORIGINS], Field(
