@@ -5,10 +5,9 @@
 (``cpi-cl submit``, ``cpi-cl live``, :mod:`cpi_cl.clients`) needs ``cpi-cl[client]`` (requests,
 tuspy), and ``cpi-cl demo --service`` / ``--live`` both; cluster runs (``cpi-cl batch``,
 ``cpi-cl serve --dask``, :mod:`cpi_cl.distributed`) need ``cpi-cl[cluster]`` (Dask
-distributed, dask-jobqueue); ``cpi-cl[all]`` installs all of them; ``cpi-cl[napari]`` adds napari for
-the readers the package ships.
-:func:`require` turns a missing one into a message that says what to install, before anything
-fails halfway.
+distributed, dask-jobqueue); ``cpi-cl[all]`` installs all of them; ``cpi-cl[napari]`` adds
+napari for the readers the package ships. :func:`require` turns a missing one into a message
+that says what to install, before anything fails halfway.
 """
 
 from __future__ import annotations
