@@ -189,7 +189,7 @@ def engine_work(ds, plan, layouts, engine) -> dict:
         mad += wy.nnz * nxa * nxb + wx.nnz * lay.gy.n_x
         rows += lay.gy.n_x
     passes = 2 if (plan.correction and plan.aperture is not None) else 1
-    n_batches = len(engine._batches([lay.gy.n_x for lay in layouts], nxa * nxb))
+    n_batches = len(engine.plan_batches([lay.gy.n_x for lay in layouts], nxa * nxb))
     bytes_moved = passes * (ds.gamma.nbytes * n_batches + 2 * 4 * rows * nxa * nxb)
     return {"mad": mad * passes, "bytes": float(bytes_moved)}
 

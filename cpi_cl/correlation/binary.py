@@ -69,7 +69,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from cpi_cl.correlation.streaming import ArrayUpdates, check_options, run_stats, runtime_factory
-from cpi_cl.errors import CPIError, DeviceError, FramesError, ResourceLimitError
+from cpi_cl.errors import CPIError, FramesError, ResourceLimitError
+from cpi_cl.opencl.processing import OpenCLProcessing, round_up
 
 KERNELS = "popcount.cl"
 WORD_FRAMES = 64
@@ -87,10 +88,6 @@ VEC_OPTIONS = {"VW": 8, "TA": 4, "TB": 4, "CSA_LEVELS": 2, "SWAR": 1, "FLUSH": 3
 TILED_SHAPES = ((16, 16), (16, 8), (8, 8), (8, 4), (4, 4), (2, 2), (1, 1))
 TILED_TILE = 4
 TILED_KW = 16
-
-
-def _round_up(n: int, m: int) -> int:
-    return -(-int(n) // int(m)) * int(m)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -162,7 +159,7 @@ def unpack_words(words: np.ndarray, n: int) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 # device counting
 # ------------------------------------------------------------------------------------------------
-class CooccurrenceCounter:
+class CooccurrenceCounter(OpenCLProcessing):
     """Integer counts ``C [P_A, P_B]``, ``S_A [P_A]``, ``S_B [P_B]`` accumulated on an OpenCL
     device from blocks of packed words (:func:`pack_pixels`), merged exactly.
 
@@ -173,14 +170,17 @@ class CooccurrenceCounter:
     ``vec_options``: overrides of :data:`VEC_OPTIONS` (e.g. ``{"SWAR": 0, "CSA_LEVELS": 0}``:
     the builtin popcount; the benchmark compares them); ``col_band_bytes``: the CPU kernel runs
     over columns of ``C`` in bands whose words of B take at most this many bytes (0: one launch
-    over all columns; default :data:`DEFAULT_COL_BAND_BYTES` on PoCL, 0 elsewhere)."""
+    over all columns; default :data:`DEFAULT_COL_BAND_BYTES` on PoCL, 0 elsewhere).
+
+    Runs on ``rt``'s queue, profiled when that queue profiles (:attr:`product_seconds`).
+    Declared buffers: the bands of ``C`` (``band<i>``, listed in :attr:`bands` as ``(first
+    row, rows, buffer)``, uint32), the per-pixel counts ``count_a``, ``count_b`` and the
+    uploaded words ``words_a``, ``words_b``; :meth:`release` frees them all."""
 
     def __init__(self, rt, p_a: int, p_b: int, *, variant: str | None = None,
                  word_bits: int = 64, band_bytes: int = DEFAULT_BAND_BYTES,
                  vec_options: dict | None = None,
                  col_band_bytes: int | None = None) -> None:
-        import pyopencl as cl
-
         if variant is None:
             variant = "vec" if rt.is_cpu else "tiled"
         if variant not in VARIANTS:
@@ -189,9 +189,10 @@ class CooccurrenceCounter:
             raise CPIError(f"word_bits must be 32 or 64, got {word_bits}")
         if variant == "vec" and word_bits != 64:
             raise CPIError("the CPU popcount kernel reads 64-bit words (word_bits=64)")
-        self.rt, self.variant, self.word_bits = rt, variant, int(word_bits)
+        super().__init__(rt, queue=rt.queue, profile=True)
+        self.variant, self.word_bits = variant, int(word_bits)
         if col_band_bytes is None:  # PoCL: 1.24-1.5x with bands; Intel's runtime: 0.5x
-            pocl = "portable computing language" in rt.device.platform.name.lower()
+            pocl = "portable computing language" in self.device.platform.name.lower()
             col_band_bytes = DEFAULT_COL_BAND_BYTES if pocl else 0
         self.col_band_bytes = int(col_band_bytes)
         self.p_a, self.p_b = int(p_a), int(p_b)
@@ -199,13 +200,10 @@ class CooccurrenceCounter:
             raise CPIError(f"pixel counts must be positive, got {p_a} x {p_b}")
         self.n = 0  # frames counted
         self._since_merge = 0  # frames in the device counts since the last host merge
-        self.product_seconds = 0.0
         self.word_ops = 0  # 64-frame AND + popcount operations (pixel pairs x words)
         self.sum_a = np.zeros(self.p_a, dtype=np.int64)
         self.sum_b = np.zeros(self.p_b, dtype=np.int64)
         self._merged: np.ndarray | None = None  # int64 counts merged off the device
-        self._events: list = []
-        ctx = rt.context
         if variant == "vec":
             vo = {**VEC_OPTIONS, **(vec_options or {})}
             if int(vo["CSA_LEVELS"]) and not int(vo["SWAR"]):
@@ -214,78 +212,73 @@ class CooccurrenceCounter:
                 raise CPIError("FLUSH must be 1..31 steps (byte partial sums stay below 256)")
             self.vw = int(vo["VW"])
             self.options = tuple(f"-D{k}={int(v)}" for k, v in vo.items())
-            self.kernel = rt.kernel(KERNELS, "cooc_vec", self.options)
+            self.cooc_kernel = self.kernel(KERNELS, "cooc_vec", self.options)
             self.ta, self.tb = int(vo["TA"]), int(vo["TB"])
             self.word_multiple = self.vw << int(vo["CSA_LEVELS"])
             self.lda, self.ldb = self.p_a, self.p_b
             row_tile = self.ta
             self.local = (1, 1)
-            rt.record("cooc_vec", [1, 1], rt.kernel_limits(self.kernel),
-                      options=list(self.options))
+            self.record_work_size("cooc_vec", [1, 1], self.kernel_limits(self.cooc_kernel),
+                                  options=list(self.options))
         else:
-            self.kernel, (lx, ly), self.options = _tiled_kernel(rt, self.word_bits)
+            self.cooc_kernel, (lx, ly), self.options = _tiled_kernel(self, self.word_bits)
             self.local = (lx, ly)
             self.ta = self.tb = TILED_TILE
             self.word_multiple = TILED_KW  # in words of word_bits
-            self.lda = _round_up(self.p_a, TILED_TILE * ly)
-            self.ldb = _round_up(self.p_b, TILED_TILE * lx)
+            self.lda = round_up(self.p_a, TILED_TILE * ly)
+            self.ldb = round_up(self.p_b, TILED_TILE * lx)
             row_tile = TILED_TILE * ly
-        self.counts_kernel = rt.kernel(KERNELS, "pixel_counts", self.options)
-        self.counts_local = rt.local_size("pixel_counts", self.counts_kernel, 64)
-        limit = min(int(band_bytes), int(rt.device.max_mem_alloc_size))
+        self.counts_kernel = self.kernel(KERNELS, "pixel_counts", self.options)
+        self.counts_local = self.local_size("pixel_counts", self.counts_kernel, 64)
+        limit = min(int(band_bytes), int(self.device.max_mem_alloc_size))
         rows = (limit // (4 * self.ldb)) // row_tile * row_tile
         if rows < row_tile:
             raise ResourceLimitError(
                 f"{row_tile} rows of the co-occurrence counts ({4 * row_tile * self.ldb} bytes) "
                 f"exceed the device's allocation limit ({limit} bytes)")
-        self.band_rows = min(rows, _round_up(self.lda, row_tile))
+        self.band_rows = min(rows, round_up(self.lda, row_tile))
         self.bands: list[tuple[int, int, object]] = []
         for r0 in range(0, self.lda, self.band_rows):
-            n_rows = min(self.band_rows, _round_up(self.lda - r0, row_tile))
-            buf = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * n_rows * self.ldb)
-            cl.enqueue_fill_buffer(rt.queue, buf, np.uint32(0), 0, 4 * n_rows * self.ldb)
+            n_rows = min(self.band_rows, round_up(self.lda - r0, row_tile))
+            buf = self.allocate(f"band{len(self.bands)}", 4 * n_rows * self.ldb)
+            self.fill(buf, np.uint32(0), 4 * n_rows * self.ldb)
             self.bands.append((r0, n_rows, buf))
-        self._cnt = {k: cl.Buffer(ctx, cl.mem_flags.READ_WRITE, size=4 * p)
-                     for k, p in (("a", self.p_a), ("b", self.p_b))}
-        self._words: dict = {}
-        rt.queue.finish()
+        for key, p in (("a", self.p_a), ("b", self.p_b)):
+            self.allocate(f"count_{key}", 4 * p)
+        self.wait()
+
+    @property
+    def product_seconds(self) -> float:
+        """Device seconds of the co-occurrence kernels settled so far."""
+        return self.kernel_seconds(self.cooc_kernel.function_name)
 
     @staticmethod
     def device_bytes(p_a: int, p_b: int) -> int:
         """Device bytes of the counts (``4 P_A P_B`` plus padding to the tiles, approximately)."""
-        return 4 * _round_up(p_a, 64) * _round_up(p_b, 64)
+        return 4 * round_up(p_a, 64) * round_up(p_b, 64)
 
     # --------------------------------------------------------------------------------------------
     def _upload(self, key: str, words: np.ndarray, rows: int) -> tuple[object, int]:
         """Device copy of one detector's words in the kernel's layout: ``(buffer, k)`` with
         ``k`` the padded words per pixel (vec: pixel-major ``[rows][k]`` uint64; tiled:
         word-major ``[k][rows]`` of ``word_bits``-bit words)."""
-        import pyopencl as cl
-
         w = words.shape[1]
         if self.variant == "vec":
-            k = _round_up(w, self.word_multiple)
+            k = round_up(w, self.word_multiple)
             host = np.zeros((rows, k), dtype=np.uint64)
             host[: words.shape[0], :w] = words
         else:
             src = words.view("<u4") if self.word_bits == 32 else words  # 32-bit halves
-            k = _round_up(src.shape[1], self.word_multiple)
+            k = round_up(src.shape[1], self.word_multiple)
             host = np.zeros((k, rows), dtype=src.dtype)
             host[: src.shape[1], : words.shape[0]] = src.T
-        buf = self._words.get(key)
-        if buf is None or buf.size < host.nbytes:
-            if buf is not None:
-                buf.release()
-            buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY, size=max(8, host.nbytes))
-            self._words[key] = buf
-        cl.enqueue_copy(self.rt.queue, buf, host, is_blocking=True)
+        buf = self.scratch(f"words_{key}", host.nbytes, access="read_only")
+        self.write(buf, host)
         return buf, k
 
     def add(self, words_a: np.ndarray, words_b: np.ndarray, n: int) -> None:
         """Count one block of ``n`` frames: ``words_a [P_A, W]``, ``words_b [P_B, W]`` uint64
         (:func:`pack_pixels`; ``W = ceil(n / 64)``, bits past ``n`` zero)."""
-        import pyopencl as cl
-
         n = int(n)
         wa, wb = np.asarray(words_a), np.asarray(words_b)
         if wa.dtype != np.uint64 or wb.dtype != np.uint64 or wa.ndim != 2 or wb.ndim != 2:
@@ -302,8 +295,8 @@ class CooccurrenceCounter:
                            f"({DEVICE_COUNT_LIMIT} frames); split it")
         if self._since_merge + n > DEVICE_COUNT_LIMIT:
             self._merge_device()
-        q = self.rt.queue
-        try:
+        name = self.cooc_kernel.function_name
+        with self.device_errors("popcount kernels failed", out_of_memory=False):
             ba, ka = self._upload("a", wa, self.lda)
             bb, kb = self._upload("b", wb, self.ldb)
             self._pixel_counts(ba, ka, self.lda, self.p_a, "a", self.sum_a)
@@ -319,81 +312,63 @@ class CooccurrenceCounter:
                     for b0 in range(0, self.p_b, nb):
                         b1 = min(b0 + nb, self.p_b)  # the kernel stops at the band's end
                         gs = (-(-(b1 - b0) // self.tb), -(-real // self.ta))
-                        ev = self.kernel(q, gs, self.local, np.int32(ka // self.vw),
-                                         np.int32(ka), ba, np.int32(r0), np.int32(real), bb,
-                                         np.int32(b1), np.int32(b0), buf,
-                                         np.int32(self.ldb))
-                        self._events.append(ev)
-                    continue
+                        self.run(name, self.cooc_kernel, gs, self.local,
+                                 np.int32(ka // self.vw), np.int32(ka), ba, np.int32(r0),
+                                 np.int32(real), bb, np.int32(b1), np.int32(b0), buf,
+                                 np.int32(self.ldb))
                 else:
-                    ev = self.kernel(q, (self.ldb // self.tb, rows // self.ta), self.local,
-                                     np.int32(ka), np.int32(self.lda), np.int32(r0), ba,
-                                     np.int32(self.ldb), bb, buf, np.int32(self.ldb))
-                self._events.append(ev)
-        except cl.Error as exc:
-            raise DeviceError(f"popcount kernels failed on {self.rt.describe()}: {exc}") from exc
+                    self.run(name, self.cooc_kernel, (self.ldb // self.tb, rows // self.ta),
+                             self.local, np.int32(ka), np.int32(self.lda), np.int32(r0), ba,
+                             np.int32(self.ldb), bb, buf, np.int32(self.ldb))
         self.n += n
         self._since_merge += n
         self.word_ops += self.p_a * self.p_b * wa.shape[1]
-        self._settle(keep=64)
+        self.settle(keep=64)
 
     def _col_band(self, k: int) -> int:
         """Columns of B per launch of the CPU kernel (a multiple of TB; all when 0 bytes)."""
         if self.col_band_bytes <= 0:
             return self.p_b
         cols = max(self.tb, int(self.col_band_bytes) // (8 * k) // self.tb * self.tb)
-        return min(cols, _round_up(self.p_b, self.tb))
+        return min(cols, round_up(self.p_b, self.tb))
 
     def _pixel_counts(self, buf, k: int, ld: int, p: int, key: str, out: np.ndarray) -> None:
         """``out += `` the per-pixel counts of one uploaded block (``k`` words per pixel, ``ld``
         pixels per row of the word-major layout)."""
-        import pyopencl as cl
-
-        q = self.rt.queue
-        cnt = self._cnt[key]
-        cl.enqueue_fill_buffer(q, cnt, np.uint32(0), 0, 4 * p)
+        cnt = self.buffers[f"count_{key}"]
+        self.fill(cnt, np.uint32(0), 4 * p)
         sp, sw = (k, 1) if self.variant == "vec" else (1, ld)
-        self.counts_kernel(q, (_round_up(p, self.counts_local),), (self.counts_local,),
-                           buf, np.int32(p), np.int32(k), np.int32(sp), np.int32(sw), cnt)
+        self.run("pixel_counts", self.counts_kernel, (round_up(p, self.counts_local),),
+                 (self.counts_local,), buf, np.int32(p), np.int32(k), np.int32(sp),
+                 np.int32(sw), cnt)
         host = np.empty(p, dtype=np.uint32)
-        cl.enqueue_copy(q, host, cnt, is_blocking=True)
+        self.read(host, cnt)
         out += host
-
-    def _settle(self, keep: int = 0) -> None:
-        done = self._events[: max(0, len(self._events) - keep)]
-        self._events = self._events[len(done):]
-        for ev in done:
-            ev.wait()
-            self.product_seconds += (ev.profile.end - ev.profile.start) * 1e-9
 
     def _read_device(self) -> np.ndarray:
         """The device counts ``[P_A, P_B]`` uint32 (since the last merge)."""
-        import pyopencl as cl
-
-        self._settle()
+        self.settle()
         out = np.empty((self.p_a, self.p_b), dtype=np.uint32)
         for r0, rows, buf in self.bands:
             n_rows = min(rows, self.p_a - r0)
             if n_rows <= 0:
                 continue
-            cl.enqueue_copy(self.rt.queue, out[r0 : r0 + n_rows], buf,
-                            buffer_origin=(0, 0), host_origin=(0, 0),
-                            region=(4 * self.p_b, n_rows), buffer_pitches=(4 * self.ldb,),
-                            host_pitches=(4 * self.p_b,), is_blocking=True)
+            self.read(out[r0 : r0 + n_rows], buf,
+                      buffer_origin=(0, 0), host_origin=(0, 0),
+                      region=(4 * self.p_b, n_rows), buffer_pitches=(4 * self.ldb,),
+                      host_pitches=(4 * self.p_b,))
         return out
 
     def _merge_device(self) -> None:
         """Add the device counts into the host's int64 counts and zero them on the device."""
-        import pyopencl as cl
-
         dev = self._read_device()
         if self._merged is None:
             self._merged = dev.astype(np.int64)
         else:
             self._merged += dev
         for _, rows, buf in self.bands:
-            cl.enqueue_fill_buffer(self.rt.queue, buf, np.uint32(0), 0, 4 * rows * self.ldb)
-        self.rt.queue.finish()
+            self.fill(buf, np.uint32(0), 4 * rows * self.ldb)
+        self.wait()
         self._since_merge = 0
 
     def counts(self) -> np.ndarray:
@@ -405,22 +380,17 @@ class CooccurrenceCounter:
         return self._merged + dev
 
     def release(self) -> None:
-        for _, _, buf in self.bands:
-            buf.release()
+        """Free every device buffer (the counts merged on the host and the times stay)."""
         self.bands = []
-        for buf in list(self._cnt.values()) + list(self._words.values()):
-            buf.release()
-        self._cnt, self._words = {}, {}
+        self.close()
 
 
-def _tiled_kernel(rt, word_bits: int):
+def _tiled_kernel(p: OpenCLProcessing, word_bits: int):
     """``(kernel, (LX, LY), options)``: the GPU kernel for the largest work-group shape of
-    :data:`TILED_SHAPES` the compiled kernel can run on ``rt``'s device."""
-    from cpi_cl.correlation.opencl_path import largest_work_group
-
+    :data:`TILED_SHAPES` the compiled kernel can run on ``p``'s device."""
     wt = "ulong" if word_bits == 64 else "uint"
-    return largest_work_group(
-        rt, KERNELS, "cooc_tiled", TILED_SHAPES,
+    return p.work_group_2d(
+        KERNELS, "cooc_tiled", TILED_SHAPES,
         lambda lx, ly: (f"-DLX={lx}", f"-DLY={ly}", f"-DTA={TILED_TILE}", f"-DTB={TILED_TILE}",
                         f"-DKW={TILED_KW}", f"-DWORD_T={wt}"),
         "the tiled popcount kernel")

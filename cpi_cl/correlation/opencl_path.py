@@ -18,24 +18,29 @@ few tiny frames. Any OpenCL failure while choosing (a kernel that does not build
 wrong probe result, a calibration that fails) makes ``auto`` and ``measure`` fall back to the host
 path with a warning, and the reason says why.
 
-Work sizes come from the device (``CL_KERNEL_WORK_GROUP_SIZE`` of each compiled kernel, see
-:meth:`cpi_cl.opencl.runtime.Runtime.local_size`): ``prepare_frames`` runs with the largest power
-of two <= 64 the kernel allows, the tiled product with the largest LX x LY work-group of
-:data:`TILED_SHAPES` that fits (its ``reqd_work_group_size`` is compiled from the same ``-D``
-values, so the device can always honour it), the vector product with the largest of 16/8/4/2/1.
+The detectors, the accumulator and the product kernel are processing objects
+(:class:`~cpi_cl.opencl.processing.OpenCLProcessing`) on the runtime's queue, so their work runs
+in one order and the product's device time comes from that queue's profiling. Work sizes come
+from the device (``CL_KERNEL_WORK_GROUP_SIZE`` of each compiled kernel, see
+:meth:`~cpi_cl.opencl.processing.OpenCLProcessing.local_size` and
+:meth:`~cpi_cl.opencl.processing.OpenCLProcessing.work_group_2d`): ``prepare_frames`` runs with
+the largest power of two <= 64 the kernel allows, the tiled product with the largest LX x LY
+work-group of :data:`TILED_SHAPES` that fits (its ``reqd_work_group_size`` is compiled from the
+same ``-D`` values, so the device can always honour it), the vector product with the largest
+of 16/8/4/2/1.
 """
 
 from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from cpi_cl.correlation.moments import N_EXTRA, ChunkTerms
 from cpi_cl.errors import CPIError, DeviceError, ResourceLimitError
 from cpi_cl.model.layout import DetectorLayout
+from cpi_cl.opencl.processing import OpenCLProcessing
 from cpi_cl.opencl.runtime import Runtime
 
 KERNELS = "correlate.cl"
@@ -99,28 +104,34 @@ def build_options(dtype: np.dtype, packed: bool) -> tuple[str, ...]:
     return opts + ("-DPACKED1",) if packed else opts
 
 
-class _Detector:
-    """Device buffers of one detector's chunk."""
+class _Detector(OpenCLProcessing):
+    """Device buffers and the ``prepare_frames`` kernel of one detector's chunk, on ``rt``'s
+    queue (shared: its work is ordered with the product's). Declared buffers: ``raw`` (the
+    chunk as stored), ``x`` (the prepared frames ``[k_max, ld]`` float32, pixels padded to
+    :data:`TILE`), ``shift`` and ``extra`` (per pixel, float32)."""
 
     def __init__(self, rt: Runtime, layout: DetectorLayout, dtype: np.dtype, max_frames: int,
                  k_max: int) -> None:
-        import pyopencl as cl
-
+        super().__init__(rt, queue=rt.queue)
         self.layout = layout
         self.dtype = np.dtype(dtype)
         self.ld = _round_up(layout.n_pix, TILE)
         r = layout.roi
         self.row_elems = (((r.x % 8) + r.w + 7) // 8) if layout.packed else r.w
         self.frame_elems = self.row_elems * r.h
-        mf = cl.mem_flags
-        ctx = rt.context
-        self.raw = cl.Buffer(ctx, mf.READ_ONLY, size=max(4, max_frames * self.frame_elems
-                                                           * self.dtype.itemsize))
-        self.x = cl.Buffer(ctx, mf.READ_WRITE, size=4 * k_max * self.ld)
-        self.shift = cl.Buffer(ctx, mf.READ_ONLY, size=4 * layout.n_pix)
-        self.extra = cl.Buffer(ctx, mf.READ_ONLY, size=4 * N_EXTRA * layout.n_pix)
-        self.kernel = rt.kernel(KERNELS, "prepare_frames", build_options(dtype, layout.packed))
-        self.local = rt.local_size("prepare_frames", self.kernel, PREP_LOCAL)
+        self.allocate("raw", max_frames * self.frame_elems * self.dtype.itemsize,
+                      access="read_only")
+        self.allocate("x", 4 * k_max * self.ld)
+        self.allocate("shift", 4 * layout.n_pix, access="read_only")
+        self.allocate("extra", 4 * N_EXTRA * layout.n_pix, access="read_only")
+        self.prepare_kernel = self.kernel(KERNELS, "prepare_frames",
+                                          build_options(dtype, layout.packed))
+        self.local = self.local_size("prepare_frames", self.prepare_kernel, PREP_LOCAL)
+
+    @property
+    def x(self):
+        """The prepared frames' buffer (``[k_max, ld]`` float32)."""
+        return self.buffers["x"]
 
     @staticmethod
     def nbytes(layout: DetectorLayout, itemsize: int, max_frames: int, k_max: int) -> int:
@@ -131,53 +142,60 @@ class _Detector:
 
     def upload(self, q, chunk: np.ndarray, shift: np.ndarray, extra: np.ndarray, n: int,
                k_pad: int):
+        """Copy a chunk of ``n`` storage frames with its per-pixel ``shift`` and ``extra`` rows
+        to the device and enqueue ``prepare_frames`` on queue ``q`` (one of this context's)
+        over ``k_pad`` rows of :attr:`x`; returns the kernel's event."""
         import pyopencl as cl
 
         view, bit0 = self.layout.crop(chunk)
-        raw = np.ascontiguousarray(view)
-        cl.enqueue_copy(q, self.raw, raw, is_blocking=True)
-        cl.enqueue_copy(q, self.shift, np.ascontiguousarray(shift, np.float32), is_blocking=True)
-        cl.enqueue_copy(q, self.extra, np.ascontiguousarray(extra, np.float32), is_blocking=True)
+        b = self.buffers
+        cl.enqueue_copy(q, b["raw"], np.ascontiguousarray(view), is_blocking=True)
+        cl.enqueue_copy(q, b["shift"], np.ascontiguousarray(shift, np.float32), is_blocking=True)
+        cl.enqueue_copy(q, b["extra"], np.ascontiguousarray(extra, np.float32), is_blocking=True)
         lay = self.layout
         n_, fs, rs, b0, bw, by, bx, n_extra, n_pix, ld = prepare_args(
             lay, n, self.frame_elems, self.row_elems, bit0, self.ld)
-        return self.kernel(
+        return self.prepare_kernel(
             q, (self.ld, k_pad), (self.local, 1),
-            self.raw, n_, fs, rs, b0, bw, by, bx,
-            np.float32(lay.scale), self.shift, self.extra, n_extra, n_pix, ld, self.x,
+            b["raw"], n_, fs, rs, b0, bw, by, bx,
+            np.float32(lay.scale), b["shift"], b["extra"], n_extra, n_pix, ld, b["x"],
         )
 
 
-class OpenCLAccumulator:
-    """Co-moment accumulator on an OpenCL device."""
+class OpenCLAccumulator(OpenCLProcessing):
+    """Co-moment accumulator on an OpenCL device, on the runtime's queue (shared with its
+    detectors and product kernel). Declared buffers: the bands of ``M`` (``band<i>``, listed
+    in :attr:`bands` as ``(first row, rows, buffer)``); :meth:`release` frees them and the
+    detectors' buffers."""
 
     name = "opencl"
 
     def __init__(self, rt: Runtime, layout_a: DetectorLayout, layout_b: DetectorLayout,
                  dtype_a: np.dtype, dtype_b: np.dtype, max_frames: int,
                  band_bytes: int = DEFAULT_BAND_BYTES) -> None:
-        import pyopencl as cl
-
-        self.rt = rt
+        super().__init__(rt, queue=rt.queue)
         self.k_max = _round_up(max_frames + N_EXTRA, K_STEP)
         self.a = _Detector(rt, layout_a, dtype_a, max_frames, self.k_max)
         self.b = _Detector(rt, layout_b, dtype_b, max_frames, self.k_max)
         self.p_a, self.p_b = layout_a.n_pix, layout_b.n_pix
         self.band_rows = band_rows(self.a.ld, self.b.ld, band_bytes, rt)
         self.bands: list[tuple[int, int, object]] = []
-        q = rt.queue
-        zero = rt.kernel(KERNELS, "zero_floats")
-        local = rt.local_size("zero_floats", zero, 64)
+        zero = self.kernel(KERNELS, "zero_floats")
+        local = self.local_size("zero_floats", zero, 64)
         for r0 in range(0, self.a.ld, self.band_rows):
             rows = min(self.band_rows, self.a.ld - r0)
             n = rows * self.b.ld
-            buf = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE, size=4 * n)
-            zero(q, (_round_up(n, local),), (local,), np.uint64(n), buf)
+            buf = self.allocate(f"band{len(self.bands)}", 4 * n)
+            self.run("zero_floats", zero, (_round_up(n, local),), (local,), np.uint64(n), buf)
             self.bands.append((r0, rows, buf))
-        q.finish()
+        self.wait()
         self.product = ProductKernel(rt)
-        self._events: list = []
-        self.product_seconds = 0.0
+
+    @property
+    def product_seconds(self) -> float:
+        """Device seconds of the product kernels settled so far (profiled on the runtime's
+        queue)."""
+        return self.product.kernel_seconds()
 
     @staticmethod
     def device_bytes(layout_a: DetectorLayout, layout_b: DetectorLayout, itemsize_a: int,
@@ -194,80 +212,58 @@ class OpenCLAccumulator:
 
     def add(self, chunk_a: np.ndarray, chunk_b: np.ndarray, t: ChunkTerms) -> None:
         """Upload one chunk of storage frames and accumulate its product."""
-        import pyopencl as cl
-
-        q = self.rt.queue
         k_pad = _round_up(t.n + N_EXTRA, K_STEP)
-        try:
-            self.a.upload(q, chunk_a, t.shift_a, t.extra_a, t.n, k_pad)
-            self.b.upload(q, chunk_b, t.shift_b, t.extra_b, t.n, k_pad)
+        with self.device_errors("correlation kernels failed", out_of_memory=False):
+            self.a.upload(self.queue, chunk_a, t.shift_a, t.extra_a, t.n, k_pad)
+            self.b.upload(self.queue, chunk_b, t.shift_b, t.extra_b, t.n, k_pad)
             for r0, rows, buf in self.bands:
-                self._events.append(self.product(k_pad, self.a.x, self.a.ld, r0, rows, self.b.x,
-                                                 self.b.ld, buf))
-        except cl.Error as exc:
-            raise DeviceError(f"correlation kernels failed on {self.rt.describe()}: {exc}") from exc
-        self._settle(keep=len(self.bands) * 2)
-
-    def _settle(self, keep: int = 0) -> None:
-        """Add the profiled time of finished product kernels (leaves the newest ``keep``)."""
-        done, self._events = self._events[: len(self._events) - keep], self._events[
-            len(self._events) - keep :]
-        for ev in done:
-            ev.wait()
-            self.product_seconds += (ev.profile.end - ev.profile.start) * 1e-9
+                self.product(k_pad, self.a.x, self.a.ld, r0, rows, self.b.x, self.b.ld, buf)
+        self.product.settle(keep=len(self.bands) * 2)
 
     def comoment(self, *, copy: bool) -> np.ndarray:
         """Read ``M`` [P_A, P_B] back; ``copy=False`` frees each device band once it is read."""
-        import pyopencl as cl
-
-        q = self.rt.queue
-        self._settle()
+        self.product.settle()
         out = np.empty((self.p_a, self.p_b), dtype=np.float32)
         bands = self.bands
         for idx, (r0, rows, buf) in enumerate(bands):
             n_rows = min(rows, self.p_a - r0)
             if n_rows > 0:
-                cl.enqueue_copy(
-                    q, out[r0 : r0 + n_rows], buf,
-                    buffer_origin=(0, 0), host_origin=(0, 0), region=(4 * self.p_b, n_rows),
-                    buffer_pitches=(4 * self.b.ld,), host_pitches=(4 * self.p_b,),
-                    is_blocking=True,
-                )
+                self.read(out[r0 : r0 + n_rows], buf,
+                          buffer_origin=(0, 0), host_origin=(0, 0), region=(4 * self.p_b, n_rows),
+                          buffer_pitches=(4 * self.b.ld,), host_pitches=(4 * self.p_b,))
             if not copy:
-                buf.release()
+                self.free(f"band{idx}")
                 bands[idx] = (r0, rows, None)
         if not copy:
             self.release()
         return out
 
     def release(self) -> None:
-        for _, _, buf in self.bands:
-            if buf is not None:
-                buf.release()
+        """Free the bands of ``M`` and the detectors' buffers (the product times stay)."""
         self.bands = []
-        for det in (self.a, self.b):
-            for name in ("raw", "x", "shift", "extra"):
-                buf = getattr(det, name, None)
-                if buf is not None:
-                    buf.release()
-                    setattr(det, name, None)
+        for part in (self.a, self.b, self.product):
+            part.close()
+        self.close()
 
 
-class ProductKernel:
+class ProductKernel(OpenCLProcessing):
     """``M[band] += XA[:, a_col0 : a_col0 + rows]^T XB``: the tiled local-memory kernel on GPUs
-    and other accelerators, the vector kernel on CPU devices (see ``kernels/correlate.cl``)."""
+    and other accelerators, the vector kernel on CPU devices (see ``kernels/correlate.cl``).
+    Enqueued on ``rt``'s queue; its runs are profiled when that queue profiles
+    (:meth:`~cpi_cl.opencl.processing.OpenCLProcessing.kernel_seconds`)."""
 
     def __init__(self, rt: Runtime, variant: str | None = None) -> None:
-        self.rt = rt
+        super().__init__(rt, queue=rt.queue, profile=True)
         self.variant = variant or ("vec" if rt.is_cpu else "tiled")
         if self.variant == "tiled":
-            self.kernel, self.shape = tiled_product_kernel(rt)
+            self.compiled, self.shape = tiled_product_kernel(self)
         elif self.variant == "vec":
-            self.kernel = rt.kernel(KERNELS, "accumulate_products_vec", rt.alignment_options())
-            lim = rt.kernel_limits(self.kernel)
+            self.compiled = self.kernel(KERNELS, "accumulate_products_vec",
+                                        self.alignment_options())
+            lim = self.kernel_limits(self.compiled)
             self.limit = lim["work_group_size"]
-            rt.record("accumulate_products_vec", [min(16, self.limit), 1], lim,
-                      note="largest of 16/8/4/2/1 dividing ldm / 16 per call")
+            self.record_work_size("accumulate_products_vec", [min(16, self.limit), 1], lim,
+                                  note="largest of 16/8/4/2/1 dividing ldm / 16 per call")
         else:
             raise ValueError(f"variant must be 'tiled' or 'vec', got {variant!r}")
 
@@ -275,50 +271,26 @@ class ProductKernel:
         """Enqueue on ``rows`` (multiple of 64) rows; ``lda``, ``ldb`` multiples of 64."""
         k, la_, a0, lb_ = product_args(k_pad, lda, a_col0, ldb)
         args = (k, la_, a0, xa, lb_, xb, lb_, m)
+        name = self.compiled.function_name
         if self.variant == "tiled":
-            return self.kernel(self.rt.queue, (ldb // 4, rows // 4), self.shape, *args)
+            return self.run(name, self.compiled, (ldb // 4, rows // 4), self.shape, *args)
         g0 = ldb // 16
         local0 = next(v for v in (16, 8, 4, 2, 1) if g0 % v == 0 and v <= self.limit)
-        return self.kernel(self.rt.queue, (g0, rows // VEC_ROWS), (local0, 1), *args)
+        return self.run(name, self.compiled, (g0, rows // VEC_ROWS), (local0, 1), *args)
 
 
-def tiled_product_kernel(rt: Runtime):
+def tiled_product_kernel(p: OpenCLProcessing):
     """``(kernel, (LX, LY))``: the tiled product compiled for the largest work-group shape of
-    :data:`TILED_SHAPES` that the compiled kernel can run on ``rt``'s device (its work-group
+    :data:`TILED_SHAPES` that the compiled kernel can run on ``p``'s device (its work-group
     limit, the work-item limits per dimension, local memory); chosen once per runtime."""
-    done = rt.work_sizes.get("accumulate_products")
+    done = p.runtime.work_sizes.get("accumulate_products")
     if done is not None:
         lx, ly = done["local"]
-        return rt.kernel(KERNELS, "accumulate_products", (f"-DLX={lx}", f"-DLY={ly}")), (lx, ly)
-    knl, shape, _ = largest_work_group(rt, KERNELS, "accumulate_products", TILED_SHAPES,
-                                       lambda lx, ly: (f"-DLX={lx}", f"-DLY={ly}"),
-                                       "the tiled correlation product")
+        return p.kernel(KERNELS, "accumulate_products", (f"-DLX={lx}", f"-DLY={ly}")), (lx, ly)
+    knl, shape, _ = p.work_group_2d(KERNELS, "accumulate_products", TILED_SHAPES,
+                                    lambda lx, ly: (f"-DLX={lx}", f"-DLY={ly}"),
+                                    "the tiled correlation product")
     return knl, shape
-
-
-def largest_work_group(rt: Runtime, source: str, name: str, shapes: Sequence[tuple[int, int]],
-                       options: Callable[[int, int], tuple[str, ...]], what: str
-                       ) -> tuple[object, tuple[int, int], tuple[str, ...]]:
-    """``(kernel, (LX, LY), options)``: kernel ``name`` of ``source`` built with
-    ``options(LX, LY)`` (a tuple of build options) for the first work-group shape of ``shapes``
-    (``(LX, LY)`` pairs, largest first) that ``rt``'s device runs: within its work-group limit and
-    its work-item limits per dimension, and within the compiled kernel's work-group size and
-    local memory. The choice (and the shapes rejected) is recorded on ``rt``; none fits:
-    :class:`~cpi_cl.errors.DeviceError` naming ``what``."""
-    dev_limit = int(rt.device.max_work_group_size)
-    items = [int(v) for v in rt.device.max_work_item_sizes]
-    tried = []
-    for lx, ly in shapes:
-        if lx * ly > dev_limit or lx > items[0] or ly > items[1]:
-            continue
-        opts = options(lx, ly)
-        knl = rt.kernel(source, name, opts)
-        lim = rt.kernel_limits(knl)
-        if lx * ly <= lim["work_group_size"] and lim["local_mem_bytes"] <= lim["local_mem_size"]:
-            rt.record(name, [lx, ly], lim, options=list(opts), rejected=tried)
-            return knl, (lx, ly), opts
-        tried.append([lx, ly])
-    raise DeviceError(f"no work-group shape of {what} runs on {rt.describe()} (tried {tried})")
 
 
 VEC_ROWS = 8
@@ -330,7 +302,7 @@ def work_sizes(rt: Runtime) -> dict:
     knl = rt.kernel(KERNELS, "prepare_frames", build_options(np.dtype(np.uint16), False))
     rt.local_size("prepare_frames", knl, PREP_LOCAL)
     product = ProductKernel(rt)
-    names = ("prepare_frames", product.kernel.function_name)
+    names = ("prepare_frames", product.compiled.function_name)
     return {k: v for k, v in rt.work_sizes.items() if k in names}
 
 
@@ -354,28 +326,20 @@ PATHS = ("auto", "numpy", "opencl", "measure", "popcount")
 
 
 def _gemm_opencl_seconds(rt: Runtime, pa: int, pb: int, k: int, repeats: int = 2) -> float:
-    import pyopencl as cl
-
     lda, ldb, k = _round_up(pa, TILE), _round_up(pb, TILE), _round_up(k, K_STEP)
     rng = np.random.default_rng(0)
-    mf = cl.mem_flags
-    xa = cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                   hostbuf=rng.standard_normal((k, lda), dtype=np.float32))
-    xb = cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                   hostbuf=rng.standard_normal((k, ldb), dtype=np.float32))
-    m = cl.Buffer(rt.context, mf.READ_WRITE, size=4 * lda * ldb)
-    product = ProductKernel(rt)
-    times = []
-    for _ in range(repeats + 1):  # the first run also pays for the build: not counted
-        rt.queue.finish()
-        t0 = time.perf_counter()
-        product(k, xa, lda, 0, lda, xb, ldb, m)
-        rt.queue.finish()
-        times.append(time.perf_counter() - t0)
-    best = min(times[1:])
-    for b in (xa, xb, m):
-        b.release()
-    return best
+    with ProductKernel(rt) as product:
+        xa = product.upload("xa", rng.standard_normal((k, lda), dtype=np.float32))
+        xb = product.upload("xb", rng.standard_normal((k, ldb), dtype=np.float32))
+        m = product.allocate("m", 4 * lda * ldb)
+        times = []
+        for _ in range(repeats + 1):  # the first run also pays for the build: not counted
+            product.wait()
+            t0 = time.perf_counter()
+            product(k, xa, lda, 0, lda, xb, ldb, m)
+            product.wait()
+            times.append(time.perf_counter() - t0)
+    return min(times[1:])
 
 
 def gemm_numpy_seconds(pa: int, pb: int, k: int, repeats: int = 2) -> float:

@@ -36,7 +36,7 @@ import os
 import zipfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -141,8 +141,7 @@ def correlate_range(source_a: FrameSource, source_b: FrameSource | None,
             "seconds": round(corr.seconds, 4)}
     if bucket_layouts is not None:
         meta["bucket_layouts"] = [lay.describe() for lay in bucket_layouts]
-    return PartialMoments(start, stop, corr.state, m, np.concatenate(corr._sums_a),
-                          np.concatenate(corr._sums_b), meta)
+    return PartialMoments(start, stop, corr.state, m, *corr.frame_sums(), meta)
 
 
 def save_partial(path: str | os.PathLike, p: PartialMoments) -> Path:
@@ -284,7 +283,7 @@ def finalize_partial(p: PartialMoments, layout_a: DetectorLayout, layout_b: Dete
         calibration=dict(meta.get("calibration") or {}),
         stats={"frame_ranges": "merged partial moments"},
         g2_undefined=fin.undefined,
-        created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        created=datetime.now(UTC).isoformat(timespec="seconds"),
         differential=bool(differential),
         buckets=buckets,
     )

@@ -6,6 +6,7 @@ the other's module to build its result."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 
 import numpy as np
 
@@ -136,12 +137,11 @@ def correlator_result(corr, gamma: np.ndarray, n: int, mean_a: np.ndarray, mean_
                       fin, stats: dict, buckets: dict) -> CorrelationResult:
     """The :class:`CorrelationResult` of a finished correlator ``corr`` (float or popcount:
     ``la``/``lb`` layouts, ``quantity``, ``kappa``, ``path``, ``path_reason``, ``device``,
-    ``calibration``, ``differential`` and its per-frame sums ``_sums_a``/``_sums_b``): ``gamma``
+    ``calibration``, ``differential`` and its per-frame sums ``frame_sums()``): ``gamma``
     in the module's axis order, ``mean_*`` flat per-pixel means, ``fin`` the finalisation's
     pseudo-ghost images and g2-undefined count."""
-    from datetime import datetime, timezone
-
     la, lb = corr.la, corr.lb
+    sums_a, sums_b = corr.frame_sums()
     return CorrelationResult(
         gamma=gamma,
         quantity=corr.quantity,
@@ -151,8 +151,8 @@ def correlator_result(corr, gamma: np.ndarray, n: int, mean_a: np.ndarray, mean_
         mean_b=mean_b.reshape(lb.shape).copy(),
         pseudo_ghost_a=fin.ghost_a.reshape(la.shape),
         pseudo_ghost_b=fin.ghost_b.reshape(lb.shape),
-        frame_sums_a=np.concatenate(corr._sums_a).astype(np.float64),
-        frame_sums_b=np.concatenate(corr._sums_b).astype(np.float64),
+        frame_sums_a=sums_a.astype(np.float64),
+        frame_sums_b=sums_b.astype(np.float64),
         layout_a=la.describe(),
         layout_b=lb.describe(),
         pitch_a=la.pitch,
@@ -163,7 +163,7 @@ def correlator_result(corr, gamma: np.ndarray, n: int, mean_a: np.ndarray, mean_
         calibration=corr.calibration,
         stats=stats,
         g2_undefined=fin.undefined,
-        created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        created=datetime.now(UTC).isoformat(timespec="seconds"),
         differential=corr.differential,
         buckets=buckets,
     )

@@ -22,8 +22,9 @@ from cpi_cl.system.memory import peak_rss
 
 class ArrayUpdates:
     """Mixin: :meth:`update` for a correlator that has the layouts ``la``, ``lb``, the storage
-    dtypes ``dtype_a``, ``dtype_b``, ``chunk_frames``, ``_closed`` and
-    ``add_chunk(chunk_a, chunk_b)`` (at most ``chunk_frames`` frames, not re-validated)."""
+    dtypes ``dtype_a``, ``dtype_b``, ``chunk_frames``, ``_closed``, the per-frame sums of each
+    chunk in ``_sums_a``, ``_sums_b`` and ``add_chunk(chunk_a, chunk_b)`` (at most
+    ``chunk_frames`` frames, not re-validated); :meth:`frame_sums` reads them."""
 
     la: DetectorLayout
     lb: DetectorLayout
@@ -31,9 +32,16 @@ class ArrayUpdates:
     dtype_b: np.dtype
     chunk_frames: int
     _closed: bool
+    _sums_a: list[np.ndarray]
+    _sums_b: list[np.ndarray]
 
     def add_chunk(self, chunk_a: np.ndarray, chunk_b: np.ndarray) -> None:  # pragma: no cover
         raise NotImplementedError
+
+    def frame_sums(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(D_A, D_B)``: each frame's sum over the detector's binned ROI (its ``scale``
+        applied), one value per frame added so far, in order."""
+        return np.concatenate(self._sums_a), np.concatenate(self._sums_b)
 
     def update(self, frames_a, frames_b=None) -> None:
         """Add frames (storage layout, full sensor: ``[n, (h,) w]``); ``frames_b=None``: both

@@ -25,7 +25,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -361,7 +361,7 @@ def correlate_tiled(
                     device=first.device, calibration=calibration,
                     inputs=_inputs(source_a, sb, same, digests, n), stats=stats,
                     g2_undefined=undefined,
-                    created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                    created=datetime.now(UTC).isoformat(timespec="seconds"),
                     differential=bool(differential), buckets=buckets, unit=unit)
                 write_h5_metadata(f, g, result)
         ok = True

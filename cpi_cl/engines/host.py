@@ -9,7 +9,7 @@ Gamma's x pixel pairs are cut into column blocks of a few ``xa`` (:data:`BLOCK_C
 wide). Each worker thread takes one block at a time: it copies the block of the current slab of
 Gamma (axis 0) into ``X[(ya, yb), (xa, xb)]`` (the aperture cut applied in the same copy),
 contracts the y pairs of every plane at once with one float32 CSR product ``H = W_y X`` (rows in
-the OpenCL engine's :func:`~cpi_cl.engines.opencl.execution_order`, so that rows reading the same
+the OpenCL engine's :func:`~cpi_cl.engines.csr.execution_order`, so that rows reading the same
 pixel pairs run one after the other), and adds that block's share of the x contraction of every
 plane to its own images. Blocks share nothing, so the threads never wait for each other; SciPy's
 sparse products and NumPy's copies release the GIL. Gamma is read once, in order, slab by slab
@@ -33,21 +33,23 @@ import numpy as np
 import scipy.sparse as sp
 
 from cpi_cl.engines.budget import MemoryPlan, default_memory_budget
-from cpi_cl.engines.opencl import (
+from cpi_cl.engines.csr import execution_order
+from cpi_cl.engines.partial import Stage1Partial, slab_rows
+from cpi_cl.engines.prepared import (
     UPLOAD_PIECE_BYTES,
-    OpenCLOperator,
-    _Geometry,
-    _Reader,
-    _releaser,
-    execution_order,
+    Geometry,
+    SlabOperator,
+    SlabReader,
+    geometry_key,
+    page_releaser,
     settled_digest,
     slab_bounds,
+    touched_slabs,
 )
-from cpi_cl.engines.partial import Stage1Partial, slab_rows
 from cpi_cl.files.dataset import Dataset
 from cpi_cl.model.optics import RefocusPlan
 from cpi_cl.model.planes import PlaneLayout, aperture_coordinate_sq, aperture_mask, plan_layouts
-from cpi_cl.model.sampling import AxisWeights, cached_axis_weights, grid_key
+from cpi_cl.model.sampling import AxisWeights, cached_axis_weights
 from cpi_cl.system.pages import release_pages
 
 try:  # the kernel behind ``csr @ dense``, called directly: it adds into a buffer we keep
@@ -151,13 +153,8 @@ class HostEngine:
         <cpi_cl.engines.opencl.OpenCLEngine.prepare>`), so a live loop builds it once."""
         if layouts is None:
             layouts = plan_layouts(ds, plan)
-        geom = _Geometry(ds)
-        m = plan.interpolation
-        lays = tuple(
-            (grid_key(lay.gx, geom.axis_a("x"), geom.axis_b("x"), m),
-             None if lay.gy is None else grid_key(lay.gy, geom.axis_a("y"), geom.axis_b("y"), m))
-            for lay in layouts)
-        key = (geom.key(), m, plan.correction, repr(plan.aperture), lays,
+        geom = Geometry(ds)
+        key = (*geometry_key(geom, plan, layouts),
                memory_budget if memory_budget is not None else self.memory_budget,
                self.slab_rows, self.block_columns)
         if self._last is not None and self._last[0] == key:
@@ -182,7 +179,11 @@ class HostEngine:
             self._executor.shutdown(wait=True)
             self._executor = None
 
-    def _scratch(self, role: str, n: int) -> np.ndarray:
+    def close(self) -> None:
+        """:meth:`release`, by the name every engine has (the OpenCL engine's close)."""
+        self.release()
+
+    def scratch(self, role: str, n: int) -> np.ndarray:
         """A flat float32 buffer of at least ``n`` elements kept between calls: a repeat refocus
         skips the first-touch page faults of a fresh allocation (seconds per GB in a VM)."""
         with self._lock:
@@ -192,7 +193,7 @@ class HostEngine:
                 buf = self._pool[role] = np.empty(max(int(n), 1), np.float32)
         return buf[:n]
 
-    def _run(self, fn: Callable[[int], None], n_workers: int) -> None:
+    def run_workers(self, fn: Callable[[int], None], n_workers: int) -> None:
         """``fn(worker)`` for ``worker`` in ``range(n_workers)`` on the engine's threads; the
         first exception is raised once all have returned."""
         if n_workers <= 1:
@@ -207,20 +208,12 @@ class HostEngine:
                 raise exc
 
 
-class HostOperator:
+class HostOperator(SlabOperator):
     """A host refocus built once from geometry (:meth:`HostEngine.prepare`), applied to any
     Gamma of its shape (:meth:`apply`), or slab by slab (:meth:`partial`, :meth:`finish`).
     :attr:`memory` is the memory plan; Gamma is always read once, in order."""
 
-    # the OpenCL operator's geometry-only helpers, shared rather than copied
-    _plan_slabs = OpenCLOperator._plan_slabs
-    _touched = OpenCLOperator._touched
-    _check_gamma = OpenCLOperator._check_gamma
-    _correct = OpenCLOperator._correct
-    _masked_2d = OpenCLOperator._masked_2d
-    finish = OpenCLOperator.finish
-
-    def __init__(self, engine: HostEngine, geom: _Geometry, plan: RefocusPlan,
+    def __init__(self, engine: HostEngine, geom: Geometry, plan: RefocusPlan,
                  layouts: list[PlaneLayout], budget: int, budget_source: str) -> None:
         self.engine, self.geom, self.plan = engine, geom, plan
         self.layouts = list(layouts)
@@ -244,7 +237,7 @@ class HostOperator:
         else:
             self._prepare_2d(budget, budget_source)
         self.slabs = slab_bounds(self.shape[0], self.memory.slab_rows)
-        touched = self._touched(self.w["y" if self.four_d else "x"], [list(range(len(
+        touched = touched_slabs(self.w["y" if self.four_d else "x"], [list(range(len(
             self.layouts)))], self.memory.slab_rows, len(self.slabs))
         self.slab_used = touched(0)
 
@@ -327,8 +320,8 @@ class HostOperator:
         blocks = iter(range(len(self.blocks)))
         lock = threading.Lock()
         failed = threading.Event()
-        x_buf = [eng._scratch(f"x{w}", n * nyb * self.block_cols) for w in range(len(acc))]
-        h_buf = [eng._scratch(f"h{w}", self.n_rows * self.block_cols) for w in range(len(acc))]
+        x_buf = [eng.scratch(f"x{w}", n * nyb * self.block_cols) for w in range(len(acc))]
+        h_buf = [eng.scratch(f"h{w}", self.n_rows * self.block_cols) for w in range(len(acc))]
 
         def work(w: int) -> None:
             try:
@@ -357,7 +350,7 @@ class HostOperator:
                 failed.set()
                 raise
 
-        eng._run(work, len(acc))
+        eng.run_workers(work, len(acc))
 
     def _new_acc(self) -> list[list[np.ndarray]]:
         workers = min(self.engine.threads, len(self.blocks))
@@ -388,8 +381,8 @@ class HostOperator:
             yield 0, self._read_whole(gamma, hasher)
             return
         order = [s for s in range(len(self.slabs)) if hasher is not None or self.slab_used[s]]
-        release = _releaser(gamma)
-        reader = _Reader(gamma, order, self.slabs, hasher)
+        release = page_releaser(gamma)
+        reader = SlabReader(gamma, order, self.slabs, hasher)
         try:
             for s in order:
                 raw = reader.get(s)
@@ -425,9 +418,9 @@ class HostOperator:
         c0 = self.geom.chunk0
         step = -(-step // c0) * c0 if c0 > 1 else step
         bounds = slab_bounds(n0, step)
-        whole = self.engine._scratch("gamma", n0 * row).reshape(self.shape)
-        release = _releaser(gamma)
-        reader = _Reader(gamma, list(range(len(bounds))), bounds, hasher)
+        whole = self.engine.scratch("gamma", n0 * row).reshape(self.shape)
+        release = page_releaser(gamma)
+        reader = SlabReader(gamma, list(range(len(bounds))), bounds, hasher)
         try:
             for s, (a0, a1) in enumerate(bounds):
                 piece = reader.get(s)
@@ -481,7 +474,7 @@ class HostOperator:
                 h_t = cum[thr]  # [(xa, xb), y]
                 out[p] = (_csr([ox], nxb, nxa * nxb, np.float64) @ h_t).T
 
-        self.engine._run(work, min(self.engine.threads, len(wy)))
+        self.engine.run_workers(work, min(self.engine.threads, len(wy)))
         return out
 
     # -- apply -----------------------------------------------------------------------------------

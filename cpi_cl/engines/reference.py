@@ -57,6 +57,13 @@ def _refocus_4d(g: np.ndarray, ds: Dataset, gx: AxisGrid, gy: AxisGrid, method: 
     return image
 
 
+def _refocus_plane(g: np.ndarray, ds: Dataset, lay: PlaneLayout, method: str) -> np.ndarray:
+    """The uncorrected float64 image of one plane (``[y, x]``, or ``[x]`` for a 2D Gamma)."""
+    if lay.gy is None:
+        return _refocus_2d(g, ds, lay.gx, method)
+    return _refocus_4d(g, ds, lay.gx, lay.gy, method)
+
+
 class ReferenceOperator:
     """The reference refocus of one geometry (:meth:`ReferenceEngine.prepare`): float64, Gamma
     read whole (``np.asarray(gamma[0:n])``); slabs and partials as the OpenCL operator's."""
@@ -79,13 +86,12 @@ class ReferenceOperator:
         return g if self.plan.aperture is None else g * self._characteristic()
 
     def _raw(self, g: np.ndarray, lay: PlaneLayout) -> np.ndarray:
-        return ReferenceEngine._one(g, self.ds, lay, self.plan.interpolation)
+        return _refocus_plane(g, self.ds, lay, self.plan.interpolation)
 
     def _corrected(self, image: np.ndarray, lay: PlaneLayout) -> np.ndarray:
         if not self.plan.correction:
             return image
-        divisor = ReferenceEngine._one(self._characteristic(), self.ds, lay,
-                                       self.plan.interpolation)
+        divisor = _refocus_plane(self._characteristic(), self.ds, lay, self.plan.interpolation)
         return image / np.maximum(divisor, 1.0)
 
     def apply(self, gamma, progress: Callable[[int], None] | None = None, *,
@@ -132,6 +138,9 @@ class ReferenceEngine:
     def device_description(self) -> str:
         return "NumPy float64 (host)"
 
+    def close(self) -> None:
+        """Nothing to free (every engine has a close)."""
+
     def prepare(self, ds: Dataset, plan: RefocusPlan, layouts: list[PlaneLayout] | None = None,
                 *, memory_budget: int | None = None) -> ReferenceOperator:
         """The reference operator (Gamma must fit in RAM: ``memory_budget`` is not used)."""
@@ -147,8 +156,3 @@ class ReferenceEngine:
     ) -> list[np.ndarray]:
         return self.prepare(ds, plan, layouts).apply(ds.gamma, progress)
 
-    @staticmethod
-    def _one(g: np.ndarray, ds: Dataset, lay: PlaneLayout, method: str) -> np.ndarray:
-        if lay.gy is None:
-            return _refocus_2d(g, ds, lay.gx, method)
-        return _refocus_4d(g, ds, lay.gx, lay.gy, method)

@@ -30,9 +30,11 @@ from the ``intel-opencl-rt`` wheel (whose own ``.icd`` names a placeholder path)
 kernel, the tiled correlation product, separate device memory): how the GPU host path is tested
 on the CPU implementations of CI.
 
-Programs are compiled once per (context, kernel file, options) and cached for the life of the
-process; kernels are retrieved once per program (``cl.Kernel``), never through ``prg.name`` per
-call. Local work sizes come from the kernel's own ``CL_KERNEL_WORK_GROUP_SIZE`` (what the device
+Programs are compiled once per (context, source text, options) and cached for the life of the
+process (a kernel file of ``kernels/``, or OpenCL C given as ``text``); kernels are retrieved
+once per program (``cl.Kernel``), never through ``prg.name`` per call. Library code runs
+kernels through :class:`cpi_cl.opencl.processing.OpenCLProcessing`, which asks a runtime for
+them. Local work sizes come from the kernel's own ``CL_KERNEL_WORK_GROUP_SIZE`` (what the device
 can run for that compiled kernel, e.g. 32 on Mesa's llvmpipe, 64-128 for register-heavy kernels
 on mobile GPUs), never from constants; each choice is recorded in :attr:`Runtime.work_sizes`.
 """
@@ -201,12 +203,16 @@ class Runtime:
             return "gpu (forced by CPI_CL_FORCE_GPU_PATH)"
         return "cpu" if self.is_cpu else "gpu"
 
-    def program(self, source_name: str, options: tuple[str, ...] = ()):
-        """Build (once) and return the program for ``source_name`` with ``options``."""
+    def program(self, source_name: str, options: tuple[str, ...] = (), *,
+                text: str | None = None):
+        """Build (once per context, source text and options) and return the program of the
+        kernel file ``source_name``, or of the OpenCL C ``text`` (``source_name`` then only
+        names it in messages)."""
         import pyopencl as cl
 
-        source = kernel_source(source_name)
-        key = (self.context.int_ptr, hashlib.sha256(source.encode()).hexdigest(), options)
+        source = kernel_source(source_name) if text is None else text
+        key = (self.context.int_ptr, hashlib.sha256(source.encode()).hexdigest(),
+               tuple(options))
         with _LOCK:
             prg = _PROGRAMS.get(key)
             if prg is None:
@@ -221,14 +227,21 @@ class Runtime:
                 _PROGRAMS[key] = prg
         return prg
 
-    def kernel(self, source_name: str, name: str, options: tuple[str, ...] = ()):
-        """The kernel ``name`` of a cached program (one ``cl.Kernel`` object per program)."""
+    def kernel(self, source_name: str, name: str, options: tuple[str, ...] = (), *,
+               text: str | None = None):
+        """The kernel ``name`` of a cached program (one ``cl.Kernel`` object per program);
+        ``text`` as for :meth:`program`."""
         import pyopencl as cl
 
+        options = tuple(options)
         key = (source_name, name, options)
+        if text is not None:
+            key += (hashlib.sha256(text.encode()).hexdigest(),)
         k = self.kernels.get(key)
         if k is None:
-            k = cl.Kernel(self.program(source_name, options), name)
+            prg = (self.program(source_name, options) if text is None
+                   else self.program(source_name, options, text=text))
+            k = cl.Kernel(prg, name)
             self.kernels[key] = k
         return k
 
