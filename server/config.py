@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+from cpi_cl.files.isolated import ValidatorLimits
 
 GiB = 1 << 30
 
@@ -39,6 +42,10 @@ class Settings:
     #: bytes of host memory all live acquisitions may hold together (None: memory_budget, else
     #: 75 % of the memory available when the server starts); each holds ~5 copies of its Gamma
     live_memory_bytes: int | None = None
+    #: what the child process that first parses an uploaded HDF5/TIFF/Zarr file may use:
+    #: bytes of address space, and seconds of CPU time (twice that of wall-clock time)
+    validator_memory_bytes: int = 2 * GiB
+    validator_seconds: float = 60.0
     shared_root: Path | None = None
     max_upload_bytes: int = 64 * GiB
     max_dataset_bytes: int = 64 * GiB  #: uncompressed bytes of one dataset's primary array
@@ -60,6 +67,12 @@ class Settings:
     public_url: str | None = None  #: absolute links start with it (else the local address)
     trusted_proxies: str = ""  #: comma-separated peers whose X-Forwarded-Proto/-Host count
     metrics_public: bool = False  #: /metrics without a token
+
+    @property
+    def validator_limits(self) -> ValidatorLimits:
+        return ValidatorLimits(memory_bytes=self.validator_memory_bytes,
+                               cpu_seconds=max(1, math.ceil(self.validator_seconds)),
+                               wall_seconds=2 * self.validator_seconds)
 
     @property
     def db_path(self) -> Path:

@@ -12,7 +12,8 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from cpi_cl.errors import DatasetError
-from cpi_cl.files.dataset_files import check_metadata, extension, inspect, kind_of
+from cpi_cl.files.dataset_files import check_metadata, extension, kind_of
+from cpi_cl.files.isolated import inspect_isolated
 
 from .auth import Caller
 from .problems import Problem, not_found
@@ -138,8 +139,8 @@ def register_shared(body: SharedDataset, request: Request,
     try:
         ext = extension(path.name)
         kind = kind_of(ext, meta)
-        info = inspect(path, ext, kind, check_metadata(ext, kind, meta),
-                       max_data_bytes=s.max_dataset_bytes)
+        info = inspect_isolated(path, ext, kind, check_metadata(ext, kind, meta),
+                                max_data_bytes=s.max_dataset_bytes, limits=s.validator_limits)
     except DatasetError as exc:
         raise Problem(422, "invalid-dataset", f"{body.path}: {exc}") from exc
     d = {"id": new_id(), "user": who.user, "kind": kind, "filename": path.name,

@@ -36,10 +36,10 @@ from cpi_cl.files.dataset_files import (
     check_metadata,
     display_name,
     extension,
-    inspect,
     kind_of,
     validated_bytes,
 )
+from cpi_cl.files.isolated import UnsafeFileError, inspect_isolated
 from cpi_cl.system import atomic
 from cpi_cl.system.hashing import sha256_file
 
@@ -500,9 +500,13 @@ def _validate(app, up: dict, src: Path, ext: str, extra: dict) -> dict:
     """The dataset's ``info``; whatever the reader raises rejects the upload with a 422: a
     hostile file must never become a 500 (nor an upload left half-closed for the next start)."""
     try:
-        info = inspect(src, ext, up["kind"], extra,
-                       max_data_bytes=app.state.settings.max_dataset_bytes)
+        info = inspect_isolated(src, ext, up["kind"], extra,
+                                max_data_bytes=app.state.settings.max_dataset_bytes,
+                                limits=app.state.settings.validator_limits)
     except Exception as exc:
+        if isinstance(exc, UnsafeFileError):
+            log.warning("upload refused: its parser did not finish safely", extra={
+                "upload": up["id"], "reason": str(exc)})
         if isinstance(exc, DatasetError):
             why = str(exc)
         else:  # a reader bug: the client learns the file was refused, the log says why

@@ -43,6 +43,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="host memory all live acquisitions may hold together (each holds about "
                    "5 copies of its float32 Gamma; default: --memory-budget, else 75%% of the "
                    "memory available at start)")
+    p.add_argument("--validator-memory", default=None, metavar="SIZE",
+                   help="address space of the child process that first parses an uploaded "
+                   "HDF5, TIFF or Zarr file (default 2G): a file whose parser needs more is "
+                   "refused")
+    p.add_argument("--validator-seconds", type=float, default=d.validator_seconds,
+                   help="CPU seconds that child may use (twice that of wall-clock time; "
+                   "default %(default)g)")
     p.add_argument("--max-dataset-bytes", type=int, default=d.max_dataset_bytes,
                    help="uncompressed bytes of one dataset's Gamma or frame stack (a small "
                    "compressed upload can declare a huge array; default %(default)s)")
@@ -110,7 +117,8 @@ def settings_from_args(args: argparse.Namespace):
         raise CPIError(f"--port must be 0-65535, got {args.port}")
     if args.workers is not None and args.workers < 0:
         raise CPIError("--workers must be >= 0")
-    for flag in ("header_timeout", "body_timeout", "keep_alive_timeout", "max_json_kib"):
+    for flag in ("header_timeout", "body_timeout", "keep_alive_timeout", "max_json_kib",
+                 "validator_seconds"):
         if not getattr(args, flag) > 0:
             raise CPIError(f"--{flag.replace('_', '-')} must be positive")
     if args.min_body_rate < 0:
@@ -129,6 +137,9 @@ def settings_from_args(args: argparse.Namespace):
         engine=args.engine,
         memory_budget=None if args.memory_budget is None else parse_size(args.memory_budget),
         live_memory_bytes=None if args.live_memory is None else parse_size(args.live_memory),
+        validator_memory_bytes=(Settings.validator_memory_bytes if args.validator_memory is None
+                                else parse_size(args.validator_memory)),
+        validator_seconds=args.validator_seconds,
         shared_root=None if args.shared_root is None else args.shared_root.resolve(),
         max_upload_bytes=int(args.max_upload_gib * GiB),
         max_dataset_bytes=args.max_dataset_bytes,
