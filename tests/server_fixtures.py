@@ -114,14 +114,16 @@ class Server:
 
 
 @contextlib.contextmanager
-def service_session(tmp_path_factory, name: str, user: str, *args: str, workers: int = 1):
-    """A module's server: a fresh data folder named ``name``, a token for ``user`` and
-    ``cpi-cl serve *args``; yields ``{"srv", "tok", "base"}`` and stops the server after."""
+def service_session(tmp_path_factory, name: str, user: str, *args: str, workers: int = 1,
+                    others: tuple[str, ...] = ()):
+    """A module's server: a fresh data folder named ``name``, tokens for ``user`` and the
+    ``others`` and ``cpi-cl serve *args``; yields ``{"srv", "tok", "tokens", "base"}`` (``tok``:
+    ``user``'s; ``tokens``: by user) and stops the server after."""
     base = tmp_path_factory.mktemp(name)
     data = base / "data"
-    tok = make_token(data, user)
+    tokens = {u: make_token(data, u) for u in (user, *others)}
     with Server(data, *args, workers=workers) as srv:
-        yield {"srv": srv, "tok": tok, "base": base}
+        yield {"srv": srv, "tok": tokens[user], "tokens": tokens, "base": base}
 
 
 def auth(token: str | None) -> dict[str, str]:

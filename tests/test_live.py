@@ -21,7 +21,7 @@ from cpi_cl.files.dataset import Dataset
 from cpi_cl.refocus import refocus_stack
 from cpi_cl.request.requests import build_plan
 from tests.helpers import rel_err, wait_until
-from tests.server_fixtures import MODEL, Server, auth, make_token
+from tests.server_fixtures import MODEL, Server, auth, make_token, service_session
 
 SHAPE_A, SHAPE_B = [8, 8], [6, 8]
 OCTET = {"Content-Type": "application/octet-stream"}
@@ -99,11 +99,8 @@ class SSEReader(threading.Thread):
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
     """One server for the module (no workers: jobs are only accepted), two users."""
-    root = tmp_path_factory.mktemp("live")
-    data = root / "data"
-    tokens = {u: make_token(data, u) for u in ("alice", "bob")}
-    with Server(data, workers=0) as srv:
-        yield srv, tokens
+    with service_session(tmp_path_factory, "live", "alice", workers=0, others=("bob",)) as s:
+        yield s["srv"], s["tokens"]
 
 
 def test_live_push_events_gamma_preview_finish(service, rng):

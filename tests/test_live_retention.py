@@ -12,17 +12,15 @@ import requests
 
 from cpi_cl.clients.live_client import LiveSession
 from tests.helpers import wait_until
-from tests.server_fixtures import Server, auth, make_token
+from tests.server_fixtures import auth, service_session
 from tests.test_live import frames, geometry
 
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    root = tmp_path_factory.mktemp("live-ret")
-    data = root / "data"
-    tokens = {u: make_token(data, u) for u in ("alice", "bob")}
-    with Server(data, workers=0) as srv:
-        yield srv, tokens
+    with service_session(tmp_path_factory, "live-ret", "alice", workers=0,
+                         others=("bob",)) as s:
+        yield s["srv"], s["tokens"]
 
 
 def test_preview_every_seconds(service, rng):

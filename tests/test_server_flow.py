@@ -15,7 +15,6 @@ from cpi_cl.clients.client import Client, file_sha256
 from cpi_cl.refocus import refocus_stack
 from cpi_cl.volumes.stack import load_stack_npz
 from tests.server_fixtures import (
-    Server,
     assert_same_stack,
     auth,
     cli,
@@ -23,6 +22,7 @@ from tests.server_fixtures import (
     expected_plan,
     inputs,
     make_token,
+    service_session,
     wait_until,
 )
 
@@ -31,11 +31,8 @@ Z = np.arange(189.0, 203.5, 1.0)
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    base = tmp_path_factory.mktemp("flow")
-    data = base / "data"
-    tokens = {u: make_token(data, u) for u in ("alice", "bob")}
-    with Server(data, workers=1) as srv:
-        yield {"srv": srv, "tokens": tokens, "base": base}
+    with service_session(tmp_path_factory, "flow", "alice", others=("bob",)) as s:
+        yield s
 
 
 @pytest.fixture(scope="module")
