@@ -97,3 +97,28 @@ def test_journal_replays_whole_records_only(tmp_path, rng):
     with pytest.raises(Exception, match="checkpoint"):
         Moments.restore(tmp_path, la, lb, np.uint16, 8, decoder)
     assert isinstance(back.halves[0].snapshot()[1], MomentState)
+
+
+def test_frames_collected_between_products_are_merged_whenever_read(rng, tmp_path):
+    """A half merges its frames once MERGE_FRAMES are collected, and every read (a snapshot,
+    a checkpoint) merges what is collected so far: Gamma after uneven blocks crossing that
+    threshold, read in the middle and checkpointed, equals the float64 definition."""
+    from cpi_cl.server.live.moments import MERGE_FRAMES
+
+    la, lb = layouts()
+    n = 2 * MERGE_FRAMES + 2 * 129 + 7  # each half crosses the threshold twice
+    a, b = blocks(rng, n)
+    m = Moments(la, lb, np.uint16, noise_block=8, path="numpy")
+    cuts = [0, 5, 300, 301, 1500, 1501, 2600, n]
+    for k0, k1 in zip(cuts, cuts[1:], strict=False):
+        m.add(a[k0:k1], b[k0:k1])
+        if k1 == 1501:  # read in the middle: what is collected is merged, nothing lost
+            fa, fb = a[:k1].reshape(k1, -1).astype(np.float64), b[:k1].reshape(k1, -1)
+            want = fa.T @ fb / k1 - np.outer(fa.mean(0), fb.mean(0))
+            assert rel_err(gamma_of(m), want) <= 1e-5
+            m.checkpoint(tmp_path)
+    assert m.n == n and sum(h.n for h in m.halves) == n
+    fa, fb = a.reshape(n, -1).astype(np.float64), b.reshape(n, -1).astype(np.float64)
+    want = fa.T @ fb / n - np.outer(fa.mean(0), fb.mean(0))
+    assert rel_err(gamma_of(m), want) <= 1e-5
+    m.close()

@@ -62,6 +62,11 @@ Decode = Callable[[bytes], tuple[np.ndarray, np.ndarray]]
 
 
 Counts = tuple[np.ndarray, np.ndarray, np.ndarray, int]  #: binary (C, S_A, S_B, n), int64
+#: frames a half collects before one product: a product of K frames reads and writes the whole
+#: co-moment once whatever K (1.7 GB at the CLM size), so a product per pushed block (a block's
+#: half: 128 frames) spent a fifth of the ingest on memory traffic; the journal holds the
+#: frames collected meanwhile, and every read of the moments merges them first
+MERGE_FRAMES = 1024
 
 
 class _Half:
@@ -74,27 +79,46 @@ class _Half:
         self.base = base
         self.binary = binary
         self.corr = None
+        #: frames added but not merged yet (:data:`MERGE_FRAMES`), in order
+        self._pending: list[tuple[np.ndarray, np.ndarray | None]] = []
+        self._pending_n = 0
 
     @property
     def n(self) -> int:
         base = 0 if self.base is None else (self.base[3] if self.binary else self.base[1].n)
-        return base + (0 if self.corr is None else self.corr.state.n)
+        return base + (0 if self.corr is None else self.corr.state.n) + self._pending_n
 
     def add(self, a: np.ndarray, b: np.ndarray | None) -> None:
-        """Frames of both detectors (``b=None``: both are ROIs of ``a``'s sensor)."""
+        """Frames of both detectors (``b=None``: both are ROIs of ``a``'s sensor); merged
+        once :data:`MERGE_FRAMES` (or the correlator's chunk) are collected, or when read."""
         if a.shape[0] == 0:
             return
-        if self.corr is None:
+        if self.corr is None:  # its memory plan refuses an acquisition that cannot fit, now
             if self.binary:
                 from cpi_cl.correlation.binary import BinaryCorrelator
 
                 self.corr = BinaryCorrelator(self.la, self.lb, np.uint8, np.uint8)
             else:
                 self.corr = Correlator(self.la, self.lb, self.dtype, self.dtype, path=self.path)
+        self._pending.append((a, b))
+        self._pending_n += a.shape[0]
+        if self._pending_n >= min(MERGE_FRAMES,
+                                  getattr(self.corr, "chunk_frames", None) or MERGE_FRAMES):
+            self.merge()
+
+    def merge(self) -> None:
+        """Merge the frames collected so far into the correlator."""
+        if not self._pending:
+            return
+        parts, self._pending, self._pending_n = self._pending, [], 0
+        a = parts[0][0] if len(parts) == 1 else np.concatenate([p[0] for p in parts])
+        b = None if parts[0][1] is None else (
+            parts[0][1] if len(parts) == 1 else np.concatenate([p[1] for p in parts]))
         self.corr.update(a, b)
 
     def counts(self) -> Counts:
         """Binary halves: exact int64 ``(C [P_A, P_B], S_A [P_A], S_B [P_B], n)`` (copies)."""
+        self.merge()
         pa, pb = self.la.n_pix, self.lb.n_pix
         if self.base is None:
             c, sa, sb, n = (np.zeros((pa, pb), np.int64), np.zeros(pa, np.int64),
@@ -122,6 +146,7 @@ class _Half:
         """A copy of the co-moment ``M`` (float32; written into ``out`` when given, a reused
         buffer: a fresh Gamma-sized array costs a page fault per 4 KiB, seconds at the CLM
         size) and the state of this half's frames."""
+        self.merge()
         pa, pb = self.la.n_pix, self.lb.n_pix
         if self.binary:
             return moments_of_counts(self.counts(), self.la, self.lb)
@@ -147,6 +172,7 @@ class _Half:
         return m, s
 
     def close(self) -> None:
+        self._pending, self._pending_n = [], 0
         if self.corr is not None:
             self.corr.close()
             self.corr = None
