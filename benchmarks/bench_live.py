@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -52,6 +53,9 @@ def main(argv=None) -> int:
     ap.add_argument("--preview-every", type=int, default=1024)
     ap.add_argument("--checkpoint-seconds", type=float, default=30.0,
                     help="the acquisition's checkpoint_seconds (0: checkpoint every block)")
+    ap.add_argument("--offline", action="store_true",
+                    help="then also time `cpi-cl correlate` of the same frames as a whole "
+                         "process (the rate live ingest is compared with)")
     ap.add_argument("--quiet-previews", type=int, default=2,
                     help="then this many blocks of --preview-every frames, each pushed alone "
                          "after the previous preview: latency without ingest running")
@@ -109,6 +113,7 @@ def main(argv=None) -> int:
                                   "refocus_s": doc["seconds"]})
                     break
         s.close()
+        offline = offline_rate(Path(tmp), a, b, args.dtype) if args.offline else None
     client_lat = [t - acked[d["frames"]] for t, d in seen if d["frames"] in acked]
     out = {
         "shape_a": sa, "shape_b": sb, "dtype": args.dtype,
@@ -123,9 +128,32 @@ def main(argv=None) -> int:
         "client_latency_s": [round(x, 3) for x in client_lat],
         "quiet_latency": quiet,
         "checkpoint_seconds": args.checkpoint_seconds,
+        "offline_frames_per_s": offline,
+        "live_vs_offline": None if offline is None else round(n / wall / offline, 2),
     }
     print(json.dumps(out, indent=1))
     return 0
+
+
+def offline_rate(folder: Path, a: np.ndarray, b: np.ndarray, dtype: str) -> float:
+    """Frames/s of ``cpi-cl correlate`` of ``a`` and ``b`` (saved as .npy; bit1: packed rows)
+    timed as a whole process, start-up and hashing included: what a user pays."""
+    fa, fb, out = folder / "a.npy", folder / "b.npy", folder / "offline.h5"
+    extra = []
+    if dtype == "bit1":
+        if a.shape[-1] != b.shape[-1]:
+            raise SystemExit("--offline with bit1 needs detectors of one width")
+        np.save(fa, np.packbits(a, axis=-1))
+        np.save(fb, np.packbits(b, axis=-1))
+        extra = ["--bit-packed", str(a.shape[-1])]
+    else:
+        np.save(fa, a)
+        np.save(fb, b)
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "cpi_cl.cli.main", "correlate", str(fa), str(fb),
+                    "-o", str(out), "--overwrite", *extra], check=True,
+                   stdout=subprocess.DEVNULL)
+    return round(a.shape[0] / (time.perf_counter() - t), 1)
 
 
 if __name__ == "__main__":

@@ -501,6 +501,10 @@ def main() -> int:
                         "extra: a real `cpi-cl serve` on loopback)")
     p.add_argument("--cold-only", action="store_true",
                    help="only the whole-process rows (no engine cases, no floors)")
+    p.add_argument("--live", default=None,
+                   help="comma-separated live acquisition cases of: " + ",".join(LIVE_CASES)
+                   + "; 'none' skips them (default: all but quick; --quick: quick)")
+    p.add_argument("--live-only", action="store_true", help="only the live rows")
     p.add_argument("--json", type=Path, help="also write all figures to this file")
     p.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -521,8 +525,16 @@ def main() -> int:
         os.environ["CPI_BENCH_BASELINE"] = str(args.baseline_tree.resolve())
     if args.service:
         os.environ["CPI_BENCH_SERVICE"] = "1"
+    live = (["quick"] if args.quick else [c for c in LIVE_CASES if c != "quick"]) \
+        if args.live is None else ([] if args.live == "none" else args.live.split(","))
+    unknown = sorted(set(live) - set(LIVE_CASES))
+    if unknown:
+        p.error(f"unknown --live case(s) {unknown}; known: {sorted(LIVE_CASES)}")
     if args.cold_only:
         print_cold(cold, args.repeats, None)
+        return 0
+    if args.live_only:
+        print_live(live, {})
         return 0
     floors = run_worker("floors", "quick", args.repeats)
     results = {
@@ -638,9 +650,64 @@ def main() -> int:
         "'x sparse' and 'x map_coord' are how many times faster than that baseline)"
     )
     print_cold(cold, args.repeats, results)
+    print_live(live, results)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0
+
+
+#: live acquisitions (benchmarks/bench_live.py --offline): frames pushed through the service
+#: while previews run, beside `cpi-cl correlate` of the same frames as a whole process
+LIVE_CASES = {
+    "quick": ["--side", "16", "--frames", "512", "--block", "128", "--planes", "5",
+              "--preview-every", "256"],
+    "clm": ["--clm", "--frames", "2048", "--block", "256", "--planes", "50",
+            "--preview-every", "1024"],
+    "bit1-64": ["--dtype", "bit1", "--side", "64", "--frames", "8192", "--block", "1024",
+                "--planes", "20", "--preview-every", "4096"],
+    "bit1-128": ["--dtype", "bit1", "--side", "128", "--frames", "4096", "--block", "512",
+                 "--planes", "20", "--preview-every", "2048"],
+}
+
+
+def print_live(cases: list[str], results: dict) -> None:
+    """The live rows: ingest frames/s with previews running vs the offline correlation of the
+    same frames (whole process), and the preview latency (the block that completes a preview
+    acknowledged -> its event read), under ingest and alone, beside the preview's own warm
+    refocus time."""
+    if not cases:
+        return
+    rows = []
+    for case in cases:
+        proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_live.py"),
+                               *LIVE_CASES[case], "--offline"], capture_output=True, text=True,
+                              timeout=3600, cwd=ROOT)
+        if proc.returncode:
+            print(f"# live {case}: failed\n{proc.stderr[-2000:]}")
+            continue
+        r = json.loads(proc.stdout)
+        results.setdefault("live", {})[case] = r
+        quiet = r["quiet_latency"]
+        q_client = float(np.median([q["client_s"] for q in quiet])) if quiet else float("nan")
+        q_refocus = float(np.median([q["refocus_s"] for q in quiet])) if quiet else float("nan")
+        busy = float(np.median(r["client_latency_s"])) if r["client_latency_s"] else float("nan")
+        shape = "x".join(map(str, r["shape_a"])) + " / " + "x".join(map(str, r["shape_b"]))
+        rows.append((case, f"{shape} {r['dtype']}", r["frames"], r["block"],
+                     r["ingest_frames_per_s"], r["offline_frames_per_s"], r["live_vs_offline"],
+                     busy, q_client, q_refocus,
+                     q_client / q_refocus if q_refocus else float("nan")))
+    head = ("live case", "detectors", "frames", "block", "live frames/s",
+            "offline frames/s (process)", "live / offline", "preview latency s (ingesting)",
+            "preview latency s (alone)", "its warm refocus s", "latency / refocus")
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for r in rows:
+        print("| " + " | ".join([r[0], r[1], str(r[2]), str(r[3]), f"{r[4]:.1f}", f"{r[5]:.1f}",
+                                 f"{r[6]:.2f}", f"{r[7]:.2f}", f"{r[8]:.3f}", f"{r[9]:.3f}",
+                                 f"{r[10]:.1f}"]) + " |")
+    print("(live: pushes through the Python client to `cpi-cl serve` on loopback, previews of the "
+          "planes refreshed every preview-every frames meanwhile; offline: `cpi-cl correlate` of "
+          "the same .npy frames timed as a whole process)")
 
 
 def print_cold(cold: list[str], repeats: int, results: dict | None) -> None:

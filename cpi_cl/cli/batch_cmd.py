@@ -29,7 +29,8 @@ SLURM_FLAGS = (
     ("memory", str, "memory per job, e.g. 32GB (default: the partition's, at most 16GiB)"),
     ("cpus", int, "CPU cores per job (default: the partition's, at most 4)"),
     ("jobs", int, "jobs (= workers)"),
-    ("device", str, "PYOPENCL_CTX inside each job (default 0:0)"),
+    ("device", str, "PYOPENCL_CTX inside each job (default: none; the GPU the job was "
+     "allocated, else the best ranked device)"),
     ("interface", str, "network interface of the scheduler and the workers, e.g. ib0"),
     ("scheduler_host", str, "address the scheduler listens on (default 127.0.0.1)"),
     ("scheduler_interface", str, "network interface of the scheduler alone"),
@@ -56,7 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="local cluster: worker processes (default: one per OpenCL device)")
     p.add_argument("--device", default=None,
                    help="PYOPENCL_CTX-style device for every worker (default: each worker's "
-                   "PYOPENCL_CTX, else the ranked best device: see cpi-cl devices)")
+                   "PYOPENCL_CTX, else the GPU its SLURM job was allocated, else the ranked "
+                   "best device: see cpi-cl devices and docs/cluster.md)")
     p.add_argument("--chunk-planes", type=int, default=None,
                    help="planes per task (default: the manifest's [batch] chunk_planes, else 8)")
     p.add_argument("--shared-root", type=Path, default=None,
