@@ -25,7 +25,21 @@ A pixel gets a depth only where there is evidence that something is in focus the
   that depth maps had around the demo's discs), and that contrast is a small fraction of the
   object's own in-focus contrast;
 * an unbracketed peak (stacks of 3 planes or more): the best plane is the first or the last one,
-  so the focus is at or beyond the end of the stack and its z is not known.
+  so the focus is at or beyond the end of the stack and its z is not known;
+* a depth edge (:func:`edge_agreement`): a window that contains the pixel and passes these
+  tests itself has its best plane outside the pixel's own focus peak (the planes around the
+  pixel's best one where its focus measure is at least half the best), by more than
+  ``edge_margin`` planes. A window that straddles two objects at different depths sees both,
+  and its argmax is the plane of the one with more contrast in it: the pixels within
+  ``window // 2`` of the edge between them took the other object's depth (the fringe along
+  depth edges), on the side of the object with less texture. One of the windows that contain
+  such a pixel lies wholly on its own side and peaks at its own plane, outside the straddling
+  window's peak. The peak's own width is the scale, not a number of planes: a fine z step
+  widens the peak in planes as much as it does the jitter of the best plane between
+  neighbouring windows. What this leaves: a pixel whose own side has no window that passes
+  the tests (too little texture, or less than the defocused-neighbour test asks for) may still
+  take its neighbour's depth, within ``window // 2`` pixels of the edge; and two depths whose
+  focus peaks overlap are no edge to this test.
 """
 
 from __future__ import annotations
@@ -33,7 +47,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import maximum_filter, uniform_filter
+from scipy.ndimage import maximum_filter, minimum_filter, uniform_filter
 
 from cpi_cl.errors import CPIError
 from cpi_cl.volumes.grid import Volume
@@ -116,8 +130,8 @@ def focus_evidence(f: np.ndarray, k: np.ndarray, *, threshold: float = 0.02,
                    contrast: float = 3.0, dominance: float = 0.1,
                    reach: int = 15) -> np.ndarray:
     """Boolean ``[(y,) x]``: the pixels whose focus curve ``f[z, (y,) x]`` (best plane ``k``)
-    passes every test of the module docstring; ``reach`` is the side of the neighbourhood box
-    in pixels."""
+    passes the texture, peak, defocused-neighbour and bracket tests of the module docstring;
+    ``reach`` is the side of the neighbourhood box in pixels."""
     n = f.shape[0]
     best = np.take_along_axis(f, k[None], axis=0)[0]
     ref = float(np.percentile(best, 99)) if best.size else 0.0
@@ -132,17 +146,56 @@ def focus_evidence(f: np.ndarray, k: np.ndarray, *, threshold: float = 0.02,
     return ok
 
 
+def focus_peak(f: np.ndarray, k: np.ndarray, fraction: float = 0.5
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)``, plane indices ``[(y,) x]``: the contiguous planes around the best one ``k``
+    of each focus curve ``f[z, (y,) x]`` whose measure is at least ``fraction`` of the best."""
+    n = f.shape[0]
+    best = np.take_along_axis(f, k[None], axis=0)[0]
+    bounds = []
+    for direction in (-1, 1):
+        edge, going = k.copy(), np.ones(k.shape, dtype=bool)
+        for step in range(1, n):
+            j = k + direction * step
+            inside = (j >= 0) & (j < n)
+            fj = np.take_along_axis(f, np.clip(j, 0, n - 1)[None], axis=0)[0]
+            going &= inside & (fj >= fraction * best)
+            if not going.any():
+                break
+            edge = np.where(going, j, edge)
+        bounds.append(edge)
+    return bounds[0], bounds[1]
+
+
+def edge_agreement(f: np.ndarray, k: np.ndarray, trusted: np.ndarray, window: int,
+                   margin: int) -> np.ndarray:
+    """Boolean ``[(y,) x]``: the best planes ``k`` of the ``trusted`` windows centred within
+    ``window // 2`` pixels of the pixel (every window that contains it) lie within the pixel's
+    own focus peak (:func:`focus_peak`) widened by ``margin`` planes; True where no such window
+    is trusted."""
+    n = f.shape[0]  # above every plane index: no trusted window there
+    # "nearest": the windows beyond the image are none, and a repeated border window is one
+    k_min = minimum_filter(np.where(trusted, k, n), size=window, mode="nearest")
+    k_max = maximum_filter(np.where(trusted, k, -1), size=window, mode="nearest")
+    lo, hi = focus_peak(f, k)
+    return (k_max < 0) | ((k_min >= lo - margin) & (k_max <= hi + margin))
+
+
 def depth_map(vol: Volume, window: int = 5, threshold: float = 0.02,
               extents: list[tuple[float, float, float, float]] | None = None, *,
               contrast: float = 3.0, dominance: float = 0.1,
-              reach: int | None = None) -> DepthMap:
+              reach: int | None = None, edge_margin: int | None = 1) -> DepthMap:
     """Depth from focus of ``vol`` (see the module docstring; ``reach`` in pixels, default
-    ``3 * window``)."""
+    ``3 * window``; ``edge_margin`` in planes, None: no depth-edge test)."""
     if vol.data.shape[0] < 2:
         raise CPIError("a depth map needs at least 2 planes")
     for name, v in (("threshold", threshold), ("contrast", contrast), ("dominance", dominance)):
         if not (np.isfinite(v) and v >= 0):
             raise CPIError(f"the depth map's {name} must be a finite number >= 0, got {v}")
+    if edge_margin is not None and (isinstance(edge_margin, bool) or not (
+            isinstance(edge_margin, int | np.integer) and edge_margin >= 0)):
+        raise CPIError(f"the depth map's edge margin must be a whole number of planes >= 0, "
+                       f"got {edge_margin!r}")
     inside = fov_masks(vol, extents)
     f = focus_measure(vol, window, inside)
     k = np.argmax(f, axis=0)
@@ -150,6 +203,11 @@ def depth_map(vol: Volume, window: int = 5, threshold: float = 0.02,
     ok = focus_evidence(f, k, threshold=threshold, contrast=contrast, dominance=dominance,
                         reach=3 * window if reach is None else int(reach))
     ok &= box_inside(inside, window).all(axis=0)  # a whole focus curve, every plane measured
+    if edge_margin is not None:
+        # only windows the map itself trusts disagree: the defocus halo of a sharp object has
+        # peaks of its own, at the planes where its blurred edge passes, and would otherwise
+        # take the depth of the object's own rim
+        ok &= edge_agreement(f, k, ok, window, int(edge_margin))
     depth = np.where(ok, _parabola_vertex(vol.z, f, k), np.nan)
     aif = np.take_along_axis(vol.data, k[None], axis=0)[0]
     return DepthMap(depth.astype(np.float32), np.where(ok, k, -1), aif.astype(np.float32),
