@@ -3,21 +3,39 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
+import math
 import re
+import threading
+from collections import OrderedDict
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Literal
 from urllib.parse import urlencode
 
+import numpy as np
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse, JSONResponse
 
-from cpi_cl.files.dataset_files import header_dataset
+from cpi_cl.errors import DatasetError
+from cpi_cl.files.dataset_files import header_dataset, info_setup
 from cpi_cl.model.optics import plan_to_json
 from cpi_cl.request.requests import PROCESS_REQUESTS, InputError
 from cpi_cl.volumes.checks import StackError
 from cpi_cl.volumes.formats import SERVICE_FORMATS
+from cpi_cl.volumes.read import read_stack
 from cpi_cl.volumes.results import FORMATS, available_formats, derive, derived_meta
+from cpi_cl.volumes.sections import (
+    COLORMAPS,
+    FRAME_SIZE,
+    MAX_FRAME,
+    MAX_SIDE,
+    Axis,
+    StackView,
+    ViewError,
+    colour,
+)
 
 from . import logs
 from .artifacts import digest_header
@@ -138,10 +156,13 @@ def openapi_media_type(request: Request) -> str:
 
 
 def landing(request: Request) -> dict:
-    """The OGC landing page (``GET /``, JSON)."""
+    """The OGC landing page (``GET /``, JSON), with ``auth``: ``"bearer"`` when requests need a
+    token, ``"none"`` when the server runs ``--no-auth`` (the web pages then sign in by
+    themselves)."""
     base = base_url(request)
     return {"title": "cpi-cl service",
             "description": "Refocus correlation plenoptic imaging data into 3D volumes",
+            "auth": "none" if request.app.state.settings.no_auth else "bearer",
             "links": [
                 link(f"{base}/", "self", title="this document"),
                 link(f"{base}/?f=html", "alternate", "text/html", title="the web page"),
@@ -216,11 +237,15 @@ def _submit(request: Request, who: Principal, pid: str, body: RefocusRequest | R
     try:
         # the one request and the one plan of this job: planned here against the dataset's
         # header (every plane must have a grid), stored with the job, read by the executors
-        request_obj = PROCESS_REQUESTS[pid].from_json(body.inputs)
+        # inputs that give no setup and no flip take the dataset's recorded setup (the
+        # plan's meta says which: setup_source)
+        request_obj = PROCESS_REQUESTS[pid].from_json(body.inputs, info_setup(ds["info"]))
         geometry = header_dataset(ds["info"]) if ds["info"]["kind"] == "gamma" else True
         plan = request_obj.to_plan(geometry)
     except InputError as exc:
         raise Problem(400, exc.kind, str(exc)) from exc
+    except DatasetError as exc:  # a setup recorded by older code that this one refuses
+        raise Problem(422, "invalid-dataset", str(exc)) from exc
     request_hash = hashlib.sha256(json.dumps([pid, inputs], sort_keys=True).encode()).hexdigest()
     job = {"id": new_id(), "user": who.user, "process": pid, "dataset": ds["id"],
            "inputs": json.dumps(inputs), "max_attempts": s.max_attempts,
@@ -440,6 +465,188 @@ def _check_range(value: str, size: int) -> None:
     if not m or not (first or last) or (first and last and int(last) < int(first)):
         raise Problem(416, "range-not-satisfiable", f"malformed range {value!r}",
                       headers={"Content-Range": f"bytes */{size}"})
+
+
+# --- the viewer: one plane, one section, one projection or one value per request ------------
+class _ViewCache:
+    """The :class:`~cpi_cl.volumes.sections.StackView` of the stacks viewed last, kept while
+    they hold at most ``max_bytes`` of pixels together (a larger one is read for each request),
+    keyed by the stack file's path, mtime and size. One reader per file at a time: concurrent
+    requests for a stack wait for the one reading it."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self.views: OrderedDict[tuple, StackView] = OrderedDict()
+        self.lock = threading.Lock()
+        self.loading: dict[tuple, threading.Lock] = {}
+
+    def get(self, path: Path) -> StackView:
+        st = path.stat()
+        key = (str(path), st.st_mtime_ns, st.st_size)
+        with self.lock:
+            view = self.views.get(key)
+            if view is not None:
+                self.views.move_to_end(key)
+                return view
+            loading = self.loading.setdefault(key, threading.Lock())
+        with loading:
+            with self.lock:
+                view = self.views.get(key)
+            if view is None:
+                view = StackView(read_stack(path))
+                with self.lock:
+                    if view.nbytes <= self.max_bytes:
+                        self.views[key] = view
+                        while sum(v.nbytes for v in self.views.values()) > self.max_bytes:
+                            self.views.popitem(last=False)
+            with self.lock:
+                self.loading.pop(key, None)
+            return view
+
+
+_VIEWS = _ViewCache(1 << 30)
+#: the HTTP status of each kind of :class:`~cpi_cl.volumes.sections.ViewError`
+_VIEW_STATUS = {"no-such-plane": 404}
+_INDEX_RANGE = re.compile(r"([0-9]{1,9}):([0-9]{1,9})")
+
+
+def _stack_view(request: Request, who: Principal, job_id: str) -> StackView:
+    """The view of a successful job's stack (the EXR, else the npz), as its other results
+    are authorised and refused (404/410)."""
+    _job_row, manifest = _results_of(request, who, job_id)
+    name = "stack.exr" if "stack.exr" in manifest["files"] else "stack.npz"
+    try:
+        return _VIEWS.get(_results_dir(request, job_id) / name)
+    except FileNotFoundError as exc:
+        raise Problem(410, "job-dismissed", f"the results of job {job_id} are gone") from exc
+
+
+@contextmanager
+def _view_problems():
+    """A :class:`~cpi_cl.volumes.sections.ViewError` as the problem of its kind."""
+    try:
+        yield
+    except ViewError as exc:
+        raise Problem(_VIEW_STATUS.get(exc.kind, 400), exc.kind, str(exc)) from exc
+
+
+def _axis_header(a: Axis | None) -> str:
+    return "" if a is None else f"{a.first!r} {a.step!r} {a.n}"
+
+
+def _npy(values: np.ndarray, headers: dict[str, str]) -> Response:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(values, dtype="<f4"), allow_pickle=False)
+    return Response(buf.getvalue(), media_type="application/octet-stream",
+                    headers={"Cache-Control": "private, max-age=300", **headers})
+
+
+def _index_range(name: str, text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    m = _INDEX_RANGE.fullmatch(text)
+    if m is None:
+        raise Problem(400, "invalid-parameter", f"{name} must be START:STOP (pixel indices), "
+                      f"got {text!r}")
+    return int(m[1]), int(m[2])
+
+
+@router.get("/jobs/{job_id}/view", tags=["viewer"],
+            summary="The viewer's table of contents: planes, extent, shared contrast limits")
+def view_document(job_id: str, request: Request, who: Caller) -> dict:
+    """Every plane's z and grid (``first``, ``step``, ``n`` of its pixel centres), the extent
+    of the volume, the contrast limits every plane shares (min, max and the 0.5/99.5 %
+    percentiles), the projection angles and colour maps, and the routes of the views.
+    """
+    view = _stack_view(request, who, job_id)
+    base = f"{base_url(request)}/jobs/{job_id}/view"
+    return {**view.describe(), "links": {
+        "plane": f"{base}/planes/{{index}}", "section": f"{base}/section",
+        "projection": f"{base}/projection", "value": f"{base}/value"}}
+
+
+@router.get("/jobs/{job_id}/view/planes/{index}", tags=["viewer"],
+            summary="One plane, or a window of it, as float32 .npy (at most 1024 per side)",
+            response_class=Response,
+            responses={200: {"content": {"application/octet-stream": {}}}})
+def view_plane(job_id: str, index: int, request: Request, who: Caller,
+               step: Annotated[int | None, Query(ge=1, le=1 << 20)] = None,
+               rows: Annotated[str | None, Query(description="START:STOP")] = None,
+               cols: Annotated[str | None, Query(description="START:STOP")] = None
+               ) -> Response:
+    """``values[y, x]`` (``[x]`` for a 2D Gamma), each pixel the mean of ``step`` x ``step``
+    plane pixels (by default the smallest step that fits 1024 per side). ``X-Axis-X`` and
+    ``X-Axis-Y`` give the centres of the returned pixels: ``first step n``."""
+    view = _stack_view(request, who, job_id)
+    with _view_problems():
+        w = view.plane(index, step, _index_range("rows", rows), _index_range("cols", cols))
+    return _npy(w.values, {"X-Axis-X": _axis_header(w.x), "X-Axis-Y": _axis_header(w.y),
+                           "X-Step": str(w.step), "X-Plane": str(index)})
+
+
+@router.get("/jobs/{job_id}/view/section", tags=["viewer"],
+            summary="The xz or yz section through a point as float32 .npy [plane, u]",
+            response_class=Response,
+            responses={200: {"content": {"application/octet-stream": {}}}})
+def view_section(job_id: str, request: Request, who: Caller,
+                 axis: Literal["xz", "yz"] = "xz", x: float | None = None,
+                 y: float | None = None,
+                 width: Annotated[int, Query(ge=2, le=MAX_SIDE)] = MAX_SIDE) -> Response:
+    """Row k is plane k at its own z (non-uniform z kept: the rows are the planes, not a
+    resampled z axis); u is x (the xz section, at ``y``) or y (the yz section, at ``x``) on a
+    regular grid over every plane, ``X-Axis-U`` = ``first step n``."""
+    view = _stack_view(request, who, job_id)
+    at = y if axis == "xz" else x
+    with _view_problems():
+        sec = view.section(axis, at, width)
+    return _npy(sec.values, {"X-Axis-U": _axis_header(sec.u), "X-Planes": str(len(sec.z))})
+
+
+@router.get("/jobs/{job_id}/view/projection", tags=["viewer"],
+            summary="A maximum-intensity projection turned about y: one PNG frame (or .npy)",
+            response_class=Response,
+            responses={200: {"content": {"image/png": {}, "application/octet-stream": {}}}})
+def view_projection(job_id: str, request: Request, who: Caller,
+                    angle: float = 0.0,
+                    size: Annotated[int, Query(ge=8, le=MAX_FRAME)] = FRAME_SIZE,
+                    cmap: Literal[tuple(COLORMAPS)] = "gray",  # type: ignore[valid-type]
+                    lo: float | None = None, hi: float | None = None,
+                    f: Literal["png", "npy"] = "png") -> Response:
+    """Rays at ``angle`` degrees from the z axis towards +x; columns u = (x - x_c) cos +
+    (z - z_c) sin, rows y (row 0 the smallest), square pixels in the stack's unit, the same
+    size for every angle (the x-z diagonal spans ``size`` pixels). PNG: ``cmap`` from ``lo`` to
+    ``hi`` (default: the stack's shared limits), dark grey where no ray meets the volume."""
+    view = _stack_view(request, who, job_id)
+    with _view_problems():
+        frame = view.projection(angle, size)
+    headers = {"X-Axis-U": _axis_header(frame.u), "X-Axis-Y": _axis_header(frame.y),
+               "X-Angle": repr(frame.angle)}
+    if f == "npy":
+        return _npy(frame.values, headers)
+    limits = view.limits()
+    lo = limits["lo"] if lo is None else lo
+    hi = limits["hi"] if hi is None else hi
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise Problem(400, "invalid-parameter", f"lo and hi must be finite numbers, lo < hi; "
+                      f"got {lo!r}, {hi!r}")
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(colour(frame.values, lo, hi, cmap), "RGB").save(buf, format="PNG")
+    return Response(buf.getvalue(), media_type="image/png",
+                    headers={"Cache-Control": "private, max-age=300", **headers})
+
+
+@router.get("/jobs/{job_id}/view/value", tags=["viewer"],
+            summary="The value of the pixel of a plane that holds a point")
+def view_value(job_id: str, request: Request, who: Caller,
+               plane: Annotated[int, Query(ge=0, le=10**9)], x: float,
+               y: float | None = None) -> dict:
+    """The pixel of plane ``plane`` whose box holds ``(x, y)``: ``value``, row ``i``, column
+    ``j``, its centre ``x``, ``y`` and the plane's ``z``."""
+    view = _stack_view(request, who, job_id)
+    with _view_problems():
+        return view.value(plane, x, y)
 
 
 JOB_STATUS_VALUES = JOB_STATUSES

@@ -17,6 +17,9 @@ from cpi_cl.scenes.demo import demo_dataset, demo_plan
 from cpi_cl.volumes.outputs import write_stack
 from cpi_cl.volumes.previews import write_previews
 
+#: seconds between the live demo's blocks when someone may be watching the page
+LIVE_PACE = 2.0
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="simulate a CPI scene, refocus a stack, write it out")
@@ -35,6 +38,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hold", type=float, default=0.0, metavar="SECONDS",
                    help="--live: keep the server up this long after the acquisition, to look "
                    "at the page (default 0)")
+    p.add_argument("--pace", type=float, default=None, metavar="SECONDS",
+                   help="--live: seconds between blocks, to watch the volume form on the page "
+                   f"(default {LIVE_PACE:g}; 0 with --json)")
+    p.add_argument("--port", type=int, default=None,
+                   help="--live, --service: the embedded server's port on 127.0.0.1 "
+                   "(default: a free one)")
     p.set_defaults(func=run)
 
 
@@ -47,9 +56,13 @@ def run(args: argparse.Namespace) -> int:
 
         if args.blocks < 1 or args.block < 1:
             raise CPIError("--blocks and --block must be >= 1")
+        pace = args.pace if args.pace is not None else (0.0 if args.json else LIVE_PACE)
+        if not pace >= 0 or not args.hold >= 0:
+            raise CPIError("--pace and --hold must be >= 0 seconds")
         size = args.size if args.size != 48 else 16  # the live default: 16² detectors
         summary = run_live_demo(args.out, size, args.blocks, args.block, hold=args.hold, seed=0,
-                                say=(lambda _line: None) if args.json else print)
+                                say=(lambda _line: None) if args.json else print,
+                                port=args.port, pace=pace)
         print(json.dumps(summary) if args.json else
               f"pushed {summary['frames']} frames in {summary['seconds']:.2f} s; wrote "
               f"{summary['saved']} (the acquired Gamma: cpi-cl refocus or cpi-cl info it)")
@@ -57,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "service", False):
         from cpi_cl.cli.service_demo import run_demo_via_service
 
-        summary = run_demo_via_service(args.out, args.size, progress=not args.json)
+        summary = run_demo_via_service(args.out, args.size, progress=not args.json,
+                                       port=args.port)
         print(json.dumps(summary) if args.json else
               f"wrote {summary['dataset']} (the simulated dataset) and {summary['output']} (the "
               f"stack, refocused by job {summary['job']} of the embedded service) in "

@@ -30,10 +30,13 @@ def live_geometry(size: int, block: int) -> dict:
 
 def run_live_demo(out: str | Path = "cpi-cl-demo", size: int = 16, blocks: int = 8,
                   block: int = 128, *, hold: float = 0.0, seed: int | None = None,
-                  say=print) -> dict:
+                  say=print, port: int | None = None, pace: float = 0.0) -> dict:
     """Run the simulated acquisition; ``say`` gets one line per refreshed preview. ``hold``:
-    seconds the server stays up after the acquisition (to look at the page). The acquired
-    Gamma is saved as ``out/live-dataset.npz``. Returns a summary."""
+    seconds the server stays up after the acquisition (to look at the page); ``pace``: seconds
+    between blocks, so that someone who opens the page sees the volume form block by block
+    (the page's address is said before the first block); ``port``: the server's loopback port
+    (a free one by default). The acquired Gamma is saved as ``out/live-dataset.npz``. Returns a
+    summary."""
     require("service")
     from cpi_cl.clients.live_client import LiveSession
 
@@ -43,11 +46,14 @@ def run_live_demo(out: str | Path = "cpi-cl-demo", size: int = 16, blocks: int =
     g /= np.abs(g).max()
     previews = []
     with tempfile.TemporaryDirectory(prefix="cpi-cl-live-") as data_dir, \
-            embedded_server(Path(data_dir)) as url:
+            embedded_server(Path(data_dir), port=port) as url:
         t0 = time.perf_counter()
         with LiveSession(url, "", live_geometry(size, block)) as s:
-            say(f"open {url}/static/live.html#live={s.id} to watch the volume form")
+            say(f"open {url}/static/live.html#live={s.id} to watch the volume form"
+                + (f" (a block every {pace:g} s)" if pace > 0 else ""))
             for k in range(blocks):
+                if k and pace > 0:
+                    time.sleep(pace)
                 a, b = chaotic_frames(rng, g, block)
                 s.push(a.reshape(block, size, size), b.reshape(block, size, size))
                 doc = s.wait_preview((k + 1) * block, timeout=300)

@@ -27,12 +27,27 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _check_port(port: int) -> None:
+    """CPIError unless ``port`` is a TCP port this process can listen on (loopback)."""
+    if not 1 <= port <= 65535:
+        raise CPIError(f"--port must be 1 ... 65535, got {port}")
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise CPIError(f"port {port} on 127.0.0.1 is not free ({exc.strerror}); choose "
+                           "another --port") from exc
+
+
 @contextlib.contextmanager
 def embedded_server(data_dir: Path, *, workers: int = 1, timeout: float = 60.0,
-                    serve_args: tuple[str, ...] = ()):
-    """A ``cpi-cl serve --no-auth`` (with ``serve_args``) on a free loopback port for the
-    duration of the block; yields its URL."""
-    port = _free_port()
+                    serve_args: tuple[str, ...] = (), port: int | None = None):
+    """A ``cpi-cl serve --no-auth`` (with ``serve_args``) on loopback ``port`` (a free one by
+    default) for the duration of the block; yields its URL."""
+    if port is None:
+        port = _free_port()
+    else:
+        _check_port(port)
     url = f"http://127.0.0.1:{port}"
     log = open(Path(data_dir) / "server.log", "ab")
     proc = subprocess.Popen(
@@ -62,16 +77,17 @@ def embedded_server(data_dir: Path, *, workers: int = 1, timeout: float = 60.0,
 
 
 def run_demo_via_service(out: str | Path = "cpi-cl-demo", size: int = 48, *,
-                         progress: bool = True) -> dict:
-    """Simulate the demo scene, refocus it through an embedded service, download the stack
-    (EXR when the server writes it, else ``.npz``) into ``out``. Returns a summary dict."""
+                         progress: bool = True, port: int | None = None) -> dict:
+    """Simulate the demo scene, refocus it through an embedded service (on loopback ``port``,
+    a free one by default), download the stack (EXR when the server writes it, else
+    ``.npz``) into ``out``. Returns a summary dict."""
     require("service")  # the embedded server is `cpi-cl serve`
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     dataset_path = save_dataset_npz(out / "dataset.npz", demo_dataset(size))
     z = [189.0 + k for k in range(15)]
     with tempfile.TemporaryDirectory(prefix="cpi-cl-service-") as data_dir, \
-            embedded_server(Path(data_dir)) as url:
+            embedded_server(Path(data_dir), port=port) as url:
         t0 = time.perf_counter()
         c = Client(url, token="")
         dataset = c.upload(dataset_path, resume=False)

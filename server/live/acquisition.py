@@ -281,6 +281,7 @@ class Acquisition:
         planes = []
         for k, (pl, nz, sg) in enumerate(zip(p.stack.planes, p.noise, p.signal, strict=True)):
             planes.append({"index": k, "z": pl.z, "shape": list(pl.image.shape),
+                           "x": axis_doc(pl.x), "y": None if pl.y is None else axis_doc(pl.y),
                            "signal": finite(sg), "noise": finite(nz),
                            "snr": finite(sg / nz) if nz else None,
                            "png": f"{href}/planes/{k}.png?seq={p.seq}",
@@ -331,6 +332,12 @@ def not_receiving(acq: Acquisition) -> Problem:
                        frames=acq.frames)
     return Problem(409, "live-finished", f"acquisition {acq.id} is finished (dataset "
                    f"{acq.dataset})", frames=acq.frames)
+
+
+def axis_doc(c) -> dict:
+    """A plane's pixel centres as ``{first, step, n}`` (in the acquisition's unit)."""
+    return {"first": float(c[0]), "step": float(c[1] - c[0]) if len(c) > 1 else 0.0,
+            "n": len(c)}
 
 
 def finite(v: float | None) -> float | None:

@@ -3,7 +3,8 @@
 // URL), show every refreshed preview: the planes, the per-plane noise, the depth map.
 "use strict";
 
-const state = { id: null, abort: null, urls: [], seq: 0, finished: false };
+const state = { id: null, abort: null, urls: [], seq: 0, finished: false, unit: "unknown",
+                tiles: [], limits: null };
 
 function fmt(v) {
   if (v === null || v === undefined) return "–";
@@ -32,6 +33,8 @@ async function signIn(ev) {
 
 function showState(doc) {
   $("#status-section").hidden = false;
+  state.unit = doc.unit || "unknown";
+  $("#depth-unit").textContent = `(z of best focus, ${lengthSymbol(state.unit) || "unknown unit"})`;
   $("#live-state").textContent = doc.state + (doc.expires ? ` (expires ${doc.expires} UTC unless frames come)` : "");
   $("#live-state").dataset.state = doc.state;
   $("#live-frames").textContent = String(doc.frames);
@@ -66,26 +69,108 @@ async function image(href, alt, width) {
   return img;
 }
 
-async function showPreview(p) {
-  if (p.seq <= state.seq) return;
-  state.seq = p.seq;
-  $("#preview-section").hidden = false;
+// A plane's values ([y, x], or a 2D Gamma's [x]) with its grid, fetched as float32 .npy
+async function tileOf(pl) {
+  const { data, shape } = parseNpy(await (await api(pl.npy)).arrayBuffer());
+  return { pl, data, ny: shape.length === 2 ? shape[0] : 1, nx: shape[shape.length - 1] };
+}
+
+// The tile of a plane on the shared colour map and limits, 256 pixels wide (a 2D Gamma's profile
+// as a band), with a scale bar in the acquisition's unit; returned as an image (blob: URL)
+async function tileImage(t) {
+  const width = 256;
+  const rows = t.ny === 1 ? Math.max(8, Math.round(t.nx / 4)) : t.ny;
+  const values = t.ny === 1 ? new Float32Array(rows * t.nx).map((_, i) => t.data[i % t.nx]) : t.data;
+  const src = Contrast.canvasOf(values, t.nx, rows);
+  const c = document.createElement("canvas");
+  c.width = width;
+  c.height = Math.max(1, Math.round((width * rows) / t.nx));
+  const ctx = c.getContext("2d");
+  ctx.imageSmoothingEnabled = false;
+  ctx.drawImage(src, 0, 0, c.width, c.height);
+  const dx = t.pl.x ? Math.abs(t.pl.x.step) : 0;
+  if (dx > 0) {
+    const s = width / (t.nx * dx);  // pixels per unit
+    const len = niceLength(width / 5 / s);
+    const text = withUnit(fmtNum(len), state.unit);
+    ctx.fillStyle = "#fff";
+    ctx.strokeStyle = "#000";
+    ctx.lineWidth = 3;
+    ctx.strokeRect(8, c.height - 12, len * s, 4);
+    ctx.fillRect(8, c.height - 12, len * s, 4);
+    ctx.font = "12px system-ui, sans-serif";
+    ctx.textBaseline = "bottom";
+    ctx.strokeText(text, 8, c.height - 14);
+    ctx.fillText(text, 8, c.height - 14);
+  }
+  const blob = await new Promise((ok) => c.toBlob(ok, "image/png"));
+  const url = URL.createObjectURL(blob);
+  state.urls.push(url);
+  const img = new Image();
+  img.alt = `plane ${t.pl.index}, z = ${withUnit(t.pl.z, state.unit)}`;
+  img.width = width;
+  img.src = url;
+  img.dataset.lo = String(Contrast.lo);
+  img.dataset.hi = String(Contrast.hi);
+  img.dataset.cmap = Contrast.cmap;
+  await img.decode().catch(() => {});
+  return img;
+}
+
+// the shared limits of the mode chosen, from every plane of the preview on show
+function setLimits(mode) {
+  const lim = state.limits || { lo: 0, hi: 1, min: 0, max: 1 };
+  Contrast.mode = mode;
+  $("#contrast-mode").value = mode;
+  if (mode === "auto") { Contrast.lo = lim.lo; Contrast.hi = lim.hi; }
+  else if (mode === "minmax") { Contrast.lo = lim.min; Contrast.hi = lim.max; }
+  else {
+    const lo = parseFloat($("#clim-lo").value), hi = parseFloat($("#clim-hi").value);
+    if (Number.isFinite(lo) && Number.isFinite(hi) && hi > lo) { Contrast.lo = lo; Contrast.hi = hi; }
+  }
+  if (mode !== "manual") {
+    $("#clim-lo").value = String(Number(Contrast.lo.toPrecision(6)));
+    $("#clim-hi").value = String(Number(Contrast.hi.toPrecision(6)));
+  }
+  Contrast.drawBar($("#colorbar"), "value (every plane)");
+}
+
+// every tile again (the shared contrast or map changed, or a new preview came); returns the
+// blob: URLs of the tiles it replaced, for the caller to revoke once they are off the page
+async function drawTiles() {
   const old = state.urls;
   state.urls = [];
-  const figs = await Promise.all(p.planes.map(async (pl) => {
+  const figs = await Promise.all(state.tiles.map(async (t) => {
     const fig = document.createElement("figure");
     fig.className = "panel";
-    fig.dataset.index = String(pl.index);
-    fig.appendChild(await image(pl.png, `plane ${pl.index}, z = ${pl.z}`, 256));
+    fig.dataset.index = String(t.pl.index);
+    fig.appendChild(await tileImage(t));
     const cap = document.createElement("figcaption");
-    cap.textContent = `z = ${pl.z}: SNR ${fmt(pl.snr)}`;
+    cap.textContent = `z = ${withUnit(t.pl.z, state.unit)}: SNR ${fmt(t.pl.snr)}`;
     fig.appendChild(cap);
     return fig;
   }));
   $("#planes").replaceChildren(...figs);
+  return old;
+}
+
+async function repaint() {
+  if (!state.tiles.length) return;
+  const old = await drawTiles();
+  old.forEach((u) => URL.revokeObjectURL(u));
+}
+
+async function showPreview(p) {
+  if (p.seq <= state.seq) return;
+  state.seq = p.seq;
+  $("#preview-section").hidden = false;
+  state.tiles = await Promise.all(p.planes.map(tileOf));
+  state.limits = robustLimits(state.tiles.map((t) => t.data));
+  setLimits(Contrast.mode);
+  const old = await drawTiles();
   const rows = p.planes.map((pl) => {
     const tr = document.createElement("tr");
-    for (const v of [String(pl.index), String(pl.z), fmt(pl.signal), fmt(pl.noise), fmt(pl.snr)]) {
+    for (const v of [String(pl.index), withUnit(pl.z, state.unit), fmt(pl.signal), fmt(pl.noise), fmt(pl.snr)]) {
       const td = document.createElement("td");
       td.textContent = v;
       tr.appendChild(td);
@@ -174,5 +259,16 @@ async function finish() {
 $("#signin-form").addEventListener("submit", signIn);
 $("#watch-form").addEventListener("submit", watch);
 $("#finish").addEventListener("click", finish);
+for (const name of Object.keys(COLORMAPS)) $("#cmap").add(new Option(name, name));
+$("#cmap").addEventListener("change", () => {
+  Contrast.cmap = $("#cmap").value;
+  Contrast.drawBar($("#colorbar"), "value (every plane)");
+  repaint();
+});
+$("#contrast-mode").addEventListener("change", () => { setLimits($("#contrast-mode").value); repaint(); });
+for (const id of ["#clim-lo", "#clim-hi"]) {
+  $(id).addEventListener("change", () => { setLimits("manual"); repaint(); });
+}
 if (auth.token) { $("#token").value = auth.token; }
 say("#whoami", auth.token ? "" : "get a token with: cpi-cl token create --user NAME");
+if (!auth.token) autoSignIn(signIn);  // a server without auth needs no token
