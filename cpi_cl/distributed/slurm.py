@@ -6,9 +6,11 @@ with ``gres`` (e.g. ``gpu:1``) for generic resources; its worker runs one task a
 (``--nthreads 1``) and advertises the resource ``GPU=1`` only when ``gres`` asks for a GPU.
 Unset ``cpus`` and ``memory`` come from the partition (at most :data:`DEFAULT_CPUS` cores and
 :data:`DEFAULT_MEMORY`, no more than its smallest node has). The OpenCL device inside the job is
-``device`` (exported as ``PYOPENCL_CTX``; default ``0:0``, the first device of the first
-platform, which with ``--gres=gpu:1`` is the GPU SLURM gave the job on NVIDIA's and ROCm's OpenCL
-platforms, which honour ``CUDA_VISIBLE_DEVICES`` / ``ROCR_VISIBLE_DEVICES``).
+``device`` when given (exported as ``PYOPENCL_CTX``); by default none is exported and the worker
+plugin follows the job's allocation (:func:`cpi_cl.distributed.plugin.allocated_gpu`): the GPU
+that ``CUDA_VISIBLE_DEVICES`` / ``ROCR_VISIBLE_DEVICES`` / ``SLURM_STEP_GPUS`` /
+``SLURM_JOB_GPUS`` names (entry ``SLURM_LOCALID`` of the list), and without a GPU list the
+ranking's first usable device, as in one process.
 
 Network: the scheduler runs inside the ``cpi-cl batch`` process and, like the workers, listens on
 127.0.0.1 unless told otherwise (``interface`` for both, or ``scheduler_host`` /
@@ -65,7 +67,9 @@ class SlurmOptions:
     memory: str | None = None  #: per job (``--mem``) and the worker's limit (None: partition)
     cpus: int | None = None  #: ``#SBATCH --cpus-per-task`` (None: from the partition)
     jobs: int = 1  #: SLURM jobs (= workers) to start
-    device: str = "0:0"  #: ``PYOPENCL_CTX`` inside each job ("" leaves it unset)
+    #: ``PYOPENCL_CTX`` inside each job; "" (default) exports none: the worker takes the GPU
+    #: of its allocation, else the ranked best device (:mod:`cpi_cl.distributed.plugin`)
+    device: str = ""
     job_name: str = "cpi-cl"
     python: str | None = None  #: interpreter on the nodes (default: dask config, else this one)
     prologue: tuple[str, ...] = ()  #: shell lines before the worker starts (module load ...)
