@@ -547,7 +547,7 @@ def test_json_body_abuse(env):
             t.record(cat, f"{field_path} = {lit.decode()}", _post_job(env, body), allowed={422})
     wrong = {
         "dataset": [123, None, [], {}, "", "x" * 65],
-        "optics": ["clm", [], None, {}, {"model": "nope"}, {"model": "clm"},
+        "optics": ["clm", [], {}, {"model": "nope"}, {"model": "clm"},
                    {"model": "clm", "f": "a", "ma": 1, "mb": 1}, {**MODEL, "extra": 1},
                    {"model": "explicit", "alpha": [1.0] * 10_001, "beta": [0.0] * 10_001},
                    {"model": "arbitrary-planes", "f": [100], "za": 210, "zb": 190}],
@@ -566,10 +566,18 @@ def test_json_body_abuse(env):
         for v in values:
             t.record(cat, f"{key} = {json.dumps(v)[:30]}", _post_job(env, _with(good, key, v)),
                      allowed={422})
-    for key in ("dataset", "optics"):
+    body = json.loads(json.dumps(good))
+    del body["inputs"]["dataset"]
+    t.record(cat, "without dataset", _post_job(env, body), allowed={422})
+    # optics may be left out (or null) for a dataset that records its setup; this one records
+    # none, so the request gives no plan: the 400 of a well-formed request
+    for name, value in (("optics = null", None), ("without optics", ...)):
         body = json.loads(json.dumps(good))
-        del body["inputs"][key]
-        t.record(cat, f"without {key}", _post_job(env, body), allowed={422})
+        if value is ...:
+            del body["inputs"]["optics"]
+        else:
+            body["inputs"]["optics"] = value
+        t.record(cat, name, _post_job(env, body), allowed={400})
     for name, body in (("top-level extra", {**good, "evil": 1}),
                        ("outputs string", {**good, "outputs": "x"}),
                        # "raw" itself is well-formed and refused with the standard's 501

@@ -144,8 +144,9 @@ def check(ds: Dataset, request: RefocusRequest, engine: object) -> dict:
                      "matter); a target with detail along both axes, away from the detectors' "
                      "planes, gives a clearer answer")
     return {"dataset": request.dataset, "z": [s.z for s in plan.planes], "unit": ds.unit,
-            "setup": request.setup, "metric": "variance of the refocused image, relative to "
-            "the best choice (mean over the planes)", "choices": choices, "best": choices[0],
+            "setup": request.setup, "setup_source": request.setup_source,
+            "metric": "variance of the refocused image, relative to the best choice (mean "
+            "over the planes)", "choices": choices, "best": choices[0],
             "flags": choices[0]["flags"], "margin": margin, "decided": decided, "notes": notes}
 
 
@@ -155,8 +156,9 @@ def run(args: argparse.Namespace) -> int:
     from cpi_cl.refocus import make_engine
     from cpi_cl.request.requests import RefocusRequest
 
-    request = RefocusRequest.from_args(args)
     ds = load_dataset(args.dataset, mmap=True)
+    # without setup flags the dataset's recorded setup is the orientation checked
+    request = RefocusRequest.from_args(args, ds.setup)
     if args.unit is not None:
         ds = ds.with_unit(args.unit)
     report = check(ds, request, make_engine(args.engine))

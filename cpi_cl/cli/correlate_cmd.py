@@ -9,6 +9,15 @@ streamed refocus reads; ``cpi_cl.files.chunked.gamma_chunks``). When Gamma does 
 ``--memory-budget`` (or ``--tile-size`` asks for it), an ``.h5`` output is computed out of core,
 tile by tile straight into the file, reading the frames once per tile
 (:mod:`cpi_cl.correlation.tiled`).
+
+With ``--dask ADDRESS`` (a running scheduler, or ``local``: a local cluster of ``--workers``
+processes) or ``--slurm`` (workers as SLURM jobs) the frames are split into ranges of
+``--frames-per-task`` frames, each correlated by a task on a worker that reads its frames
+from shared storage, and the partial moments are merged exactly in frame order
+(:mod:`cpi_cl.distributed.tiles`; ``--tile-size`` also splits Gamma into tiles of rows). The
+cluster options and the code that starts the cluster are those of ``cpi-cl batch``; the output
+is the same file with the same diagnostics, its ``stats["dask"]`` saying where it ran and how
+the frames were split.
 """
 
 from __future__ import annotations
@@ -17,8 +26,13 @@ import argparse
 import json
 import sys
 
-from cpi_cl.cli.options import add_unit_option, pair
+from cpi_cl.cli.options import add_setup_record_options, add_unit_option, pair
 from cpi_cl.errors import CPIError
+
+#: fewest frames a default frame range gets (a range's partial is a Gamma-sized file)
+MIN_RANGE_FRAMES = 64
+#: default frame ranges per worker (the slowest worker's last range bounds the run)
+RANGES_PER_WORKER = 2
 
 
 def _bin(text: str) -> tuple[int, int]:
@@ -120,7 +134,47 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_setup_record_options(p)
+    _add_cluster_options(p)
     p.set_defaults(func=run)
+
+
+def _add_cluster_options(p: argparse.ArgumentParser) -> None:
+    """``--dask`` / ``--slurm`` and their options, named as ``cpi-cl batch`` names them (its
+    SLURM flag table and cluster code are used as they are)."""
+    from cpi_cl.cli.batch_cmd import SLURM_FLAGS
+
+    g = p.add_argument_group("Dask cluster (frames split in ranges across the workers; the "
+                             "frame files and the output folder must be at the same path on "
+                             "every worker)")
+    where = g.add_mutually_exclusive_group()
+    where.add_argument("--dask", metavar="ADDRESS|local",
+                       help="correlate on a running cluster (scheduler address, e.g. "
+                            "tcp://HOST:8786) or on a local cluster ('local', --workers)")
+    where.add_argument("--slurm", action="store_true",
+                       help="correlate on Dask workers started as SLURM jobs (dask-jobqueue; "
+                            "the --slurm-* flags, as for cpi-cl batch)")
+    g.add_argument("--workers", type=int, default=None,
+                   help="--dask local: worker processes (default: one per OpenCL device)")
+    g.add_argument("--frames-per-task", type=int, default=None, metavar="N",
+                   help=f"frames per range task (default: {RANGES_PER_WORKER} ranges per "
+                        f"worker, at least {MIN_RANGE_FRAMES} frames each); each range's "
+                        "partial moments are a Gamma-sized file in the output's folder")
+    g.add_argument("--device", default=None,
+                   help="PYOPENCL_CTX-style device for every worker (default: each worker's "
+                        "PYOPENCL_CTX, else the GPU of its allocation, else the ranked best "
+                        "device; docs/cluster.md)")
+    g.add_argument("--retries", type=int, default=2,
+                   help="reruns of a task that raised (default 2); lost workers are rerun by "
+                        "Dask")
+    g.add_argument("--resource", default=None, metavar="NAME",
+                   help="run the range tasks only on workers with this resource, e.g. GPU")
+    g.add_argument("--connect-timeout", type=float, default=30.0,
+                   help="seconds to wait for the scheduler")
+    s = p.add_argument_group("SLURM (with --slurm)")
+    for name, kind, text in SLURM_FLAGS:
+        s.add_argument(f"--slurm-{name.replace('_', '-')}", dest=f"slurm_{name}", type=kind,
+                       default=None, help=text)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -155,6 +209,17 @@ def run(args: argparse.Namespace) -> int:
         raise CPIError("--tile-size (out-of-core correlation) writes an .h5 dataset file")
     if tile is not None and args.contiguous:
         raise CPIError("--tile-size writes Gamma in chunks, tile by tile: drop --contiguous")
+    from cpi_cl.request.requests import setup_record_from_args
+
+    setup = setup_record_from_args(args, args.aperture)  # checked before any work
+    on_dask = bool(args.dask) or args.slurm
+    if on_dask and setup is not None:
+        raise CPIError("a Dask run (--dask, --slurm) does not record a setup yet: correlate "
+                       "without --setup and its flags, or in one process")
+    slurm_opts = _cluster_checks(args) if on_dask else None
+    if not on_dask and (args.workers is not None or args.frames_per_task is not None):
+        raise CPIError("--workers and --frames-per-task are for a Dask run (--dask ADDRESS, "
+                       "--dask local or --slurm)")
 
     sources = []
     try:
@@ -171,6 +236,8 @@ def run(args: argparse.Namespace) -> int:
         lb = resolve_layout("b", sb or sa, roi_b, Binning(*args.bin_b, args.bin_mode, args.crop),
                             args.pitch_b)
         total = min(sa.n_frames, args.max_frames or sa.n_frames)
+        if on_dask:
+            return _run_on_dask(args, out, sa, sb, la, lb, raw, budget, tile, slurm_opts)
         bar = None
         if not (args.quiet or args.json):
             from tqdm import tqdm
@@ -200,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
                 if bar is not None:
                     bar.reset(total=None)
                 res = correlate_tiled(sa, sb, la, lb, out, max_tile_bytes=tile,
-                                      overwrite=args.overwrite, **options)
+                                      overwrite=args.overwrite, setup=setup, **options)
         finally:
             if bar is not None:
                 bar.close()
@@ -208,6 +275,7 @@ def run(args: argparse.Namespace) -> int:
         for s in sources:
             s.close()
     ooc = res.stats.get("out_of_core")
+    res.setup = setup
     path = out if ooc else write_result(out, res, overwrite=args.overwrite,
                                         chunked=not args.contiguous)
     summary = {"output": str(path), **res.summary()}
@@ -232,4 +300,163 @@ def run(args: argparse.Namespace) -> int:
             print(f"warning: {res.g2_undefined} pixel pairs with zero mean product set to 0 in "
                   "g2 - 1", file=sys.stderr)
         print(f"wrote {path}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------
+# --dask / --slurm
+# ------------------------------------------------------------------------------------------------
+def _cluster_checks(args: argparse.Namespace):
+    """Refuse what a Dask run cannot do before any work; with ``--slurm`` check SLURM (a
+    missing ``sbatch`` fails in a second) and return its resolved options."""
+    if args.dask is not None and not args.dask.strip():
+        raise CPIError("--dask needs a scheduler address (tcp://HOST:8786) or 'local'")
+    if args.workers is not None and (args.dask != "local" or args.workers < 1):
+        raise CPIError("--workers N (N >= 1) sets the workers of a local cluster (--dask local)")
+    if args.frames_per_task is not None and args.frames_per_task < 1:
+        raise CPIError("--frames-per-task must be >= 1")
+    if args.retries < 0:
+        raise CPIError("--retries must be >= 0")
+    if not args.slurm:
+        if any(getattr(args, k) is not None for k in vars(args) if k.startswith("slurm_")):
+            raise CPIError("the --slurm-* flags configure --slurm workers")
+        return None
+    from cpi_cl.cli.batch_cmd import _check_resource, _slurm_options
+    from cpi_cl.distributed import slurm
+
+    opts = _slurm_options(args, {})
+    opts = opts.resolved(slurm.preflight(opts.queue))
+    _check_resource(args.resource, opts)
+    return opts
+
+
+def _worker_path(spec: str) -> str:
+    """A frame spec (``FILE`` or ``FILE::KEY``) with an absolute file path: a worker's
+    current folder is not ours."""
+    from cpi_cl.correlation.sources import split_spec
+
+    path, key = split_spec(spec)
+    return str(path.resolve()) + (f"::{key}" if key else "")
+
+
+def _tile_rows(la, lb, tile_bytes: int) -> tuple[int, int]:
+    """Binned rows of D_A and D_B per tile so that a tile's float32 Gamma is at most
+    ``tile_bytes``: all of D_B's rows when one row of D_A times D_B fits, evened out over the
+    tiles (as :func:`cpi_cl.correlation.tiled.plan_tiles` shapes them)."""
+    na, nb = la.shape[0], lb.shape[0]
+    row_a, row_b = la.n_pix // na, lb.n_pix // nb
+    if 4 * row_a * lb.n_pix <= tile_bytes:
+        ra, rb = min(na, tile_bytes // (4 * row_a * lb.n_pix)), nb
+    else:
+        ra, rb = 1, max(1, min(nb, tile_bytes // (4 * row_a * row_b)))
+    return -(-na // -(-na // ra)), -(-nb // -(-nb // rb))
+
+
+def _run_on_dask(args: argparse.Namespace, out, sa, sb, la, lb, raw, budget: int | None,
+                 tile: int | None, slurm_opts) -> int:
+    """``correlate --dask`` / ``--slurm``: frame ranges (x tiles) on the cluster's workers
+    (:func:`cpi_cl.distributed.tiles.start_correlate_distributed`), the inputs hashed here
+    meanwhile for the provenance; prints the same lines (or JSON) as the local command."""
+    import contextlib
+    import math
+    import signal
+    import time
+
+    from cpi_cl.cli.batch_cmd import _cluster, _job_watch, _raise_interrupt
+    from cpi_cl.correlation.correlator import _FileHasher, _inputs, _paired_sources
+    from cpi_cl.correlation.h5file import read_result
+    from cpi_cl.distributed.plugin import OpenCLPlugin
+    from cpi_cl.distributed.tiles import start_correlate_distributed
+
+    same, src_b, n, _ = _paired_sources(sa, sb, args.max_frames)
+    rows = _tile_rows(la, lb, tile) if tile is not None else None
+    cluster_args = argparse.Namespace(**{**vars(args),
+                                         "dask": None if args.dask == "local" else args.dask})
+    hasher = None
+    bar = None
+    gone: list[str] = []
+    t0 = time.perf_counter()
+    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
+    stack = contextlib.ExitStack()
+    try:
+        try:
+            client, where, devices, slurm_ids = stack.enter_context(
+                _cluster(cluster_args, slurm_opts))
+        except OSError as exc:  # no scheduler there (Dask's connection timeout included)
+            what = ("a local cluster" if args.dask == "local" else
+                    f"the scheduler at {args.dask}" if args.dask else "SLURM's cluster")
+            raise CPIError(f"cannot start or reach {what}: {exc}") from None
+        with stack:
+            client.register_plugin(OpenCLPlugin(device=args.device, devices=devices))
+            workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+            if slurm_opts is not None:
+                workers = max(workers, int(slurm_opts.jobs))
+            per = args.frames_per_task or min(n, max(
+                MIN_RANGE_FRAMES, math.ceil(n / (RANGES_PER_WORKER * max(1, workers)))))
+            if not (args.quiet or args.json):
+                from tqdm import tqdm
+
+                bar = tqdm(total=n, desc="correlate", unit="frame", file=sys.stderr,
+                           leave=False, dynamic_ncols=True)
+
+            def progress(done: int, tasks: int) -> None:
+                if bar is not None:
+                    bar.update(n * done // tasks - bar.n)
+
+            files = [s.file for s in (sa, src_b) if s.file is not None]
+            hasher = None if args.no_hash else _FileHasher(files).start()
+
+            def provenance() -> list[dict]:
+                digests = hasher.result() if hasher is not None else {}
+                return _inputs(sa, src_b, same, digests, n)
+
+            run_ = start_correlate_distributed(
+                client, _worker_path(args.frames_a), la, lb, out.resolve(),
+                frames_b=None if args.frames_b is None else _worker_path(args.frames_b),
+                tile_rows=rows, frames_per_task=per, n_frames=n, kappa=args.kappa,
+                quantity="g2-1" if args.g2 else "gamma", differential=args.differential,
+                path=args.path, chunk_frames=args.chunk_frames, memory_budget=budget,
+                offset_a=args.offset_a, offset_b=args.offset_b, unit=args.unit,
+                overwrite=args.overwrite, retries=args.retries,
+                resources={args.resource: 1} if args.resource else None, raw=raw,
+                packed_width=args.bit_packed, contiguous=args.contiguous,
+                provenance=provenance, record={"cluster": where, "workers": workers})
+
+            def on_gone(message: str) -> None:
+                gone.append(message)
+                run_.cancel()
+
+            try:
+                with _job_watch(client, slurm_ids, on_gone):
+                    run_.result(progress=progress)
+            except Exception:
+                if gone:
+                    print(f"cpi-cl correlate: stopped: {gone[0]}", file=sys.stderr)
+                    return 1
+                raise
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        if bar is not None:
+            bar.close()
+        if hasher is not None:
+            hasher.stop()
+    res = read_result(out, lazy=True)
+    st = res.stats
+    d = st.get("dask", {})
+    summary = {"output": str(out), **res.summary(),
+               "wall_seconds": round(time.perf_counter() - t0, 3)}
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(f"correlated {res.n_frames} frames: D_A {tuple(res.layout_a['shape'])} x D_B "
+          f"{tuple(res.layout_b['shape'])} -> {res.quantity}"
+          f"{' (differential)' if res.differential else ''} {tuple(res.gamma.shape)} "
+          f"in {st['seconds']:.2f} s ({st['frames_per_s']} frames/s, {st['gflops']} GFLOP/s)")
+    print(f"compute path: {res.compute_path} -- {res.path_reason}")
+    print(f"on Dask: {d.get('cluster')}: {d.get('frame_ranges')} frame range(s) of at most "
+          f"{d.get('frames_per_range')} frames x {d.get('tiles')} tile(s), {d.get('tasks')} "
+          f"tasks, {st.get('task_seconds')} s in the range tasks; device {res.device}")
+    with contextlib.suppress(AttributeError):
+        res.gamma.close()
+    print(f"wrote {out} ({summary['wall_seconds']:.1f} s with the cluster's start)")
     return 0

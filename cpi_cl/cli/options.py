@@ -125,8 +125,40 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
         help="a known instrument: "
         + "; ".join(f"{k} = {s.flags()}" for k, s in SETUPS.items())
         + ". Flags given explicitly (--optics excepted: it must be the setup's) win; give the "
-        "acquisition's --f and --za --zb or --ma --mb as usual (docs/setups.md)",
+        "acquisition's --f and --za --zb or --ma --mb as usual (docs/setups.md). Without "
+        "--setup, --flip-a and --flip-b a dataset that records its setup is refocused with "
+        "it (its preset, flips, optics model and the lengths not given); one that records "
+        "none is not flipped",
     )
+
+
+def add_setup_record_options(p: argparse.ArgumentParser) -> None:
+    """The flags of the setup an acquisition was taken with, which its dataset records
+    (:func:`cpi_cl.request.requests.setup_record_from_args`): ``--setup``, ``--optics`` and its
+    lengths, ``--flip-a``/``--flip-b``, ``--aperture``; all optional (None: not given)."""
+    from cpi_cl.model.optics import MODELS as RECORDABLE
+
+    g = p.add_argument_group("setup (recorded in the dataset: refocus, the service and batch "
+                             "use it when given none; docs/setups.md)")
+    g.add_argument("--setup", choices=tuple(SETUPS), default=None,
+                   help="the known instrument the frames were taken with: "
+                   + "; ".join(f"{k} = {s.flags()}" for k, s in SETUPS.items()))
+    g.add_argument("--optics", choices=tuple(RECORDABLE), default=None,
+                   help="its optics model (default: --setup's, else clm with --ma, else "
+                        "arbitrary-planes)")
+    g.add_argument("--f", type=float, help="focal length, in --unit")
+    g.add_argument("--za", type=float, help="plane imaged on D_A, in --unit")
+    g.add_argument("--zb", type=float, help="plane imaged on D_B, in --unit")
+    g.add_argument("--ma", type=float, help="clm: magnification onto D_A")
+    g.add_argument("--mb", type=float, help="clm: magnification of the objective onto D_B")
+    g.add_argument("--flip-a", type=flip_axes, default=None, metavar="AXES",
+                   help="axes (x, y, xy, none) along which D_A is mirrored relative to the "
+                        "object frame (default: --setup's, else none)")
+    g.add_argument("--flip-b", type=flip_axes, default=None, metavar="AXES",
+                   help="axes along which D_B is mirrored (default: --setup's, else none)")
+    g.add_argument("--aperture", type=float, metavar="RADIUS",
+                   help="radius of the limiting aperture, in --unit (information: a refocus "
+                        "cuts Gamma only with its own --aperture)")
 
 
 def add_plane_options(p: argparse.ArgumentParser) -> None:
@@ -182,8 +214,9 @@ def slab_threshold(text: str) -> int | None:
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
-def plan_from_args(args: argparse.Namespace, *, four_d: bool) -> RefocusPlan:
+def plan_from_args(args: argparse.Namespace, *, four_d: bool, recorded=None) -> RefocusPlan:
     """The refocus plan described by the model, plane, transform and aperture flags (the
     argparse destinations of :func:`add_model_options` and :func:`add_plane_options`; errors
-    name the flags)."""
-    return RefocusRequest.from_args(args).to_plan(bool(four_d))
+    name the flags); ``recorded``: the dataset's own setup
+    (:class:`~cpi_cl.model.setups.RecordedSetup`), for the flags that give none."""
+    return RefocusRequest.from_args(args, recorded).to_plan(bool(four_d))

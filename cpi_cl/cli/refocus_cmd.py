@@ -11,12 +11,12 @@ from cpi_cl.cli.options import (
     add_model_options,
     add_plane_options,
     add_unit_option,
-    plan_from_args,
 )
 from cpi_cl.cli.progress import plane_progress
 from cpi_cl.files.dataset import load_dataset
 from cpi_cl.model.units import symbol
 from cpi_cl.refocus import make_engine, refocus_stack
+from cpi_cl.request.requests import RefocusRequest
 from cpi_cl.volumes.outputs import output_format, write_stack
 
 
@@ -76,7 +76,9 @@ def run(args: argparse.Namespace) -> int:
     ds = load_dataset(args.dataset, mmap=True, lazy=lazy)
     if args.unit is not None:
         ds = ds.with_unit(args.unit)
-    plan = plan_from_args(args, four_d=ds.four_d)
+    # without setup flags the dataset's recorded setup applies (its preset, flips, optics)
+    request = RefocusRequest.from_args(args, ds.setup)
+    plan = request.to_plan(ds.four_d)
     update, close = plane_progress(len(plan.planes), enabled=not (args.quiet or args.json))
     t0 = time.perf_counter()
     try:
@@ -91,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
         "engine": stack.meta["engine"],
         "device": stack.meta["device"],
         "unit": ds.unit,
+        "setup_source": request.setup_source,
+        "setup": setup_summary(request),
         "seconds": round(elapsed, 4),
         "shapes": [list(p.image.shape) for p in stack.planes],
     }
@@ -107,6 +111,28 @@ def run(args: argparse.Namespace) -> int:
                   f"{how}, {memory.n_batches} batch(es) of planes, gamma read "
                   f"{memory.gamma_reads:.2f} times, planned peak "
                   f"{memory.peak_bytes / 2**20:.0f} MiB")
+        print(setup_line(request))
         print(f"refocused {len(stack)} planes in {elapsed:.2f} s on {summary['device']}")
         print(f"wrote {path} (lengths in {symbol(ds.unit)})")
     return 0
+
+
+def setup_summary(request: RefocusRequest) -> dict:
+    """The setup a refocus used: ``setup`` (preset or None), ``optics`` (model name),
+    ``flip_a``/``flip_b`` (``none`` when not mirrored)."""
+    o = request.orientation
+    return {"setup": request.setup, "optics": request.optics.name,
+            "flip_a": "".join(o.flip_a) or "none", "flip_b": "".join(o.flip_b) or "none"}
+
+
+def setup_line(request: RefocusRequest) -> str:
+    """Where the refocus's setup came from, for people."""
+    s = setup_summary(request)
+    what = (f"--setup {s['setup']}" if s["setup"] else f"--optics {s['optics']}") + (
+        f", flip-a {s['flip_a']}, flip-b {s['flip_b']}")
+    if request.setup_source == "dataset":
+        return f"setup from the dataset: {what}"
+    if request.setup_source == "none":
+        return ("the dataset records no setup and none was given: orientation unknown, "
+                f"nothing flipped (--optics {s['optics']}; docs/setups.md)")
+    return f"setup from the flags: {what}"

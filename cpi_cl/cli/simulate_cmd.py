@@ -1,4 +1,9 @@
-"""``cpi-cl simulate -o DATASET``: a simulated CPI dataset (eq. 3 with pixel integration)."""
+"""``cpi-cl simulate -o DATASET``: a simulated CPI dataset (eq. 3 with pixel integration).
+
+The dataset records the setup it simulates (``setup``: the preset, optics model with its
+lengths, flips and aperture radius; ``docs/dataset-format.md``), so that ``cpi-cl refocus``
+without setup flags refocuses it as it was simulated.
+"""
 
 from __future__ import annotations
 
@@ -16,7 +21,11 @@ from cpi_cl.errors import CPIError
 from cpi_cl.files.dataset import save_dataset_npz
 from cpi_cl.model.optics import plan_from_model
 from cpi_cl.model.units import symbol
-from cpi_cl.request.requests import model_from_args, orientation_from_args
+from cpi_cl.request.requests import (
+    model_from_args,
+    orientation_from_args,
+    setup_record_from_args,
+)
 from cpi_cl.scenes.simulate import PROFILES, Layer, simulate
 
 
@@ -81,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
         raise CPIError("simulate needs an optics model: --optics arbitrary-planes --f F --za ZA "
                        "--zb ZB, or --optics clm --f F --ma MA --mb MB")
     orientation = orientation_from_args(args)
+    record = setup_record_from_args(args, args.aperture)
     layers = [
         Layer(PROFILES[kind](*params), *model.coefficients(z), z=z)
         for z, kind, params in args.layer
@@ -107,10 +117,11 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         unit=args.unit,
     )
-    path = save_dataset_npz(out, ds)
+    path = save_dataset_npz(out, ds.with_setup(record))
     if args.json:
         print(json.dumps({"output": str(path), "gamma_shape": list(ds.gamma.shape),
-                          "unit": ds.unit}))
+                          "unit": ds.unit, "setup": record.to_json()}))
     else:
-        print(f"wrote {path} (gamma {tuple(ds.gamma.shape)}, lengths in {symbol(ds.unit)})")
+        print(f"wrote {path} (gamma {tuple(ds.gamma.shape)}, lengths in {symbol(ds.unit)}; "
+              f"setup {record.describe()})")
     return 0

@@ -50,12 +50,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def inputs_from_args(args: argparse.Namespace) -> dict:
+def inputs_from_args(args: argparse.Namespace, recorded=None) -> dict:
     """The service's ``inputs`` for the refocus flags (the same meanings: one request,
-    :meth:`cpi_cl.request.requests.RefocusRequest.from_args`), less ``dataset``."""
+    :meth:`cpi_cl.request.requests.RefocusRequest.from_args`), less ``dataset``. ``recorded``:
+    the dataset's own setup (:class:`~cpi_cl.model.setups.RecordedSetup`); when it applies
+    (no setup flags) the inputs carry its optics but not its preset and flips, which the
+    service takes from the same dataset and reports as ``setup_source: dataset``."""
     from cpi_cl.request.requests import RefocusRequest
 
-    return RefocusRequest.from_args(args).with_dataset(None).to_json()
+    request = RefocusRequest.from_args(args, recorded).with_dataset(None)
+    inputs = request.to_json()
+    if request.setup_source == "dataset":
+        for key in ("setup", "flip_a", "flip_b"):
+            inputs.pop(key, None)
+    return inputs
+
+
+def local_setup(path: str):
+    """The setup a local dataset file records (its headers only), or None."""
+    from pathlib import Path
+
+    from cpi_cl.files.dataset_files import extension, info_setup, inspect, kind_of
+
+    p = Path(path)
+    ext = extension(p.name)
+    return info_setup(inspect(p, ext, kind_of(ext, {}), {}))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -65,10 +84,14 @@ def run(args: argparse.Namespace) -> int:
     format_for(args.output)  # fail on a bad extension before any upload
     if os.path.exists(args.output) and not args.overwrite:
         raise FileExistsError(f"{args.output} exists (use --overwrite to replace it)")
-    inputs = inputs_from_args(args)
     if not args.dataset_id:
         check_uploadable(args.dataset)  # a folder that is no Zarr group: refused before any request
+        inputs = inputs_from_args(args, local_setup(args.dataset))
     client = Client(args.server, args.token)
+    if args.dataset_id:
+        from cpi_cl.files.dataset_files import info_setup
+
+        inputs = inputs_from_args(args, info_setup(client.dataset(args.dataset)))
     reused = False
     if args.dataset_id:
         dataset = args.dataset

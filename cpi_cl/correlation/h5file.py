@@ -6,7 +6,8 @@ Layout version 1 (``docs/dataset-format.md`` has the full description and an h5p
                                  quantity ("gamma" | "g2-1"), kappa, differential (bool),
                                  definition (the formula, text), n_frames, axes, created,
                                  software, unit (length unit of the pitches and offsets:
-                                 "um", "mm"...; absent when unknown)
+                                 "um", "mm"...; absent when unknown), setup (JSON text of
+                                 the setup the frames were taken with; absent when unknown)
     /gamma                float32 [xa, xb] or [ya, xa, yb, xb], chunked for slabs along the
                           first axis (:func:`gamma_chunks`); attrs axes, quantity, kappa,
                           differential, definition
@@ -47,6 +48,7 @@ import numpy as np
 from cpi_cl.correlation.correlator import CorrelationResult
 from cpi_cl.errors import CPIError, DatasetError
 from cpi_cl.files.chunked import gamma_chunks
+from cpi_cl.files.dataset import dataset_setup, setup_text
 from cpi_cl.files.dataset_version import FORMAT_VERSION, check_version
 from cpi_cl.model.units import is_known, parse_unit
 from cpi_cl.system.atomic import atomic_path
@@ -132,6 +134,8 @@ def write_h5_metadata(f, g, res: CorrelationResult) -> None:
     f.attrs["software"] = res.software
     if is_known(res.unit):
         f.attrs["unit"] = res.unit
+    if res.setup is not None:
+        f.attrs["setup"] = setup_text(res.setup)
     g.attrs["axes"] = axes_of(res.gamma)
     g.attrs["quantity"] = res.quantity
     g.attrs["kappa"] = res.kappa
@@ -197,6 +201,7 @@ def _write_npz(tmp: Path, res: CorrelationResult) -> None:
         "quantity": np.asarray(res.quantity),
         "metadata": np.asarray(json.dumps(_metadata(res))),
         **({"unit": np.asarray(res.unit)} if is_known(res.unit) else {}),
+        **({"setup": np.asarray(setup_text(res.setup))} if res.setup is not None else {}),
     }
     arrays.update({name: getattr(res, name) for name in DIAGNOSTICS})
     if res.differential:
@@ -280,6 +285,7 @@ def _read_h5(p: Path, lazy: bool = False) -> CorrelationResult:
             created=_str(f.attrs["created"]),
             software=_str(f.attrs["software"]),
             unit=parse_unit(_str(f.attrs["unit"]) if "unit" in f.attrs else None),
+            setup=dataset_setup(_str(f.attrs["setup"]) if "setup" in f.attrs else None),
             differential=differential,
             buckets=buckets,
         )
@@ -317,6 +323,7 @@ def _read_npz(p: Path) -> CorrelationResult:
             created=meta["created"],
             software=meta["software"],
             unit=parse_unit(str(z["unit"]) if "unit" in z.files else meta.get("unit")),
+            setup=dataset_setup(str(z["setup"]) if "setup" in z.files else None),
             differential=differential,
             buckets=buckets,
         )

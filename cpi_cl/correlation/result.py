@@ -15,6 +15,7 @@ from cpi_cl.correlation.moments import MomentState
 from cpi_cl.correlation.sources import packed_row_bytes, storage_dtype
 from cpi_cl.errors import CPIError, FramesError
 from cpi_cl.model.layout import DetectorLayout
+from cpi_cl.model.setups import RecordedSetup
 from cpi_cl.model.units import UNKNOWN
 
 QUANTITIES = ("gamma", "g2-1")
@@ -34,6 +35,7 @@ class CorrelationResult:
     or ``unknown``). ``differential``: Gamma is Gamma_diff, with
     ``buckets`` its diagnostics (:func:`~cpi_cl.correlation.moments.bucket_diagnostics`: ``k_a``
     and ``cov_a_bucket`` images of D_A's shape, ``k_b``, ``cov_b_bucket`` of D_B's, scalars).
+    ``setup``: the setup the frames were taken with (the dataset file records it), or None.
     """
 
     gamma: np.ndarray
@@ -64,13 +66,14 @@ class CorrelationResult:
     differential: bool = False
     buckets: dict = field(default_factory=dict)
     unit: str = UNKNOWN
+    setup: RecordedSetup | None = None
 
     def to_dataset(self):
         """The :class:`cpi_cl.files.dataset.Dataset` that refocusing reads."""
         from cpi_cl.files.dataset import Dataset
 
         return Dataset.create(self.gamma, self.pitch_a, self.pitch_b, self.offset_a,
-                              self.offset_b, unit=self.unit)
+                              self.offset_b, unit=self.unit, setup=self.setup)
 
     def summary(self) -> dict:
         """A JSON-friendly summary (no arrays)."""
@@ -85,6 +88,7 @@ class CorrelationResult:
             "pitch_a": list(self.pitch_a),
             "pitch_b": list(self.pitch_b),
             "unit": self.unit,
+            "setup": None if self.setup is None else self.setup.to_json(),
             "compute_path": self.compute_path,
             "path_reason": self.path_reason,
             "device": self.device,

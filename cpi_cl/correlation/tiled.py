@@ -218,13 +218,15 @@ def correlate_tiled(
     unit: str | None = None,
     max_tile_bytes: int | None = None,
     overwrite: bool = False,
+    setup=None,
 ) -> CorrelationResult:
     """Correlate as :func:`~cpi_cl.correlation.correlator.correlate_sources` does, tile by tile
     into the HDF5 dataset file ``output`` (written under a temporary name, renamed when
     complete; layout of :mod:`~cpi_cl.correlation.h5file`, Gamma chunked by
     :func:`~cpi_cl.files.chunked.gamma_chunks`). Returns the result with ``gamma`` a lazy
     :class:`~cpi_cl.files.chunked.ChunkedGamma` over the written file and ``stats["out_of_core"]``
-    (:meth:`TilePlan.describe`). ``progress(done, total)`` counts frames over all passes."""
+    (:meth:`TilePlan.describe`). ``progress(done, total)`` counts frames over all passes;
+    ``setup`` (a :class:`~cpi_cl.model.setups.RecordedSetup`) is recorded in the file."""
     import h5py
 
     from cpi_cl.correlation.h5file import output_kind, write_h5_metadata
@@ -362,7 +364,8 @@ def correlate_tiled(
                     inputs=_inputs(source_a, sb, same, digests, n), stats=stats,
                     g2_undefined=undefined,
                     created=datetime.now(UTC).isoformat(timespec="seconds"),
-                    differential=bool(differential), buckets=buckets, unit=unit)
+                    differential=bool(differential), buckets=buckets, unit=unit,
+                    setup=setup)
                 write_h5_metadata(f, g, result)
         ok = True
     finally:

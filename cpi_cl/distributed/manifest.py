@@ -7,8 +7,10 @@ A manifest is a list of jobs (``[[job]]`` in TOML, ``jobs:`` in YAML), each with
 :meth:`~cpi_cl.request.requests.RefocusRequest.from_manifest`:
 ``optics``, ``z`` or ``z_range``, ``transform``, ``aperture``, ``p``, ``flip_a``, ``flip_b``,
 ``setup``, ``correction``, ``interpolation``, ``grid_origin``, ``unit``), which mean what the
-``cpi-cl refocus`` flags mean; ``unit`` overrides the dataset's length unit in the output (``cpi-cl
-batch --unit`` gives it to every job that names none). An optional ``[defaults]`` table is
+``cpi-cl refocus`` flags mean (a job without ``setup``, ``flip_a`` and ``flip_b`` takes the
+dataset's recorded setup, and then may leave ``optics`` out); ``unit`` overrides the
+dataset's length unit in the output (``cpi-cl batch --unit`` gives it to every job that names
+none). An optional ``[defaults]`` table is
 merged into every job and an optional ``[slurm]`` table configures ``--slurm``
 (:mod:`cpi_cl.distributed.slurm`). Relative paths are relative to the manifest's folder.
 
@@ -190,10 +192,17 @@ def plan_batch(manifest: Manifest, roots=None, *, overwrite: bool = False,
 
 def _plan_job(k: int, raw: dict, where: str, manifest: Manifest, rs: tuple[Path, ...],
               seen: dict[Path, int], verify: bool) -> BatchJob:
-    from cpi_cl.files.dataset_files import extension, header_dataset, inspect, kind_of
+    from cpi_cl.files.dataset_files import (
+        extension,
+        header_dataset,
+        info_setup,
+        inspect,
+        kind_of,
+    )
 
-    request = RefocusRequest.from_manifest(raw, where)
-    inputs = request.parameters()
+    for key in ("dataset", "output"):
+        if not isinstance(raw.get(key), str) or not raw.get(key):
+            raise CPIError(f"{where}: '{key}' (a path) is required")
     ds_path = inside(raw["dataset"], rs, base=manifest.folder)
     out = inside(raw["output"], rs, base=manifest.folder)
     fmt = output_format(out)
@@ -208,6 +217,9 @@ def _plan_job(k: int, raw: dict, where: str, manifest: Manifest, rs: tuple[Path,
     info = inspect(ds_path, ext, kind_of(ext, {}), {})
     if info["kind"] != "gamma":
         raise CPIError("batch refocuses correlation datasets (gamma), not frames")
+    # a job that gives no setup and no flip takes the dataset's recorded setup
+    request = RefocusRequest.from_manifest(raw, where, info_setup(info))
+    inputs = request.parameters()
     plan = request.to_plan(header_dataset(info))  # built once: the chunks get this plan
     if fmt in CUBE_FORMATS:
         _check_cube(plan, out)

@@ -16,6 +16,13 @@ layout version newer than this code knows is refused. A Zarr v3 group (a directo
 or a zip ``x.zarr.zip``) holds the same names: an array ``gamma``, pitches and offsets as small
 arrays or as attributes of the root group or of ``gamma``, ``unit`` an attribute.
 
+Every format may record the setup the dataset was taken with, ``setup``
+(:class:`~cpi_cl.model.setups.RecordedSetup`; ``docs/dataset-format.md``): the JSON text of the
+setup object as a 0-d string array (``.npz``) or a string attribute of the root group (HDF5),
+the object itself or its JSON text as an attribute of the root group (Zarr). It is untrusted
+like the rest of the file: validated as a request's setup
+(:func:`cpi_cl.model.setups.read_setup_record`), a DatasetError otherwise.
+
 ``load_dataset(path, lazy=True)`` keeps Γ on disk (:class:`cpi_cl.files.chunked.ChunkedGamma`, read
 in
 slabs along axis 0) for HDF5 and Zarr; a Zarr group is always read that way (``lazy=False``
@@ -38,6 +45,7 @@ import numpy as np
 
 from cpi_cl.errors import CPIError, DatasetError
 from cpi_cl.model.geometry import DetectorAxis, yx_pair
+from cpi_cl.model.setups import MAX_SETUP_CHARS, RecordedSetup, SetupError, read_setup_record
 from cpi_cl.model.units import UNKNOWN, parse_unit
 from cpi_cl.system.hashing import array_sha256
 from cpi_cl.system.pages import _FileMap, release_pages
@@ -66,6 +74,8 @@ class Dataset:
     offset_a: tuple[float, float] = (0.0, 0.0)
     offset_b: tuple[float, float] = (0.0, 0.0)
     unit: str = UNKNOWN
+    #: the setup the dataset was taken with (None: not recorded, orientation unknown)
+    setup: RecordedSetup | None = None
 
     @classmethod
     def create(
@@ -78,10 +88,13 @@ class Dataset:
         *,
         unit: object = None,
         check_finite: bool = True,
+        setup: object = None,
     ) -> Dataset:
         """Validate and build a dataset; Gamma is kept as float32 (copied only if needed).
         ``unit``: any spelling :func:`cpi_cl.model.units.parse_unit` takes; None = unknown. A lazy
-        Gamma (C1) is kept as it is: its slabs are checked finite as they are read."""
+        Gamma (C1) is kept as it is: its slabs are checked finite as they are read. ``setup``: a
+        :class:`~cpi_cl.model.setups.RecordedSetup`, or what :func:`dataset_setup` reads (its
+        JSON text, the object, a preset name); None = not recorded."""
         lazy = bool(getattr(gamma, "is_lazy", False))
         g = gamma if lazy else np.asarray(gamma)
         if g.ndim not in (2, 4):
@@ -105,7 +118,17 @@ class Dataset:
         except CPIError as exc:
             raise DatasetError(str(exc)) from exc
         return cls(g, pa, pb, _pair("offset_a", offset_a, 0.0), _pair("offset_b", offset_b, 0.0),
-                   u)
+                   u, dataset_setup(setup))
+
+    def with_setup(self, setup: object) -> Dataset:
+        """This dataset recording ``setup`` (as :meth:`create` takes it; None: none). The same
+        Gamma: a digest already taken is kept."""
+        from dataclasses import replace
+
+        out = replace(self, setup=dataset_setup(setup))
+        if "sha256" in self.__dict__:
+            out.__dict__["sha256"] = self.__dict__["sha256"]
+        return out
 
     def with_unit(self, unit: object) -> Dataset:
         """This dataset with its length unit set to ``unit`` (an override: nothing rescaled). The
@@ -148,6 +171,26 @@ class Dataset:
         if axis == "y" and self.four_d:
             return DetectorAxis(self.gamma.shape[y_dim], pitch[0], offset[0])
         raise DatasetError(f"a {self.gamma.ndim}D dataset has no {axis!r} axis")
+
+
+def dataset_setup(value: object) -> RecordedSetup | None:
+    """A dataset's recorded setup from what its file holds (the JSON text, the object, a
+    preset name; None: not recorded), validated as a request's setup is; DatasetError
+    otherwise."""
+    if value is None or isinstance(value, RecordedSetup):
+        return value
+    try:
+        return read_setup_record(value, "the dataset's setup")
+    except SetupError as exc:
+        raise DatasetError(str(exc)) from None
+
+
+def setup_text(setup: RecordedSetup) -> str:
+    """The JSON text a file stores for ``setup`` (keys sorted: the same setup, the same
+    bytes)."""
+    import json
+
+    return json.dumps(setup.to_json(), sort_keys=True)
 
 
 def gamma_sha256(gamma: np.ndarray) -> str:
@@ -233,7 +276,8 @@ def _load_npz(p: Path, max_bytes: int | None) -> Dataset:
         items = {k: z.read(k, max_elements=None if k == "gamma" else 2)
                  for k in DATASET_KEYS if k in z}
         unit = z.read_text("unit") if "unit" in z else None
-    return Dataset.create(**items, unit=unit)
+        setup = z.read_text("setup", MAX_SETUP_CHARS) if "setup" in z else None
+    return Dataset.create(**items, unit=unit, setup=setup)
 
 
 def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = False
@@ -264,6 +308,7 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = 
         unit = h5_text_attribute(f, "unit")
         if unit is None:
             unit = h5_text_attribute(g, "unit")
+        setup = h5_text_attribute(f, "setup", MAX_SETUP_CHARS)
         gamma = None
         if mapped:
             size = h5_check_storage(g, "gamma", os.stat(p).st_size, max_bytes=max_bytes)
@@ -271,7 +316,7 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = 
             offset = g.id.get_offset()
         if gamma is None and not lazy:
             gamma = h5_read(g, "gamma", max_bytes=max_bytes)
-            return Dataset.create(gamma, **items, unit=unit)
+            return Dataset.create(gamma, **items, unit=unit, setup=setup)
     if lazy:
         from cpi_cl.files.chunked import open_gamma, open_mapped
 
@@ -279,11 +324,11 @@ def _load_h5(p: Path, max_bytes: int | None, mapped: bool = False, lazy: bool = 
         # finite and hashes it
         lazy_gamma = (open_gamma(p, max_bytes=max_bytes, kind="hdf5") if gamma is None else
                       open_mapped(p, gamma, offset, max_bytes=max_bytes))
-        return Dataset.create(lazy_gamma, **items, unit=unit)
+        return Dataset.create(lazy_gamma, **items, unit=unit, setup=setup)
     # one pass over the file's pages checks finiteness and hashes (each piece cache-hot),
     # instead of a second pass for the provenance hash while the device works
     digest = _check_finite_and_hash(gamma)
-    ds = Dataset.create(gamma, **items, unit=unit, check_finite=False)
+    ds = Dataset.create(gamma, **items, unit=unit, check_finite=False, setup=setup)
     ds.__dict__["sha256"] = digest  # the cached_property's slot
     return ds
 
@@ -315,15 +360,16 @@ def _load_zarr(p: Path, max_bytes: int | None, lazy: bool) -> Dataset:
         unit = attrs.get("unit", garr.get("unit"))
         if unit is not None and (not isinstance(unit, str) or len(unit) > 64):
             raise DatasetError(f"{p}: the unit attribute must be a short string")
+        setup = dataset_setup(attrs.get("setup"))
         if lazy:
             g._b._own = True  # the ChunkedGamma now owns the store
             store = None
-            return Dataset.create(g, **items, unit=unit)
+            return Dataset.create(g, **items, unit=unit, setup=setup)
         gamma = np.asarray(g)
     finally:
         if store is not None:
             store.close()
-    return Dataset.create(gamma, **items, unit=unit, check_finite=False)
+    return Dataset.create(gamma, **items, unit=unit, check_finite=False, setup=setup)
 
 
 def _zarr_small(attrs: dict, name: str) -> np.ndarray | None:
@@ -365,8 +411,9 @@ def _map_contiguous(p: Path, g, size: int) -> np.ndarray | None:
 
 
 def save_dataset_npz(path: str | os.PathLike, ds: Dataset) -> Path:
-    """Write a dataset as ``.npz`` atomically (temporary name, then rename); ``unit`` is
-    written only when known (a file without it reads back as unknown)."""
+    """Write a dataset as ``.npz`` atomically (temporary name, then rename); ``unit`` and
+    ``setup`` (:func:`setup_text`) are written only when known (a file without them reads
+    back as unknown)."""
     from cpi_cl.system.atomic import atomic_path
 
     p = Path(path)
@@ -380,5 +427,6 @@ def save_dataset_npz(path: str | os.PathLike, ds: Dataset) -> Path:
                 offset_a=np.asarray(ds.offset_a),
                 offset_b=np.asarray(ds.offset_b),
                 **({"unit": np.asarray(ds.unit)} if ds.unit != UNKNOWN else {}),
+                **({"setup": np.asarray(setup_text(ds.setup))} if ds.setup is not None else {}),
             )
     return p

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from cpi_cl.errors import CPIError, DatasetError
-from cpi_cl.files.dataset import Dataset, load_dataset
+from cpi_cl.files.dataset import MAX_SETUP_CHARS, Dataset, dataset_setup, load_dataset
 from cpi_cl.files.safeio import (
     NpzReader,
     check_limit,
@@ -39,6 +39,7 @@ from cpi_cl.files.safeio import (
     strip_path,
     tiff_pages,
 )
+from cpi_cl.model.setups import RecordedSetup, SetupError, read_setup_record
 from cpi_cl.model.units import UNKNOWN, parse_unit
 
 GAMMA_FORMATS = (".npz", ".h5", ".hdf5", ".npy", ".zip", ".zarr")
@@ -92,6 +93,22 @@ def numbers(name: str, text: str | None, count: tuple[int, ...] = (1, 2)) -> lis
     return values
 
 
+def declared_setup(value: object, where: str) -> dict:
+    """A declared setup (upload metadata: a preset name or the JSON text of the setup object;
+    a file's own ``setup`` field) as the canonical JSON object the dataset's description keeps
+    (:meth:`cpi_cl.model.setups.RecordedSetup.to_json`); DatasetError when the request model's
+    rules refuse it (:func:`cpi_cl.model.setups.read_setup_record`)."""
+    try:
+        return read_setup_record(value, where).to_json()
+    except SetupError as exc:
+        raise DatasetError(str(exc)) from None
+
+
+def info_setup(info: dict) -> RecordedSetup | None:
+    """The setup a dataset's description (``info`` from :func:`inspect`) records, or None."""
+    return dataset_setup(info.get("setup"))
+
+
 def check_metadata(ext: str, kind: str, metadata: dict[str, str]) -> dict:
     """Metadata that the file itself does not carry, validated before any byte is accepted."""
     extra: dict = {}
@@ -112,6 +129,8 @@ def check_metadata(ext: str, kind: str, metadata: dict[str, str]) -> dict:
             extra["unit"] = parse_unit(metadata["unit"], "metadata unit")
         except CPIError as exc:
             raise DatasetError(str(exc)) from exc
+    if metadata.get("setup"):  # the setup it was taken with, for files that do not record it
+        extra["setup"] = declared_setup(metadata["setup"], "metadata setup")
     if kind == "frames":
         for key in ("roi_a", "roi_b"):
             v = numbers(key, metadata.get(key), (4,))
@@ -136,8 +155,10 @@ def inspect(path: Path, ext: str, kind: str, extra: dict, *,
     array: Gamma or the frame stack), ``data_bytes`` (that array's uncompressed bytes, shape x
     itemsize: what a worker will hold in memory and what a quota should count), the pitches and
     offsets found in the file (lists of 1 or 2 floats), ``unit`` (the length unit the file or
-    else the upload metadata gives, canonical; ``unknown`` when neither does) and then ``extra``
-    (upload metadata) for keys the file does not set.
+    else the upload metadata gives, canonical; ``unknown`` when neither does), ``setup`` (the
+    setup the file or else the upload metadata records, as the canonical object of
+    :func:`declared_setup`; absent when neither does) and then ``extra`` (upload metadata) for
+    keys the file does not set.
 
     Nothing outside the file is read and nothing is allocated beyond small headers (pitches,
     offsets: at most 2 numbers each); see :mod:`cpi_cl.files.safeio` for the rules. Data of
@@ -196,6 +217,9 @@ def _inspect_npz(path: Path, max_bytes: int | None) -> dict:
                 info[key] = [float(v) for v in z.read(key, max_elements=2).ravel()]
         if "unit" in z:
             _set_unit(info, z.read_text("unit"))
+        if "setup" in z:
+            info["setup"] = declared_setup(z.read_text("setup", MAX_SETUP_CHARS),
+                                           "the file's setup")
     return info
 
 
@@ -231,6 +255,9 @@ def _inspect_h5(path: Path, max_bytes: int | None) -> dict:
                 info[key] = [float(x) for x in v.ravel()]
         unit = h5_text_attribute(f, "unit")
         _set_unit(info, unit if unit is not None else h5_text_attribute(g, "unit"))
+        setup = h5_text_attribute(f, "setup", MAX_SETUP_CHARS)
+        if setup is not None:
+            info["setup"] = declared_setup(setup, "the file's setup")
     for key in ("pitch_a", "pitch_b"):
         if key not in info:
             raise DatasetError(f"the HDF5 file has no {key} (dataset or attribute)")
@@ -273,6 +300,8 @@ def _inspect_zarr(path: Path, max_bytes: int | None, *, zipped: bool = True) -> 
             if not isinstance(unit, str) or len(unit) > 64:
                 raise DatasetError("the Zarr group's unit must be a short string")
             _set_unit(info, unit)
+        if attrs.get("setup") is not None:
+            info["setup"] = declared_setup(attrs["setup"], "the file's setup")
     finally:
         store.close()
     for key in ("pitch_a", "pitch_b"):

@@ -8,10 +8,10 @@ each slab (whole output chunks along axis 0) is written before the next is read,
 bounded by ``memory_budget`` (about three slabs), not by Gamma.
 
 Outputs: ``.h5``/``.hdf5`` (Gamma chunked; the other objects of a ``cpi-cl correlate`` file -
-detectors, diagnostics, provenance - copied as they are, otherwise the pitches, offsets and unit
-of the refocusing layout) or a Zarr v3 group, a directory ``.zarr`` or a zip ``.zarr.zip``
-(array ``gamma``; ``pitch_a``, ``pitch_b``, ``offset_a``, ``offset_b`` and ``unit`` as group
-attributes; every chunk written, also an all-zero one). Chunks default to
+detectors, diagnostics, provenance - copied as they are, otherwise the pitches, offsets, unit
+and recorded setup of the refocusing layout) or a Zarr v3 group, a directory ``.zarr`` or a zip
+``.zarr.zip`` (array ``gamma``; ``pitch_a``, ``pitch_b``, ``offset_a``, ``offset_b``, ``unit``
+and ``setup`` as group attributes; every chunk written, also an all-zero one). Chunks default to
 :func:`cpi_cl.files.chunked.gamma_chunks` (whole rows of axis 0, ~4 MiB).
 """
 
@@ -153,15 +153,16 @@ def rechunk(src: str | os.PathLike, dst: str | os.PathLike, *, chunks=None,
     ds = load_dataset(src, lazy=True, max_bytes=max_bytes) if src.suffix.lower() != ".npz" \
         else None
     if ds is None:  # npz: stream the member; geometry from the small members
-        from cpi_cl.files.dataset import DATASET_KEYS, Dataset
+        from cpi_cl.files.dataset import DATASET_KEYS, MAX_SETUP_CHARS, Dataset
         from cpi_cl.files.safeio import NpzReader
 
         with NpzReader(src, max_bytes) as z:
             small = {k: z.read(k, max_elements=2) for k in DATASET_KEYS[1:] if k in z}
             unit = z.read_text("unit") if "unit" in z else None
+            setup = z.read_text("setup", MAX_SETUP_CHARS) if "setup" in z else None
         if "pitch_a" not in small or "pitch_b" not in small:
             raise DatasetError(f"{src}: missing pitch_a or pitch_b")
-        probe = Dataset.create(np.zeros((1, 1), np.float32), **small, unit=unit)
+        probe = Dataset.create(np.zeros((1, 1), np.float32), **small, unit=unit, setup=setup)
         geometry = probe
         reader = _NpzGamma(src, max_bytes)
         shape = reader.shape
@@ -206,6 +207,8 @@ def _geometry_items(ds) -> dict:
            ("pitch_a", "pitch_b", "offset_a", "offset_b")}
     if is_known(ds.unit):
         out["unit"] = ds.unit
+    if ds.setup is not None:
+        out["setup"] = ds.setup.to_json()
     return out
 
 
@@ -232,6 +235,10 @@ def _write_h5(src: Path, dst: Path, shape, chunks, compression, level, geometry,
             for k, v in _geometry_items(geometry).items():
                 if k == "unit":
                     f.attrs["unit"] = v
+                elif k == "setup":
+                    from cpi_cl.files.dataset import setup_text
+
+                    f.attrs["setup"] = setup_text(geometry.setup)
                 else:
                     f.create_dataset(k, data=np.asarray(v, dtype=np.float64))
     return n

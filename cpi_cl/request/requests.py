@@ -19,7 +19,9 @@ at most :data:`cpi_cl.model.optics.MAX_PLANES` planes (:func:`cpi_cl.model.optic
 gives
 planes, the models' parameters, transform, aperture, flips, interpolation, grid origin, unit, and
 what a named setup (:data:`cpi_cl.model.setups.SETUPS`) fills in: its optics model, its flips and
-its second row of B, each only where the request gives none.
+its second row of B, each only where the request gives none; and what the dataset's recorded
+setup (:class:`cpi_cl.model.setups.RecordedSetup`) fills in for a request that gives no setup and
+no flip (:func:`apply_recorded`, :func:`apply_recorded_args`; ``setup_source`` says which).
 Every violation is an :class:`InputError` whose ``kind`` is one of :data:`ERROR_KINDS` (the
 service answers it as a problem of that type, status 400) and whose message names the field as
 the entry point spells it (``--z-range`` on the command line, ``z_range`` in JSON).
@@ -52,7 +54,7 @@ from cpi_cl.model.optics import (
     plan_from_coefficients,
     plan_from_model,
 )
-from cpi_cl.model.setups import SETUPS, Setup
+from cpi_cl.model.setups import SETUPS, RecordedSetup, Setup, SetupError, read_setup_record
 
 #: The problem types of a request that is well-formed but gives no plan.
 INVALID_PARAMETER = "invalid-parameter"
@@ -60,6 +62,9 @@ NO_VALID_PLANE = "no-valid-plane"
 ERROR_KINDS = (INVALID_PARAMETER, NO_VALID_PLANE)
 #: keys of a batch manifest's job that are not refocus inputs
 MANIFEST_FIELDS = ("dataset", "output", "name")
+#: where a request's setup and flips came from: the request itself, the dataset's recorded
+#: setup (the request gave no setup and no flip), or neither (nothing is flipped)
+SETUP_SOURCES = ("request", "dataset", "none")
 
 
 class InputError(CPIError):
@@ -95,8 +100,11 @@ class RefocusRequest:
     names a known instrument (:data:`cpi_cl.model.setups.SETUPS`): ``optics`` must be its
     model, and where ``flip_a``, ``flip_b`` (None: not given) or ``transform`` are not given
     the setup's apply (:attr:`orientation`, :meth:`second_row`). ``style`` says how messages
-    name the fields (``json`` or ``args``) and is not part of the request's value. Invalid
-    values raise :class:`InputError` at construction."""
+    name the fields (``json`` or ``args``) and is not part of the request's value, nor is
+    ``setup_source``: where the setup and flips came from (:data:`SETUP_SOURCES`; the
+    constructors that are given the dataset's recorded setup set it, :func:`apply_recorded`;
+    by default ``request`` when a setup or a flip is given, else ``none``). Invalid values
+    raise :class:`InputError` at construction."""
 
     optics: Optics
     z: tuple[float, ...] | None = None
@@ -113,6 +121,7 @@ class RefocusRequest:
     dataset: str | None = None
     setup: str | None = None
     style: str = field(default="json", compare=False, repr=False)
+    setup_source: str | None = field(default=None, compare=False, repr=False)
 
     # -- validation: the one place ---------------------------------------------------------
     def __post_init__(self) -> None:
@@ -120,6 +129,11 @@ class RefocusRequest:
             object.__setattr__(self, name, value)
 
         n = self._name
+        if self.setup_source is None:
+            given = self.setup is not None or bool(self.flip_a) or bool(self.flip_b)
+            put("setup_source", "request" if given else "none")
+        elif self.setup_source not in SETUP_SOURCES:
+            raise ValueError(f"setup_source must be one of {SETUP_SOURCES}")
         if not isinstance(self.optics, OPTICS_TYPES):
             raise InputError(INVALID_PARAMETER, f"unknown optics {self.optics!r}")
         if self.z is not None and self.z_range is not None:
@@ -285,6 +299,10 @@ class RefocusRequest:
                 plan = dataclasses.replace(plan, grid_origin=self.grid_origin)
             if self.setup is not None:
                 plan.meta["setup"] = self.setup
+            o = common["orientation"]
+            plan.meta.update(flip_a="".join(o.flip_a) or "none",
+                             flip_b="".join(o.flip_b) or "none",
+                             setup_source=self.setup_source)
         except CPIError as exc:
             raise InputError(INVALID_PARAMETER, str(exc)) from exc
         if geometry is not None and not isinstance(geometry, bool):
@@ -308,10 +326,13 @@ class RefocusRequest:
         return RefocusInputs
 
     @classmethod
-    def from_json(cls, inputs: Mapping | Any) -> RefocusRequest:
+    def from_json(cls, inputs: Mapping | Any,
+                  recorded: RecordedSetup | None = None) -> RefocusRequest:
         """The request of the service's ``inputs`` (a dict, or its pydantic model already
         validated): shape checked by :mod:`cpi_cl.request.schema` (``invalid-parameter``
-        naming the first problems), meaning here."""
+        naming the first problems), meaning here. ``recorded``: the dataset's own setup,
+        which applies when the inputs give no ``setup``, ``flip_a`` or ``flip_b``
+        (:func:`apply_recorded`)."""
         from pydantic import BaseModel, ValidationError
 
         schema = cls._schema()
@@ -321,12 +342,14 @@ class RefocusRequest:
             model = schema.model_validate(dict(inputs))
         except ValidationError as exc:
             raise InputError(INVALID_PARAMETER, _pydantic_message(exc)) from None
-        return cls._from_fields(model.model_dump(), "json")
+        return cls._from_fields(model.model_dump(), "json", recorded)
 
     @classmethod
-    def from_manifest(cls, entry: Mapping, where: str = "job") -> RefocusRequest:
+    def from_manifest(cls, entry: Mapping, where: str = "job",
+                      recorded: RecordedSetup | None = None) -> RefocusRequest:
         """The request of one job of a batch manifest (``[defaults]`` merged in): its fields
-        other than ``dataset`` (a path), ``output`` and ``name`` are the service's inputs.
+        other than ``dataset`` (a path), ``output`` and ``name`` are the service's inputs;
+        ``recorded`` the dataset's own setup, as for :meth:`from_json`.
         Errors start with ``where`` (e.g. ``job 3 (name)``)."""
         from pydantic import ValidationError
 
@@ -341,13 +364,18 @@ class RefocusRequest:
         d = model.model_dump()
         d["dataset"] = entry["dataset"]
         try:
-            return cls._from_fields(d, "json")
+            return cls._from_fields(d, "json", recorded)
         except InputError as exc:
             raise InputError(exc.kind, f"{where}: {exc}") from None
 
     @classmethod
-    def _from_fields(cls, d: dict, style: str) -> RefocusRequest:
-        optics = d["optics"]
+    def _from_fields(cls, d: dict, style: str,
+                     recorded: RecordedSetup | None = None) -> RefocusRequest:
+        d, source = apply_recorded(d, recorded)
+        optics = d.get("optics")
+        if optics is None:
+            raise InputError(INVALID_PARAMETER, "optics is required: the dataset records no "
+                             "setup to take it from")
         name = optics["model"]
         if name == ExplicitCoefficients.name:
             model = ExplicitCoefficients(optics["alpha"], optics["beta"])
@@ -363,18 +391,23 @@ class RefocusRequest:
             flip_b=_axes_field(d.get("flip_b")),
             correction=d.get("correction", True), interpolation=d.get("interpolation", "linear"),
             grid_origin=d.get("grid_origin", "centre"), unit=d.get("unit"),
-            dataset=d.get("dataset"), setup=d.get("setup"), style=style, **extra)
+            dataset=d.get("dataset"), setup=d.get("setup"), style=style,
+            setup_source=source, **extra)
 
     @classmethod
     def _extra_fields(cls) -> tuple[str, ...]:
         return ()
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace) -> RefocusRequest:
+    def from_args(cls, args: argparse.Namespace,
+                  recorded: RecordedSetup | None = None) -> RefocusRequest:
         """The request of the refocus flags (the argparse destinations of
         :func:`cpi_cl.cli.options.add_model_options` and ``add_plane_options``, and where the
         command has them ``--interpolation``, ``--no-correction``, ``--unit``; ``dataset`` when
-        a positional names it). Messages name the flags."""
+        a positional names it). Messages name the flags. ``recorded``: the dataset's own
+        setup, which applies when no ``--setup``, ``--flip-a`` or ``--flip-b`` is given: its
+        preset, flips, optics model and the lengths not given (:func:`apply_recorded_args`)."""
+        args, source = apply_recorded_args(args, recorded)
         if (args.c is None) != (args.d is None):
             raise InputError(INVALID_PARAMETER, "--c and --d go together")
         p = None
@@ -398,7 +431,20 @@ class RefocusRequest:
             grid_origin=getattr(args, "grid_origin", None) or "centre",
             unit=getattr(args, "unit", None),
             dataset=getattr(args, "dataset", None), setup=getattr(args, "setup", None),
-            style="args")
+            style="args", setup_source=source)
+
+    def recorded(self, aperture: float | None = None) -> RecordedSetup | None:
+        """The setup this request describes, as a dataset records it (``aperture``: the
+        limiting aperture's radius, where known): its preset, optics model with every
+        parameter, and resolved flips; None for explicit coefficients (no model)."""
+        o = self.optics
+        if isinstance(o, ExplicitCoefficients):
+            return None
+        flips = self.orientation
+        return RecordedSetup(o.name, self.setup,
+                             tuple((k, float(getattr(o, k))) for k in model_parameters(o)),
+                             flips.flip_a, flips.flip_b,
+                             None if aperture is None else float(aperture))
 
     def parameters(self) -> dict:
         """The request as the schema's complete, canonical inputs (every field, defaults
@@ -573,6 +619,122 @@ def model_from_args(args: argparse.Namespace):
 def _pydantic_message(exc) -> str:
     return "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}"
                      for e in exc.errors()[:5])
+
+
+def recorded_setup(value: object, where: str = "setup") -> RecordedSetup:
+    """A declared setup validated as a request's setup is
+    (:func:`cpi_cl.model.setups.read_setup_record`), an :class:`InputError` otherwise."""
+    try:
+        return read_setup_record(value, where)
+    except SetupError as exc:
+        raise InputError(INVALID_PARAMETER, str(exc)) from None
+
+
+def apply_recorded(d: dict, recorded: RecordedSetup | None) -> tuple[dict, str]:
+    """The service's (or a manifest's) validated inputs ``d`` with the dataset's recorded setup
+    filled in, and where the setup came from (:data:`SETUP_SOURCES`).
+
+    Inputs that give ``setup``, ``flip_a`` or ``flip_b`` keep their own (``request``); a
+    dataset that records no setup leaves them as they are (``none``: nothing is flipped).
+    Otherwise (``dataset``) the record's preset and flips apply, and its optics (model and
+    parameters, all of them recorded) where the inputs give no ``optics``; inputs that give
+    another optics model than the record's are refused (the record's flips are relative to its
+    model), explicit coefficients take the record's flips only."""
+    given = d.get("setup") is not None or bool(d.get("flip_a")) or bool(d.get("flip_b"))
+    if given:
+        return d, "request"
+    if recorded is None:
+        return d, "none"
+    d = dict(d)
+    if d.get("optics") is None:
+        known = dict(recorded.parameters)
+        missing = [k for k in model_parameters(MODELS[recorded.model]) if k not in known]
+        if missing:
+            raise InputError(INVALID_PARAMETER, f"optics is required: the dataset's setup "
+                             f"({recorded.describe()}) does not record {', '.join(missing)}")
+        d["optics"] = recorded.optics()
+    name = d["optics"]["model"]
+    if name != ExplicitCoefficients.name:
+        if name != recorded.model:
+            params = {k: d["optics"].get(k) for k in model_parameters(MODELS[name])}
+            _make_model(name, params, "json")  # the optics' own errors first (za == zb...)
+            raise InputError(INVALID_PARAMETER, _recorded_model_message(recorded, name, "json"))
+        d["setup"] = recorded.setup
+    d["flip_a"] = "".join(recorded.flip_a) or "none"
+    d["flip_b"] = "".join(recorded.flip_b) or "none"
+    return d, "dataset"
+
+
+def apply_recorded_args(args: argparse.Namespace, recorded: RecordedSetup | None
+                        ) -> tuple[argparse.Namespace, str]:
+    """:func:`apply_recorded` for the refocus flags: without ``--setup``, ``--flip-a`` and
+    ``--flip-b``, the dataset's recorded preset and flips, its optics model (unless
+    ``--alpha`` gives explicit coefficients, which take only its flips) and each of its
+    parameters that no flag gives. ``--optics`` naming another model than the record's is
+    refused. Returns the flags to read (a copy when anything was filled in) and the source."""
+    given = any(getattr(args, k, None) is not None for k in ("setup", "flip_a", "flip_b"))
+    if given:
+        return args, "request"
+    if recorded is None:
+        return args, "none"
+    optics = getattr(args, "optics", None)
+    explicit = optics == ExplicitCoefficients.name or (
+        optics is None and getattr(args, "alpha", None) is not None)
+    fill: dict = {"flip_a": recorded.flip_a, "flip_b": recorded.flip_b}
+    if not explicit:
+        if optics not in (None, recorded.model):
+            model_from_args(args)  # the flags' own errors first (a missing --ma...)
+            raise InputError(INVALID_PARAMETER, _recorded_model_message(recorded, optics, "args"))
+        fill.update(optics=recorded.model, setup=recorded.setup)
+        fill.update({k: v for k, v in recorded.parameters if getattr(args, k, None) is None})
+    return argparse.Namespace(**{**vars(args), **fill}), "dataset"
+
+
+def _recorded_model_message(recorded: RecordedSetup, got: str, style: str) -> str:
+    if style == "args":
+        return (f"the dataset records its setup ({recorded.describe()}), whose flips are those "
+                f"of --optics {recorded.model}; --optics {got} needs its own: give --setup, "
+                "--flip-a or --flip-b (none for no mirror), or leave --optics out")
+    return (f"the dataset records its setup ({recorded.describe()}), whose flips are those of "
+            f"optics {recorded.model!r}; optics {got!r} needs its own: give setup, flip_a or "
+            "flip_b (\"none\" for no mirror), or leave optics out")
+
+
+def setup_record_from_args(args: argparse.Namespace, aperture: float | None = None
+                           ) -> RecordedSetup | None:
+    """The setup an acquisition's flags describe, for its dataset to record (``cpi-cl
+    simulate``, ``correlate``): ``--setup``, ``--optics`` (else ``--setup``'s, else ``clm``
+    with ``--ma``, else ``arbitrary-planes``), the model's parameters that are given,
+    ``--flip-a``/``--flip-b`` (over the preset's) and ``aperture``; None when no setup flag
+    is given. Checked as a declared setup is (:func:`recorded_setup`), messages naming the
+    flags' values."""
+    keys = ("setup", "optics", "flip_a", "flip_b", "f", "za", "zb", "ma", "mb")
+    if all(getattr(args, k, None) is None for k in keys):
+        return None
+    setup = setup_from_args(args)
+    optics = getattr(args, "optics", None)
+    if setup is not None and optics not in (None, setup.model):
+        raise InputError(INVALID_PARAMETER, _setup_model_message(setup, optics, "args"))
+    name = optics or (setup.model if setup is not None else None) or (
+        "clm" if getattr(args, "ma", None) is not None else "arbitrary-planes")
+    if name not in MODELS:
+        raise InputError(INVALID_PARAMETER, f"a dataset records an optics model "
+                         f"({', '.join(MODELS)}), not --optics {name}")
+    names = model_parameters(MODELS[name])
+    foreign = [_flag(k) for k in ("f", "za", "zb", "ma", "mb")
+               if getattr(args, k, None) is not None and k not in names]
+    if foreign:
+        raise InputError(INVALID_PARAMETER, f"--optics {name} takes "
+                         f"{' '.join(_flag(k) for k in names)}, not {' '.join(foreign)}")
+    doc: dict = {"setup": None if setup is None else setup.name,
+                 "optics": {"model": name, **{k: getattr(args, k) for k in names
+                                              if getattr(args, k, None) is not None}},
+                 "aperture": aperture}
+    for k in ("flip_a", "flip_b"):
+        v = getattr(args, k, None)
+        if v is not None:
+            doc[k] = "".join(v) or "none"
+    return recorded_setup(doc, "the setup flags")
 
 
 def build_plan(inputs: dict, four_d: bool) -> RefocusPlan:

@@ -78,7 +78,10 @@ class RefocusInputs(BaseModel):
     model_config = _STRICT
     dataset: Annotated[str, Field(min_length=1, max_length=64,
                                   description="id of a dataset (GET /datasets)")]
-    optics: Optics
+    optics: Annotated[Optics | None, Field(
+        description="the optics model and its parameters; absent: the dataset's recorded "
+                    "setup's (when it records every parameter, and the inputs give no "
+                    "setup, flip_a or flip_b)")] = None
     z: Annotated[list[float] | None, Field(min_length=1, max_length=MAX_PLANES,
                                            description="planes to refocus (--z)")] = None
     z_range: Annotated[list[float] | None, Field(
@@ -92,7 +95,9 @@ class RefocusInputs(BaseModel):
     setup: Annotated[SetupName | None, Field(
         description="a known instrument (--setup): its optics model (optics.model must be "
                     "it), and its flips and second row of B where flip_a, flip_b, transform "
-                    "are not given")] = None
+                    "are not given. With none of setup, flip_a, flip_b the dataset's recorded "
+                    "setup applies (its preset, flips and optics model; the job's "
+                    "setup_source says so); a dataset that records none flips nothing")] = None
     correction: bool = True
     interpolation: Literal["linear", "nearest"] = "linear"
     grid_origin: Annotated[Literal[GRID_ORIGINS], Field(
@@ -112,3 +117,4 @@ class ReconstructInputs(RefocusInputs):
     roi_b: Annotated[list[int] | None, Field(min_length=4, max_length=4,
                                              description="[x, y, w, h] of D_B")] = None
     binning: Annotated[int | None, Field(ge=1, le=64)] = None
+

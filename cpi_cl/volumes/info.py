@@ -128,6 +128,8 @@ def describe_dataset(path: Path) -> dict:
     return {**fmt, "kind": "dataset", "gamma_shape": list(g.shape), "four_d": ds.four_d,
             "pitch_a": list(ds.pitch_a), "pitch_b": list(ds.pitch_b),
             "offset_a": list(ds.offset_a), "offset_b": list(ds.offset_b), "unit": ds.unit,
+            "setup": None if ds.setup is None else ds.setup.to_json(),
+            "setup_text": None if ds.setup is None else ds.setup.describe(),
             "gamma_sha256": digest, **values, "chunking": chunking, "refocus_memory": mem,
             "correlation": correlation_provenance(path)}
 
@@ -230,6 +232,9 @@ def summary_lines(d: dict) -> list[str]:
                   unit_line(unit, "dataset"),
                   f"  pitch_a {d['pitch_a']}, pitch_b {d['pitch_b']}"
                   + (f" {symbol(unit)}" if is_known(unit) else ""),
+                  f"  setup: {d['setup_text']}" if d.get("setup_text") else
+                  "  setup: not recorded (orientation unknown: a refocus flips nothing unless "
+                  "told)",
                   f"  values {d['value_min']:.6g} ... {d['value_max']:.6g}",
                   f"  gamma sha256 {d['gamma_sha256']}"]
         ch, mem = d.get("chunking"), d.get("refocus_memory")

@@ -14,8 +14,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from cpi_cl.correlation import ArraySource, Binning, DetectorLayout, Roi, resolve_layout
 from cpi_cl.errors import CPIError
 from cpi_cl.model.optics import RefocusPlan
+from cpi_cl.model.setups import RecordedSetup
 from cpi_cl.request.requests import build_plan
-from cpi_cl.request.schema import RefocusInputs
+from cpi_cl.request.schema import Optics, RefocusInputs
 
 from ..problems import Problem
 
@@ -33,6 +34,9 @@ class LiveRequest(RefocusInputs):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     dataset: Annotated[None, Field(description="not used: the acquisition becomes the "
                                    "dataset")] = None
+    optics: Annotated[Optics, Field(description="the optics model and its parameters (an "
+                                    "acquisition has no recorded setup to take them from: "
+                                    "its own is what its dataset will record)")]
     shape_a: Annotated[list[Annotated[int, Field(ge=1, le=MAX_SENSOR_SIDE)]],
                        Field(min_length=1, max_length=2)]
     shape_b: Annotated[list[Annotated[int, Field(ge=1, le=MAX_SENSOR_SIDE)]] | None,
@@ -87,6 +91,14 @@ def refocus_inputs(req: LiveRequest, dataset: str) -> dict:
 def plan_of(req: LiveRequest) -> RefocusPlan:
     """The refocus plan of the previews (the planes and optics of ``req``)."""
     return build_plan(refocus_inputs(req, "live"), four_d=len(req.shape_a) == 2)
+
+
+def setup_of(req: LiveRequest) -> RecordedSetup | None:
+    """The setup the acquisition's request describes (preset, optics model and lengths, flips,
+    aperture radius), which its dataset records; None for explicit coefficients."""
+    from cpi_cl.request.requests import RefocusRequest
+
+    return RefocusRequest.from_json(refocus_inputs(req, "live")).recorded(req.aperture)
 
 
 def pair(v: float | list[float]) -> tuple[float, float]:

@@ -25,7 +25,7 @@ from ..problems import Problem, not_found
 from ..store import OverQuota, new_id, now
 from ..times import rfc3339
 from .acquisition import STATE_FILE, Acquisition
-from .inputs import LiveRequest, layouts_of, pair, plan_of
+from .inputs import LiveRequest, layouts_of, pair, plan_of, setup_of
 from .moments import remove_checkpoint, result_of
 
 log = logs.get("live")
@@ -264,6 +264,7 @@ class LiveManager:
                             meta={"compute_path": "live", "device": "live acquisition",
                                   "path_reason": "frames pushed to POST /live/{id}/frames"})
             res.unit = acq.template.unit
+            res.setup = setup_of(r)  # the dataset records the setup the frames came from
             res.stats = {"live": {"acquisition": acq.id, "frames": snap.n,
                                   "noise_block": r.noise_block,
                                   "created": rfc3339(acq.created)}}

@@ -82,6 +82,48 @@ async function refreshDatasets(select) {
   }
   if (keep && state.datasets[keep]) sel.value = keep;
   showUnits();
+  showSetup();
+}
+
+// The setup the chosen dataset records (its file's or its upload's "setup": preset, optics model
+// with the lengths it knows, flips), shown, and its model and lengths put into the form. The
+// flip fields' empty choice sends no flip, so the service applies the dataset's flips (or none
+// when it records no setup: the orientation is unknown then, and nothing is flipped).
+function setupText(rec, sym) {
+  const optics = rec.optics || {};
+  const lengths = ["f", "za", "zb"].filter((k) => optics[k] != null).map((k) => `${k} ${optics[k]} ${sym}`)
+    .concat(["ma", "mb"].filter((k) => optics[k] != null).map((k) => `${k} ${optics[k]}`));
+  const name = rec.setup ? `${rec.setup} (${optics.model})` : optics.model;
+  const ap = rec.aperture != null ? `, aperture radius ${rec.aperture} ${sym}` : "";
+  return `${name}${lengths.length ? ", " + lengths.join(", ") : ""}; flip D_A ${rec.flip_a}, ` +
+    `flip D_B ${rec.flip_b}${ap}`;
+}
+
+function showSetup() {
+  const d = (state.datasets || {})[$("#dataset").value];
+  const rec = d && d.setup;
+  const el = $("#dataset-setup");
+  el.dataset.source = rec ? "dataset" : "none";
+  for (const [sel, key] of [["#flipa", "flip_a"], ["#flipb", "flip_b"]]) {
+    const opts = $(sel).options;
+    opts[0].textContent = rec ? `as the dataset: ${rec[key]}` : "none";
+    opts[1].hidden = !rec;  // "none" over the dataset's flip
+  }
+  if (!d) { el.textContent = ""; return; }
+  if (!rec) {
+    el.textContent = "orientation unknown: nothing flipped (the dataset records no setup; " +
+      "choose flips below if your instrument mirrors an arm)";
+    return;
+  }
+  el.textContent = `setup from the dataset: ${setupText(rec, unitSymbol(d.unit))}`;
+  const optics = rec.optics || {};
+  if ([...$("#model").options].some((o) => o.value === optics.model)) {
+    $("#model").value = optics.model;
+    $("#model").dispatchEvent(new Event("change"));
+  }
+  for (const k of ["f", "za", "zb", "ma", "mb"]) {
+    if (optics[k] != null) $(`#${k}`).value = String(optics[k]);
+  }
 }
 
 async function doUpload() {
@@ -120,7 +162,7 @@ async function submit(ev) {
   const inputs = {
     dataset: $("#dataset").value, optics,
     z_range: [number("#zstart"), number("#zstop"), number("#zstep")],
-    transform: $("#transform").value, flip_b: $("#flipb").value,
+    transform: $("#transform").value, flip_a: $("#flipa").value, flip_b: $("#flipb").value,
     correction: $("#correction").checked,
   };
   if ($("#aperture").value !== "") inputs.aperture = number("#aperture");
@@ -167,6 +209,7 @@ function openJob(id) {
     state.urls.forEach((u) => URL.revokeObjectURL(u));
     state.urls = [];
     state.results = null;
+    Viewer.close();
     $("#viewer").hidden = true;
   }
   state.job = id;
@@ -205,6 +248,12 @@ async function showResults(id, st) {
   const slider = $("#zslider");
   slider.max = String(Math.max(res.previews.length - 1, 0));
   slider.value = "0";
+  // the viewer (viewer.js): plane, sections, 3D view from the job's view routes
+  try {
+    await Viewer.open(id, 0);
+  } catch (e) {
+    say("#cursor", `the viewer could not open the stack: ${e.message}`, true);
+  }
   await showPlane();
   if (res.depth) $("#depth img").src = await blobUrl(res.depth.href);
   const dl = $("#downloads");
@@ -238,6 +287,7 @@ async function showPlane() {
   const p = res.previews[k];
   const u = state.resultUnit || "unknown";
   $("#zlabel").textContent = UNIT_SYMBOLS[u] ? `z = ${p.z} ${UNIT_SYMBOLS[u]}` : `z = ${p.z} (unknown unit)`;
+  Viewer.setPlane(k).catch(() => { /* a plane that did not load stays as it was */ });
   const ticket = (state.planeTicket = (state.planeTicket || 0) + 1);
   const url = await blobUrl(p.href);
   if (ticket !== state.planeTicket) return;  // the slider moved on while this one loaded
@@ -261,6 +311,7 @@ async function cancel() {
   if (!state.job) return;
   await api(`/jobs/${state.job}`, { method: "DELETE" });
   state.results = null;
+  Viewer.close();
   $("#viewer").hidden = true;
   await tick();
 }
@@ -270,6 +321,7 @@ $("#upload").addEventListener("click", doUpload);
 $("#submit-form").addEventListener("submit", submit);
 $("#zslider").addEventListener("input", showPlane);
 $("#dataset").addEventListener("change", showUnits);
+$("#dataset").addEventListener("change", showSetup);
 $("#unit").addEventListener("change", showUnits);
 $("#upload-unit").addEventListener("change", showUnits);
 $("#cancel").addEventListener("click", cancel);
@@ -292,4 +344,5 @@ if (auth.token) {
 } else {
   say("#whoami", "not signed in: paste a token from `cpi-cl token create --user NAME` " +
       "(leave it empty if the server runs with --no-auth) and press sign in");
+  autoSignIn(signIn);  // a server without auth needs no token
 }
