@@ -62,13 +62,7 @@ def runtime():
 def cluster(tmp_path):
     """A real ``dask scheduler`` and two ``dask worker --nthreads 1`` processes on 127.0.0.1,
     each with its own PoCL context; stopped (killed if need be) after the test."""
-    from tests.distributed_fixtures import DaskCluster
+    from tests.distributed_fixtures import running_cluster
 
-    c = DaskCluster(tmp_path / "cluster", workers=2)
-    try:
-        c.start()
-    except BaseException:
-        c.stop()
-        raise
-    yield c
-    c.stop()
+    with running_cluster(tmp_path / "cluster") as c:
+        yield c

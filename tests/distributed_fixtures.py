@@ -39,6 +39,20 @@ def opencl_spec() -> str:
     return list_devices()[0].split()[0]
 
 
+@contextlib.contextmanager
+def running_cluster(folder: Path, workers: int = 2, plugin=None):
+    """A started :class:`DaskCluster` (with ``plugin`` registered on its workers) for the
+    block; stopped after it, and if its start fails."""
+    c = DaskCluster(folder, workers=workers)
+    try:
+        c.start()
+        if plugin is not None:
+            c.client.register_plugin(plugin)
+        yield c
+    finally:
+        c.stop()
+
+
 class DaskCluster:
     """A scheduler and ``n`` workers as subprocesses; :meth:`stop` kills them all."""
 

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from cpi_cl.correlation.h5file import read_result
-from tests.distributed_fixtures import DaskCluster, run_cli, summary_of
+from tests.distributed_fixtures import run_cli, running_cluster, summary_of
 from tests.helpers import rel_err, wait_until
 
 #: --dask vs the local command, and both vs float64 (float32 Gamma either way)
@@ -31,14 +31,8 @@ WAIT = 180.0
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     """A scheduler and two workers; the CLI registers the cpi-cl plugin itself."""
-    c = DaskCluster(tmp_path_factory.mktemp("correlate-cluster"), workers=2)
-    try:
-        c.start()
-    except BaseException:
-        c.stop()
-        raise
-    yield c
-    c.stop()
+    with running_cluster(tmp_path_factory.mktemp("correlate-cluster")) as c:
+        yield c
 
 
 def chaotic_frames(rng: np.random.Generator, n: int, h: int, w: int) -> np.ndarray:

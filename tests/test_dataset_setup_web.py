@@ -5,25 +5,19 @@ a submission with the form's defaults uses the dataset's flips (the job says so)
 
 from __future__ import annotations
 
-import os
-
-import pytest
 import requests
 
 from cpi_cl.cli.main import main
 from cpi_cl.files.dataset import load_dataset, save_dataset_npz
+from tests.browser import open_page, playwright_or_skip
 from tests.server_fixtures import Server, auth, make_token, wait_until
 
-CHROMIUM = "/usr/bin/chromium"
 SCENE = ("--unit", "mm", "--layer", "193:dots:0.15", "--shape-a", "10,10", "--shape-b", "10,10",
          "--pitch-a", "0.2", "--pitch-b", "0.2", "--supersample", "1")
 
 
 def test_the_form_shows_the_datasets_setup_and_submits_with_it(tmp_path):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api",
-                                   reason="playwright is not installed (pip install '.[test]')")
+    sync_api = playwright_or_skip()
     from cpi_cl.clients.client import Client
 
     mirrored = tmp_path / "mirrored.npz"
@@ -39,9 +33,7 @@ def test_the_form_shows_the_datasets_setup_and_submits_with_it(tmp_path):
         c = Client(srv.url, tok, url_store=tmp_path / "tus-urls.json")
         ids = {name: c.upload(path) for name, path in
                (("mirrored", mirrored), ("lens", lens), ("bare", bare))}
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                     args=["--no-sandbox", "--disable-gpu"])
-        page = browser.new_page(viewport={"width": 1280, "height": 1000})
+        browser, page, errors = open_page(pw, 1280, 1000)
         page.goto(srv.url + "/")
         page.fill("#token", tok)
         page.click("#signin")

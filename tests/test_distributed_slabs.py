@@ -34,7 +34,7 @@ from cpi_cl.model.planes import plan_layouts
 from cpi_cl.refocus import refocus_stack
 from cpi_cl.volumes.outputs import write_stack
 from cpi_cl.volumes.read import read_stack
-from tests.distributed_fixtures import DaskCluster
+from tests.distributed_fixtures import running_cluster
 from tests.helpers import rel_err, wait_until
 from tests.test_engines import random_plan
 
@@ -47,15 +47,8 @@ WAIT = 120.0
 @pytest.fixture(scope="module")
 def slab_cluster(tmp_path_factory):
     """Two workers with the cpi-cl plugin registered (each opens its PoCL device)."""
-    c = DaskCluster(tmp_path_factory.mktemp("slab-cluster"), workers=2)
-    try:
-        c.start()
-        c.client.register_plugin(OpenCLPlugin())
-    except BaseException:
-        c.stop()
-        raise
-    yield c
-    c.stop()
+    with running_cluster(tmp_path_factory.mktemp("slab-cluster"), plugin=OpenCLPlugin()) as c:
+        yield c
 
 
 def _dataset(rng, four_d: bool, big: bool = False) -> Dataset:

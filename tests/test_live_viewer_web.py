@@ -7,17 +7,16 @@ screenshot is saved under tmp_path (its path is printed)."""
 from __future__ import annotations
 
 import io
-import os
 import re
 
 import numpy as np
 import pytest
 import requests
 
+from tests.browser import open_page, playwright_or_skip
 from tests.server_fixtures import Server
 from tests.test_live import OCTET, body, frames, geometry
 
-CHROMIUM = "/usr/bin/chromium"
 WAIT = 120_000  #: ms
 
 
@@ -27,9 +26,7 @@ def tile_limits(page) -> list[dict]:
 
 
 def test_live_page_signs_in_by_itself_with_units_and_one_contrast(tmp_path, rng):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    sync_api = playwright_or_skip()
     from PIL import Image
 
     a, b = frames(rng, 32)
@@ -38,13 +35,7 @@ def test_live_page_signs_in_by_itself_with_units_and_one_contrast(tmp_path, rng)
             sync_api.sync_playwright() as pw:
         assert requests.get(srv.url + "/?f=json", timeout=60).json()["auth"] == "none"
         lid = requests.post(srv.url + "/live", json=geometry(z=z), timeout=60).json()["id"]
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                     args=["--no-sandbox", "--disable-gpu"])
-        page = browser.new_page(viewport={"width": 1280, "height": 1000})
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.on("console", lambda m: errors.append(m.text)
-                if m.type == "error" or "Content Security Policy" in m.text else None)
+        browser, page, errors = open_page(pw, 1280, 1000, console_errors=True)
         page.goto(f"{srv.url}/static/live.html#live={lid}")
         page.wait_for_function(
             "() => document.querySelector('#whoami').textContent === 'signed in'", timeout=WAIT)

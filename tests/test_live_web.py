@@ -4,22 +4,16 @@ blocks of frames are pushed; screenshots at two moments of one acquisition diffe
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
-import pytest
 import requests
 
+from tests.browser import open_page, playwright_or_skip
 from tests.server_fixtures import Server, auth, make_token
 from tests.test_live import OCTET, body, frames, geometry
 
-CHROMIUM = "/usr/bin/chromium"
-
 
 def test_live_page_updates_on_events(tmp_path, rng):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    sync_api = playwright_or_skip()
     from PIL import Image
 
     data = tmp_path / "data"
@@ -29,13 +23,7 @@ def test_live_page_updates_on_events(tmp_path, rng):
     with Server(data, workers=0) as srv, sync_api.sync_playwright() as pw:
         lid = requests.post(srv.url + "/live", json=geometry(z=[195.0, 200.0, 205.0, 210.0]),
                             headers=h, timeout=60).json()["id"]
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                     args=["--no-sandbox", "--disable-gpu"])
-        page = browser.new_page(viewport={"width": 1280, "height": 1000})
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.on("console", lambda m: errors.append(m.text)
-                if "Content Security Policy" in m.text else None)
+        browser, page, errors = open_page(pw, 1280, 1000)
         page.goto(f"{srv.url}/static/live.html#live={lid}")
         page.fill("#token", tok)
         page.click("#signin")

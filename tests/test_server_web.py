@@ -3,25 +3,18 @@ script), submit, watch progress, move the z-slider, download; a screenshot that 
 
 from __future__ import annotations
 
-import os
 import time
 
 import numpy as np
-import pytest
 
 from cpi_cl.refocus import refocus_stack
 from cpi_cl.volumes.stack import load_stack_npz
+from tests.browser import open_page, playwright_or_skip
 from tests.server_fixtures import Server, assert_same_stack, dataset_file, expected_plan, make_token
-
-CHROMIUM = "/usr/bin/chromium"
 
 
 def test_web_page_upload_submit_watch_slide_download(tmp_path):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium; .ci/system-deps.sh "
-                    "installs it as root)")
-    sync_api = pytest.importorskip("playwright.sync_api",
-                                   reason="playwright is not installed (pip install '.[test]')")
+    sync_api = playwright_or_skip()
     from PIL import Image
 
     data = tmp_path / "data"
@@ -29,13 +22,7 @@ def test_web_page_upload_submit_watch_slide_download(tmp_path):
     path, ds = dataset_file(tmp_path, 32, "scene.npz")
     zs = np.arange(189.0, 203.0 + 1e-9, 0.25)
     with Server(data, workers=1) as srv, sync_api.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                     args=["--no-sandbox", "--disable-gpu"])
-        page = browser.new_page(viewport={"width": 1280, "height": 1000}, accept_downloads=True)
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.on("console", lambda m: errors.append(m.text)
-                if "Content Security Policy" in m.text else None)  # the page keeps to its CSP
+        browser, page, errors = open_page(pw, 1280, 1000, accept_downloads=True)
         page.goto(srv.url + "/")
         # signed out, the page says how to get a token
         assert "cpi-cl token create" in page.text_content("#whoami")
@@ -140,11 +127,7 @@ def test_page_shows_the_dataset_unit_on_every_length_and_offers_stack_h5(tmp_pat
     """A µm dataset: every length field says µm, a dataset without a unit says "unknown unit"
     plainly, an override is shown as chosen, an upload can give the unit of a file that lacks
     one; the viewer labels z in µm, and stack.h5 downloads from the page (h5py reads µm)."""
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium; .ci/system-deps.sh "
-                    "installs it as root)")
-    sync_api = pytest.importorskip("playwright.sync_api",
-                                   reason="playwright is not installed (pip install '.[test]')")
+    sync_api = playwright_or_skip()
     import h5py
 
     from cpi_cl.clients.client import Client
@@ -163,11 +146,7 @@ def test_page_shows_the_dataset_unit_on_every_length_and_offers_stack_h5(tmp_pat
         c = Client(srv.url, tok, url_store=tmp_path / "tus-urls.json")
         um_id, bare_id = c.upload(um_path), c.upload(bare_path)
         assert (c.dataset(um_id)["unit"], c.dataset(bare_id)["unit"]) == ("um", "unknown")
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                     args=["--no-sandbox", "--disable-gpu"])
-        page = browser.new_page(viewport={"width": 1280, "height": 1000}, accept_downloads=True)
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
+        browser, page, errors = open_page(pw, 1280, 1000, accept_downloads=True)
         page.goto(srv.url + "/")
         # signed out, no dataset: the fields say their unit is the dataset's, not a guess
         assert all("dataset's unit" in t for t in unit_labels(page).values()), unit_labels(page)

@@ -9,17 +9,15 @@ shared. Screenshots of the plane view, the sections and the 3D view are saved un
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 import requests
 
 from cpi_cl.clients.client import Client
 from cpi_cl.scenes.demo import SCENE_Z
+from tests.browser import open_page, playwright_or_skip
 from tests.server_fixtures import Server, dataset_file, inputs
 
-CHROMIUM = "/usr/bin/chromium"
 Z = [189.0 + k for k in range(15)]
 #: a non-uniform z list (mm) holding both objects' depths
 UNEVEN = [189.0, 190.0, 193.0, 193.5, 199.0, 203.0]
@@ -61,9 +59,7 @@ def canvas_pixels(page, sel: str) -> str:
 
 
 def test_viewer_plane_sections_profile_and_3d(tmp_path):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    sync_api = playwright_or_skip()
 
     path, _ds = dataset_file(tmp_path, 32)
     with Server(tmp_path / "data", "--no-auth", workers=1) as srv, \
@@ -76,13 +72,7 @@ def test_viewer_plane_sections_profile_and_3d(tmp_path):
         job = r.json()["jobID"]
         c.wait(job, progress=False, timeout=300)
 
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                     args=["--no-sandbox", "--disable-gpu"])
-        page = browser.new_page(viewport={"width": 1400, "height": 1100})
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.on("console", lambda m: errors.append(m.text)
-                if m.type == "error" or "Content Security Policy" in m.text else None)
+        browser, page, errors = open_page(pw, 1400, 1100, console_errors=True)
         page.goto(f"{srv.url}/?f=html#job={job}")
         # no token typed: the server runs without auth and the page knows it
         page.wait_for_function(
