@@ -229,11 +229,12 @@ def test_tasks_get_a_path_and_rows_never_gamma(slab_cluster, runtime, rng, tmp_p
     finally:
         Event(gate, client=client).set()
     assert len(held) == len(run.slabs) == -(-ds.gamma.shape[0] // 2)
-    row_bytes = ds.gamma[0].nbytes
-    probe = ds.gamma[1].tobytes()[:64]  # 16 values of one row of Gamma
+    # 16 values of every row of Gamma: none is in any task (a task's size alone says nothing
+    # about Gamma when a random geometry gives rows of a few hundred bytes)
+    probes = [row.tobytes()[:64] for row in ds.gamma]
     for key, spec in held.items():
-        assert len(spec) < min(row_bytes, 16 << 10), (key, len(spec), row_bytes)
-        assert probe not in spec, key
+        assert len(spec) < 16 << 10, (key, len(spec))
+        assert not any(p in spec for p in probes), key
     for job, a0, a1 in run.task_args:
         assert isinstance(job, SlabJob) and isinstance(job.dataset, str)
         assert isinstance(a0, int) and isinstance(a1, int)
