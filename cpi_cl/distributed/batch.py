@@ -4,6 +4,8 @@ The client only submits small task descriptions and collects small summaries; wo
 datasets and write chunk files and outputs on shared storage. Chunk files live in
 ``SCRATCH/<inputs hash>-<output name>/`` and are reused by a rerun, so an interrupted batch
 resumes at chunk granularity; the folder is removed once the output and its sidecar are written.
+Tasks get every path (and root) as the workers see it: each job's ``worker_paths``, the
+manifest's mapping of the client's folders to the workers'.
 """
 
 from __future__ import annotations
@@ -88,10 +90,12 @@ class BatchRunner:
                 continue
             from cpi_cl.distributed.slabs import start_refocus_distributed, use_slabs
 
+            on_worker = job.worker_paths.to_worker
+            roots = job.worker_paths.roots(self.roots)
             if use_slabs(job.dataset, threshold_bytes=self.slab_threshold):
                 run = start_refocus_distributed(
-                    self.client, str(job.dataset), job.plan, slab_rows=self.slab_rows,
-                    unit=job.unit, roots=self.roots, output=str(job.output), overwrite=True,
+                    self.client, on_worker(job.dataset), job.plan, slab_rows=self.slab_rows,
+                    unit=job.unit, roots=roots, output=on_worker(job.output), overwrite=True,
                     finish="output", record=job.record(), cancel=self.cancel_name,
                     retries=self.retries, resources=self.resources)
                 oc = Outcome(job, "pending", chunks=len(run.slabs))
@@ -109,8 +113,8 @@ class BatchRunner:
             self.outcomes.append(oc)
             chunk_futures = []
             for start, stop in ranges:
-                spec = ChunkSpec(str(job.dataset), job.plan, start, stop,
-                                 str(folder / chunk_name(start, stop)), self.roots,
+                spec = ChunkSpec(on_worker(job.dataset), job.plan, start, stop,
+                                 on_worker(folder / chunk_name(start, stop)), roots,
                                  self.cancel_name, unit=job.unit)
                 key = f"cpi-chunk-{self.run_id}-{job.index}-{start}"
                 fut = self.client.submit(refocus_chunk, spec, key=key, retries=self.retries,
@@ -118,9 +122,10 @@ class BatchRunner:
                 chunk_futures.append(fut)
                 self._by_key[key] = ("chunk", oc)
             key = f"cpi-output-{self.run_id}-{job.index}"
-            final = self.client.submit(write_output, chunk_futures, str(job.output), self.roots,
-                                       job.planes, job.record(), str(folder), self.cancel_name,
-                                       key=key, retries=self.retries, pure=False)
+            final = self.client.submit(write_output, chunk_futures, on_worker(job.output),
+                                       roots, job.planes, job.record(), on_worker(folder),
+                                       self.cancel_name, key=key, retries=self.retries,
+                                       pure=False)
             self._by_key[key] = ("output", oc)
             self.futures.extend([*chunk_futures, final])
 

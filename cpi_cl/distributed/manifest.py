@@ -13,6 +13,9 @@ dataset's length unit in the output (``cpi-cl batch --unit`` gives it to every j
 none). An optional ``[defaults]`` table is
 merged into every job and an optional ``[slurm]`` table configures ``--slurm``
 (:mod:`cpi_cl.distributed.slurm`). Relative paths are relative to the manifest's folder.
+``[batch.worker_paths]`` (``"client folder" = "workers' folder"``) names where the workers
+mount folders that they do not see at the client's path
+(:class:`~cpi_cl.distributed.paths.WorkerPaths`).
 
 An output is *complete* when its sidecar ``OUTPUT.cpi-done.json`` records the sha256 of the
 output as it is now and the sha256 of the inputs (dataset file bytes + parameters) as they are now.
@@ -27,7 +30,14 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cpi_cl.distributed.paths import PathOutsideRoot, as_roots, file_sha256, inside, tree_sha256
+from cpi_cl.distributed.paths import (
+    PathOutsideRoot,
+    WorkerPaths,
+    as_roots,
+    file_sha256,
+    inside,
+    tree_sha256,
+)
 from cpi_cl.distributed.tasks import DONE_FORMAT, done_path
 from cpi_cl.errors import CPIError
 from cpi_cl.model.optics import RefocusPlan
@@ -50,6 +60,8 @@ class Manifest:
     jobs: list[dict]
     slurm: dict = field(default_factory=dict)
     batch: dict = field(default_factory=dict)
+    #: ``[batch.worker_paths]``: where the workers see the client's folders
+    worker_paths: WorkerPaths = field(default_factory=WorkerPaths)
 
     @property
     def folder(self) -> Path:
@@ -96,7 +108,10 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
         if not isinstance(job, dict):
             raise CPIError(f"manifest {p}: job {k + 1} is not a table")
         merged.append({**defaults, **job})
-    return Manifest(p, merged, dict(doc.get("slurm") or {}), dict(doc.get("batch") or {}))
+    batch = dict(doc.get("batch") or {})
+    worker_paths = WorkerPaths.parse(batch.get("worker_paths"), p.resolve().parent,
+                                     f"manifest {p}: [batch] worker_paths")
+    return Manifest(p, merged, dict(doc.get("slurm") or {}), batch, worker_paths)
 
 
 @dataclass
@@ -115,6 +130,8 @@ class BatchJob:
     note: str = ""
     #: the request's override of the dataset's length unit (None: the dataset's own)
     unit: str | None = None
+    #: where the workers see ``dataset``, ``output`` and the roots (the manifest's mapping)
+    worker_paths: WorkerPaths = field(default_factory=WorkerPaths)
 
     @property
     def planes(self) -> int:
@@ -177,6 +194,7 @@ def plan_batch(manifest: Manifest, roots=None, *, overwrite: bool = False,
         where = f"job {k + 1}" + (f" ({raw['name']})" if raw.get("name") else "")
         try:
             job = _plan_job(k, raw, where, manifest, rs, seen, verify)
+            job.worker_paths = manifest.worker_paths
         except CPIError as exc:
             if str(exc).startswith(where):
                 raise
