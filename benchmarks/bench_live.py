@@ -114,6 +114,7 @@ def main(argv=None) -> int:
                     break
         s.close()
         offline = offline_rate(Path(tmp), a, b, args.dtype) if args.offline else None
+    warm = warm_refocus_seconds(geometry)
     client_lat = [t - acked[d["frames"]] for t, d in seen if d["frames"] in acked]
     out = {
         "shape_a": sa, "shape_b": sb, "dtype": args.dtype,
@@ -129,10 +130,35 @@ def main(argv=None) -> int:
         "quiet_latency": quiet,
         "checkpoint_seconds": args.checkpoint_seconds,
         "offline_frames_per_s": offline,
+        "warm_refocus_s": warm,
         "live_vs_offline": None if offline is None else round(n / wall / offline, 2),
     }
     print(json.dumps(out, indent=1))
     return 0
+
+
+def warm_refocus_seconds(geometry: dict) -> float:
+    """Best of 3 applies of the previews' own operator (same engine, same planes, built once)
+    to a Gamma of the acquisition's shape: the warm refocus a preview's latency is compared
+    with."""
+    from cpi_cl.server.live.inputs import LiveRequest, layouts_of, pair, plan_of
+    from cpi_cl.server.live.previews import Previewer
+
+    from cpi_cl.files.dataset_files import header_dataset
+
+    req = LiveRequest(**geometry)
+    la, lb = layouts_of(req)
+    template = header_dataset({
+        "shape": [*la.shape, *lb.shape], "pitch_a": list(la.pitch), "pitch_b": list(lb.pitch),
+        "offset_a": list(pair(req.offset_a)), "offset_b": list(pair(req.offset_b))})
+    previewer = Previewer("auto", template, plan_of(req))
+    gamma = np.random.default_rng(1).random(tuple(template.gamma.shape), dtype=np.float32)
+    times = []
+    for _ in range(4):  # the first builds the operator
+        t = time.perf_counter()
+        previewer.apply(gamma)
+        times.append(time.perf_counter() - t)
+    return round(min(times[1:]), 3)
 
 
 def offline_rate(folder: Path, a: np.ndarray, b: np.ndarray, dtype: str) -> float:

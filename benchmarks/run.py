@@ -673,8 +673,8 @@ LIVE_CASES = {
 def print_live(cases: list[str], results: dict) -> None:
     """The live rows: ingest frames/s with previews running vs the offline correlation of the
     same frames (whole process), and the preview latency (the block that completes a preview
-    acknowledged -> its event read), under ingest and alone, beside the preview's own warm
-    refocus time."""
+    acknowledged -> its event read), under ingest and alone, beside a warm refocus of the same
+    planes by the previews' own operator (target: latency <= 2x that)."""
     if not cases:
         return
     rows = []
@@ -689,7 +689,7 @@ def print_live(cases: list[str], results: dict) -> None:
         results.setdefault("live", {})[case] = r
         quiet = r["quiet_latency"]
         q_client = float(np.median([q["client_s"] for q in quiet])) if quiet else float("nan")
-        q_refocus = float(np.median([q["refocus_s"] for q in quiet])) if quiet else float("nan")
+        q_refocus = r["warm_refocus_s"]
         busy = float(np.median(r["client_latency_s"])) if r["client_latency_s"] else float("nan")
         shape = "x".join(map(str, r["shape_a"])) + " / " + "x".join(map(str, r["shape_b"]))
         rows.append((case, f"{shape} {r['dtype']}", r["frames"], r["block"],
@@ -698,7 +698,7 @@ def print_live(cases: list[str], results: dict) -> None:
                      q_client / q_refocus if q_refocus else float("nan")))
     head = ("live case", "detectors", "frames", "block", "live frames/s",
             "offline frames/s (process)", "live / offline", "preview latency s (ingesting)",
-            "preview latency s (alone)", "its warm refocus s", "latency / refocus")
+            "preview latency s (alone)", "warm refocus of its planes s", "latency / refocus")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in rows:

@@ -41,7 +41,6 @@ import struct
 import zipfile
 import zlib
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -197,18 +196,47 @@ def moments_of_counts(counts: Counts, la: DetectorLayout, lb: DetectorLayout
     return m, s
 
 
-@dataclass
 class Snapshot:
     """Copies of both halves' moments at ``n`` frames, and the per-frame sums so far.
-    ``counts``: binary acquisitions' exact counts of all frames (:data:`Counts`), else None."""
+    ``counts``: binary acquisitions' exact counts of all frames (:data:`Counts`), else None.
 
-    n: int
-    even: tuple[np.ndarray, MomentState]
-    odd: tuple[np.ndarray, MomentState]
-    frame_sums_a: np.ndarray
-    frame_sums_b: np.ndarray
-    counts: Counts | None = None
-    layouts: tuple[DetectorLayout, DetectorLayout] | None = None
+    A binary snapshot is taken as the halves' counts alone (``half_counts``, copied under the
+    acquisition's lock); their sum and the halves' moments are formed on first use, after
+    the lock is released (seconds at 128 x 128 detectors)."""
+
+    def __init__(self, n: int, even: tuple[np.ndarray, MomentState] | None,
+                 odd: tuple[np.ndarray, MomentState] | None, frame_sums_a: np.ndarray,
+                 frame_sums_b: np.ndarray, counts: Counts | None = None,
+                 layouts: tuple[DetectorLayout, DetectorLayout] | None = None,
+                 half_counts: tuple[Counts, Counts] | None = None) -> None:
+        self.n = n
+        self._even, self._odd, self._counts = even, odd, counts
+        self.frame_sums_a, self.frame_sums_b = frame_sums_a, frame_sums_b
+        self.layouts = layouts
+        self._half_counts = half_counts
+
+    def _resolve(self) -> None:
+        if self._half_counts is None:
+            return
+        (ce, co), self._half_counts = self._half_counts, None
+        self._counts = (ce[0] + co[0], ce[1] + co[1], ce[2] + co[2], ce[3] + co[3])
+        self._even = moments_of_counts(ce, *self.layouts)
+        self._odd = moments_of_counts(co, *self.layouts)
+
+    @property
+    def even(self) -> tuple[np.ndarray, MomentState]:
+        self._resolve()
+        return self._even
+
+    @property
+    def odd(self) -> tuple[np.ndarray, MomentState]:
+        self._resolve()
+        return self._odd
+
+    @property
+    def counts(self) -> Counts | None:
+        self._resolve()
+        return self._counts
 
     def merged(self) -> tuple[np.ndarray, MomentState]:
         """``M`` and the state of all frames (the halves merged; consumes ``even``). Binary:
@@ -284,11 +312,8 @@ class Moments:
             oe, oo = (None, None) if out is None else out
             return Snapshot(self.n, self.halves[0].snapshot(oe), self.halves[1].snapshot(oo),
                             sa, sb)
-        ce, co = self.halves[0].counts(), self.halves[1].counts()
-        total = (ce[0] + co[0], ce[1] + co[1], ce[2] + co[2], ce[3] + co[3])
-        return Snapshot(self.n, moments_of_counts(ce, self.la, self.lb),
-                        moments_of_counts(co, self.la, self.lb), sa, sb, counts=total,
-                        layouts=(self.la, self.lb), )
+        return Snapshot(self.n, None, None, sa, sb, layouts=(self.la, self.lb),
+                        half_counts=(self.halves[0].counts(), self.halves[1].counts()))
 
     def half_counts(self) -> tuple[Counts, Counts]:
         """Binary acquisitions: both halves' exact counts (even, odd)."""
