@@ -5,12 +5,17 @@ figures, and the acquisitions held together stay within it."""
 
 from __future__ import annotations
 
+import io
+
+import numpy as np
 import pytest
 import requests
 
+from cpi_cl.correlation import correlate_arrays
 from cpi_cl.system.memory import default_budget
+from tests.helpers import rel_err, wait_until
 from tests.server_fixtures import Server, auth, make_token
-from tests.test_live import geometry
+from tests.test_live import OCTET, body, geometry
 
 # Gamma (128 x 128) x (72 x 72) float32 = 340 MB
 BIG = {"shape_a": [128, 128], "shape_b": [72, 72], "pitch_a": 0.2, "pitch_b": 0.2}
@@ -21,19 +26,42 @@ CLM_GAMMA = 4 * 155 * 155 * 95 * 95
 COPIES = 5
 
 
-def test_the_instrument_sizes_fit_the_default_limit(tmp_path):
+def test_an_acquisition_at_the_instrument_size_runs_with_the_defaults(tmp_path, rng):
     """With no limit given, an acquisition at the CLM shapes is accepted wherever the machine
-    has the memory it needs (here: 24 GB)."""
-    if default_budget() < COPIES * CLM_GAMMA * 1.2:  # the server measures again at its start
+    has the memory it needs (here: 24 GB), takes frames while its previews run, and its Gamma
+    is `correlate`'s of the same frames."""
+    need = COPIES * CLM_GAMMA + 3 * CLM_GAMMA  # the server's, and this test's Gamma copies
+    if default_budget() < need * 1.2:  # the server measures again at its start
         pytest.skip(f"this machine has {default_budget()} bytes of default budget; the CLM "
-                    f"shapes need about {COPIES * CLM_GAMMA}")
+                    f"shapes need about {need}")
     data = tmp_path / "data"
     h = auth(make_token(data, "lab"))
+    n = 48
+    common = rng.integers(0, 300, (n, 1, 1))
+    a = (common + rng.integers(0, 700, (n, *CLM["shape_a"]))).astype(np.uint16)
+    b = (common + rng.integers(0, 700, (n, *CLM["shape_b"]))).astype(np.uint16)
     with Server(data, workers=0) as srv:
-        r = requests.post(srv.url + "/live", json=geometry(**CLM), headers=h, timeout=60)
+        r = requests.post(srv.url + "/live", json=geometry(
+            **CLM, preview_every=16, noise_block=8), headers=h,
+            timeout=120)
         assert r.status_code == 201, r.text
+        lid = r.json()["id"]
         assert r.json()["gamma_shape"] == [155, 155, 95, 95]
-        requests.delete(f"{srv.url}/live/{r.json()['id']}", headers=h, timeout=60)
+        for k in range(0, n, 16):  # previews are asked for after each block meanwhile
+            r = requests.post(f"{srv.url}/live/{lid}/frames", data=body(a[k:k + 16],
+                              b[k:k + 16]), headers={**h, **OCTET, "Live-Frame-Offset": str(k)},
+                              timeout=600)
+            assert r.status_code == 200, r.text
+        got = np.load(io.BytesIO(requests.get(f"{srv.url}/live/{lid}/gamma.npy", headers=h,
+                                              timeout=600).content))
+        want = correlate_arrays(a, b, hash_inputs=False).gamma
+        assert got.shape == want.shape and rel_err(got, want) <= 1e-6
+        del got, want
+        doc = wait_until(lambda: (d := requests.get(f"{srv.url}/live/{lid}", headers=h,
+                                                    timeout=120).json())["preview"] and d,
+                         600, interval=0.5, what="a preview at the CLM shapes")
+        assert doc["preview"]["frames"] > 0 and doc["preview_error"] is None
+        requests.delete(f"{srv.url}/live/{lid}", headers=h, timeout=120)
 
 
 def test_live_memory_bounds_one_gamma_and_all_together(tmp_path):
