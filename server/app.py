@@ -97,6 +97,14 @@ class Service(FastAPI):
         await super().__call__(scope, receive, send)
 
 
+def _event_waiters(app: FastAPI) -> int:
+    """Event streams waiting on a change of one of the live acquisitions now."""
+    manager = getattr(app.state, "live", None)
+    if manager is None:
+        return 0
+    return sum(acq.changes.waiting for acq in list(manager.acqs.values()))
+
+
 def _sweep_trash(app: FastAPI) -> None:
     """Start-up recovery of ``data_dir/jobs``: settle the trash that job dismissals cut short
     by a crash left (:meth:`cpi_cl.server.store.Store.sweep_trash`)."""
@@ -140,7 +148,7 @@ def create_app(settings: Settings) -> FastAPI:
     )
     app.state.settings = settings
     app.state.store = Store(settings.db_path)
-    app.state.metrics = Metrics(app.state.store)
+    app.state.metrics = Metrics(app.state.store, waiters=lambda: _event_waiters(app))
     app.state.hashers = {}
     app.state.upload_locks = {}
     app.state.executor = None

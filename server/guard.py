@@ -6,7 +6,14 @@ length itself) the request is answered 413. A body must also keep coming: no wai
 ``request_timeout`` seconds for the next chunk, and once ``body_timeout`` seconds have passed, an
 average of at least ``min_body_rate`` bytes/s since the head arrived, or it is answered 408. Either
 answer closes the connection; the application sees the client disconnect and its own answer is
-dropped (a tus PATCH keeps the bytes that did arrive, as on any disconnect).
+dropped. A stalled tus PATCH is the exception: the upload keeps the bytes that did arrive, so the
+guard lets it commit them and answer the 408 itself with the committed ``Upload-Offset``
+(:func:`body_stalled` tells it why its body ended); that answer closes the connection too.
+
+A request that declares both ``Content-Length`` and ``Transfer-Encoding`` is answered 400 (413
+when the length it declares is over the limit) and the connection closed before anything reads
+its body (RFC 9112 section 6.1): the two framings disagree about where the next request starts,
+which is how requests are smuggled past a proxy.
 """
 
 from __future__ import annotations
@@ -54,6 +61,16 @@ def is_tus_patch(scope: Scope) -> bool:
     return scope.get("method") == "PATCH" and scope.get("path", "").startswith("/uploads/")
 
 
+#: the key in the request's state under which the guard leaves why it cut a tus PATCH's body
+STALLED = "body_stalled"
+
+
+def body_stalled(scope: Scope) -> str | None:
+    """Why the guard cut this request's body for being too slow (a sentence), or None: the
+    disconnect the application saw was the guard's, and the client waits for an answer."""
+    return scope.get("state", {}).get(STALLED)
+
+
 class Guard:
     """ASGI middleware around the whole application (Starlette's error handler included).
 
@@ -86,15 +103,22 @@ class Guard:
         declared = _header(scope, b"content-length")
         limit = self.limit(scope)
         if declared is not None and declared.isdigit() and int(declared) > limit:
-            await body.answer(body.too_large(limit))
+            await body.answer(body.too_large(limit))  # closes too, whatever the framing
+            return
+        if declared is not None and _header(scope, b"transfer-encoding") is not None:
+            await body.answer(Problem(
+                400, "ambiguous-framing", "a request may declare Content-Length or "
+                "Transfer-Encoding, not both; the connection is closed"))
             return
         try:
             await self.app(scope, body.receive, body.send)
         except Exception:
-            if not body.answered:
+            if not (body.answered or body.cut is not None):
                 raise
-            # the application failed on the body this layer cut off; the client has its answer
+            # the application failed on the body this layer cut off
             log.debug("after a guard answer", exc_info=True, extra={"request_id": rid})
+        if body.cut is not None and not body.started:
+            await body.answer(body.cut)  # the application left the stalled request unanswered
 
 
 class _Body:
@@ -112,6 +136,8 @@ class _Body:
         self.complete = False
         self.started = False
         self.answered = False
+        #: the 408 of a tus PATCH whose body this layer cut, left to the application to answer
+        self.cut: Problem | None = None
 
     # -- what the application sees ----------------------------------------------------------
     async def send(self, message: Message) -> None:
@@ -120,12 +146,15 @@ class _Body:
         if message["type"] == "http.response.start":
             self.started = True
             present = {k.lower() for k, _ in message.get("headers", ())}
+            extra = list(self.extra)
+            if self.cut is not None:  # the rest of the body is never read: close after
+                extra.append((b"connection", b"close"))
             message = {**message, "headers": [*message.get("headers", ()),
-                                              *(h for h in self.extra if h[0] not in present)]}
+                                              *(h for h in extra if h[0] not in present)]}
         await self._send(message)
 
     async def receive(self) -> Message:
-        if self.answered:
+        if self.answered or self.cut is not None:
             return {"type": "http.disconnect"}
         if self.complete:  # e.g. waiting for a disconnect while streaming a response
             return await self._receive()
@@ -138,7 +167,15 @@ class _Body:
         try:
             message = await asyncio.wait_for(self._receive(), wait)
         except TimeoutError:
-            await self.answer(self.too_slow())
+            problem = self.too_slow()
+            if is_tus_patch(self.scope):
+                # answering now would race the upload's commit of the bytes that did arrive:
+                # the client would read an offset that is about to move
+                self.cut = problem
+                self.scope["state"][STALLED] = problem.detail
+                self.refused(problem)
+            else:
+                await self.answer(problem)
             return {"type": "http.disconnect"}
         if message["type"] == "http.request":
             self.received += len(message.get("body", b""))
@@ -178,9 +215,14 @@ class _Body:
         response = problem.response(path, headers)
         await response({**self.scope}, self._receive, self.send)
         self.answered = True
-        rid = self.scope["state"]["request_id"]
-        log.log(logging.WARNING, "request refused", extra={
-            "request_id": rid, "method": self.scope.get("method"), "path": path,
-            "status": problem.status, "bytes": self.received})
+        if problem is not self.cut:  # a cut body was logged when it was cut
+            self.refused(problem)
         if self.guard.on_answer is not None:
             self.guard.on_answer(self.scope.get("method", ""), problem.status)
+
+    def refused(self, problem: Problem) -> None:
+        """Log that this layer refused the request."""
+        log.log(logging.WARNING, "request refused", extra={
+            "request_id": self.scope["state"]["request_id"], "method": self.scope.get("method"),
+            "path": self.scope.get("path", ""), "status": problem.status,
+            "bytes": self.received})

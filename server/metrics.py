@@ -1,9 +1,12 @@
 """Prometheus metrics: job counts and durations come from the store (so they include every
-worker process and survive restarts); upload bytes and requests are counted in the server."""
+worker process and survive restarts); upload bytes and requests are counted in the server, and
+so are the live acquisitions' event streams (open, and waiting for a change)."""
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, generate_latest
+from collections.abc import Callable
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, generate_latest
 from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily
 
 from .store import Store
@@ -37,13 +40,23 @@ class StoreCollector:
 
 
 class Metrics:
-    def __init__(self, store: Store) -> None:
+    """The server's registry. ``waiters`` counts the event streams waiting for a change of
+    their acquisition now (0 when not given)."""
+
+    def __init__(self, store: Store, waiters: Callable[[], int] | None = None) -> None:
         self.registry = CollectorRegistry()
         self.registry.register(StoreCollector(store))
         self.upload_bytes = Counter("cpi_cl_upload_bytes", "Bytes received by tus PATCH",
                                     registry=self.registry)
         self.requests = Counter("cpi_cl_http_requests", "HTTP requests answered",
                                 ["method", "status"], registry=self.registry)
+        self.event_streams = Gauge("cpi_cl_live_event_streams",
+                                   "Server-Sent Event streams of live acquisitions open now",
+                                   registry=self.registry)
+        waiting = Gauge("cpi_cl_live_event_waiters",
+                        "Event streams waiting for a change of their live acquisition now",
+                        registry=self.registry)
+        waiting.set_function(waiters or (lambda: 0))
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

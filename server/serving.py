@@ -9,6 +9,11 @@
   connection past the cap closes the one that has waited longest for a request head (idle
   keep-alive or a slow head); when every one of them is busy with a request, the new one is
   answered 503 and closed.
+- **Problem documents from the parser.** A request that h11 cannot parse (a malformed request
+  line or header, a missing or repeated ``Host``, a bad or conflicting ``Content-Length``, a
+  ``Transfer-Encoding`` other than ``chunked``, a head too large, broken chunked framing in a
+  body the application is reading) is answered as an RFC 9457 problem document, not uvicorn's
+  plain-text 400, with status 400 (431 for a head too large), and the connection closed.
 - uvicorn's ``limit_concurrency`` (503 when that many requests are in flight) and
   ``timeout_keep_alive``; the body deadlines are :mod:`cpi_cl.server.guard`'s.
 """
@@ -16,13 +21,18 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import resource
+import sys
+from http import HTTPStatus
 
 import h11
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from . import logs
 from .config import Settings
+from .guard import PAGE_CSP, SECURITY_HEADERS
+from .problems import MEDIA_TYPE, Problem
 
 log = logs.get("http")
 
@@ -32,6 +42,21 @@ RESERVED_FDS = 192
 MAX_FDS = 1 << 20
 _BUSY = (b"HTTP/1.1 503 Service Unavailable\r\nConnection: close\r\nContent-Length: 0\r\n"
          b"Retry-After: 1\r\n\r\n")
+#: the statuses of h11's suggestions that are kept; its 501 (a transfer coding other than
+#: chunked) is the client's fault and answered 400, as every other refusal of client input
+PARSER_STATUSES = (400, 431)
+#: characters of h11's reason kept in the problem's detail (it may quote the client's bytes)
+REASON_CHARS = 200
+
+
+def parser_problem(error: BaseException | None) -> Problem:
+    """The problem document for a request h11 refused with ``error``."""
+    status = getattr(error, "error_status_hint", 400)
+    if status not in PARSER_STATUSES:
+        status = 400
+    reason = str(error or "")[:REASON_CHARS] or "malformed request"
+    return Problem(status, "malformed-request", f"the request is not valid HTTP/1.1 ({reason}); "
+                   "the connection is closed")
 
 
 def raise_nofile() -> int:
@@ -127,6 +152,44 @@ class GuardedH11Protocol(H11Protocol):
         self._disarm_head_timer()
         self.waiting.pop(self, None)
         super().connection_lost(exc)
+
+    def send_400_response(self, msg: str) -> None:
+        """Answer a request h11 refused with a problem document (:func:`parser_problem`) and
+        close. uvicorn calls this inside its ``except h11.RemoteProtocolError`` block, so
+        ``sys.exception()`` is h11's error, with its reason and suggested status."""
+        problem = parser_problem(sys.exception())
+        self._disarm_head_timer()
+        self.waiting.pop(self, None)
+        if self.conn.our_state not in (h11.IDLE, h11.SEND_RESPONSE):
+            # the application's answer has begun: a second one cannot follow it
+            self.transport.close()
+            return
+        body = json.dumps(problem.body()).encode()
+        headers = [(b"content-type", MEDIA_TYPE.encode()),
+                   (b"content-length", str(len(body)).encode()),
+                   (b"connection", b"close"), *SECURITY_HEADERS,
+                   (b"content-security-policy", PAGE_CSP.encode())]
+        rid = self._request_id()
+        if rid:
+            headers.append((b"x-request-id", rid.encode("latin-1")))
+        try:
+            reason = HTTPStatus(problem.status).phrase.encode()
+            out = [self.conn.send(h11.Response(status_code=problem.status, headers=headers,
+                                               reason=reason)),
+                   self.conn.send(h11.Data(data=body)), self.conn.send(h11.EndOfMessage())]
+            self.transport.write(b"".join(x for x in out if x))
+        except h11.LocalProtocolError:
+            log.debug("no answer possible to a malformed request", exc_info=True)
+        log.info("malformed request refused", extra={"status": problem.status,
+                                                      "detail": problem.detail})
+        self.transport.close()
+
+    def _request_id(self) -> str:
+        """The id the guard gave the request whose body broke (empty for a broken head)."""
+        cycle = getattr(self, "cycle", None)
+        if cycle is None or cycle.response_complete:
+            return ""
+        return cycle.scope.get("state", {}).get("request_id", "")
 
 
 def protocol_for(settings: Settings, cap: int) -> type[GuardedH11Protocol]:

@@ -3,8 +3,10 @@
 Bytes are streamed to ``uploads/<id>.part`` in bounded buffers, written whole (a short write is
 resumed; a full disk is a 507 problem that keeps nothing of the chunk) and fsynced before the
 committed offset moves in the store, so an upload resumes after a dropped connection, a full disk
-or a server restart. The running sha256 is fed from the bytes read back from the file, never from
-the bytes received. The quota and the free space are reserved when the upload is created, in the
+or a server restart. A PATCH whose body stalls (the guard's deadlines, or ``request_timeout``
+here) commits the bytes that arrived before it is answered 408 with their ``Upload-Offset``.
+The running sha256 is fed from the bytes read back from the file, never from the bytes
+received. The quota and the free space are reserved when the upload is created, in the
 transaction that accepts it. When the last byte arrives the file's sha256 is checked against the
 ``sha256`` metadata (when given), the file is validated (any failure: a 422 problem and a
 rejected upload), moved under ``datasets/<id>/``, and the dataset row is written in the same
@@ -45,6 +47,7 @@ from cpi_cl.system.hashing import sha256_file
 
 from . import logs
 from .auth import Caller, Principal
+from .guard import body_stalled
 from .problems import Problem, not_found
 from .store import NO_SPACE, UploadRefused, disk_full, new_id, now
 from .urls import base_url
@@ -354,7 +357,8 @@ async def _receive(request: Request, up: dict, check) -> int:
     except FileNotFoundError:
         raise not_found("upload", up["id"]) from None
     written = 0
-    disconnected = timed_out = False
+    disconnected = False
+    stalled: str | None = None  #: why the body stopped coming, when it stalled
     buf = bytearray()
 
     def flush() -> None:
@@ -382,10 +386,12 @@ async def _receive(request: Request, up: dict, check) -> int:
             except StopAsyncIteration:
                 break
             except ClientDisconnect:
-                disconnected = True
+                # the guard cuts a body that is too slow as if the client had gone
+                stalled = body_stalled(request.scope)
+                disconnected = stalled is None
                 break
             except TimeoutError:
-                timed_out = True
+                stalled = f"the body stalled for {s.request_timeout:g} s"
                 break
             if start + written + len(buf) + len(chunk) > up["length"]:
                 raise Problem(400, "exceeds-upload-length",
@@ -397,8 +403,12 @@ async def _receive(request: Request, up: dict, check) -> int:
                 await anyio.to_thread.run_sync(flush)
         await anyio.to_thread.run_sync(flush)
         if check is not None:
-            if disconnected or timed_out:
-                raise Problem(408 if timed_out else 400, "incomplete-body",
+            if stalled is not None:
+                raise Problem(408, "incomplete-body", f"{stalled}; the chunk did not arrive "
+                              "whole and its bytes were not kept", headers=tus_headers(**{
+                                  "Upload-Offset": str(start), "Connection": "close"}))
+            if disconnected:
+                raise Problem(400, "incomplete-body",
                               "the chunk did not arrive whole; its bytes were not kept")
             if check[0].digest() != check[1]:
                 raise Problem(460, "checksum-mismatch",
@@ -425,10 +435,11 @@ async def _receive(request: Request, up: dict, check) -> int:
             raise Problem(409, "offset-mismatch", "the upload moved on concurrently")
         app.state.metrics.upload_bytes.inc(written)
     app.state.hashers[up["id"]] = (new, whole)
-    if timed_out:  # the bytes that did arrive are kept: HEAD tells where to resume
-        raise Problem(408, "request-timeout",
-                      f"the body stalled for {s.request_timeout:g} s; {written} bytes were kept",
-                      headers=tus_headers(**{"Upload-Offset": str(new)}))
+    if stalled is not None:
+        # the bytes that did arrive are committed: the upload resumes at Upload-Offset; the
+        # rest of the body is never read, so the connection closes
+        raise Problem(408, "request-timeout", f"{stalled}; {written} bytes were kept",
+                      headers=tus_headers(**{"Upload-Offset": str(new), "Connection": "close"}))
     return new
 
 

@@ -162,33 +162,40 @@ async def live_events(acq_id: str, request: Request, who: Caller) -> StreamingRe
     count, ``event: preview`` (the preview document) for every refreshed preview (the latest
     at once when there is one); a comment every 15 s keeps the connection open. The stream
     ends after a ``finished`` state. The stream waits on the acquisition's changes; nothing
-    polls."""
+    polls. ``cpi_cl_live_event_streams`` on /metrics counts the streams open."""
     acq = await anyio.to_thread.run_sync(_manager(request).get, who, acq_id)
     base = base_url(request)
 
     def event(kind: str, ident: int, doc: dict) -> bytes:
         return f"event: {kind}\nid: {ident}\ndata: {json.dumps(doc)}\n\n".encode()
 
+    open_streams = request.app.state.metrics.event_streams
+
     async def stream():
-        version, seq = -1, 0
-        yield b": cpi-cl live events\nretry: 2000\n\n"
-        while True:
-            if acq.version != version:
-                version = acq.version
-                acq.check_expiry()
-                doc = acq.describe(base)
-                yield event("state", version, {k: v for k, v in doc.items() if k != "preview"})
-                if acq.preview is not None and acq.preview.seq != seq:
-                    seq = acq.preview.seq
-                    yield event("preview", seq, doc["preview"])
-                if acq.state in ("finished", "deleted"):
+        open_streams.inc()
+        try:
+            version, seq = -1, 0
+            yield b": cpi-cl live events\nretry: 2000\n\n"
+            while True:
+                if acq.version != version:
+                    version = acq.version
+                    acq.check_expiry()
+                    doc = acq.describe(base)
+                    yield event("state", version,
+                                {k: v for k, v in doc.items() if k != "preview"})
+                    if acq.preview is not None and acq.preview.seq != seq:
+                        seq = acq.preview.seq
+                        yield event("preview", seq, doc["preview"])
+                    if acq.state in ("finished", "deleted"):
+                        return
+                else:
+                    yield b": keep-alive\n\n"
+                if await request.is_disconnected():
                     return
-            else:
-                yield b": keep-alive\n\n"
-            if await request.is_disconnected():
-                return
-            # woken by the next change (a push, a preview, expiry), else after the interval
-            await acq.changes.wait(version, KEEP_ALIVE_SECONDS)
+                # woken by the next change (a push, a preview, expiry), else after the interval
+                await acq.changes.wait(version, KEEP_ALIVE_SECONDS)
+        finally:
+            open_streams.dec()
 
     return StreamingResponse(stream(), media_type="text/event-stream",
                              headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
