@@ -28,6 +28,7 @@ from typing import Any
 from . import logs
 from .config import Settings
 from .problems import Problem
+from .protocols import TUS_VERSION
 
 log = logs.get("http")
 
@@ -209,8 +210,6 @@ class _Body:
         headers = {"Connection": "close"}
         path = self.scope.get("path", "")
         if path.startswith("/uploads"):
-            from .tus import TUS_VERSION  # tus imports the app's modules; late on purpose
-
             headers["Tus-Resumable"] = TUS_VERSION
         response = problem.response(path, headers)
         await response({**self.scope}, self._receive, self.send)

@@ -49,10 +49,10 @@ from . import logs
 from .auth import Caller, Principal
 from .guard import body_stalled
 from .problems import Problem, not_found
+from .protocols import TUS_VERSION
 from .store import NO_SPACE, UploadRefused, disk_full, new_id, now
 from .urls import base_url
 
-TUS_VERSION = "1.0.0"
 EXTENSIONS = "creation,termination,checksum,expiration"
 CHECKSUMS = {"sha256": hashlib.sha256, "sha1": hashlib.sha1, "md5": hashlib.md5}
 BUFFER = 4 << 20  #: bytes held in memory per PATCH before they are written
