@@ -196,3 +196,27 @@ def test_a_chunked_patch_past_upload_length_keeps_nothing(tmp_path):
         assert offset() == 32
         assert patch(32, iter([bytes(16), bytes(15)])).status_code == 204  # up to the end: fine
         assert offset() == 63
+
+
+def test_explicit_coefficients_with_an_aperture_cut_need_p():
+    """An aperture cut needs the second row of B's p1, p2 whatever the transform: explicit
+    coefficients with ``aperture_radius`` and no ``p`` are refused, not planned without it."""
+    from cpi_cl.errors import GeometryError
+    from cpi_cl.model.optics import plan_from_coefficients
+
+    with pytest.raises(GeometryError, match="p1, p2"):
+        plan_from_coefficients([0.4], [0.6], transform="shear-a", aperture_radius=5.0)
+    plan_from_coefficients([0.4], [0.6], transform="shear-a", aperture_radius=5.0, p=(0.1, 0.2))
+
+
+def test_upload_metadata_values_must_be_strict_base64():
+    """tus says each Upload-Metadata value is base64: characters outside its alphabet are a
+    400, never skipped over into another value."""
+    from cpi_cl.server.problems import Problem
+    from cpi_cl.server.tus import parse_metadata
+
+    assert parse_metadata("filename Z2FtbWEubnB6") == {"filename": "gamma.npz"}
+    for bad in ("filename Z2Ft$bWEubnB6", "filename Z2FtbWE*ubnB6"):
+        with pytest.raises(Problem) as exc:
+            parse_metadata(bad)
+        assert exc.value.status == 400 and exc.value.kind == "invalid-metadata"
